@@ -1,0 +1,46 @@
+"""momobs-jax: momentum observers for robot external-torque estimation, in JAX.
+
+The first-order momentum observer and the sliding-mode observers SOSM and SOSML of
+"Sliding Mode Momentum Observers for Estimation of External Torques and Joint
+Acceleration", as pure ``jit``/``vmap``/``grad``-able scan functions on MuJoCo MJX dynamics.
+
+Nothing global happens at import: float64 stays opt-in (``jax.config.update(
+"jax_enable_x64", True)`` in your own code) and no XLA flags are set.
+"""
+
+from momobs_jax._estimate import Estimate
+from momobs_jax._gains import (
+    PAPER_GAINS,
+    FirstOrderGains,
+    Gains,
+    SOSMGains,
+    SOSMLGains,
+    check_gains,
+    critically_damped,
+)
+from momobs_jax._inputs import ObserverInput, check_inputs
+from momobs_jax._models import point_mass
+from momobs_jax._observe import FIRST_ORDER, SLIDING_MODE, Observer, observe, rollout
+from momobs_jax._robot import Robot
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "FIRST_ORDER",
+    "PAPER_GAINS",
+    "SLIDING_MODE",
+    "Estimate",
+    "FirstOrderGains",
+    "Gains",
+    "Observer",
+    "ObserverInput",
+    "Robot",
+    "SOSMGains",
+    "SOSMLGains",
+    "check_gains",
+    "check_inputs",
+    "critically_damped",
+    "observe",
+    "point_mass",
+    "rollout",
+]

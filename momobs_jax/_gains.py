@@ -1,0 +1,125 @@
+"""Observer gains as pytrees (SPEC section 6).
+
+Each leaf is a scalar (the same gain for every joint) or an ``(n,)`` vector (one gain per
+joint). A leading batch axis on every leaf is a batch of gain sets for ``jax.vmap``:
+``jax.vmap(observe, in_axes=(0, None, None))(batched_gains, inputs, dt)``.
+Units follow the paper: ``K``, ``T``, ``T1``, ``T2`` in Hz (1/s) scaled by the square root
+of the momentum for ``T``/``T1``; ``S``, ``S1``, ``S2`` in Hz² (see eqs. 5, 7 and 10).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+
+from momobs_jax._checks import check_positive
+from momobs_jax._types import GainLeaf
+
+
+class FirstOrderGains(NamedTuple):
+    """Gain of the first-order momentum observer, eqs. (5)-(6): ``r' = K (tau_e - r)``."""
+
+    K: GainLeaf
+
+
+class SOSMGains(NamedTuple):
+    """Gains of the super-twisting (SOSM) momentum observer, eq. (7).
+
+    ``S`` is the slope of the estimate (integral gain), ``T`` the gain of the
+    ``|p~|^1/2 sgn(p~)`` term (proportional gain). Paper heuristic: ``T = 1.6 sqrt(S)``.
+    """
+
+    S: GainLeaf
+    T: GainLeaf
+
+
+class SOSMLGains(NamedTuple):
+    """Gains of the SOSML momentum observer, eq. (10): the SOSM plus linear terms.
+
+    ``S1``, ``T1`` are the nonlinear (sliding-mode) gains, ``S2``, ``T2`` the linear ones;
+    critical damping of the linear part is ``S2 = T2**2 / 4``.
+    """
+
+    S1: GainLeaf
+    T1: GainLeaf
+    S2: GainLeaf
+    T2: GainLeaf
+
+
+Gains = FirstOrderGains | SOSMGains | SOSMLGains
+
+#: The paper's parameter sets of Fig. 5 (m = 1 kg), as ``{set: {kind: gains}}``.
+PAPER_GAINS = {
+    1: {
+        "FO": FirstOrderGains(K=25.0),
+        "SOSM": SOSMGains(S=80.0, T=22.4),
+        "SOSML": SOSMLGains(S1=80.0, T1=17.9, S2=1600.0, T2=80.0),
+    },
+    2: {
+        "FO": FirstOrderGains(K=5.0),
+        "SOSM": SOSMGains(S=20.0, T=11.2),
+        "SOSML": SOSMLGains(S1=20.0, T1=8.9, S2=64.0, T2=16.0),
+    },
+}
+
+
+def observer_name(gains: Gains) -> str:
+    """``"FO"``, ``"SOSM"`` or ``"SOSML"`` for a gain pytree; ``TypeError`` for anything else."""
+    if isinstance(gains, FirstOrderGains):
+        return "FO"
+    if isinstance(gains, SOSMGains):
+        return "SOSM"
+    if isinstance(gains, SOSMLGains):
+        return "SOSML"
+    raise TypeError(
+        "gains must be FirstOrderGains, SOSMGains or SOSMLGains, got "
+        f"{type(gains).__name__}; build them e.g. as momobs_jax.SOSMLGains(S1=80., T1=17.9, "
+        "S2=1600., T2=80.)"
+    )
+
+
+def check_gains(gains: Gains, n: int | None = None, *, batch_ndim: int = 0) -> None:
+    """Validate a gain pytree: its type, each leaf's shape and (if concrete) its values.
+
+    Args:
+      gains: a gain pytree.
+      n: the number of joints; each leaf must then be a scalar or ``(n,)``.
+      batch_ndim: number of leading batch axes on every leaf (0 for one gain set).
+
+    Raises:
+      TypeError: not a gain pytree, or a non-floating leaf.
+      ValueError: a leaf of the wrong shape, or a non-positive / non-finite gain.
+    """
+    kind = observer_name(gains)
+    for field, leaf in zip(gains._fields, gains, strict=True):
+        name = f"{type(gains).__name__}.{field}"
+        if leaf is None:
+            raise ValueError(f"{name} is missing (None); every gain of a {kind} must be set")
+        shape = jnp.shape(leaf)
+        core = shape[batch_ndim:]
+        if len(shape) < batch_ndim or len(core) > 1:
+            raise ValueError(
+                f"{name} must be a scalar or a vector of one gain per joint"
+                f"{' after ' + str(batch_ndim) + ' batch axes' if batch_ndim else ''}, "
+                f"got shape {shape}"
+            )
+        if n is not None and len(core) == 1 and core[0] != n:
+            raise ValueError(
+                f"{name} has {core[0]} entries but the inputs have n = {n} joints; "
+                f"give one gain per joint or a scalar"
+            )
+        check_positive(name, leaf)
+
+
+def as_sosml(gains: SOSMGains | SOSMLGains) -> SOSMLGains:
+    """The SOSM as the SOSML with zero linear gains (eq. 7 is eq. 10 with S2 = T2 = 0)."""
+    if isinstance(gains, SOSMLGains):
+        return gains
+    zero = jnp.zeros_like(gains.S)
+    return SOSMLGains(S1=gains.S, T1=gains.T, S2=zero, T2=zero)
+
+
+def critically_damped(T2) -> tuple:
+    """``(S2, T2)`` with ``s^2 + T2 s + S2 = (s + T2/2)^2`` (paper, section IV-B)."""
+    return jnp.asarray(T2) ** 2 / 4.0, T2

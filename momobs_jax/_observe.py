@@ -1,0 +1,116 @@
+"""Running an observer over a whole signal: ``rollout`` (one ``lax.scan``) and ``observe``."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from momobs_jax import _first_order, _sliding_mode
+from momobs_jax._checks import check_positive
+from momobs_jax._estimate import Estimate
+from momobs_jax._gains import FirstOrderGains, Gains, as_sosml, check_gains, observer_name
+from momobs_jax._inputs import ObserverInput, check_inputs
+from momobs_jax._switching import check_eps
+
+
+class Observer(NamedTuple):
+    """A momentum observer as a pair of pure functions (optax-style).
+
+    Attributes:
+      init: ``init(gains, first_sample) -> state``.
+      step: ``step(gains, state, sample, dt, eps) -> (state, Estimate of that sample)``.
+    """
+
+    init: Callable[..., Any]
+    step: Callable[..., Any]
+
+
+FIRST_ORDER = Observer(_first_order.init, _first_order.step)
+SLIDING_MODE = Observer(_sliding_mode.init, _sliding_mode.step)  # SOSM and SOSML
+
+
+def rollout(observer: Observer, gains, inputs: ObserverInput, dt, eps=None) -> Estimate:
+    """Run ``observer`` over every sample of ``inputs`` with one ``lax.scan``.
+
+    No validation or casting: :func:`observe` is the checked entry point.
+    """
+    first = jax.tree_util.tree_map(lambda x: x[0], inputs)
+    state = observer.init(gains, first)
+
+    def body(state, x):
+        return observer.step(gains, state, x, dt, eps)
+
+    _, out = jax.lax.scan(body, state, inputs)
+    return out
+
+
+def _prepare(gains: Gains, n: int, dtype) -> Gains:
+    """Cast every gain leaf to the inputs' dtype and broadcast it to ``(n,)``."""
+    return type(gains)(*(jnp.broadcast_to(jnp.asarray(g, dtype), (n,)) for g in gains))
+
+
+def _host_check(gains, inputs, dt):
+    for field, leaf in zip(gains._fields, gains, strict=True):
+        check_positive(f"{type(gains).__name__}.{field}", np.asarray(leaf))
+    check_inputs(ObserverInput(*(np.asarray(x) for x in inputs)))
+    check_positive("dt", np.asarray(dt))
+
+
+def observe(
+    gains: Gains,
+    inputs: ObserverInput,
+    dt,
+    *,
+    smoothing: float | None = None,
+    debug: bool = False,
+) -> Estimate:
+    """Estimate the external joint torque with the observer chosen by the gains' type.
+
+    ``FirstOrderGains`` runs eqs. (5)-(6), ``SOSMGains`` eq. (7), ``SOSMLGains`` eq. (10),
+    all in explicit Euler at sample period ``dt`` (SPEC section 2). Pure: ``jit``-, ``vmap``-
+    (over gain sets and over inputs) and ``grad``-able; the dtype of ``inputs`` is kept.
+
+    Args:
+      gains: a gain pytree; each leaf a scalar or ``(n,)``.
+      inputs: ``ObserverInput(tau, beta, p)``, each ``(T, n)``.
+      dt: sample period in seconds, > 0 (a Python number, or a scalar array).
+      smoothing: ``None`` for the exact observer, or the width (N·s) of the smooth
+        surrogate used for gradient-based tuning (see ``momobs_jax._switching``). Ignored
+        by the first-order observer, which is smooth.
+      debug: also check values (gains > 0, finite inputs, dt > 0) inside ``jit``/``vmap``
+        through a host callback. Concrete (eager) values are always checked.
+
+    Returns:
+      An :class:`Estimate` with ``tau_ext``, ``p_hat`` and ``p_hat_dot``, each ``(T, n)``.
+
+    Raises:
+      TypeError, ValueError: naming the argument to fix (shapes, lengths, values).
+
+    Example:
+      >>> import jax.numpy as jnp, momobs_jax as mo
+      >>> T = 1000; tau_e = jnp.ones((T, 1)); p = jnp.cumsum(tau_e, 0) * 1e-3 - 1e-3
+      >>> est = mo.observe(mo.FirstOrderGains(K=25.), mo.ObserverInput(0 * p, 0 * p, p), 1e-3)
+      >>> est.tau_ext.shape
+      (1000, 1)
+    """
+    kind = observer_name(gains)
+    _, n = check_inputs(inputs)
+    check_gains(gains, n)
+    check_positive("dt", dt)
+    check_eps(smoothing)
+    if jnp.ndim(dt) != 0:
+        raise ValueError(f"dt must be a scalar sample period in seconds, got shape {jnp.shape(dt)}")
+    if debug:
+        jax.debug.callback(_host_check, gains, inputs, dt)
+    dtype = jnp.result_type(inputs.tau)
+    dt = jnp.asarray(dt, dtype)
+    if kind == "FO":
+        return rollout(FIRST_ORDER, _prepare(gains, n, dtype), inputs, dt)
+    return rollout(SLIDING_MODE, _prepare(as_sosml(gains), n, dtype), inputs, dt, smoothing)
+
+
+__all__ = ["FIRST_ORDER", "SLIDING_MODE", "FirstOrderGains", "Observer", "observe", "rollout"]

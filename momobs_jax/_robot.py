@@ -1,0 +1,174 @@
+"""Rigid-body dynamics of a fixed-base robot through MuJoCo MJX (SPEC section 1).
+
+    M(q) qdd + C(q, qd) qd + g(q) = tau + tau_e        (1)
+    p = M(q) qd                                        (3)
+    p' = tau + tau_e + C^T(q, qd) qd - g(q)            (4)
+
+``M`` is MuJoCo's joint-space inertia with armature, ``C qd + g`` is ``qfrc_bias``, ``g`` is
+``qfrc_bias`` at ``qd = 0``, and ``C^T qd = d/dq [1/2 qd^T M(q) qd]`` by autodiff through MJX
+(unique for every C with ``M' = C + C^T``; no Coriolis matrix is formed). Known passive
+forces (``qfrc_passive``: joint damping, springs, gravity compensation) belong to the known
+torque; friction loss is a constraint force and is *not* modelled.
+
+All functions here are single-sample and vmap-able; :meth:`Robot.observer_input` maps one
+over a trajectory.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import mujoco
+
+from momobs_jax._inputs import ObserverInput
+from momobs_jax._mjx import mjx
+
+_SUPPORTED_JOINTS = {
+    int(mujoco.mjtJoint.mjJNT_HINGE): "hinge",
+    int(mujoco.mjtJoint.mjJNT_SLIDE): "slide",
+}
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Robot:
+    """A fixed-base robot with hinge and slide joints, its dynamics evaluated by MJX.
+
+    A pytree: ``model`` (the ``mjx.Model``) is its one leaf-holding field, so a robot can be
+    passed through ``jit`` and its parameters perturbed and vmapped.
+
+    Attributes:
+      name: a label (model name or file).
+      mj_model: the ``mujoco.MjModel`` (for the C library and for simulation set-up).
+      model: the ``mjx.Model`` placed on the default device.
+    """
+
+    name: str
+    mj_model: mujoco.MjModel
+    model: mjx.Model
+
+    @staticmethod
+    def from_mj_model(mj_model: mujoco.MjModel, name: str = "robot") -> Robot:
+        """Wrap an ``MjModel``; ``ValueError`` naming any free or ball joint."""
+        bad = [
+            (mujoco.mj_id2name(mj_model, mujoco.mjtObj.mjOBJ_JOINT, j) or f"joint #{j}", t)
+            for j, t in enumerate(mj_model.jnt_type.tolist())
+            if t not in _SUPPORTED_JOINTS
+        ]
+        if bad:
+            kinds = {
+                int(mujoco.mjtJoint.mjJNT_FREE): "free",
+                int(mujoco.mjtJoint.mjJNT_BALL): "ball",
+            }
+            names = ", ".join(f"'{n}' ({kinds.get(t, t)})" for n, t in bad)
+            raise ValueError(
+                f"{name}: unsupported joint(s) {names}; momobs-jax supports fixed-base robots "
+                "with hinge and slide joints only (floating bases are not supported yet): "
+                "remove the joint or weld the base to the world"
+            )
+        if mj_model.nv == 0:
+            raise ValueError(f"{name}: the model has no degrees of freedom")
+        return Robot(name=name, mj_model=mj_model, model=mjx.put_model(mj_model))
+
+    # --- sizes and names -------------------------------------------------------------
+    @property
+    def nv(self) -> int:
+        """Number of joints (degrees of freedom); ``nq == nv`` for supported models."""
+        return int(self.mj_model.nv)
+
+    @property
+    def joint_names(self) -> tuple[str, ...]:
+        m = self.mj_model
+        return tuple(
+            mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_JOINT, j) or f"joint{j}" for j in range(m.njnt)
+        )
+
+    @property
+    def dt(self) -> float:
+        """The model's simulation timestep (``opt.timestep``), seconds."""
+        return float(self.mj_model.opt.timestep)
+
+    # --- single-sample dynamics ------------------------------------------------------
+    def _data(self, q, qd=None):
+        q = jnp.asarray(q)
+        d = mjx.make_data(self.model)
+        d = d.replace(qpos=q.astype(d.qpos.dtype))
+        if qd is not None:
+            d = d.replace(qvel=jnp.asarray(qd).astype(d.qvel.dtype))
+        d = mjx.kinematics(self.model, d)
+        return mjx.com_pos(self.model, d)
+
+    def mass_matrix(self, q):
+        """``(n, n)`` joint-space inertia ``M(q)``, armature included."""
+        d = mjx.crb(self.model, self._data(q))
+        return mjx.full_m(self.model, d).astype(jnp.result_type(q))
+
+    def bias(self, q, qd):
+        """``(n,)`` ``C(q, qd) qd + g(q)``: MuJoCo's ``qfrc_bias``."""
+        d = mjx.com_vel(self.model, self._data(q, qd))
+        return mjx.rne(self.model, d).qfrc_bias.astype(jnp.result_type(q))
+
+    def gravity(self, q):
+        """``(n,)`` gravity torque ``g(q)`` (``qfrc_bias`` at ``qd = 0``)."""
+        return self.bias(q, jnp.zeros_like(jnp.asarray(q)))
+
+    def coriolis_transpose(self, q, qd):
+        """``(n,)`` ``C(q, qd)^T qd = d/dq [1/2 qd^T M(q) qd]``, by autodiff through MJX."""
+        qd = jnp.asarray(qd)
+        return jax.grad(lambda q_: 0.5 * qd @ self.mass_matrix(q_) @ qd)(jnp.asarray(q))
+
+    def passive(self, q, qd):
+        """``(n,)`` MuJoCo's ``qfrc_passive``: joint springs, damping, gravity compensation."""
+        d = mjx.com_vel(self.model, self._data(q, qd))
+        if self.model.ntendon:
+            d = mjx.tendon(self.model, d)
+        return mjx.passive(self.model, d).qfrc_passive.astype(jnp.result_type(q))
+
+    def momentum(self, q, qd):
+        """``(n,)`` generalised momentum ``p = M(q) qd`` (eq. 3)."""
+        return self.mass_matrix(q) @ jnp.asarray(qd)
+
+    def beta(self, q, qd):
+        """``(n,)`` ``beta = C^T qd - g`` (SPEC section 1)."""
+        return self.coriolis_transpose(q, qd) - self.gravity(q)
+
+    # --- trajectories ---------------------------------------------------------------
+    def observer_input(self, q, qd, tau) -> ObserverInput:
+        """The observer's inputs along a measured trajectory (vmapped over samples).
+
+        Args:
+          q, qd: ``(T, n)`` measured joint positions and velocities.
+          tau: ``(T, n)`` motor torques; ``qfrc_passive`` is added to form the known torque.
+
+        Returns:
+          ``ObserverInput(tau + qfrc_passive, C^T qd - g, M qd)``, each ``(T, n)``.
+        """
+        for name, x in (("q", q), ("qd", qd), ("tau", tau)):
+            if jnp.ndim(x) != 2 or jnp.shape(x)[1] != self.nv:
+                raise ValueError(
+                    f"{name} must be (T, {self.nv}) for {self.name} (samples, joints), got shape "
+                    f"{jnp.shape(x)}"
+                )
+        if not jnp.shape(q) == jnp.shape(qd) == jnp.shape(tau):
+            raise ValueError(
+                f"q, qd and tau must have the same (T, n) shape, got {jnp.shape(q)}, "
+                f"{jnp.shape(qd)}, {jnp.shape(tau)}"
+            )
+
+        return _observer_input(self, jnp.asarray(q), jnp.asarray(qd), jnp.asarray(tau))
+
+
+jax.tree_util.register_dataclass(Robot, data_fields=["model"], meta_fields=["name", "mj_model"])
+
+
+@jax.jit
+def _observer_input(robot: Robot, q, qd, tau) -> ObserverInput:
+    def one(q_, qd_, tau_):
+        return ObserverInput(
+            tau=tau_ + robot.passive(q_, qd_),
+            beta=robot.beta(q_, qd_),
+            p=robot.momentum(q_, qd_),
+        )
+
+    return jax.vmap(one)(q, qd, tau)

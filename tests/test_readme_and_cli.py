@@ -1,0 +1,54 @@
+"""The README's examples run, and ``momobs demo`` writes what it promises."""
+
+import json
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def python_blocks():
+    text = (ROOT / "README.md").read_text()
+    return re.findall(r"```python\n(.*?)```", text, flags=re.S)
+
+
+def test_readme_example_runs_and_estimates_the_step(capsys):
+    blocks = python_blocks()
+    assert len(blocks) >= 2
+    first = blocks[0]
+    assert len(first.strip().splitlines()) <= 12
+    namespace: dict = {}
+    exec(compile(first, "README.md", "exec"), namespace)
+    printed = capsys.readouterr().out
+    value = float(re.search(r"estimate at t = 0.5 s: ([-\d.]+) N", printed).group(1))
+    assert value == pytest.approx(20.0, abs=0.2)
+    # the batch example builds on the first one
+    exec(compile(blocks[1], "README.md", "exec"), namespace)
+    out = namespace["run"](namespace["batch"], namespace["inputs"], namespace["dt"])
+    assert out.tau_ext.shape == (1000, 2000, 1)
+
+
+def test_demo_writes_png_and_json(tmp_path):
+    from momobs_jax.cli import main
+
+    assert main(["demo", "--out", str(tmp_path)]) == 0
+    png = tmp_path / "step_response.png"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    summary = json.loads((tmp_path / "step_response.json").read_text())
+    obs = summary["observers"]
+    assert set(obs) == {f"set{s}/{k}" for s in (1, 2) for k in ("FO", "SOSM", "SOSML")}
+    A = summary["step_N"]
+    # SOSM rises with slope S: 90 % of the step after 0.9 A / S (80 and 20 N/s)
+    assert obs["set1/SOSM"]["rise_time_90_s"] == pytest.approx(0.9 * A / 80.0, rel=0.03)
+    assert obs["set2/SOSM"]["rise_time_90_s"] == pytest.approx(0.9 * A / 20.0, rel=0.03)
+    # FO: 90 % after ln(10) / K (discrete: ln 10 / -ln(1 - K dt))
+    for s, K in ((1, 25.0), (2, 5.0)):
+        expected = np.log(10) / -np.log(1 - K * 1e-3) * 1e-3
+        assert obs[f"set{s}/FO"]["rise_time_90_s"] == pytest.approx(expected, abs=1.5e-3)
+    for name, m in obs.items():
+        assert m["convergence_time_1pct_s"] is not None, name
+    # the finite-time observers settle within a chattering band of a few S1 dt
+    assert obs["set1/SOSML"]["chattering_peak_to_peak_N"] < 3 * 80.0 * 1e-3
