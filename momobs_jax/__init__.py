@@ -8,7 +8,9 @@ Nothing global happens at import: float64 stays opt-in (``jax.config.update(
 "jax_enable_x64", True)`` in your own code) and no XLA flags are set.
 """
 
+from momobs_jax import profiles
 from momobs_jax._estimate import Estimate
+from momobs_jax._estimation import RobotEstimate, acceleration, estimate, wrench
 from momobs_jax._gains import (
     PAPER_GAINS,
     FirstOrderGains,
@@ -19,14 +21,52 @@ from momobs_jax._gains import (
     critically_damped,
 )
 from momobs_jax._inputs import ObserverInput, check_inputs
+from momobs_jax._load import load_robot
 from momobs_jax._models import point_mass
 from momobs_jax._observe import FIRST_ORDER, SLIDING_MODE, Observer, observe, rollout
-from momobs_jax._robot import Robot
+from momobs_jax._perturb import perturb_inertia
+from momobs_jax._robot import Robot, RobotTerms
+from momobs_jax._scene import with_obstacle
+from momobs_jax._simulate import (
+    PAPER_NOISE,
+    Controller,
+    Disturbance,
+    Friction,
+    Noise,
+    Reference,
+    Trajectory,
+    default_controller,
+    hold_reference,
+    no_disturbance,
+    simulate,
+    sinusoid_reference,
+    smooth_move_reference,
+)
 
 __version__ = "0.1.0"
 
 __all__ = [
     "FIRST_ORDER",
+    "PAPER_NOISE",
+    "Controller",
+    "Disturbance",
+    "Friction",
+    "Noise",
+    "Reference",
+    "RobotEstimate",
+    "RobotTerms",
+    "Trajectory",
+    "acceleration",
+    "default_controller",
+    "estimate",
+    "hold_reference",
+    "no_disturbance",
+    "profiles",
+    "simulate",
+    "sinusoid_reference",
+    "smooth_move_reference",
+    "with_obstacle",
+    "wrench",
     "PAPER_GAINS",
     "SLIDING_MODE",
     "Estimate",
@@ -40,7 +80,9 @@ __all__ = [
     "check_gains",
     "check_inputs",
     "critically_damped",
+    "load_robot",
     "observe",
+    "perturb_inertia",
     "point_mass",
     "rollout",
 ]

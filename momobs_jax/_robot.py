@@ -17,6 +17,7 @@ over a trajectory.
 from __future__ import annotations
 
 import dataclasses
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -41,15 +42,19 @@ class Robot:
     Attributes:
       name: a label (model name or file).
       mj_model: the ``mujoco.MjModel`` (for the C library and for simulation set-up).
-      model: the ``mjx.Model`` placed on the default device.
+      model: the ``mjx.Model`` placed on the default device (its dtype is float64 only if
+        float64 was enabled when the robot was loaded).
+      source: the model's file path or XML text, for building scenes from it
+        (:func:`momobs_jax.with_obstacle`); empty if unknown.
     """
 
     name: str
     mj_model: mujoco.MjModel
     model: mjx.Model
+    source: str = ""
 
     @staticmethod
-    def from_mj_model(mj_model: mujoco.MjModel, name: str = "robot") -> Robot:
+    def from_mj_model(mj_model: mujoco.MjModel, name: str = "robot", source: str = "") -> Robot:
         """Wrap an ``MjModel``; ``ValueError`` naming any free or ball joint."""
         bad = [
             (mujoco.mj_id2name(mj_model, mujoco.mjtObj.mjOBJ_JOINT, j) or f"joint #{j}", t)
@@ -69,7 +74,11 @@ class Robot:
             )
         if mj_model.nv == 0:
             raise ValueError(f"{name}: the model has no degrees of freedom")
-        return Robot(name=name, mj_model=mj_model, model=mjx.put_model(mj_model))
+        return Robot(name=name, mj_model=mj_model, model=mjx.put_model(mj_model), source=source)
+
+    def with_model(self, mj_model: mujoco.MjModel, name: str | None = None) -> Robot:
+        """The same robot (name, source) with another compiled ``MjModel``."""
+        return Robot.from_mj_model(mj_model, name or self.name, self.source)
 
     # --- sizes and names -------------------------------------------------------------
     @property
@@ -88,6 +97,28 @@ class Robot:
     def dt(self) -> float:
         """The model's simulation timestep (``opt.timestep``), seconds."""
         return float(self.mj_model.opt.timestep)
+
+    def body_id(self, name: str) -> int:
+        """Id of a body by name; ``ValueError`` listing the bodies if there is none."""
+        i = mujoco.mj_name2id(self.mj_model, mujoco.mjtObj.mjOBJ_BODY, name)
+        if i < 0:
+            bodies = [
+                mujoco.mj_id2name(self.mj_model, mujoco.mjtObj.mjOBJ_BODY, b)
+                for b in range(1, self.mj_model.nbody)
+            ]
+            raise ValueError(f"{self.name} has no body '{name}'; its bodies are {bodies}")
+        return i
+
+    def site_id(self, name: str) -> int:
+        """Id of a site by name; ``ValueError`` listing the sites if there is none."""
+        i = mujoco.mj_name2id(self.mj_model, mujoco.mjtObj.mjOBJ_SITE, name)
+        if i < 0:
+            sites = [
+                mujoco.mj_id2name(self.mj_model, mujoco.mjtObj.mjOBJ_SITE, s)
+                for s in range(self.mj_model.nsite)
+            ]
+            raise ValueError(f"{self.name} has no site '{name}'; its sites are {sites}")
+        return i
 
     # --- single-sample dynamics ------------------------------------------------------
     def _data(self, q, qd=None):
@@ -125,6 +156,27 @@ class Robot:
             d = mjx.tendon(self.model, d)
         return mjx.passive(self.model, d).qfrc_passive.astype(jnp.result_type(q))
 
+    def mass_matrix_dot_qd(self, q, qd):
+        """``(n,)`` ``M'(q, qd) qd`` with ``M' = dM/dq . qd`` (a JVP of ``M`` along ``qd``)."""
+        q, qd = jnp.asarray(q), jnp.asarray(qd)
+        return jax.jvp(self.mass_matrix, (q,), (qd,))[1] @ qd
+
+    def jacobian(self, q, body: int, point=None):
+        """``(6, n)`` Jacobian ``[J_p; J_r]`` of a point on ``body`` (world frame).
+
+        ``point`` is the world-frame point (default: the body's centre of mass)."""
+        d = self._data(q)
+        point = d.xipos[body] if point is None else point
+        jacp, jacr = mjx.jac(self.model, d, point, body)
+        return jnp.concatenate([jacp.T, jacr.T]).astype(jnp.result_type(q))
+
+    def site_jacobian(self, q, site: int):
+        """``(6, n)`` Jacobian of a site's origin, and the site's world position ``(3,)``."""
+        d = self._data(q)
+        pos = d.site_xpos[site]
+        jacp, jacr = mjx.jac(self.model, d, pos, self.model.site_bodyid[site])
+        return jnp.concatenate([jacp.T, jacr.T]).astype(jnp.result_type(q)), pos
+
     def momentum(self, q, qd):
         """``(n,)`` generalised momentum ``p = M(q) qd`` (eq. 3)."""
         return self.mass_matrix(q) @ jnp.asarray(qd)
@@ -132,6 +184,25 @@ class Robot:
     def beta(self, q, qd):
         """``(n,)`` ``beta = C^T qd - g`` (SPEC section 1)."""
         return self.coriolis_transpose(q, qd) - self.gravity(q)
+
+    def terms(self, q, qd) -> RobotTerms:
+        """Every term the observers need at one sample, sharing one kinematics pass.
+
+        ``M`` and ``C^T qd`` come from one ``value_and_grad`` of the kinetic energy."""
+        q, qd = jnp.asarray(q), jnp.asarray(qd)
+
+        def kinetic(q_):
+            M = self.mass_matrix(q_)
+            return 0.5 * qd @ M @ qd, M
+
+        (_, M), ct = jax.value_and_grad(kinetic, has_aux=True)(q)
+        d = mjx.com_vel(self.model, self._data(q, qd))
+        if self.model.ntendon:
+            d = mjx.tendon(self.model, d)
+        passive = mjx.passive(self.model, d).qfrc_passive.astype(q.dtype)
+        d0 = mjx.com_vel(self.model, d.replace(qvel=jnp.zeros_like(d.qvel)))
+        g = mjx.rne(self.model, d0).qfrc_bias.astype(q.dtype)
+        return RobotTerms(M, g, ct, passive)
 
     # --- trajectories ---------------------------------------------------------------
     def observer_input(self, q, qd, tau) -> ObserverInput:
@@ -155,20 +226,31 @@ class Robot:
                 f"q, qd and tau must have the same (T, n) shape, got {jnp.shape(q)}, "
                 f"{jnp.shape(qd)}, {jnp.shape(tau)}"
             )
-
         return _observer_input(self, jnp.asarray(q), jnp.asarray(qd), jnp.asarray(tau))
 
 
-jax.tree_util.register_dataclass(Robot, data_fields=["model"], meta_fields=["name", "mj_model"])
+class RobotTerms(NamedTuple):
+    """Dynamics terms at one sample (SPEC section 1)."""
+
+    M: jax.Array  # (n, n) inertia, armature included
+    gravity: jax.Array  # (n,) g(q)
+    coriolis_transpose: jax.Array  # (n,) C^T qd
+    passive: jax.Array  # (n,) qfrc_passive
+
+
+jax.tree_util.register_dataclass(
+    Robot, data_fields=["model"], meta_fields=["name", "mj_model", "source"]
+)
 
 
 @jax.jit
 def _observer_input(robot: Robot, q, qd, tau) -> ObserverInput:
     def one(q_, qd_, tau_):
+        terms = robot.terms(q_, qd_)
         return ObserverInput(
-            tau=tau_ + robot.passive(q_, qd_),
-            beta=robot.beta(q_, qd_),
-            p=robot.momentum(q_, qd_),
+            tau=tau_ + terms.passive,
+            beta=terms.coriolis_transpose - terms.gravity,
+            p=terms.M @ qd_,
         )
 
     return jax.vmap(one)(q, qd, tau)

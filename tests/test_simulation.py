@@ -1,0 +1,223 @@
+"""MJX simulation of arm7 with real external forces: the momentum balance closes, the
+observers recover the ground truth, accelerations and wrenches are estimated, and the
+measurement models do what they say."""
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+import momobs_jax as mo
+
+SET1 = mo.SOSMLGains(80.0, 17.9, 1600.0, 80.0)
+BAND = 2.5 * 80.0 * 1e-3  # SOSML set 1 chattering band at 1 kHz (test_observers measures it)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def float64():
+    with jax.enable_x64(True):
+        yield
+
+
+@pytest.fixture(scope="module")
+def arm7():
+    return mo.load_robot("arm7")
+
+
+def ee_position(robot, q):
+    d = mujoco.MjData(robot.mj_model)
+    d.qpos[:] = q
+    mujoco.mj_forward(robot.mj_model, d)
+    return d.site_xpos[robot.site_id("ee")].copy()
+
+
+@pytest.fixture(scope="module")
+def wrench_run(arm7):
+    """arm7 moving along a sinusoid while a mass-spring load (1 kg, 1.8 Hz) hangs from link 7
+    from t = 0.1 s, and a smooth 2 N·m bump pushes joint 4 at 0.5 s."""
+    n, dt = 800, arm7.dt
+    t = np.arange(n) * dt
+    q0 = arm7.mj_model.key_qpos[0]
+    ref = mo.sinusoid_reference(q0, np.array([0.3, 0.2, 0, 0.2, 0, 0, 0]), 0.5, n, dt)
+    w = np.zeros((n, 6))
+    w[:, 2] = np.where(t >= 0.1, mo.profiles.mass_spring(t - 0.1, 1.0, 1.8, 0.01), 0.0)
+    tau_j = np.zeros((n, 7))
+    tau_j[:, 3] = mo.profiles.smooth_bump(t, 0.5, 0.2, 2.0)
+    dist = mo.Disturbance(jnp.asarray(tau_j), jnp.asarray(w))
+    traj = mo.simulate(arm7, ref, dist, jax.random.PRNGKey(0), wrench_body="link7")
+    est = mo.estimate(arm7, SET1, traj.q_mes, traj.qd_mes, traj.tau_mes, dt)
+    return traj, est, w
+
+
+def test_momentum_balance_closes(arm7, wrench_run):
+    """Eq. (4) over one sample: p_{k+1} - p_k - dt (tau + tau_e + C^T qd - g) = O(dt^2); and
+    the Euler step itself: M_k (qd_{k+1} - qd_k) / dt = the applied forces, to 1e-9."""
+    traj, _, _ = wrench_run
+    dt = arm7.dt
+    inp = arm7.observer_input(traj.q, traj.qd, traj.tau)
+    p = np.asarray(inp.p)
+    resid = p[1:] - p[:-1] - dt * np.asarray(inp.tau + inp.beta + traj.tau_ext)[:-1]
+    assert np.max(np.abs(resid)) < 10 * dt**2
+    M = np.asarray(jax.jit(jax.vmap(arm7.mass_matrix))(traj.q))
+    lhs = np.einsum("kij,kj->ki", M[:-1], np.diff(np.asarray(traj.qd), axis=0)) / dt
+    rhs = np.einsum("kij,kj->ki", M[:-1], np.asarray(traj.qacc)[:-1])
+    np.testing.assert_allclose(lhs, rhs, atol=1e-9)
+    # and qacc is what the forces say: M qacc = tau + passive + tau_e - bias
+    bias = np.asarray(jax.jit(jax.vmap(arm7.bias))(traj.q, traj.qd))
+    forces = np.asarray(inp.tau + traj.tau_ext) - bias
+    np.testing.assert_allclose(np.einsum("kij,kj->ki", M, np.asarray(traj.qacc)), forces, atol=1e-8)
+
+
+def test_ground_truth_includes_the_wrench(arm7, wrench_run):
+    traj, _, w = wrench_run
+    jac = jax.jit(jax.vmap(lambda q: arm7.jacobian(q, arm7.body_id("link7"))))(traj.q)
+    expected = np.einsum("kji,kj->ki", np.asarray(jac), w) + np.asarray(traj.tau_joint)
+    np.testing.assert_allclose(traj.tau_ext, expected, atol=1e-9)
+    np.testing.assert_allclose(traj.tau_contact, 0.0, atol=1e-12)  # no contact, no limits
+
+
+def test_sosml_recovers_wrench_torques(wrench_run):
+    traj, est, _ = wrench_run
+    t = np.asarray(traj.t)
+    err = np.abs(np.asarray(est.tau_ext - traj.tau_ext))[t > 0.3]
+    assert np.max(err) < BAND, np.max(err, axis=0)
+
+
+def test_acceleration_estimate_matches_qacc(arm7, wrench_run):
+    """Eq. (9) after convergence. Its error is the observer's chattering seen through
+    M^-1, so it is bounded in torque units: |M (qdd^ - qdd)| within a few chattering bands
+    (up to 1 rad/s^2 on the light wrist joints, a few % on the moving shoulder joints)."""
+    traj, est, _ = wrench_run
+    t = np.asarray(traj.t)
+    after = t > 0.3
+    M = np.asarray(jax.jit(jax.vmap(arm7.mass_matrix))(traj.q))
+    err = np.asarray(est.qacc - traj.qacc)
+    torque_err = np.abs(np.einsum("kij,kj->ki", M, err))[after]
+    assert np.max(torque_err) < 3 * BAND, np.max(torque_err, axis=0)
+    big = np.max(np.abs(np.asarray(traj.qacc))[after], axis=0) > 1.0  # joints 1, 2, 4
+    rel = np.max(np.abs(err[after]), axis=0) / np.max(np.abs(np.asarray(traj.qacc))[after], axis=0)
+    assert big.sum() >= 3 and np.all(rel[big] < 0.15), rel
+    early = np.abs(np.einsum("kij,kj->ki", M, err))[(t > 0.1) & (t < 0.12)]
+    assert np.max(early) > np.max(torque_err)  # before convergence it was worse
+
+
+def test_wrench_estimate_at_link7(arm7, wrench_run):
+    traj, est, w = wrench_run
+    t = np.asarray(traj.t)
+    window = (t > 0.3) & ((t < 0.45) | (t > 0.75))  # outside the joint-4 bump
+    f_hat = np.asarray(mo.wrench(arm7, traj.q, est.tau_ext, body="link7"))[window]
+    assert np.max(np.abs(f_hat[:, 2] - w[window, 2])) < 1.0  # N, of a 9.8 +- 1.3 N load
+    assert np.max(np.abs(f_hat[:, :2])) < 1.0
+
+
+def test_sosml_recovers_a_real_contact(arm7):
+    """A sustained MJX contact: the arm presses link 7 onto a sphere in its path. The
+    noise-free SOSML (set 1) recovers qfrc_constraint to within its chattering band."""
+    n, dt = 1200, arm7.dt
+    q0 = arm7.mj_model.key_qpos[0]
+    q1 = q0 + np.array([0, 0.12, 0, 0, 0, 0, 0])
+    plant = mo.with_obstacle(arm7, ee_position(arm7, q0) + np.array([0.03, 0, -0.09]), 0.04)
+    ref = mo.smooth_move_reference(q0, q1, 0.5, n, dt)
+    traj = mo.simulate(plant, ref, mo.no_disturbance(n, 7), jax.random.PRNGKey(0))
+    t = np.asarray(traj.t)
+    contact = np.max(np.abs(np.asarray(traj.tau_contact)), axis=1) > 1e-9
+    assert 0.2 < t[np.argmax(contact)] < 0.35  # first touch (it bounces a few times)
+    assert contact[t > 0.6].all()  # then stays in contact
+    sustained = np.max(np.abs(np.asarray(traj.tau_contact))[t > 0.9], axis=0)
+    assert sustained.max() > 5.0  # N·m: a real load, not a graze
+    est = mo.estimate(arm7, SET1, traj.q_mes, traj.qd_mes, traj.tau_mes, dt)
+    err = np.abs(np.asarray(est.tau_ext - traj.tau_ext))[t > 0.9]
+    assert np.max(err) < BAND, np.max(err, axis=0)
+
+
+def test_first_order_noise_scales_with_gain_and_inertia():
+    """Claim 1 (eq. 11, Delta r = K_O M eps), measured: with velocity noise of the paper's
+    power, the FO estimate's std is proportional to K_O and to the link mass."""
+    P = 50e-9
+    n, seeds = 1500, 8
+    stds = {}
+    for mass in (1.0, 4.0):
+        robot = mo.point_mass(mass)
+        ref = mo.hold_reference(jnp.zeros(1), n)
+        keys = jax.random.split(jax.random.PRNGKey(7), seeds)
+        sim = jax.vmap(
+            lambda k, robot=robot, ref=ref: mo.simulate(
+                robot, ref, mo.no_disturbance(n, 1), k, noise=mo.Noise(velocity_power=P)
+            )
+        )
+        trajs = sim(keys)
+        inputs = jax.vmap(robot.observer_input)(trajs.q_mes, trajs.qd_mes, trajs.tau_mes)
+        for K in (20.0, 50.0, 80.0):
+            gains = mo.FirstOrderGains(K)
+            r = jax.vmap(mo.observe, in_axes=(None, 0, None))(gains, inputs, robot.dt).tau_ext
+            stds[mass, K] = float(np.std(np.asarray(r)[:, 500:]))
+    sigma = np.sqrt(P)
+    for (mass, K), s in stds.items():
+        assert s == pytest.approx(K * mass * sigma, rel=0.15), (mass, K, s)
+    for K in (20.0, 50.0, 80.0):
+        assert stds[4.0, K] / stds[1.0, K] == pytest.approx(4.0, rel=0.05)
+    for mass in (1.0, 4.0):
+        assert stds[mass, 80.0] / stds[mass, 20.0] == pytest.approx(4.0, rel=0.1)
+
+
+def test_measurement_models():
+    robot = mo.point_mass(1.0)
+    n = 4000
+    ref = mo.sinusoid_reference(jnp.zeros(1), jnp.array([0.05]), 1.0, n, robot.dt)
+    noise = mo.Noise(velocity_power=1e-6, encoder_resolution=1e-4, torque_std=0.01)
+    a = mo.simulate(robot, ref, mo.no_disturbance(n, 1), jax.random.PRNGKey(1), noise=noise)
+    b = mo.simulate(robot, ref, mo.no_disturbance(n, 1), jax.random.PRNGKey(1), noise=noise)
+    c = mo.simulate(robot, ref, mo.no_disturbance(n, 1), jax.random.PRNGKey(2), noise=noise)
+    np.testing.assert_array_equal(a.qd_mes, b.qd_mes)  # keyed: reproducible
+    assert not np.array_equal(a.qd_mes, c.qd_mes)
+    assert np.std(a.qd_mes - a.qd) == pytest.approx(1e-3, rel=0.05)
+    assert np.std(a.tau_mes - a.tau) == pytest.approx(0.01, rel=0.05)
+    q_err = np.asarray(a.q_mes - a.q)
+    assert np.max(np.abs(q_err)) <= 0.5e-4 + 1e-12
+    np.testing.assert_allclose(
+        np.asarray(a.q_mes) / 1e-4, np.round(np.asarray(a.q_mes) / 1e-4), atol=1e-6
+    )
+
+
+def test_unmodelled_friction_shows_up_in_tau_ext():
+    robot = mo.point_mass(1.0)
+    n = 500
+    ref = mo.sinusoid_reference(jnp.zeros(1), jnp.array([0.1]), 2.0, n, robot.dt)
+    fr = mo.Friction(viscous=0.5, coulomb=0.2)
+    traj = mo.simulate(robot, ref, mo.no_disturbance(n, 1), jax.random.PRNGKey(0), friction=fr)
+    qd = np.asarray(traj.qd)
+    np.testing.assert_allclose(traj.tau_ext, -(0.5 * qd + 0.2 * np.tanh(qd / 1e-2)), atol=1e-12)
+
+
+def test_perturbed_inertia(arm7):
+    a = mo.perturb_inertia(arm7, jax.random.PRNGKey(0), 0.1)
+    b = mo.perturb_inertia(arm7, jax.random.PRNGKey(0), 0.1)
+    np.testing.assert_array_equal(a.mj_model.body_mass, b.mj_model.body_mass)
+    ratio = a.mj_model.body_mass[2:] / arm7.mj_model.body_mass[2:]
+    assert np.all(ratio != 1.0) and np.all(np.abs(ratio - 1) < 0.5)
+    np.testing.assert_allclose(
+        a.mj_model.body_inertia[2:] / arm7.mj_model.body_inertia[2:], ratio[:, None] * np.ones(3)
+    )
+    assert arm7.mj_model.body_mass[2] == pytest.approx(4.970684)  # the original is untouched
+    with pytest.raises(ValueError, match="relative"):
+        mo.perturb_inertia(arm7, jax.random.PRNGKey(0), 0.7)
+
+
+@pytest.mark.parametrize(
+    "profile,lipschitz",
+    [
+        (lambda t: mo.profiles.sine(t, 3.0, 2.0), 2 * np.pi * 2.0 * 3.0),
+        (lambda t: mo.profiles.smooth_bump(t, 0.2, 0.3, 5.0), np.pi * 5.0 / 0.3),
+        (lambda t: mo.profiles.ramp(t, 0.1, 4.0, 0.6), 4.0),
+        (lambda t: mo.profiles.padded_impact(t, 0.2, 0.02, 30.0), np.pi * 30.0 / 0.02),
+        (lambda t: mo.profiles.chirp(t, 2.0, 1.0, 5.0, 1.0), 2 * np.pi * 5.0 * 2.0),
+    ],
+    ids=["sine", "bump", "ramp", "impact", "chirp"],
+)
+def test_profile_lipschitz_constants(profile, lipschitz):
+    """The documented Lipschitz constants are the largest slopes (finite differences)."""
+    t = np.linspace(0, 1, 200_001)
+    slope = np.max(np.abs(np.diff(np.asarray(profile(jnp.asarray(t)))) / np.diff(t)))
+    assert slope <= lipschitz * (1 + 1e-6)
+    assert slope >= 0.97 * lipschitz
