@@ -119,7 +119,9 @@ def sinusoid_reference(q0, amplitude, freq, n_samples: int, dt: float) -> Refere
     """``q0 + amplitude (1 - cos(2 pi freq t))``: starts at rest at ``q0``, smooth."""
     t = jnp.arange(n_samples)[:, None] * dt
     q0, amplitude, w = jnp.asarray(q0), jnp.asarray(amplitude), 2 * jnp.pi * jnp.asarray(freq)
-    return Reference(q0 + amplitude * (1 - jnp.cos(w * t)), amplitude * w * jnp.sin(w * t))
+    shape = (n_samples, q0.shape[0])
+    q = jnp.broadcast_to(q0 + amplitude * (1 - jnp.cos(w * t)), shape)
+    return Reference(q, jnp.broadcast_to(amplitude * w * jnp.sin(w * t), shape))
 
 
 def smooth_move_reference(q0, q1, t_move: float, n_samples: int, dt: float) -> Reference:

@@ -31,6 +31,16 @@ def test_readme_example_runs_and_estimates_the_step(capsys):
     assert out.tau_ext.shape == (1000, 2000, 1)
 
 
+def test_readme_robot_example_runs(capsys):
+    blocks = python_blocks()
+    namespace: dict = {}
+    exec(compile(blocks[0], "README.md", "exec"), namespace)
+    capsys.readouterr()
+    exec(compile(blocks[2], "README.md", "exec"), namespace)
+    err = float(capsys.readouterr().out.strip().splitlines()[-1])
+    assert 0 < err < 0.5  # N·m: set 1 chattering (0.2) plus the paper velocity noise
+
+
 def test_demo_writes_png_and_json(tmp_path):
     from momobs_jax.cli import main
 
