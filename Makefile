@@ -6,7 +6,7 @@ BIN    := $(VENV)/bin
 # it is set where processes start, never inside the library.
 export XLA_FLAGS ?= --xla_cpu_use_fusion_emitters=false
 
-.PHONY: demo test lint venv clean
+.PHONY: demo test lint venv bench clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -25,6 +25,9 @@ lint: $(BIN)/.installed
 
 test: lint
 	$(BIN)/python -m pytest -q
+
+bench: $(BIN)/.installed
+	$(BIN)/python benchmarks/sim_cpu.py --seeds 64
 
 clean:
 	rm -rf $(VENV) out .pytest_cache
