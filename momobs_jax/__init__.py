@@ -9,6 +9,12 @@ Nothing global happens at import: float64 stays opt-in (``jax.config.update(
 """
 
 from momobs_jax import profiles
+from momobs_jax._design import (
+    delta_from_lipschitz,
+    linear_gains_for_cutoff,
+    min_feasible_gains,
+    paper_heuristic,
+)
 from momobs_jax._estimate import Estimate
 from momobs_jax._estimation import RobotEstimate, acceleration, estimate, wrench
 from momobs_jax._gains import (
@@ -42,10 +48,30 @@ from momobs_jax._simulate import (
     sinusoid_reference,
     smooth_move_reference,
 )
+from momobs_jax._theorem1 import (
+    Delta,
+    Theorem1Margins,
+    bound_S1,
+    bound_S2,
+    bound_T1,
+    bound_T2,
+    theorem1,
+)
 
 __version__ = "0.1.0"
 
 __all__ = [
+    "Delta",
+    "Theorem1Margins",
+    "bound_S1",
+    "bound_S2",
+    "bound_T1",
+    "bound_T2",
+    "delta_from_lipschitz",
+    "linear_gains_for_cutoff",
+    "min_feasible_gains",
+    "paper_heuristic",
+    "theorem1",
     "FIRST_ORDER",
     "PAPER_NOISE",
     "Controller",
