@@ -7,6 +7,7 @@ import json
 import math
 import os
 import sys
+from importlib.metadata import entry_points
 from pathlib import Path
 
 # MJX on the CPU runs 20-100x faster with this flag (NOTES.md); it must be set before JAX
@@ -65,16 +66,28 @@ def demo(out: Path) -> int:
     return 0
 
 
+def _plugins(sub) -> None:
+    """Commands contributed by other packages through the ``momobs.commands`` entry point
+    group (``tuning`` adds ``tune``): each entry is ``register(subparsers)``. The library
+    never imports those packages by name."""
+    for entry in entry_points(group="momobs.commands"):
+        entry.load()(sub)
+
+
 def main(argv: list[str] | None = None) -> int:
     _set_xla_flags()
-    parser = argparse.ArgumentParser(prog="momobs", description=__doc__)
+    parser = argparse.ArgumentParser(prog="momobs", description="momentum observers (momobs-jax)")
     sub = parser.add_subparsers(dest="command", required=True)
     p_demo = sub.add_parser("demo", help="the paper's step response (Fig. 5) on the point mass")
     p_demo.add_argument("--out", type=Path, default=Path("out"), help="output folder (./out)")
+    p_demo.set_defaults(handler=lambda args: demo(args.out))
+    _plugins(sub)
     args = parser.parse_args(argv)
-    if args.command == "demo":
-        return demo(args.out)
-    return 2  # pragma: no cover
+    try:
+        return args.handler(args)
+    except (ValueError, FileNotFoundError) as err:
+        print(f"momobs {args.command}: error: {err}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

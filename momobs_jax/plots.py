@@ -38,3 +38,21 @@ def plot_step_response(result, path: str | Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
     return path
+
+
+def plot_loss_history(curves: dict, path: str | Path) -> Path:
+    """Loss against optimiser step, one line per start, one panel per observer."""
+    fig = Figure(figsize=(5.0 * len(curves), 3.6), layout="constrained")
+    axes = fig.subplots(1, len(curves), squeeze=False)[0]
+    for ax, (name, history) in zip(axes, curves.items(), strict=True):
+        h = np.asarray(history)
+        for s in range(h.shape[1]):
+            ax.semilogy(np.where(h[:, s] < 1e29, h[:, s], np.nan), lw=1.0, label=f"start {s}")
+        ax.set_title(f"{name}: smoothed surrogate loss")
+        ax.set_xlabel("step")
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(fontsize=8)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    return path

@@ -1,0 +1,157 @@
+"""Gain tuning under Theorem 1: feasibility by construction, exact gradients, improvement."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import momobs_jax as mo
+from tuning import FOParams, SOSMLParams, SOSMParams, from_gains, loss, to_gains, tune
+from tuning.config import ConfigError, load_config, validate
+from tuning.problems import point_mass_problem
+
+
+def random_delta(rng, shape, linear=True):
+    d = [rng.uniform(0, 3, shape) * (rng.uniform(size=shape) > 0.3) for _ in range(4)]
+    d[1] = rng.uniform(0, 300, shape)
+    if not linear:
+        d[2] = d[3] = np.zeros(shape)
+    return mo.Delta(*(jnp.asarray(x) for x in d))
+
+
+@pytest.mark.parametrize("kind", ["SOSML", "SOSM"])
+def test_every_tuned_gain_satisfies_theorem1(kind, x64):
+    """Property: for 20,000 random (delta, parameters) pairs, with parameters far out in
+    every direction, the constructed gains satisfy every printed inequality."""
+    rng = np.random.default_rng(0)
+    shape = (20_000,)
+    delta = random_delta(rng, shape, linear=kind == "SOSML")
+    fields = SOSMLParams._fields if kind == "SOSML" else SOSMParams._fields
+    raw = {f: jnp.asarray(rng.uniform(-12, 8, shape)) for f in fields}
+    params = SOSMLParams(**raw) if kind == "SOSML" else SOSMParams(**raw)
+    margins = mo.theorem1(to_gains(params, delta), delta)
+    assert bool(jnp.all(margins.ok)), int(jnp.sum(~margins.ok))
+
+
+def test_from_gains_inverts_to_gains_and_projects(x64):
+    delta = mo.Delta(0.2, 30.0, 0.1, 0.5)
+    feasible = mo.min_feasible_gains(delta, safety=1.5)
+    back = to_gains(from_gains(feasible, delta, 3), delta)
+    for a, b in zip(back, feasible, strict=True):
+        np.testing.assert_allclose(a, jnp.broadcast_to(b, (3,)), rtol=1e-9)
+    projected = to_gains(from_gains(mo.PAPER_GAINS[1]["SOSML"], delta, 1), delta)
+    assert bool(jnp.all(mo.theorem1(projected, delta).ok))
+    assert not bool(mo.theorem1(mo.PAPER_GAINS[1]["SOSML"], delta).ok)
+    fo = to_gains(from_gains(mo.FirstOrderGains(25.0), delta, 2), delta)
+    np.testing.assert_allclose(fo.K, [25.0, 25.0])
+
+
+@pytest.fixture(scope="module")
+def small_problem():
+    return point_mass_problem(seeds=4, scenarios=2, lipschitz=10.0, duration=2.0)
+
+
+def test_loss_gradient_equals_central_differences_over_2s(x64):
+    """Through a 2-second rollout (2000 samples, 2 scenarios x 2 seeds), d loss / d theta
+    by autodiff equals central finite differences, relative error < 1e-3 (smoothed)."""
+    problem = point_mass_problem(seeds=2, scenarios=2, lipschitz=10.0, duration=2.0)
+    delta = problem.delta
+    params = from_gains(mo.min_feasible_gains(delta, safety=1.3), delta, 1)
+
+    @jax.jit
+    def f(p):
+        return loss(to_gains(p, delta), problem.batch, problem.dt, smoothing=1e-3)
+
+    grad = jax.grad(f)(params)
+    for name in params._fields:
+        h = 1e-4
+        up = params._replace(**{name: getattr(params, name) + h})
+        dn = params._replace(**{name: getattr(params, name) - h})
+        fd = (f(up) - f(dn)) / (2 * h)
+        ad = getattr(grad, name)[0]
+        assert abs(float(ad) - float(fd)) <= 1e-3 * abs(float(fd)) + 1e-12, (name, ad, fd)
+    fo = FOParams(K=jnp.log(jnp.array([25.0])))
+    g = jax.grad(lambda p: loss(to_gains(p, delta), problem.batch, problem.dt))(fo)
+    up, dn = FOParams(fo.K + 1e-4), FOParams(fo.K - 1e-4)
+    fd = (
+        loss(to_gains(up, delta), problem.batch, problem.dt)
+        - loss(to_gains(dn, delta), problem.batch, problem.dt)
+    ) / 2e-4
+    assert float(g.K[0]) == pytest.approx(float(fd), rel=1e-3)
+
+
+def test_tuning_beats_the_paper_and_fo_on_the_point_mass(small_problem):
+    """tau_e with Lipschitz bound 10 N/s, the paper's velocity noise: the tuned SOSML (under
+    Theorem 1 for delta = (0, 10, 0, 0)) has a lower exact loss than the paper's set 1 and
+    than the FO with K_O = 25, on the same batch (the same noise)."""
+    p = small_problem
+    starts = [mo.PAPER_GAINS[1]["SOSML"]] + [mo.min_feasible_gains(p.delta, s) for s in (1.05, 1.3)]
+    result = tune(starts, p.batch, p.dt, p.delta, steps=120, progress=False)
+    paper = result.metrics_before["loss"]
+    fo25 = tune([mo.FirstOrderGains(25.0)], p.batch, p.dt, p.delta, steps=1, progress=False)
+    tuned = result.metrics_after["loss"]
+    assert bool(jnp.all(result.margins.ok))
+    assert tuned < 0.7 * paper, (tuned, paper)
+    assert tuned < 0.5 * fo25.metrics_before["loss"], (tuned, fo25.metrics_before)
+    assert result.loss_history.shape[1] == 3 and result.steps >= 1
+    assert tuned <= min(result.start_losses) + 1e-12  # never worse than where it started
+
+
+def test_config_errors_name_the_fix(tmp_path):
+    with pytest.raises(ConfigError, match=r"unknown key 'seedz' in \[problem\]; allowed:"):
+        validate({"problem": {"seedz": 3}})
+    with pytest.raises(ConfigError, match=r"unknown section \[optimiser\]"):
+        validate({"optimiser": {}})
+    with pytest.raises(ConfigError, match=r"\[optimizer\] steps must be int, got '100'"):
+        validate({"optimizer": {"steps": "100"}})
+    with pytest.raises(ConfigError, match=r"\[observer\] kind must be SOSML, SOSM or FO"):
+        validate({"observer": {"kind": "PID"}})
+    with pytest.raises(ConfigError, match=r"do not apply to robot 'arm7'"):
+        validate({"problem": {"robot": "arm7", "mass": 2.0}})
+    with pytest.raises(ConfigError, match=r"seeds must be >= 1"):
+        validate({"problem": {"seeds": 0}})
+    with pytest.raises(ConfigError, match=r"compare_fo must be bool"):
+        validate({"observer": {"compare_fo": 1}})
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[problem\nrobot = 1")
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        load_config(bad)
+    with pytest.raises(FileNotFoundError, match="tuning/configs"):
+        load_config(tmp_path / "missing.toml")
+
+
+def test_example_configs_are_valid():
+    from pathlib import Path
+
+    configs = sorted((Path(__file__).parents[1] / "tuning" / "configs").glob("*.toml"))
+    assert {c.stem for c in configs} >= {"point_mass", "arm7_contact_impact"}
+    for c in configs:
+        load_config(c)
+
+
+def test_momobs_tune_writes_gains_json(tmp_path):
+    from importlib.metadata import entry_points
+
+    from momobs_jax.cli import main
+
+    assert any(e.name == "tune" for e in entry_points(group="momobs.commands"))
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text(
+        '[problem]\nrobot = "point_mass"\nduration = 1.0\nseeds = 2\nscenarios = 1\n'
+        "lipschitz = 10.0\n[observer]\nsafety = [1.3]\n[optimizer]\nsteps = 20\n"
+    )
+    assert main(["tune", str(cfg), "--out", str(tmp_path / "out"), "--quiet"]) == 0
+    summary = json.loads((tmp_path / "out" / "gains.json").read_text())
+    for key in ("S1", "T1", "S2", "T2"):
+        assert len(summary[key]) == 1 and summary[key][0] > 0
+    assert summary["delta"]["d2"] == [10.0]
+    assert {"loss_before", "loss_after", "margins", "first_order"} <= set(summary)
+    assert all(summary["margins"]["ok"])
+    assert (tmp_path / "out" / "loss.png").read_bytes()[:4] == b"\x89PNG"
+    # a bad config fails before any compute, with the message on stderr
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[problem]\nrobot = 'arm9'\n")
+    assert main(["tune", str(bad), "--out", str(tmp_path / "o2")]) == 2
+    assert not (tmp_path / "o2").exists()

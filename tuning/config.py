@@ -1,0 +1,130 @@
+"""``momobs tune`` configuration files (TOML), checked before any compute."""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+
+_NUMBER = (int, float)
+
+#: section -> key -> (accepted types, default)
+SCHEMA: dict[str, dict[str, tuple]] = {
+    "problem": {
+        "robot": ((str,), "point_mass"),
+        "mass": (_NUMBER, 1.0),
+        "duration": (_NUMBER, None),
+        "lipschitz": (_NUMBER, None),
+        "noise_power": (_NUMBER, 50e-9),
+        "seeds": ((int,), 8),
+        "scenarios": ((int,), 4),
+        "settle": (_NUMBER, 0.2),
+        "bumps": ((int,), 3),
+        "impact_time": (_NUMBER, 0.45),
+        "impact_peak": (_NUMBER, 30.0),
+        "impact_duration": (_NUMBER, 0.02),
+        "contact_move_start": (_NUMBER, 0.7),
+        "inertia_error": (_NUMBER, 0.0),
+        "seed": ((int,), 0),
+    },
+    "observer": {
+        "kind": ((str,), "SOSML"),
+        "safety": ((list,), [1.05, 1.3, 2.0]),
+        "compare_fo": ((bool,), True),
+    },
+    "loss": {
+        "noise_weight": (_NUMBER, 1.0),
+        "delay_weight": (_NUMBER, 0.0),
+        "threshold": (_NUMBER, 3.0),
+    },
+    "optimizer": {
+        "steps": ((int,), 200),
+        "learning_rate": (_NUMBER, 0.05),
+        "patience": ((int,), 50),
+        "smoothing": (_NUMBER, 1e-3),
+    },
+    "delta": {"d1": (_NUMBER, 0.0), "d3": (_NUMBER, 0.0), "d4": (_NUMBER, 0.0)},
+}
+
+_ROBOT_KEYS = {
+    "point_mass": {"mass", "duration", "lipschitz", "noise_power", "seeds", "scenarios",
+                   "settle", "bumps", "seed"},
+    "arm7": {"duration", "lipschitz", "noise_power", "seeds", "settle", "impact_time",
+             "impact_peak", "impact_duration", "contact_move_start", "inertia_error", "seed"},
+}  # fmt: skip
+
+
+class ConfigError(ValueError):
+    """A bad configuration; the message names the file, the key and the fix."""
+
+
+def load_config(path: str | Path) -> dict:
+    """Read and validate a tuning config; returns ``{section: {key: value}}`` with defaults.
+
+    Raises:
+      FileNotFoundError: no such file.
+      ConfigError: not TOML, an unknown section or key, a wrong type, a bad value.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no tuning config at '{path}'; see tuning/configs/ for examples")
+    try:
+        raw = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"{path}: not valid TOML ({err})") from err
+    return validate(raw, str(path))
+
+
+def validate(raw: dict, where: str = "config") -> dict:
+    out: dict = {}
+    for section in raw:
+        if section not in SCHEMA:
+            raise ConfigError(
+                f"{where}: unknown section [{section}]; allowed: "
+                + ", ".join(f"[{s}]" for s in SCHEMA)
+            )
+    for section, keys in SCHEMA.items():
+        given = raw.get(section, {})
+        if not isinstance(given, dict):
+            raise ConfigError(f"{where}: [{section}] must be a table")
+        for key in given:
+            if key not in keys:
+                raise ConfigError(
+                    f"{where}: unknown key '{key}' in [{section}]; allowed: {', '.join(keys)}"
+                )
+        out[section] = {}
+        for key, (types, default) in keys.items():
+            value = given.get(key, default)
+            wrong = not isinstance(value, types) or (isinstance(value, bool) and bool not in types)
+            if value is not None and wrong:
+                names = " or ".join(t.__name__ for t in types)
+                raise ConfigError(
+                    f"{where}: [{section}] {key} must be {names}, "
+                    f"got {value!r} ({type(value).__name__})"
+                )
+            out[section][key] = value
+    robot = out["problem"]["robot"]
+    if robot not in _ROBOT_KEYS:
+        raise ConfigError(
+            f"{where}: [problem] robot must be one of {sorted(_ROBOT_KEYS)}, got '{robot}'"
+        )
+    extra = set(raw.get("problem", {})) - _ROBOT_KEYS[robot] - {"robot"}
+    if extra:
+        raise ConfigError(
+            f"{where}: [problem] key(s) {sorted(extra)} do not apply to robot '{robot}'"
+        )
+    kind = out["observer"]["kind"]
+    if kind not in ("SOSML", "SOSM", "FO"):
+        raise ConfigError(f"{where}: [observer] kind must be SOSML, SOSM or FO, got '{kind}'")
+    safety = out["observer"]["safety"]
+    if not all(isinstance(s, _NUMBER) and s > 1 for s in safety):
+        raise ConfigError(
+            f"{where}: [observer] safety must be a list of numbers > 1, got {safety!r}"
+        )
+    for key in ("seeds", "scenarios", "steps", "patience"):
+        section = "optimizer" if key in ("steps", "patience") else "problem"
+        if out[section][key] < 1:
+            raise ConfigError(f"{where}: [{section}] {key} must be >= 1, got {out[section][key]}")
+    for key in ("learning_rate", "smoothing"):
+        if not out["optimizer"][key] > 0:
+            raise ConfigError(f"{where}: [optimizer] {key} must be > 0")
+    return out

@@ -1,0 +1,86 @@
+"""The tuning loss over a batch of scenarios x noise seeds (vmapped)."""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+import momobs_jax as mo
+
+
+class Batch(NamedTuple):
+    """Observer inputs and ground truth of ``B`` runs, computed once and shared by every
+    gain set (dynamics are never recomputed per gain set).
+
+    Attributes:
+      inputs: ``ObserverInput`` with ``(B, T, n)`` leaves.
+      tau_ext: ``(B, T, n)`` ground truth.
+      track: ``(B, T)`` 1 where tracking counts (after the settling window), else 0.
+      quiet: ``(B, T)`` 1 in contact-free windows (for the estimate-noise term), else 0.
+      onset: ``(B, T)`` 1 in detection windows just after contact onsets, else 0.
+    """
+
+    inputs: mo.ObserverInput
+    tau_ext: jax.Array
+    track: jax.Array
+    quiet: jax.Array
+    onset: jax.Array
+
+
+class LossWeights(NamedTuple):
+    """``loss = tracking MSE + noise * quiet-window mean square + delay * detection term``.
+
+    ``delay`` weights a detection-delay surrogate: the mean square shortfall of ``|tau^|``
+    below ``threshold`` where ``|tau_e| > threshold`` inside the onset windows (a late
+    detection keeps ``|tau^|`` below the threshold longer)."""
+
+    noise: float = 1.0
+    delay: float = 0.0
+    threshold: float = 3.0
+
+
+DEFAULT_WEIGHTS = LossWeights()
+UNSTABLE_LOSS = 1e30
+
+
+def _estimates(gains, batch: Batch, dt, smoothing):
+    return jax.vmap(lambda x: mo.observe(gains, x, dt, smoothing=smoothing).tau_ext)(batch.inputs)
+
+
+def _terms(est, batch: Batch, weights: LossWeights):
+    def masked_mean(x, mask):
+        m = mask[..., None]
+        return jnp.sum(x * m, axis=(0, 1)) / jnp.maximum(jnp.sum(m, axis=(0, 1)), 1.0)
+
+    track = masked_mean((est - batch.tau_ext) ** 2, batch.track)  # (n,)
+    noise = masked_mean(est**2, batch.quiet)
+    hit = (jnp.abs(batch.tau_ext) > weights.threshold) * batch.onset[..., None]
+    short = jax.nn.relu(weights.threshold - jnp.abs(est)) ** 2 * hit
+    delay = jnp.sum(short, axis=(0, 1)) / jnp.maximum(jnp.sum(hit, axis=(0, 1)), 1.0)
+    return track, noise, delay
+
+
+def loss(gains, batch: Batch, dt, weights: LossWeights = DEFAULT_WEIGHTS, smoothing=1e-3):
+    """Scalar loss of one gain set (per-joint gains; summed over joints)."""
+    track, noise, delay = _terms(_estimates(gains, batch, dt, smoothing), batch, weights)
+    total = jnp.sum(track + weights.noise * noise + weights.delay * delay)
+    # gains that Theorem 1 allows can still be unstable in discrete time (S2 dt^2, T2 dt
+    # large): such a rollout overflows; give it a large finite loss (its gradient is
+    # zeroed by the optimiser) rather than NaN
+    return jnp.where(jnp.isfinite(total), total, UNSTABLE_LOSS)
+
+
+def evaluate(gains, batch: Batch, dt, weights: LossWeights = DEFAULT_WEIGHTS) -> dict:
+    """Metrics of the *exact* observer (no smoothing): the loss and its parts, per joint
+    RMSE after settling and estimate-noise std in quiet windows."""
+    est = _estimates(gains, batch, dt, None)
+    track, noise, delay = _terms(est, batch, weights)
+    total = jnp.sum(track + weights.noise * noise + weights.delay * delay)
+    return {
+        "loss": float(total),
+        "rmse": [float(x) for x in jnp.sqrt(track)],
+        "noise_std": [float(x) for x in jnp.sqrt(noise)],
+        "delay_term": [float(x) for x in delay],
+    }

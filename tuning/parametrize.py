@@ -1,0 +1,93 @@
+"""Unconstrained parameters -> gains that satisfy Theorem 1 by construction.
+
+Every inequality of the Appendix is a lower bound on one gain given the earlier ones
+(``momobs_jax.bound_T1`` ... ``bound_S2``), so the gains are built in the order
+``T1 -> T2 -> S1 -> S2``:
+
+    gain = floor(bound) + exp(theta),   floor(b) = max(b, 0) (1 + 1e-3) + 1e-3 * unit
+
+``exp`` makes steps multiplicative (gains span 1 to 1e4) and keeps ``gain > floor > bound``
+strictly, whatever ``theta``: no optax step can leave the feasible set. The first-order
+gain is ``K = exp(theta)`` (Theorem 1 does not constrain it).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+
+import momobs_jax as mo
+
+_REL, _ABS = 1e-3, 1e-3
+
+
+class FOParams(NamedTuple):
+    K: jnp.ndarray
+
+
+class SOSMParams(NamedTuple):
+    T: jnp.ndarray
+    S: jnp.ndarray
+
+
+class SOSMLParams(NamedTuple):
+    T1: jnp.ndarray
+    T2: jnp.ndarray
+    S1: jnp.ndarray
+    S2: jnp.ndarray
+
+
+def _floor(bound):
+    return jnp.maximum(bound, 0.0) * (1 + _REL) + _ABS
+
+
+def _raw(gain, floor):
+    """Inverse of ``floor + exp(raw)``. A gain at or below its floor (infeasible) maps to
+    ``1.25 floor``: not onto the boundary, where later bounds (S2's, through
+    ``1 / (p1 - p2)``) blow up."""
+    return jnp.log(jnp.where(gain > floor, gain - floor, 0.25 * floor))
+
+
+def to_gains(params, delta):
+    """The gains of ``params`` (any of the three parameter types) for ``delta``."""
+    if isinstance(params, FOParams):
+        return mo.FirstOrderGains(K=jnp.exp(params.K))
+    if isinstance(params, SOSMParams):
+        T = _floor(mo.bound_T1(delta)) + jnp.exp(params.T)
+        S = _floor(mo.bound_S1(T, jnp.zeros_like(T), delta, sosm=True)) + jnp.exp(params.S)
+        return mo.SOSMGains(S=S, T=T)
+    if isinstance(params, SOSMLParams):
+        T1 = _floor(mo.bound_T1(delta)) + jnp.exp(params.T1)
+        T2 = _floor(mo.bound_T2(delta)) + jnp.exp(params.T2)
+        S1 = _floor(mo.bound_S1(T1, T2, delta)) + jnp.exp(params.S1)
+        S2 = _floor(mo.bound_S2(T1, T2, S1, delta)) + jnp.exp(params.S2)
+        return mo.SOSMLGains(S1=S1, T1=T1, S2=S2, T2=T2)
+    raise TypeError(f"unknown parameter type {type(params).__name__}")
+
+
+def from_gains(gains, delta, n: int):
+    """Parameters whose gains are ``gains`` (each broadcast to ``(n,)``), or, where a gain
+    violates its bound, the nearest feasible gain above it (projection onto the set)."""
+    b = lambda x: jnp.broadcast_to(jnp.asarray(x, jnp.result_type(float)), (n,))  # noqa: E731
+    if isinstance(gains, mo.FirstOrderGains):
+        return FOParams(K=jnp.log(b(gains.K)))
+    if isinstance(gains, mo.SOSMGains):
+        fT = _floor(mo.bound_T1(delta))
+        rT = _raw(b(gains.T), fT)
+        T = fT + jnp.exp(rT)
+        fS = _floor(mo.bound_S1(T, jnp.zeros_like(T), delta, sosm=True))
+        return SOSMParams(T=rT, S=_raw(b(gains.S), fS))
+    if isinstance(gains, mo.SOSMLGains):
+        f1 = _floor(mo.bound_T1(delta))
+        r1 = _raw(b(gains.T1), f1)
+        T1 = f1 + jnp.exp(r1)
+        f2 = _floor(mo.bound_T2(delta))
+        r2 = _raw(b(gains.T2), f2)
+        T2 = f2 + jnp.exp(r2)
+        f3 = _floor(mo.bound_S1(T1, T2, delta))
+        r3 = _raw(b(gains.S1), f3)
+        S1 = f3 + jnp.exp(r3)
+        f4 = _floor(mo.bound_S2(T1, T2, S1, delta))
+        return SOSMLParams(T1=r1, T2=r2, S1=r3, S2=_raw(b(gains.S2), f4))
+    raise TypeError(f"unknown gain type {type(gains).__name__}")
