@@ -36,17 +36,11 @@ def run(args: argparse.Namespace) -> int:
 
 
 def build_problem(cfg):
+    from tuning.config import ROBOT_KEYS
     from tuning.problems import arm7_problem, point_mass_problem
 
-    p = {k: v for k, v in cfg["problem"].items() if v is not None}
-    robot = p.pop("robot")
-    keys = {
-        "point_mass": ("mass", "duration", "lipschitz", "noise_power", "seeds", "scenarios",
-                       "settle", "bumps", "seed"),
-        "arm7": ("duration", "lipschitz", "noise_power", "seeds", "settle", "impact_time",
-                 "impact_peak", "impact_duration", "contact_move_start", "inertia_error", "seed"),
-    }[robot]  # fmt: skip
-    kwargs = {k: p[k] for k in keys if k in p}
+    robot = cfg["problem"]["robot"]
+    kwargs = {k: v for k, v in cfg["problem"].items() if k in ROBOT_KEYS[robot] and v is not None}
     return point_mass_problem(**kwargs) if robot == "point_mass" else arm7_problem(**kwargs)
 
 

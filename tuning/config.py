@@ -45,7 +45,7 @@ SCHEMA: dict[str, dict[str, tuple]] = {
     "delta": {"d1": (_NUMBER, 0.0), "d3": (_NUMBER, 0.0), "d4": (_NUMBER, 0.0)},
 }
 
-_ROBOT_KEYS = {
+ROBOT_KEYS = {
     "point_mass": {"mass", "duration", "lipschitz", "noise_power", "seeds", "scenarios",
                    "settle", "bumps", "seed"},
     "arm7": {"duration", "lipschitz", "noise_power", "seeds", "settle", "impact_time",
@@ -103,11 +103,11 @@ def validate(raw: dict, where: str = "config") -> dict:
                 )
             out[section][key] = value
     robot = out["problem"]["robot"]
-    if robot not in _ROBOT_KEYS:
+    if robot not in ROBOT_KEYS:
         raise ConfigError(
-            f"{where}: [problem] robot must be one of {sorted(_ROBOT_KEYS)}, got '{robot}'"
+            f"{where}: [problem] robot must be one of {sorted(ROBOT_KEYS)}, got '{robot}'"
         )
-    extra = set(raw.get("problem", {})) - _ROBOT_KEYS[robot] - {"robot"}
+    extra = set(raw.get("problem", {})) - ROBOT_KEYS[robot] - {"robot"}
     if extra:
         raise ConfigError(
             f"{where}: [problem] key(s) {sorted(extra)} do not apply to robot '{robot}'"
