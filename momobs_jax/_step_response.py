@@ -15,9 +15,9 @@ import jax.numpy as jnp
 
 from momobs_jax._estimate import Estimate
 from momobs_jax._gains import PAPER_GAINS, Gains
-from momobs_jax._metrics import convergence_time, peak_to_peak_after, rise_time
 from momobs_jax._models import point_mass
 from momobs_jax._observe import observe
+from momobs_jax.metrics import convergence_time, peak_to_peak_after, rise_time
 
 
 class StepMetrics(NamedTuple):

@@ -1,0 +1,172 @@
+"""Metrics of an estimate against ground truth: pure, ``jit``/``vmap``-able functions.
+
+Conventions: a signal is one joint's ``(T,)`` series (``vmap`` over joints, seeds, gain sets
+at the edge); ``t`` the ``(T,)`` sample times in s; a ``mask`` is ``(T,)`` (bool or 0/1),
+selecting the samples a metric looks at (after a settling window, contact-free windows...).
+Times that are never reached are ``inf``; statistics of an empty mask are ``nan``.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+
+def _weights(mask, like):
+    return jnp.asarray(mask, dtype=jnp.result_type(like, jnp.float32))
+
+
+def _masked_mean(x, mask):
+    w = _weights(mask, x)
+    n = jnp.sum(w)
+    return jnp.where(n > 0, jnp.sum(x * w) / jnp.maximum(n, 1), jnp.nan)
+
+
+# --- accuracy -------------------------------------------------------------------------
+def rmse(estimate, truth, mask):
+    """Root-mean-square error ``sqrt(mean((est - truth)^2))`` over the masked samples."""
+    return jnp.sqrt(_masked_mean((estimate - truth) ** 2, mask))
+
+
+def peak_error(estimate, truth, mask):
+    """Largest absolute error ``max |est - truth|`` over the masked samples."""
+    err = jnp.where(jnp.asarray(mask, bool), jnp.abs(estimate - truth), -jnp.inf)
+    return jnp.where(jnp.any(jnp.asarray(mask, bool)), jnp.max(err), jnp.nan)
+
+
+def lag(estimate, truth, dt, max_lag: int):
+    """Delay of the estimate behind the truth (s): the shift ``L`` in ``0..max_lag`` samples
+    that maximises the cross-correlation ``sum_k (truth_k - mean)(est_{k+L} - mean)``.
+    ``max_lag`` is static (an int)."""
+    a = truth - jnp.mean(truth)
+    b = estimate - jnp.mean(estimate)
+    n = truth.shape[0]
+
+    def corr(L):
+        shifted = jnp.roll(b, -L)  # shifted[k] = b[k + L]
+        valid = jnp.arange(n) < n - L
+        return jnp.sum(jnp.where(valid, a * shifted, 0.0))
+
+    c = jax.vmap(corr)(jnp.arange(max_lag + 1))
+    return jnp.argmax(c) * dt
+
+
+# --- noise ----------------------------------------------------------------------------
+def noise_std(estimate, mask):
+    """Standard deviation of the estimate in the masked (contact-free) samples."""
+    mean = _masked_mean(estimate, mask)
+    return jnp.sqrt(_masked_mean((estimate - mean) ** 2, mask))
+
+
+def noise_peak_to_peak(estimate, mask):
+    """``max - min`` of the estimate in the masked (contact-free) samples."""
+    m = jnp.asarray(mask, bool)
+    hi = jnp.max(jnp.where(m, estimate, -jnp.inf))
+    lo = jnp.min(jnp.where(m, estimate, jnp.inf))
+    return jnp.where(jnp.any(m), hi - lo, jnp.nan)
+
+
+def masked_max_abs(estimate, mask):
+    """``max |est|`` over the masked samples (0 for an empty mask)."""
+    return jnp.max(jnp.where(jnp.asarray(mask, bool), jnp.abs(estimate), 0.0))
+
+
+# --- time to converge, to detect ---------------------------------------------------------
+def convergence_time(estimate, t, target, t0, band: float = 0.01):
+    """Time from ``t0`` after which the estimate stays within ``band * |target|`` of
+    ``target`` (a constant): the time of the first sample after the last one outside."""
+    outside = (t >= t0) & (jnp.abs(estimate - target) > band * jnp.abs(target))
+    return _settle_time(outside, t, t0)
+
+
+def convergence_time_to(estimate, truth, t, t0, band):
+    """Time from ``t0`` after which ``|est - truth| <= band`` (absolute, e.g. N·m) for good."""
+    outside = (t >= t0) & (jnp.abs(estimate - truth) > band)
+    return _settle_time(outside, t, t0)
+
+
+def _settle_time(outside, t, t0):
+    t = jnp.asarray(t)
+    last = t.shape[0] - 1 - jnp.argmax(outside[::-1])  # index of the last sample outside
+    converged = ~outside[-1]
+    first_inside = jnp.minimum(last + 1, t.shape[0] - 1)
+    t_conv = jnp.where(jnp.any(outside), t[first_inside], t0)
+    return jnp.where(converged, t_conv - t0, jnp.inf)
+
+
+def rise_time(estimate, t, target, t0, fraction: float = 0.9):
+    """Time from ``t0`` until the estimate first reaches ``fraction * target`` (s)."""
+    t = jnp.asarray(t)
+    reached = (t >= t0) & (estimate * jnp.sign(target) >= fraction * jnp.abs(target))
+    k = jnp.argmax(reached)
+    return jnp.where(jnp.any(reached), t[k] - t0, jnp.inf)
+
+
+def peak_to_peak_after(estimate, t, t_start):
+    """``max - min`` of the estimate over ``t >= t_start`` (``nan`` if ``t_start`` is inf)."""
+    mask = t >= t_start
+    hi = jnp.max(jnp.where(mask, estimate, -jnp.inf))
+    lo = jnp.min(jnp.where(mask, estimate, jnp.inf))
+    return jnp.where(jnp.isfinite(t_start) & jnp.any(mask), hi - lo, jnp.nan)
+
+
+def crossing_time(estimate, t, threshold, t0):
+    """First time ``t >= t0`` at which ``|est| > threshold`` (``inf`` if never)."""
+    t = jnp.asarray(t)
+    above = (t >= t0) & (jnp.abs(estimate) > threshold)
+    return jnp.where(jnp.any(above), t[jnp.argmax(above)], jnp.inf)
+
+
+def detection_delay(estimate, t, threshold, t_onset, window: float = jnp.inf):
+    """Delay (s) from the contact's onset ``t_onset`` until ``|est|`` first exceeds
+    ``threshold``; ``inf`` if not within ``window`` seconds after the onset."""
+    d = crossing_time(estimate, t, threshold, t_onset) - t_onset
+    return jnp.where(d <= window, d, jnp.inf)
+
+
+def false_positive_rate(estimate, threshold, mask):
+    """Fraction of the masked (contact-free) samples where ``|est| > threshold``."""
+    return _masked_mean(jnp.abs(estimate) > threshold, mask)
+
+
+# --- across runs ----------------------------------------------------------------------
+def roc(quiet_max, event_max, thresholds):
+    """ROC curve of a threshold detector over runs.
+
+    Args:
+      quiet_max: ``(R,)`` per run, ``max |est|`` over its contact-free window.
+      event_max: ``(R,)`` per run, ``max |est|`` over its contact window.
+      thresholds: ``(K,)``.
+
+    Returns:
+      ``(false_positive_rate, true_positive_rate)``, each ``(K,)``: the fraction of runs
+      whose quiet window raises an alarm, and of runs whose contact is detected.
+    """
+    th = jnp.asarray(thresholds)[:, None]
+    return jnp.mean(quiet_max[None] > th, axis=1), jnp.mean(event_max[None] > th, axis=1)
+
+
+def first_joint(estimate, t, thresholds, t0):
+    """Collision isolation: the joint whose ``|est|`` crosses its threshold first after
+    ``t0`` (``estimate`` ``(T, n)``, ``thresholds`` scalar or ``(n,)``); -1 if none."""
+    times = jax.vmap(crossing_time, in_axes=(1, None, 0, None))(
+        estimate, t, jnp.broadcast_to(thresholds, (estimate.shape[1],)), t0
+    )
+    return jnp.where(jnp.isfinite(jnp.min(times)), jnp.argmin(times), -1)
+
+
+def calibrate_thresholds(estimates, mask, margin: float = 1.5):
+    """Per-joint collision thresholds from contact-free runs: ``margin`` times the noise
+    floor, the largest ``|est|`` seen over all runs and masked samples (what the paper
+    does by hand).
+
+    Args:
+      estimates: ``(R, T, n)`` estimates of contact-free runs.
+      mask: ``(T,)`` or ``(R, T)`` samples to use (e.g. after settling).
+      margin: > 1.
+
+    Returns:
+      ``(n,)`` thresholds.
+    """
+    m = jnp.broadcast_to(jnp.asarray(mask, bool), estimates.shape[:2])[..., None]
+    return margin * jnp.max(jnp.where(m, jnp.abs(estimates), 0.0), axis=(0, 1))
