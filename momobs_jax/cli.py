@@ -7,6 +7,7 @@ import json
 import math
 import os
 import sys
+import time
 from importlib.metadata import entry_points
 from pathlib import Path
 
@@ -25,8 +26,8 @@ def _finite_or_none(x: float):
     return x if math.isfinite(x) else None
 
 
-def demo(out: Path) -> int:
-    """Reproduce the paper's Fig. 5 and write ``step_response.png`` and ``.json`` to ``out``."""
+def step_response_figure(out: Path) -> None:
+    """The paper's Fig. 5: ``step_response.png`` and ``.json`` in ``out``."""
     from momobs_jax._step_response import step_response
     from momobs_jax.plots import plot_step_response
 
@@ -63,6 +64,56 @@ def demo(out: Path) -> int:
         cells = ["never" if v is None else f"{v:.4g}" for v in row]
         print(f"{name:<12} {cells[0]:>10} {cells[1]:>10} {cells[2]:>12}")
     print(f"wrote {png} and {js}")
+
+
+def study(config: Path, out: Path, seeds: int | None = None, progress: bool = True):
+    """Run (or resume) a study; returns its checked config and result."""
+    from momobs_jax._study import load_study_config, run_study
+
+    cfg = load_study_config(config)  # fails before any compute
+    if seeds is not None:
+        if seeds < 1:
+            raise ValueError(f"--seeds must be >= 1, got {seeds}")
+        cfg["study"]["seeds"] = seeds
+        cfg["study"]["chunk"] = min(cfg["study"]["chunk"], seeds)
+    t0 = time.perf_counter()
+    result = run_study(cfg, out, progress=progress)
+    print(
+        f"study: {result.values.shape} values {tuple(result.manifest['dims'])} in "
+        f"{time.perf_counter() - t0:.1f} s -> {out}/results.npz, summary.json"
+    )
+    return cfg, result
+
+
+def demo(out: Path, seeds: int | None = None, progress: bool = True) -> int:
+    """The main job: Fig. 5, then the arm7 study (FO vs SOSML vs tuned SOSML over noise
+    seeds, impact and sustained contact) and its report, all in ``out``."""
+    from importlib import resources
+
+    from momobs_jax._report import build_report
+
+    t0 = time.perf_counter()
+    out.mkdir(parents=True, exist_ok=True)
+    step_response_figure(out)
+    config = Path(str(resources.files("momobs_jax") / "studies" / "demo.toml"))
+    suffix = "" if seeds is None else f"_{seeds}seeds"
+    cfg, result = study(config, out / f"study{suffix}", seeds=seeds, progress=progress)
+    report = build_report(cfg, result, out)
+    for name, o in report["observers"].items():
+        delay = o["impact_detection_delay_ms_median"]
+        print(
+            f"{name:<12} false positives {o['false_positive_runs_at_threshold']:.3f}, impacts "
+            f"detected {o['impact_detected_at_threshold']:.3f}, median delay "
+            f"{'-' if delay is None else f'{delay:.1f} ms'} at {report['threshold_Nm']:g} N·m"
+        )
+    print(
+        f"report: {out / 'report.md'} (and report.json, PNGs) in {time.perf_counter() - t0:.0f} s"
+    )
+    return 0
+
+
+def _study_command(args) -> int:
+    study(args.config, args.out, args.seeds, not args.quiet)
     return 0
 
 
@@ -78,9 +129,19 @@ def main(argv: list[str] | None = None) -> int:
     _set_xla_flags()
     parser = argparse.ArgumentParser(prog="momobs", description="momentum observers (momobs-jax)")
     sub = parser.add_subparsers(dest="command", required=True)
-    p_demo = sub.add_parser("demo", help="the paper's step response (Fig. 5) on the point mass")
+    p_demo = sub.add_parser(
+        "demo", help="the main job: Fig. 5 and the arm7 Monte Carlo study with its report"
+    )
     p_demo.add_argument("--out", type=Path, default=Path("out"), help="output folder (./out)")
-    p_demo.set_defaults(handler=lambda args: demo(args.out))
+    p_demo.add_argument("--seeds", type=int, default=None, help="noise seeds (default 256)")
+    p_demo.add_argument("--quiet", action="store_true", help="no progress bar")
+    p_demo.set_defaults(handler=lambda a: demo(a.out, a.seeds, not a.quiet))
+    p_study = sub.add_parser("study", help="run or resume a Monte Carlo study (TOML config)")
+    p_study.add_argument("config", type=Path, help="a study config (see momobs_jax/studies/)")
+    p_study.add_argument("--out", type=Path, required=True, help="output folder")
+    p_study.add_argument("--seeds", type=int, default=None, help="override the number of seeds")
+    p_study.add_argument("--quiet", action="store_true", help="no progress bar")
+    p_study.set_defaults(handler=_study_command)
     _plugins(sub)
     args = parser.parse_args(argv)
     try:

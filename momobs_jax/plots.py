@@ -56,3 +56,69 @@ def plot_loss_history(curves: dict, path: str | Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
     return path
+
+
+def plot_estimates(t, truth, estimates: dict, joints, path, title="") -> Path:
+    """Estimates against the ground truth, one panel per joint."""
+    fig = Figure(figsize=(11, 2.6 * len(joints)), layout="constrained")
+    axes = fig.subplots(len(joints), 1, squeeze=False)[:, 0]
+    colors = ["tab:blue", "tab:red", "tab:green", "tab:purple", "tab:orange"]
+    for ax, j in zip(axes, joints, strict=True):
+        ax.plot(t, truth[:, j], "k", lw=1.5, label="ground truth")
+        for (name, est), c in zip(estimates.items(), colors, strict=False):
+            ax.plot(t, est[:, j], color=c, lw=0.9, label=name)
+        ax.set_ylabel(f"joint {j + 1} [N·m]")
+        ax.grid(alpha=0.3)
+        # contact bounces spike the truth far beyond what any observer follows: frame the
+        # estimates, clip the spikes
+        lo = min(float(np.min(e[:, j])) for e in estimates.values())
+        hi = max(float(np.max(e[:, j])) for e in estimates.values())
+        pad = 0.15 * (hi - lo) + 1e-3
+        ax.set_ylim(lo - pad, hi + pad)
+    axes[0].set_title(title)
+    axes[0].legend(loc="upper left", fontsize=8, ncol=len(estimates) + 1)
+    axes[-1].set_xlabel("time [s]")
+    return _save(fig, path)
+
+
+def plot_distributions(data: dict, path, xlabel: str, title: str) -> Path:
+    """Histograms of one per-run quantity, one per observer (``{name: (R,)}``)."""
+    fig = Figure(figsize=(6.5, 3.8), layout="constrained")
+    ax = fig.subplots()
+    finite = [np.asarray(v)[np.isfinite(v)] for v in data.values()]
+    allv = (
+        np.concatenate([f for f in finite if f.size])
+        if any(f.size for f in finite)
+        else np.zeros(1)
+    )
+    bins = np.linspace(allv.min(), allv.max() + 1e-12, 40)
+    for (name, _), f in zip(data.items(), finite, strict=True):
+        ax.hist(f, bins=bins, alpha=0.55, label=f"{name} (n={f.size})")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel("runs")
+    ax.set_title(title)
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    return _save(fig, path)
+
+
+def plot_roc(curves: dict, path, title: str) -> Path:
+    """ROC curves ``{name: (fpr, tpr)}``."""
+    fig = Figure(figsize=(4.8, 4.4), layout="constrained")
+    ax = fig.subplots()
+    for name, (fpr, tpr) in curves.items():
+        ax.plot(fpr, tpr, marker=".", ms=3, lw=1.2, label=name)
+    ax.plot([0, 1], [0, 1], "k:", lw=0.8)
+    ax.set_xlabel("false-positive rate (runs with an alarm, no contact)")
+    ax.set_ylabel("true-positive rate (impacts detected)")
+    ax.set_title(title)
+    ax.legend(fontsize=8, loc="lower right")
+    ax.grid(alpha=0.3)
+    return _save(fig, path)
+
+
+def _save(fig, path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    return path
