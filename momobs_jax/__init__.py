@@ -8,7 +8,7 @@ Nothing global happens at import: float64 stays opt-in (``jax.config.update(
 "jax_enable_x64", True)`` in your own code) and no XLA flags are set.
 """
 
-from momobs_jax import profiles
+from momobs_jax import metrics, profiles
 from momobs_jax._design import (
     delta_from_lipschitz,
     linear_gains_for_cutoff,
@@ -48,6 +48,14 @@ from momobs_jax._simulate import (
     sinusoid_reference,
     smooth_move_reference,
 )
+from momobs_jax._study import (
+    StudyConfigError,
+    StudyResult,
+    check_study_config,
+    load_study,
+    load_study_config,
+    run_study,
+)
 from momobs_jax._theorem1 import (
     Delta,
     Theorem1Margins,
@@ -81,12 +89,15 @@ __all__ = [
     "Reference",
     "RobotEstimate",
     "RobotTerms",
+    "StudyConfigError",
+    "StudyResult",
     "Trajectory",
     "acceleration",
     "default_controller",
     "estimate",
     "hold_reference",
     "no_disturbance",
+    "metrics",
     "profiles",
     "simulate",
     "sinusoid_reference",
@@ -105,10 +116,14 @@ __all__ = [
     "SOSMLGains",
     "check_gains",
     "check_inputs",
+    "check_study_config",
     "critically_damped",
     "load_robot",
+    "load_study",
+    "load_study_config",
     "observe",
     "perturb_inertia",
     "point_mass",
     "rollout",
+    "run_study",
 ]

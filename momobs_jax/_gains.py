@@ -12,6 +12,7 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import jax.numpy as jnp
+import numpy as np
 
 from momobs_jax._checks import check_positive
 from momobs_jax._types import GainLeaf
@@ -96,7 +97,7 @@ def check_gains(gains: Gains, n: int | None = None, *, batch_ndim: int = 0) -> N
         name = f"{type(gains).__name__}.{field}"
         if leaf is None:
             raise ValueError(f"{name} is missing (None); every gain of a {kind} must be set")
-        shape = jnp.shape(leaf)
+        shape = np.shape(leaf)  # lists too (per-joint gains from a config)
         core = shape[batch_ndim:]
         if len(shape) < batch_ndim or len(core) > 1:
             raise ValueError(

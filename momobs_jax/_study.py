@@ -186,7 +186,7 @@ def _gain_from_table(name, table, where):
             raise StudyConfigError(
                 f"{where}: [gains.{name}] {key} must be a number > 0 or a list of them"
             )
-    return kind(**{k: table[k] for k in kind._fields})
+    return kind(**{k: np.asarray(table[k], dtype=float) for k in kind._fields})
 
 
 def _random_gains(spec, where) -> dict:

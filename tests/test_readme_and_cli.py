@@ -41,10 +41,24 @@ def test_readme_robot_example_runs(capsys):
     assert 0 < err < 0.5  # N·m: set 1 chattering (0.2) plus the paper velocity noise
 
 
-def test_demo_writes_png_and_json(tmp_path):
+def test_demo_writes_png_json_and_report(tmp_path):
+    """The main job at a small size (the full one is `make demo`: 256 seeds)."""
     from momobs_jax.cli import main
 
-    assert main(["demo", "--out", str(tmp_path)]) == 0
+    assert main(["demo", "--out", str(tmp_path), "--seeds", "4", "--quiet"]) == 0
+    report = json.loads((tmp_path / "report.json").read_text())
+    assert set(report["observers"]) == {"FO25", "SOSML_set1", "SOSML_tuned"}
+    assert report["seeds"] == 4
+    for name in ("noise", "delay", "roc", "estimates"):
+        assert (tmp_path / f"{name}.png").read_bytes()[:4] == b"\x89PNG"
+    md = (tmp_path / "report.md").read_text()
+    assert "| FO25 |" in md and "Calibrated thresholds" in md
+    for o in report["observers"].values():
+        # rates are fractions of runs; thresholds are positive noise floors
+        assert 0.0 <= o["false_positive_runs_at_threshold"] <= 1.0
+        assert all(x > 0 for x in o["calibrated_threshold_Nm_per_joint"])
+    fo, sosml = report["observers"]["FO25"], report["observers"]["SOSML_set1"]
+    assert max(fo["noise_std_Nm_mean_per_joint"]) < max(sosml["noise_std_Nm_mean_per_joint"])
     png = tmp_path / "step_response.png"
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     summary = json.loads((tmp_path / "step_response.json").read_text())
