@@ -221,7 +221,13 @@ def _jsonable_config(cfg: dict) -> dict:
     return {
         "study": cfg["study"],
         "scenarios": cfg["scenarios"],
-        "gains": {k: {"type": type(g).__name__, **g._asdict()} for k, g in cfg["gains"].items()},
+        "gains": {
+            k: {
+                "type": type(g).__name__,
+                **{f: np.asarray(v).tolist() for f, v in g._asdict().items()},
+            }
+            for k, g in cfg["gains"].items()
+        },
     }
 
 
