@@ -99,16 +99,20 @@ def main():
             )
             row["scan_compile"], row["scan_run"] = timed(scan, g)
             if gpu and dtype == np.float32:
-                fused = jax.jit(
-                    lambda g, x=inp, y=truth, a=tr, b=qu: stats_fused(g, x, y, a, b, DT)
-                )
-                row["fused_compile"], row["fused_run"] = timed(fused, g)
-                a, b = np.asarray(scan(g).sse), np.asarray(fused(g).sse)
-                row["fused_equal"] = (
-                    "bit-identical"
-                    if np.array_equal(a, b)
-                    else (f"max rel {np.max(np.abs(a - b) / np.maximum(np.abs(a), 1e-30)):.1e}")
-                )
+                try:
+                    fused = jax.jit(
+                        lambda g, x=inp, y=truth, a=tr, b=qu: stats_fused(g, x, y, a, b, DT)
+                    )
+                    row["fused_compile"], row["fused_run"] = timed(fused, g)
+                    a, b = np.asarray(scan(g).sse), np.asarray(fused(g).sse)
+                    row["fused_equal"] = (
+                        "bit-identical"
+                        if np.array_equal(a, b)
+                        else (f"max rel {np.max(np.abs(a - b) / np.maximum(np.abs(a), 1e-30)):.1e}")
+                    )
+                except Exception as err:  # report and go on with the other paths
+                    row["fused_equal"] = f"failed: {type(err).__name__}: {str(err)[:200]}"
+                    print(row["fused_equal"], flush=True)
             if B <= args.numpy_max_B and T * B <= 1e8:
                 npg = tuple(x.astype(dtype) for x in gains(B))
                 t0 = time.perf_counter()
