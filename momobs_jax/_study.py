@@ -20,7 +20,6 @@ import hashlib
 import json
 import os
 import platform
-import tomllib
 import warnings
 from pathlib import Path
 from typing import NamedTuple
@@ -37,6 +36,7 @@ from momobs_jax._models import point_mass
 from momobs_jax._observe import observe
 from momobs_jax._perturb import perturb_inertia
 from momobs_jax._simulate import Noise, default_controller, simulate
+from momobs_jax._toml import read_toml
 
 FORMAT = "momobs-study/1"
 DIMS = ("gain_set", "seed", "scenario", "perturbation", "joint", "metric")
@@ -86,13 +86,8 @@ class StudyResult(NamedTuple):
 
 # --- configuration ----------------------------------------------------------------------
 def load_study_config(path) -> dict:
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"no study config at '{path}'; see momobs_jax/studies/*.toml")
-    try:
-        raw = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as err:
-        raise StudyConfigError(f"{path}: not valid TOML ({err})") from err
+    """Read and check a study config file (:func:`check_study_config`)."""
+    raw = read_toml(path, "study config", "see momobs_jax/studies/*.toml", StudyConfigError)
     return check_study_config(raw, str(path))
 
 

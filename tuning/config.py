@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
-import tomllib
 from pathlib import Path
+
+from momobs_jax._toml import read_toml
 
 _NUMBER = (int, float)
 
@@ -64,13 +65,7 @@ def load_config(path: str | Path) -> dict:
       FileNotFoundError: no such file.
       ConfigError: not TOML, an unknown section or key, a wrong type, a bad value.
     """
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"no tuning config at '{path}'; see tuning/configs/ for examples")
-    try:
-        raw = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as err:
-        raise ConfigError(f"{path}: not valid TOML ({err})") from err
+    raw = read_toml(path, "tuning config", "see tuning/configs/ for examples", ConfigError)
     return validate(raw, str(path))
 
 
