@@ -6,7 +6,7 @@ BIN    := $(VENV)/bin
 # it is set where processes start, never inside the library.
 export XLA_FLAGS ?= --xla_cpu_use_fusion_emitters=false
 
-.PHONY: demo test lint venv bench clean
+.PHONY: demo test lint venv bench notebooks clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -25,6 +25,19 @@ lint: $(BIN)/.installed
 
 test: lint
 	$(BIN)/python -m pytest -q
+
+# Every notebook at full size, executed and rendered (executed .ipynb + HTML) into out/notebooks/.
+notebooks: $(BIN)/.installed
+	$(BIN)/python -m pip install -q -e ".[test,notebooks]"
+	$(BIN)/python -m ipykernel install --user --name momobs-jax >/dev/null
+	mkdir -p out/notebooks
+	for nb in notebooks/*.py; do \
+	  name=$$(basename $$nb .py); \
+	  $(BIN)/jupytext --to ipynb --output out/notebooks/$$name.ipynb $$nb && \
+	  MPLBACKEND=module://matplotlib_inline.backend_inline $(BIN)/jupyter nbconvert --to notebook --execute --inplace \
+	    --ExecutePreprocessor.timeout=3600 --ExecutePreprocessor.kernel_name=momobs-jax out/notebooks/$$name.ipynb && \
+	  $(BIN)/jupyter nbconvert --to html out/notebooks/$$name.ipynb || exit 1; \
+	done
 
 bench: $(BIN)/.installed
 	$(BIN)/python benchmarks/sim_cpu.py --seeds 64

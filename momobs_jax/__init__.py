@@ -48,6 +48,7 @@ from momobs_jax._simulate import (
     sinusoid_reference,
     smooth_move_reference,
 )
+from momobs_jax._step_response import StepResponse, step_response
 from momobs_jax._study import (
     StudyConfigError,
     StudyResult,
@@ -89,6 +90,7 @@ __all__ = [
     "Reference",
     "RobotEstimate",
     "RobotTerms",
+    "StepResponse",
     "StudyConfigError",
     "StudyResult",
     "Trajectory",
@@ -102,6 +104,7 @@ __all__ = [
     "simulate",
     "sinusoid_reference",
     "smooth_move_reference",
+    "step_response",
     "with_obstacle",
     "wrench",
     "PAPER_GAINS",

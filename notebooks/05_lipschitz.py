@@ -1,0 +1,169 @@
+# %% [markdown]
+# # 5. Lipschitz bounds and Theorem 1's region
+#
+# (a) The empirical tracking region over (L, S1): an SOSML (and the SOSM, its nonlinear part
+# alone) observing a sinusoidal τ_e of slope L, without noise. (b) The empirical convergence
+# region over (T1, S1) and over (T2, S2), from a vmapped Monte Carlo of initial errors
+# (p̃_0, σ_0 − τ_e,0) under a τ_e of slope L, against Theorem 1's sufficient region for the
+# same δ = (0, L, 0, 0). **Claim tested**: 5 (an SOSML tracks a τ_e whose slope stays below
+# what S1 was designed for; above it, it loses it); and how conservative Theorem 1 is.
+
+# %%
+import os
+
+import jax
+import jax.numpy as jnp
+import matplotlib.pyplot as plt
+import numpy as np
+
+import momobs_jax as mo
+
+SMALL = os.environ.get("MOMOBS_NOTEBOOK_SIZE", "full") == "small"
+NG, NIC = (6, 8) if SMALL else (16, 32)
+dt, A = 1e-3, 5.0
+t = np.arange(2500) * dt
+robot = mo.point_mass(1.0)
+
+
+def sine_inputs(L):
+    """Observer inputs of the point mass under A sin(2 pi f t) with slope L = 2 pi f A."""
+    tau_e = A * np.sin(L / A * t)
+    qd = np.concatenate([[0.0], np.cumsum(tau_e[:-1]) * dt])[:, None]
+    return robot.observer_input(np.zeros_like(qd), qd, np.zeros_like(qd)), jnp.asarray(tau_e)
+
+
+# %% [markdown]
+# ## (a) Tracking region over (L, S1)
+# Tracked: RMSE after 1 s below 5 % of the amplitude.
+
+# %%
+Ls = np.geomspace(5, 400, NG)
+S1s = np.geomspace(5, 800, NG)
+
+
+def rmse_grid(linear):
+    out = np.zeros((NG, NG))
+    for i, L in enumerate(Ls):
+        inputs, truth = sine_inputs(L)
+
+        def one(s1):
+            g = mo.SOSMLGains(s1, 1.6 * jnp.sqrt(s1), 1600.0 * linear + 1e-9, 80.0 * linear + 1e-9)
+            est = mo.observe(g, inputs, dt).tau_ext[:, 0]
+            return jnp.sqrt(jnp.mean(jnp.where(t > 1.0, est - truth, 0.0) ** 2) / jnp.mean(t > 1.0))
+
+        out[i] = np.asarray(jax.jit(jax.vmap(one))(jnp.asarray(S1s)))
+    return out / A
+
+
+rel_sosml, rel_sosm = rmse_grid(1.0), rmse_grid(0.0)
+fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
+for ax, rel, name in ((axes[0], rel_sosm, "SOSM (no linear part)"), (axes[1], rel_sosml, "SOSML (S2 = 1600, T2 = 80)")):
+    im = ax.pcolormesh(S1s, Ls, rel < 0.05, shading="nearest", cmap="Greens", vmin=0, vmax=1.5)
+    ax.plot(S1s, S1s, "k--", label="L = S1")
+    ax.set(xscale="log", yscale="log", xlabel="S1 [1/s²]", ylabel="slope L of tau_e [N/s]", title=f"{name}: tracked (green)")
+    ax.legend()
+plt.show()
+
+# %%
+def boundary_ratio(rel):
+    """Per L, the smallest S1 that tracks, divided by L."""
+    ratios = []
+    for i, L in enumerate(Ls):
+        ok = np.nonzero(rel[i] < 0.05)[0]
+        if ok.size:
+            ratios.append(S1s[ok[0]] / L)
+    return np.array(ratios)
+
+
+r_sosm, r_sosml = boundary_ratio(rel_sosm), boundary_ratio(rel_sosml)
+print("SOSM : smallest tracking S1 / L per L =", np.round(r_sosm, 2))
+print("SOSML: smallest tracking S1 / L per L =", np.round(r_sosml, 2))
+
+# %% [markdown]
+# ## (b) Convergence region against Theorem 1
+# Error dynamics started from random (p̃_0, σ_0 − τ_e,0) in [−1, 1] N·s × [−20, 20] N; a grid
+# point converges if every start ends (last 0.3 s) within 0.05 N·s and 5 S1 dt + 0.05 N.
+
+# %%
+L = 10.0
+inputs, truth = sine_inputs(L)
+delta = mo.Delta(0.0, L, 0.0, 0.0)
+rng = np.random.default_rng(0)
+x10 = jnp.asarray(rng.uniform(-1, 1, NIC))
+x20 = jnp.asarray(rng.uniform(-20, 20, NIC))
+last = t > t[-1] - 0.3
+
+
+def converges(g):
+    def one(e1, e2):
+        def init(gains, first):
+            s = mo.SLIDING_MODE.init(gains, first)
+            return s._replace(p_hat=s.p_hat + e1, sigma=s.sigma + e2 + truth[0])
+
+        est = mo.rollout(mo.Observer(init, mo.SLIDING_MODE.step), jax.tree.map(lambda x: jnp.full(1, x), g), inputs, dt)
+        x1 = jnp.abs(est.p_hat[:, 0] - inputs.p[:, 0])
+        x2 = jnp.abs(est.tau_ext[:, 0] - truth)
+        return jnp.all(jnp.where(last, (x1 < 0.05) & (x2 < 5 * g.S1 * dt + 0.05), True))
+
+    return jnp.all(jax.vmap(one)(x10, x20))
+
+
+def region(make):
+    """Empirical (Monte Carlo) and Theorem-1 maps over a grid of two gains."""
+    a, b = np.meshgrid(*make.axes, indexing="ij")
+    g = make(jnp.asarray(a.ravel()), jnp.asarray(b.ravel()))
+    emp = np.asarray(jax.jit(jax.vmap(converges))(g)).reshape(a.shape)
+    thm = np.asarray(mo.theorem1(g, delta).ok).reshape(a.shape)
+    return emp, thm
+
+
+def t1_s1(T1, S1):
+    return mo.SOSMLGains(S1, T1, jnp.full_like(S1, 400.0), jnp.full_like(S1, 10.0))
+
+
+t1_s1.axes = (np.geomspace(1, 60, NG), np.geomspace(5, 2000, NG))
+
+
+def t2_s2(T2, S2):
+    return mo.SOSMLGains(jnp.full_like(T2, 300.0), jnp.full_like(T2, 17.9), S2, T2)
+
+
+t2_s2.axes = (np.geomspace(1, 150, NG), np.geomspace(10, 3e5, NG))
+maps = {"(T1, S1), T2 = 10, S2 = 400": (t1_s1, region(t1_s1)), "(T2, S2), T1 = 17.9, S1 = 300": (t2_s2, region(t2_s2))}
+
+fig, axes = plt.subplots(1, 2, figsize=(11, 4.4))
+for ax, (name, (make, (emp, thm))) in zip(axes, maps.items(), strict=True):
+    xa, ya = make.axes
+    ax.pcolormesh(ya, xa, emp + thm, shading="nearest", cmap="Blues", vmin=0, vmax=2)
+    ax.set(xscale="log", yscale="log", title=f"{name}\nlight: converged, dark: also Theorem 1")
+    ax.set_xlabel("S1" if "T1" in name else "S2")
+    ax.set_ylabel("T1" if "T1" in name else "T2")
+axes[0].plot([80, 20], [17.9, 8.9], "r*", ms=12, label="paper sets 1, 2 (T1, S1)")
+axes[1].plot([1600, 64], [80, 16], "r*", ms=12, label="paper sets 1, 2 (T2, S2)")
+for ax in axes:
+    ax.legend(loc="lower right", fontsize=8)
+plt.show()
+
+# %% [markdown]
+# ## What this notebook found
+
+# %%
+for name, (make, (emp, thm)) in maps.items():
+    certified = (emp & thm).sum()
+    a, b = np.meshgrid(*make.axes, indexing="ij")
+    missed = [(float(x), float(y)) for x, y in zip(a[thm & ~emp], b[thm & ~emp], strict=True)]
+    print(f"{name}: {emp.sum()} of {emp.size} grid points converged empirically; Theorem 1 "
+          f"certifies {thm.sum()}, {certified} of which converged here; it covers "
+          f"{100 * certified / max(emp.sum(), 1):.0f} % of the empirical region.")
+    if missed:
+        print(f"   certified but not converged here (gain pairs): {[tuple(round(v, 1) for v in m) for m in missed]}"
+              " -- the theorem is continuous-time with no horizon; this check samples at 1 kHz for"
+              " 2.5 s, where very large gains are unstable or chatter past the tolerance and small ones are slow")
+paper = {s: bool(mo.theorem1(mo.PAPER_GAINS[s]["SOSML"], delta).ok) for s in (1, 2)}
+print(f"Paper sets inside Theorem 1's region for L = {L:g}: {paper} (both fail the printed (6): S2 < T2^2)")
+held = r_sosm.size > 0 and np.all(r_sosm >= 0.5) and np.all(r_sosm <= 4)
+print(f"Claim 5 {'HELD' if held else 'DID NOT HOLD'}: the smallest S1 that tracks a sine of slope L "
+      f"is {r_sosm.min():.2f}..{r_sosm.max():.2f} x L for the SOSM and "
+      f"{r_sosml.min():.2f}..{r_sosml.max():.2f} x L for the SOSML with the paper's linear part; "
+      "below that the estimate loses the signal.")
+assert held
