@@ -74,6 +74,7 @@ sm_noise_ratio = sm["noise"][-1] / sm["noise"][1]
 print(f"Claim 3 {'HELD' if fo_lag_flat and sm_lag_grows else 'DID NOT HOLD'}: FO lag "
       f"{min(fo['lag_ms']):.0f}..{max(fo['lag_ms']):.0f} ms over the powers; SOSML lag "
       f"{sm['lag_ms'][0]:.0f} -> {sm['lag_ms'][-1]:.0f} ms.")
-print(f"Noise from 5 nW to 5 uW (x1000 power, x31.6 in std): FO x{fo_noise_ratio:.1f}, SOSML "
+gain = (POWERS[-1] / POWERS[1]) ** 0.5
+print(f"Noise from {POWERS[1]:g} to {POWERS[-1]:g} (x{gain:.1f} in velocity-noise std): FO x{fo_noise_ratio:.1f}, SOSML "
       f"x{sm_noise_ratio:.1f} ('almost unaltered' {'held' if sm_noise_ratio < 0.5 * fo_noise_ratio else 'did not hold'}).")
 assert fo_lag_flat and sm_lag_grows

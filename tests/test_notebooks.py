@@ -24,4 +24,4 @@ def test_notebook_runs(path):
         [sys.executable, str(path)], env=env, cwd=ROOT, capture_output=True, text=True, timeout=900
     )
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
-    assert "HELD" in done.stdout or "loss:" in done.stdout  # it ends with its findings
+    assert "Claim" in done.stdout or "loss:" in done.stdout  # it ends with its findings
