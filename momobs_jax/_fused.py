@@ -72,14 +72,16 @@ def stats_fused(gains: SOSMLGains, inputs: ObserverInput, truth, track, quiet, d
     npad = max(8, 1 << (n - 1).bit_length())
     if B % block:
         raise ValueError(f"the number of gain sets ({B}) must be a multiple of block = {block}")
+    tpad = 1 << (T - 1).bit_length()  # Triton blocks are powers of two; the loop stops at T
     pad = lambda x: jnp.pad(x, ((0, 0), (0, npad - n)))  # noqa: E731
     g = [pad(x.astype(jnp.float32)) for x in (gains.S1, gains.T1, gains.S2, gains.T2)]
-    sig = [pad(x.astype(jnp.float32)) for x in (inputs.tau, inputs.beta, inputs.p, truth)]
-    w = jnp.stack([track, quiet], axis=1).astype(jnp.float32)  # (T, 2)
-    w = jnp.pad(w, ((0, 0), (0, npad - 2)))
+    rows = [x.astype(jnp.float32) for x in (inputs.tau, inputs.beta, inputs.p, truth)]
+    # the weights as (T, npad) rows too: a row load is all the kernel does (no slicing)
+    rows += [jnp.broadcast_to(jnp.asarray(w, jnp.float32)[:, None], (T, n)) for w in (track, quiet)]
+    sig = [jnp.pad(x, ((0, tpad - T), (0, npad - n))) for x in rows]
     dt32 = float(dt)  # a Python number: a literal in the kernel, not a captured array
 
-    def kernel(s1_ref, t1_ref, s2_ref, t2_ref, tau_ref, beta_ref, p_ref, tr_ref, w_ref,
+    def kernel(s1_ref, t1_ref, s2_ref, t2_ref, tau_ref, beta_ref, p_ref, tr_ref, wt_ref, wq_ref,
                sse_ref, qs_ref, qq_ref):  # fmt: skip
         gk = SOSMLGains(s1_ref[...], t1_ref[...], s2_ref[...], t2_ref[...])
         p0 = jnp.broadcast_to(p_ref[pl.ds(0, 1), :], (block, npad))
@@ -88,8 +90,8 @@ def stats_fused(gains: SOSMLGains, inputs: ObserverInput, truth, track, quiet, d
         def body(k, carry):
             p_hat, sigma, sse, qs, qq = carry
             row = lambda ref: ref[pl.ds(k, 1), :]  # noqa: E731  (1, npad), broadcast over gains
-            tau, beta, p, tr, wk = row(tau_ref), row(beta_ref), row(p_ref), row(tr_ref), row(w_ref)
-            wt, wq = wk[:, 0:1], wk[:, 1:2]
+            tau, beta, p, tr = row(tau_ref), row(beta_ref), row(p_ref), row(tr_ref)
+            wt, wq = row(wt_ref), row(wq_ref)
             sse = sse + wt * (sigma - tr) ** 2
             qs, qq = qs + wq * sigma, qq + wq * sigma**2
             e = p_hat - p
@@ -103,16 +105,16 @@ def stats_fused(gains: SOSMLGains, inputs: ObserverInput, truth, track, quiet, d
         sse_ref[...], qs_ref[...], qq_ref[...] = sse, qs, qq
 
     lanes = pl.BlockSpec((block, npad), lambda i: (i, 0))
-    whole = pl.BlockSpec((T, npad), lambda i: (0, 0))
+    whole = pl.BlockSpec((tpad, npad), lambda i: (0, 0))
     out = jax.ShapeDtypeStruct((B, npad), jnp.float32)
     sse, qs, qq = pl.pallas_call(
         kernel,
         grid=(B // block,),
-        in_specs=[lanes] * 4 + [whole] * 5,
+        in_specs=[lanes] * 4 + [whole] * 6,
         out_specs=[lanes] * 3,
         out_shape=[out] * 3,
         interpret=interpret,
-    )(*g, *sig, w)
+    )(*g, *sig)
     return Stats(sse[:, :n], qs[:, :n], qq[:, :n])
 
 
