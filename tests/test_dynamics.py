@@ -76,6 +76,7 @@ def test_coriolis_transpose_against_mujoco_c(robot):
 
 def test_coriolis_transpose_against_pinocchio():
     import pinocchio as pin  # a test dependency (PyPI `pin`), installed by make test: no skip
+
     path = str(DATA / "arm3.urdf")
     robot = mo.load_robot(path)
     model = pin.buildModelFromUrdf(path)
