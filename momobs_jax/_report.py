@@ -5,17 +5,17 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
 from momobs_jax import metrics, plots
 from momobs_jax._observe import observe
-from momobs_jax._simulate import Noise, default_controller, simulate
-from momobs_jax._study import StudyResult, _plan, seed_keys
+from momobs_jax._simulate import default_controller
+from momobs_jax._study import StudyResult, _plan, seed_keys, simulate_seed
 
 
-def _f(x):
+def finite_or_none(x):
+    """A float for JSON, ``None`` where it is infinite or NaN (never reached, undefined)."""
     x = float(x)
     return x if np.isfinite(x) else None
 
@@ -58,22 +58,24 @@ def build_report(cfg: dict, result: StudyResult, out: Path, margin: float = 1.5)
         first = imp(f"first@{th:g}")
         isolated = first.argmax(axis=1)[first.max(axis=1) > 0]
         report["observers"][g] = {
-            "noise_std_Nm_mean_per_joint": [_f(x) for x in noise_std.mean(axis=0)],
-            "calibrated_threshold_Nm_per_joint": [_f(x) for x in calibrated],
-            "false_positive_runs_at_threshold": _f(alarms.mean()),
-            "impact_detected_at_threshold": _f(np.isfinite(delay).mean()),
-            "impact_detection_delay_ms_median": _f(np.median(1e3 * delay))
+            "noise_std_Nm_mean_per_joint": [finite_or_none(x) for x in noise_std.mean(axis=0)],
+            "calibrated_threshold_Nm_per_joint": [finite_or_none(x) for x in calibrated],
+            "false_positive_runs_at_threshold": finite_or_none(alarms.mean()),
+            "impact_detected_at_threshold": finite_or_none(np.isfinite(delay).mean()),
+            "impact_detection_delay_ms_median": finite_or_none(np.median(1e3 * delay))
             if np.isfinite(delay).any()
             else None,
-            "impact_detected_at_calibrated_thresholds": _f(detected_cal.mean()),
+            "impact_detected_at_calibrated_thresholds": finite_or_none(detected_cal.mean()),
             "first_joint_to_detect_counts": {
                 joints[j]: int((isolated == j).sum()) for j in set(isolated.tolist())
             },
-            "contact_rmse_Nm_mean_per_joint": [_f(x) for x in contact("rmse").mean(axis=0)],
-            "contact_peak_error_Nm_mean_per_joint": [
-                _f(x) for x in contact("peak_error").mean(axis=0)
+            "contact_rmse_Nm_mean_per_joint": [
+                finite_or_none(x) for x in contact("rmse").mean(axis=0)
             ],
-            "lag_ms_mean_per_joint": [_f(1e3 * x) for x in contact("lag").mean(axis=0)],
+            "contact_peak_error_Nm_mean_per_joint": [
+                finite_or_none(x) for x in contact("peak_error").mean(axis=0)
+            ],
+            "lag_ms_mean_per_joint": [finite_or_none(1e3 * x) for x in contact("lag").mean(axis=0)],
         }
     figs = {
         "noise": plots.plot_distributions(
@@ -97,13 +99,8 @@ def _plot_one_seed(cfg: dict, path: Path) -> Path:
     names = [s.name for s in plan.scenarios]
     scenario = plan.scenarios[names.index("impact_contact")]
     key = seed_keys(cfg["study"], 0, 1)[0]
-    traj = simulate(
-        scenario.plant, scenario.reference, scenario.disturbance, key,
-        controller=default_controller(scenario.plant),
-        noise=Noise(velocity_power=scenario.noise_power), wrench_body=scenario.wrench_body,
-    )  # fmt: skip
-    inputs = plan.observers[0].observer_input(traj.q_mes, traj.qd_mes, traj.tau_mes)
-    inputs = jax.tree.map(lambda x: x.astype(jnp.float32), inputs)
+    controller = default_controller(scenario.plant)
+    traj, inputs = simulate_seed(scenario, plan.observers[0], controller, key)
     estimates = {
         name: np.asarray(observe(cfg["gains"][name], inputs, plan.robot.dt).tau_ext)
         for name in cfg["gains"]

@@ -328,21 +328,26 @@ def _plan(cfg: dict) -> _Plan:
     return _Plan(robot, observers, built, names, groups, t)
 
 
+def simulate_seed(scenario, observer, controller, key):
+    """One noise seed of a scenario: the simulated run and the observer's float32 inputs."""
+    traj = simulate(
+        scenario.plant, scenario.reference, scenario.disturbance, key,
+        controller=controller, noise=Noise(velocity_power=scenario.noise_power),
+        wrench_body=scenario.wrench_body,
+    )  # fmt: skip
+    inputs = observer.observer_input(traj.q_mes, traj.qd_mes, traj.tau_mes)
+    return traj, jax.tree.map(lambda x: x.astype(jnp.float32), inputs)
+
+
 def _chunk_function(plan: _Plan, study: dict, scenario, observer):
     """``f(keys (C, 2)) -> (G, C, n, M)`` for one scenario and one observer model."""
     controller = default_controller(scenario.plant)
-    noise = Noise(velocity_power=scenario.noise_power)
     dt = plan.robot.dt
     t = jnp.asarray(plan.t)
     order = np.argsort(np.concatenate([idx for idx, _ in plan.groups]))
 
     def one_seed(key):
-        traj = simulate(
-            scenario.plant, scenario.reference, scenario.disturbance, key,
-            controller=controller, noise=noise, wrench_body=scenario.wrench_body,
-        )  # fmt: skip
-        inputs = observer.observer_input(traj.q_mes, traj.qd_mes, traj.tau_mes)
-        inputs = jax.tree.map(lambda x: x.astype(jnp.float32), inputs)
+        traj, inputs = simulate_seed(scenario, observer, controller, key)
         truth = traj.tau_ext.astype(jnp.float32)
         rows = []
         for _, stacked in plan.groups:

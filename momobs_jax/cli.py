@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import sys
 import time
@@ -22,12 +21,9 @@ def _set_xla_flags() -> None:
         os.environ["XLA_FLAGS"] = f"{flags} {_CPU_FLAG}".strip()
 
 
-def _finite_or_none(x: float):
-    return x if math.isfinite(x) else None
-
-
 def step_response_figure(out: Path) -> None:
     """The paper's Fig. 5: ``step_response.png`` and ``.json`` in ``out``."""
+    from momobs_jax._report import finite_or_none
     from momobs_jax._step_response import step_response
     from momobs_jax.plots import plot_step_response
 
@@ -49,9 +45,9 @@ def step_response_figure(out: Path) -> None:
         },
         "observers": {
             f"set{s}/{kind}": {
-                "rise_time_90_s": _finite_or_none(m.rise_time_90),
-                "convergence_time_1pct_s": _finite_or_none(m.convergence_time_1pct),
-                "chattering_peak_to_peak_N": _finite_or_none(m.chattering_peak_to_peak),
+                "rise_time_90_s": finite_or_none(m.rise_time_90),
+                "convergence_time_1pct_s": finite_or_none(m.convergence_time_1pct),
+                "chattering_peak_to_peak_N": finite_or_none(m.chattering_peak_to_peak),
             }
             for (s, kind), m in result.metrics.items()
         },
