@@ -1,14 +1,16 @@
-"""Observer throughput (lane-steps per second) and single-step latency.
+"""Observer throughput (lane-steps per second) and the CPU latency of one observer step.
 
-One lane = one 7-joint observer, one step = one sample. Gain sweeps: B gain sets observe one
-trajectory (inputs computed once, shared), metrics accumulated in the loop (no (B, T, n)
-array). Paths, all timed in the same run (compile and run separately, block_until_ready):
+One lane = one 7-joint observer, one step = one sample. B gain sets observe one trajectory
+(inputs computed once, shared), statistics (tracking SSE, quiet-window sums, first
+detection, false alarms) accumulated in the loop, no (B, T, n) array. Paths, timed in the
+same run (compile and run separately, block_until_ready, best of 3 runs):
 
-- numpy: vectorised over lanes, a Python loop over time (what a careful researcher writes);
-- scan: ``jit(vmap(lax.scan))`` (the reference path);
-- fused: one Pallas kernel holding the whole time loop (GPU only).
+- numpy: vectorised over lanes, a Python loop over time, the same statistics (what a
+  careful researcher writes);
+- scan: ``observe_stats(..., fused=False)``, ``jit(vmap(lax.scan))`` (the reference path);
+- fused: ``observe_stats(..., fused=True)``, one Pallas (Triton) kernel (GPU, float32).
 
-    python benchmarks/observer_throughput.py --B 1000,10000,100000,1000000 --T 1000,10000
+    python benchmarks/observer_throughput.py --B 1000,10000 --T 1000 [--x64] [--out FILE]
 
 Prints a markdown table (and writes it to --out if given).
 """
@@ -19,6 +21,7 @@ import argparse
 import datetime
 import os
 import platform
+import sys
 import time
 
 import jax
@@ -26,39 +29,70 @@ import jax.numpy as jnp
 import numpy as np
 
 import momobs_jax as mo
-from momobs_jax._fused import observe_stats, stats_fused
 
 N = 7
 DT = 1e-3
+THRESHOLD = 3.0
 
 
 def problem(T, seed=0):
+    """A synthetic 7-joint trajectory: random tau, beta; a step of tau_e at 0.1 s."""
     rng = np.random.default_rng(seed)
     t = np.arange(T) * DT
-    tau_e = np.stack([np.where(t > 0.1, 5.0 * (j + 1) / N, 0.0) for j in range(N)], axis=1)
+    tau_e = np.where(t[:, None] > 0.1, 5.0 * (np.arange(N) + 1) / N, 0.0)
     tau, beta = rng.normal(size=(T, N)), rng.normal(size=(T, N))
     p = np.concatenate([np.zeros((1, N)), np.cumsum((tau + beta + tau_e)[:-1], axis=0) * DT])
-    return tau, beta, p, tau_e, (t > 0.3).astype(float), (t < 0.1).astype(float)
+    weights = [(t > 0.3), (t < 0.1), (t >= 0.1) & (t < 0.2)]  # track, quiet, onset
+    return (tau, beta, p, tau_e, *[w.astype(float) for w in weights])
 
 
-def gains(B, seed=1):
+def gain_arrays(kind, B, seed=1):
     rng = np.random.default_rng(seed)
+    if kind == "FO":
+        return (rng.uniform(10, 100, (B, N)),)
     S1 = rng.uniform(20, 200, (B, N))
+    if kind == "SOSM":
+        return S1, 1.8 * np.sqrt(S1), np.zeros((B, N)), np.zeros((B, N))
     return S1, 1.8 * np.sqrt(S1), rng.uniform(100, 2000, (B, N)), rng.uniform(10, 90, (B, N))
 
 
-def numpy_sosml(g, tau, beta, p, truth, track, dtype):
-    S1, T1, S2, T2 = (x.astype(dtype) for x in g)
-    p_hat = np.broadcast_to(p[0].astype(dtype), S1.shape).copy()
-    sigma = np.zeros_like(S1)
-    sse = np.zeros_like(S1)
-    dt = dtype(DT)
-    for k in range(p.shape[0]):
-        e = p_hat - p[k]
-        sse += track[k] * (sigma - truth[k]) ** 2
-        s = np.sign(e)
-        p_hat += dt * (tau[k] + beta[k] - T1 * s * np.sqrt(np.abs(e)) - T2 * e + sigma)
-        sigma -= dt * (S1 * s + S2 * e)
+def to_gains(kind, arrays, dtype):
+    a = [jnp.asarray(x, dtype) for x in arrays]
+    if kind == "FO":
+        return mo.FirstOrderGains(*a)
+    return mo.SOSMGains(a[0], a[1]) if kind == "SOSM" else mo.SOSMLGains(*a)
+
+
+def numpy_stats(kind, g, tau, beta, p, truth, track, quiet, onset, dtype):
+    """The careful researcher's numpy: vectorised over lanes, a loop over time."""
+    g = [x.astype(dtype) for x in g]
+    dt, T = dtype(DT), p.shape[0]
+    shape = g[0].shape
+    sse, qs, qq, alarms = (np.zeros(shape, dtype) for _ in range(4))
+    first = np.full(shape, T, dtype)
+    if kind == "FO":
+        (K,) = g
+        integral = np.zeros(shape, dtype)
+    else:
+        S1, T1, S2, T2 = g
+        p_hat, sigma = np.broadcast_to(p[0], shape).astype(dtype), np.zeros(shape, dtype)
+    for k in range(T):
+        if kind == "FO":
+            est = K * (p[k] - p[0] - integral)
+            integral += dt * (tau[k] + beta[k] + est)
+        else:
+            est = sigma.copy()
+            e = p_hat - p[k]
+            s = np.sign(e)
+            p_hat += dt * (tau[k] + beta[k] - T1 * s * np.sqrt(np.abs(e)) - T2 * e + sigma)
+            sigma -= dt * (S1 * s + S2 * e)
+        over = np.abs(est) > THRESHOLD
+        sse += track[k] * (est - truth[k]) ** 2
+        qs += quiet[k] * est
+        qq += quiet[k] * est**2
+        alarms += quiet[k] * over
+        if onset[k]:
+            first = np.where(over & (first == T), k, first)
     return sse
 
 
@@ -74,11 +108,86 @@ def timed(fn, *args, repeat=3):
     return first - min(runs), min(runs)
 
 
+def compare(a, b):
+    """``bit-identical``, or the largest difference relative to the largest value and the
+    relative difference of the mean over lanes (sign decisions at round-off level |p~| send
+    chattering trajectories apart: a change of rounding changes them, not their statistics)."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    if np.array_equal(a, b):
+        return "bit-identical"
+    scale = max(np.max(np.abs(a)), 1e-30)
+    mean = abs(np.mean(a) - np.mean(b)) / max(abs(np.mean(a)), 1e-30)
+    return f"max diff/max {np.max(np.abs(a - b)) / scale:.0e}, mean {mean:.0e}"
+
+
+def measure(kind, T, B, data, dtype, gpu, numpy_max_work, fused_config):
+    tau, beta, p, tau_e, track, quiet, onset = data
+    inp = mo.ObserverInput(*(jnp.asarray(x, dtype) for x in (tau, beta, p)))
+    truth, tr, qu, on = (jnp.asarray(x, dtype) for x in (tau_e, track, quiet, onset))
+    arrays = gain_arrays(kind, B)
+    g = to_gains(kind, arrays, dtype)
+    row = {"kind": kind, "T": T, "B": B}
+
+    def path(fused, **kw):
+        return jax.jit(lambda g: observe_stats_all(g, inp, truth, tr, qu, on, fused=fused, **kw))
+
+    scan = path(False)
+    row["scan_compile"], row["scan_run"] = timed(scan, g)
+    ref = scan(g)
+    if gpu and dtype == np.float32:
+        block, warps = fused_config
+        try:
+            fused = path(True, block=block, num_warps=warps)
+            row["fused_compile"], row["fused_run"] = timed(fused, g)
+            got = fused(g)
+            row["fused_equal"] = "; ".join(
+                f"{name} {compare(a, b)}" for name, a, b in zip(ref._fields, ref, got, strict=True)
+                if name in ("sse", "first")
+            )  # fmt: skip
+        except Exception as err:  # report it and go on with the other paths
+            row["fused_equal"] = f"failed: {type(err).__name__}: {str(err)[:300]}"
+            print(row["fused_equal"], file=sys.stderr, flush=True)
+    if T * B <= numpy_max_work:
+        t0 = time.perf_counter()
+        sse = numpy_stats(kind, arrays, tau.astype(dtype), beta.astype(dtype), p.astype(dtype),
+                          tau_e.astype(dtype), track, quiet, onset, dtype)  # fmt: skip
+        row["numpy_run"] = time.perf_counter() - t0
+        row["numpy_equal"] = compare(sse, ref.sse)
+    return row
+
+
+def observe_stats_all(g, inp, truth, tr, qu, on, **kw):
+    return mo.observe_stats(g, inp, truth, tr, qu, DT, onset=on, threshold=THRESHOLD, **kw)
+
+
+def latency_cpu(dtype, n_calls=20000):
+    """One jitted 7-joint SOSML step on the CPU, called from Python (a 1 kHz loop)."""
+    cpu = jax.devices("cpu")[0]
+    put = lambda x: jax.device_put(jnp.asarray(x, dtype), cpu)  # noqa: E731
+    g1 = mo.SOSMLGains(*(put(np.full(N, v)) for v in (80.0, 17.9, 1600.0, 80.0)))
+    x1 = mo.ObserverInput(*(put(np.zeros(N)) for _ in range(3)))
+    state = mo.SLIDING_MODE.init(g1, x1)
+    step = jax.jit(lambda s, x: mo.SLIDING_MODE.step(g1, s, x, DT))
+    jax.block_until_ready(step(state, x1))
+    t0 = time.perf_counter()
+    for _ in range(n_calls):
+        state, out = step(state, x1)
+    jax.block_until_ready(out)
+    return (time.perf_counter() - t0) / n_calls
+
+
 def main():
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--B", default="1000,10000,100000")
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--B", default="1000,10000")
     ap.add_argument("--T", default="1000")
-    ap.add_argument("--numpy-max-B", type=int, default=100_000)
+    ap.add_argument("--kinds", default="FO,SOSM,SOSML")
+    ap.add_argument("--numpy-max-work", type=float, default=2e8, help="max T*B for numpy")
+    ap.add_argument("--fused-config", default="128x4", help="gain sets per program x warps")
+    ap.add_argument(
+        "--sweep-configs",
+        default="",
+        help="e.g. 32x1,64x2,128x4: the kernel at the largest B and T, per config",
+    )
     ap.add_argument("--x64", action="store_true")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
@@ -86,54 +195,26 @@ def main():
         jax.config.update("jax_enable_x64", True)
     dtype = np.float64 if args.x64 else np.float32
     gpu = jax.default_backend() == "gpu"
+    config = tuple(int(v) for v in args.fused_config.split("x"))
     rows = []
     for T in map(int, args.T.split(",")):
-        tau, beta, p, tau_e, track, quiet = problem(T)
-        inp = mo.ObserverInput(*(jnp.asarray(x, dtype) for x in (tau, beta, p)))
-        truth, tr, qu = (jnp.asarray(x, dtype) for x in (tau_e, track, quiet))
-        for B in map(int, args.B.split(",")):
-            g = mo.SOSMLGains(*(jnp.asarray(x, dtype) for x in gains(B)))
-            row = {"T": T, "B": B}
-            scan = jax.jit(
-                lambda g, x=inp, y=truth, a=tr, b=qu: observe_stats(g, x, y, a, b, DT, fused=False)
-            )
-            row["scan_compile"], row["scan_run"] = timed(scan, g)
-            if gpu and dtype == np.float32:
-                try:
-                    fused = jax.jit(
-                        lambda g, x=inp, y=truth, a=tr, b=qu: stats_fused(g, x, y, a, b, DT)
-                    )
-                    row["fused_compile"], row["fused_run"] = timed(fused, g)
-                    a, b = np.asarray(scan(g).sse), np.asarray(fused(g).sse)
-                    row["fused_equal"] = (
-                        "bit-identical"
-                        if np.array_equal(a, b)
-                        else (f"max rel {np.max(np.abs(a - b) / np.maximum(np.abs(a), 1e-30)):.1e}")
-                    )
-                except Exception as err:  # report and go on with the other paths
-                    row["fused_equal"] = f"failed: {type(err).__name__}: {str(err)[:200]}"
-                    print(row["fused_equal"], flush=True)
-            if B <= args.numpy_max_B and T * B <= 1e8:
-                npg = tuple(x.astype(dtype) for x in gains(B))
-                t0 = time.perf_counter()
-                numpy_sosml(npg, tau.astype(dtype), beta.astype(dtype), p.astype(dtype),
-                            tau_e.astype(dtype), track.astype(dtype), dtype)  # fmt: skip
-                row["numpy_run"] = time.perf_counter() - t0
-            rows.append(row)
-            print(row, flush=True)
-    # one jitted step of one 7-joint observer (the number that matters in a 1 kHz loop)
-    g1 = mo.SOSMLGains(*(jnp.full(N, v, dtype) for v in (80.0, 17.9, 1600.0, 80.0)))
-    x1 = mo.ObserverInput(*(jnp.zeros(N, dtype) for _ in range(3)))
-    state = mo.SLIDING_MODE.init(g1, x1)
-    step = jax.jit(lambda s, x: mo.SLIDING_MODE.step(g1, s, x, DT))
-    jax.block_until_ready(step(state, x1))
-    n_calls = 20000
-    t0 = time.perf_counter()
-    for _ in range(n_calls):
-        state, out = step(state, x1)
-    jax.block_until_ready(out)
-    latency = (time.perf_counter() - t0) / n_calls
-    table = report(rows, latency, dtype, args)
+        data = problem(T)
+        for kind in args.kinds.split(","):
+            for B in map(int, args.B.split(",")):
+                rows.append(measure(kind, T, B, data, dtype, gpu, args.numpy_max_work, config))
+                print(rows[-1], flush=True)
+    table = report(rows, latency_cpu(dtype), dtype, args)
+    if args.sweep_configs and gpu:
+        T, B = max(map(int, args.T.split(","))), max(map(int, args.B.split(",")))
+        data = problem(T)
+        table += f"\nKernel configurations, SOSML, T = {T}, B = {B}:\n\n"
+        table += "| gain sets per program x warps | lane-steps/s | compile s |\n|---|---|---|\n"
+        for c in args.sweep_configs.split(","):
+            cfg = tuple(int(v) for v in c.split("x"))
+            r = measure("SOSML", T, B, data, dtype, gpu, 0, cfg)
+            rate = f"{T * B / r['fused_run']:.3g}" if "fused_run" in r else r["fused_equal"]
+            table += f"| {c} | {rate} | {r.get('fused_compile', float('nan')):.1f} |\n"
+            print(table.splitlines()[-1], flush=True)
     print(table)
     if args.out:
         with open(args.out, "w") as f:
@@ -146,36 +227,38 @@ def report(rows, latency, dtype, args):
         f"date {datetime.date.today()}, device {dev.device_kind} ({jax.default_backend()}), "
         f"host {platform.machine()} {os.cpu_count()} cores, jax {jax.__version__}, "
         f"{np.dtype(dtype).name}; command: python benchmarks/observer_throughput.py "
-        f"--B {args.B} --T {args.T}{' --x64' if args.x64 else ''}",
+        f"--B {args.B} --T {args.T} --kinds {args.kinds} --fused-config {args.fused_config}"
+        f"{' --x64' if args.x64 else ''}",
         "",
-        "| T | B lanes | numpy lane-steps/s | scan lane-steps/s (compile s) | fused lane-steps/s (compile s) | fused / scan | scan / numpy | fused / numpy | fused vs scan |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| observer | T | B lanes | numpy lane-steps/s | scan lane-steps/s (compile s) | fused lane-steps/s (compile s) | fused / scan | scan / numpy | fused / numpy | numpy vs scan | fused vs scan |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]  # fmt: skip
     numpy_rate = {}
     for r in rows:
-        if "numpy_run" in r:
-            numpy_rate[r["T"]] = r["T"] * r["B"] / r["numpy_run"]  # largest B measured
+        if "numpy_run" in r:  # the rate at the largest size numpy ran (it is flat in B)
+            numpy_rate[r["kind"], r["T"]] = r["T"] * r["B"] / r["numpy_run"]
     for r in rows:
         work = r["T"] * r["B"]
         scan = work / r["scan_run"]
         fused = work / r["fused_run"] if "fused_run" in r else None
-        base = work / r["numpy_run"] if "numpy_run" in r else numpy_rate.get(r["T"])
+        base = work / r["numpy_run"] if "numpy_run" in r else numpy_rate.get((r["kind"], r["T"]))
         star = "" if "numpy_run" in r else "*"
         cells = [
-            str(r["T"]), f"{r['B']:.0e}", f"{base:.2e}{star}" if base else "-",
+            r["kind"], str(r["T"]), f"{r['B']:.0e}", f"{base:.2e}{star}" if base else "-",
             f"{scan:.2e} ({r['scan_compile']:.1f})",
             f"{fused:.2e} ({r['fused_compile']:.1f})" if fused else "-",
             f"{fused / scan:.1f}x" if fused else "-",
             f"{scan / base:.0f}x" if base else "-",
             f"{fused / base:.0f}x" if fused and base else "-",
-            r.get("fused_equal", "-"),
+            r.get("numpy_equal", "-"), r.get("fused_equal", "-"),
         ]  # fmt: skip
         lines.append("| " + " | ".join(cells) + " |")
     lines += [
         "",
-        "\\* numpy not run at this size: its rate at the largest size it ran (it is flat in B).",
+        "\\* numpy not run at this size: its rate at the largest size it ran (flat in B).",
         "",
-        f"One jitted SOSML step, one 7-joint robot, called from Python: {1e6 * latency:.1f} us.",
+        f"One jitted SOSML step, one 7-joint robot, on the CPU, called from Python: "
+        f"{1e6 * latency:.1f} us ({np.dtype(dtype).name}).",
         "",
     ]
     return "\n".join(lines)

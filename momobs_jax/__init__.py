@@ -17,6 +17,7 @@ from momobs_jax._design import (
 )
 from momobs_jax._estimate import Estimate
 from momobs_jax._estimation import RobotEstimate, acceleration, estimate, wrench
+from momobs_jax._fused import Stats, observe_stats, stats_metrics
 from momobs_jax._gains import (
     PAPER_GAINS,
     FirstOrderGains,
@@ -70,6 +71,9 @@ from momobs_jax._theorem1 import (
 __version__ = "0.1.0"
 
 __all__ = [
+    "Stats",
+    "observe_stats",
+    "stats_metrics",
     "Delta",
     "Theorem1Margins",
     "bound_S1",

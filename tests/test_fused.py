@@ -1,5 +1,6 @@
-"""Observer statistics accumulated in the loop: the scan path against observe(), and the
-Pallas kernel (interpret mode on the CPU) against the scan path."""
+"""Observer statistics accumulated in the loop: the scan path against observe() and the
+metrics module, the Pallas kernel (interpret mode on the CPU) against the scan path bit for
+bit, and the kernel's lowering to Triton for CUDA (what failed once on a real GPU)."""
 
 import jax
 import jax.numpy as jnp
@@ -7,69 +8,110 @@ import numpy as np
 import pytest
 
 import momobs_jax as mo
-from momobs_jax._fused import observe_stats, stats_fused
+from momobs_jax import metrics
+from momobs_jax._fused import _kind_and_gains, observe_stats, stats_fused, stats_metrics
 
 DT = 1e-3
+T, N, B, S = 400, 7, 100, 3  # B not a multiple of the kernel block: padding is exercised
+
+
+def _problem(dtype):
+    rng = np.random.default_rng(0)
+    t = np.arange(T) * DT
+    tau_e = np.where(t[:, None] > 0.1, 5.0 * (np.arange(N) + 1) / N, 0.0)
+    tau, beta = rng.normal(size=(S, T, N)), rng.normal(size=(S, T, N))
+    p = np.concatenate(
+        [np.zeros((S, 1, N)), np.cumsum((tau + beta + tau_e)[:, :-1], axis=1) * DT], axis=1
+    )
+    inputs = mo.ObserverInput(*(jnp.asarray(x, dtype) for x in (tau, beta, p)))
+    S1 = rng.uniform(20, 200, (B, N))
+    S2, T2 = rng.uniform(100, 2000, (B, N)), rng.uniform(10, 90, (B, N))
+    sosml = mo.SOSMLGains(*(jnp.asarray(x, dtype) for x in (S1, 1.8 * np.sqrt(S1), S2, T2)))
+    fo = mo.FirstOrderGains(jnp.asarray(rng.uniform(10, 100, (B, N)), dtype))
+    w = lambda m: jnp.asarray(m, dtype)  # noqa: E731
+    truth = jnp.broadcast_to(jnp.asarray(tau_e, dtype), (S, T, N))
+    return dict(
+        sosml=sosml, fo=fo, inputs=inputs, truth=truth, t=t,
+        track=w(t > 0.3), quiet=w(t < 0.1), onset=w((t >= 0.1) & (t < 0.2)),
+    )  # fmt: skip
 
 
 @pytest.fixture(scope="module")
-def problem():
-    rng = np.random.default_rng(0)
-    T, n, B = 600, 7, 256
-    t = np.arange(T) * DT
-    tau_e = np.stack([np.where(t > 0.1, 5.0 * (j + 1) / n, 0.0) for j in range(n)], axis=1)
-    tau, beta = rng.normal(size=(T, n)), rng.normal(size=(T, n))
-    p = np.concatenate([np.zeros((1, n)), np.cumsum((tau + beta + tau_e)[:-1], axis=0) * DT])
-    inputs = mo.ObserverInput(*(jnp.asarray(x, jnp.float32) for x in (tau, beta, p)))
-    S1 = rng.uniform(20, 200, (B, n))
-    S2, T2 = rng.uniform(100, 2000, (B, n)), rng.uniform(10, 90, (B, n))
-    gains = mo.SOSMLGains(*(jnp.asarray(x, jnp.float32) for x in (S1, 1.8 * np.sqrt(S1), S2, T2)))
-    track = jnp.asarray(t > 0.3, jnp.float32)
-    quiet = jnp.asarray(t < 0.1, jnp.float32)
-    return gains, inputs, jnp.asarray(tau_e, jnp.float32), track, quiet
+def f32():
+    return _problem(jnp.float32)
 
 
-def test_scan_statistics_equal_those_of_observe(problem):
-    gains, inputs, truth, track, quiet = problem
-    stats = observe_stats(gains, inputs, truth, track, quiet, DT, fused=False)
-    est = jax.vmap(lambda g: mo.observe(g, inputs, DT).tau_ext)(gains)  # (B, T, n)
-    sse = jnp.sum((est - truth) ** 2 * track[:, None], axis=1)
-    qs = jnp.sum(est * quiet[:, None], axis=1)
-    np.testing.assert_allclose(stats.sse, sse, rtol=1e-5, atol=1e-6)
-    np.testing.assert_allclose(stats.quiet_s, qs, rtol=1e-5, atol=1e-6)
-    assert stats.sse.shape == (256, 7)
+@pytest.mark.parametrize("which", ["sosml", "fo"])
+def test_scan_statistics_equal_observe_and_the_metrics_module(which, x64):
+    pb = _problem(jnp.float64)
+    gains, inputs, truth, t = pb[which], pb["inputs"], pb["truth"], pb["t"]
+    threshold = 2.0
+    stats = observe_stats(gains, inputs, truth, pb["track"], pb["quiet"], DT,
+                          onset=pb["onset"], threshold=threshold, fused=False)  # fmt: skip
+    assert stats.sse.shape == (S, B, N)
+    est = jax.vmap(lambda x: jax.vmap(lambda g: mo.observe(g, x, DT).tau_ext)(gains))(inputs)
+    got = stats_metrics(stats, pb["track"], pb["quiet"], onset_start=100, dt=DT)
+    e, tr = est[1, 7], truth[1]  # one seed, one gain set, every joint (independent code)
+    for j in range(N):
+        want_rmse = metrics.rmse(e[:, j], tr[:, j], pb["track"])
+        want_std = metrics.noise_std(e[:, j], pb["quiet"])
+        want_fp = metrics.false_positive_rate(e[:, j], threshold, pb["quiet"])
+        np.testing.assert_allclose(got["rmse"][1, 7, j], want_rmse, rtol=1e-8, atol=1e-12)
+        np.testing.assert_allclose(got["noise_std"][1, 7, j], want_std, rtol=1e-6, atol=1e-12)
+        np.testing.assert_allclose(got["false_alarm"][1, 7, j], want_fp, atol=1e-12)
+        delay = metrics.detection_delay(e[:, j], t, threshold, t[100], window=0.1 - DT / 2)
+        np.testing.assert_allclose(got["delay"][1, 7, j], delay, atol=1e-9)
+    assert np.isfinite(got["delay"]).any() and not np.isfinite(got["delay"]).all()
+    sse = jnp.sum((est - truth[:, None]) ** 2 * pb["track"][:, None], axis=2)
+    np.testing.assert_allclose(stats.sse, sse, rtol=1e-8, atol=1e-15)
 
 
-def test_fused_kernel_equals_scan_bit_for_bit_in_interpret_mode(problem):
-    gains, inputs, truth, track, quiet = problem
-    ref = observe_stats(gains, inputs, truth, track, quiet, DT, fused=False)
-    got = stats_fused(gains, inputs, truth, track, quiet, DT, block=64, interpret=True)
+@pytest.mark.parametrize("which", ["sosml", "fo"])
+def test_fused_kernel_equals_scan_bit_for_bit_in_interpret_mode(which, f32):
+    gains, inputs, truth = f32[which], f32["inputs"], f32["truth"]
+    kw = dict(onset=f32["onset"], threshold=3.0)
+    ref = observe_stats(gains, inputs, truth, f32["track"], f32["quiet"], DT, fused=False, **kw)
+    kind, g = _kind_and_gains(gains)
+    w = [jnp.broadcast_to(f32[k], (S, T)) for k in ("track", "quiet", "onset")]
+    got = stats_fused(kind, g, inputs, truth, *w, jnp.full(N, 3.0), DT, block=32, interpret=True)
     for a, b in zip(got, ref, strict=True):
+        assert a.shape == (S, B, N)
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert np.any(np.asarray(ref.first) < T)  # detections happen: the check is not vacuous
 
 
-def test_sosm_and_bad_inputs(problem):
-    gains, inputs, truth, track, quiet = problem
-    sosm = mo.SOSMGains(gains.S1, gains.T1)
-    a = observe_stats(sosm, inputs, truth, track, quiet, DT, fused=False)
-    b = observe_stats(
-        mo.SOSMLGains(gains.S1, gains.T1, 0 * gains.S1, 0 * gains.T1),
-        inputs,
-        truth,
-        track,
-        quiet,
-        DT,
-        fused=False,
-    )
+@pytest.mark.parametrize("which", ["sosml", "fo"])
+def test_fused_kernel_lowers_to_triton_for_cuda(which, f32):
+    """jax.export lowers for a CUDA target on any machine: the Pallas -> Triton lowering
+    (which once failed on an H100 with an unsupported primitive) is checked here."""
+    gains, inputs, truth = f32[which], f32["inputs"], f32["truth"]
+    fn = jax.jit(lambda g: observe_stats(g, inputs, truth, f32["track"], f32["quiet"], DT,
+                                         onset=f32["onset"], fused=True))  # fmt: skip
+    check = [jax.export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton")]
+    text = jax.export.export(fn, platforms=["cuda"], disabled_checks=check)(gains).mlir_module()
+    assert "__gpu$xla.gpu.triton" in text
+
+
+def test_one_trajectory_sosm_and_bad_inputs(f32):
+    inputs = mo.ObserverInput(*(x[0] for x in f32["inputs"]))
+    truth, track, quiet = f32["truth"][0], f32["track"], f32["quiet"]
+    g = f32["sosml"]
+    one = observe_stats(g, inputs, truth, track, quiet, DT)  # CPU: the scan path by default
+    seeded = observe_stats(g, f32["inputs"], f32["truth"], track, quiet, DT, fused=False)
+    np.testing.assert_array_equal(one.sse, seeded.sse[0])
+    assert one.sse.shape == (B, N)
+    sosm = mo.SOSMGains(g.S1, g.T1)
+    a = observe_stats(sosm, inputs, truth, track, quiet, DT)
+    b = observe_stats(mo.SOSMLGains(g.S1, g.T1, 0 * g.S1, 0 * g.T1), inputs, truth, track,
+                      quiet, DT)  # fmt: skip
     np.testing.assert_array_equal(a.sse, b.sse)
-    with pytest.raises(TypeError, match="sliding-mode"):
-        observe_stats(mo.FirstOrderGains(jnp.ones((4, 7))), inputs, truth, track, quiet, DT)
-    with pytest.raises(ValueError, match="multiple of block"):
-        stats_fused(
-            jax.tree.map(lambda x: x[:100], gains), inputs, truth, track, quiet, DT, interpret=True
-        )
-    # on the CPU the automatic choice is the reference path
-    auto = observe_stats(gains, inputs, truth, track, quiet, DT)
-    np.testing.assert_array_equal(
-        auto.sse, observe_stats(gains, inputs, truth, track, quiet, DT, fused=False).sse
-    )
+    with pytest.raises(TypeError, match="FirstOrderGains, SOSMGains or SOSMLGains"):
+        observe_stats({"K": 1.0}, inputs, truth, track, quiet, DT)
+    with pytest.raises(ValueError, match="truth must have the shape"):
+        observe_stats(g, inputs, truth[:, :3], track, quiet, DT)
+    with pytest.raises(ValueError, match="track must be"):
+        observe_stats(g, inputs, truth, track[:10], quiet, DT)
+    with pytest.raises(ValueError, match="gains.S1 must be finite and > 0"):
+        observe_stats(mo.SOSMLGains(-g.S1, g.T1, g.S2, g.T2), inputs, truth, track, quiet, DT)
+    with pytest.raises(ValueError, match="dt must be finite and > 0"):
+        observe_stats(g, inputs, truth, track, quiet, 0.0)

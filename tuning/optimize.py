@@ -57,6 +57,24 @@ def _select(mask, new, old):
     )
 
 
+def make_step(batch: Batch, dt, delta, opt, weights=DEFAULT_WEIGHTS, smoothing=1e-3):
+    """The surrogate objective of one start's parameters, and the jitted optimiser step
+    ``update(params, state) -> (params, state, losses)`` over a leading axis of starts
+    (loss and gradient over the whole batch of scenarios x seeds, vmapped over starts)."""
+
+    def objective(p):
+        return loss(to_gains(p, delta), batch, dt, weights, smoothing)
+
+    @jax.jit
+    def update(params, state):
+        values, grads = jax.vmap(jax.value_and_grad(objective))(params)
+        grads = jax.tree.map(lambda g: jnp.nan_to_num(g, nan=0.0, posinf=0.0, neginf=0.0), grads)
+        updates, state = opt.update(grads, state, params)
+        return optax.apply_updates(params, updates), state, values
+
+    return objective, update
+
+
 def tune(
     starts: list,
     batch: Batch,
@@ -101,21 +119,11 @@ def tune(
     delta = mo.Delta(*(jnp.broadcast_to(jnp.asarray(x, float), (n,)) for x in mo.Delta(*delta)))
     params0 = jax.tree.map(lambda *xs: jnp.stack(xs), *[from_gains(g, delta, n) for g in starts])
 
-    def objective(p):
-        return loss(to_gains(p, delta), batch, dt, weights, smoothing)
-
     schedule = optax.exponential_decay(
         learning_rate, transition_steps=max(steps, 1), decay_rate=0.1
     )
     opt = optax.adam(schedule)
-
-    @jax.jit
-    def update(params, state):
-        values, grads = jax.vmap(jax.value_and_grad(objective))(params)
-        grads = jax.tree.map(lambda g: jnp.nan_to_num(g, nan=0.0, posinf=0.0, neginf=0.0), grads)
-        updates, state = opt.update(grads, state, params)
-        return optax.apply_updates(params, updates), state, values
-
+    _, update = make_step(batch, dt, delta, opt, weights, smoothing)
     exact = jax.jit(jax.vmap(lambda p: loss(to_gains(p, delta), batch, dt, weights, None)))
 
     t0 = time.perf_counter()

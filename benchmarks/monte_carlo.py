@@ -1,0 +1,189 @@
+"""The full Monte Carlo pipeline on arm7: MJX simulation + noise + observers + metrics.
+
+S noise seeds of one scenario (arm7 hit by a padded impact, then pressing on a sphere)
+are simulated with MJX (vmapped worlds, the PD controller acting on the noisy
+measurements); each seed's observer inputs (M, beta, p) are computed once and shared by
+all B SOSML gain sets; :func:`momobs_jax.observe_stats` accumulates tracking, noise,
+detection and false-alarm statistics in the time loop (the fused kernel on a GPU); the
+metrics are reduced over seeds per gain set. Wall time is measured from the first call,
+compilation included, then once more warm. Baseline in the same run: MuJoCo's C library
+stepping the same model (``mj_step``, one thread).
+
+    python benchmarks/monte_carlo.py --gains 10000 --seeds 1000 --duration 2.0   # the GPU target
+    python benchmarks/monte_carlo.py --gains 100 --seeds 8 --duration 0.5        # make bench
+
+Prints a markdown table (and writes it to --out if given).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import os
+import platform
+import time
+
+if "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (
+        os.environ.get("XLA_FLAGS", "") + " --xla_cpu_use_fusion_emitters=false"
+    ).strip()
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+
+import momobs_jax as mo  # noqa: E402
+from momobs_jax import _scenarios  # noqa: E402
+from momobs_jax._study import simulate_seed  # noqa: E402
+
+THRESHOLD = 3.0  # N·m, the paper's collision threshold
+IMPACT_T0, CONTACT_T0 = 0.45, 0.7
+
+
+def random_gains(B, seed=0):
+    """B SOSML gain sets around the paper's set 1 (log-uniform, per joint)."""
+    rng = np.random.default_rng(seed)
+    u = lambda lo, hi: np.exp(rng.uniform(np.log(lo), np.log(hi), (B, 7)))  # noqa: E731
+    S1 = u(20.0, 400.0)
+    g = mo.SOSMLGains(S1, 1.8 * np.sqrt(S1) * u(0.5, 2.0), u(50.0, 5000.0), u(5.0, 200.0))
+    return jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), g)
+
+
+def windows(t):
+    quiet = (t > 0.2) & (t < IMPACT_T0)  # settled, before the impact
+    onset = (t >= IMPACT_T0) & (t < IMPACT_T0 + 0.05)  # the impact's detection window
+    track = t > CONTACT_T0 + 0.8  # the sustained contact
+    return [jnp.asarray(w, jnp.float32) for w in (track, quiet, onset)]
+
+
+def pipeline(robot, scenario, B, S, fused):
+    """Build the two jitted stages; return ``run() -> (summary, timings)``."""
+    controller = mo.default_controller(scenario.plant)
+    t = np.arange(scenario.reference.q.shape[0]) * robot.dt
+    track, quiet, onset = windows(t)
+    k0 = int(round(IMPACT_T0 / robot.dt))
+
+    @jax.jit
+    def simulate(keys):
+        def one(key):
+            traj, inputs = simulate_seed(scenario, robot, controller, key)
+            return inputs, traj.tau_ext.astype(jnp.float32)
+
+        return jax.vmap(one)(keys)
+
+    @jax.jit
+    def observe(gains, inputs, truth):
+        st = mo.observe_stats(gains, inputs, truth, track, quiet, robot.dt, onset=onset,
+                              threshold=THRESHOLD, fused=fused)  # fmt: skip
+        m = mo.stats_metrics(st, track, quiet, k0, robot.dt)  # (S, B, n) each
+        detected = jnp.any(jnp.isfinite(m["delay"]), axis=-1)  # (S, B): any joint
+        delay = jnp.min(m["delay"], axis=-1)
+        return {
+            "rmse": jnp.mean(m["rmse"], axis=0),  # (B, n), mean over seeds
+            "noise_std": jnp.mean(m["noise_std"], axis=0),
+            "false_alarm": jnp.mean(m["false_alarm"], axis=0),
+            "detection_rate": jnp.mean(detected, axis=0),  # (B,)
+            "delay_median": jnp.nanmedian(jnp.where(detected, delay, jnp.nan), axis=0),
+        }
+
+    keys = jax.random.split(jax.random.PRNGKey(0), S)
+    gains = random_gains(B)
+
+    def run():
+        times = {}
+        t0 = time.perf_counter()
+        inputs, truth = jax.block_until_ready(simulate(keys))
+        times["sim"] = time.perf_counter() - t0
+        t1 = time.perf_counter()
+        summary = jax.block_until_ready(observe(gains, inputs, truth))
+        times["observe"] = time.perf_counter() - t1
+        times["total"] = time.perf_counter() - t0
+        return summary, times
+
+    return run
+
+
+def mujoco_c_baseline(robot, scenario, n_steps, worlds=4):
+    """Seconds per world of ``n_steps`` ``mj_step`` on the same plant model (one thread)."""
+    m = scenario.plant.mj_model
+    d = mujoco.MjData(m)
+    t0 = time.perf_counter()
+    for _ in range(worlds):
+        mujoco.mj_resetDataKeyframe(m, d, 0)
+        for _ in range(n_steps):
+            mujoco.mj_step(m, d)
+    return (time.perf_counter() - t0) / worlds
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--gains", type=int, default=100)
+    ap.add_argument("--seeds", type=int, default=8)
+    ap.add_argument("--duration", type=float, default=0.5)
+    ap.add_argument("--fused", choices=["auto", "yes", "no"], default="auto")
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args()
+    if args.duration <= CONTACT_T0 + 0.8:
+        print(f"note: tracking counts after {CONTACT_T0 + 0.8} s; at {args.duration} s it is empty")
+    fused = {"auto": None, "yes": True, "no": False}[args.fused]
+    t_start = time.perf_counter()
+    robot = mo.load_robot("arm7")
+    spec = {"name": "impact_contact", "type": "impact_contact", "peak": 30.0,
+            "duration": 0.02, "t0": IMPACT_T0, "contact_t0": CONTACT_T0}  # fmt: skip
+    scenario = _scenarios.build(robot, spec, args.duration, 50e-9)
+    run = pipeline(robot, scenario, args.gains, args.seeds, fused)
+    summary, cold = run()
+    cold["total"] = time.perf_counter() - t_start  # model loading and compilation included
+    summary, warm = run()
+    T = scenario.reference.q.shape[0]
+    c_world = mujoco_c_baseline(robot, scenario, T)
+    lane_steps = args.gains * args.seeds * T
+    sim_s = args.seeds * args.duration
+    used = fused if fused is not None else jax.default_backend() == "gpu"
+    best = int(jnp.argmin(jnp.mean(summary["rmse"], axis=1) + jnp.mean(summary["noise_std"], 1)))
+    dev = jax.devices()[0]
+    lines = [
+        f"date {datetime.date.today()}, device {dev.device_kind} ({jax.default_backend()}), "
+        f"host {platform.machine()} {os.cpu_count()} cores, jax {jax.__version__}, "
+        f"mujoco {mujoco.__version__}, float32; command: python benchmarks/monte_carlo.py "
+        f"--gains {args.gains} --seeds {args.seeds} --duration {args.duration} "
+        f"--fused {args.fused}",
+        "",
+        f"arm7, impact (30 N, 20 ms at {IMPACT_T0} s) then a sustained contact from "
+        f"{CONTACT_T0} s, {args.duration:g} s at 1 kHz ({T} samples), velocity noise 50 nW; "
+        f"{args.gains} SOSML gain sets x {args.seeds} seeds = {lane_steps:.1e} lane-steps; "
+        f"observer path: {'fused kernel' if used else 'vmap(lax.scan)'}.",
+        "",
+        "| stage | first call (compile incl.) s | warm s | rate (warm) |",
+        "|---|---|---|---|",
+        f"| MJX simulation + noise + observer inputs ({args.seeds} worlds) | {cold['sim']:.2f} "
+        f"| {warm['sim']:.2f} | {sim_s / warm['sim']:.3g} simulated s / wall s |",
+        f"| observers + metrics ({args.gains} x {args.seeds} lanes) | {cold['observe']:.2f} "
+        f"| {warm['observe']:.2f} | {lane_steps / warm['observe']:.3g} lane-steps/s |",
+        f"| whole pipeline | {cold['total']:.2f} (from model load) | {warm['total']:.2f} "
+        f"| {sim_s / warm['total']:.3g} simulated s / wall s, {args.gains} gain sets each |",
+        f"| baseline: MuJoCo C mj_step, 1 thread, same plant ({args.seeds} worlds) | - "
+        f"| {c_world * args.seeds:.2f} | {args.duration / c_world:.3g} simulated s / wall s "
+        f"(x{os.cpu_count()} cores ideal: {os.cpu_count() * args.duration / c_world:.3g}) |",
+        "",
+        f"MJX simulation vs MuJoCo C (1 thread, simulation only): "
+        f"{c_world * args.seeds / warm['sim']:.2g}x; the C baseline steps the bare plant (no "
+        f"controller, noise, observers or metrics).",
+        f"Best gain set by mean RMSE + noise std: #{best}: rmse "
+        f"{float(jnp.mean(summary['rmse'][best])):.3f} N·m, noise std "
+        f"{float(jnp.mean(summary['noise_std'][best])):.3f} N·m, impact detected in "
+        f"{100 * float(summary['detection_rate'][best]):.0f} % of seeds; over all gain sets "
+        f"{100 * float(jnp.mean(summary['detection_rate'])):.0f} % detected, false-alarm "
+        f"rate {float(jnp.mean(summary['false_alarm'])):.2e}.",
+        "",
+    ]
+    table = "\n".join(lines)
+    print(table)
+    if args.out:
+        with open(args.out, "w") as f:
+            f.write(table)
+
+
+if __name__ == "__main__":
+    main()
