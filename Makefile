@@ -39,8 +39,18 @@ notebooks: $(BIN)/.installed
 	  $(BIN)/jupyter nbconvert --to html out/notebooks/$$name.ipynb || exit 1; \
 	done
 
+# The CPU benchmarks (tables into out/bench/, curated in benchmarks/RESULTS.md); on a GPU
+# through the device tool: `bash benchmarks/device.sh` (see its header).
 bench: $(BIN)/.installed
-	$(BIN)/python benchmarks/sim_cpu.py --seeds 64
+	mkdir -p out/bench
+	$(BIN)/python benchmarks/sim_cpu.py --seeds 64 | tee out/bench/sim_cpu.txt
+	$(BIN)/python benchmarks/observer_throughput.py --B 1000,10000,100000 --T 1000,10000 \
+	  --numpy-max-work 2e8 --out out/bench/throughput_f32.md
+	$(BIN)/python benchmarks/observer_throughput.py --B 1000,10000,100000 --T 1000 --x64 \
+	  --numpy-max-work 2e8 --out out/bench/throughput_f64.md
+	$(BIN)/python benchmarks/monte_carlo.py --gains 100 --seeds 8 --duration 2.0 \
+	  --out out/bench/monte_carlo.md
+	$(BIN)/python benchmarks/tuning_step.py --seeds 8 --starts 4 --out out/bench/tuning_step.md
 
 clean:
 	rm -rf $(VENV) out .pytest_cache

@@ -18,20 +18,18 @@ Prints a markdown table (and writes it to --out if given).
 from __future__ import annotations
 
 import argparse
-import datetime
 import os
-import platform
 import time
 
-if "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (
-        os.environ.get("XLA_FLAGS", "") + " --xla_cpu_use_fusion_emitters=false"
-    ).strip()
+# MJX on the CPU with jax 0.10 needs this flag (NOTES.md); newer jaxlibs reject it, so an
+# XLA_FLAGS already set (even empty, as benchmarks/device.sh does) is left alone
+os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
+from _common import emit, header  # noqa: E402
 
 import momobs_jax as mo  # noqa: E402
 from momobs_jax import _scenarios  # noqa: E402
@@ -122,14 +120,25 @@ def main():
     ap.add_argument("--seeds", type=int, default=8)
     ap.add_argument("--duration", type=float, default=0.5)
     ap.add_argument("--fused", choices=["auto", "yes", "no"], default="auto")
+    ap.add_argument(
+        "--scenario",
+        choices=["impact_contact", "impact"],
+        default="impact_contact",
+        help="impact_contact: impact, then pressing on a sphere (MJX contacts)",
+    )
+    ap.add_argument("--cache", default=None, help="persistent compilation cache folder")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     if args.duration <= CONTACT_T0 + 0.8:
         print(f"note: tracking counts after {CONTACT_T0 + 0.8} s; at {args.duration} s it is empty")
     fused = {"auto": None, "yes": True, "no": False}[args.fused]
+    cached = args.cache and os.path.isdir(args.cache) and bool(os.listdir(args.cache))
+    if args.cache:
+        jax.config.update("jax_compilation_cache_dir", args.cache)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     t_start = time.perf_counter()
     robot = mo.load_robot("arm7")
-    spec = {"name": "impact_contact", "type": "impact_contact", "peak": 30.0,
+    spec = {"name": args.scenario, "type": args.scenario, "peak": 30.0,
             "duration": 0.02, "t0": IMPACT_T0, "contact_t0": CONTACT_T0}  # fmt: skip
     scenario = _scenarios.build(robot, spec, args.duration, 50e-9)
     run = pipeline(robot, scenario, args.gains, args.seeds, fused)
@@ -142,16 +151,21 @@ def main():
     sim_s = args.seeds * args.duration
     used = fused if fused is not None else jax.default_backend() == "gpu"
     best = int(jnp.argmin(jnp.mean(summary["rmse"], axis=1) + jnp.mean(summary["noise_std"], 1)))
-    dev = jax.devices()[0]
     lines = [
-        f"date {datetime.date.today()}, device {dev.device_kind} ({jax.default_backend()}), "
-        f"host {platform.machine()} {os.cpu_count()} cores, jax {jax.__version__}, "
-        f"mujoco {mujoco.__version__}, float32; command: python benchmarks/monte_carlo.py "
-        f"--gains {args.gains} --seeds {args.seeds} --duration {args.duration} "
-        f"--fused {args.fused}",
+        header(
+            f"mujoco {mujoco.__version__}, float32",
+            f"python benchmarks/monte_carlo.py --gains {args.gains} --seeds {args.seeds} "
+            f"--duration {args.duration} --fused {args.fused} --scenario {args.scenario}"
+            + (
+                f" --cache {args.cache} ({'warm' if cached else 'empty'} cache)"
+                if args.cache
+                else ""
+            ),
+        ),
         "",
-        f"arm7, impact (30 N, 20 ms at {IMPACT_T0} s) then a sustained contact from "
-        f"{CONTACT_T0} s, {args.duration:g} s at 1 kHz ({T} samples), velocity noise 50 nW; "
+        f"arm7, impact (30 N, 20 ms at {IMPACT_T0} s)"
+        + (f" then a sustained contact from {CONTACT_T0} s" if args.scenario != "impact" else "")
+        + f", {args.duration:g} s at 1 kHz ({T} samples), velocity noise 50 nW; "
         f"{args.gains} SOSML gain sets x {args.seeds} seeds = {lane_steps:.1e} lane-steps; "
         f"observer path: {'fused kernel' if used else 'vmap(lax.scan)'}.",
         "",
@@ -179,10 +193,7 @@ def main():
         "",
     ]
     table = "\n".join(lines)
-    print(table)
-    if args.out:
-        with open(args.out, "w") as f:
-            f.write(table)
+    emit(table, args.out)
 
 
 if __name__ == "__main__":

@@ -18,15 +18,13 @@ Prints a markdown table (and writes it to --out if given).
 from __future__ import annotations
 
 import argparse
-import datetime
-import os
-import platform
 import sys
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from _common import emit, header, timed
 
 import momobs_jax as mo
 
@@ -94,18 +92,6 @@ def numpy_stats(kind, g, tau, beta, p, truth, track, quiet, onset, dtype):
         if onset[k]:
             first = np.where(over & (first == T), k, first)
     return sse
-
-
-def timed(fn, *args, repeat=3):
-    t0 = time.perf_counter()
-    jax.block_until_ready(fn(*args))
-    first = time.perf_counter() - t0
-    runs = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        runs.append(time.perf_counter() - t0)
-    return first - min(runs), min(runs)
 
 
 def compare(a, b):
@@ -215,20 +201,16 @@ def main():
             rate = f"{T * B / r['fused_run']:.3g}" if "fused_run" in r else r["fused_equal"]
             table += f"| {c} | {rate} | {r.get('fused_compile', float('nan')):.1f} |\n"
             print(table.splitlines()[-1], flush=True)
-    print(table)
-    if args.out:
-        with open(args.out, "w") as f:
-            f.write(table)
+    emit(table, args.out)
 
 
 def report(rows, latency, dtype, args):
-    dev = jax.devices()[0]
     lines = [
-        f"date {datetime.date.today()}, device {dev.device_kind} ({jax.default_backend()}), "
-        f"host {platform.machine()} {os.cpu_count()} cores, jax {jax.__version__}, "
-        f"{np.dtype(dtype).name}; command: python benchmarks/observer_throughput.py "
-        f"--B {args.B} --T {args.T} --kinds {args.kinds} --fused-config {args.fused_config}"
-        f"{' --x64' if args.x64 else ''}",
+        header(
+            np.dtype(dtype).name,
+            f"python benchmarks/observer_throughput.py --B {args.B} --T {args.T} --kinds "
+            f"{args.kinds} --fused-config {args.fused_config}{' --x64' if args.x64 else ''}",
+        ),
         "",
         "| observer | T | B lanes | numpy lane-steps/s | scan lane-steps/s (compile s) | fused lane-steps/s (compile s) | fused / scan | scan / numpy | fused / numpy | numpy vs scan | fused vs scan |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
@@ -255,7 +237,8 @@ def report(rows, latency, dtype, args):
         lines.append("| " + " | ".join(cells) + " |")
     lines += [
         "",
-        "\\* numpy not run at this size: its rate at the largest size it ran (flat in B).",
+        "\\* numpy not run at this size: its rate at the largest size it ran (lanes beyond the "
+        "caches make it slower, not faster, as B grows).",
         "",
         f"One jitted SOSML step, one 7-joint robot, on the CPU, called from Python: "
         f"{1e6 * latency:.1f} us ({np.dtype(dtype).name}).",

@@ -13,10 +13,9 @@ import os
 import platform
 import time
 
-if "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (
-        os.environ.get("XLA_FLAGS", "") + " --xla_cpu_use_fusion_emitters=false"
-    ).strip()
+# MJX on the CPU with jax 0.10 needs this flag (NOTES.md); newer jaxlibs reject it, so an
+# XLA_FLAGS already set (even empty, as benchmarks/device.sh does) is left alone
+os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
 
 import jax  # noqa: E402
 import mujoco  # noqa: E402

@@ -14,38 +14,24 @@ Prints a markdown table (and writes it to --out if given).
 from __future__ import annotations
 
 import argparse
-import datetime
 import os
-import platform
 import time
 
-if "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (
-        os.environ.get("XLA_FLAGS", "") + " --xla_cpu_use_fusion_emitters=false"
-    ).strip()
+# MJX on the CPU with jax 0.10 needs this flag (NOTES.md); newer jaxlibs reject it, so an
+# XLA_FLAGS already set (even empty, as benchmarks/device.sh does) is left alone
+os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
 
 import jax  # noqa: E402
 import jax.flatten_util  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import optax  # noqa: E402
+from _common import emit, header, timed  # noqa: E402
 
 import momobs_jax as mo  # noqa: E402
 from tuning.optimize import make_step  # noqa: E402
 from tuning.parametrize import from_gains  # noqa: E402
 from tuning.problems import arm7_problem  # noqa: E402
-
-
-def timed(fn, *args, repeat=3):
-    t0 = time.perf_counter()
-    jax.block_until_ready(fn(*args))
-    first = time.perf_counter() - t0
-    runs = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        runs.append(time.perf_counter() - t0)
-    return first - min(runs), min(runs)
 
 
 def main():
@@ -91,12 +77,12 @@ def main():
     agree = float(jnp.max(jnp.abs(g_ad - g_fd)) / jnp.max(jnp.abs(g_ad)))
     T = prob.batch.inputs.tau.shape[1]
     runs = args.starts * args.seeds
-    dev = jax.devices()[0]
     lines = [
-        f"date {datetime.date.today()}, device {dev.device_kind} ({jax.default_backend()}), "
-        f"host {platform.machine()} {os.cpu_count()} cores, jax {jax.__version__}, float32; "
-        f"command: python benchmarks/tuning_step.py --seeds {args.seeds} --starts "
-        f"{args.starts} --duration {args.duration}",
+        header(
+            "float32",
+            f"python benchmarks/tuning_step.py --seeds {args.seeds} --starts {args.starts} "
+            f"--duration {args.duration}",
+        ),
         "",
         f"{prob.description}; {T} samples per run; SOSML, 28 parameters per start; batch "
         f"simulated once in {t_problem:.1f} s (not in the step).",
@@ -113,10 +99,7 @@ def main():
         "",
     ]
     table = "\n".join(lines)
-    print(table)
-    if args.out:
-        with open(args.out, "w") as f:
-            f.write(table)
+    emit(table, args.out)
 
 
 if __name__ == "__main__":

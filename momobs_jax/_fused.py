@@ -185,7 +185,8 @@ def _kind_and_gains(gains):
 
 
 def observe_stats(gains, inputs: ObserverInput, truth, track, quiet, dt, *, onset=None,
-                  threshold=3.0, fused=None, block=128, num_warps=4) -> Stats:  # fmt: skip
+                  threshold=3.0, fused=None, block=128, num_warps=4,
+                  interpret=False) -> Stats:  # fmt: skip
     """Tracking, noise and detection statistics of ``B`` gain sets on one trajectory, or on
     each of ``S`` trajectories (noise seeds), without storing any estimate.
 
@@ -201,9 +202,11 @@ def observe_stats(gains, inputs: ObserverInput, truth, track, quiet, dt, *, onse
       onset: ``(T,)`` or ``(S, T)``: the detection window (``first``); default none.
       threshold: detection threshold, a scalar or ``(n,)``.
       fused: ``True`` for the Pallas kernel, ``False`` for ``vmap(lax.scan)``; ``None``
-        (default) picks the kernel on a GPU in float32 and the scan elsewhere (the kernel
-        has no gradient: differentiate the scan path, ``fused=False``).
+        (default) picks the kernel on a GPU in float32 and the scan elsewhere. The kernel
+        has no derivative of its own: under ``jax.grad``/``jvp`` the derivative (and the
+        primal) come from the scan path, automatically.
       block, num_warps: the kernel's gain sets per program and warps per program.
+      interpret: run the kernel in Pallas interpret mode (any backend, slow; for tests).
 
     Returns:
       :class:`Stats` with ``(B, n)`` leaves, ``(S, B, n)`` with a seed axis.
@@ -246,17 +249,24 @@ def observe_stats(gains, inputs: ObserverInput, truth, track, quiet, dt, *, onse
     dtype = inputs.p.dtype
     if fused is None:
         fused = jax.default_backend() == "gpu" and dtype == jnp.float32
+    cast = lambda x: jnp.asarray(x, dtype)  # noqa: E731
+    args = (tuple(cast(x) for x in g), inputs, truth, cast(track), cast(quiet), cast(onset),
+            cast(threshold))  # fmt: skip
+    one = functools.partial(stats_scan, kind)
+    per_gain = jax.vmap(one, in_axes=(0,) + (None,) * 7)
+    per_seed = jax.vmap(per_gain, in_axes=(None, 0, 0, 0, 0, 0, None, None))
+    scan = lambda *a: per_seed(*a, cast(dt))  # noqa: E731
     if fused:
-        out = stats_fused(kind, g, inputs, truth, track, quiet, onset, threshold, dt,
-                          block=block, num_warps=num_warps)  # fmt: skip
+
+        @jax.custom_jvp
+        def kernel(*a):
+            return stats_fused(kind, *a, dt, block=block, num_warps=num_warps,
+                               interpret=interpret)  # fmt: skip
+
+        kernel.defjvp(lambda primals, tangents: jax.jvp(scan, primals, tangents))
+        out = kernel(*args)
     else:
-        cast = lambda x: jnp.asarray(x, dtype)  # noqa: E731
-        g = tuple(cast(x) for x in g)
-        one = functools.partial(stats_scan, kind)
-        per_gain = jax.vmap(one, in_axes=(0,) + (None,) * 7)
-        per_seed = jax.vmap(per_gain, in_axes=(None, 0, 0, 0, 0, 0, None, None))
-        out = per_seed(g, inputs, truth, cast(track), cast(quiet), cast(onset),
-                       cast(threshold), cast(dt))  # fmt: skip
+        out = scan(*args)
     return out if seeded else Stats(*(x[0] for x in out))
 
 

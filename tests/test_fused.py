@@ -115,3 +115,26 @@ def test_one_trajectory_sosm_and_bad_inputs(f32):
         observe_stats(mo.SOSMLGains(-g.S1, g.T1, g.S2, g.T2), inputs, truth, track, quiet, DT)
     with pytest.raises(ValueError, match="dt must be finite and > 0"):
         observe_stats(g, inputs, truth, track, quiet, 0.0)
+
+
+def test_gradients_through_the_fused_path_come_from_the_scan_path(f32):
+    """The kernel has no derivative of its own: jax.grad through fused=True must equal the
+    scan path's gradient (and that one is checked against central differences)."""
+    inputs = mo.ObserverInput(*(x[0, :200] for x in f32["inputs"]))
+    truth, track, quiet = f32["truth"][0, :200], f32["track"][:200], f32["quiet"][:200]
+    fo = jax.tree.map(lambda x: x[:4], f32["fo"])
+
+    def total(g, fused):
+        st = observe_stats(g, inputs, truth, track + 1.0, quiet, DT, fused=fused, block=8,
+                           interpret=True)  # fmt: skip
+        return jnp.sum(st.sse) + jnp.sum(st.quiet_ss)
+
+    g_fused = jax.grad(total)(fo, True).K
+    g_scan = jax.grad(total)(fo, False).K
+    np.testing.assert_array_equal(np.asarray(g_fused), np.asarray(g_scan))
+    assert np.all(np.abs(np.asarray(g_scan)) > 0)
+    h = 1e-2
+    bump = jnp.zeros_like(fo.K).at[1, 2].set(h)
+    fd = (total(mo.FirstOrderGains(fo.K + bump), False)
+          - total(mo.FirstOrderGains(fo.K - bump), False)) / (2 * h)  # fmt: skip
+    np.testing.assert_allclose(g_scan[1, 2], fd, rtol=2e-2)

@@ -1,0 +1,42 @@
+"""What every benchmark shares: timing with compile and run apart, and the header line."""
+
+from __future__ import annotations
+
+import datetime
+import os
+import platform
+import time
+
+import jax
+
+
+def timed(fn, *args, repeat=3):
+    """``(compile s, run s)``: the first call minus the best of ``repeat`` later calls, and
+    that best call (``block_until_ready`` on every result)."""
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn(*args))
+    first = time.perf_counter() - t0
+    runs = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        runs.append(time.perf_counter() - t0)
+    return max(first - min(runs), 0.0), min(runs)
+
+
+def header(dtype_name: str, command: str) -> str:
+    """One line: the date, the device, the host, versions, the dtype and the command."""
+    dev = jax.devices()[0]
+    return (
+        f"date {datetime.date.today()}, device {dev.device_kind} ({jax.default_backend()}), "
+        f"host {platform.machine()} {os.cpu_count()} cores, jax {jax.__version__}, "
+        f"{dtype_name}; command: {command}"
+    )
+
+
+def emit(table: str, out: str | None) -> None:
+    """Print the table, and write it to ``out`` when given."""
+    print(table)
+    if out:
+        with open(out, "w") as f:
+            f.write(table)
