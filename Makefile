@@ -44,10 +44,12 @@ notebooks: $(BIN)/.installed
 bench: $(BIN)/.installed
 	mkdir -p out/bench
 	$(BIN)/python benchmarks/sim_cpu.py --seeds 64 | tee out/bench/sim_cpu.txt
-	$(BIN)/python benchmarks/observer_throughput.py --B 1000,10000,100000 --T 1000,10000 \
-	  --numpy-max-work 2e8 --out out/bench/throughput_f32.md
-	$(BIN)/python benchmarks/observer_throughput.py --B 1000,10000,100000 --T 1000 --x64 \
-	  --numpy-max-work 2e8 --out out/bench/throughput_f64.md
+	$(BIN)/python benchmarks/observer_throughput.py --B 1000,10000,100000,1000000 --T 1000 \
+	  --numpy-max-work 2e8 --out out/bench/throughput_f32_T1000.md
+	$(BIN)/python benchmarks/observer_throughput.py --B 1000,10000,100000 --T 10000 \
+	  --numpy-max-work 2e8 --out out/bench/throughput_f32_T10000.md
+	$(BIN)/python benchmarks/observer_throughput.py --B 1000,10000,100000,1000000 --T 1000 \
+	  --x64 --numpy-max-work 2e8 --out out/bench/throughput_f64.md
 	$(BIN)/python benchmarks/monte_carlo.py --gains 100 --seeds 8 --duration 2.0 \
 	  --out out/bench/monte_carlo.md
 	$(BIN)/python benchmarks/tuning_step.py --seeds 8 --starts 4 --out out/bench/tuning_step.md

@@ -119,7 +119,8 @@ def measure(kind, T, B, data, dtype, gpu, numpy_max_work, fused_config):
 
     scan = path(False)
     row["scan_compile"], row["scan_run"] = timed(scan, g)
-    ref = scan(g)
+    # blocked: an unfinished reference would be charged to the next row's first call
+    ref = jax.block_until_ready(scan(g))
     if gpu and dtype == np.float32:
         block, warps = fused_config
         try:

@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from momobs_jax._checks import check_positive
+from momobs_jax._checks import check_finite, check_positive, is_concrete
 from momobs_jax._gains import FirstOrderGains, SOSMGains, SOSMLGains, as_sosml
 from momobs_jax._inputs import ObserverInput
 
@@ -241,10 +241,16 @@ def observe_stats(gains, inputs: ObserverInput, truth, track, quiet, dt, *, onse
         raise ValueError(f"gain leaves must be (B,) or (B, {n}), got shape {g0.shape}")
     B = g0.shape[0]
     g = tuple(jnp.broadcast_to(jnp.asarray(x).reshape(B, -1), (B, n)) for x in g)
-    for name, x in zip(gains._fields, g, strict=False):
-        if name in ("K", "S1", "T1", "S"):
+    names = ("K",) if kind == "first_order" else ("S1", "T1", "S2", "T2")
+    for name, x in zip(names, g, strict=True):
+        if name in ("K", "S1", "T1"):
             check_positive(f"gains.{name}", x)
+        elif is_concrete(x) and not np.all(np.asarray(x) >= 0):
+            raise ValueError(f"gains.{name} must be >= 0 everywhere (0 gives the SOSM)")
     check_positive("dt", dt)
+    for name, x in (("inputs.tau", inputs.tau), ("inputs.beta", inputs.beta),
+                    ("inputs.p", inputs.p), ("truth", truth)):  # fmt: skip
+        check_finite(name, x)
     threshold = jnp.broadcast_to(jnp.asarray(threshold), (n,))
     dtype = inputs.p.dtype
     if fused is None:

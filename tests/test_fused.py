@@ -115,6 +115,12 @@ def test_one_trajectory_sosm_and_bad_inputs(f32):
         observe_stats(mo.SOSMLGains(-g.S1, g.T1, g.S2, g.T2), inputs, truth, track, quiet, DT)
     with pytest.raises(ValueError, match="dt must be finite and > 0"):
         observe_stats(g, inputs, truth, track, quiet, 0.0)
+    with pytest.raises(ValueError, match="gains.T1 must be finite and > 0"):
+        observe_stats(mo.SOSMGains(g.S1, 0 * g.T1), inputs, truth, track, quiet, DT)
+    with pytest.raises(ValueError, match="gains.S2 must be >= 0"):
+        observe_stats(mo.SOSMLGains(g.S1, g.T1, -g.S2, g.T2), inputs, truth, track, quiet, DT)
+    with pytest.raises(ValueError, match="truth contains NaN or inf"):
+        observe_stats(g, inputs, truth.at[5, 2].set(jnp.nan), track, quiet, DT)
 
 
 def test_gradients_through_the_fused_path_come_from_the_scan_path(f32):
