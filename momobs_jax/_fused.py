@@ -30,6 +30,7 @@ import numpy as np
 from momobs_jax._checks import check_finite, check_positive, is_concrete
 from momobs_jax._gains import FirstOrderGains, SOSMGains, SOSMLGains, as_sosml
 from momobs_jax._inputs import ObserverInput
+from momobs_jax._switching import sqrt_sign
 
 
 class Stats(NamedTuple):
@@ -44,7 +45,8 @@ class Stats(NamedTuple):
 
 # --- the observers as (start, step) over a tuple of gain arrays ---------------------------
 # step(g, state, tau, beta, p, p0, dt) -> (estimate at this sample, next state); the same
-# functions run in the scan path and inside the kernel (plain jnp, no custom JVP).
+# functions run in the scan path and inside the kernel. |e|^1/2 sgn e is the library's
+# sqrt_sign (its custom JVP keeps the scan path's gradient finite at e = 0).
 def _sosml_start(p0):
     return p0, jnp.zeros_like(p0)  # p_hat, sigma
 
@@ -54,7 +56,7 @@ def _sosml_step(g, state, tau, beta, p, p0, dt):
     p_hat, sigma = state
     e = p_hat - p
     s = jnp.sign(e)
-    p_hat_dot = tau + beta - T1 * (s * jnp.sqrt(jnp.abs(e))) - T2 * e + sigma  # eq. (10a)
+    p_hat_dot = tau + beta - T1 * sqrt_sign(e) - T2 * e + sigma  # eq. (10a)
     sigma_dot = -S1 * s - S2 * e  # eq. (10b)
     return sigma, (p_hat + dt * p_hat_dot, sigma + dt * sigma_dot)
 
