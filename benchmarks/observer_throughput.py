@@ -218,7 +218,7 @@ def report(rows, latency, dtype, args):
     ]  # fmt: skip
     numpy_rate = {}
     for r in rows:
-        if "numpy_run" in r:  # the rate at the largest size numpy ran (it is flat in B)
+        if "numpy_run" in r:  # keeps the rate at the largest size numpy ran
             numpy_rate[r["kind"], r["T"]] = r["T"] * r["B"] / r["numpy_run"]
     for r in rows:
         work = r["T"] * r["B"]
