@@ -27,9 +27,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from momobs_jax._checks import check_finite, check_positive, is_concrete
+from momobs_jax._checks import (
+    as_numbers,
+    check_finite,
+    check_float_dtype,
+    check_positive,
+    is_concrete,
+)
 from momobs_jax._gains import FirstOrderGains, SOSMGains, SOSMLGains, as_sosml
 from momobs_jax._inputs import ObserverInput
+from momobs_jax._stability import warn_unstable
 from momobs_jax._switching import sqrt_sign
 
 
@@ -214,7 +221,17 @@ def observe_stats(gains, inputs: ObserverInput, truth, track, quiet, dt, *, onse
       :class:`Stats` with ``(B, n)`` leaves, ``(S, B, n)`` with a seed axis.
       :func:`stats_metrics` turns them into RMSE, noise std, delay and false-alarm rate.
     """
+    for field, x in zip(getattr(gains, "_fields", ()), gains, strict=False):
+        if is_concrete(x):
+            as_numbers(f"gains.{field}", x)
     kind, g = _kind_and_gains(gains)
+    if not isinstance(inputs, ObserverInput):
+        raise TypeError(f"inputs must be a momobs_jax.ObserverInput, got {type(inputs).__name__}")
+    for field, x in zip(inputs._fields, inputs, strict=True):
+        check_float_dtype(f"inputs.{field}", x)
+    check_float_dtype("truth", truth)
+    if is_concrete(dt):
+        as_numbers("dt", dt)
     p = jnp.asarray(inputs.p)
     if p.ndim not in (2, 3):
         raise ValueError(f"inputs must be (T, n) or (S, T, n), got shape {p.shape}")
@@ -222,6 +239,10 @@ def observe_stats(gains, inputs: ObserverInput, truth, track, quiet, dt, *, onse
     if not seeded:
         inputs = ObserverInput(*(jnp.asarray(x)[None] for x in inputs))
     S, T, n = inputs.p.shape
+    if T < 1 or n < 1 or S < 1:
+        raise ValueError(
+            f"inputs need at least one seed, sample and joint, got (S, T, n) = {(S, T, n)}"
+        )
     for name, x in (("inputs.tau", inputs.tau), ("inputs.beta", inputs.beta)):
         if jnp.shape(x) != (S, T, n):
             raise ValueError(f"{name} has shape {jnp.shape(x)}, inputs.p {(S, T, n)}")
@@ -250,6 +271,7 @@ def observe_stats(gains, inputs: ObserverInput, truth, track, quiet, dt, *, onse
         elif is_concrete(x) and not np.all(np.asarray(x) >= 0):
             raise ValueError(f"gains.{name} must be >= 0 everywhere (0 gives the SOSM)")
     check_positive("dt", dt)
+    warn_unstable(gains, dt)
     for name, x in (("inputs.tau", inputs.tau), ("inputs.beta", inputs.beta),
                     ("inputs.p", inputs.p), ("truth", truth)):  # fmt: skip
         check_finite(name, x)

@@ -34,7 +34,8 @@ def check_inputs(inputs: ObserverInput) -> tuple[int, int]:
     concrete.
 
     Raises:
-      TypeError: not an ObserverInput, or a non-floating / mixed dtype.
+      TypeError: not an ObserverInput, a field that is not a float32/float64 array (a list,
+        integers, bfloat16), or mixed dtypes.
       ValueError: a field that is not ``(T, n)``, mismatched shapes, or NaN/inf values.
     """
     if not isinstance(inputs, ObserverInput):
@@ -42,6 +43,8 @@ def check_inputs(inputs: ObserverInput) -> tuple[int, int]:
             f"inputs must be a momobs_jax.ObserverInput(tau, beta, p), got "
             f"{type(inputs).__name__}; robots build one with robot.observer_input(q, qd, tau)"
         )
+    for field, x in zip(inputs._fields, inputs, strict=True):
+        check_float_dtype(f"ObserverInput.{field}", x)
     shapes = {f: jnp.shape(x) for f, x in zip(inputs._fields, inputs, strict=True)}
     for field, shape in shapes.items():
         if len(shape) != 2:
@@ -51,10 +54,7 @@ def check_inputs(inputs: ObserverInput) -> tuple[int, int]:
             )
     if len(set(shapes.values())) != 1:
         raise ValueError(f"ObserverInput fields must all have the same (T, n) shape, got {shapes}")
-    dtypes = set()
-    for field, x in zip(inputs._fields, inputs, strict=True):
-        check_float_dtype(f"ObserverInput.{field}", x)
-        dtypes.add(jnp.result_type(x))
+    dtypes = {jnp.result_type(x) for x in inputs}
     if len(dtypes) != 1:
         raise TypeError(
             f"ObserverInput fields must share one float dtype, got {sorted(map(str, dtypes))}; "

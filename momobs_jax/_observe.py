@@ -14,6 +14,7 @@ from momobs_jax._checks import check_positive
 from momobs_jax._estimate import Estimate
 from momobs_jax._gains import FirstOrderGains, Gains, as_sosml, check_gains, observer_name
 from momobs_jax._inputs import ObserverInput, check_inputs
+from momobs_jax._stability import warn_unstable
 from momobs_jax._switching import check_eps
 
 
@@ -54,10 +55,13 @@ def _prepare(gains: Gains, n: int, dtype) -> Gains:
 
 
 def _host_check(gains, inputs, dt):
+    """``debug=True``: the eager checks on the values inside compiled code (same messages;
+    JAX re-raises them as a ``JaxRuntimeError`` whose last line is the message)."""
     for field, leaf in zip(gains._fields, gains, strict=True):
         check_positive(f"{type(gains).__name__}.{field}", np.asarray(leaf))
     check_inputs(ObserverInput(*(np.asarray(x) for x in inputs)))
     check_positive("dt", np.asarray(dt))
+    warn_unstable(gains, np.asarray(dt))
 
 
 def observe(
@@ -82,7 +86,10 @@ def observe(
         surrogate used for gradient-based tuning (see ``momobs_jax._switching``). Ignored
         by the first-order observer, which is smooth.
       debug: also check values (gains > 0, finite inputs, dt > 0) inside ``jit``/``vmap``
-        through a host callback. Concrete (eager) values are always checked.
+        through a host callback; a failed check raises ``jax.errors.JaxRuntimeError``
+        whose last line is the eager check's message. Concrete (eager) values are always
+        checked, and gains for which explicit Euler diverges at ``dt`` are warned about
+        (:class:`momobs_jax.DiscretizationWarning`).
 
     Returns:
       An :class:`Estimate` with ``tau_ext``, ``p_hat`` and ``p_hat_dot``, each ``(T, n)``.
@@ -104,6 +111,7 @@ def observe(
     check_eps(smoothing)
     if jnp.ndim(dt) != 0:
         raise ValueError(f"dt must be a scalar sample period in seconds, got shape {jnp.shape(dt)}")
+    warn_unstable(gains, dt)
     if debug:
         jax.debug.callback(_host_check, gains, inputs, dt)
     dtype = jnp.result_type(inputs.tau)

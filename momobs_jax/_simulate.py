@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from momobs_jax._checks import check_finite
+from momobs_jax._checks import check_finite, check_float_dtype
 from momobs_jax._mjx import mjx
 from momobs_jax._robot import Robot
 
@@ -184,7 +184,15 @@ def simulate(
       a :class:`Trajectory`.
     """
     nv = plant.nv
-    n_samples = reference.q.shape[0]
+    for name, x in (("reference.q", reference.q), ("reference.qd", reference.qd),
+                    ("disturbance.joint_torque", disturbance.joint_torque),
+                    ("disturbance.wrench", disturbance.wrench)):  # fmt: skip
+        check_float_dtype(name, x)
+    n_samples = reference.q.shape[0] if reference.q.ndim else 0
+    if n_samples < 1:
+        raise ValueError(
+            f"reference.q must be (T, {nv}) with T >= 1 samples, got {reference.q.shape}"
+        )
     for name, x, shape in (
         ("reference.q", reference.q, (n_samples, nv)),
         ("reference.qd", reference.qd, (n_samples, nv)),
