@@ -16,11 +16,15 @@ dimensions, coordinates) and ``summary.json`` (means and quantiles over seeds).
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import hashlib
 import json
 import os
 import platform
+import time
 import warnings
+import zipfile
 from pathlib import Path
 from typing import NamedTuple
 
@@ -30,37 +34,57 @@ import mujoco
 import numpy as np
 
 from momobs_jax import _scenarios, metrics
-from momobs_jax._gains import FirstOrderGains, SOSMGains, SOSMLGains
+from momobs_jax._checks import check_number, show
+from momobs_jax._gains import FirstOrderGains, SOSMGains, SOSMLGains, check_gains
 from momobs_jax._load import load_robot
 from momobs_jax._models import point_mass
 from momobs_jax._observe import observe
 from momobs_jax._perturb import perturb_inertia
 from momobs_jax._simulate import Noise, default_controller, simulate
+from momobs_jax._stability import warn_unstable
 from momobs_jax._toml import read_toml
 
 FORMAT = "momobs-study/1"
 DIMS = ("gain_set", "seed", "scenario", "perturbation", "joint", "metric")
 
-_STUDY_KEYS = {
-    "robot": (str,), "mass": (int, float), "duration": (int, float), "seeds": (int,),
-    "seed": (int,), "chunk": (int,), "noise_power": (int, float), "settle": (int, float),
-    "thresholds": (list,), "band": (int, float), "max_lag": (int,), "track_after": (int, float),
-    "onset_level": (int, float), "perturbations": (list,),
-}  # fmt: skip
-_DEFAULTS = {
-    "robot": "arm7", "mass": 1.0, "duration": 1.6, "seeds": 64, "seed": 0, "chunk": 32,
-    "noise_power": 50e-9, "settle": 0.2, "thresholds": [3.0], "band": 0.5, "max_lag": 100,
-    "track_after": 0.3, "onset_level": 0.1, "perturbations": [0.0],
+#: [study] key -> (default, check_number's range); None: checked apart
+_STUDY = {
+    "robot": ("arm7", None),
+    "mass": (1.0, {"low": 0, "low_open": True}),
+    "duration": (1.6, {"low": 0, "low_open": True}),
+    "seeds": (64, {"low": 1, "integer": True}),
+    "seed": (0, {"low": 0, "integer": True}),
+    "chunk": (32, {"low": 1, "integer": True}),
+    "noise_power": (50e-9, {"low": 0}),
+    "settle": (0.2, {"low": 0, "low_open": True}),
+    "thresholds": ([3.0], {"low": 0, "low_open": True}),
+    "band": (0.5, {"low": 0, "low_open": True}),
+    "max_lag": (100, {"low": 1, "integer": True}),
+    "track_after": (0.3, {"low": 0}),
+    "onset_level": (0.1, {"low": 0, "low_open": True}),
+    "perturbations": ([0.0], {"low": 0, "high": 0.5, "high_open": True}),
+}
+_JOINTS = {"point_mass": 1, "arm7": 7}  # joint count of each study robot, known before loading
+#: scenario key -> check_number's range ("time": within [0, duration); "joint": an index)
+_SCENARIO_KEYS = {
+    "amplitude": {}, "peak": {}, "freq": {"low": 0, "low_open": True},
+    "width": {"low": 0, "low_open": True}, "duration": {"low": 0, "low_open": True},
+    "noise_power": {"low": 0}, "t0": "time", "contact_t0": "time", "joint": "joint",
 }  # fmt: skip
 _GAIN_TYPES = {
     frozenset({"K"}): FirstOrderGains,
     frozenset({"S", "T"}): SOSMGains,
     frozenset({"S1", "T1", "S2", "T2"}): SOSMLGains,
 }
+_KINDS = {"FO": FirstOrderGains, "SOSM": SOSMGains, "SOSML": SOSMLGains}
 
 
 class StudyConfigError(ValueError):
     """A study config that cannot run; the message says what to fix."""
+
+
+class StudyWarning(UserWarning):
+    """Something in a study folder was set aside (a bad chunk); the message names it."""
 
 
 class StudyResult(NamedTuple):
@@ -72,6 +96,9 @@ class StudyResult(NamedTuple):
 
     def sel(self, **where) -> np.ndarray:
         """Values at named coordinates, e.g. ``sel(gain_set="FO25", metric="rmse")``."""
+        unknown = sorted(set(where) - set(DIMS))
+        if unknown:
+            raise KeyError(f"sel: no dimension {unknown}; the dimensions are {list(DIMS)}")
         index = []
         for dim in DIMS:
             if dim in where:
@@ -86,127 +113,271 @@ class StudyResult(NamedTuple):
 
 # --- configuration ----------------------------------------------------------------------
 def load_study_config(path) -> dict:
-    """Read and check a study config file (:func:`check_study_config`)."""
+    """Read and check a study config file (:func:`check_study_config`); gain files named
+    in it are read relative to the config's folder."""
     raw = read_toml(path, "study config", "see momobs_jax/studies/*.toml", StudyConfigError)
-    return check_study_config(raw, str(path))
+    return check_study_config(raw, str(path), base=Path(path).parent)
 
 
-def check_study_config(raw: dict, where: str = "study config") -> dict:
+def _number(where, value, **limits):
+    return check_number(where, value, error=StudyConfigError, **limits)
+
+
+def check_study_config(raw: dict, where: str = "study config", base=None) -> dict:
     """Validate a study config (as parsed TOML) and fill in defaults; raises
-    :class:`StudyConfigError` naming the key and the fix."""
+    :class:`StudyConfigError` naming the key and the fix. Every value is checked here
+    (types, finiteness, ranges, times within the duration, gains per joint, gain files),
+    so that a study that starts runs to the end with defined metrics.
+
+    Args:
+      raw: the parsed config.
+      where: its name in messages (the file path).
+      base: the folder that gain-file paths are relative to (default: the working folder).
+    """
     allowed = {"study", "scenarios", "gains", "random_gains"}
     for section in raw:
         if section not in allowed:
             raise StudyConfigError(
                 f"{where}: unknown section [{section}]; allowed: {sorted(allowed)}"
             )
-    study = dict(_DEFAULTS)
-    for key, value in raw.get("study", {}).items():
-        if key not in _STUDY_KEYS:
+    given = raw.get("study", {})
+    if not isinstance(given, dict):
+        raise StudyConfigError(f"{where}: [study] must be a table")
+    study = {k: d for k, (d, _) in _STUDY.items()}
+    for key, value in given.items():
+        if key not in _STUDY:
             raise StudyConfigError(
-                f"{where}: unknown key '{key}' in [study]; allowed: {sorted(_STUDY_KEYS)}"
+                f"{where}: unknown key '{key}' in [study]; allowed: {sorted(_STUDY)}"
             )
-        if not isinstance(value, _STUDY_KEYS[key]) or isinstance(value, bool):
-            names = " or ".join(t.__name__ for t in _STUDY_KEYS[key])
-            raise StudyConfigError(f"{where}: [study] {key} must be {names}, got {value!r}")
         study[key] = value
-    if study["robot"] not in ("arm7", "point_mass"):
+    if study["robot"] not in _JOINTS:
         raise StudyConfigError(
             f"{where}: [study] robot must be 'arm7' or 'point_mass', got {study['robot']!r}"
         )
-    for key in ("seeds", "chunk", "max_lag"):
-        if study[key] < 1:
-            raise StudyConfigError(f"{where}: [study] {key} must be >= 1, got {study[key]}")
-    for key in ("duration", "settle", "band"):
-        if not study[key] > 0:
-            raise StudyConfigError(f"{where}: [study] {key} must be > 0, got {study[key]}")
-    for key in ("thresholds", "perturbations"):
-        if not study[key]:
+    for key, (_, limits) in _STUDY.items():
+        if key == "robot":
+            continue
+        if key in ("thresholds", "perturbations"):
+            values = study[key]
+            if not isinstance(values, list) or not values:
+                raise StudyConfigError(
+                    f"{where}: [study] {key} must be a non-empty list of numbers (an axis), "
+                    f"got {values!r}"
+                )
+            for i, x in enumerate(values):
+                _number(f"{where}: [study] {key}[{i}]", x, **limits)
+            if len(set(values)) != len(values):
+                raise StudyConfigError(f"{where}: [study] {key} has repeated values {values}")
+            study[key] = [float(x) for x in values]
+        else:
+            study[key] = _number(f"{where}: [study] {key}", study[key], **limits)
+    duration = study["duration"]
+    for key in ("settle", "track_after"):
+        if study[key] >= duration:
             raise StudyConfigError(
-                f"{where}: [study] {key} is an empty axis; give at least one value"
+                f"{where}: [study] {key} = {study[key]:g} s must be shorter than duration = "
+                f"{duration:g} s (no samples would count)"
             )
-        if not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in study[key]):
-            raise StudyConfigError(f"{where}: [study] {key} must be a list of numbers")
-    if not all(0 <= p < 0.5 for p in study["perturbations"]):
-        raise StudyConfigError(
-            f"{where}: [study] perturbations are relative inertia errors in [0, 0.5)"
-        )
     scenarios = raw.get("scenarios", [])
     if not isinstance(scenarios, list) or not scenarios:
         raise StudyConfigError(f'{where}: no [[scenarios]]; add at least one, e.g. type = "free"')
-    names = set()
-    for i, sc in enumerate(scenarios):
-        kind = sc.get("type")
-        if kind not in _scenarios.TYPES:
-            raise StudyConfigError(
-                f"{where}: scenario #{i} type {kind!r} is not one of {sorted(_scenarios.TYPES)}"
-            )
-        extra = set(sc) - _scenarios.TYPES[kind] - _scenarios.COMMON
-        if extra:
-            raise StudyConfigError(
-                f"{where}: scenario #{i} ({kind}) has unknown key(s) {sorted(extra)}; allowed: "
-                f"{sorted(_scenarios.TYPES[kind] | _scenarios.COMMON)}"
-            )
-        if "contact" in kind and study["robot"] != "arm7":
-            raise StudyConfigError(
-                f"{where}: scenario '{sc.get('name')}' ({kind}) needs robot = 'arm7'"
-            )
-        sc.setdefault("name", f"{kind}{i}")
-        if sc["name"] in names:
-            raise StudyConfigError(f"{where}: two scenarios are named '{sc['name']}'")
-        names.add(sc["name"])
-    gains = {
-        name: _gain_from_table(name, table, where) for name, table in raw.get("gains", {}).items()
-    }
+    scenarios = [_check_scenario(i, sc, study, where) for i, sc in enumerate(scenarios)]
+    names = [sc["name"] for sc in scenarios]
+    for name in names:
+        if names.count(name) > 1:
+            raise StudyConfigError(f"{where}: two scenarios are named '{name}'")
+    n = _JOINTS[study["robot"]]
+    gains_section = raw.get("gains", {})
+    if not isinstance(gains_section, dict):
+        raise StudyConfigError(f"{where}: [gains] must hold tables [gains.NAME]")
+    gains, sources = {}, {}
+    for name, table in gains_section.items():
+        if isinstance(table, str):
+            table = {"file": table}
+        if isinstance(table, dict) and "file" in table:
+            gains[name], sources[name] = _gain_from_file(name, table, n, where, base)
+        else:
+            gains[name] = _gain_from_table(name, table, n, where)
     gains.update(_random_gains(raw.get("random_gains"), where))
     if not gains:
         raise StudyConfigError(f"{where}: no gain sets; add e.g. [gains.FO25] with K = 25.0")
-    return {"study": study, "scenarios": scenarios, "gains": gains}
+    return {"study": study, "scenarios": scenarios, "gains": gains, "gain_files": sources}
 
 
-def _gain_from_table(name, table, where):
+def _check_scenario(i: int, sc, study: dict, where: str) -> dict:
+    if not isinstance(sc, dict):
+        raise StudyConfigError(f"{where}: scenario #{i} must be a table [[scenarios]]")
+    sc = dict(sc)
+    kind = sc.get("type")
+    if kind not in _scenarios.TYPES:
+        raise StudyConfigError(
+            f"{where}: scenario #{i} type {kind!r} is not one of {sorted(_scenarios.TYPES)}"
+        )
+    extra = set(sc) - _scenarios.TYPES[kind] - _scenarios.COMMON
+    if extra:
+        raise StudyConfigError(
+            f"{where}: scenario #{i} ({kind}) has unknown key(s) {sorted(extra)}; allowed: "
+            f"{sorted(_scenarios.TYPES[kind] | _scenarios.COMMON)}"
+        )
+    if "contact" in kind and study["robot"] != "arm7":
+        raise StudyConfigError(
+            f"{where}: scenario '{sc.get('name')}' ({kind}) needs robot = 'arm7'"
+        )
+    sc.setdefault("name", f"{kind}{i}")
+    if not isinstance(sc["name"], str) or not sc["name"]:
+        raise StudyConfigError(f"{where}: scenario #{i} name must be a non-empty string")
+    label = f"{where}: scenario '{sc['name']}'"
+    duration = study["duration"]
+    for key, limits in _SCENARIO_KEYS.items():
+        if key not in sc:
+            continue
+        if limits == "time":
+            limits = {"low": 0, "high": duration, "high_open": True}
+        elif limits == "joint":
+            limits = {"low": 0, "high": _JOINTS[study["robot"]] - 1, "integer": True}
+        _number(f"{label} {key}", sc[key], **limits)
+    if kind in ("impact", "impact_contact") and sc.get("duration", 0.02) >= duration:
+        raise StudyConfigError(f"{label} duration must be shorter than the study's {duration:g} s")
+    if "direction" in sc:
+        d = sc["direction"]
+        if not (isinstance(d, list) and len(d) == 3):
+            raise StudyConfigError(f"{label} direction must be a list of 3 numbers, got {d!r}")
+        for j, x in enumerate(d):
+            _number(f"{label} direction[{j}]", x)
+        if not any(d):
+            raise StudyConfigError(f"{label} direction must not be [0, 0, 0]")
+    if "body" in sc and not isinstance(sc["body"], str):
+        raise StudyConfigError(f"{label} body must be a body name (string), got {sc['body']!r}")
+    if kind != "free":  # the tracking window after the first event must hold samples
+        first = min(sc.get(k, d) for k, d in (("t0", _EVENT_T0[kind]), ("contact_t0", 1e9)))
+        if first + study["track_after"] >= duration:
+            raise StudyConfigError(
+                f"{label}: the event at {first:g} s + track_after = {study['track_after']:g} s "
+                f"leaves no tracking window before duration = {duration:g} s"
+            )
+    return sc
+
+
+#: each scenario type's default first-event time (as _scenarios.build uses them)
+_EVENT_T0 = {"joint_sine": 0.0, "joint_bump": 0.3, "impact": 0.45, "contact": 0.7,
+             "impact_contact": 0.45}  # fmt: skip
+
+
+def _gain_values(label: str, kind, values: dict, n: int) -> object:
+    """A gain set from ``{field: number or per-joint list}``: finite, > 0, scalar or n."""
+    out = {}
+    for key in kind._fields:
+        value = values[key]
+        vals = value if isinstance(value, list) else [value]
+        if isinstance(value, list) and len(value) not in (1, n):
+            raise StudyConfigError(
+                f"{label} {key} has {len(value)} entries but the robot has {n} joints; give one "
+                "per joint or a scalar"
+            )
+        if not vals:
+            raise StudyConfigError(f"{label} {key} is an empty list")
+        for x in vals:
+            check_number(f"{label} {key}", x, low=0, low_open=True, error=StudyConfigError)
+        out[key] = np.asarray(value, dtype=float)
+    return kind(**out)
+
+
+def _gain_from_table(name, table, n, where):
     if not isinstance(table, dict):
         raise StudyConfigError(f"{where}: [gains.{name}] must be a table of gains")
     kind = _GAIN_TYPES.get(frozenset(table))
     if kind is None:
         raise StudyConfigError(
             f"{where}: [gains.{name}] has keys {sorted(table)}; give K (first order), S and T "
-            "(SOSM) or S1, T1, S2, T2 (SOSML)"
+            '(SOSM), S1, T1, S2, T2 (SOSML), or file = "gains.json" (from momobs tune)'
         )
     for key, value in table.items():
         vals = value if isinstance(value, list) else [value]
-        if not vals or not all(
-            isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0 for v in vals
-        ):
+        if not vals or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                               for v in vals):  # fmt: skip
             raise StudyConfigError(
                 f"{where}: [gains.{name}] {key} must be a number > 0 or a list of them"
             )
-    return kind(**{k: np.asarray(table[k], dtype=float) for k in kind._fields})
+    return _gain_values(f"{where}: [gains.{name}]", kind, table, n)
+
+
+def _gain_from_file(name, table, n, where, base):
+    """``[gains.NAME] file = "gains.json"`` (and ``observer = "SOSML"``): the gains that
+    ``momobs tune`` wrote; returns the gain set and the file's path."""
+    label = f"{where}: [gains.{name}]"
+    extra = set(table) - {"file", "observer"}
+    if extra:
+        raise StudyConfigError(
+            f"{label} has key(s) {sorted(extra)}; next to file = give only observer = ..."
+        )
+    if not isinstance(table["file"], str):
+        raise StudyConfigError(f"{label} file must be a path (string), got {table['file']!r}")
+    path = Path(table["file"])
+    path = path if path.is_absolute() or base is None else Path(base) / path
+    if not path.is_file():
+        raise StudyConfigError(f"{label} file '{path}' does not exist; run momobs tune first")
+    try:
+        data = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise StudyConfigError(
+            f"{path}: not valid JSON ({err}); expected the gains.json of momobs tune"
+        ) from None
+    if not isinstance(data, dict) or data.get("observer") not in _KINDS:
+        raise StudyConfigError(
+            f"{path}: not a gains.json of momobs tune (no 'observer' of FO, SOSM or SOSML)"
+        )
+    observer = table.get("observer", data["observer"])
+    if observer not in _KINDS:
+        raise StudyConfigError(f"{label} observer must be FO, SOSM or SOSML, got {observer!r}")
+    if observer == data["observer"]:
+        values = data
+    elif observer == "FO" and isinstance(data.get("first_order"), dict):
+        values = {"K": data["first_order"].get("K_after")}
+    else:
+        held = [data["observer"]] + (["FO"] if "first_order" in data else [])
+        raise StudyConfigError(f"{path}: holds {held} gains, not {observer}; set observer to one")
+    kind = _KINDS[observer]
+    missing = [k for k in kind._fields if not isinstance(values.get(k), (list, int, float))]
+    if missing:
+        raise StudyConfigError(f"{path}: {observer} gains {missing} are missing or not numbers")
+    joints = {len(values[k]) for k in kind._fields if isinstance(values[k], list)}
+    if joints - {1, n}:
+        raise StudyConfigError(
+            f"{path}: gains for {sorted(joints)} joints, but the study's robot has {n}; "
+            "tune for this robot"
+        )
+    return _gain_values(f"{path}: {observer}", kind, values, n), str(path)
 
 
 def _random_gains(spec, where) -> dict:
     """A random design: ``n`` gain sets of one kind, each gain log-uniform in its range."""
     if spec is None:
         return {}
+    if not isinstance(spec, dict):
+        raise StudyConfigError(f"{where}: [random_gains] must be a table")
     spec = dict(spec)
     kind_name, n, seed = spec.pop("kind", "SOSML"), spec.pop("n", 16), spec.pop("seed", 0)
-    kind = {"FO": FirstOrderGains, "SOSM": SOSMGains, "SOSML": SOSMLGains}.get(kind_name)
+    kind = _KINDS.get(kind_name)
     if kind is None:
         raise StudyConfigError(f"{where}: [random_gains] kind must be FO, SOSM or SOSML")
+    _number(f"{where}: [random_gains] n", n, low=1, integer=True)
+    _number(f"{where}: [random_gains] seed", seed, low=0, integer=True)
     if set(spec) != set(kind._fields):
         raise StudyConfigError(
             f"{where}: [random_gains] needs a [lo, hi] range for each of {kind._fields}"
         )
+    for f in kind._fields:
+        r = spec[f]
+        if not (isinstance(r, list) and len(r) == 2):
+            raise StudyConfigError(f"{where}: [random_gains] {f} must be [lo, hi], got {r!r}")
+        lo = _number(f"{where}: [random_gains] {f}[0]", r[0], low=0, low_open=True)
+        _number(f"{where}: [random_gains] {f}[1]", r[1], low=lo)
     rng = np.random.default_rng(seed)
     out = {}
     for i in range(n):
         values = {}
         for f in kind._fields:
             lo, hi = spec[f]
-            if not 0 < lo <= hi:
-                raise StudyConfigError(
-                    f"{where}: [random_gains] {f} range must satisfy 0 < lo <= hi"
-                )
             values[f] = float(np.exp(rng.uniform(np.log(lo), np.log(hi))))
         out[f"random{i:03d}"] = kind(**values)
     return out
@@ -223,10 +394,13 @@ def _jsonable_config(cfg: dict) -> dict:
             }
             for k, g in cfg["gains"].items()
         },
+        # the order of the gain sets is the gain_set axis: it is part of the study
+        "gain_order": list(cfg["gains"]),
     }
 
 
 def config_hash(cfg: dict) -> str:
+    """The study's identity: every setting and gain value, and the gain sets' order."""
     text = json.dumps(_jsonable_config(cfg), sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
@@ -313,13 +487,12 @@ def _plan(cfg: dict) -> _Plan:
     by_type: dict = {}
     for i, name in enumerate(names):
         by_type.setdefault(type(cfg["gains"][name]), []).append(i)
-    for name, g in cfg["gains"].items():
-        for f, leaf in zip(g._fields, g, strict=True):
-            if np.ndim(leaf) == 1 and len(leaf) != robot.nv:
-                raise StudyConfigError(
-                    f"gain set '{name}': {f} has {len(leaf)} entries but {robot.name} has "
-                    f"{robot.nv} joints; give one per joint or a scalar"
-                )
+    for sc, b in zip(cfg["scenarios"], built, strict=True):
+        if b.wrench_body is not None:
+            try:
+                robot.body_id(b.wrench_body)
+            except ValueError as err:
+                raise StudyConfigError(f"scenario '{sc['name']}' body: {err}") from None
     groups = [
         (idx, _stack_gains([cfg["gains"][names[i]] for i in idx], robot.nv))
         for idx in by_type.values()
@@ -387,35 +560,161 @@ def _versions() -> dict:
     }
 
 
-def _prepare_out(out: Path, manifest: dict) -> None:
-    """Check that ``out`` is empty, or holds this very study (resume); never deletes."""
-    path = out / "manifest.json"
-    if path.is_file():
-        old = json.loads(path.read_text())
-        if old.get("config_hash") != manifest["config_hash"]:
-            raise StudyConfigError(
-                f"{out} holds another study's results (config {old.get('config_hash')}, this one "
-                f"{manifest['config_hash']}); choose another --out folder (nothing was touched)"
-            )
-        return
-    if out.exists() and any(out.iterdir()):
-        raise StudyConfigError(
-            f"{out} is not empty and holds no study manifest; choose an empty or new --out folder"
-        )
-    out.mkdir(parents=True, exist_ok=True)
-    _write_json(path, manifest)
+def _unique_tmp(path: Path) -> Path:
+    """A temporary name next to ``path``, private to this process (several may write)."""
+    return path.with_name(f".{path.name}.{os.getpid()}.tmp")
 
 
 def _write_json(path: Path, data) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2) + "\n")
+    tmp = _unique_tmp(path)
+    tmp.write_text(json.dumps(data, indent=2, allow_nan=False) + "\n")
     os.replace(tmp, path)
 
 
+def _read_manifest(path: Path) -> dict:
+    try:
+        manifest = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise StudyConfigError(
+            f"{path} is corrupt ({err}); restore it, or move the folder away and start anew"
+        ) from None
+    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
+        raise StudyConfigError(f"{path} is not a {FORMAT} study manifest; choose another --out")
+    return manifest
+
+
+def _writable(out: Path, err: OSError) -> StudyConfigError:
+    return StudyConfigError(
+        f"cannot write to --out {out} ({err.strerror or err}); choose a writable folder"
+    )
+
+
+def _prepare_out(out: Path, manifest: dict) -> None:
+    """Check that ``out`` is empty, or holds this very study (resume); never deletes.
+    Several processes may start on one new folder: the manifest is created atomically
+    (a hard link, which fails if it exists), and the losers compare with it."""
+    if out.exists() and not out.is_dir():
+        raise StudyConfigError(f"--out {out} is a file, not a folder; choose a folder path")
+    path = out / "manifest.json"
+    if not path.is_file():
+        if out.exists() and any(not p.name.endswith(".tmp") for p in out.iterdir()):
+            raise StudyConfigError(
+                f"{out} is not empty and holds no study manifest; choose an empty or new --out "
+                "folder"
+            )
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+            tmp = _unique_tmp(path)
+            tmp.write_text(json.dumps(manifest, indent=2, allow_nan=False) + "\n")
+            try:
+                os.link(tmp, path)
+            except FileExistsError:
+                pass  # another process made it first: compared below
+            finally:
+                tmp.unlink()
+        except OSError as err:
+            raise _writable(out, err) from None
+    old = _read_manifest(path)
+    if old.get("config_hash") != manifest["config_hash"]:
+        hint = ""
+        if (
+            old.get("coords", {}).get("gain_set")
+            and sorted(old["coords"]["gain_set"])
+            == sorted(manifest["coords"]["gain_set"])
+            != old["coords"]["gain_set"]
+        ):
+            hint = (
+                f" (the gain sets are in another order: {old['coords']['gain_set']} there, "
+                f"{manifest['coords']['gain_set']} here; the order is the gain_set axis)"
+            )
+        raise StudyConfigError(
+            f"{out} holds another study's results (config {old.get('config_hash')}, this one "
+            f"{manifest['config_hash']}){hint}; choose another --out folder (nothing was touched)"
+        )
+    if not os.access(out, os.W_OK):
+        raise _writable(out, PermissionError(13, "Permission denied"))
+
+
+# --- chunks: each carries its identity and a checksum, and is claimed before it is computed
+def _checksum(values: np.ndarray, seeds: np.ndarray) -> str:
+    h = hashlib.sha256(np.ascontiguousarray(values).tobytes())
+    h.update(np.ascontiguousarray(seeds, dtype=np.int64).tobytes())
+    return h.hexdigest()
+
+
+def _write_chunk(path: Path, values, seeds, c: int, study_hash: str) -> None:
+    tmp = _unique_tmp(path)
+    with open(tmp, "wb") as f:  # a file object: np.savez must not append ".npz"
+        np.savez(f, values=values, seeds=seeds, chunk=c, study=study_hash,
+                 sha256=_checksum(values, seeds))  # fmt: skip
+    os.replace(tmp, path)
+
+
+def _read_chunk(path: Path, c: int, seeds: np.ndarray, shape: tuple, study_hash: str):
+    """The chunk's values, or ``(None, why)`` if the file is not this study's chunk ``c``."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            got = {k: z[k] for k in ("values", "seeds", "chunk", "study", "sha256")}
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as err:
+        return None, f"unreadable ({type(err).__name__}: {err})"
+    if str(got["study"]) != study_hash:
+        return None, f"belongs to another study ({got['study']}, this one {study_hash})"
+    if int(got["chunk"]) != c or not np.array_equal(got["seeds"], seeds):
+        return None, f"holds chunk {int(got['chunk'])} (seeds {show(got['seeds'])}), not {c}"
+    if got["values"].shape != shape:
+        return None, f"has values of shape {got['values'].shape}, expected {shape}"
+    if str(got["sha256"]) != _checksum(got["values"], got["seeds"]):
+        return None, "fails its checksum (the values were altered)"
+    return got["values"], None
+
+
+def _set_aside(path: Path, why: str) -> None:
+    """Rename a bad chunk (never delete it) and say so."""
+    k = 0
+    while (bad := path.with_name(f"{path.name}.bad{k or ''}")).exists():
+        k += 1
+    os.replace(path, bad)
+    warnings.warn(f"{path}: {why}; set aside as {bad.name}, recomputing it", StudyWarning,
+                  stacklevel=3)  # fmt: skip
+
+
+def _claim(lock: Path):
+    """An exclusive claim on a chunk: an ``flock`` on its lock file, released by the
+    kernel if this process dies (so no lock is ever stale). None if another holds it."""
+    fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(fd)
+        return None
+    os.ftruncate(fd, 0)
+    os.write(fd, f"{os.getpid()} {platform.node()}\n".encode())
+    return fd
+
+
+def _release(lock: Path, fd) -> None:
+    with contextlib.suppress(FileNotFoundError):
+        lock.unlink()
+    os.close(fd)
+
+
 def run_study(
-    cfg: dict, out, *, progress: bool = True, devices=None, stop_after: int | None = None
+    cfg: dict,
+    out,
+    *,
+    progress: bool = True,
+    devices=None,
+    stop_after: int | None = None,
+    poll: float = 0.5,
 ) -> StudyResult:
     """Run (or resume) a checked study config into folder ``out``.
+
+    Every chunk file carries the study's hash, its index, its seeds and a checksum; on
+    resume each is verified, and one that fails (truncated, altered, empty, another
+    chunk's or another study's) is named in a :class:`StudyWarning`, renamed
+    ``*.npz.bad`` and recomputed. Several processes may run on one folder at once: each
+    claims a chunk (an ``flock``) before computing it, so they share the work, and each
+    waits for the others' chunks before assembling the results.
 
     Args:
       cfg: from :func:`load_study_config` / :func:`check_study_config`.
@@ -423,6 +722,7 @@ def run_study(
       progress: a progress bar over chunks.
       devices: JAX devices to shard seeds over (default: all local devices).
       stop_after: stop after computing this many chunks (for tests of resumption).
+      poll: seconds between looks at chunks that another process is computing.
 
     Returns:
       the :class:`StudyResult` (also in ``out/results.npz``), or None if stopped early.
@@ -439,6 +739,9 @@ def run_study(
         )
     n_chunks = -(-study["seeds"] // chunk)
     plan = _plan(cfg)
+    for name in plan.gain_names:  # eager checks before anything is traced
+        check_gains(cfg["gains"][name], plan.robot.nv)
+        warn_unstable(cfg["gains"][name], plan.robot.dt)
     coords = {
         "gain_set": plan.gain_names,
         "seed": list(range(study["seeds"])),
@@ -447,10 +750,12 @@ def run_study(
         "joint": list(plan.robot.joint_names),
         "metric": metric_names(study),
     }
+    study_hash = config_hash(cfg)
     manifest = {
         "format": FORMAT,
-        "config_hash": config_hash(cfg),
+        "config_hash": study_hash,
         "config": _jsonable_config(cfg),
+        "gain_files": cfg.get("gain_files", {}),
         "dims": list(DIMS),
         "coords": coords,
         "chunks": n_chunks,
@@ -458,52 +763,118 @@ def run_study(
     }
     _prepare_out(out, manifest)
     (out / "chunks").mkdir(exist_ok=True)
-    functions = {}
-    done = 0
-    bar = tqdm(range(n_chunks), desc="study", unit="chunk", disable=None if progress else True)
-    for c in bar:
-        path = out / "chunks" / f"chunk_{c:05d}.npz"
-        if path.is_file():
-            continue
-        if stop_after is not None and done >= stop_after:
-            bar.close()
-            return None
+    G, S, P = len(plan.gain_names), len(plan.scenarios), len(plan.observers)
+    n, M = plan.robot.nv, len(coords["metric"])
+
+    def expected(c):
         lo, hi = c * chunk, min((c + 1) * chunk, study["seeds"])
-        keys = seed_keys(study, lo, lo + chunk)  # full chunks: one compile; extra seeds dropped
-        keys = _shard(keys, devices)
-        per_scenario = []
-        for s, scenario in enumerate(plan.scenarios):
-            per_pert = []
-            for p, observer in enumerate(plan.observers):
-                if (s, p) not in functions:
-                    functions[s, p] = _chunk_function(plan, study, scenario, observer)
-                per_pert.append(np.asarray(functions[s, p](keys))[:, : hi - lo])
-            per_scenario.append(np.stack(per_pert, axis=2))  # (G, C, P, n, M)
-        values = np.stack(per_scenario, axis=2)  # (G, C, S, P, n, M)
-        tmp = path.with_name(path.stem + ".tmp.npz")
-        np.savez(tmp, values=values, seeds=np.arange(lo, hi))
-        os.replace(tmp, path)
-        done += 1
+        return lo, hi, np.arange(lo, hi), (G, hi - lo, S, P, n, M)
+
+    def finished(c):
+        path = out / "chunks" / f"chunk_{c:05d}.npz"
+        if not path.is_file():
+            return None
+        _, _, seeds, shape = expected(c)
+        values, why = _read_chunk(path, c, seeds, shape, study_hash)
+        if why is not None:
+            _set_aside(path, why)
+        return values
+
+    parts, done = {}, 0
+    bar = tqdm(total=n_chunks, desc="study", unit="chunk", disable=None if progress else True)
+    pending = list(range(n_chunks))
+    while pending:
+        progressed = False
+        for c in list(pending):
+            values = finished(c)
+            if values is None:
+                if stop_after is not None and done >= stop_after:
+                    bar.close()
+                    return None
+                lock = out / "chunks" / f"chunk_{c:05d}.lock"
+                fd = _claim(lock)
+                if fd is None:
+                    continue  # another process is computing it
+                try:
+                    values = finished(c)  # it may have finished it while we looked
+                    if values is None:
+                        values = _compute_chunk(plan, study, study_hash, devices, *expected(c))
+                        path = out / "chunks" / f"chunk_{c:05d}.npz"
+                        _write_chunk(path, values, expected(c)[2], c, study_hash)
+                        done += 1
+                finally:
+                    _release(lock, fd)
+            parts[c] = values
+            pending.remove(c)
+            progressed = True
+            bar.update(1)
+        if pending and not progressed:
+            time.sleep(poll)  # the rest are being computed by other processes
     bar.close()
-    return _assemble(out, manifest)
+    return _assemble(out, manifest, [parts[c] for c in range(n_chunks)])
 
 
-def _assemble(out: Path, manifest: dict) -> StudyResult:
-    parts = [
-        np.load(out / "chunks" / f"chunk_{c:05d}.npz")["values"] for c in range(manifest["chunks"])
-    ]
+#: compiled chunk functions by (study hash, scenario, perturbation, devices): a study run
+#: again in one process (a resume, a test) does not compile again
+_COMPILED: dict = {}
+
+
+def _compute_chunk(plan, study, study_hash, devices, lo, hi, seeds, shape):
+    del seeds, shape
+    keys = seed_keys(study, lo, lo + study["chunk"])  # full chunks: one compile; extra dropped
+    keys = _shard(keys, devices)
+    per_scenario = []
+    for s, scenario in enumerate(plan.scenarios):
+        per_pert = []
+        for p, observer in enumerate(plan.observers):
+            key = (study_hash, s, p, tuple(devices))
+            if key not in _COMPILED:
+                while len(_COMPILED) >= 16:  # bounded: the oldest goes
+                    _COMPILED.pop(next(iter(_COMPILED)))
+                _COMPILED[key] = _chunk_function(plan, study, scenario, observer)
+            per_pert.append(np.asarray(_COMPILED[key](keys))[:, : hi - lo])
+        per_scenario.append(np.stack(per_pert, axis=2))  # (G, C, P, n, M)
+    return np.stack(per_scenario, axis=2)  # (G, C, S, P, n, M)
+
+
+def _assemble(out: Path, manifest: dict, parts: list) -> StudyResult:
     values = np.concatenate(parts, axis=1)
-    np.savez(out / "results.npz", values=values, dims=np.array(DIMS))
+    path = out / "results.npz"
+    tmp = _unique_tmp(path)
+    with open(tmp, "wb") as f:
+        np.savez(f, values=values, dims=np.array(DIMS), study=manifest["config_hash"])
+    os.replace(tmp, path)
     result = StudyResult(values, manifest["coords"], manifest)
     _write_json(out / "summary.json", summarize(result))
     return result
 
 
 def load_study(out) -> StudyResult:
-    """A finished study from its folder."""
+    """A finished study from its folder; errors name the file and what to do."""
     out = Path(out)
-    manifest = json.loads((out / "manifest.json").read_text())
-    values = np.load(out / "results.npz")["values"]
+    path = out / "manifest.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"no study in {out} (no manifest.json); run momobs study first")
+    manifest = _read_manifest(path)
+    results = out / "results.npz"
+    if not results.is_file():
+        raise FileNotFoundError(
+            f"{out} holds an unfinished study (no results.npz); run momobs study again to resume"
+        )
+    try:
+        with np.load(results, allow_pickle=False) as z:
+            values = z["values"]
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as err:
+        raise StudyConfigError(
+            f"{results} is unreadable ({err}); delete it and run momobs study again (the "
+            "chunks are kept)"
+        ) from None
+    expected = tuple(len(manifest["coords"][d]) for d in DIMS)
+    if values.shape != expected:
+        raise StudyConfigError(
+            f"{results} has shape {values.shape}, the manifest says {expected}; delete it and "
+            "run momobs study again"
+        )
     return StudyResult(values, manifest["coords"], manifest)
 
 
