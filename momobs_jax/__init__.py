@@ -9,6 +9,7 @@ Nothing global happens at import: float64 stays opt-in (``jax.config.update(
 """
 
 from momobs_jax import metrics, profiles
+from momobs_jax._certify import Certificate, certify
 from momobs_jax._design import (
     delta_from_lipschitz,
     linear_gains_for_cutoff,
@@ -71,6 +72,8 @@ from momobs_jax._theorem1 import (
 __version__ = "0.1.0"
 
 __all__ = [
+    "Certificate",
+    "certify",
     "Stats",
     "observe_stats",
     "stats_metrics",
