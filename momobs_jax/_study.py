@@ -336,6 +336,11 @@ def _gain_from_file(name, table, n, where, base):
     else:
         held = [data["observer"]] + (["FO"] if "first_order" in data else [])
         raise StudyConfigError(f"{path}: holds {held} gains, not {observer}; set observer to one")
+    if data.get("joints", n) != n:
+        raise StudyConfigError(
+            f"{path}: tuned for {data['joints']} joints, but the study's robot has {n}; tune "
+            "for this robot"
+        )
     kind = _KINDS[observer]
     missing = [k for k in kind._fields if not isinstance(values.get(k), (list, int, float))]
     if missing:
@@ -617,15 +622,11 @@ def _prepare_out(out: Path, manifest: dict) -> None:
     old = _read_manifest(path)
     if old.get("config_hash") != manifest["config_hash"]:
         hint = ""
-        if (
-            old.get("coords", {}).get("gain_set")
-            and sorted(old["coords"]["gain_set"])
-            == sorted(manifest["coords"]["gain_set"])
-            != old["coords"]["gain_set"]
-        ):
+        there, here = old.get("coords", {}).get("gain_set", []), manifest["coords"]["gain_set"]
+        if sorted(there) == sorted(here) and there != here:
             hint = (
-                f" (the gain sets are in another order: {old['coords']['gain_set']} there, "
-                f"{manifest['coords']['gain_set']} here; the order is the gain_set axis)"
+                f" (the gain sets are in another order: {there} there, {here} here; the order "
+                "is the gain_set axis)"
             )
         raise StudyConfigError(
             f"{out} holds another study's results (config {old.get('config_hash')}, this one "
@@ -706,6 +707,7 @@ def run_study(
     devices=None,
     stop_after: int | None = None,
     poll: float = 0.5,
+    on_chunk=None,
 ) -> StudyResult:
     """Run (or resume) a checked study config into folder ``out``.
 
@@ -723,6 +725,8 @@ def run_study(
       devices: JAX devices to shard seeds over (default: all local devices).
       stop_after: stop after computing this many chunks (for tests of resumption).
       poll: seconds between looks at chunks that another process is computing.
+      on_chunk: called as ``on_chunk(index, how)`` for every chunk, ``how`` being
+        ``"computed"`` (by this process) or ``"found"`` (on disk, verified).
 
     Returns:
       the :class:`StudyResult` (also in ``out/results.npz``), or None if stopped early.
@@ -786,7 +790,7 @@ def run_study(
     while pending:
         progressed = False
         for c in list(pending):
-            values = finished(c)
+            values, how = finished(c), "found"
             if values is None:
                 if stop_after is not None and done >= stop_after:
                     bar.close()
@@ -802,8 +806,11 @@ def run_study(
                         path = out / "chunks" / f"chunk_{c:05d}.npz"
                         _write_chunk(path, values, expected(c)[2], c, study_hash)
                         done += 1
+                        how = "computed"
                 finally:
                     _release(lock, fd)
+            if on_chunk is not None:
+                on_chunk(c, how)
             parts[c] = values
             pending.remove(c)
             progressed = True

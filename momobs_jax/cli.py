@@ -7,6 +7,7 @@ import json
 import os
 import sys
 import time
+import warnings
 from importlib.metadata import entry_points
 from pathlib import Path
 
@@ -73,10 +74,13 @@ def study(config: Path, out: Path, seeds: int | None = None, progress: bool = Tr
         cfg["study"]["seeds"] = seeds
         cfg["study"]["chunk"] = min(cfg["study"]["chunk"], seeds)
     t0 = time.perf_counter()
-    result = run_study(cfg, out, progress=progress)
+    chunks: dict = {}
+    result = run_study(cfg, out, progress=progress, on_chunk=chunks.__setitem__)
+    computed = sum(how == "computed" for how in chunks.values())
     print(
         f"study: {result.values.shape} values {tuple(result.manifest['dims'])} in "
-        f"{time.perf_counter() - t0:.1f} s -> {out}/results.npz, summary.json"
+        f"{time.perf_counter() - t0:.1f} s -> {out}/results.npz, summary.json "
+        f"({computed} of {len(chunks)} chunks computed by this process)"
     )
     return cfg, result
 
@@ -140,9 +144,14 @@ def main(argv: list[str] | None = None) -> int:
     p_study.set_defaults(handler=_study_command)
     _plugins(sub)
     args = parser.parse_args(argv)
+    # warnings (an unstable gain set, a chunk set aside) as one line each
+    warnings.formatwarning = lambda message, category, *_, **__: (
+        f"momobs {args.command}: warning: {message}\n"
+    )
     try:
         return args.handler(args)
-    except (ValueError, FileNotFoundError) as err:
+    except (ValueError, TypeError, OSError) as err:
+        # every check raises one of these, naming the file/key/argument: one line, exit 2
         print(f"momobs {args.command}: error: {err}", file=sys.stderr)
         return 2
 

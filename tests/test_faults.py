@@ -3,7 +3,14 @@ observers, studies and tuning something wrong, and what happens: refused before 
 compute with a one-line message naming the argument, key or file (exit code 2 from the
 command line), or recovered with nothing lost."""
 
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
 import warnings
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -11,7 +18,16 @@ import numpy as np
 import pytest
 
 import momobs_jax as mo
+from momobs_jax import cli
 from momobs_jax._stability import DiscretizationWarning, discrete_stability, warn_unstable
+from momobs_jax._study import (
+    StudyConfigError,
+    StudyWarning,
+    check_study_config,
+    config_hash,
+    load_study,
+    run_study,
+)
 
 DT = 1e-3
 SET1 = mo.SOSMLGains(S1=80.0, T1=17.9, S2=1600.0, T2=80.0)
@@ -175,3 +191,280 @@ def test_simulate_int_reference_and_zero_samples():
     empty = mo.Reference(jnp.zeros((0, 1)), jnp.zeros((0, 1)))
     with pytest.raises(ValueError, match=r"^reference\.q must be \(T, 1\) with T >= 1") as err:
         mo.simulate(robot, empty, mo.Disturbance(jnp.zeros((0, 1)), jnp.zeros((0, 6))), key)
+
+
+# --- studies ------------------------------------------------------------------------------
+TINY = {
+    "study": {"robot": "point_mass", "duration": 0.4, "seeds": 6, "chunk": 2, "settle": 0.1,
+              "track_after": 0.1, "thresholds": [0.5]},
+    "scenarios": [{"name": "bump", "type": "joint_bump", "amplitude": 3.0, "width": 0.1,
+                   "t0": 0.2}],
+    "gains": {"FO25": {"K": 25.0}, "set1": {"S1": 80.0, "T1": 17.9, "S2": 1600.0, "T2": 80.0}},
+}  # fmt: skip
+
+
+def tiny(**study):
+    raw = json.loads(json.dumps(TINY))
+    raw["study"].update(study)
+    return raw
+
+
+def toml_text(raw) -> str:
+    """A study config as TOML (the subset these tests use)."""
+
+    def value(v):
+        if isinstance(v, str):
+            return json.dumps(v)
+        if isinstance(v, list):
+            return "[" + ", ".join(value(x) for x in v) + "]"
+        if isinstance(v, float) and not np.isfinite(v):
+            return "nan" if np.isnan(v) else ("inf" if v > 0 else "-inf")
+        return repr(v)
+
+    lines = ["[study]"] + [f"{k} = {value(v)}" for k, v in raw["study"].items()]
+    for sc in raw["scenarios"]:
+        lines += ["[[scenarios]]"] + [f"{k} = {value(v)}" for k, v in sc.items()]
+    for name, table in raw["gains"].items():
+        lines += [f"[gains.{name}]"] + [f"{k} = {value(v)}" for k, v in table.items()]
+    return "\n".join(lines) + "\n"
+
+
+def cli_run(args, capsys):
+    """``momobs ...`` in this process: exit code and the stderr lines."""
+    rc = cli.main([str(a) for a in args])
+    err = capsys.readouterr().err.strip().splitlines()
+    return rc, err
+
+
+@pytest.fixture(scope="module")
+def whole(tmp_path_factory):
+    """The tiny study, uninterrupted: the reference every recovery must reproduce."""
+    out = tmp_path_factory.mktemp("whole") / "study"
+    return run_study(check_study_config(tiny()), out, progress=False), out
+
+
+# 1. the gain tables' order
+def test_resume_with_gain_tables_reordered_is_refused(whole, tmp_path):
+    """The issue's silent mix (FO25 noise for seeds 12-15, the SOSML's after): refused,
+    killed or finished, and nothing in the folder changes."""
+    out = tmp_path / "s"
+    assert run_study(check_study_config(tiny()), out, progress=False, stop_after=1) is None
+    swapped = tiny()
+    swapped["gains"] = dict(reversed(list(swapped["gains"].items())))
+    for folder in (out, whole[1]):
+        before = {p: p.read_bytes() for p in folder.rglob("*") if p.is_file()}
+        with pytest.raises(
+            StudyConfigError,
+            match=r"gain sets are in another order: "
+            r"\['FO25', 'set1'\] there, \['set1', 'FO25'\] here",
+        ) as err:
+            run_study(check_study_config(swapped), folder, progress=False)
+        one_line(err)
+        assert {p: p.read_bytes() for p in folder.rglob("*") if p.is_file()} == before
+
+
+# 2. chunks trusted by file name
+def test_bad_chunks_are_named_set_aside_and_recomputed(whole, tmp_path):
+    """A chunk copied into another slot, another study's chunk, a truncated, a bit-flipped,
+    an altered (values changed, file valid) and an empty chunk: each is named in a warning,
+    renamed *.bad (its bytes kept) and recomputed; the result equals the uninterrupted run."""
+    reference, src = whole
+    out = tmp_path / "s"
+    shutil.copytree(src, out)
+    other = tmp_path / "other"
+    run_study(check_study_config(tiny(seed=1)), other, progress=False, stop_after=1)
+    chunks = out / "chunks"
+    raw = {c: (chunks / f"chunk_{c:05d}.npz").read_bytes() for c in range(3)}
+    os.remove(out / "results.npz")
+    (chunks / "chunk_00001.npz").write_bytes(raw[0])  # copied into another slot
+    (chunks / "chunk_00002.npz").write_bytes((other / "chunks" / "chunk_00002.npz").read_bytes()
+                                             if (other / "chunks" / "chunk_00002.npz").exists()
+                                             else (other / "chunks" / "chunk_00000.npz")
+                                             .read_bytes())  # fmt: skip
+    faults = {1: "holds chunk 0", 2: "another study|holds chunk 0"}
+    with pytest.warns(StudyWarning) as record:
+        result = run_study(check_study_config(tiny()), out, progress=False)
+    np.testing.assert_array_equal(result.values, reference.values)
+    messages = [str(w.message) for w in record]
+    for c, why in faults.items():
+        assert any(f"chunk_{c:05d}.npz" in m and re.search(why, m)
+                   for m in messages), messages  # fmt: skip
+        assert (chunks / f"chunk_{c:05d}.npz.bad").exists()
+    assert (chunks / "chunk_00001.npz.bad").read_bytes() == raw[0]  # set aside, not deleted
+    # truncated, bit-flipped, values altered (a valid file), empty
+    z = dict(np.load(chunks / "chunk_00002.npz"))
+    z["values"] = z["values"] + 1.0
+    flipped = bytearray(raw[1])
+    flipped[len(flipped) // 2] ^= 0xFF
+    (chunks / "chunk_00000.npz").write_bytes(raw[0][: len(raw[0]) // 2])
+    (chunks / "chunk_00001.npz").write_bytes(bytes(flipped))
+    np.savez(chunks / "chunk_00002.npz", **z)
+    with pytest.warns(StudyWarning) as record:
+        result = run_study(check_study_config(tiny()), out, progress=False)
+    np.testing.assert_array_equal(result.values, reference.values)
+    messages = "\n".join(str(w.message) for w in record)
+    assert "chunk_00000.npz: unreadable" in messages
+    assert "chunk_00001.npz: " in messages
+    assert "chunk_00002.npz: fails its checksum" in messages
+    (chunks / "chunk_00000.npz").write_bytes(b"")
+    with pytest.warns(StudyWarning, match=r"chunk_00000\.npz: unreadable .*set aside as "
+                      r"chunk_00000\.npz\.bad1"):  # fmt: skip
+        result = run_study(check_study_config(tiny()), out, progress=False)
+    np.testing.assert_array_equal(result.values, reference.values)
+    np.testing.assert_array_equal(load_study(out).values, reference.values)
+
+
+# 3. values that passed the checks
+@pytest.mark.parametrize(
+    "change,message",
+    [
+        ({"noise_power": -1.0}, r"\[study\] noise_power must be >= 0, got -1\.0"),
+        ({"noise_power": float("nan")}, r"\[study\] noise_power must be a finite number"),
+        ({"duration": 0.05}, r"\[study\] settle = 0\.1 s must be shorter than duration"),
+        ({"duration": float("inf")}, r"\[study\] duration must be a finite number, got inf"),
+        ({"thresholds": [float("nan")]}, r"\[study\] thresholds\[0\] must be a finite number"),
+        ({"track_after": -5.0}, r"\[study\] track_after must be >= 0, got -5\.0"),
+        ({"seeds": 2.5}, r"\[study\] seeds must be an integer, got 2\.5"),
+        ({"perturbations": [0.1, 0.1]}, r"\[study\] perturbations has repeated values"),
+        ({"scenario": {"t0": 0.5}}, r"scenario 'bump' t0 must be >= 0 and < 0\.4, got 0\.5"),
+        ({"scenario": {"width": -0.1}}, r"scenario 'bump' width must be > 0, got -0\.1"),
+        ({"scenario": {"amplitude": "ten"}}, r"scenario 'bump' amplitude must be a number, "
+                                             r"got 'ten' \(str\)"),
+        ({"scenario": {"joint": 1}}, r"scenario 'bump' joint must be >= 0 and <= 0, got 1"),
+        ({"scenario": {"t0": 0.35}}, r"event at 0\.35 s \+ track_after = 0\.1 s leaves no "
+                                     r"tracking window"),
+        ({"scenario": {"noise_power": -1e-9}}, r"scenario 'bump' noise_power must be >= 0"),
+        ({"gains": {"K": float("inf")}}, r"\[gains\.FO25\] K must be a finite number, got inf"),
+        ({"gains": {"K": [25.0, 30.0]}}, r"\[gains\.FO25\] K has 2 entries but the robot has "
+                                         r"1 joints"),
+    ],
+)  # fmt: skip
+def test_nonsense_config_values_are_refused(change, message, tmp_path, capsys):
+    raw = tiny()
+    if "scenario" in change:
+        raw["scenarios"][0].update(change["scenario"])
+    elif "gains" in change:
+        raw["gains"]["FO25"] = change["gains"]
+    else:
+        raw["study"].update(change)
+    with pytest.raises(StudyConfigError, match=message) as err:
+        check_study_config(raw, "cfg.toml")
+    assert one_line(err).startswith("cfg.toml: ")
+    if "nan" in message or "inf" in message or "ten" in message:  # through the command line
+        path = tmp_path / "cfg.toml"
+        path.write_text(toml_text(raw))
+        rc, err = cli_run(["study", path, "--out", tmp_path / "out"], capsys)
+        assert rc == 2 and len(err) == 1 and str(path) in err[0], err
+        assert not (tmp_path / "out").exists()
+
+
+# poor messages: --out, manifest, sel
+def test_out_folder_problems_and_corrupt_manifest(whole, tmp_path, capsys):
+    path = tmp_path / "cfg.toml"
+    path.write_text(toml_text(tiny()))
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    rc, err = cli_run(["study", path, "--out", afile], capsys)
+    assert rc == 2 and err == [f"momobs study: error: --out {afile} is a file, not a folder; "
+                               "choose a folder path"]  # fmt: skip
+    rc, err = cli_run(["study", path, "--out", "/sys/momobs_unwritable"], capsys)
+    assert rc == 2 and len(err) == 1, err
+    assert "cannot write to --out /sys/momobs_unwritable (" in err[0]
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "manifest.json").write_text('{"format": "momobs-study/1", ')
+    rc, err = cli_run(["study", path, "--out", bad], capsys)
+    assert rc == 2 and len(err) == 1 and f"{bad / 'manifest.json'} is corrupt" in err[0], err
+    with pytest.raises(StudyConfigError, match=r"manifest\.json is corrupt"):
+        load_study(bad)
+    with pytest.raises(FileNotFoundError, match=r"no study in .* run momobs study first"):
+        load_study(tmp_path / "nowhere")
+    result = whole[0]
+    with pytest.raises(
+        KeyError,
+        match=r"sel: no dimension \['gainset'\]; the dimensions are "
+        r"\['gain_set', 'seed', 'scenario', 'perturbation', 'joint', 'metric'\]",
+    ):
+        result.sel(gainset="FO25")  # fmt: skip
+
+
+# gain sets from momobs tune's gains.json
+def tune_file(path: Path, **change) -> Path:
+    data = {"observer": "SOSML", "joints": 1, "S1": [30.3], "T1": [6.4], "S2": [11.1],
+            "T2": [3.3], "first_order": {"K_after": [115.0]}, **change}  # fmt: skip
+    path.write_text(json.dumps(data))
+    return path
+
+
+def test_gain_set_from_a_tune_file(tmp_path):
+    folder = tmp_path / "cfgs"
+    folder.mkdir()
+    tune_file(folder / "gains.json")
+    raw = tiny()
+    raw["gains"] = {"tuned": {"file": "gains.json"}, "tunedFO": {"file": "gains.json",
+                                                                "observer": "FO"}}  # fmt: skip
+    cfg = check_study_config(raw, "cfg.toml", base=folder)
+    assert cfg["gains"]["tuned"] == mo.SOSMLGains(*(np.array([x]) for x in (30.3, 6.4, 11.1,
+                                                                              3.3)))  # fmt: skip
+    np.testing.assert_array_equal(cfg["gains"]["tunedFO"].K, [115.0])
+    simple = tiny()
+    simple["gains"] = {"tuned": "gains.json"}  # [gains] tuned = "gains.json"
+    assert check_study_config(simple, "c", base=folder)["gains"]["tuned"].S1 == 30.3
+    h = config_hash(cfg)
+    tune_file(folder / "gains.json", S1=[31.0])  # a changed file is another study
+    assert config_hash(check_study_config(raw, "cfg.toml", base=folder)) != h
+    cases = {
+        "nope.json": r"file '.*nope\.json' does not exist; run momobs tune first",
+        "text.json": r"text\.json: not valid JSON",
+        "joints.json": r"joints\.json: tuned for 7 joints, but the study's robot has 1",
+        "lengths.json": r"lengths\.json: gains for \[1, 7\] joints, but the study's robot",
+        "nan.json": r"nan\.json: SOSML S1 must be a finite number, got nan",
+        "neg.json": r"neg\.json: SOSML T2 must be > 0, got -3\.3",
+        "other.json": r"other\.json: not a gains\.json of momobs tune",
+    }
+    (folder / "text.json").write_text("{not json")
+    tune_file(folder / "joints.json", joints=7, **{k: [1.0] * 7 for k in ("S1", "T1", "S2", "T2")})
+    tune_file(folder / "lengths.json", S1=[1.0] * 7)
+    (folder / "nan.json").write_text(
+        json.dumps(
+            {"observer": "SOSML", "S1": [float("nan")], "T1": [1.0], "S2": [1.0], "T2": [1.0]}
+        )
+    )
+    tune_file(folder / "neg.json", T2=[-3.3])
+    (folder / "other.json").write_text(json.dumps({"gains": 1}))
+    for name, message in cases.items():
+        raw["gains"] = {"tuned": {"file": name}}
+        with pytest.raises(StudyConfigError, match=message) as err:
+            check_study_config(raw, "cfg.toml", base=folder)
+        one_line(err)
+
+
+# concurrency
+def test_a_dead_process_lock_does_not_block(whole, tmp_path):
+    """A lock file left by a killed process holds no flock: the chunk is computed."""
+    out = tmp_path / "s"
+    run_study(check_study_config(tiny()), out, progress=False, stop_after=0)
+    (out / "chunks" / "chunk_00000.lock").write_text("999999 somehost\n")
+    seen = {}
+    result = run_study(check_study_config(tiny()), out, progress=False, on_chunk=seen.__setitem__)
+    assert seen == {0: "computed", 1: "computed", 2: "computed"}
+    np.testing.assert_array_equal(result.values, whole[0].values)
+
+
+def test_two_processes_share_one_folder(whole, tmp_path):
+    """Two `momobs study` on one --out at once: both end rc 0 with the uninterrupted
+    results, and every chunk is computed once, by one of them."""
+    path = tmp_path / "cfg.toml"
+    path.write_text(toml_text(tiny()))
+    out = tmp_path / "shared"
+    root = Path(__file__).resolve().parents[1]
+    env = dict(os.environ, PYTHONPATH=str(root))
+    cmd = [sys.executable, "-m", "momobs_jax.cli", "study", str(path), "--out", str(out),
+           "--quiet"]  # fmt: skip
+    procs = [subprocess.Popen(cmd, env=env, cwd=root, stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True) for _ in range(2)]  # fmt: skip
+    outs = [p.communicate(timeout=600) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], outs
+    computed = [int(o.split("(")[-1].split(" of ")[0]) for o, _ in outs]
+    assert sum(computed) == 3, outs  # 3 chunks, each computed once
+    np.testing.assert_array_equal(load_study(out).values, whole[0].values)
