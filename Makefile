@@ -5,13 +5,17 @@ BIN    := $(VENV)/bin
 # MJX on the CPU needs this flag (jax 0.10.2: 20-100x faster rollouts, same results);
 # it is set where processes start, never inside the library.
 export XLA_FLAGS ?= --xla_cpu_use_fusion_emitters=false
+# pytest workers for `make test` (pytest-xdist); `make test PYTEST_WORKERS=0` runs in-process.
+PYTEST_WORKERS ?= 2
+WHEEL_DIR := build/wheel-check
 
-.PHONY: demo test lint venv bench notebooks clean
+.PHONY: demo test test-fast lint typecheck venv constraints wheel-check bench notebooks clean
 
-$(BIN)/.installed: pyproject.toml
+# Ranges in pyproject.toml, exact tested versions in constraints.txt (`make constraints`).
+$(BIN)/.installed: pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
-	$(BIN)/python -m pip install -q -e ".[test]"
+	$(BIN)/python -m pip install -q -c constraints.txt -e ".[test]"
 	touch $@
 
 venv: $(BIN)/.installed
@@ -20,15 +24,39 @@ demo: $(BIN)/.installed
 	$(BIN)/momobs demo --out out
 
 lint: $(BIN)/.installed
-	$(BIN)/ruff check momobs_jax tuning tests benchmarks
-	$(BIN)/ruff format --check momobs_jax tuning tests benchmarks
+	$(BIN)/ruff check momobs_jax tuning tests benchmarks .ci
+	$(BIN)/ruff format --check momobs_jax tuning tests benchmarks .ci
 
-test: lint
-	$(BIN)/python -m pytest -q
+# mypy in its default mode over momobs_jax and tuning ([tool.mypy] in pyproject.toml).
+typecheck: $(BIN)/.installed
+	$(BIN)/mypy
+
+# Everything (CI): lint, types, the whole suite over $(PYTEST_WORKERS) worker processes.
+test: lint typecheck
+	$(BIN)/python -m pytest -q -n $(PYTEST_WORKERS) --durations=15
+
+# The edit loop: every test not marked slow (the notebooks, the demo and CLI runs, the long
+# MJX rollouts and studies), in one process.
+test-fast: $(BIN)/.installed
+	$(BIN)/python -m pytest -q -m "not slow"
+
+# Rewrites constraints.txt from what the venv has installed (after an upgrade that passes).
+constraints: $(BIN)/.installed
+	$(BIN)/python .ci/constraints.py > constraints.txt
+
+# Builds the sdist and, from it, the wheel (`python -m build`), installs the wheel with the
+# constraints into a fresh venv and runs it from outside the source tree.
+wheel-check: $(BIN)/.installed
+	rm -rf $(WHEEL_DIR)
+	$(BIN)/python -m build --outdir $(WHEEL_DIR)/dist .
+	$(PYTHON) -m venv $(WHEEL_DIR)/venv
+	$(WHEEL_DIR)/venv/bin/python -m pip install -q --upgrade pip
+	$(WHEEL_DIR)/venv/bin/python -m pip install -q -c constraints.txt $(WHEEL_DIR)/dist/*.whl
+	cd $(WHEEL_DIR) && venv/bin/python $(CURDIR)/.ci/wheel_smoke.py && venv/bin/momobs --help
 
 # Every notebook at full size, executed and rendered (executed .ipynb + HTML) into out/notebooks/.
 notebooks: $(BIN)/.installed
-	$(BIN)/python -m pip install -q -e ".[test,notebooks]"
+	$(BIN)/python -m pip install -q -c constraints.txt -e ".[test,notebooks]"
 	$(BIN)/python -m ipykernel install --user --name momobs-jax >/dev/null
 	mkdir -p out/notebooks
 	for nb in notebooks/*.py; do \
@@ -55,4 +83,4 @@ bench: $(BIN)/.installed
 	$(BIN)/python benchmarks/tuning_step.py --seeds 8 --starts 4 --out out/bench/tuning_step.md
 
 clean:
-	rm -rf $(VENV) out .pytest_cache
+	rm -rf $(VENV) out .pytest_cache .mypy_cache $(WHEEL_DIR)

@@ -1,12 +1,26 @@
 """Test configuration.
 
-MJX on the CPU needs ``--xla_cpu_use_fusion_emitters=false`` (NOTES.md); it must be set
-before JAX starts its backend, so it is set here, at collection, not in the library.
+MJX on the CPU needs ``--xla_cpu_use_fusion_emitters=false`` with jaxlib 0.10 (20-100x faster
+rollouts, same results; docs/environment.md); it must be set before JAX starts its backend,
+so it is set here, at collection, not in the library. Newer jaxlibs (the GPU image's 0.11)
+do not know the flag and would refuse to start with it, so it is set for jaxlib < 0.11 only.
 """
 
+import importlib.metadata
 import os
 
-if "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
+
+def _jaxlib_older_than(major: int, minor: int) -> bool:
+    try:
+        version = importlib.metadata.version("jaxlib").split(".")
+    except importlib.metadata.PackageNotFoundError:
+        return False
+    return (int(version[0]), int(version[1])) < (major, minor)
+
+
+if _jaxlib_older_than(0, 11) and "xla_cpu_use_fusion_emitters" not in os.environ.get(
+    "XLA_FLAGS", ""
+):
     os.environ["XLA_FLAGS"] = (
         os.environ.get("XLA_FLAGS", "") + " --xla_cpu_use_fusion_emitters=false"
     ).strip()

@@ -1,0 +1,53 @@
+"""`make wheel-check`'s smoke test, run by the venv the wheel was installed into, from outside
+the source tree: the package and its data files come from the wheel, the observers run, the
+bundled arm loads, and the `tune` command is registered through its entry point."""
+
+import importlib.metadata
+import importlib.resources
+import os
+import sys
+from pathlib import Path
+
+import jax.numpy as jnp
+
+import momobs_jax as mo
+
+where = Path(mo.__file__).resolve()
+site = Path(sys.prefix).resolve()
+assert site in where.parents and "site-packages" in where.parts, f"not the wheel's: {where}"
+
+data = importlib.resources.files("momobs_jax")
+assert (data / "models" / "arm7.xml").is_file()
+assert (data / "studies" / "demo.toml").is_file()
+
+
+def tuning_configs():
+    """The bundled tuning configs: in `tuning` today, perhaps `momobs_jax.tuning` later."""
+    for package in ("tuning", "momobs_jax.tuning"):
+        try:
+            folder = importlib.resources.files(package) / "configs"
+        except ModuleNotFoundError:
+            continue
+        if folder.is_dir():
+            yield from (p.name for p in folder.iterdir() if p.name.endswith(".toml"))
+
+
+assert any(tuning_configs()), "no tuning configs in the wheel"
+commands = {e.name for e in importlib.metadata.entry_points(group="momobs.commands")}
+assert "tune" in commands, commands
+
+robot = mo.point_mass(1.0)
+n, dt = 1000, 1e-3
+tau_ext = jnp.where(jnp.arange(n) * dt >= 0.1, 20.0, 0.0)[:, None]
+qd = jnp.cumsum(tau_ext, axis=0) * dt - tau_ext * dt
+inputs = robot.observer_input(jnp.zeros_like(qd), qd, jnp.zeros_like(qd))
+est = mo.observe(mo.SOSMLGains(S1=80.0, T1=17.9, S2=1600.0, T2=80.0), inputs, dt)
+assert abs(float(est.tau_ext[500, 0]) - 20.0) < 0.2, float(est.tau_ext[500, 0])
+
+arm = mo.load_robot("arm7")
+assert arm.nv == 7
+print(
+    f"wheel OK: momobs-jax {importlib.metadata.version('momobs-jax')} from {where.parent}, "
+    f"jax {importlib.metadata.version('jax')}, mujoco {importlib.metadata.version('mujoco')}, "
+    f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}"
+)
