@@ -669,14 +669,16 @@ def _read_chunk(path: Path, c: int, seeds: np.ndarray, shape: tuple, study_hash:
     return got["values"], None
 
 
-def _set_aside(path: Path, why: str) -> None:
-    """Rename a bad chunk (never delete it) and say so."""
+def set_aside(path: Path, why: str, then: str = "recomputing it", category=None) -> Path:
+    """Rename a bad file to ``NAME.bad`` (``.bad1``, ... if taken; never delete it) and warn,
+    naming it and why."""
     k = 0
     while (bad := path.with_name(f"{path.name}.bad{k or ''}")).exists():
         k += 1
     os.replace(path, bad)
-    warnings.warn(f"{path}: {why}; set aside as {bad.name}, recomputing it", StudyWarning,
+    warnings.warn(f"{path}: {why}; set aside as {bad.name}, {then}", category or StudyWarning,
                   stacklevel=3)  # fmt: skip
+    return bad
 
 
 def _claim(lock: Path):
@@ -781,7 +783,7 @@ def run_study(
         _, _, seeds, shape = expected(c)
         values, why = _read_chunk(path, c, seeds, shape, study_hash)
         if why is not None:
-            _set_aside(path, why)
+            set_aside(path, why)
         return values
 
     parts, done = {}, 0

@@ -468,3 +468,115 @@ def test_two_processes_share_one_folder(whole, tmp_path):
     computed = [int(o.split("(")[-1].split(" of ")[0]) for o, _ in outs]
     assert sum(computed) == 3, outs  # 3 chunks, each computed once
     np.testing.assert_array_equal(load_study(out).values, whole[0].values)
+
+
+# --- 4. momobs tune -----------------------------------------------------------------------
+TUNE = ('[problem]\nrobot = "point_mass"\nduration = 1.0\nseeds = 1\nscenarios = 1\n'
+        "lipschitz = 10.0\n[observer]\nsafety = [1.3]\ncompare_fo = false\n"
+        "[optimizer]\nsteps = 20\n")  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    "extra,message",
+    [
+        ("noise_power = -1.0", r"\[problem\] noise_power must be >= 0, got -1\.0"),
+        ("noise_power = nan", r"\[problem\] noise_power must be a finite number, got nan"),
+        ("settle = 1.5", r"\[problem\] settle must be >= 0 and < 1, got 1\.5"),
+        ("mass = -1.0", r"\[problem\] mass must be > 0, got -1\.0"),
+        ("duration = -1.0", r"\[problem\] duration must be > 0, got -1\.0"),
+    ],
+)
+def test_tune_nonsense_is_refused_before_out_exists(extra, message, tmp_path, capsys):
+    text = TUNE.replace("[problem]\n", f"[problem]\n{extra}\n")
+    if extra.startswith("duration"):
+        text = text.replace("duration = 1.0\n", "")
+    cfg = tmp_path / "t.toml"
+    cfg.write_text(text)
+    rc, err = cli_run(["tune", cfg, "--out", tmp_path / "out"], capsys)
+    assert rc == 2 and len(err) == 1 and re.search(message, err[0]) and str(cfg) in err[0], err
+    assert not (tmp_path / "out").exists()
+
+
+def test_tune_refuses_a_study_folder_a_file_and_a_full_folder(whole, tmp_path, capsys):
+    cfg = tmp_path / "t.toml"
+    cfg.write_text(TUNE)
+    study = whole[1]
+    before = {p: p.read_bytes() for p in study.rglob("*") if p.is_file()}
+    rc, err = cli_run(["tune", cfg, "--out", study], capsys)
+    assert rc == 2 and err == [f"momobs tune: error: {study} holds a study (manifest.json); "
+                               "choose another --out folder"]  # fmt: skip
+    assert {p: p.read_bytes() for p in study.rglob("*") if p.is_file()} == before
+    rc, err = cli_run(["tune", cfg, "--out", cfg], capsys)
+    assert rc == 2 and "is a file, not a folder" in err[0]
+    full = tmp_path / "full"
+    full.mkdir()
+    (full / "notes.txt").write_text("mine")
+    rc, err = cli_run(["tune", cfg, "--out", full], capsys)
+    assert rc == 2 and "is not empty and holds no tuning run" in err[0]
+
+
+def test_tune_non_finite_results_are_not_written(tmp_path):
+    from tuning.cli import _check_result
+    from tuning.config import ConfigError
+
+    class Fake:
+        gains = mo.SOSMLGains(*(np.array([1.0]),) * 3, np.array([np.nan]))
+        metrics_after = metrics_before = {"loss": 1.0}
+
+    with pytest.raises(ConfigError, match=r"gains \['T2'\].*nothing written to .*gains\.json"):
+        _check_result("SOSML", Fake, tmp_path)
+    Fake.gains = mo.SOSMLGains(*(np.array([1.0]),) * 4)
+    Fake.metrics_after = {"loss": float("nan")}
+    with pytest.raises(ConfigError, match=r"losses \[nan, 1\.0\]"):
+        _check_result("SOSML", Fake, tmp_path)
+
+
+@pytest.fixture(scope="module")
+def tune_problem():
+    from tuning.problems import point_mass_problem
+
+    return point_mass_problem(seeds=1, scenarios=1, lipschitz=10.0, duration=1.0)
+
+
+def test_tune_killed_resumes_bit_identical(tune_problem, tmp_path):
+    """A tune stopped after 10 of 20 steps (its checkpoint written) and run again ends with
+    the gains, history and losses of an uninterrupted run; a corrupt or foreign checkpoint
+    is named, set aside and the run starts over."""
+    from tuning.optimize import tune
+
+    p = tune_problem
+    starts = [mo.PAPER_GAINS[1]["SOSML"], mo.min_feasible_gains(p.delta, 1.3)]
+    kw = dict(steps=20, progress=False, smoothing=1e-4)
+    whole = tune(starts, p.batch, p.dt, p.delta, **kw)
+    ck = tmp_path / "checkpoint.npz"
+    assert tune(starts, p.batch, p.dt, p.delta, checkpoint=ck, stop_after=13, **kw) is None
+    assert ck.is_file()
+    resumed = tune(starts, p.batch, p.dt, p.delta, checkpoint=ck, **kw)
+    for a, b in zip(resumed.gains, whole.gains, strict=True):
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(resumed.loss_history, whole.loss_history)
+    assert resumed.metrics_after == whole.metrics_after and resumed.steps == whole.steps
+    ck.write_bytes(ck.read_bytes()[:100])  # truncated
+    with pytest.warns(UserWarning, match=r"checkpoint\.npz: unreadable .*set aside as "
+                      r"checkpoint\.npz\.bad, starting over"):  # fmt: skip
+        again = tune(starts, p.batch, p.dt, p.delta, checkpoint=ck, **kw)
+    np.testing.assert_array_equal(again.loss_history, whole.loss_history)
+    with pytest.warns(UserWarning, match="belongs to another tuning run.*checkpoint.npz.bad1"):
+        tune(starts[:1], p.batch, p.dt, p.delta, checkpoint=ck, stop_after=0, **kw)
+    assert (tmp_path / "checkpoint.npz.bad").is_file()  # the first one kept
+
+
+def test_tune_out_folder_resumes_only_its_own_run(tmp_path):
+    from tuning.cli import prepare_out
+    from tuning.config import ConfigError, validate
+
+    out = tmp_path / "t"
+    cfg = validate({"problem": {"seeds": 1}})
+    prepare_out(out, cfg)
+    (out / "checkpoint_SOSML.npz").write_bytes(b"x")
+    prepare_out(out, cfg)  # the same run: accepted (it resumes from its checkpoints)
+    with pytest.raises(ConfigError, match=r"holds another tuning run .*nothing was touched"):
+        prepare_out(out, validate({"problem": {"seeds": 2}}))
+    (out / "tune.json").write_text("{")
+    with pytest.raises(ConfigError, match=r"tune\.json is corrupt"):
+        prepare_out(out, cfg)

@@ -4,7 +4,9 @@ through the ``momobs.commands`` entry point, so the library never imports this p
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -24,15 +26,61 @@ def _lists(tree) -> dict:
     }
 
 
+FORMAT = "momobs-tune/1"
+
+
+def _config_hash(cfg: dict) -> str:
+    return hashlib.sha256(json.dumps(cfg, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def prepare_out(out: Path, cfg: dict) -> None:
+    """Check ``--out`` before any compute and create it: new or empty, or holding this
+    same tuning run (``tune.json`` with this config's hash: it resumes from its
+    checkpoints). Refuses a file, a study folder, any other folder with files in it."""
+    from tuning.config import ConfigError
+
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out} is a file, not a folder; choose a folder path")
+    manifest = out / "tune.json"
+    this = {"format": FORMAT, "config_hash": _config_hash(cfg), "config": cfg}
+    if manifest.is_file():
+        try:
+            old = json.loads(manifest.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as err:
+            raise ConfigError(f"{manifest} is corrupt ({err}); choose another --out") from None
+        if not isinstance(old, dict) or old.get("config_hash") != this["config_hash"]:
+            raise ConfigError(
+                f"{out} holds another tuning run (config {old.get('config_hash')}, this one "
+                f"{this['config_hash']}); choose another --out folder (nothing was touched)"
+            )
+        return
+    if (out / "manifest.json").is_file():
+        raise ConfigError(f"{out} holds a study (manifest.json); choose another --out folder")
+    if out.exists() and any(out.iterdir()):
+        raise ConfigError(
+            f"{out} is not empty and holds no tuning run; choose an empty or new --out folder"
+        )
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        _write_json(manifest, this)
+    except OSError as err:
+        raise ConfigError(
+            f"cannot write to --out {out} ({err.strerror or err}); choose a writable folder"
+        ) from None
+
+
+def _write_json(path: Path, data) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(data, indent=2, allow_nan=False) + "\n")
+    tmp.replace(path)
+
+
 def run(args: argparse.Namespace) -> int:
     from tuning.config import load_config
 
     cfg = load_config(args.config)  # fails before any compute
-    out = args.out
-    if out.exists() and not out.is_dir():
-        raise SystemExit(f"--out {out} exists and is not a folder; choose another path")
-    out.mkdir(parents=True, exist_ok=True)
-    return tune_from_config(cfg, out, progress=not args.quiet)
+    prepare_out(args.out, cfg)  # so does a bad --out; nothing is created before
+    return tune_from_config(cfg, args.out, progress=not args.quiet)
 
 
 def build_problem(cfg):
@@ -44,10 +92,36 @@ def build_problem(cfg):
     return point_mass_problem(**kwargs) if robot == "point_mass" else arm7_problem(**kwargs)
 
 
+def _finite_or_none(x):
+    """Metrics for JSON: non-finite numbers (a missed detection's inf) become null."""
+    if isinstance(x, dict):
+        return {k: _finite_or_none(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [_finite_or_none(v) for v in x]
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
+def _check_result(kind: str, result, out: Path) -> None:
+    """Refuse to write gains that are not finite and > 0, or a loss that is not finite."""
+    from tuning.config import ConfigError
+
+    gains = _lists(result.gains)
+    losses = [result.metrics_after["loss"], result.metrics_before["loss"]]
+    bad = [k for k, v in gains.items() if not all(math.isfinite(x) and x > 0 for x in v)]
+    if bad or not all(math.isfinite(x) for x in losses):
+        raise ConfigError(
+            f"tuning {kind} gave non-finite or non-positive results (gains {bad}, losses "
+            f"{losses}); nothing written to {out / 'gains.json'}: check the config's values"
+        )
+
+
 def tune_from_config(cfg: dict, out: Path, progress: bool = True) -> int:
     import jax.numpy as jnp
 
     import momobs_jax as mo
+    from momobs_jax._stability import warn_unstable
     from momobs_jax.plots import plot_loss_history
     from tuning.loss import LossWeights
     from tuning.optimize import tune
@@ -75,7 +149,11 @@ def tune_from_config(cfg: dict, out: Path, progress: bool = True) -> int:
         smoothing=opt["smoothing"],
         progress=progress,
     )
-    result = tune(starts, problem.batch, problem.dt, delta, **kw)
+    for g in starts:  # eager checks before anything is traced
+        warn_unstable(g, problem.dt)
+    checkpoint = out / f"checkpoint_{kind}.npz"
+    result = tune(starts, problem.batch, problem.dt, delta, checkpoint=checkpoint, **kw)
+    _check_result(kind, result, out)
     summary = {
         "observer": kind,
         "problem": problem.description,
@@ -103,7 +181,9 @@ def tune_from_config(cfg: dict, out: Path, progress: bool = True) -> int:
     }
     curves = {kind: result.loss_history}
     if cfg["observer"]["compare_fo"] and kind != "FO":
-        fo = tune([mo.PAPER_GAINS[1]["FO"]], problem.batch, problem.dt, delta, **kw)
+        fo = tune([mo.PAPER_GAINS[1]["FO"]], problem.batch, problem.dt, delta,
+                  checkpoint=out / "checkpoint_FO.npz", **kw)  # fmt: skip
+        _check_result("FO", fo, out)
         summary["first_order"] = {
             "K_before": 25.0,
             "K_after": _lists(fo.gains)["K"],
@@ -112,7 +192,7 @@ def tune_from_config(cfg: dict, out: Path, progress: bool = True) -> int:
             "metrics_after": fo.metrics_after,
         }
         curves["FO"] = fo.loss_history
-    (out / "gains.json").write_text(json.dumps(summary, indent=2) + "\n")
+    _write_json(out / "gains.json", _finite_or_none(summary))
     plot_loss_history(curves, out / "loss.png")
     before, after = summary["loss_before"], summary["loss_after"]
     print(

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import inspect
 from pathlib import Path
 
+from momobs_jax._checks import check_number
 from momobs_jax._toml import read_toml
 
 _NUMBER = (int, float)
@@ -54,8 +56,34 @@ ROBOT_KEYS = {
 }  # fmt: skip
 
 
+#: ranges of the numbers (check_number's keywords); "time": within [0, duration)
+RANGES = {
+    "problem": {
+        "mass": {"low": 0, "low_open": True}, "duration": {"low": 0, "low_open": True},
+        "lipschitz": {"low": 0, "low_open": True}, "noise_power": {"low": 0},
+        "seeds": {"low": 1}, "scenarios": {"low": 1}, "settle": "time", "bumps": {"low": 1},
+        "impact_time": "time", "impact_peak": {}, "impact_duration": {"low": 0, "low_open": True},
+        "contact_move_start": "time", "inertia_error": {"low": 0, "high": 0.5, "high_open": True},
+        "seed": {"low": 0},
+    },
+    "loss": {"noise_weight": {"low": 0}, "delay_weight": {"low": 0},
+             "threshold": {"low": 0, "low_open": True}},
+    "optimizer": {"steps": {"low": 1}, "learning_rate": {"low": 0, "low_open": True},
+                  "patience": {"low": 1}, "smoothing": {"low": 0, "low_open": True}},
+    "delta": {"d1": {"low": 0}, "d3": {"low": 0}, "d4": {"low": 0}},
+}  # fmt: skip
+
+
 class ConfigError(ValueError):
     """A bad configuration; the message names the file, the key and the fix."""
+
+
+def _default_duration(robot: str) -> float:
+    """The problem builder's own default (read from its signature, not repeated here)."""
+    from tuning.problems import arm7_problem, point_mass_problem
+
+    builder = point_mass_problem if robot == "point_mass" else arm7_problem
+    return inspect.signature(builder).parameters["duration"].default
 
 
 def load_config(path: str | Path) -> dict:
@@ -111,15 +139,33 @@ def validate(raw: dict, where: str = "config") -> dict:
     if kind not in ("SOSML", "SOSM", "FO"):
         raise ConfigError(f"{where}: [observer] kind must be SOSML, SOSM or FO, got '{kind}'")
     safety = out["observer"]["safety"]
-    if not all(isinstance(s, _NUMBER) and s > 1 for s in safety):
+    if not safety or not all(isinstance(x, _NUMBER) and not isinstance(x, bool) for x in safety):
         raise ConfigError(
             f"{where}: [observer] safety must be a list of numbers > 1, got {safety!r}"
         )
-    for key in ("seeds", "scenarios", "steps", "patience"):
-        section = "optimizer" if key in ("steps", "patience") else "problem"
-        if out[section][key] < 1:
-            raise ConfigError(f"{where}: [{section}] {key} must be >= 1, got {out[section][key]}")
-    for key in ("learning_rate", "smoothing"):
-        if not out["optimizer"][key] > 0:
-            raise ConfigError(f"{where}: [optimizer] {key} must be > 0")
+    for i, x in enumerate(safety):
+        check_number(f"{where}: [observer] safety[{i}]", x, low=1, low_open=True,
+                     error=ConfigError)  # fmt: skip
+    duration = out["problem"]["duration"]
+    if duration is None:
+        duration = _default_duration(robot)
+    for section, ranges in RANGES.items():
+        for key, limits in ranges.items():
+            value = out[section][key]
+            if value is None or (section == "problem" and key not in ROBOT_KEYS[robot]):
+                continue
+            if limits == "time":
+                limits = {"low": 0, "high": duration, "high_open": True}
+            integer = isinstance(SCHEMA[section][key][1], int) and section != "delta"
+            check_number(f"{where}: [{section}] {key}", value, integer=integer,
+                         error=ConfigError, **limits)  # fmt: skip
+            if key == "settle":  # (also inside [0, duration) above)
+                limits = {}
+    if robot == "arm7":
+        p = out["problem"]
+        if p["impact_time"] + p["impact_duration"] >= duration:
+            raise ConfigError(
+                f"{where}: [problem] impact_time + impact_duration must end before duration "
+                f"= {duration:g} s"
+            )
     return out

@@ -3,7 +3,11 @@ initial parameters), early stopping, a progress bar, and a result that keeps eve
 
 from __future__ import annotations
 
+import hashlib
+import os
 import time
+import zipfile
+from pathlib import Path
 from typing import NamedTuple
 
 import jax
@@ -13,6 +17,7 @@ import optax
 from tqdm.auto import tqdm
 
 import momobs_jax as mo
+from momobs_jax._study import set_aside
 from tuning.loss import DEFAULT_WEIGHTS, Batch, LossWeights, evaluate, loss
 from tuning.parametrize import from_gains, to_gains
 
@@ -57,6 +62,65 @@ def _select(mask, new, old):
     )
 
 
+class _Loop(NamedTuple):
+    """Everything the optimiser loop carries from one step to the next (a checkpoint)."""
+
+    params: object
+    state: object
+    history: list
+    best: float
+    since: int
+    taken: int
+    best_exact: np.ndarray
+    best_params: object
+    finished: bool
+
+
+def _identity(params0, batch, *settings) -> str:
+    """What a checkpoint must match to be resumed: the starts, the batch, the settings."""
+    h = hashlib.sha256(repr(settings).encode())
+    for leaf in jax.tree.leaves((params0, batch)):
+        h.update(np.ascontiguousarray(leaf).tobytes())
+    return h.hexdigest()
+
+
+def _save_checkpoint(path: Path, identity: str, loop: _Loop) -> None:
+    leaves = jax.tree.leaves((loop.params, loop.state, loop.best_params))
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "wb") as f:
+        np.savez(f, identity=identity, history=np.asarray(loop.history).reshape(loop.taken, -1),
+                 best=loop.best, since=loop.since, taken=loop.taken, best_exact=loop.best_exact,
+                 finished=loop.finished, **{f"leaf{i}": np.asarray(x) for i, x in
+                                           enumerate(leaves)})  # fmt: skip
+    os.replace(tmp, path)
+
+
+def _load_checkpoint(path: Path, identity: str, fresh: _Loop) -> _Loop:
+    """The loop state saved in ``path``, or ``fresh`` (the file set aside if it is bad)."""
+    if not path.is_file():
+        return fresh
+    template = (fresh.params, fresh.state, fresh.best_params)
+    leaves, treedef = jax.tree.flatten(template)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            if str(z["identity"]) != identity:
+                why = "belongs to another tuning run (other config, starts or settings)"
+            else:
+                why = None
+                saved = [jnp.asarray(z[f"leaf{i}"], x.dtype) for i, x in enumerate(leaves)]
+                params, state, best_params = jax.tree.unflatten(treedef, saved)
+                taken = int(z["taken"])
+                loop = _Loop(params, state, list(z["history"]), float(z["best"]),
+                             int(z["since"]), taken, z["best_exact"], best_params,
+                             bool(z["finished"]))  # fmt: skip
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as err:
+        why = f"unreadable ({type(err).__name__}: {err})"
+    if why is None:
+        return loop
+    set_aside(path, why, "starting over", UserWarning)
+    return fresh
+
+
 def make_step(batch: Batch, dt, delta, opt, weights=DEFAULT_WEIGHTS, smoothing=1e-3):
     """The surrogate objective of one start's parameters, and the jitted optimiser step
     ``update(params, state) -> (params, state, losses)`` over a leading axis of starts
@@ -89,7 +153,9 @@ def tune(
     smoothing: float = 1e-3,
     eval_every: int = 10,
     progress: bool = True,
-) -> TuneResult:
+    checkpoint: str | Path | None = None,
+    stop_after: int | None = None,
+) -> TuneResult | None:
     """Tune gains by gradient descent on the smoothed surrogate, from several starts at once.
 
     Args:
@@ -107,6 +173,11 @@ def tune(
         computed and each start's best iterate on it is kept (the result is the best of
         those, never worse on the exact loss than the projected starts).
       progress: show a progress bar (on a terminal).
+      checkpoint: a ``.npz`` file: the whole loop state is written there (atomically) at
+        every exact evaluation, and a run that finds it (same starts, batch and settings)
+        resumes from it, ending bit-identical to an uninterrupted run. A checkpoint that
+        is unreadable or another run's is renamed ``*.bad`` (with a warning) and ignored.
+      stop_after: return None after this many steps of this call (tests of resumption).
     """
     if not starts:
         raise ValueError("give at least one starting gain set")
@@ -134,12 +205,25 @@ def tune(
     # chattering, so the exact loss decides what is kept
     best_exact, best_params = np.asarray(exact(params0)), params0
     start_losses = best_exact.copy()
-    bar = tqdm(range(steps), desc="tuning", disable=None if progress else True, leave=False)
-    for step in bar:
+    loop = _Loop(params, state, history, best, since, taken, best_exact, best_params, False)
+    identity = _identity(params0, batch, dt, delta, weights, steps, learning_rate, patience, tol,
+                         smoothing, eval_every)  # fmt: skip
+    if checkpoint is not None:
+        loop = _load_checkpoint(Path(checkpoint), identity, loop)
+    params, state, history, best, since, taken, best_exact, best_params, finished = loop
+    history = list(history)
+    bar = tqdm(range(taken, steps), desc="tuning", disable=None if progress else True,
+               leave=False)  # fmt: skip
+    this_call = 0
+    for step in [] if finished else bar:
+        if stop_after is not None and this_call >= stop_after:
+            bar.close()
+            return None
         params, state, values = update(params, state)
         values = np.asarray(values)
         history.append(values)
         taken += 1
+        this_call += 1
         if (step + 1) % eval_every == 0 or step + 1 == steps:
             current_exact = np.asarray(exact(params))
             improved = current_exact < best_exact
@@ -152,7 +236,13 @@ def tune(
         else:
             since += 1
             if since >= patience:
-                break
+                finished = True
+        if checkpoint is not None and (finished or taken % eval_every == 0 or taken == steps):
+            _save_checkpoint(Path(checkpoint), identity, _Loop(
+                params, state, history, best, since, taken, best_exact, best_params,
+                finished or taken == steps))  # fmt: skip
+        if finished:
+            break
     bar.close()
     current_exact = np.asarray(exact(params))  # the last iterate too
     improved = current_exact < best_exact
