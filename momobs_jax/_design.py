@@ -6,6 +6,7 @@ import jax.numpy as jnp
 
 from momobs_jax._checks import check_positive
 from momobs_jax._gains import SOSMGains, SOSMLGains
+from momobs_jax._stability import warn_unstable
 from momobs_jax._theorem1 import Delta, as_delta, bound_S1, bound_S2, bound_T1, bound_T2
 
 
@@ -51,18 +52,30 @@ def paper_heuristic(S, cutoff=None, T_factor: float = 1.6):
     return SOSMLGains(S1=S, T1=T, S2=S2, T2=T2)
 
 
-def min_feasible_gains(delta, safety: float = 1.2, floor: float = 1.0, sosm: bool = False):
+def min_feasible_gains(
+    delta,
+    safety: float = 1.2,
+    floor: float = 1.0,
+    sosm: bool = False,
+    form: str = "consistent",
+    dt: float | None = None,
+):
     """The smallest gains that satisfy Theorem 1 for ``delta``, times ``safety``.
 
     Built in the order ``T1 -> T2 -> S1 -> S2``: each gain is ``safety * max(bound, floor)``
-    with its bound from the printed inequalities given the gains before it (``floor``
-    keeps gains positive where a bound is 0, e.g. for ``delta = 0``).
+    with its bound from the inequalities (in ``form``, the unit-consistent one by default)
+    given the gains before it (``floor`` keeps gains positive where a bound is 0, e.g. for
+    ``delta = 0``).
 
     Args:
       delta: ``(d1, d2, d3, d4)``.
       safety: > 1.
       floor: the smallest value any gain takes, > 0.
       sosm: SOSM gains (needs ``d3 = d4 = 0``).
+      form: ``"consistent"`` or ``"printed"`` (see :func:`momobs_jax.theorem1`).
+      dt: a sample period (s): if given, warn (``DiscretizationWarning``) where explicit Euler
+        at ``dt`` diverges for the gains returned (Theorem 1 is a continuous-time statement,
+        and its ``S2`` bound grows like ``T2^2``).
     """
     if not safety > 1:
         raise ValueError(f"safety must be > 1 (a factor on the lower bounds), got {safety!r}")
@@ -73,8 +86,13 @@ def min_feasible_gains(delta, safety: float = 1.2, floor: float = 1.0, sosm: boo
         if jnp.any(jnp.asarray(d.d3) > 0) or jnp.any(jnp.asarray(d.d4) > 0):
             raise ValueError("the SOSM (no linear terms) needs d3 = d4 = 0; use SOSML gains")
         S = safety * jnp.maximum(bound_S1(T1, jnp.zeros_like(T1), d, sosm=True), floor)
-        return SOSMGains(S=S, T=T1)
-    T2 = safety * jnp.maximum(bound_T2(d), floor)
-    S1 = safety * jnp.maximum(bound_S1(T1, T2, d), floor)
-    S2 = safety * jnp.maximum(bound_S2(T1, T2, S1, d), floor)
-    return SOSMLGains(S1=S1, T1=T1, S2=S2, T2=T2)
+        gains = SOSMGains(S=S, T=T1)
+    else:
+        T2 = safety * jnp.maximum(bound_T2(d), floor)
+        S1 = safety * jnp.maximum(bound_S1(T1, T2, d), floor)
+        S2 = safety * jnp.maximum(bound_S2(T1, T2, S1, d, form=form), floor)
+        gains = SOSMLGains(S1=S1, T1=T1, S2=S2, T2=T2)
+    if dt is not None:
+        check_positive("dt", dt)
+        warn_unstable(gains, dt)
+    return gains

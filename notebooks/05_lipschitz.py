@@ -5,8 +5,10 @@
 # alone) observing a sinusoidal τ_e of slope L, without noise. (b) The empirical convergence
 # region over (T1, S1) and over (T2, S2), from a vmapped Monte Carlo of initial errors
 # (p̃_0, σ_0 − τ_e,0) under a τ_e of slope L, against Theorem 1's sufficient region for the
-# same δ = (0, L, 0, 0). **Claim tested**: 5 (an SOSML tracks a τ_e whose slope stays below
-# what S1 was designed for; above it, it loses it); and how conservative Theorem 1 is.
+# same δ = (0, L, 0, 0): the unit-consistent (corrected) form, the form as printed, and the
+# searched Lyapunov certificate `certify`. **Claim tested**: 5 (an SOSML tracks a τ_e whose
+# slope stays below what S1 was designed for; above it, it loses it); and how conservative
+# Theorem 1 is, and how much of the empirical region a searched certificate recovers.
 
 # %%
 import os
@@ -109,12 +111,15 @@ def converges(g):
 
 
 def region(make):
-    """Empirical (Monte Carlo) and Theorem-1 maps over a grid of two gains."""
+    """Empirical (Monte Carlo, 1 kHz) map over a grid of two gains, and the three sufficient
+    conditions for the same delta: corrected Theorem 1, printed Theorem 1, the certificate."""
     a, b = np.meshgrid(*make.axes, indexing="ij")
     g = make(jnp.asarray(a.ravel()), jnp.asarray(b.ravel()))
     emp = np.asarray(jax.jit(jax.vmap(converges))(g)).reshape(a.shape)
     thm = np.asarray(mo.theorem1(g, delta).ok).reshape(a.shape)
-    return emp, thm
+    printed = np.asarray(mo.theorem1(g, delta, form="printed").ok).reshape(a.shape)
+    cert = mo.certify(jax.tree.map(np.asarray, g), delta).ok.reshape(a.shape)
+    return {"empirical": emp, "corrected": thm, "printed": printed, "certificate": cert}
 
 
 def t1_s1(T1, S1):
@@ -122,6 +127,7 @@ def t1_s1(T1, S1):
 
 
 t1_s1.axes = (np.geomspace(1, 60, NG), np.geomspace(5, 2000, NG))
+t1_s1.labels = ("T1 [N^1/2 s^-1/2]", "S1 [N/s]")
 
 
 def t2_s2(T2, S2):
@@ -129,38 +135,82 @@ def t2_s2(T2, S2):
 
 
 t2_s2.axes = (np.geomspace(1, 150, NG), np.geomspace(10, 3e5, NG))
+t2_s2.labels = ("T2 [1/s]", "S2 [1/s²]")
 maps = {"(T1, S1), T2 = 10, S2 = 400": (t1_s1, region(t1_s1)), "(T2, S2), T1 = 17.9, S1 = 300": (t2_s2, region(t2_s2))}
 
-fig, axes = plt.subplots(1, 2, figsize=(11, 4.4))
-for ax, (name, (make, (emp, thm))) in zip(axes, maps.items(), strict=True):
+fig, axes = plt.subplots(1, 2, figsize=(12, 5))
+for ax, (name, (make, r)) in zip(axes, maps.items(), strict=True):
     xa, ya = make.axes
-    ax.pcolormesh(ya, xa, emp + thm, shading="nearest", cmap="Blues", vmin=0, vmax=2)
-    ax.set(xscale="log", yscale="log", title=f"{name}\nlight: converged, dark: also Theorem 1")
-    ax.set_xlabel("S1" if "T1" in name else "S2")
-    ax.set_ylabel("T1" if "T1" in name else "T2")
-axes[0].plot([80, 20], [17.9, 8.9], "r*", ms=12, label="paper sets 1, 2 (T1, S1)")
-axes[1].plot([1600, 64], [80, 16], "r*", ms=12, label="paper sets 1, 2 (T2, S2)")
-for ax in axes:
-    ax.legend(loc="lower right", fontsize=8)
+    GA, GB = np.meshgrid(xa, ya, indexing="ij")
+    ax.pcolormesh(ya, xa, r["empirical"], shading="nearest", cmap="Blues", vmin=0, vmax=2.5)
+    ax.plot([], [], "s", color="#9ecae1", ms=10, label="converged at 1 kHz (empirical)")
+    ax.plot(GB[r["certificate"]], GA[r["certificate"]], "o", mfc="none", mec="darkorange", ms=9, mew=1.6, label="certify (searched Lyapunov)")
+    ax.plot(GB[r["corrected"]], GA[r["corrected"]], "+", color="k", ms=9, mew=1.6, label="Theorem 1, corrected")
+    ax.plot(GB[r["printed"]], GA[r["printed"]], "x", color="crimson", ms=6, mew=1.2, label="Theorem 1, as printed")
+    ax.set(xscale="log", yscale="log", title=name, xlabel=make.labels[1], ylabel=make.labels[0])
+axes[0].plot([80, 20], [17.9, 8.9], "r*", ms=13, label="paper sets 1, 2")
+axes[1].plot([1600, 64], [80, 16], "r*", ms=13, label="paper sets 1, 2")
+axes[0].legend(loc="lower right", fontsize=7)
+plt.tight_layout()
 plt.show()
 
 # %% [markdown]
 # ## What this notebook found
 
 # %%
-for name, (make, (emp, thm)) in maps.items():
-    certified = (emp & thm).sum()
+def converges_fine(g, dt_fine=1e-5):
+    """The same starts and tau_e, the error dynamics (8) integrated at dt = 1e-5 s: is a
+    point that fails at 1 kHz a discretisation effect (converges here) or not?"""
+    n = int(round(t[-1] / dt_fine)) + 1
+    keep = int(round(0.3 / dt_fine))
+
+    def one(e1, e2):
+        def step(x, k):
+            x1, x2 = x
+            rho2 = -L * jnp.cos(L / A * k * dt_fine)  # -d/dt tau_e
+            dx1 = -g.T1 * jnp.sqrt(jnp.abs(x1)) * jnp.sign(x1) - g.T2 * x1 + x2
+            dx2 = -g.S1 * jnp.sign(x1) - g.S2 * x1 + rho2
+            x = (x1 + dt_fine * dx1, x2 + dt_fine * dx2)
+            return x, jnp.where(k >= n - keep, (jnp.abs(x[0]) < 0.05) & (jnp.abs(x[1]) < 5 * g.S1 * dt_fine + 0.05), True)
+
+        return jnp.all(jax.lax.scan(step, (e1, e2), jnp.arange(n))[1])
+
+    return bool(jnp.all(jax.jit(jax.vmap(one))(x10, x20)))
+
+
+shares = {}
+for name, (make, r) in maps.items():
+    emp = r["empirical"]
     a, b = np.meshgrid(*make.axes, indexing="ij")
-    missed = [(float(x), float(y)) for x, y in zip(a[thm & ~emp], b[thm & ~emp], strict=True)]
-    print(f"{name}: {emp.sum()} of {emp.size} grid points converged empirically; Theorem 1 "
-          f"certifies {thm.sum()}, {certified} of which converged here; it covers "
-          f"{100 * certified / max(emp.sum(), 1):.0f} % of the empirical region.")
-    if missed:
-        print(f"   certified but not converged here (gain pairs): {[tuple(round(v, 1) for v in m) for m in missed]}"
-              " -- the theorem is continuous-time with no horizon; this check samples at 1 kHz for"
-              " 2.5 s, where very large gains are unstable or chatter past the tolerance and small ones are slow")
-paper = {s: bool(mo.theorem1(mo.PAPER_GAINS[s]["SOSML"], delta).ok) for s in (1, 2)}
-print(f"Paper sets inside Theorem 1's region for L = {L:g}: {paper} (both fail the printed (6): S2 < T2^2)")
+    print(f"{name}: {emp.sum()} of {emp.size} grid points converged empirically (1 kHz, 2.5 s).")
+    for key in ("corrected", "printed", "certificate"):
+        c = r[key]
+        shares[name, key] = (emp & c).sum() / max(emp.sum(), 1)
+        print(f"   {key:12s} certifies {c.sum():3d}; covers {100 * shares[name, key]:.0f} % of the empirical region")
+        missed = [(float(x), float(y)) for x, y in zip(a[c & ~emp], b[c & ~emp], strict=True)]
+        if missed and key != "printed":
+            rows = []
+            for x, y in missed:
+                gxy = make(jnp.asarray(x), jnp.asarray(y))
+                t_bound = float(np.max(mo.certify(jax.tree.map(np.asarray, gxy), delta).settling_time(np.asarray(x10), np.asarray(x20))))
+                rows.append((round(x, 1), round(y, 1), converges_fine(gxy), round(t_bound, 2)))
+            print(f"      certified but not converged at 1 kHz: {len(missed)}; (gain pair, converged at dt = 1e-5 s?,"
+                  f" certified settling-time bound over the starts [s]): {rows}")
+            # a failure at 1e-5 s is explained only if the proof allows more time than the 2.2 s window
+            shares[name, key + " unexplained"] = sum(1 for r in rows if not r[2] and r[3] <= t[-1] - 0.3)
+    lost = r["corrected"] & ~r["certificate"]
+    print(f"   corrected-Theorem-1 points the certificate misses: {int(lost.sum())}")
+    assert not lost.any()
+paper = {s: (bool(mo.theorem1(mo.PAPER_GAINS[s]["SOSML"], delta).ok), bool(mo.certify(mo.PAPER_GAINS[s]["SOSML"], delta).ok)) for s in (1, 2)}
+print(f"Paper sets for L = {L:g}, (Theorem 1 corrected, certify): {paper} -- Theorem 1 fails on (4) for both (S2 far below its bound)")
+ratio = min(shares[n, "certificate"] / max(shares[n, "corrected"], 1e-9) for n in maps)
+print(f"The certificate covers {ratio:.1f}x (at least) the corrected theorem's share of the empirical region"
+      f" (at most {min(1 / max(shares[n, 'corrected'], 1e-9) for n in maps):.1f}x is possible: a share cannot pass 100 %).")
+unexplained = {k: v for k, v in shares.items() if "unexplained" in k[1] and v}
+print("Certified points that miss at 1 kHz converge at dt = 1e-5 s (explicit Euler at 1 kHz: instability or chatter"
+      " past the tolerance), or their certified settling time exceeds the 2.2 s the check allows (lightly damped"
+      " S1 >> T1^2: finite but slow); unexplained:", unexplained or "none")
+assert not unexplained
 held = r_sosm.size > 0 and np.all(r_sosm >= 0.5) and np.all(r_sosm <= 4)
 print(f"Claim 5 {'HELD' if held else 'DID NOT HOLD'}: the smallest S1 that tracks a sine of slope L "
       f"is {r_sosm.min():.2f}..{r_sosm.max():.2f} x L for the SOSM and "

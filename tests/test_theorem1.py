@@ -327,3 +327,23 @@ def test_design_heuristics():
     assert float(d.d2) == 15.0
     with pytest.raises(ValueError, match="L must be >= 0"):
         mo.delta_from_lipschitz(-1.0)
+
+
+def test_min_feasible_gains_reports_explicit_euler_instability():
+    """Theorem 1's S2 bound grows like T2^2: with T2 >= 30 at delta2 = 10 the smallest feasible
+    S2 exceeds T2 / dt at 1 kHz, where explicit Euler's linear part diverges (its error map
+    [[1 - dt T2, dt], [-dt S2, 1]] has determinant 1 - dt T2 + dt^2 S2 > 1)."""
+    import warnings
+
+    from momobs_jax._stability import DiscretizationWarning
+
+    g = mo.min_feasible_gains((0, 10.0, 0, 0), 1.05, floor=30.0)
+    det = 1 - 1e-3 * float(g.T2) + 1e-6 * float(g.S2)
+    assert det > 1
+    with pytest.warns(DiscretizationWarning, match="unstable"):
+        mo.min_feasible_gains((0, 10.0, 0, 0), 1.05, floor=30.0, dt=1e-3)
+    small = mo.min_feasible_gains((0, 10.0, 0, 0), 1.05)
+    assert 1 - 1e-3 * float(small.T2) + 1e-6 * float(small.S2) < 1
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        mo.min_feasible_gains((0, 10.0, 0, 0), 1.05, dt=1e-3)

@@ -62,10 +62,24 @@ def _terms(est, batch: Batch, weights: LossWeights):
     return track, noise, delay
 
 
+STABILITY_WEIGHT = 10.0
+
+
+def euler_penalty(gains, dt):
+    """``sum relu(dt S2 / T2 - 0.9)``: explicit Euler of the SOSML's linear part is stable
+    only for ``dt S2 < T2`` (``momobs_jax._stability``); Theorem 1 pushes ``S2`` above a
+    multiple of ``T2^2``, so the tuner is kept inside with a 10 % margin. 0 for other gains."""
+    if not isinstance(gains, mo.SOSMLGains):
+        return 0.0
+    return jnp.sum(jax.nn.relu(dt * gains.S2 / gains.T2 - 0.9))
+
+
 def loss(gains, batch: Batch, dt, weights: LossWeights = DEFAULT_WEIGHTS, smoothing=1e-3):
-    """Scalar loss of one gain set (per-joint gains; summed over joints)."""
+    """Scalar loss of one gain set (per-joint gains; summed over joints), plus
+    ``STABILITY_WEIGHT * euler_penalty``."""
     track, noise, delay = _terms(_estimates(gains, batch, dt, smoothing), batch, weights)
     total = jnp.sum(track + weights.noise * noise + weights.delay * delay)
+    total = total + STABILITY_WEIGHT * euler_penalty(gains, dt)
     # gains that Theorem 1 allows can still be unstable in discrete time (S2 dt^2, T2 dt
     # large): such a rollout overflows; give it a large finite loss (its gradient is
     # zeroed by the optimiser) rather than NaN
@@ -78,6 +92,7 @@ def evaluate(gains, batch: Batch, dt, weights: LossWeights = DEFAULT_WEIGHTS) ->
     est = _estimates(gains, batch, dt, None)
     track, noise, delay = _terms(est, batch, weights)
     total = jnp.sum(track + weights.noise * noise + weights.delay * delay)
+    total = total + STABILITY_WEIGHT * euler_penalty(gains, dt)
     return {
         "loss": float(total),
         "rmse": [float(x) for x in jnp.sqrt(track)],
