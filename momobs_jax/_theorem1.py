@@ -39,9 +39,10 @@ dimensionally consistent under the units above, but ``d2 k2`` is X/s^3 beside ``
 margin of the consistent form is homogeneous under a change of time unit (``k1, k2, d1,
 d3`` divided by ``c``; ``k3, k4, d2, d4`` by ``c^2``) and of the unit of ``p~`` (``k1, d1``
 times ``sqrt a``; ``k3, d2`` times ``a``), so its verdict never depends on the units one
-writes the gains in; the printed form's verdict does (84 of 2,000 random cases flip when
-time is counted in tenths of a second; ``tests/test_theorem1.py``). ``form="printed"``
-evaluates the text as printed, for comparison only.
+writes the gains in; the printed form's verdict does (26 of 10^4 random cases near the
+feasibility boundary flip when time is counted in tenths of a second, 30-45 under random
+rescalings; ``tests/test_theorem1.py``). ``form="printed"`` evaluates the text as printed,
+for comparison only.
 
 **Which inequality binds.** With ``d = 0``: ``p1 - p2 = (k1 / 2)(k3 - k1^2 / 4)``, so the
 conditions need ``S1 > T1^2 / 4`` (``T1 < 2 sqrt S1``); (3) and (7) hold for any positive

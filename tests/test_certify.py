@@ -54,6 +54,7 @@ def _practical_sets(n, seed):
 def test_certifies_every_point_the_corrected_theorem_does_and_more(sample):
     g, d, _, cert, thm = sample
     assert thm.sum() > 50
+    print(f"certified {cert.ok.sum()} of {thm.size}; corrected Theorem 1: {thm.sum()}")
     missed = np.nonzero(thm & ~cert.ok)[0]
     assert missed.size == 0, [(np.asarray(g)[:, i], d[:, i]) for i in missed]
     assert cert.ok.sum() >= 2 * thm.sum(), (cert.ok.sum(), thm.sum())
