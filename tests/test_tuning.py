@@ -24,7 +24,7 @@ def random_delta(rng, shape, linear=True):
 @pytest.mark.parametrize("kind", ["SOSML", "SOSM"])
 def test_every_tuned_gain_satisfies_theorem1(kind, x64):
     """Property: for 20,000 random (delta, parameters) pairs, with parameters far out in
-    every direction, the constructed gains satisfy every printed inequality."""
+    every direction, the constructed gains satisfy every inequality (unit-consistent form)."""
     rng = np.random.default_rng(0)
     shape = (20_000,)
     delta = random_delta(rng, shape, linear=kind == "SOSML")
@@ -155,3 +155,33 @@ def test_momobs_tune_writes_gains_json(tmp_path):
     bad.write_text("[problem]\nrobot = 'arm9'\n")
     assert main(["tune", str(bad), "--out", str(tmp_path / "o2")]) == 2
     assert not (tmp_path / "o2").exists()
+
+
+SHIPPED = sorted(
+    (mo.__path__[0] + "/studies/tuned/" + n)
+    for n in ("point_mass.json", "arm7_contact_impact.json")
+)
+
+
+@pytest.mark.parametrize("path", SHIPPED, ids=lambda p: p.rsplit("/", 1)[-1])
+def test_shipped_tuned_gains_hold_the_corrected_theorem_and_are_euler_stable(path, x64):
+    """The gain sets the project ships (the tuner's own gains.json, as written) satisfy the
+    unit-consistent Theorem 1 for the delta they were tuned for, are certified, and keep
+    explicit Euler's linear part stable at the 1 kHz they run at (det of the error map < 1)."""
+    data = json.loads(open(path).read())
+    assert data["observer"] == "SOSML" and data["theorem1_ok"] is True
+    g = mo.SOSMLGains(*(np.asarray(data[k], dtype=float) for k in ("S1", "T1", "S2", "T2")))
+    delta = tuple(np.asarray(data["delta"][k], dtype=float) for k in ("d1", "d2", "d3", "d4"))
+    assert bool(np.all(mo.theorem1(g, delta).ok))
+    assert bool(np.all(mo.certify(g, delta).ok))
+    dt = 1e-3
+    assert np.all(1 - dt * g.T2 + dt**2 * g.S2 < 1)
+    assert data["loss_after"] < min(data["start_losses"])  # the tuner improved on its starts
+
+
+def test_demo_study_reads_the_shipped_arm7_gains():
+    cfg = mo.load_study_config(mo.__path__[0] + "/studies/demo.toml")
+    data = json.loads(open(mo.__path__[0] + "/studies/tuned/arm7_contact_impact.json").read())
+    tuned = cfg["gains"]["SOSML_tuned"]
+    for k in ("S1", "T1", "S2", "T2"):
+        np.testing.assert_allclose(np.asarray(getattr(tuned, k)), data[k], rtol=1e-12)
