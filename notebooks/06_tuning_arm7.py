@@ -5,7 +5,9 @@
 # (`tuning/`): arm7 at rest hit by a padded impact on link 7, then pressing on a sphere,
 # with the paper's velocity noise. The loss: tracking MSE where tracking is possible, plus
 # the estimate noise in contact-free windows, plus a detection-delay term. Every gain the
-# tuner produces satisfies Theorem 1 for δ = (0, 50 N·m/s, 0, 0); the paper's set 1 does not.
+# tuner produces satisfies Theorem 1 (its unit-consistent form) for δ = (0, 50 N·m/s, 0, 0); a
+# penalty keeps explicit Euler's linear part stable at 1 kHz (dt·S2 < 0.9·T2). The paper's
+# set 1 does not satisfy Theorem 1.
 # **Claims tested**: none of the paper's; this notebook measures what tuning buys.
 
 # %%
