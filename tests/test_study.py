@@ -34,6 +34,7 @@ def point_mass_config(seeds=8, chunk=2, mass=1.0, scenarios=None, gains=None, **
     return check_study_config(raw)
 
 
+@pytest.mark.slow
 def test_kill_and_resume_is_bit_identical(tmp_path):
     cfg = point_mass_config()
     whole = run_study(cfg, tmp_path / "whole", progress=False)
@@ -55,6 +56,7 @@ def test_kill_and_resume_is_bit_identical(tmp_path):
     assert "FO25/bump/perturbation=0/rmse" in summary["stats"]
 
 
+@pytest.mark.slow
 def test_sharded_over_4_cpu_devices_equals_single_device(tmp_path):
     """The same study in a process with 4 fake CPU devices (seed axis sharded) gives the
     single-device results."""
@@ -114,6 +116,7 @@ def test_contact_scenario_needs_arm7_and_file_errors(tmp_path):
         load_study_config(tmp_path / "nope.toml")
 
 
+@pytest.mark.slow
 def test_output_folder_of_another_study_is_refused_and_kept(tmp_path):
     out = tmp_path / "out"
     run_study(point_mass_config(seeds=2, chunk=2), out, progress=False)
@@ -149,6 +152,7 @@ def noise_study(tmp_path_factory):
     return {m: _noise(m, gains, tmp) for m in (1.0, 4.0)}
 
 
+@pytest.mark.slow
 def test_claim1_fo_noise_proportional_to_gain_and_inertia(noise_study):
     """Claim 1 HELD here: FO estimate noise scales with K_O (20 -> 50 -> 80: x2.5, x4.0
     measured within 5 %) and with the link mass (1 -> 4 kg: x4.0)."""
@@ -159,6 +163,7 @@ def test_claim1_fo_noise_proportional_to_gain_and_inertia(noise_study):
         assert n4[k] / n1[k] == pytest.approx(4.0, rel=0.05)
 
 
+@pytest.mark.slow
 def test_claim2_sosml_noise_grows_with_S1_and_barely_with_mass(noise_study):
     """Claim 2 HELD, with a caveat: SOSML noise grows with S1 — not 'slightly' but about
     x3 per x4 of S1 (T1 = 2 sqrt S1, S2 = 1600, T2 = 80) — and it is much less sensitive to
@@ -170,6 +175,7 @@ def test_claim2_sosml_noise_grows_with_S1_and_barely_with_mass(noise_study):
         assert 1.0 < n4[s] / n1[s] < 1.6
 
 
+@pytest.mark.slow
 def test_claim3_lag_versus_noise_power(tmp_path):
     """Claim 3 HELD: with a 2 Hz, 5 N sinusoidal tau_e, the FO's lag is 36 ms whatever the
     velocity-noise power (0 to 5 uW), while the SOSML's (set 1 linear part, S1 = 80) grows

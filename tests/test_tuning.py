@@ -53,6 +53,7 @@ def small_problem():
     return point_mass_problem(seeds=4, scenarios=2, lipschitz=10.0, duration=2.0)
 
 
+@pytest.mark.slow
 def test_loss_gradient_equals_central_differences_over_2s(x64):
     """Through a 2-second rollout (2000 samples, 2 scenarios x 2 seeds), d loss / d theta
     by autodiff equals central finite differences, relative error < 1e-3 (smoothed)."""
@@ -82,6 +83,7 @@ def test_loss_gradient_equals_central_differences_over_2s(x64):
     assert float(g.K[0]) == pytest.approx(float(fd), rel=1e-3)
 
 
+@pytest.mark.slow
 def test_tuning_beats_the_paper_and_fo_on_the_point_mass(small_problem):
     """tau_e with Lipschitz bound 10 N/s, the paper's velocity noise: the tuned SOSML (under
     Theorem 1 for delta = (0, 10, 0, 0)) has a lower exact loss than the paper's set 1 and
@@ -131,6 +133,7 @@ def test_example_configs_are_valid():
         load_config(c)
 
 
+@pytest.mark.slow
 def test_momobs_tune_writes_gains_json(tmp_path):
     from importlib.metadata import entry_points
 
