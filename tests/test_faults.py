@@ -277,11 +277,9 @@ def test_bad_chunks_are_named_set_aside_and_recomputed(whole, tmp_path):
     raw = {c: (chunks / f"chunk_{c:05d}.npz").read_bytes() for c in range(3)}
     os.remove(out / "results.npz")
     (chunks / "chunk_00001.npz").write_bytes(raw[0])  # copied into another slot
-    (chunks / "chunk_00002.npz").write_bytes((other / "chunks" / "chunk_00002.npz").read_bytes()
-                                             if (other / "chunks" / "chunk_00002.npz").exists()
-                                             else (other / "chunks" / "chunk_00000.npz")
-                                             .read_bytes())  # fmt: skip
-    faults = {1: "holds chunk 0", 2: "another study|holds chunk 0"}
+    # another study's chunk 0 (same index, seeds and shape; its own checksum is right)
+    (chunks / "chunk_00000.npz").write_bytes((other / "chunks" / "chunk_00000.npz").read_bytes())
+    faults = {0: r"belongs to another study", 1: r"holds chunk 0 \(seeds \[0, 1\]\), not 1"}
     with pytest.warns(StudyWarning) as record:
         result = run_study(check_study_config(tiny()), out, progress=False)
     np.testing.assert_array_equal(result.values, reference.values)
@@ -308,7 +306,7 @@ def test_bad_chunks_are_named_set_aside_and_recomputed(whole, tmp_path):
     assert "chunk_00002.npz: fails its checksum" in messages
     (chunks / "chunk_00000.npz").write_bytes(b"")
     with pytest.warns(StudyWarning, match=r"chunk_00000\.npz: unreadable .*set aside as "
-                      r"chunk_00000\.npz\.bad1"):  # fmt: skip
+                      r"chunk_00000\.npz\.bad2"):  # fmt: skip
         result = run_study(check_study_config(tiny()), out, progress=False)
     np.testing.assert_array_equal(result.values, reference.values)
     np.testing.assert_array_equal(load_study(out).values, reference.values)
@@ -449,6 +447,45 @@ def test_a_dead_process_lock_does_not_block(whole, tmp_path):
     result = run_study(check_study_config(tiny()), out, progress=False, on_chunk=seen.__setitem__)
     assert seen == {0: "computed", 1: "computed", 2: "computed"}
     np.testing.assert_array_equal(result.values, whole[0].values)
+
+
+def test_a_chunk_claimed_by_another_process_is_waited_for(whole, tmp_path):
+    """Another process holds chunk 1's claim (an flock on its lock file): this run computes
+    chunks 0 and 2, waits, and takes chunk 1 as the other process writes it; it computes
+    chunk 1 itself only if the claim is broken."""
+    import fcntl
+    import threading
+
+    out = tmp_path / "s"
+    run_study(check_study_config(tiny()), out, progress=False, stop_after=0)
+    lock = os.open(out / "chunks" / "chunk_00001.lock", os.O_RDWR | os.O_CREAT)
+    fcntl.flock(lock, fcntl.LOCK_EX)  # "the other process"
+    seen, box = {}, {}
+    runner = threading.Thread(
+        target=lambda: box.setdefault(
+            "r",
+            run_study(
+                check_study_config(tiny()),
+                out,
+                progress=False,
+                poll=0.05,
+                on_chunk=seen.__setitem__,
+            ),
+        )
+    )
+    runner.start()
+    for _ in range(1200):
+        if len(seen) == 2 or not runner.is_alive():
+            break
+        runner.join(0.05)
+    assert seen == {0: "computed", 2: "computed"}
+    tmp = out / "chunks" / "incoming.tmp"
+    shutil.copy(whole[1] / "chunks" / "chunk_00001.npz", tmp)
+    os.replace(tmp, out / "chunks" / "chunk_00001.npz")
+    os.close(lock)  # "the other process" finished chunk 1
+    runner.join(60)
+    assert seen[1] == "found"
+    np.testing.assert_array_equal(box["r"].values, whole[0].values)
 
 
 def test_two_processes_share_one_folder(whole, tmp_path):
