@@ -23,6 +23,7 @@ from momobs_jax._stability import DiscretizationWarning, discrete_stability, war
 from momobs_jax._study import (
     StudyConfigError,
     StudyWarning,
+    _write_chunk,
     check_study_config,
     config_hash,
     load_study,
@@ -271,14 +272,14 @@ def test_bad_chunks_are_named_set_aside_and_recomputed(whole, tmp_path):
     reference, src = whole
     out = tmp_path / "s"
     shutil.copytree(src, out)
-    other = tmp_path / "other"
-    run_study(check_study_config(tiny(seed=1)), other, progress=False, stop_after=1)
     chunks = out / "chunks"
     raw = {c: (chunks / f"chunk_{c:05d}.npz").read_bytes() for c in range(3)}
     os.remove(out / "results.npz")
     (chunks / "chunk_00001.npz").write_bytes(raw[0])  # copied into another slot
-    # another study's chunk 0 (same index, seeds and shape; its own checksum is right)
-    (chunks / "chunk_00000.npz").write_bytes((other / "chunks" / "chunk_00000.npz").read_bytes())
+    # another study's chunk 0: same index, seeds and shape, its own (valid) checksum
+    z = dict(np.load(chunks / "chunk_00000.npz"))
+    _write_chunk(chunks / "chunk_00000.npz", z["values"] * 2, z["seeds"], 0,
+                 config_hash(check_study_config(tiny(seed=1))))  # fmt: skip
     faults = {0: r"belongs to another study", 1: r"holds chunk 0 \(seeds \[0, 1\]\), not 1"}
     with pytest.warns(StudyWarning) as record:
         result = run_study(check_study_config(tiny()), out, progress=False)
@@ -570,9 +571,20 @@ def test_tune_non_finite_results_are_not_written(tmp_path):
 
 @pytest.fixture(scope="module")
 def tune_problem():
-    from tuning.problems import point_mass_problem
+    """Two noisy 20 N steps on the point mass (explicit Euler, no MJX): a small batch."""
+    from tuning.loss import Batch
+    from tuning.problems import Problem
 
-    return point_mass_problem(seeds=1, scenarios=1, lipschitz=10.0, duration=1.0)
+    inputs, tau_e = step_inputs(T=600)
+    rng = np.random.default_rng(0)
+    p = np.stack([np.asarray(inputs.p)] * 2) + 1e-4 * rng.standard_normal((2, 600, 1))
+    z = jnp.zeros((2, 600, 1), jnp.float32)
+    truth = jnp.asarray(np.broadcast_to(tau_e[None, :, None], (2, 600, 1)), jnp.float32)
+    t = np.arange(600) * DT
+    w = lambda m: jnp.asarray(np.broadcast_to(m, (2, 600)), jnp.float32)  # noqa: E731
+    batch = Batch(mo.ObserverInput(z, z, jnp.asarray(p, jnp.float32)), truth, w(t > 0.2),
+                  w(t < 0.1), w((t >= 0.1) & (t < 0.15)))  # fmt: skip
+    return Problem(batch, DT, mo.delta_from_lipschitz(10.0), 1, "two steps")
 
 
 def test_tune_killed_resumes_bit_identical(tune_problem, tmp_path):

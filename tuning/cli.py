@@ -154,6 +154,7 @@ def tune_from_config(cfg: dict, out: Path, progress: bool = True) -> int:
     checkpoint = out / f"checkpoint_{kind}.npz"
     result = tune(starts, problem.batch, problem.dt, delta, checkpoint=checkpoint, **kw)
     _check_result(kind, result, out)
+    warn_unstable(result.gains, problem.dt)
     summary = {
         "observer": kind,
         "problem": problem.description,
