@@ -194,15 +194,18 @@ for name, (make, r) in maps.items():
                 gxy = make(jnp.asarray(x), jnp.asarray(y))
                 t_bound = float(np.max(mo.certify(jax.tree.map(np.asarray, gxy), delta).settling_time(np.asarray(x10), np.asarray(x20))))
                 rows.append((round(x, 1), round(y, 1), converges_fine(gxy), round(t_bound, 2)))
-            print(f"      certified but not converged at 1 kHz: {len(missed)}; (gain pair, converged at dt = 1e-5 s?,"
-                  f" certified settling-time bound over the starts [s]): {rows}")
+            n_fine = sum(1 for r in rows if r[2])
+            n_slow = sum(1 for r in rows if not r[2] and r[3] > t[-1] - 0.3)
+            print(f"      certified but not converged at 1 kHz: {len(missed)}: {n_fine} converge at dt = 1e-5 s"
+                  f" (discretisation), {n_slow} more have a certified settling time beyond the 2.2 s window")
+            print(f"      (gain pair, converged at dt = 1e-5 s?, certified settling-time bound over the starts [s]): {rows}")
             # a failure at 1e-5 s is explained only if the proof allows more time than the 2.2 s window
             shares[name, key + " unexplained"] = sum(1 for r in rows if not r[2] and r[3] <= t[-1] - 0.3)
     lost = r["corrected"] & ~r["certificate"]
     print(f"   corrected-Theorem-1 points the certificate misses: {int(lost.sum())}")
     assert not lost.any()
 paper = {s: (bool(mo.theorem1(mo.PAPER_GAINS[s]["SOSML"], delta).ok), bool(mo.certify(mo.PAPER_GAINS[s]["SOSML"], delta).ok)) for s in (1, 2)}
-print(f"Paper sets for L = {L:g}, (Theorem 1 corrected, certify): {paper} -- Theorem 1 fails on (4) for both (S2 far below its bound)")
+print(f"Paper sets for L = {L:g}, (Theorem 1 corrected, certify): {paper} -- Theorem 1: both have p1 < p2 (so (4) is void) and fail (6)")
 ratio = min(shares[n, "certificate"] / max(shares[n, "corrected"], 1e-9) for n in maps)
 print(f"The certificate covers {ratio:.1f}x (at least) the corrected theorem's share of the empirical region"
       f" (at most {min(1 / max(shares[n, 'corrected'], 1e-9) for n in maps):.1f}x is possible: a share cannot pass 100 %).")
