@@ -33,7 +33,7 @@ typecheck: $(BIN)/.installed
 
 # Everything (CI): lint, types, the whole suite over $(PYTEST_WORKERS) worker processes.
 test: lint typecheck
-	$(BIN)/python -m pytest -q -n $(PYTEST_WORKERS) --durations=15
+	$(BIN)/python -m pytest -q -n $(PYTEST_WORKERS) --dist loadgroup --no-loadscope-reorder --durations=20
 
 # The edit loop: every test not marked slow (the notebooks, the demo and CLI runs, the long
 # MJX rollouts and studies), in one process.

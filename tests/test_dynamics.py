@@ -12,6 +12,25 @@ import momobs_jax as mo
 
 DATA = Path(__file__).parent / "data"
 RTOL = 1e-9
+ARM3 = str(DATA / "arm3.urdf")
+_ROBOTS: dict = {}
+_JITTED: dict = {}
+
+
+def shared_robot(name_or_path):
+    """One Robot per model for this module, so that the functions below compile once."""
+    if name_or_path not in _ROBOTS:
+        _ROBOTS[name_or_path] = mo.load_robot(name_or_path)
+    return _ROBOTS[name_or_path]
+
+
+def jitted(robot, method):
+    """``jax.jit(robot.<method>)``, built once per robot and method: a fresh ``jax.jit`` of a
+    bound method would compile again in every test."""
+    key = (id(robot), method)
+    if key not in _JITTED:
+        _JITTED[key] = (robot, jax.jit(getattr(robot, method)))  # holds the robot: id stays
+    return _JITTED[key][1]
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -20,9 +39,15 @@ def float64():
         yield
 
 
-@pytest.fixture(scope="module", params=["arm7", str(DATA / "arm3.urdf")], ids=["arm7", "urdf"])
+# arm7's compiles take most of this module's time: its instances are slow, the 3-joint URDF's
+# (the same checks) stay in `make test-fast`.
+@pytest.fixture(
+    scope="module",
+    params=[pytest.param("arm7", marks=pytest.mark.slow), ARM3],
+    ids=["arm7", "urdf"],
+)
 def robot(request):
-    return mo.load_robot(request.param)
+    return shared_robot(request.param)
 
 
 def states(robot, n=4, seed=0):
@@ -52,8 +77,8 @@ def rel(a, b):
 
 def test_against_mujoco_c(robot):
     """M (armature included), qfrc_bias, g and qfrc_passive equal mj_fullM / mj_forward."""
-    mass_matrix, bias = jax.jit(robot.mass_matrix), jax.jit(robot.bias)
-    gravity, passive = jax.jit(robot.gravity), jax.jit(robot.passive)
+    mass_matrix, bias = jitted(robot, "mass_matrix"), jitted(robot, "bias")
+    gravity, passive = jitted(robot, "gravity"), jitted(robot, "passive")
     for q, qd in states(robot):
         M, b, g, pas = c_reference(robot, q, qd)
         assert rel(mass_matrix(q), M) < RTOL
@@ -65,7 +90,7 @@ def test_against_mujoco_c(robot):
 def test_coriolis_transpose_against_mujoco_c(robot):
     """C^T qd = M' qd - C qd with C qd = qfrc_bias - g (MuJoCo C) and M' qd from central
     differences of mj_fullM along qd (h = 1e-6: error ~1e-10 relative)."""
-    ct = jax.jit(robot.coriolis_transpose)
+    ct = jitted(robot, "coriolis_transpose")
     for q, qd in states(robot):
         M, b, g, _ = c_reference(robot, q, qd)
         h = 1e-6
@@ -77,14 +102,13 @@ def test_coriolis_transpose_against_mujoco_c(robot):
 def test_coriolis_transpose_against_pinocchio():
     import pinocchio as pin  # a test dependency (PyPI `pin`), installed by make test: no skip
 
-    path = str(DATA / "arm3.urdf")
-    robot = mo.load_robot(path)
-    model = pin.buildModelFromUrdf(path)
+    robot = shared_robot(ARM3)
+    model = pin.buildModelFromUrdf(ARM3)
     data = model.createData()
     ct, mass_matrix, gravity = (
-        jax.jit(robot.coriolis_transpose),
-        jax.jit(robot.mass_matrix),
-        jax.jit(robot.gravity),
+        jitted(robot, "coriolis_transpose"),
+        jitted(robot, "mass_matrix"),
+        jitted(robot, "gravity"),
     )
     for q, qd in states(robot, n=6, seed=3):
         C = pin.computeCoriolisMatrix(model, data, q, qd)
@@ -101,12 +125,13 @@ def test_coriolis_transpose_against_pinocchio():
         np.testing.assert_allclose(Mdot, C + C.T, atol=1e-7)
 
 
+@pytest.mark.slow
 def test_observer_input_over_trajectory(robot):
     qs, qds = zip(*states(robot, n=5), strict=True)
     q, qd = np.stack(qs), np.stack(qds)
     tau = np.ones_like(q)
     inp = robot.observer_input(q, qd, tau)
-    coriolis_transpose = jax.jit(robot.coriolis_transpose)
+    coriolis_transpose = jitted(robot, "coriolis_transpose")
     for k in range(5):
         M, b, g, pas = c_reference(robot, q[k], qd[k])
         assert rel(inp.p[k], M @ qd[k]) < RTOL
@@ -155,9 +180,11 @@ def test_urdf_with_unresolvable_meshes_loads_with_warning(tmp_path):
     path.write_text(text)
     with pytest.warns(UserWarning, match=r"2 mesh geometries could not be resolved"):
         robot = mo.load_robot(path)
-    reference = mo.load_robot(DATA / "arm3.urdf")
+    reference = shared_robot(ARM3)
     q = np.array([0.3, -0.4, 0.05])
-    np.testing.assert_allclose(robot.mass_matrix(q), reference.mass_matrix(q), rtol=1e-12)
+    np.testing.assert_allclose(
+        jitted(robot, "mass_matrix")(q), jitted(reference, "mass_matrix")(q), rtol=1e-12
+    )
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         mo.load_robot(DATA / "arm3.urdf")  # no warning without meshes

@@ -16,6 +16,7 @@ def test_all_seven_notebooks_exist():
     assert len(NOTEBOOKS) == 7, [p.name for p in NOTEBOOKS]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
 def test_notebook_runs(path):
     env = dict(os.environ, MOMOBS_NOTEBOOK_SIZE="small", MPLBACKEND="Agg")

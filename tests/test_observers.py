@@ -242,6 +242,7 @@ def test_first_order_p_hat_tracks_momentum(x64):
     np.testing.assert_allclose(est.tau_ext, 25.0 * (inp.p - est.p_hat), atol=1e-12)
 
 
+@pytest.mark.slow  # eager MJX: ~20 s of op-by-op compiles
 def test_point_mass_dynamics_through_mjx():
     robot = mo.point_mass(2.5)
     assert robot.nv == 1

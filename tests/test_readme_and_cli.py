@@ -31,6 +31,7 @@ def test_readme_example_runs_and_estimates_the_step(capsys):
     assert out.tau_ext.shape == (1000, 2000, 1)
 
 
+@pytest.mark.slow
 def test_readme_robot_example_runs(capsys):
     blocks = python_blocks()
     namespace: dict = {}
@@ -41,6 +42,7 @@ def test_readme_robot_example_runs(capsys):
     assert 0 < err < 0.5  # N·m: set 1 chattering (0.2) plus the paper velocity noise
 
 
+@pytest.mark.slow
 def test_demo_writes_png_json_and_report(tmp_path):
     """The main job at a small size (the full one is `make demo`: 256 seeds)."""
     from momobs_jax.cli import main

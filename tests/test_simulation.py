@@ -50,7 +50,14 @@ def wrench_run(arm7):
     return traj, est, w
 
 
-def test_momentum_balance_closes(arm7, wrench_run):
+@pytest.fixture(scope="module")
+def wrench_run_M(arm7, wrench_run):
+    """``M(q_k)`` along the wrench run, computed (and compiled) once for the tests below."""
+    return np.asarray(jax.jit(jax.vmap(arm7.mass_matrix))(wrench_run[0].q))
+
+
+@pytest.mark.slow
+def test_momentum_balance_closes(arm7, wrench_run, wrench_run_M):
     """Eq. (4) over one sample: p_{k+1} - p_k - dt (tau + tau_e + C^T qd - g) = O(dt^2); and
     the Euler step itself: M_k (qd_{k+1} - qd_k) / dt = the applied forces, to 1e-9."""
     traj, _, _ = wrench_run
@@ -59,7 +66,7 @@ def test_momentum_balance_closes(arm7, wrench_run):
     p = np.asarray(inp.p)
     resid = p[1:] - p[:-1] - dt * np.asarray(inp.tau + inp.beta + traj.tau_ext)[:-1]
     assert np.max(np.abs(resid)) < 10 * dt**2
-    M = np.asarray(jax.jit(jax.vmap(arm7.mass_matrix))(traj.q))
+    M = wrench_run_M
     lhs = np.einsum("kij,kj->ki", M[:-1], np.diff(np.asarray(traj.qd), axis=0)) / dt
     rhs = np.einsum("kij,kj->ki", M[:-1], np.asarray(traj.qacc)[:-1])
     np.testing.assert_allclose(lhs, rhs, atol=1e-9)
@@ -69,6 +76,7 @@ def test_momentum_balance_closes(arm7, wrench_run):
     np.testing.assert_allclose(np.einsum("kij,kj->ki", M, np.asarray(traj.qacc)), forces, atol=1e-8)
 
 
+@pytest.mark.slow
 def test_ground_truth_includes_the_wrench(arm7, wrench_run):
     traj, _, w = wrench_run
     jac = jax.jit(jax.vmap(lambda q: arm7.jacobian(q, arm7.body_id("link7"))))(traj.q)
@@ -77,6 +85,7 @@ def test_ground_truth_includes_the_wrench(arm7, wrench_run):
     np.testing.assert_allclose(traj.tau_contact, 0.0, atol=1e-12)  # no contact, no limits
 
 
+@pytest.mark.slow
 def test_sosml_recovers_wrench_torques(wrench_run):
     traj, est, _ = wrench_run
     t = np.asarray(traj.t)
@@ -84,14 +93,15 @@ def test_sosml_recovers_wrench_torques(wrench_run):
     assert np.max(err) < BAND, np.max(err, axis=0)
 
 
-def test_acceleration_estimate_matches_qacc(arm7, wrench_run):
+@pytest.mark.slow
+def test_acceleration_estimate_matches_qacc(wrench_run, wrench_run_M):
     """Eq. (9) after convergence. Its error is the observer's chattering seen through
     M^-1, so it is bounded in torque units: |M (qdd^ - qdd)| within a few chattering bands
     (up to 1 rad/s^2 on the light wrist joints, a few % on the moving shoulder joints)."""
     traj, est, _ = wrench_run
     t = np.asarray(traj.t)
     after = t > 0.3
-    M = np.asarray(jax.jit(jax.vmap(arm7.mass_matrix))(traj.q))
+    M = wrench_run_M
     err = np.asarray(est.qacc - traj.qacc)
     torque_err = np.abs(np.einsum("kij,kj->ki", M, err))[after]
     assert np.max(torque_err) < 3 * BAND, np.max(torque_err, axis=0)
@@ -102,6 +112,7 @@ def test_acceleration_estimate_matches_qacc(arm7, wrench_run):
     assert np.max(early) > np.max(torque_err)  # before convergence it was worse
 
 
+@pytest.mark.slow
 def test_wrench_estimate_at_link7(arm7, wrench_run):
     traj, est, w = wrench_run
     t = np.asarray(traj.t)
@@ -111,6 +122,7 @@ def test_wrench_estimate_at_link7(arm7, wrench_run):
     assert np.max(np.abs(f_hat[:, :2])) < 1.0
 
 
+@pytest.mark.slow
 def test_sosml_recovers_a_real_contact(arm7):
     """A sustained MJX contact: the arm presses link 7 onto a sphere in its path. The
     noise-free SOSML (set 1) recovers qfrc_constraint to within its chattering band."""
@@ -131,6 +143,7 @@ def test_sosml_recovers_a_real_contact(arm7):
     assert np.max(err) < BAND, np.max(err, axis=0)
 
 
+@pytest.mark.slow
 def test_first_order_noise_scales_with_gain_and_inertia():
     """Claim 1 (eq. 11, Delta r = K_O M eps), measured: with velocity noise of the paper's
     power, the FO estimate's std is proportional to K_O and to the link mass."""
