@@ -669,13 +669,22 @@ def _read_chunk(path: Path, c: int, seeds: np.ndarray, shape: tuple, study_hash:
     return got["values"], None
 
 
-def set_aside(path: Path, why: str, then: str = "recomputing it", category=None) -> Path:
+def set_aside(path: Path, why: str, then: str = "recomputing it", category=None) -> Path | None:
     """Rename a bad file to ``NAME.bad`` (``.bad1``, ... if taken; never delete it) and warn,
-    naming it and why."""
+    naming it and why. Safe against another process doing the same (a hard link claims the
+    new name; None if the file is already gone)."""
     k = 0
-    while (bad := path.with_name(f"{path.name}.bad{k or ''}")).exists():
-        k += 1
-    os.replace(path, bad)
+    while True:
+        bad = path.with_name(f"{path.name}.bad{k or ''}")
+        try:
+            os.link(path, bad)
+            break
+        except FileExistsError:
+            k += 1
+        except FileNotFoundError:
+            return None  # another process set it aside first
+    with contextlib.suppress(FileNotFoundError):
+        path.unlink()
     warnings.warn(f"{path}: {why}; set aside as {bad.name}, {then}", category or StudyWarning,
                   stacklevel=3)  # fmt: skip
     return bad
