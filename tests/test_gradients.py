@@ -68,7 +68,7 @@ def test_gradients_finite_at_first_sample_exact_observer(gains, x64):
 @pytest.mark.parametrize("kind", ["SOSM", "SOSML"])
 def test_smoothed_gradients_equal_finite_differences_over_2s(kind, eps, x64):
     """Through convergence and chattering (2 s), the smoothed surrogate's gradients equal
-    central finite differences to relative error < 1e-3 (SPEC section 2)."""
+    central finite differences to relative error < 1e-3 (docs/observers.md)."""
     inp, tau_ext = step_inputs()
     gains = mo.SOSMGains(80.0, 22.4) if kind == "SOSM" else mo.SOSMLGains(80.0, 17.9, 1600.0, 80.0)
 

@@ -20,7 +20,7 @@ def inputs_from(tau_ext, dtype=np.float64, tau=None):
 
 
 def numpy_sosml(S1, T1, S2, T2, tau, beta, p, dt):
-    """An independent, loop-based float64 implementation of eq. (10) (SPEC section 2)."""
+    """An independent, loop-based float64 implementation of eq. (10) (docs/observers.md)."""
     p_hat, sigma = p[0].copy(), np.zeros_like(p[0])
     out = np.empty_like(p)
     for k in range(p.shape[0]):
@@ -77,7 +77,7 @@ def test_sosml_step_equals_numpy_reference(x64):
 def test_sosml_trajectory_matches_numpy_reference(x64):
     """The whole scan against a loop written from eq. (10), several joints, on a signal
     that oscillates, steps and ramps. Identical until sliding starts; after that, float
-    rounding decides signs at p~ ~ 1e-16 (SPEC section 2), so they agree within a
+    rounding decides signs at p~ ~ 1e-16 (docs/observers.md), so they agree within a
     chattering band (3 S1 dt) and in RMSE against the truth to 1 %."""
     rng = np.random.default_rng(0)
     t = np.arange(1500) * DT
