@@ -629,3 +629,12 @@ def test_tune_out_folder_resumes_only_its_own_run(tmp_path):
     (out / "tune.json").write_text("{")
     with pytest.raises(ConfigError, match=r"tune\.json is corrupt"):
         prepare_out(out, cfg)
+
+
+def test_study_warns_on_unstable_gains_before_any_compute(tmp_path):
+    raw = tiny()
+    raw["gains"]["FO2500"] = {"K": 2500.0}
+    with pytest.warns(DiscretizationWarning, match=r"FirstOrderGains: explicit Euler .*K < 2000"):
+        assert run_study(check_study_config(raw), tmp_path / "s", progress=False,
+                         stop_after=0) is None  # fmt: skip
+    assert not list((tmp_path / "s" / "chunks").glob("*.npz"))
