@@ -144,16 +144,19 @@ def main(argv: list[str] | None = None) -> int:
     p_study.set_defaults(handler=_study_command)
     _plugins(sub)
     args = parser.parse_args(argv)
-    # warnings (an unstable gain set, a chunk set aside) as one line each
+    # warnings (an unstable gain set, a chunk set aside) as one line each, for this command
+    original = warnings.formatwarning
     warnings.formatwarning = lambda message, category, *_, **__: (
         f"momobs {args.command}: warning: {message}\n"
     )
     try:
         return args.handler(args)
-    except (ValueError, TypeError, OSError) as err:
+    except (ValueError, OSError) as err:
         # every check raises one of these, naming the file/key/argument: one line, exit 2
         print(f"momobs {args.command}: error: {err}", file=sys.stderr)
         return 2
+    finally:
+        warnings.formatwarning = original
 
 
 if __name__ == "__main__":
