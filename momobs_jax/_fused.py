@@ -27,6 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from momobs_jax import _implicit
 from momobs_jax._checks import (
     as_numbers,
     check_finite,
@@ -35,6 +36,7 @@ from momobs_jax._checks import (
     is_concrete,
 )
 from momobs_jax._gains import FirstOrderGains, SOSMGains, SOSMLGains, as_sosml
+from momobs_jax._implicit import check_discretization
 from momobs_jax._inputs import ObserverInput
 from momobs_jax._stability import warn_unstable
 from momobs_jax._switching import sqrt_sign
@@ -79,7 +81,23 @@ def _fo_step(g, state, tau, beta, p, p0, dt):
     return r, (integral + dt * (tau + beta + r),)
 
 
-_KINDS = {"first_order": (_fo_start, _fo_step), "sliding_mode": (_sosml_start, _sosml_step)}
+def _implicit_start(p0):
+    z = jnp.zeros_like(p0)
+    return p0, z, z  # p_hat, sigma, tau + beta of the previous sample: see _implicit.init
+
+
+def _implicit_step(g, state, tau, beta, p, p0, dt):
+    S1, T1, S2, T2 = g
+    p_hat, sigma, drive = state
+    _, sigma, p_hat, _ = _implicit.update(S1, T1, S2, T2, p_hat, sigma, drive, p, dt)
+    return sigma, (p_hat, sigma, jnp.broadcast_to(tau + beta, jnp.shape(sigma)))
+
+
+_KINDS = {
+    "first_order": (_fo_start, _fo_step),
+    "sliding_mode": (_sosml_start, _sosml_step),
+    "sliding_mode_implicit": (_implicit_start, _implicit_step),
+}
 
 
 def _accumulate(acc, est, k, tr, wt, wq, wo, thr, never):
@@ -183,11 +201,12 @@ def stats_fused(kind: str, g: tuple, inputs: ObserverInput, truth, track, quiet,
     return Stats(*(x[:, :B, :n] for x in res))
 
 
-def _kind_and_gains(gains):
+def _kind_and_gains(gains, discretization="explicit"):
     if isinstance(gains, FirstOrderGains):
         return "first_order", (gains.K,)
     if isinstance(gains, (SOSMGains, SOSMLGains)):
-        return "sliding_mode", tuple(as_sosml(gains))
+        kind = "sliding_mode" if discretization == "explicit" else "sliding_mode_implicit"
+        return kind, tuple(as_sosml(gains))
     raise TypeError(
         f"observe_stats takes FirstOrderGains, SOSMGains or SOSMLGains, got {type(gains).__name__}"
     )
@@ -195,7 +214,7 @@ def _kind_and_gains(gains):
 
 def observe_stats(gains, inputs: ObserverInput, truth, track, quiet, dt, *, onset=None,
                   threshold=3.0, fused=None, block=128, num_warps=4,
-                  interpret=False) -> Stats:  # fmt: skip
+                  interpret=False, discretization="explicit") -> Stats:  # fmt: skip
     """Tracking, noise and detection statistics of ``B`` gain sets on one trajectory, or on
     each of ``S`` trajectories (noise seeds), without storing any estimate.
 
@@ -216,6 +235,8 @@ def observe_stats(gains, inputs: ObserverInput, truth, track, quiet, dt, *, onse
         primal) come from the scan path, automatically.
       block, num_warps: the kernel's gain sets per program and warps per program.
       interpret: run the kernel in Pallas interpret mode (any backend, slow; for tests).
+      discretization: ``"explicit"`` or ``"implicit"`` for the SOSM/SOSML, as in
+        :func:`momobs_jax.observe` (both paths run the same step functions).
 
     Returns:
       :class:`Stats` with ``(B, n)`` leaves, ``(S, B, n)`` with a seed axis.
@@ -224,7 +245,8 @@ def observe_stats(gains, inputs: ObserverInput, truth, track, quiet, dt, *, onse
     for field, x in zip(getattr(gains, "_fields", ()), gains, strict=False):
         if is_concrete(x):
             as_numbers(f"gains.{field}", x)
-    kind, g = _kind_and_gains(gains)
+    check_discretization(discretization)
+    kind, g = _kind_and_gains(gains, discretization)
     if not isinstance(inputs, ObserverInput):
         raise TypeError(f"inputs must be a momobs_jax.ObserverInput, got {type(inputs).__name__}")
     for field, x in zip(inputs._fields, inputs, strict=True):
@@ -271,7 +293,8 @@ def observe_stats(gains, inputs: ObserverInput, truth, track, quiet, dt, *, onse
         elif is_concrete(x) and not np.all(np.asarray(x) >= 0):
             raise ValueError(f"gains.{name} must be >= 0 everywhere (0 gives the SOSM)")
     check_positive("dt", dt)
-    warn_unstable(gains, dt)
+    if discretization == "explicit":  # backward Euler is stable for any gains > 0
+        warn_unstable(gains, dt)
     for name, x in (("inputs.tau", inputs.tau), ("inputs.beta", inputs.beta),
                     ("inputs.p", inputs.p), ("truth", truth)):  # fmt: skip
         check_finite(name, x)

@@ -9,10 +9,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from momobs_jax import _first_order, _sliding_mode
+from momobs_jax import _first_order, _implicit, _sliding_mode
 from momobs_jax._checks import check_positive
 from momobs_jax._estimate import Estimate
 from momobs_jax._gains import FirstOrderGains, Gains, as_sosml, check_gains, observer_name
+from momobs_jax._implicit import check_discretization
 from momobs_jax._inputs import ObserverInput, check_inputs
 from momobs_jax._stability import warn_unstable
 from momobs_jax._switching import check_eps
@@ -32,6 +33,7 @@ class Observer(NamedTuple):
 
 FIRST_ORDER = Observer(_first_order.init, _first_order.step)
 SLIDING_MODE = Observer(_sliding_mode.init, _sliding_mode.step)  # SOSM and SOSML
+SLIDING_MODE_IMPLICIT = Observer(_implicit.init, _implicit.step)  # backward Euler
 
 
 def rollout(observer: Observer, gains, inputs: ObserverInput, dt, eps=None) -> Estimate:
@@ -71,6 +73,7 @@ def observe(
     *,
     smoothing: float | None = None,
     debug: bool = False,
+    discretization: str = "explicit",
 ) -> Estimate:
     """Estimate the external joint torque with the observer chosen by the gains' type.
 
@@ -85,6 +88,11 @@ def observe(
       smoothing: ``None`` for the exact observer, or the width (N·s) of the smooth
         surrogate used for gradient-based tuning (see ``momobs_jax._switching``). Ignored
         by the first-order observer, which is smooth.
+      discretization: ``"explicit"`` (default: explicit Euler, as in the paper) or
+        ``"implicit"`` (backward Euler with the set-valued sign, solved exactly per sample:
+        no numerical chattering; see ``momobs_jax._implicit``) for the SOSM/SOSML. The
+        first-order observer has one form and ignores it; ``smoothing`` is ignored by the
+        implicit form, which is continuous.
       debug: also check values (gains > 0, finite inputs, dt > 0) inside ``jit``/``vmap``
         through a host callback; a failed check raises ``jax.errors.JaxRuntimeError``
         whose last line is the eager check's message. Concrete (eager) values are always
@@ -109,16 +117,27 @@ def observe(
     check_gains(gains, n)
     check_positive("dt", dt)
     check_eps(smoothing)
+    check_discretization(discretization)
     if jnp.ndim(dt) != 0:
         raise ValueError(f"dt must be a scalar sample period in seconds, got shape {jnp.shape(dt)}")
-    warn_unstable(gains, dt)
+    if discretization == "explicit":  # backward Euler is stable for any gains > 0
+        warn_unstable(gains, dt)
     if debug:
         jax.debug.callback(_host_check, gains, inputs, dt)
     dtype = jnp.result_type(inputs.tau)
     dt = jnp.asarray(dt, dtype)
     if kind == "FO":
         return rollout(FIRST_ORDER, _prepare(gains, n, dtype), inputs, dt)
-    return rollout(SLIDING_MODE, _prepare(as_sosml(gains), n, dtype), inputs, dt, smoothing)
+    observer = SLIDING_MODE if discretization == "explicit" else SLIDING_MODE_IMPLICIT
+    return rollout(observer, _prepare(as_sosml(gains), n, dtype), inputs, dt, smoothing)
 
 
-__all__ = ["FIRST_ORDER", "SLIDING_MODE", "FirstOrderGains", "Observer", "observe", "rollout"]
+__all__ = [
+    "FIRST_ORDER",
+    "SLIDING_MODE",
+    "SLIDING_MODE_IMPLICIT",
+    "FirstOrderGains",
+    "Observer",
+    "observe",
+    "rollout",
+]

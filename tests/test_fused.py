@@ -41,15 +41,24 @@ def f32():
     return _problem(jnp.float32)
 
 
-@pytest.mark.parametrize("which", ["sosml", "fo"])
+CASES = ["sosml", "fo", "sosml_implicit"]
+
+
+def _case(pb, which):
+    """Gains and discretisation of a test case (the implicit SOSML runs the same gains)."""
+    return pb[which.removesuffix("_implicit")], "implicit" if "implicit" in which else "explicit"
+
+
+@pytest.mark.parametrize("which", CASES)
 def test_scan_statistics_equal_observe_and_the_metrics_module(which, x64):
     pb = _problem(jnp.float64)
-    gains, inputs, truth, t = pb[which], pb["inputs"], pb["truth"], pb["t"]
+    (gains, disc), inputs, truth, t = _case(pb, which), pb["inputs"], pb["truth"], pb["t"]
     threshold = 2.0
-    stats = observe_stats(gains, inputs, truth, pb["track"], pb["quiet"], DT,
-                          onset=pb["onset"], threshold=threshold, fused=False)  # fmt: skip
+    stats = observe_stats(gains, inputs, truth, pb["track"], pb["quiet"], DT, onset=pb["onset"],
+                          threshold=threshold, fused=False, discretization=disc)  # fmt: skip
     assert stats.sse.shape == (S, B, N)
-    est = jax.vmap(lambda x: jax.vmap(lambda g: mo.observe(g, x, DT).tau_ext)(gains))(inputs)
+    one = lambda g, x: mo.observe(g, x, DT, discretization=disc).tau_ext  # noqa: E731
+    est = jax.vmap(lambda x: jax.vmap(lambda g: one(g, x))(gains))(inputs)
     got = stats_metrics(stats, pb["track"], pb["quiet"], onset_start=100, dt=DT)
     e, tr = est[1, 7], truth[1]  # one seed, one gain set, every joint (independent code)
     for j in range(N):
@@ -66,27 +75,35 @@ def test_scan_statistics_equal_observe_and_the_metrics_module(which, x64):
     np.testing.assert_allclose(stats.sse, sse, rtol=1e-8, atol=1e-15)
 
 
-@pytest.mark.parametrize("which", ["sosml", "fo"])
+@pytest.mark.parametrize("which", CASES)
 def test_fused_kernel_equals_scan_bit_for_bit_in_interpret_mode(which, f32):
-    gains, inputs, truth = f32[which], f32["inputs"], f32["truth"]
-    kw = dict(onset=f32["onset"], threshold=3.0)
+    (gains, disc), inputs, truth = _case(f32, which), f32["inputs"], f32["truth"]
+    kw = dict(onset=f32["onset"], threshold=3.0, discretization=disc)
     ref = observe_stats(gains, inputs, truth, f32["track"], f32["quiet"], DT, fused=False, **kw)
-    kind, g = _kind_and_gains(gains)
+    kind, g = _kind_and_gains(gains, disc)
     w = [jnp.broadcast_to(f32[k], (S, T)) for k in ("track", "quiet", "onset")]
     got = stats_fused(kind, g, inputs, truth, *w, jnp.full(N, 3.0), DT, block=32, interpret=True)
     for a, b in zip(got, ref, strict=True):
         assert a.shape == (S, B, N)
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        if disc == "explicit":
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        else:
+            # the same step function, but XLA rounds it differently where dt is a literal (the
+            # kernel) and where it is an argument (the scan): 1e-13 per sample; the implicit
+            # observer is continuous, so that never grows into a different trajectory
+            scale = max(1.0, float(np.abs(np.asarray(b)).max()))
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-6 * scale)
     assert np.any(np.asarray(ref.first) < T)  # detections happen: the check is not vacuous
 
 
-@pytest.mark.parametrize("which", ["sosml", "fo"])
+@pytest.mark.parametrize("which", CASES)
 def test_fused_kernel_lowers_to_triton_for_cuda(which, f32):
     """jax.export lowers for a CUDA target on any machine: the Pallas -> Triton lowering
     (which once failed on an H100 with an unsupported primitive) is checked here."""
-    gains, inputs, truth = f32[which], f32["inputs"], f32["truth"]
+    (gains, disc), inputs, truth = _case(f32, which), f32["inputs"], f32["truth"]
     fn = jax.jit(lambda g: observe_stats(g, inputs, truth, f32["track"], f32["quiet"], DT,
-                                         onset=f32["onset"], fused=True))  # fmt: skip
+                                         onset=f32["onset"], fused=True,
+                                         discretization=disc))  # fmt: skip
     check = [jax.export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton")]
     text = jax.export.export(fn, platforms=["cuda"], disabled_checks=check)(gains).mlir_module()
     assert "__gpu$xla.gpu.triton" in text
