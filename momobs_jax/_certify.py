@@ -247,6 +247,7 @@ def certify(gains: SOSMLGains | SOSMGains, delta) -> Certificate:
             "certify needs cvxpy and an SDP solver: pip install 'momobs-jax[certify]'"
         ) from e
     d = as_delta(delta)
+    names: tuple[str | None, ...]
     if isinstance(gains, SOSMLGains):
         sosm, names = False, ("T1", "T2", "S1", "S2")
     elif isinstance(gains, SOSMGains):

@@ -82,6 +82,7 @@ def min_feasible_gains(
     check_positive("floor", floor)
     d = as_delta(delta)
     T1 = safety * jnp.maximum(bound_T1(d), floor)
+    gains: SOSMGains | SOSMLGains
     if sosm:
         if jnp.any(jnp.asarray(d.d3) > 0) or jnp.any(jnp.asarray(d.d4) > 0):
             raise ValueError("the SOSM (no linear terms) needs d3 = d4 = 0; use SOSML gains")

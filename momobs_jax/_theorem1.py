@@ -216,7 +216,7 @@ def theorem1(gains: SOSMLGains | SOSMGains, delta, form: str = "consistent") -> 
     _check_form(form)
     d = Delta(*(jnp.asarray(x) for x in as_delta(delta)))
     sosm = isinstance(gains, SOSMGains)
-    if sosm:
+    if isinstance(gains, SOSMGains):
         check_positive("gains.T", gains.T)
         check_positive("gains.S", gains.S)
         k1, k3 = jnp.asarray(gains.T), jnp.asarray(gains.S)
