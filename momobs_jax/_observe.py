@@ -56,14 +56,15 @@ def _prepare(gains: Gains, n: int, dtype) -> Gains:
     return type(gains)(*(jnp.broadcast_to(jnp.asarray(g, dtype), (n,)) for g in gains))
 
 
-def _host_check(gains, inputs, dt):
+def _host_check(gains, inputs, dt, explicit=True):
     """``debug=True``: the eager checks on the values inside compiled code (same messages;
     JAX re-raises them as a ``JaxRuntimeError`` whose last line is the message)."""
     for field, leaf in zip(gains._fields, gains, strict=True):
         check_positive(f"{type(gains).__name__}.{field}", np.asarray(leaf))
     check_inputs(ObserverInput(*(np.asarray(x) for x in inputs)))
     check_positive("dt", np.asarray(dt))
-    warn_unstable(gains, np.asarray(dt))
+    if explicit:  # backward Euler is stable for any gains > 0
+        warn_unstable(gains, np.asarray(dt))
 
 
 def observe(
@@ -123,7 +124,8 @@ def observe(
     if discretization == "explicit":  # backward Euler is stable for any gains > 0
         warn_unstable(gains, dt)
     if debug:
-        jax.debug.callback(_host_check, gains, inputs, dt)
+        explicit = discretization == "explicit"
+        jax.debug.callback(lambda *a: _host_check(*a, explicit=explicit), gains, inputs, dt)
     dtype = jnp.result_type(inputs.tau)
     dt = jnp.asarray(dt, dtype)
     if kind == "FO":
