@@ -11,7 +11,7 @@ import numpy as np
 from momobs_jax import metrics, plots
 from momobs_jax._observe import observe
 from momobs_jax._simulate import default_controller
-from momobs_jax._study import StudyResult, _plan, seed_keys, simulate_seed
+from momobs_jax._study import StudyResult, _plan, discretization_of, seed_keys, simulate_seed
 
 
 def finite_or_none(x):
@@ -102,9 +102,14 @@ def _plot_one_seed(cfg: dict, path: Path) -> Path:
     controller = default_controller(scenario.plant)
     traj, inputs = simulate_seed(scenario, plan.observers[0], controller, key)
     estimates = {
-        name: np.asarray(observe(cfg["gains"][name], inputs, plan.robot.dt).tau_ext)
+        name: np.asarray(
+            observe(
+                cfg["gains"][name], inputs, plan.robot.dt,
+                discretization=discretization_of(cfg, name),
+            ).tau_ext
+        )
         for name in cfg["gains"]
-    }
+    }  # fmt: skip
     truth = np.asarray(traj.tau_ext)
     t = np.asarray(traj.t)
     impact = (t > 0.4) & (t < 0.6)

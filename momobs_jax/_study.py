@@ -36,6 +36,7 @@ import numpy as np
 from momobs_jax import _scenarios, metrics
 from momobs_jax._checks import check_number, show
 from momobs_jax._gains import FirstOrderGains, SOSMGains, SOSMLGains, check_gains
+from momobs_jax._implicit import DISCRETIZATIONS
 from momobs_jax._load import load_robot
 from momobs_jax._models import point_mass
 from momobs_jax._observe import observe
@@ -190,18 +191,49 @@ def check_study_config(raw: dict, where: str = "study config", base=None) -> dic
     gains_section = raw.get("gains", {})
     if not isinstance(gains_section, dict):
         raise StudyConfigError(f"{where}: [gains] must hold tables [gains.NAME]")
-    gains, sources = {}, {}
+    gains, sources, forms = {}, {}, {}
     for name, table in gains_section.items():
         if isinstance(table, str):
             table = {"file": table}
+        table, form = _discretization(name, table, where)
         if isinstance(table, dict) and "file" in table:
             gains[name], sources[name] = _gain_from_file(name, table, n, where, base)
         else:
             gains[name] = _gain_from_table(name, table, n, where)
+        if form != "explicit":
+            if isinstance(gains[name], FirstOrderGains):
+                raise StudyConfigError(
+                    f"{where}: [gains.{name}] discretization = {form!r} applies to the SOSM and "
+                    "SOSML only; the first-order observer has one form: remove the key"
+                )
+            forms[name] = form
     gains.update(_random_gains(raw.get("random_gains"), where))
     if not gains:
         raise StudyConfigError(f"{where}: no gain sets; add e.g. [gains.FO25] with K = 25.0")
-    return {"study": study, "scenarios": scenarios, "gains": gains, "gain_files": sources}
+    return {
+        "study": study, "scenarios": scenarios, "gains": gains, "gain_files": sources,
+        "discretization": forms,
+    }  # fmt: skip
+
+
+def _discretization(name, table, where):
+    """``[gains.NAME] discretization = "implicit"``: the table without the key, and the form
+    (``"explicit"`` when absent)."""
+    if not isinstance(table, dict) or "discretization" not in table:
+        return table, "explicit"
+    table = dict(table)
+    form = table.pop("discretization")
+    if form not in DISCRETIZATIONS:
+        raise StudyConfigError(
+            f"{where}: [gains.{name}] discretization must be one of {list(DISCRETIZATIONS)}, "
+            f"got {form!r}"
+        )
+    return table, form
+
+
+def discretization_of(cfg: dict, name: str) -> str:
+    """The discretisation a gain set of ``cfg`` runs with (``"explicit"`` by default)."""
+    return cfg.get("discretization", {}).get(name, "explicit")
 
 
 def _check_scenario(i: int, sc, study: dict, where: str) -> dict:
@@ -401,6 +433,8 @@ def _jsonable_config(cfg: dict) -> dict:
         },
         # the order of the gain sets is the gain_set axis: it is part of the study
         "gain_order": list(cfg["gains"]),
+        # only the non-default forms, so that studies of explicit gains keep their identity
+        **({"discretization": cfg["discretization"]} if cfg.get("discretization") else {}),
     }
 
 
@@ -473,7 +507,7 @@ class _Plan(NamedTuple):
     observers: list  # per perturbation
     scenarios: list  # BuiltScenario
     gain_names: list
-    groups: list  # (indices, stacked gains)
+    groups: list  # (indices, stacked gains, discretization)
     t: np.ndarray
 
 
@@ -491,7 +525,8 @@ def _plan(cfg: dict) -> _Plan:
     names = list(cfg["gains"])
     by_type: dict = {}
     for i, name in enumerate(names):
-        by_type.setdefault(type(cfg["gains"][name]), []).append(i)
+        key = (type(cfg["gains"][name]), discretization_of(cfg, name))
+        by_type.setdefault(key, []).append(i)
     for sc, b in zip(cfg["scenarios"], built, strict=True):
         if b.wrench_body is not None:
             try:
@@ -499,8 +534,8 @@ def _plan(cfg: dict) -> _Plan:
             except ValueError as err:
                 raise StudyConfigError(f"scenario '{sc['name']}' body: {err}") from None
     groups = [
-        (idx, _stack_gains([cfg["gains"][names[i]] for i in idx], robot.nv))
-        for idx in by_type.values()
+        (idx, _stack_gains([cfg["gains"][names[i]] for i in idx], robot.nv), form)
+        for (_, form), idx in by_type.items()
     ]
     t = np.arange(int(round(study["duration"] / robot.dt))) * robot.dt
     return _Plan(robot, observers, built, names, groups, t)
@@ -522,14 +557,15 @@ def _chunk_function(plan: _Plan, study: dict, scenario, observer):
     controller = default_controller(scenario.plant)
     dt = plan.robot.dt
     t = jnp.asarray(plan.t)
-    order = np.argsort(np.concatenate([idx for idx, _ in plan.groups]))
+    order = np.argsort(np.concatenate([idx for idx, _, _ in plan.groups]))
 
     def one_seed(key):
         traj, inputs = simulate_seed(scenario, observer, controller, key)
         truth = traj.tau_ext.astype(jnp.float32)
         rows = []
-        for _, stacked in plan.groups:
-            est = jax.vmap(lambda g: observe(g, inputs, dt).tau_ext)(stacked)
+        for _, stacked, form in plan.groups:
+            run = lambda g, f=form: observe(g, inputs, dt, discretization=f).tau_ext  # noqa: E731
+            est = jax.vmap(run)(stacked)
             rows.append(
                 jax.vmap(lambda e: _run_metrics(e, truth, t, study, scenario.event_t0))(est)
             )
@@ -756,7 +792,8 @@ def run_study(
     plan = _plan(cfg)
     for name in plan.gain_names:  # eager checks before anything is traced
         check_gains(cfg["gains"][name], plan.robot.nv)
-        warn_unstable(cfg["gains"][name], plan.robot.dt)
+        if discretization_of(cfg, name) == "explicit":
+            warn_unstable(cfg["gains"][name], plan.robot.dt)
     coords = {
         "gain_set": plan.gain_names,
         "seed": list(range(study["seeds"])),

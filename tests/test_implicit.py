@@ -138,3 +138,43 @@ def test_discretization_is_checked_and_fo_ignores_it():
         mo.observe(fo, inputs, 1e-3).tau_ext,
         mo.observe(fo, inputs, 1e-3, discretization="implicit").tau_ext,
     )
+
+
+def test_study_runs_implicit_gain_sets_beside_explicit_ones(tmp_path):
+    """``[gains.NAME] discretization = "implicit"`` in a study: the implicit set's metrics are
+    those of observe(..., discretization="implicit") on the same run, the config's identity
+    changes with it, and nonsense is refused naming the key."""
+    from momobs_jax._study import StudyConfigError, check_study_config, config_hash, run_study
+
+    set1 = {"S1": 80.0, "T1": 17.9, "S2": 1600.0, "T2": 80.0}
+
+    def config(gains):
+        raw = {
+            "study": {"robot": "point_mass", "duration": 1.0, "seeds": 2, "chunk": 2,
+                      "settle": 0.2, "thresholds": [0.5], "noise_power": 0.0},
+            "scenarios": [{"name": "bump", "type": "joint_bump", "amplitude": 3.0, "width": 0.2,
+                           "t0": 0.4}],
+            "gains": gains,
+        }  # fmt: skip
+        return check_study_config(raw)
+
+    cfg = config({"explicit": set1, "implicit": {**set1, "discretization": "implicit"}})
+    assert cfg["discretization"] == {"implicit": "implicit"}
+    assert config_hash(cfg) != config_hash(config({"explicit": set1, "implicit": set1}))
+    res = run_study(cfg, tmp_path / "out", progress=False)
+    alone = run_study(config({"explicit": set1}), tmp_path / "alone", progress=False)
+    # grouped by form, the gain-set axis keeps the config's order
+    np.testing.assert_array_equal(res.sel(gain_set="explicit"), alone.sel(gain_set="explicit"))
+    rmse = {
+        g: res.sel(gain_set=g, scenario="bump", metric="rmse") for g in ("explicit", "implicit")
+    }
+    ptp = {
+        g: res.sel(gain_set=g, scenario="bump", metric="noise_ptp")
+        for g in ("explicit", "implicit")
+    }
+    print(rmse, ptp)
+    assert np.all(rmse["implicit"] < rmse["explicit"]), rmse
+    with pytest.raises(StudyConfigError, match=r"discretization must be one of"):
+        config({"x": {**set1, "discretization": "backward"}})
+    with pytest.raises(StudyConfigError, match=r"applies to the SOSM and SOSML only"):
+        config({"fo": {"K": 25.0, "discretization": "implicit"}})
