@@ -195,9 +195,11 @@ def check_study_config(raw: dict, where: str = "study config", base=None) -> dic
     for name, table in gains_section.items():
         if isinstance(table, str):
             table = {"file": table}
+        given = isinstance(table, dict) and "discretization" in table
         table, form = _discretization(name, table, where)
         if isinstance(table, dict) and "file" in table:
-            gains[name], sources[name] = _gain_from_file(name, table, n, where, base)
+            gains[name], sources[name], tuned_form = _gain_from_file(name, table, n, where, base)
+            form = form if given else tuned_form  # as tuned, unless the table says otherwise
         else:
             gains[name] = _gain_from_table(name, table, n, where)
         if form != "explicit":
@@ -335,7 +337,8 @@ def _gain_from_table(name, table, n, where):
 
 def _gain_from_file(name, table, n, where, base):
     """``[gains.NAME] file = "gains.json"`` (and ``observer = "SOSML"``): the gains that
-    ``momobs tune`` wrote; returns the gain set and the file's path."""
+    ``momobs tune`` wrote; returns the gain set, the file's path and the discretisation it
+    was tuned for."""
     label = f"{where}: [gains.{name}]"
     extra = set(table) - {"file", "observer"}
     if extra:
@@ -383,7 +386,10 @@ def _gain_from_file(name, table, n, where, base):
             f"{path}: gains for {sorted(joints)} joints, but the study's robot has {n}; "
             "tune for this robot"
         )
-    return _gain_values(f"{path}: {observer}", kind, values, n), str(path)
+    form = data.get("discretization", "explicit") if values is data else "explicit"
+    if form not in DISCRETIZATIONS:
+        raise StudyConfigError(f"{path}: discretization must be one of {list(DISCRETIZATIONS)}")
+    return _gain_values(f"{path}: {observer}", kind, values, n), str(path), form
 
 
 def _random_gains(spec, where) -> dict:

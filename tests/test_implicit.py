@@ -178,3 +178,25 @@ def test_study_runs_implicit_gain_sets_beside_explicit_ones(tmp_path):
         config({"x": {**set1, "discretization": "backward"}})
     with pytest.raises(StudyConfigError, match=r"applies to the SOSM and SOSML only"):
         config({"fo": {"K": 25.0, "discretization": "implicit"}})
+
+
+def test_tuning_the_implicit_observer():
+    """The tuner runs the implicit form end to end (no smoothing needed): feasible gains, an
+    exact loss never worse than its starts; configs name the form, the FO has none."""
+    from tuning import tune
+    from tuning.config import ConfigError, validate
+    from tuning.problems import point_mass_problem
+
+    problem = point_mass_problem(seeds=2, scenarios=2, lipschitz=10.0, duration=1.5)
+    starts = [mo.min_feasible_gains(problem.delta, s) for s in (1.05, 1.5)]
+    res = tune(starts, problem.batch, problem.dt, problem.delta, steps=20, eval_every=5,
+               progress=False, discretization="implicit")  # fmt: skip
+    assert bool(np.all(res.margins.ok))
+    assert res.metrics_after["loss"] <= min(res.start_losses) + 1e-12
+    cfg = validate({"problem": {"robot": "point_mass"}, "observer": {"discretization": "implicit"}})
+    assert cfg["observer"]["discretization"] == "implicit"
+    with pytest.raises(ConfigError, match=r"discretization must be one of"):
+        validate({"problem": {"robot": "point_mass"}, "observer": {"discretization": "bdf"}})
+    with pytest.raises(ConfigError, match=r"SOSM and SOSML only"):
+        validate({"problem": {"robot": "point_mass"},
+                  "observer": {"kind": "FO", "discretization": "implicit"}})  # fmt: skip

@@ -149,14 +149,20 @@ def tune_from_config(cfg: dict, out: Path, progress: bool = True) -> int:
         smoothing=opt["smoothing"],
         progress=progress,
     )
-    for g in starts:  # eager checks before anything is traced
-        warn_unstable(g, problem.dt)
+    form = cfg["observer"]["discretization"]
+    if form == "explicit":  # eager checks before anything is traced (backward Euler is stable)
+        for g in starts:
+            warn_unstable(g, problem.dt)
     checkpoint = out / f"checkpoint_{kind}.npz"
-    result = tune(starts, problem.batch, problem.dt, delta, checkpoint=checkpoint, **kw)
+    result = tune(starts, problem.batch, problem.dt, delta, checkpoint=checkpoint,
+                  discretization=form, **kw)  # fmt: skip
     _check_result(kind, result, out)
-    warn_unstable(result.gains, problem.dt)
+    if form == "explicit":
+        warn_unstable(result.gains, problem.dt)
     summary = {
         "observer": kind,
+        "discretization": form,
+        "theorem1_form": "consistent",
         "problem": problem.description,
         "joints": problem.n,
         **_lists(result.gains),

@@ -6,6 +6,7 @@ import inspect
 from pathlib import Path
 
 from momobs_jax._checks import check_number
+from momobs_jax._implicit import DISCRETIZATIONS
 from momobs_jax._toml import read_toml
 
 _NUMBER = (int, float)
@@ -33,6 +34,7 @@ SCHEMA: dict[str, dict[str, tuple]] = {
         "kind": ((str,), "SOSML"),
         "safety": ((list,), [1.05, 1.3, 2.0]),
         "compare_fo": ((bool,), True),
+        "discretization": ((str,), "explicit"),
     },
     "loss": {
         "noise_weight": (_NUMBER, 1.0),
@@ -138,6 +140,16 @@ def validate(raw: dict, where: str = "config") -> dict:
     kind = out["observer"]["kind"]
     if kind not in ("SOSML", "SOSM", "FO"):
         raise ConfigError(f"{where}: [observer] kind must be SOSML, SOSM or FO, got '{kind}'")
+    form = out["observer"]["discretization"]
+    if form not in DISCRETIZATIONS:
+        raise ConfigError(
+            f"{where}: [observer] discretization must be one of {list(DISCRETIZATIONS)}, "
+            f"got {form!r}"
+        )
+    if form != "explicit" and kind == "FO":
+        raise ConfigError(
+            f"{where}: [observer] discretization = {form!r} applies to SOSM and SOSML only"
+        )
     safety = out["observer"]["safety"]
     if not safety or not all(isinstance(x, _NUMBER) and not isinstance(x, bool) for x in safety):
         raise ConfigError(

@@ -45,8 +45,11 @@ DEFAULT_WEIGHTS = LossWeights()
 UNSTABLE_LOSS = 1e30
 
 
-def _estimates(gains, batch: Batch, dt, smoothing):
-    return jax.vmap(lambda x: mo.observe(gains, x, dt, smoothing=smoothing).tau_ext)(batch.inputs)
+def _estimates(gains, batch: Batch, dt, smoothing, discretization="explicit"):
+    def one(x):
+        return mo.observe(gains, x, dt, smoothing=smoothing, discretization=discretization)
+
+    return jax.vmap(lambda x: one(x).tau_ext)(batch.inputs)
 
 
 def _terms(est, batch: Batch, weights: LossWeights):
@@ -74,25 +77,38 @@ def euler_penalty(gains, dt):
     return jnp.sum(jax.nn.relu(dt * gains.S2 / gains.T2 - 0.9))
 
 
-def loss(gains, batch: Batch, dt, weights: LossWeights = DEFAULT_WEIGHTS, smoothing=1e-3):
+def loss(
+    gains,
+    batch: Batch,
+    dt,
+    weights: LossWeights = DEFAULT_WEIGHTS,
+    smoothing=1e-3,
+    discretization: str = "explicit",
+):
     """Scalar loss of one gain set (per-joint gains; summed over joints), plus
-    ``STABILITY_WEIGHT * euler_penalty``."""
-    track, noise, delay = _terms(_estimates(gains, batch, dt, smoothing), batch, weights)
+    ``STABILITY_WEIGHT * euler_penalty`` for the explicit form (backward Euler is stable for
+    any gains; it is continuous, so ``smoothing`` does not apply to it)."""
+    est = _estimates(gains, batch, dt, smoothing, discretization)
+    track, noise, delay = _terms(est, batch, weights)
     total = jnp.sum(track + weights.noise * noise + weights.delay * delay)
-    total = total + STABILITY_WEIGHT * euler_penalty(gains, dt)
+    if discretization == "explicit":
+        total = total + STABILITY_WEIGHT * euler_penalty(gains, dt)
     # gains that Theorem 1 allows can still be unstable in discrete time (S2 dt^2, T2 dt
     # large): such a rollout overflows; give it a large finite loss (its gradient is
     # zeroed by the optimiser) rather than NaN
     return jnp.where(jnp.isfinite(total), total, UNSTABLE_LOSS)
 
 
-def evaluate(gains, batch: Batch, dt, weights: LossWeights = DEFAULT_WEIGHTS) -> dict:
+def evaluate(
+    gains, batch: Batch, dt, weights: LossWeights = DEFAULT_WEIGHTS, discretization="explicit"
+) -> dict:
     """Metrics of the *exact* observer (no smoothing): the loss and its parts, per joint
     RMSE after settling and estimate-noise std in quiet windows."""
-    est = _estimates(gains, batch, dt, None)
+    est = _estimates(gains, batch, dt, None, discretization)
     track, noise, delay = _terms(est, batch, weights)
     total = jnp.sum(track + weights.noise * noise + weights.delay * delay)
-    total = total + STABILITY_WEIGHT * euler_penalty(gains, dt)
+    if discretization == "explicit":
+        total = total + STABILITY_WEIGHT * euler_penalty(gains, dt)
     return {
         "loss": float(total),
         "rmse": [float(x) for x in jnp.sqrt(track)],

@@ -121,13 +121,14 @@ def _load_checkpoint(path: Path, identity: str, fresh: _Loop) -> _Loop:
     return fresh
 
 
-def make_step(batch: Batch, dt, delta, opt, weights=DEFAULT_WEIGHTS, smoothing=1e-3):
+def make_step(batch: Batch, dt, delta, opt, weights=DEFAULT_WEIGHTS, smoothing=1e-3,
+              discretization="explicit"):  # fmt: skip
     """The surrogate objective of one start's parameters, and the jitted optimiser step
     ``update(params, state) -> (params, state, losses)`` over a leading axis of starts
     (loss and gradient over the whole batch of scenarios x seeds, vmapped over starts)."""
 
     def objective(p):
-        return loss(to_gains(p, delta), batch, dt, weights, smoothing)
+        return loss(to_gains(p, delta), batch, dt, weights, smoothing, discretization)
 
     @jax.jit
     def update(params, state):
@@ -151,6 +152,7 @@ def tune(
     patience: int = 50,
     tol: float = 1e-4,
     smoothing: float = 1e-3,
+    discretization: str = "explicit",
     eval_every: int = 10,
     progress: bool = True,
     checkpoint: str | Path | None = None,
@@ -169,6 +171,8 @@ def tune(
         relative ``tol`` for that many steps.
       learning_rate: Adam's initial rate on the log-gains, decayed exponentially to 10 %.
       smoothing: width of the smooth surrogate (N·s, SPEC section 2).
+      discretization: ``"explicit"`` or ``"implicit"`` (the observer tuned and reported;
+        the implicit one is continuous, so its surrogate is the exact observer).
       eval_every: every this many steps, the exact observer's loss of every start is
         computed and each start's best iterate on it is kept (the result is the best of
         those, never worse on the exact loss than the projected starts).
@@ -194,8 +198,10 @@ def tune(
         learning_rate, transition_steps=max(steps, 1), decay_rate=0.1
     )
     opt = optax.adam(schedule)
-    _, update = make_step(batch, dt, delta, opt, weights, smoothing)
-    exact = jax.jit(jax.vmap(lambda p: loss(to_gains(p, delta), batch, dt, weights, None)))
+    _, update = make_step(batch, dt, delta, opt, weights, smoothing, discretization)
+    exact = jax.jit(
+        jax.vmap(lambda p: loss(to_gains(p, delta), batch, dt, weights, None, discretization))
+    )
 
     t0 = time.perf_counter()
     params, state = params0, opt.init(params0)
@@ -207,7 +213,7 @@ def tune(
     start_losses = best_exact.copy()
     loop = _Loop(params, state, history, best, since, taken, best_exact, best_params, False)
     identity = _identity(params0, batch, dt, delta, weights, steps, learning_rate, patience, tol,
-                         smoothing, eval_every)  # fmt: skip
+                         smoothing, eval_every, discretization)  # fmt: skip
     if checkpoint is not None:
         loop = _load_checkpoint(Path(checkpoint), identity, loop)
     params, state, history, best, since, taken, best_exact, best_params, finished = loop
@@ -258,9 +264,9 @@ def tune(
         loss_history=history,
         best_start=k,
         loss_before=float(history[0, k]),
-        loss_after=float(loss(gains, batch, dt, weights, smoothing)),
-        metrics_before=evaluate(starts[0], batch, dt, weights),
-        metrics_after=evaluate(gains, batch, dt, weights),
+        loss_after=float(loss(gains, batch, dt, weights, smoothing, discretization)),
+        metrics_before=evaluate(starts[0], batch, dt, weights, discretization),
+        metrics_after=evaluate(gains, batch, dt, weights, discretization),
         start_losses=[float(x) for x in start_losses],
         steps=taken,
         wall_time=time.perf_counter() - t0,
