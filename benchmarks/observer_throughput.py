@@ -48,7 +48,7 @@ def gain_arrays(kind, B, seed=1):
     rng = np.random.default_rng(seed)
     if kind == "FO":
         return (rng.uniform(10, 100, (B, N)),)
-    S1 = rng.uniform(20, 200, (B, N))
+    S1 = rng.uniform(20, 200, (B, N))  # SOSML and SOSMLi: the same gains
     if kind == "SOSM":
         return S1, 1.8 * np.sqrt(S1), np.zeros((B, N)), np.zeros((B, N))
     return S1, 1.8 * np.sqrt(S1), rng.uniform(100, 2000, (B, N)), rng.uniform(10, 90, (B, N))
@@ -59,6 +59,11 @@ def to_gains(kind, arrays, dtype):
     if kind == "FO":
         return mo.FirstOrderGains(*a)
     return mo.SOSMGains(a[0], a[1]) if kind == "SOSM" else mo.SOSMLGains(*a)
+
+
+def discretization(kind):
+    """``SOSMLi``: the implicit (backward-Euler) SOSML on the SOSML's gains."""
+    return "implicit" if kind == "SOSMLi" else "explicit"
 
 
 def numpy_stats(kind, g, tau, beta, p, truth, track, quiet, onset, dtype):
@@ -74,10 +79,20 @@ def numpy_stats(kind, g, tau, beta, p, truth, track, quiet, onset, dtype):
     else:
         S1, T1, S2, T2 = g
         p_hat, sigma = np.broadcast_to(p[0], shape).astype(dtype), np.zeros(shape, dtype)
+        drive = np.zeros(shape, dtype)
     for k in range(T):
         if kind == "FO":
             est = K * (p[k] - p[0] - integral)
             integral += dt * (tau[k] + beta[k] + est)
+        elif kind == "SOSMLi":  # backward Euler, the step solved in closed form
+            w = p_hat + dt * (drive + sigma) - p[k]
+            a, b, c = 1 + dt * T2 + dt * (dt * S2), dt * T1, dt * (dt * S1)
+            excess = np.maximum(np.abs(w) - c, 0)
+            r = 2 * excess / (b + np.sqrt(b * b + 4 * a * excess))
+            e = np.where(np.abs(w) <= c, 0, np.sign(w) * r * r)
+            s = np.where(np.abs(w) <= c, w / c, np.sign(w))
+            sigma = sigma - dt * (S1 * s + S2 * e)
+            p_hat, drive, est = p[k] + e, tau[k] + beta[k] + 0 * sigma, sigma
         else:
             est = sigma.copy()
             e = p_hat - p[k]
@@ -115,7 +130,11 @@ def measure(kind, T, B, data, dtype, gpu, numpy_max_work, fused_config):
     row = {"kind": kind, "T": T, "B": B}
 
     def path(fused, **kw):
-        return jax.jit(lambda g: observe_stats_all(g, inp, truth, tr, qu, on, fused=fused, **kw))
+        return jax.jit(
+            lambda g: observe_stats_all(
+                g, inp, truth, tr, qu, on, fused=fused, discretization=discretization(kind), **kw
+            )
+        )
 
     scan = path(False)
     row["scan_compile"], row["scan_run"] = timed(scan, g)
@@ -167,7 +186,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--B", default="1000,10000")
     ap.add_argument("--T", default="1000")
-    ap.add_argument("--kinds", default="FO,SOSM,SOSML")
+    ap.add_argument("--kinds", default="FO,SOSM,SOSML,SOSMLi", help="SOSMLi: implicit SOSML")
     ap.add_argument("--numpy-max-work", type=float, default=2e8, help="max T*B for numpy")
     ap.add_argument("--fused-config", default="128x4", help="gain sets per program x warps")
     ap.add_argument(
