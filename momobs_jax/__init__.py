@@ -31,7 +31,14 @@ from momobs_jax._gains import (
 from momobs_jax._inputs import ObserverInput, check_inputs
 from momobs_jax._load import load_robot
 from momobs_jax._models import point_mass
-from momobs_jax._observe import FIRST_ORDER, SLIDING_MODE, Observer, observe, rollout
+from momobs_jax._observe import (
+    FIRST_ORDER,
+    SLIDING_MODE,
+    SLIDING_MODE_IMPLICIT,
+    Observer,
+    observe,
+    rollout,
+)
 from momobs_jax._perturb import perturb_inertia
 from momobs_jax._robot import Robot, RobotTerms
 from momobs_jax._scene import with_obstacle
@@ -50,10 +57,12 @@ from momobs_jax._simulate import (
     sinusoid_reference,
     smooth_move_reference,
 )
+from momobs_jax._stability import DiscreteStability, DiscretizationWarning, discrete_stability
 from momobs_jax._step_response import StepResponse, step_response
 from momobs_jax._study import (
     StudyConfigError,
     StudyResult,
+    StudyWarning,
     check_study_config,
     load_study,
     load_study_config,
@@ -116,6 +125,11 @@ __all__ = [
     "wrench",
     "PAPER_GAINS",
     "SLIDING_MODE",
+    "SLIDING_MODE_IMPLICIT",
+    "DiscreteStability",
+    "DiscretizationWarning",
+    "discrete_stability",
+    "StudyWarning",
     "Estimate",
     "FirstOrderGains",
     "Gains",
