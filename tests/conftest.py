@@ -25,6 +25,15 @@ if _jaxlib_older_than(0, 11) and "xla_cpu_use_fusion_emitters" not in os.environ
         os.environ.get("XLA_FLAGS", "") + " --xla_cpu_use_fusion_emitters=false"
     ).strip()
 
+# JAX's persistent compilation cache, shared by this run's xdist workers, the notebook and CLI
+# subprocesses, and later runs: most of the suite's time is XLA compiling MJX rollouts, and a
+# warm cache halves a compile-bound module's time (same executables, so the same results).
+# Set JAX_COMPILATION_CACHE_DIR to choose the folder, or to "" to run without it.
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    _cache_home = os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache")
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = os.path.join(_cache_home, "momobs-jax", "jax")
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.2")
+
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
