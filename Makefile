@@ -32,6 +32,8 @@ typecheck: $(BIN)/.installed
 	$(BIN)/mypy
 
 # Everything (CI): lint, types, the whole suite over $(PYTEST_WORKERS) worker processes.
+# The tests keep JAX's compilation cache in ~/.cache/momobs-jax/jax (tests/conftest.py): a
+# CI runner that keeps that folder between runs compiles the MJX rollouts only once.
 test: lint typecheck
 	$(BIN)/python -m pytest -q -n $(PYTEST_WORKERS) --dist loadgroup --no-loadscope-reorder --durations=20
 
