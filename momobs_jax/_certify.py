@@ -101,10 +101,6 @@ def _moved(Q2):
     ]
 
 
-def _vertices(delta):
-    return list(itertools.product(*((-x, x) for x in delta)))
-
-
 @functools.lru_cache(maxsize=2)
 def _problem(sosm: bool):
     """The parametrised SDP (DPP: compiled once, re-solved with new parameter values)."""
@@ -154,7 +150,9 @@ def _normalise(k, d, sosm):
 
 
 def _verify(kn, dn, P, taus, sosm):
-    """``eps`` that the solution provably achieves, from eigenvalues in float64 (<= 0: none)."""
+    """``eps`` that the solution provably achieves, from eigenvalues in float64 (<= 0: none):
+    the smallest of ``P``'s eigenvalues and of the vertex matrices' margins (the smaller of
+    the two gives a smaller, still valid rate)."""
     P = (P + P.T) / 2
     if sosm:
         P[0, 1] = P[1, 0] = P[1, 1] = P[1, 2] = P[2, 1] = 0.0
@@ -198,7 +196,7 @@ def _certify_one(k, d, sosm):
     if P.value is None or prob.status not in ("optimal", "optimal_inaccurate"):
         return False, np.full((3, 3), np.nan), 0.0
     Pn = np.array(P.value)
-    eps = _verify(kn, (dn[0], dn[1], dn[2], dn[3]), Pn, np.array(taus.value), sosm)
+    eps = _verify(kn, dn, Pn, np.array(taus.value), sosm)
     if not eps > _TOL:
         return False, np.full((3, 3), np.nan), 0.0
     if sosm:
