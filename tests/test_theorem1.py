@@ -66,8 +66,8 @@ def exact_margins(k1, k2, k3, k4, d1, d2, d3, d4, form="consistent"):
 
 # Cases with every delta non-zero and p3 > 0, so that every term of every inequality carries
 # weight; sqrt(d2) and sqrt(9/4 d3^2 + 8 d4) are rational (4 -> 2, 25 -> 5, 1/4 -> 1/2,
-# 1/16 -> 1/4, 25/64 -> 5/8, 529/4 -> 23/2). B has d1 > sqrt(d2) (the other branch of (1)); C, D, F fail
-# one condition each. (7) cannot fail alone: it follows from (1) and (5), see below.
+# 1/16 -> 1/4, 25/64 -> 5/8, 529/4 -> 23/2). B has d1 > sqrt(d2) (the other branch of (1));
+# C, D, F fail one condition each. (7) cannot fail alone: it follows from (1) and (5).
 EXACT_CASES = {
     "A_all_hold": ((10, 6, 120, 2000), (1, 4, 2, 2)),
     "B_d1_branch": ((16, 3, 1200, 1500), (3, 4, 1, F(1, 2))),
