@@ -21,7 +21,7 @@ import argparse
 import os
 import time
 
-# MJX on the CPU with jax 0.10 needs this flag (NOTES.md); newer jaxlibs reject it, so an
+# MJX on the CPU with jax 0.10 needs this flag (docs/environment.md); newer jaxlibs reject it, so an
 # XLA_FLAGS already set (even empty, as benchmarks/device.sh does) is left alone
 os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
 

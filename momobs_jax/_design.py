@@ -16,7 +16,7 @@ def delta_from_lipschitz(L, *, model_error_rate=0.0, d1=0.0, d3=0.0, d4=0.0) -> 
     ``rho2 = -tau_e'`` plus the rate of change of any model error in the momentum
     channel, so ``d2 = L + model_error_rate``. ``d1``, ``d3`` bound model errors growing with
     ``|p~|^1/2`` and ``|p~|`` in the ``p`` channel, ``d4`` the part of ``rho2`` growing with
-    ``|p~|`` (SPEC section 3). Each may be a scalar or one value per joint.
+    ``|p~|`` (docs/theory.md). Each may be a scalar or one value per joint.
     """
     for name, x in (
         ("L", L),

@@ -1,4 +1,4 @@
-"""The first-order momentum observer, eqs. (5)-(6), in discrete time (SPEC section 2).
+"""The first-order momentum observer, eqs. (5)-(6), in discrete time (docs/observers.md).
 
     I_{k+1} = I_k + dt (tau_k + beta_k + r_k),       I_0 = 0
     r_k     = K (p_k - p_0 - I_k),                   r_0 = 0

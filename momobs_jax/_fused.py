@@ -1,7 +1,7 @@
 """Observer statistics without storing the estimate: the time loop accumulates the metrics.
 
 For large sweeps (``B`` gain sets observing one trajectory, or each of ``S`` noise seeds'
-trajectories, SPEC section 2) the ``(B, T, n)`` estimate need not exist:
+trajectories, docs/observers.md) the ``(B, T, n)`` estimate need not exist:
 :func:`observe_stats` runs the observer recursion and accumulates, per gain set, seed and
 joint,
 

@@ -1,4 +1,4 @@
-"""Observer gains as pytrees (SPEC section 6).
+"""Observer gains as pytrees (docs/api.md).
 
 Each leaf is a scalar (the same gain for every joint) or an ``(n,)`` vector (one gain per
 joint). A leading batch axis on every leaf is a batch of gain sets for ``jax.vmap``:

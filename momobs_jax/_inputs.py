@@ -1,4 +1,4 @@
-"""Per-sample observer inputs (SPEC section 2)."""
+"""Per-sample observer inputs (docs/observers.md)."""
 
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ class ObserverInput(NamedTuple):
 
     Attributes:
       tau: ``(T, n)`` known joint torque: motor torque plus MuJoCo's ``qfrc_passive``
-        (SPEC section 1), N·m or N.
+        (docs/dynamics.md), N·m or N.
       beta: ``(T, n)`` ``beta = C(q, qd)^T qd - g(q)``, N·m or N.
       p: ``(T, n)`` generalised momentum ``p = M(q) qd``, N·m·s or N·s.
     """

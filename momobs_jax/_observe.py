@@ -79,7 +79,7 @@ def observe(
     """Estimate the external joint torque with the observer chosen by the gains' type.
 
     ``FirstOrderGains`` runs eqs. (5)-(6), ``SOSMGains`` eq. (7), ``SOSMLGains`` eq. (10),
-    all in explicit Euler at sample period ``dt`` (SPEC section 2). Pure: ``jit``-, ``vmap``-
+    all in explicit Euler at sample period ``dt`` (docs/observers.md). Pure: ``jit``-, ``vmap``-
     (over gain sets and over inputs) and ``grad``-able; the dtype of ``inputs`` is kept.
 
     Args:

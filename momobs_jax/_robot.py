@@ -1,4 +1,4 @@
-"""Rigid-body dynamics of a fixed-base robot through MuJoCo MJX (SPEC section 1).
+"""Rigid-body dynamics of a fixed-base robot through MuJoCo MJX (docs/dynamics.md).
 
     M(q) qdd + C(q, qd) qd + g(q) = tau + tau_e        (1)
     p = M(q) qd                                        (3)
@@ -182,7 +182,7 @@ class Robot:
         return self.mass_matrix(q) @ jnp.asarray(qd)
 
     def beta(self, q, qd):
-        """``(n,)`` ``beta = C^T qd - g`` (SPEC section 1)."""
+        """``(n,)`` ``beta = C^T qd - g`` (docs/dynamics.md)."""
         return self.coriolis_transpose(q, qd) - self.gravity(q)
 
     def terms(self, q, qd) -> RobotTerms:
@@ -230,7 +230,7 @@ class Robot:
 
 
 class RobotTerms(NamedTuple):
-    """Dynamics terms at one sample (SPEC section 1)."""
+    """Dynamics terms at one sample (docs/dynamics.md)."""
 
     M: jax.Array  # (n, n) inertia, armature included
     gravity: jax.Array  # (n,) g(q)

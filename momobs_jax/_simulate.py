@@ -2,17 +2,17 @@
 
 The plant is stepped by MJX with the model's integrator at the observer's rate (one MJX
 step per sample; ``arm7`` uses plain explicit Euler with implicit damping off, so the
-discrete momentum balance closes, SPEC section 1). Per sample ``k``:
+discrete momentum balance closes, docs/dynamics.md). Per sample ``k``:
 
 1. measure: ``q_mes = q`` quantised to the encoder resolution, ``qd_mes = qd + eps``
-   (``eps ~ N(0, P)``, ``P`` the velocity-noise power per sample, SPEC section 4);
+   (``eps ~ N(0, P)``, ``P`` the velocity-noise power per sample, docs/dynamics.md, noise);
 2. control (on the measurements): ``tau = Kp (q_ref - q_mes) + Kd (qd_ref - qd_mes) + g(q_mes)``;
    the observer sees ``tau_mes = tau + N(0, torque_std^2)``;
 3. apply: ``qfrc_applied = tau + tau_joint + tau_friction`` (``tau_friction = -b qd - c
    tanh(qd / v_c)``, unmodelled), the wrench on a body through ``xfrc_applied``;
 4. ``mjx.forward``, record, then ``mjx.euler`` (or the model's integrator).
 
-Ground truth (SPEC section 1): ``tau_ext = qfrc_constraint + J^T w + tau_joint +
+Ground truth (docs/dynamics.md): ``tau_ext = qfrc_constraint + J^T w + tau_joint +
 tau_friction``, i.e. everything the rigid-body model (with its passive forces) does not
 explain, acting over ``[t_k, t_k+1)``.
 """

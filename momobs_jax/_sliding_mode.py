@@ -1,6 +1,6 @@
 """The sliding-mode momentum observers SOSM (eq. 7) and SOSML (eq. 10), discrete time.
 
-With ``p~_k = p^_k - p_k`` (SPEC section 2), explicit Euler at the sample period:
+With ``p~_k = p^_k - p_k`` (docs/observers.md), explicit Euler at the sample period:
 
     p^_{k+1}   = p^_k + dt (tau_k + beta_k - T1 |p~_k|^1/2 sgn p~_k - T2 p~_k + sigma_k)
     sigma_{k+1} = sigma_k - dt (S1 sgn p~_k + S2 p~_k)

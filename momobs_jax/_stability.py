@@ -1,4 +1,4 @@
-"""Is explicit Euler at sample period ``dt`` stable for these gains? (SPEC section 2)
+"""Is explicit Euler at sample period ``dt`` stable for these gains? (docs/observers.md)
 
 Every observer here is its continuous-time law stepped by explicit Euler, and explicit
 Euler of a stable system is stable only for small enough ``gain * dt``:

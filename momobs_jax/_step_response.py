@@ -1,7 +1,7 @@
 """The paper's step response (Fig. 5): FO, SOSM and SOSML on the single joint.
 
 The plant is the point mass of :func:`momobs_jax.point_mass` driven only by a step of
-external force, integrated with explicit Euler at the observer's rate (SPEC section 1: the
+external force, integrated with explicit Euler at the observer's rate (docs/dynamics.md: the
 momentum balance then closes exactly); the observer's inputs come from the robot's MJX
 dynamics (``robot.observer_input``).
 """

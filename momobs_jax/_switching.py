@@ -8,13 +8,13 @@ is exactly the observer's first sample). These are the pathwise derivatives of a
 discontinuous map: finite, but through chattering unrelated to the slope of a loss.
 
 Smoothed (``eps > 0``, in units of ``x``, i.e. of momentum ``p~``): a surrogate for gradient
-based tuning (SPEC section 2),
+based tuning (docs/observers.md),
 
     sgn(x)            -> tanh(x / eps)
     |x|^1/2 sgn(x)    -> x / sqrt(|x| + eps)
 
 both within ``eps``-relative distance of the exact maps for ``|x| >> eps``. Widths of
-1e-4 to 1e-2 N·s gave gradients equal to finite differences to three digits (NOTES.md);
+1e-4 to 1e-2 N·s gave gradients equal to finite differences to three digits (docs/environment.md);
 below 1e-4 they explode again. Always report metrics on the exact observer.
 """
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import importlib.metadata
 import json
 import os
 import sys
@@ -11,14 +12,24 @@ import warnings
 from importlib.metadata import entry_points
 from pathlib import Path
 
-# MJX on the CPU runs 20-100x faster with this flag (NOTES.md); it must be set before JAX
-# starts its backend, so the entry point sets it (unless the user already chose flags).
+# MJX on the CPU runs 20-100x faster with this flag under jaxlib 0.10 (docs/environment.md);
+# it must be set before JAX starts its backend, so the entry point sets it (unless the user
+# already chose it). jaxlib 0.11 and later do not know the flag and abort on it: not set there
+# (tests/conftest.py makes the same check, before anything imports JAX).
 _CPU_FLAG = "--xla_cpu_use_fusion_emitters=false"
+
+
+def _jaxlib_older_than(major: int, minor: int) -> bool:
+    try:
+        version = importlib.metadata.version("jaxlib").split(".")
+    except importlib.metadata.PackageNotFoundError:
+        return False
+    return (int(version[0]), int(version[1])) < (major, minor)
 
 
 def _set_xla_flags() -> None:
     flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_cpu_use_fusion_emitters" not in flags:
+    if _jaxlib_older_than(0, 11) and "xla_cpu_use_fusion_emitters" not in flags:
         os.environ["XLA_FLAGS"] = f"{flags} {_CPU_FLAG}".strip()
 
 

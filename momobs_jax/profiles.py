@@ -1,7 +1,7 @@
 """External-force profiles: pure functions of time ``t`` (s), vmap-able, jit-able.
 
 Each returns the signal at ``t`` (same shape as ``t``) and, in its docstring, its Lipschitz
-constant (the largest slope), which bounds ``delta2`` of Theorem 1 (SPEC section 3).
+constant (the largest slope), which bounds ``delta2`` of Theorem 1 (docs/theory.md).
 """
 
 from __future__ import annotations

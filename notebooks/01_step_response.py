@@ -2,7 +2,7 @@
 # # 1. Step response (the paper's Fig. 5)
 #
 # FO, SOSM and SOSML on the paper's single joint (m = 1 kg), parameter sets 1 and 2, to a
-# step of external force. **Claim tested** (SPEC section 5, claim 4): the SOSM rises
+# step of external force. **Claim tested** (docs/theory.md, claim 4): the SOSM rises
 # *linearly* with slope ≈ S and then converges in finite time; the SOSML rises
 # exponentially far from the origin and converges in finite time near it.
 #

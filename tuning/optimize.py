@@ -170,7 +170,7 @@ def tune(
       steps: the step budget; ``patience``: stop when the best loss has not improved by a
         relative ``tol`` for that many steps.
       learning_rate: Adam's initial rate on the log-gains, decayed exponentially to 10 %.
-      smoothing: width of the smooth surrogate (N·s, SPEC section 2).
+      smoothing: width of the smooth surrogate (N·s, docs/observers.md).
       discretization: ``"explicit"`` or ``"implicit"`` (the observer tuned and reported;
         the implicit one is continuous, so its surrogate is the exact observer).
       eval_every: every this many steps, the exact observer's loss of every start is
