@@ -188,3 +188,24 @@ def test_demo_study_reads_the_shipped_arm7_gains():
     tuned = cfg["gains"]["SOSML_tuned"]
     for k in ("S1", "T1", "S2", "T2"):
         np.testing.assert_allclose(np.asarray(getattr(tuned, k)), data[k], rtol=1e-12)
+
+
+def test_euler_penalty_marks_exactly_the_unstable_linear_parts():
+    """The tuning loss's penalty is 0 where explicit Euler's linear part is stable with margin
+    (det of the error map 1 - dt T2 + dt^2 S2 below 1 - 0.1 dt T2) and grows past it."""
+    from tuning.loss import euler_penalty
+
+    dt = 1e-3
+    T2 = np.array([0.5, 2.5, 80.0, 3.0])
+    S2 = np.array([27.0, 2235.0, 1600.0, 9400.0])
+    pen = np.array(
+        [
+            float(euler_penalty(mo.SOSMLGains(80.0, 17.9, s, t), dt))
+            for s, t in zip(S2, T2, strict=True)
+        ]
+    )
+    det = 1 - dt * T2 + dt**2 * S2
+    np.testing.assert_allclose(pen, np.maximum(dt * S2 / T2 - 0.9, 0), rtol=1e-6)
+    assert np.all((pen > 0) == (det > 1 - 0.1 * dt * T2))
+    assert pen[3] > 0 and det[3] > 1  # the set the tuner reached without the penalty
+    assert float(euler_penalty(mo.FirstOrderGains(25.0), dt)) == 0.0
