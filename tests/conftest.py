@@ -68,22 +68,6 @@ def step_signal(n_samples, dt, amplitude, t_step, n_joints=1):
     return np.repeat(np.where(t >= t_step - dt / 2, amplitude, 0.0)[:, None], n_joints, axis=1)
 
 
-# Tests of modules other sessions own, marked slow from here until their files carry the
-# mark themselves (node ids without parameters). Measured on 2 busy cores: a shared study
-# fixture (`whole`, ~20 s) and what uses it, two subprocesses (~37 s), a tuning resume
-# (~26 s), the 300-set certify sample (~15 s).
-SLOW_ELSEWHERE = {
-    "tests/test_faults.py::test_resume_with_gain_tables_reordered_is_refused",
-    "tests/test_faults.py::test_bad_chunks_are_named_set_aside_and_recomputed",
-    "tests/test_faults.py::test_out_folder_problems_and_corrupt_manifest",
-    "tests/test_faults.py::test_a_dead_process_lock_does_not_block",
-    "tests/test_faults.py::test_a_chunk_claimed_by_another_process_is_waited_for",
-    "tests/test_faults.py::test_two_processes_share_one_folder",
-    "tests/test_faults.py::test_tune_refuses_a_study_folder_a_file_and_a_full_folder",
-    "tests/test_faults.py::test_tune_killed_resumes_bit_identical",
-    "tests/test_certify.py::test_certifies_every_point_the_corrected_theorem_does_and_more",
-}
-
 # Module-scoped fixtures that are cheap to build twice: a test that needs only these may run
 # on any xdist worker.
 CHEAP_SHARED = {"float64", "arm7", "robot"}
@@ -107,9 +91,6 @@ def pytest_collection_modifyitems(config, items):
     - every other test is scheduled on its own (the notebooks run two at a time);
     - slow tests are sent first, so the long ones do not end up last on one worker.
     """
-    for item in items:
-        if item.nodeid.split("[")[0] in SLOW_ELSEWHERE:
-            item.add_marker(pytest.mark.slow)
     if not hasattr(config, "workerinput"):  # not an xdist worker: collection order
         return
     for item in items:

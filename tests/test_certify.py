@@ -51,6 +51,7 @@ def _practical_sets(n, seed):
     return mo.SOSMLGains(S1, T1, S2, T2), d, rng
 
 
+@pytest.mark.slow
 def test_certifies_every_point_the_corrected_theorem_does_and_more(sample):
     g, d, _, cert, thm = sample
     assert thm.sum() > 50

@@ -245,6 +245,7 @@ def whole(tmp_path_factory):
 
 
 # 1. the gain tables' order
+@pytest.mark.slow
 def test_resume_with_gain_tables_reordered_is_refused(whole, tmp_path):
     """The issue's silent mix (FO25 noise for seeds 12-15, the SOSML's after): refused,
     killed or finished, and nothing in the folder changes."""
@@ -265,6 +266,7 @@ def test_resume_with_gain_tables_reordered_is_refused(whole, tmp_path):
 
 
 # 2. chunks trusted by file name
+@pytest.mark.slow
 def test_bad_chunks_are_named_set_aside_and_recomputed(whole, tmp_path):
     """A chunk copied into another slot, another study's chunk, a truncated, a bit-flipped,
     an altered (values changed, file valid) and an empty chunk: each is named in a warning,
@@ -358,6 +360,7 @@ def test_nonsense_config_values_are_refused(change, message, tmp_path, capsys):
 
 
 # poor messages: --out, manifest, sel
+@pytest.mark.slow
 def test_out_folder_problems_and_corrupt_manifest(whole, tmp_path, capsys):
     path = tmp_path / "cfg.toml"
     path.write_text(toml_text(tiny()))
@@ -439,6 +442,7 @@ def test_gain_set_from_a_tune_file(tmp_path):
 
 
 # concurrency
+@pytest.mark.slow
 def test_a_dead_process_lock_does_not_block(whole, tmp_path):
     """A lock file left by a killed process holds no flock: the chunk is computed."""
     out = tmp_path / "s"
@@ -450,6 +454,7 @@ def test_a_dead_process_lock_does_not_block(whole, tmp_path):
     np.testing.assert_array_equal(result.values, whole[0].values)
 
 
+@pytest.mark.slow
 def test_a_chunk_claimed_by_another_process_is_waited_for(whole, tmp_path):
     """Another process holds chunk 1's claim (an flock on its lock file): this run computes
     chunks 0 and 2, waits, and takes chunk 1 as the other process writes it; it computes
@@ -489,6 +494,7 @@ def test_a_chunk_claimed_by_another_process_is_waited_for(whole, tmp_path):
     np.testing.assert_array_equal(box["r"].values, whole[0].values)
 
 
+@pytest.mark.slow
 def test_two_processes_share_one_folder(whole, tmp_path):
     """Two `momobs study` on one --out at once: both end rc 0 with the uninterrupted
     results, and every chunk is computed once, by one of them."""
@@ -535,6 +541,7 @@ def test_tune_nonsense_is_refused_before_out_exists(extra, message, tmp_path, ca
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.slow
 def test_tune_refuses_a_study_folder_a_file_and_a_full_folder(whole, tmp_path, capsys):
     cfg = tmp_path / "t.toml"
     cfg.write_text(TUNE)
@@ -587,6 +594,7 @@ def tune_problem():
     return Problem(batch, DT, mo.delta_from_lipschitz(10.0), 1, "two steps")
 
 
+@pytest.mark.slow
 def test_tune_killed_resumes_bit_identical(tune_problem, tmp_path):
     """A tune stopped after 10 of 20 steps (its checkpoint written) and run again ends with
     the gains, history and losses of an uninterrupted run; a corrupt or foreign checkpoint

@@ -140,6 +140,7 @@ def test_discretization_is_checked_and_fo_ignores_it():
     )
 
 
+@pytest.mark.slow
 def test_study_runs_implicit_gain_sets_beside_explicit_ones(tmp_path):
     """``[gains.NAME] discretization = "implicit"`` in a study: the implicit set's metrics are
     those of observe(..., discretization="implicit") on the same run, the config's identity
@@ -180,6 +181,7 @@ def test_study_runs_implicit_gain_sets_beside_explicit_ones(tmp_path):
         config({"fo": {"K": 25.0, "discretization": "implicit"}})
 
 
+@pytest.mark.slow
 def test_tuning_the_implicit_observer():
     """The tuner runs the implicit form end to end (no smoothing needed): feasible gains, an
     exact loss never worse than its starts; configs name the form, the FO has none."""
