@@ -83,13 +83,17 @@ class Certificate(NamedTuple):
             return np.where(self.ok, 2 * np.sqrt(np.maximum(V, 0.0)) / self.rate, np.inf)
 
 
+def _rows(k1, k2, k3, k4):
+    """``A1``, ``A2`` (module docstring) as nested lists, for ``np.array`` or ``cp.bmat``."""
+    A1 = [[-k1 / 2, 0, 0.5], [0, -k1, 0], [-k3, 0, 0]]
+    A2 = [[-k2 / 2, 0, 0], [0, -k2, 1], [0, -k4, 0]]
+    return A1, A2
+
+
 def _matrices(k, v):
     """``A1``, ``A2`` at gains ``k = (k1, k2, k3, k4)`` perturbed by the vertex ``v = (a1, a3,
-    b2, b4)`` (module docstring)."""
-    k1, k2, k3, k4 = (ki - vi for ki, vi in zip(k, v, strict=True))
-    A1 = np.array([[-k1 / 2, 0, 0.5], [0, -k1, 0], [-k3, 0, 0]])
-    A2 = np.array([[-k2 / 2, 0, 0], [0, -k2, 1], [0, -k4, 0]])
-    return A1, A2
+    b2, b4)``."""
+    return tuple(np.array(m) for m in _rows(*(ki - vi for ki, vi in zip(k, v, strict=True))))
 
 
 def _moved(Q2):
@@ -118,10 +122,7 @@ def _problem(sosm: bool):
         cons += [P[0, 1] == 0, P[1, 1] == 0, P[1, 2] == 0, taus == 0]
 
     def mats(s):
-        k1, k2, k3, k4 = (k[i] - s[i] * d[i] for i in range(4))
-        A1 = cp.bmat([[-k1 / 2, 0, 0.5], [0, -k1, 0], [-k3, 0, 0]])
-        A2 = cp.bmat([[-k2 / 2, 0, 0], [0, -k2, 1], [0, -k4, 0]])
-        return A1, A2
+        return tuple(cp.bmat(m) for m in _rows(*(k[i] - s[i] * d[i] for i in range(4))))
 
     for j, s in enumerate(signs):
         A1, A2 = mats(s)
@@ -150,9 +151,10 @@ def _normalise(k, d, sosm):
 
 
 def _verify(kn, dn, P, taus, sosm):
-    """``eps`` that the solution provably achieves, from eigenvalues in float64 (<= 0: none):
-    the smallest of ``P``'s eigenvalues and of the vertex matrices' margins (the smaller of
-    the two gives a smaller, still valid rate)."""
+    """``(eps, P)``: the ``eps`` that the solution provably achieves, from eigenvalues in
+    float64 (<= 0: none), and the symmetrised ``P`` it holds for. ``eps`` is the smallest of
+    ``P``'s eigenvalues and of the vertex matrices' margins (the smaller of the two gives a
+    smaller, still valid rate)."""
     P = (P + P.T) / 2
     if sosm:
         P[0, 1] = P[1, 0] = P[1, 1] = P[1, 2] = P[2, 1] = 0.0
@@ -170,11 +172,11 @@ def _verify(kn, dn, P, taus, sosm):
         Q1m = Q1 + np.array(_moved(Q2)) + taus[j] * _M
         worst = np.linalg.eigvalsh(Q1m[np.ix_(idx, idx)]).max()
         if sosm and np.any(np.abs(Q1m[1]) > 1e-12 * np.abs(Q1m).max()):
-            return -np.inf  # the zeta2 row must vanish identically
+            return -np.inf, P  # the zeta2 row must vanish identically
         eps = min(eps, -worst)
         if np.linalg.eigvalsh(Q2[1:, 1:]).max() > 0.0:
-            return -np.inf
-    return eps
+            return -np.inf, P
+    return eps, P
 
 
 def _certify_one(k, d, sosm):
@@ -195,13 +197,9 @@ def _certify_one(k, d, sosm):
         return False, np.full((3, 3), np.nan), 0.0
     if P.value is None or prob.status not in ("optimal", "optimal_inaccurate"):
         return False, np.full((3, 3), np.nan), 0.0
-    Pn = np.array(P.value)
-    eps = _verify(kn, dn, Pn, np.array(taus.value), sosm)
+    eps, Pn = _verify(kn, dn, np.array(P.value), np.array(taus.value), sosm)
     if not eps > _TOL:
         return False, np.full((3, 3), np.nan), 0.0
-    if sosm:
-        Pn[0, 1] = Pn[1, 0] = Pn[1, 1] = Pn[1, 2] = Pn[2, 1] = 0.0
-    Pn = (Pn + Pn.T) / 2
     Dinv = np.diag([1 / np.sqrt(a), 1 / a, s / a])
     lam = np.linalg.eigvalsh(Pn).max()
     rate = eps / np.sqrt(lam) / s

@@ -77,6 +77,16 @@ def euler_penalty(gains, dt):
     return jnp.sum(jax.nn.relu(dt * gains.S2 / gains.T2 - 0.9))
 
 
+def _total(est, gains, batch: Batch, dt, weights: LossWeights, discretization):
+    """The summed loss of estimates ``est`` and its per-joint terms."""
+    terms = _terms(est, batch, weights)
+    track, noise, delay = terms
+    total = jnp.sum(track + weights.noise * noise + weights.delay * delay)
+    if discretization == "explicit":
+        total = total + STABILITY_WEIGHT * euler_penalty(gains, dt)
+    return total, terms
+
+
 def loss(
     gains,
     batch: Batch,
@@ -89,10 +99,7 @@ def loss(
     ``STABILITY_WEIGHT * euler_penalty`` for the explicit form (backward Euler is stable for
     any gains; it is continuous, so ``smoothing`` does not apply to it)."""
     est = _estimates(gains, batch, dt, smoothing, discretization)
-    track, noise, delay = _terms(est, batch, weights)
-    total = jnp.sum(track + weights.noise * noise + weights.delay * delay)
-    if discretization == "explicit":
-        total = total + STABILITY_WEIGHT * euler_penalty(gains, dt)
+    total, _ = _total(est, gains, batch, dt, weights, discretization)
     # gains that Theorem 1 allows can still be unstable in discrete time (S2 dt^2, T2 dt
     # large): such a rollout overflows; give it a large finite loss (its gradient is
     # zeroed by the optimiser) rather than NaN
@@ -105,10 +112,7 @@ def evaluate(
     """Metrics of the *exact* observer (no smoothing): the loss and its parts, per joint
     RMSE after settling and estimate-noise std in quiet windows."""
     est = _estimates(gains, batch, dt, None, discretization)
-    track, noise, delay = _terms(est, batch, weights)
-    total = jnp.sum(track + weights.noise * noise + weights.delay * delay)
-    if discretization == "explicit":
-        total = total + STABILITY_WEIGHT * euler_penalty(gains, dt)
+    total, (track, noise, delay) = _total(est, gains, batch, dt, weights, discretization)
     return {
         "loss": float(total),
         "rmse": [float(x) for x in jnp.sqrt(track)],
