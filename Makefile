@@ -24,10 +24,10 @@ demo: $(BIN)/.installed
 	$(BIN)/momobs demo --out out
 
 lint: $(BIN)/.installed
-	$(BIN)/ruff check momobs_jax tuning tests benchmarks .ci
-	$(BIN)/ruff format --check momobs_jax tuning tests benchmarks .ci
+	$(BIN)/ruff check momobs_jax tests benchmarks .ci
+	$(BIN)/ruff format --check momobs_jax tests benchmarks .ci
 
-# mypy in its default mode over momobs_jax and tuning ([tool.mypy] in pyproject.toml).
+# mypy in its default mode over momobs_jax ([tool.mypy] in pyproject.toml).
 typecheck: $(BIN)/.installed
 	$(BIN)/mypy
 

@@ -16,23 +16,16 @@ where = Path(mo.__file__).resolve()
 site = Path(sys.prefix).resolve()
 assert site in where.parents and "site-packages" in where.parts, f"not the wheel's: {where}"
 
-data = importlib.resources.files("momobs_jax")
-assert (data / "models" / "arm7.xml").is_file()
-assert (data / "studies" / "demo.toml").is_file()
-
-
-def tuning_configs():
-    """The bundled tuning configs: in `tuning` today, perhaps `momobs_jax.tuning` later."""
-    for package in ("tuning", "momobs_jax.tuning"):
-        try:
-            folder = importlib.resources.files(package) / "configs"
-        except ModuleNotFoundError:
-            continue
-        if folder.is_dir():
-            yield from (p.name for p in folder.iterdir() if p.name.endswith(".toml"))
-
-
-assert any(tuning_configs()), "no tuning configs in the wheel"
+assert (importlib.resources.files("momobs_jax.robots") / "models" / "arm7.xml").is_file()
+studies = importlib.resources.files("momobs_jax.studies")
+assert (studies / "demo.toml").is_file()
+assert (studies / "tuned" / "arm7_contact_impact.json").is_file()
+try:  # the tuning code is part of the package; the repository's top-level tuning/ holds configs
+    import tuning  # noqa: F401
+except ModuleNotFoundError:
+    pass
+else:
+    raise AssertionError("a top-level 'tuning' module was installed")
 commands = {e.name for e in importlib.metadata.entry_points(group="momobs.commands")}
 assert "tune" in commands, commands
 

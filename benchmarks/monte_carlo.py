@@ -33,7 +33,7 @@ from _common import emit, header  # noqa: E402
 
 import momobs_jax as mo  # noqa: E402
 from momobs_jax import _scenarios  # noqa: E402
-from momobs_jax._study import simulate_seed  # noqa: E402
+from momobs_jax.studies.runner import simulate_seed  # noqa: E402
 
 THRESHOLD = 3.0  # N·m, the paper's collision threshold
 IMPACT_T0, CONTACT_T0 = 0.45, 0.7

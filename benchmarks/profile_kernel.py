@@ -18,7 +18,7 @@ import numpy as np
 from _common import emit
 from observer_throughput import measure, problem
 
-import momobs_jax._fused as fused
+import momobs_jax.observers.stats as fused
 
 FULL = fused._accumulate
 

@@ -1,6 +1,6 @@
 """One gain-tuning step on arm7: loss + gradient over a batch of scenarios x seeds.
 
-The step is ``tuning.optimize.make_step``'s (smoothed SOSML rollouts of every run in the
+The step is ``momobs_jax.tuning.optimize.make_step``'s (smoothed SOSML rollouts of every run in the
 batch, the loss, its gradient by reverse-mode autodiff through the scan, an Adam update),
 vmapped over ``--starts`` starting gain sets. Baseline in the same run: the same gradient
 by central finite differences (2 x 28 parameters + 1 loss evaluations, vmapped), the way
@@ -29,9 +29,9 @@ import optax  # noqa: E402
 from _common import emit, header, timed  # noqa: E402
 
 import momobs_jax as mo  # noqa: E402
-from tuning.optimize import make_step  # noqa: E402
-from tuning.parametrize import from_gains  # noqa: E402
-from tuning.problems import arm7_problem  # noqa: E402
+from momobs_jax.tuning.optimize import make_step  # noqa: E402
+from momobs_jax.tuning.parametrize import from_gains  # noqa: E402
+from momobs_jax.tuning.problems import arm7_problem  # noqa: E402
 
 
 def main():

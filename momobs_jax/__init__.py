@@ -8,18 +8,9 @@ Nothing global happens at import: float64 stays opt-in (``jax.config.update(
 "jax_enable_x64", True)`` in your own code) and no XLA flags are set.
 """
 
-from momobs_jax import metrics, profiles
-from momobs_jax._certify import Certificate, certify
-from momobs_jax._design import (
-    delta_from_lipschitz,
-    linear_gains_for_cutoff,
-    min_feasible_gains,
-    paper_heuristic,
-)
-from momobs_jax._estimate import Estimate
-from momobs_jax._estimation import RobotEstimate, acceleration, estimate, wrench
-from momobs_jax._fused import Stats, observe_stats, stats_metrics
-from momobs_jax._gains import (
+from momobs_jax import metrics
+from momobs_jax.observers.estimate import Estimate
+from momobs_jax.observers.gains import (
     PAPER_GAINS,
     FirstOrderGains,
     Gains,
@@ -28,10 +19,8 @@ from momobs_jax._gains import (
     check_gains,
     critically_damped,
 )
-from momobs_jax._inputs import ObserverInput, check_inputs
-from momobs_jax._load import load_robot
-from momobs_jax._models import point_mass
-from momobs_jax._observe import (
+from momobs_jax.observers.inputs import ObserverInput, check_inputs
+from momobs_jax.observers.rollout import (
     FIRST_ORDER,
     SLIDING_MODE,
     SLIDING_MODE_IMPLICIT,
@@ -39,10 +28,15 @@ from momobs_jax._observe import (
     observe,
     rollout,
 )
-from momobs_jax._perturb import perturb_inertia
-from momobs_jax._robot import Robot, RobotTerms
-from momobs_jax._scene import with_obstacle
-from momobs_jax._simulate import (
+from momobs_jax.observers.stats import Stats, observe_stats, stats_metrics
+from momobs_jax.robots.bundled import point_mass
+from momobs_jax.robots.estimation import RobotEstimate, acceleration, estimate, wrench
+from momobs_jax.robots.load import load_robot
+from momobs_jax.robots.perturb import perturb_inertia
+from momobs_jax.robots.robot import Robot, RobotTerms
+from momobs_jax.robots.scene import with_obstacle
+from momobs_jax.sim import profiles
+from momobs_jax.sim.simulate import (
     PAPER_NOISE,
     Controller,
     Disturbance,
@@ -57,9 +51,7 @@ from momobs_jax._simulate import (
     sinusoid_reference,
     smooth_move_reference,
 )
-from momobs_jax._stability import DiscreteStability, DiscretizationWarning, discrete_stability
-from momobs_jax._step_response import StepResponse, step_response
-from momobs_jax._study import (
+from momobs_jax.studies.runner import (
     StudyConfigError,
     StudyResult,
     StudyWarning,
@@ -68,7 +60,16 @@ from momobs_jax._study import (
     load_study_config,
     run_study,
 )
-from momobs_jax._theorem1 import (
+from momobs_jax.studies.step_response import StepResponse, step_response
+from momobs_jax.theory.certify import Certificate, certify
+from momobs_jax.theory.design import (
+    delta_from_lipschitz,
+    linear_gains_for_cutoff,
+    min_feasible_gains,
+    paper_heuristic,
+)
+from momobs_jax.theory.stability import DiscreteStability, DiscretizationWarning, discrete_stability
+from momobs_jax.theory.theorem1 import (
     Delta,
     Theorem1Margins,
     bound_S1,

@@ -17,8 +17,8 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 import momobs_jax as mo
-from tuning import LossWeights, tune
-from tuning.problems import arm7_problem
+from momobs_jax.tuning import LossWeights, tune
+from momobs_jax.tuning.problems import arm7_problem
 
 SMALL = os.environ.get("MOMOBS_NOTEBOOK_SIZE", "full") == "small"
 problem = arm7_problem(seeds=2 if SMALL else 8)

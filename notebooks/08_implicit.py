@@ -2,7 +2,7 @@
 # # 8. Chattering-free: the implicit (backward-Euler) sliding-mode observers
 #
 # The explicit Euler recursion of the paper makes the SOSM/SOSML chatter with a band of
-# 1–3 S1·dt. The implicit discretisation (`discretization="implicit"`, `momobs_jax._implicit`)
+# 1–3 S1·dt. The implicit discretisation (`discretization="implicit"`, `momobs_jax.observers.implicit`)
 # solves each sample's set-valued equation exactly. Here, on the paper's single joint
 # (m = 1 kg, explicit-Euler plant) with the paper's gains (set 1), over sample periods
 # dt ∈ {1e-4, 1e-3, 1e-2} s and velocity-noise powers 0 … 5 µW (variance per sample), we

@@ -18,9 +18,8 @@ import numpy as np
 import pytest
 
 import momobs_jax as mo
-from momobs_jax import cli
-from momobs_jax._stability import DiscretizationWarning, discrete_stability, warn_unstable
-from momobs_jax._study import (
+from momobs_jax.apps import cli
+from momobs_jax.studies.runner import (
     StudyConfigError,
     StudyWarning,
     _write_chunk,
@@ -29,6 +28,7 @@ from momobs_jax._study import (
     load_study,
     run_study,
 )
+from momobs_jax.theory.stability import DiscretizationWarning, discrete_stability, warn_unstable
 
 DT = 1e-3
 SET1 = mo.SOSMLGains(S1=80.0, T1=17.9, S2=1600.0, T2=80.0)
@@ -503,7 +503,7 @@ def test_two_processes_share_one_folder(whole, tmp_path):
     out = tmp_path / "shared"
     root = Path(__file__).resolve().parents[1]
     env = dict(os.environ, PYTHONPATH=str(root))
-    cmd = [sys.executable, "-m", "momobs_jax.cli", "study", str(path), "--out", str(out),
+    cmd = [sys.executable, "-m", "momobs_jax.apps.cli", "study", str(path), "--out", str(out),
            "--quiet"]  # fmt: skip
     procs = [subprocess.Popen(cmd, env=env, cwd=root, stdout=subprocess.PIPE,
                               stderr=subprocess.PIPE, text=True) for _ in range(2)]  # fmt: skip
@@ -561,8 +561,8 @@ def test_tune_refuses_a_study_folder_a_file_and_a_full_folder(whole, tmp_path, c
 
 
 def test_tune_non_finite_results_are_not_written(tmp_path):
-    from tuning.cli import _check_result
-    from tuning.config import ConfigError
+    from momobs_jax.tuning.cli import _check_result
+    from momobs_jax.tuning.config import ConfigError
 
     class Fake:
         gains = mo.SOSMLGains(*(np.array([1.0]),) * 3, np.array([np.nan]))
@@ -579,8 +579,8 @@ def test_tune_non_finite_results_are_not_written(tmp_path):
 @pytest.fixture(scope="module")
 def tune_problem():
     """Two noisy 20 N steps on the point mass (explicit Euler, no MJX): a small batch."""
-    from tuning.loss import Batch
-    from tuning.problems import Problem
+    from momobs_jax.tuning.loss import Batch
+    from momobs_jax.tuning.problems import Problem
 
     inputs, tau_e = step_inputs(T=600)
     rng = np.random.default_rng(0)
@@ -599,7 +599,7 @@ def test_tune_killed_resumes_bit_identical(tune_problem, tmp_path):
     """A tune stopped after 10 of 20 steps (its checkpoint written) and run again ends with
     the gains, history and losses of an uninterrupted run; a corrupt or foreign checkpoint
     is named, set aside and the run starts over."""
-    from tuning.optimize import tune
+    from momobs_jax.tuning.optimize import tune
 
     p = tune_problem
     starts = [mo.PAPER_GAINS[1]["SOSML"], mo.min_feasible_gains(p.delta, 1.3)]
@@ -624,8 +624,8 @@ def test_tune_killed_resumes_bit_identical(tune_problem, tmp_path):
 
 
 def test_tune_out_folder_resumes_only_its_own_run(tmp_path):
-    from tuning.cli import prepare_out
-    from tuning.config import ConfigError, validate
+    from momobs_jax.tuning.cli import prepare_out
+    from momobs_jax.tuning.config import ConfigError, validate
 
     out = tmp_path / "t"
     cfg = validate({"problem": {"seeds": 1}})

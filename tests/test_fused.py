@@ -9,7 +9,7 @@ import pytest
 
 import momobs_jax as mo
 from momobs_jax import metrics
-from momobs_jax._fused import _kind_and_gains, observe_stats, stats_fused, stats_metrics
+from momobs_jax.observers.stats import _kind_and_gains, observe_stats, stats_fused, stats_metrics
 
 DT = 1e-3
 T, N, B, S = 400, 7, 100, 3  # B not a multiple of the kernel block: padding is exercised

@@ -8,7 +8,7 @@ import pytest
 from conftest import euler_momentum, step_signal
 
 import momobs_jax as mo
-from momobs_jax._switching import root, sign, sqrt_sign
+from momobs_jax.observers.nonlinearities import root, sign, sqrt_sign
 
 DT = 1e-3
 

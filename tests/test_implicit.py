@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import momobs_jax as mo
-from momobs_jax._implicit import solve
+from momobs_jax.observers.implicit import solve
 
 SET1 = (80.0, 17.9, 1600.0, 80.0)
 
@@ -145,7 +145,12 @@ def test_study_runs_implicit_gain_sets_beside_explicit_ones(tmp_path):
     """``[gains.NAME] discretization = "implicit"`` in a study: the implicit set's metrics are
     those of observe(..., discretization="implicit") on the same run, the config's identity
     changes with it, and nonsense is refused naming the key."""
-    from momobs_jax._study import StudyConfigError, check_study_config, config_hash, run_study
+    from momobs_jax.studies.runner import (
+        StudyConfigError,
+        check_study_config,
+        config_hash,
+        run_study,
+    )
 
     set1 = {"S1": 80.0, "T1": 17.9, "S2": 1600.0, "T2": 80.0}
 
@@ -185,9 +190,9 @@ def test_study_runs_implicit_gain_sets_beside_explicit_ones(tmp_path):
 def test_tuning_the_implicit_observer():
     """The tuner runs the implicit form end to end (no smoothing needed): feasible gains, an
     exact loss never worse than its starts; configs name the form, the FO has none."""
+    from momobs_jax.tuning.config import ConfigError, validate
+    from momobs_jax.tuning.problems import point_mass_problem
     from tuning import tune
-    from tuning.config import ConfigError, validate
-    from tuning.problems import point_mass_problem
 
     problem = point_mass_problem(seeds=2, scenarios=2, lipschitz=10.0, duration=1.5)
     starts = [mo.min_feasible_gains(problem.delta, s) for s in (1.05, 1.5)]

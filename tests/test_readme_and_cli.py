@@ -45,7 +45,7 @@ def test_readme_robot_example_runs(capsys):
 @pytest.mark.slow
 def test_demo_writes_png_json_and_report(tmp_path):
     """The main job at a small size (the full one is `make demo`: 256 seeds)."""
-    from momobs_jax.cli import main
+    from momobs_jax.apps.cli import main
 
     assert main(["demo", "--out", str(tmp_path), "--seeds", "4", "--quiet"]) == 0
     report = json.loads((tmp_path / "report.json").read_text())

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from momobs_jax._study import (
+from momobs_jax.studies.runner import (
     StudyConfigError,
     check_study_config,
     load_study,
@@ -65,7 +65,7 @@ def test_sharded_over_4_cpu_devices_equals_single_device(tmp_path):
     script = textwrap.dedent(f"""
         import jax
         from tests.test_study import point_mass_config
-        from momobs_jax._study import run_study
+        from momobs_jax.studies.runner import run_study
         assert len(jax.devices()) == 4, jax.devices()
         out = {str(tmp_path / "sharded")!r}
         run_study(point_mass_config(seeds=8, chunk=4), out, progress=False)

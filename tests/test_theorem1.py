@@ -335,7 +335,7 @@ def test_min_feasible_gains_reports_explicit_euler_instability():
     [[1 - dt T2, dt], [-dt S2, 1]] has determinant 1 - dt T2 + dt^2 S2 > 1)."""
     import warnings
 
-    from momobs_jax._stability import DiscretizationWarning
+    from momobs_jax.theory.stability import DiscretizationWarning
 
     g = mo.min_feasible_gains((0, 10.0, 0, 0), 1.05, floor=30.0)
     det = 1 - 1e-3 * float(g.T2) + 1e-6 * float(g.S2)

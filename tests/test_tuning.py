@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 import momobs_jax as mo
-from tuning import FOParams, SOSMLParams, SOSMParams, from_gains, loss, to_gains, tune
-from tuning.config import ConfigError, load_config, validate
-from tuning.problems import point_mass_problem
+from momobs_jax.tuning import FOParams, SOSMLParams, SOSMParams, from_gains, loss, to_gains, tune
+from momobs_jax.tuning.config import ConfigError, load_config, validate
+from momobs_jax.tuning.problems import point_mass_problem
 
 
 def random_delta(rng, shape, linear=True):
@@ -137,7 +137,7 @@ def test_example_configs_are_valid():
 def test_momobs_tune_writes_gains_json(tmp_path):
     from importlib.metadata import entry_points
 
-    from momobs_jax.cli import main
+    from momobs_jax.apps.cli import main
 
     assert any(e.name == "tune" for e in entry_points(group="momobs.commands"))
     cfg = tmp_path / "tiny.toml"
@@ -193,7 +193,7 @@ def test_demo_study_reads_the_shipped_arm7_gains():
 def test_euler_penalty_marks_exactly_the_unstable_linear_parts():
     """The tuning loss's penalty is 0 where explicit Euler's linear part is stable with margin
     (det of the error map 1 - dt T2 + dt^2 S2 below 1 - 0.1 dt T2) and grows past it."""
-    from tuning.loss import euler_penalty
+    from momobs_jax.tuning.loss import euler_penalty
 
     dt = 1e-3
     T2 = np.array([0.5, 2.5, 80.0, 3.0])

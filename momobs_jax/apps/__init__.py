@@ -1,0 +1,3 @@
+"""Applications at the edge (imported by nothing in the library): the `momobs` command line,
+the demo report and the plots.
+"""

@@ -1,0 +1,174 @@
+"""The ``momobs`` command line."""
+
+from __future__ import annotations
+
+import argparse
+import importlib.metadata
+import json
+import os
+import sys
+import time
+import warnings
+from importlib.metadata import entry_points
+from pathlib import Path
+
+# MJX on the CPU runs 20-100x faster with this flag under jaxlib 0.10 (docs/environment.md);
+# it must be set before JAX starts its backend, so the entry point sets it (unless the user
+# already chose it). jaxlib 0.11 and later do not know the flag and abort on it: not set there
+# (tests/conftest.py makes the same check, before anything imports JAX).
+_CPU_FLAG = "--xla_cpu_use_fusion_emitters=false"
+
+
+def _jaxlib_older_than(major: int, minor: int) -> bool:
+    try:
+        version = importlib.metadata.version("jaxlib").split(".")
+    except importlib.metadata.PackageNotFoundError:
+        return False
+    return (int(version[0]), int(version[1])) < (major, minor)
+
+
+def _set_xla_flags() -> None:
+    flags = os.environ.get("XLA_FLAGS", "")
+    if _jaxlib_older_than(0, 11) and "xla_cpu_use_fusion_emitters" not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} {_CPU_FLAG}".strip()
+
+
+def step_response_figure(out: Path) -> None:
+    """The paper's Fig. 5: ``step_response.png`` and ``.json`` in ``out``."""
+    from momobs_jax.apps.plots import plot_step_response
+    from momobs_jax.apps.report import finite_or_none
+    from momobs_jax.studies.step_response import step_response
+
+    out.mkdir(parents=True, exist_ok=True)
+    result = step_response()
+    png = plot_step_response(result, out / "step_response.png")
+    summary = {
+        "figure": "paper Fig. 5: step response, single joint",
+        "mass_kg": result.mass,
+        "step_N": result.amplitude,
+        "t_step_s": result.t_step,
+        "dt_s": float(result.t[1] - result.t[0]),
+        "definitions": {
+            "rise_time_90_s": "time from the step until the estimate first reaches 90 % of it",
+            "convergence_time_1pct_s": "time from the step after which the estimate stays "
+            "within 1 % of it (null: never)",
+            "chattering_peak_to_peak_N": "max - min of the estimate after convergence, "
+            "over the last 0.5 s (null: never converged)",
+        },
+        "observers": {
+            f"set{s}/{kind}": {
+                "rise_time_90_s": finite_or_none(m.rise_time_90),
+                "convergence_time_1pct_s": finite_or_none(m.convergence_time_1pct),
+                "chattering_peak_to_peak_N": finite_or_none(m.chattering_peak_to_peak),
+            }
+            for (s, kind), m in result.metrics.items()
+        },
+    }
+    js = out / "step_response.json"
+    js.write_text(json.dumps(summary, indent=2) + "\n")
+    print(f"{'observer':<12} {'rise 90%':>10} {'within 1%':>10} {'chatter p-p':>12}")
+    for name, m in summary["observers"].items():
+        row = [m["rise_time_90_s"], m["convergence_time_1pct_s"], m["chattering_peak_to_peak_N"]]
+        cells = ["never" if v is None else f"{v:.4g}" for v in row]
+        print(f"{name:<12} {cells[0]:>10} {cells[1]:>10} {cells[2]:>12}")
+    print(f"wrote {png} and {js}")
+
+
+def study(config: Path, out: Path, seeds: int | None = None, progress: bool = True):
+    """Run (or resume) a study; returns its checked config and result."""
+    from momobs_jax.studies.runner import load_study_config, run_study
+
+    cfg = load_study_config(config)  # fails before any compute
+    if seeds is not None:
+        if seeds < 1:
+            raise ValueError(f"--seeds must be >= 1, got {seeds}")
+        cfg["study"]["seeds"] = seeds
+        cfg["study"]["chunk"] = min(cfg["study"]["chunk"], seeds)
+    t0 = time.perf_counter()
+    chunks: dict = {}
+    result = run_study(cfg, out, progress=progress, on_chunk=chunks.__setitem__)
+    computed = sum(how == "computed" for how in chunks.values())
+    print(
+        f"study: {result.values.shape} values {tuple(result.manifest['dims'])} in "
+        f"{time.perf_counter() - t0:.1f} s -> {out}/results.npz, summary.json "
+        f"({computed} of {len(chunks)} chunks computed by this process)"
+    )
+    return cfg, result
+
+
+def demo(out: Path, seeds: int | None = None, progress: bool = True) -> int:
+    """The main job: Fig. 5, then the arm7 study (FO vs SOSML vs tuned SOSML over noise
+    seeds, impact and sustained contact) and its report, all in ``out``."""
+    from importlib import resources
+
+    from momobs_jax.apps.report import build_report
+
+    t0 = time.perf_counter()
+    out.mkdir(parents=True, exist_ok=True)
+    step_response_figure(out)
+    config = Path(str(resources.files("momobs_jax.studies") / "demo.toml"))
+    suffix = "" if seeds is None else f"_{seeds}seeds"
+    cfg, result = study(config, out / f"study{suffix}", seeds=seeds, progress=progress)
+    report = build_report(cfg, result, out)
+    for name, o in report["observers"].items():
+        delay = o["impact_detection_delay_ms_median"]
+        print(
+            f"{name:<12} false positives {o['false_positive_runs_at_threshold']:.3f}, impacts "
+            f"detected {o['impact_detected_at_threshold']:.3f}, median delay "
+            f"{'-' if delay is None else f'{delay:.1f} ms'} at {report['threshold_Nm']:g} N·m"
+        )
+    print(
+        f"report: {out / 'report.md'} (and report.json, PNGs) in {time.perf_counter() - t0:.0f} s"
+    )
+    return 0
+
+
+def _study_command(args) -> int:
+    study(args.config, args.out, args.seeds, not args.quiet)
+    return 0
+
+
+def _plugins(sub) -> None:
+    """Commands contributed by other packages through the ``momobs.commands`` entry point
+    group (``tuning`` adds ``tune``): each entry is ``register(subparsers)``. The library
+    never imports those packages by name."""
+    for entry in entry_points(group="momobs.commands"):
+        entry.load()(sub)
+
+
+def main(argv: list[str] | None = None) -> int:
+    _set_xla_flags()
+    parser = argparse.ArgumentParser(prog="momobs", description="momentum observers (momobs-jax)")
+    sub = parser.add_subparsers(dest="command", required=True)
+    p_demo = sub.add_parser(
+        "demo", help="the main job: Fig. 5 and the arm7 Monte Carlo study with its report"
+    )
+    p_demo.add_argument("--out", type=Path, default=Path("out"), help="output folder (./out)")
+    p_demo.add_argument("--seeds", type=int, default=None, help="noise seeds (default 256)")
+    p_demo.add_argument("--quiet", action="store_true", help="no progress bar")
+    p_demo.set_defaults(handler=lambda a: demo(a.out, a.seeds, not a.quiet))
+    p_study = sub.add_parser("study", help="run or resume a Monte Carlo study (TOML config)")
+    p_study.add_argument("config", type=Path, help="a study config (see momobs_jax/studies/)")
+    p_study.add_argument("--out", type=Path, required=True, help="output folder")
+    p_study.add_argument("--seeds", type=int, default=None, help="override the number of seeds")
+    p_study.add_argument("--quiet", action="store_true", help="no progress bar")
+    p_study.set_defaults(handler=_study_command)
+    _plugins(sub)
+    args = parser.parse_args(argv)
+    # warnings (an unstable gain set, a chunk set aside) as one line each, for this command
+    original = warnings.formatwarning
+    warnings.formatwarning = lambda message, category, *_, **__: (
+        f"momobs {args.command}: warning: {message}\n"
+    )
+    try:
+        return args.handler(args)
+    except (ValueError, OSError) as err:
+        # every check raises one of these, naming the file/key/argument: one line, exit 2
+        print(f"momobs {args.command}: error: {err}", file=sys.stderr)
+        return 2
+    finally:
+        warnings.formatwarning = original
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,38 @@
+"""The first-order momentum observer, eqs. (5)-(6), in discrete time (docs/observers.md).
+
+    I_{k+1} = I_k + dt (tau_k + beta_k + r_k),       I_0 = 0
+    r_k     = K (p_k - p_0 - I_k),                   r_0 = 0
+
+so that ``r_{k+1} = r_k + K dt (tau_e,k - r_k)`` when ``p`` follows the same Euler
+recursion: a first-order low-pass of ``tau_e`` with pole ``1 - K dt``. ``p_0 + I_k`` is the
+observer's model of the momentum; it is returned as ``p_hat``.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+from momobs_jax._types import JointVector
+from momobs_jax.observers.estimate import Estimate
+from momobs_jax.observers.gains import FirstOrderGains
+from momobs_jax.observers.inputs import ObserverInput
+
+
+class FirstOrderState(NamedTuple):
+    integral: JointVector  # I_k
+    p0: JointVector  # p_0, the momentum at the first sample
+
+
+def init(gains: FirstOrderGains, first: ObserverInput) -> FirstOrderState:
+    """State before sample 0: ``I_0 = 0`` and ``p_0`` from the first sample."""
+    del gains
+    return FirstOrderState(integral=first.p * 0, p0=first.p)
+
+
+def step(gains: FirstOrderGains, state: FirstOrderState, x: ObserverInput, dt, eps=None):
+    """Consume sample ``k`` (rows of ``x``); return the next state and the estimate at ``k``."""
+    del eps  # the first-order observer is smooth
+    r = gains.K * (x.p - state.p0 - state.integral)  # eq. (5), sampled
+    p_hat_dot = x.tau + x.beta + r  # the integrand of eq. (5)
+    new = FirstOrderState(integral=state.integral + dt * p_hat_dot, p0=state.p0)
+    return new, Estimate(tau_ext=r, p_hat=state.p0 + state.integral, p_hat_dot=p_hat_dot)

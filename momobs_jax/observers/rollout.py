@@ -1,0 +1,148 @@
+"""Running an observer over a whole signal: ``rollout`` (one ``lax.scan``) and ``observe``."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from momobs_jax._checks import check_positive
+from momobs_jax.observers import first_order as _first_order
+from momobs_jax.observers import implicit as _implicit
+from momobs_jax.observers import sliding_mode as _sliding_mode
+from momobs_jax.observers.estimate import Estimate
+from momobs_jax.observers.gains import FirstOrderGains, Gains, as_sosml, check_gains, observer_name
+from momobs_jax.observers.implicit import check_discretization
+from momobs_jax.observers.inputs import ObserverInput, check_inputs
+from momobs_jax.observers.nonlinearities import check_eps
+from momobs_jax.theory.stability import warn_unstable
+
+
+class Observer(NamedTuple):
+    """A momentum observer as a pair of pure functions (optax-style).
+
+    Attributes:
+      init: ``init(gains, first_sample) -> state``.
+      step: ``step(gains, state, sample, dt, eps) -> (state, Estimate of that sample)``.
+    """
+
+    init: Callable[..., Any]
+    step: Callable[..., Any]
+
+
+FIRST_ORDER = Observer(_first_order.init, _first_order.step)
+SLIDING_MODE = Observer(_sliding_mode.init, _sliding_mode.step)  # SOSM and SOSML
+SLIDING_MODE_IMPLICIT = Observer(_implicit.init, _implicit.step)  # backward Euler
+
+
+def rollout(observer: Observer, gains, inputs: ObserverInput, dt, eps=None) -> Estimate:
+    """Run ``observer`` over every sample of ``inputs`` with one ``lax.scan``.
+
+    No validation or casting: :func:`observe` is the checked entry point.
+    """
+    first = jax.tree_util.tree_map(lambda x: x[0], inputs)
+    state = observer.init(gains, first)
+
+    def body(state, x):
+        return observer.step(gains, state, x, dt, eps)
+
+    _, out = jax.lax.scan(body, state, inputs)
+    return out
+
+
+def _prepare(gains: Gains, n: int, dtype) -> Gains:
+    """Cast every gain leaf to the inputs' dtype and broadcast it to ``(n,)``."""
+    return type(gains)(*(jnp.broadcast_to(jnp.asarray(g, dtype), (n,)) for g in gains))
+
+
+def _host_check(gains, inputs, dt, explicit=True):
+    """``debug=True``: the eager checks on the values inside compiled code (same messages;
+    JAX re-raises them as a ``JaxRuntimeError`` whose last line is the message)."""
+    for field, leaf in zip(gains._fields, gains, strict=True):
+        check_positive(f"{type(gains).__name__}.{field}", np.asarray(leaf))
+    check_inputs(ObserverInput(*(np.asarray(x) for x in inputs)))
+    check_positive("dt", np.asarray(dt))
+    if explicit:  # backward Euler is stable for any gains > 0
+        warn_unstable(gains, np.asarray(dt))
+
+
+def observe(
+    gains: Gains,
+    inputs: ObserverInput,
+    dt,
+    *,
+    smoothing: float | None = None,
+    debug: bool = False,
+    discretization: str = "explicit",
+) -> Estimate:
+    """Estimate the external joint torque with the observer chosen by the gains' type.
+
+    ``FirstOrderGains`` runs eqs. (5)-(6), ``SOSMGains`` eq. (7), ``SOSMLGains`` eq. (10),
+    all in explicit Euler at sample period ``dt`` (docs/observers.md). Pure: ``jit``-, ``vmap``-
+    (over gain sets and over inputs) and ``grad``-able; the dtype of ``inputs`` is kept.
+
+    Args:
+      gains: a gain pytree; each leaf a scalar or ``(n,)``.
+      inputs: ``ObserverInput(tau, beta, p)``, each ``(T, n)``.
+      dt: sample period in seconds, > 0 (a Python number, or a scalar array).
+      smoothing: ``None`` for the exact observer, or the width (N·s) of the smooth
+        surrogate used for gradient-based tuning (see
+        ``momobs_jax.observers.nonlinearities``). Ignored by the first-order observer, which is
+        smooth.
+      discretization: ``"explicit"`` (default: explicit Euler, as in the paper) or
+        ``"implicit"`` (backward Euler with the set-valued sign, solved exactly per sample:
+        no numerical chattering; see ``momobs_jax.observers.implicit``) for the SOSM/SOSML. The
+        first-order observer has one form and ignores it; ``smoothing`` is ignored by the
+        implicit form, which is continuous.
+      debug: also check values (gains > 0, finite inputs, dt > 0) inside ``jit``/``vmap``
+        through a host callback; a failed check raises ``jax.errors.JaxRuntimeError``
+        whose last line is the eager check's message. Concrete (eager) values are always
+        checked, and gains for which explicit Euler diverges at ``dt`` are warned about
+        (:class:`momobs_jax.DiscretizationWarning`).
+
+    Returns:
+      An :class:`Estimate` with ``tau_ext``, ``p_hat`` and ``p_hat_dot``, each ``(T, n)``.
+
+    Raises:
+      TypeError, ValueError: naming the argument to fix (shapes, lengths, values).
+
+    Example:
+      >>> import jax.numpy as jnp, momobs_jax as mo
+      >>> T = 1000; tau_e = jnp.ones((T, 1)); p = jnp.cumsum(tau_e, 0) * 1e-3 - 1e-3
+      >>> est = mo.observe(mo.FirstOrderGains(K=25.), mo.ObserverInput(0 * p, 0 * p, p), 1e-3)
+      >>> est.tau_ext.shape
+      (1000, 1)
+    """
+    kind = observer_name(gains)
+    _, n = check_inputs(inputs)
+    check_gains(gains, n)
+    check_positive("dt", dt)
+    check_eps(smoothing)
+    check_discretization(discretization)
+    if jnp.ndim(dt) != 0:
+        raise ValueError(f"dt must be a scalar sample period in seconds, got shape {jnp.shape(dt)}")
+    if discretization == "explicit":  # backward Euler is stable for any gains > 0
+        warn_unstable(gains, dt)
+    if debug:
+        explicit = discretization == "explicit"
+        jax.debug.callback(lambda *a: _host_check(*a, explicit=explicit), gains, inputs, dt)
+    dtype = jnp.result_type(inputs.tau)
+    dt = jnp.asarray(dt, dtype)
+    if kind == "FO":
+        return rollout(FIRST_ORDER, _prepare(gains, n, dtype), inputs, dt)
+    observer = SLIDING_MODE if discretization == "explicit" else SLIDING_MODE_IMPLICIT
+    return rollout(observer, _prepare(as_sosml(gains), n, dtype), inputs, dt, smoothing)
+
+
+__all__ = [
+    "FIRST_ORDER",
+    "SLIDING_MODE",
+    "SLIDING_MODE_IMPLICIT",
+    "FirstOrderGains",
+    "Observer",
+    "observe",
+    "rollout",
+]

@@ -1,0 +1,44 @@
+"""The sliding-mode momentum observers SOSM (eq. 7) and SOSML (eq. 10), discrete time.
+
+With ``p~_k = p^_k - p_k`` (docs/observers.md), explicit Euler at the sample period:
+
+    p^_{k+1}   = p^_k + dt (tau_k + beta_k - T1 |p~_k|^1/2 sgn p~_k - T2 p~_k + sigma_k)
+    sigma_{k+1} = sigma_k - dt (S1 sgn p~_k + S2 p~_k)
+    p^_0 = p_0,  sigma_0 = 0,   estimate tau^_e,k = sigma_k.
+
+The SOSM is the same recursion with ``S2 = T2 = 0`` (one implementation for both). The
+error dynamics is the (linear-augmented) super-twisting algorithm (8).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+from momobs_jax._types import JointVector
+from momobs_jax.observers.estimate import Estimate
+from momobs_jax.observers.gains import SOSMLGains
+from momobs_jax.observers.inputs import ObserverInput
+from momobs_jax.observers.nonlinearities import root, sign
+
+
+class SlidingModeState(NamedTuple):
+    p_hat: JointVector  # p^_k
+    sigma: JointVector  # sigma_k, the torque estimate
+
+
+def init(gains: SOSMLGains, first: ObserverInput) -> SlidingModeState:
+    """State before sample 0: ``p^_0 = p_0``, ``sigma_0 = 0``."""
+    del gains
+    return SlidingModeState(p_hat=first.p, sigma=first.p * 0)
+
+
+def step(gains: SOSMLGains, state: SlidingModeState, x: ObserverInput, dt, eps=None):
+    """Consume sample ``k``; return the next state and the estimate at ``k``.
+
+    ``eps`` selects the exact observer (``None``) or its smoothed surrogate of that width.
+    """
+    e = state.p_hat - x.p  # p~_k
+    p_hat_dot = x.tau + x.beta - gains.T1 * root(e, eps) - gains.T2 * e + state.sigma  # eq. (10a)
+    sigma_dot = -gains.S1 * sign(e, eps) - gains.S2 * e  # eq. (10b)
+    new = SlidingModeState(p_hat=state.p_hat + dt * p_hat_dot, sigma=state.sigma + dt * sigma_dot)
+    return new, Estimate(tau_ext=state.sigma, p_hat=state.p_hat, p_hat_dot=p_hat_dot)

@@ -1,0 +1,96 @@
+"""Robot-level estimation: external torques, joint accelerations (eq. 9), task-space wrench."""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from momobs_jax.observers.gains import Gains
+from momobs_jax.observers.rollout import observe
+from momobs_jax.robots.robot import Robot
+
+
+class RobotEstimate(NamedTuple):
+    """Estimates along a trajectory, each ``(T, n)``.
+
+    Attributes:
+      tau_ext: the observer's external-torque estimate.
+      qacc: the joint-acceleration estimate of eq. (9).
+      p_hat: the observer's momentum estimate.
+    """
+
+    tau_ext: jax.Array
+    qacc: jax.Array
+    p_hat: jax.Array
+
+
+def acceleration(robot: Robot, q, qd, p_hat_dot):
+    """Eq. (9), derived (the printed sign is garbled): from ``qd = M^-1 p``,
+
+        qdd = d/dt (M^-1 p) = M^-1 (p' - M' qd),
+
+    with ``p'`` replaced by the observer's own right-hand side ``d p^/dt`` and ``M' qd`` a
+    JVP of ``M`` along ``qd``. Exact once the observer has converged (``p^ = p``,
+    ``d p^/dt = p'``): it equals ``M^-1 (tau + tau_e - C qd - g)``. Single sample, ``(n,)``.
+    """
+    M = robot.mass_matrix(q)
+    return jnp.linalg.solve(M, p_hat_dot - robot.mass_matrix_dot_qd(q, qd))
+
+
+def estimate(robot: Robot, gains: Gains, q, qd, tau, dt, *, smoothing=None) -> RobotEstimate:
+    """Turn measurements into estimates: ``tau^_e`` from any observer and ``qdd^`` (eq. 9).
+
+    Args:
+      robot: the observer's model of the robot.
+      gains: ``FirstOrderGains``, ``SOSMGains`` or ``SOSMLGains``.
+      q, qd, tau: ``(T, n)`` measured positions, velocities and motor torques.
+      dt: sample period (s).
+      smoothing: see :func:`momobs_jax.observe`.
+    """
+    inputs = robot.observer_input(q, qd, tau)
+    est = observe(gains, inputs, dt, smoothing=smoothing)
+    qacc = jax.vmap(lambda a, b, c: acceleration(robot, a, b, c))(
+        jnp.asarray(q), jnp.asarray(qd), est.p_hat_dot
+    )
+    return RobotEstimate(est.tau_ext, qacc, est.p_hat)
+
+
+def wrench(
+    robot: Robot,
+    q,
+    tau_ext,
+    *,
+    body: str | None = None,
+    site: str | None = None,
+    damping: float = 1e-3,
+):
+    """Task-space wrench ``[f; m]`` (world frame) at a body's centre of mass or a site's
+    origin, from joint torques: damped least squares on ``tau = J^T w``,
+
+        w = (J J^T + damping^2 I)^-1 J tau.
+
+    Args:
+      robot: the robot.
+      q: ``(T, n)`` positions; tau_ext: ``(T, n)`` estimated external torques.
+      body, site: where the wrench acts (exactly one).
+      damping: the damping factor (N·m scale); small values trust ``J`` near singularities.
+
+    Returns:
+      ``(T, 6)`` force (N) and torque (N·m).
+    """
+    if (body is None) == (site is None):
+        raise ValueError("give exactly one of body= or site= for the wrench's point")
+
+    def jac(q_):
+        if body is not None:
+            return robot.jacobian(q_, robot.body_id(body))
+        return robot.site_jacobian(q_, robot.site_id(site))[0]
+
+    def one(q_, t_):
+        J = jac(q_)
+        A = J @ J.T + damping**2 * jnp.eye(6, dtype=J.dtype)
+        return jnp.linalg.solve(A, J @ t_)
+
+    return jax.jit(jax.vmap(one))(jnp.asarray(q), jnp.asarray(tau_ext))

@@ -1,0 +1,121 @@
+"""The tuning loss over a batch of scenarios x noise seeds (vmapped)."""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+import momobs_jax as mo
+
+
+class Batch(NamedTuple):
+    """Observer inputs and ground truth of ``B`` runs, computed once and shared by every
+    gain set (dynamics are never recomputed per gain set).
+
+    Attributes:
+      inputs: ``ObserverInput`` with ``(B, T, n)`` leaves.
+      tau_ext: ``(B, T, n)`` ground truth.
+      track: ``(B, T)`` 1 where tracking counts (after the settling window), else 0.
+      quiet: ``(B, T)`` 1 in contact-free windows (for the estimate-noise term), else 0.
+      onset: ``(B, T)`` 1 in detection windows just after contact onsets, else 0.
+    """
+
+    inputs: mo.ObserverInput
+    tau_ext: jax.Array
+    track: jax.Array
+    quiet: jax.Array
+    onset: jax.Array
+
+
+class LossWeights(NamedTuple):
+    """``loss = tracking MSE + noise * quiet-window mean square + delay * detection term``.
+
+    ``delay`` weights a detection-delay surrogate: the mean square shortfall of ``|tau^|``
+    below ``threshold`` where ``|tau_e| > threshold`` inside the onset windows (a late
+    detection keeps ``|tau^|`` below the threshold longer)."""
+
+    noise: float = 1.0
+    delay: float = 0.0
+    threshold: float = 3.0
+
+
+DEFAULT_WEIGHTS = LossWeights()
+UNSTABLE_LOSS = 1e30
+
+
+def _estimates(gains, batch: Batch, dt, smoothing, discretization="explicit"):
+    def one(x):
+        return mo.observe(gains, x, dt, smoothing=smoothing, discretization=discretization)
+
+    return jax.vmap(lambda x: one(x).tau_ext)(batch.inputs)
+
+
+def _terms(est, batch: Batch, weights: LossWeights):
+    def masked_mean(x, mask):
+        m = mask[..., None]
+        return jnp.sum(x * m, axis=(0, 1)) / jnp.maximum(jnp.sum(m, axis=(0, 1)), 1.0)
+
+    track = masked_mean((est - batch.tau_ext) ** 2, batch.track)  # (n,)
+    noise = masked_mean(est**2, batch.quiet)
+    hit = (jnp.abs(batch.tau_ext) > weights.threshold) * batch.onset[..., None]
+    short = jax.nn.relu(weights.threshold - jnp.abs(est)) ** 2 * hit
+    delay = jnp.sum(short, axis=(0, 1)) / jnp.maximum(jnp.sum(hit, axis=(0, 1)), 1.0)
+    return track, noise, delay
+
+
+STABILITY_WEIGHT = 10.0
+
+
+def euler_penalty(gains, dt):
+    """``sum relu(dt S2 / T2 - 0.9)``: explicit Euler of the SOSML's linear part is stable
+    only for ``dt S2 < T2`` (``momobs_jax.theory.stability``); Theorem 1 pushes ``S2`` above a
+    multiple of ``T2^2``, so the tuner is kept inside with a 10 % margin. 0 for other gains."""
+    if not isinstance(gains, mo.SOSMLGains):
+        return 0.0
+    return jnp.sum(jax.nn.relu(dt * gains.S2 / gains.T2 - 0.9))
+
+
+def _total(est, gains, batch: Batch, dt, weights: LossWeights, discretization):
+    """The summed loss of estimates ``est`` and its per-joint terms."""
+    terms = _terms(est, batch, weights)
+    track, noise, delay = terms
+    total = jnp.sum(track + weights.noise * noise + weights.delay * delay)
+    if discretization == "explicit":
+        total = total + STABILITY_WEIGHT * euler_penalty(gains, dt)
+    return total, terms
+
+
+def loss(
+    gains,
+    batch: Batch,
+    dt,
+    weights: LossWeights = DEFAULT_WEIGHTS,
+    smoothing=1e-3,
+    discretization: str = "explicit",
+):
+    """Scalar loss of one gain set (per-joint gains; summed over joints), plus
+    ``STABILITY_WEIGHT * euler_penalty`` for the explicit form (backward Euler is stable for
+    any gains; it is continuous, so ``smoothing`` does not apply to it)."""
+    est = _estimates(gains, batch, dt, smoothing, discretization)
+    total, _ = _total(est, gains, batch, dt, weights, discretization)
+    # gains that Theorem 1 allows can still be unstable in discrete time (S2 dt^2, T2 dt
+    # large): such a rollout overflows; give it a large finite loss (its gradient is
+    # zeroed by the optimiser) rather than NaN
+    return jnp.where(jnp.isfinite(total), total, UNSTABLE_LOSS)
+
+
+def evaluate(
+    gains, batch: Batch, dt, weights: LossWeights = DEFAULT_WEIGHTS, discretization="explicit"
+) -> dict:
+    """Metrics of the *exact* observer (no smoothing): the loss and its parts, per joint
+    RMSE after settling and estimate-noise std in quiet windows."""
+    est = _estimates(gains, batch, dt, None, discretization)
+    total, (track, noise, delay) = _total(est, gains, batch, dt, weights, discretization)
+    return {
+        "loss": float(total),
+        "rmse": [float(x) for x in jnp.sqrt(track)],
+        "noise_std": [float(x) for x in jnp.sqrt(noise)],
+        "delay_term": [float(x) for x in delay],
+    }

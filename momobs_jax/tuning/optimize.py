@@ -1,0 +1,273 @@
+"""The optimiser loop: optax Adam with a decaying learning rate, multi-start (vmapped over
+initial parameters), early stopping, a progress bar, and a result that keeps everything."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import time
+import zipfile
+from pathlib import Path
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from tqdm.auto import tqdm
+
+import momobs_jax as mo
+from momobs_jax.studies.runner import set_aside
+from momobs_jax.tuning.loss import DEFAULT_WEIGHTS, Batch, LossWeights, evaluate, loss
+from momobs_jax.tuning.parametrize import from_gains, to_gains
+
+
+class TuneResult(NamedTuple):
+    """What a tuning run found.
+
+    Attributes:
+      gains: the best start's gains (per joint), feasible for ``delta`` by construction.
+      margins: their :class:`momobs_jax.Theorem1Margins` (FO: None).
+      delta: the perturbation bounds used.
+      loss_history: ``(steps, starts)`` smoothed-surrogate loss of every start.
+      best_start: index of the start the gains come from (the best exact loss over the
+        checked iterates of every start).
+      loss_before, loss_after: surrogate loss of the best start's initial / kept gains.
+      metrics_before, metrics_after: :func:`momobs_jax.tuning.loss.evaluate` (exact observer) of the
+        first start as given (e.g. the paper's gains, even if infeasible) and of the tuned
+        gains.
+      start_losses: exact loss of every start after projection onto the feasible set.
+      steps: optimiser steps taken (early stopping may end before the budget).
+      wall_time: seconds.
+    """
+
+    gains: object
+    margins: object
+    delta: mo.Delta
+    loss_history: np.ndarray
+    best_start: int
+    loss_before: float
+    loss_after: float
+    metrics_before: dict
+    metrics_after: dict
+    start_losses: list
+    steps: int
+    wall_time: float
+
+
+def _select(mask, new, old):
+    """Per start (leading axis): ``new`` where ``mask`` else ``old``."""
+    return jax.tree.map(
+        lambda n, o: jnp.where(mask.reshape((-1,) + (1,) * (n.ndim - 1)), n, o), new, old
+    )
+
+
+class _Loop(NamedTuple):
+    """Everything the optimiser loop carries from one step to the next (a checkpoint)."""
+
+    params: object
+    state: object
+    history: list
+    best: float
+    since: int
+    taken: int
+    best_exact: np.ndarray
+    best_params: object
+    finished: bool
+
+
+def _identity(params0, batch, *settings) -> str:
+    """What a checkpoint must match to be resumed: the starts, the batch, the settings."""
+    h = hashlib.sha256(repr(settings).encode())
+    for leaf in jax.tree.leaves((params0, batch)):
+        h.update(np.ascontiguousarray(leaf).tobytes())
+    return h.hexdigest()
+
+
+def _save_checkpoint(path: Path, identity: str, loop: _Loop) -> None:
+    leaves = jax.tree.leaves((loop.params, loop.state, loop.best_params))
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "wb") as f:
+        np.savez(f, identity=identity, history=np.asarray(loop.history).reshape(loop.taken, -1),
+                 best=loop.best, since=loop.since, taken=loop.taken, best_exact=loop.best_exact,
+                 finished=loop.finished, **{f"leaf{i}": np.asarray(x) for i, x in
+                                           enumerate(leaves)})  # fmt: skip
+    os.replace(tmp, path)
+
+
+def _load_checkpoint(path: Path, identity: str, fresh: _Loop) -> _Loop:
+    """The loop state saved in ``path``, or ``fresh`` (the file set aside if it is bad)."""
+    if not path.is_file():
+        return fresh
+    template = (fresh.params, fresh.state, fresh.best_params)
+    leaves, treedef = jax.tree.flatten(template)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            if str(z["identity"]) != identity:
+                why = "belongs to another tuning run (other config, starts or settings)"
+            else:
+                why = None
+                saved = [jnp.asarray(z[f"leaf{i}"], x.dtype) for i, x in enumerate(leaves)]
+                params, state, best_params = jax.tree.unflatten(treedef, saved)
+                taken = int(z["taken"])
+                loop = _Loop(params, state, list(z["history"]), float(z["best"]),
+                             int(z["since"]), taken, z["best_exact"], best_params,
+                             bool(z["finished"]))  # fmt: skip
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as err:
+        why = f"unreadable ({type(err).__name__}: {err})"
+    if why is None:
+        return loop
+    set_aside(path, why, "starting over", UserWarning)
+    return fresh
+
+
+def make_step(batch: Batch, dt, delta, opt, weights=DEFAULT_WEIGHTS, smoothing=1e-3,
+              discretization="explicit"):  # fmt: skip
+    """The surrogate objective of one start's parameters, and the jitted optimiser step
+    ``update(params, state) -> (params, state, losses)`` over a leading axis of starts
+    (loss and gradient over the whole batch of scenarios x seeds, vmapped over starts)."""
+
+    def objective(p):
+        return loss(to_gains(p, delta), batch, dt, weights, smoothing, discretization)
+
+    @jax.jit
+    def update(params, state):
+        values, grads = jax.vmap(jax.value_and_grad(objective))(params)
+        grads = jax.tree.map(lambda g: jnp.nan_to_num(g, nan=0.0, posinf=0.0, neginf=0.0), grads)
+        updates, state = opt.update(grads, state, params)
+        return optax.apply_updates(params, updates), state, values
+
+    return objective, update
+
+
+def tune(
+    starts: list,
+    batch: Batch,
+    dt: float,
+    delta,
+    *,
+    weights: LossWeights = DEFAULT_WEIGHTS,
+    steps: int = 300,
+    learning_rate: float = 0.05,
+    patience: int = 50,
+    tol: float = 1e-4,
+    smoothing: float = 1e-3,
+    discretization: str = "explicit",
+    eval_every: int = 10,
+    progress: bool = True,
+    checkpoint: str | Path | None = None,
+    stop_after: int | None = None,
+) -> TuneResult | None:
+    """Tune gains by gradient descent on the smoothed surrogate, from several starts at once.
+
+    Args:
+      starts: initial gain sets, all of one type (FO, SOSM or SOSML); infeasible ones are
+        projected onto Theorem 1's set for ``delta``.
+      batch: the scenarios x seeds (:class:`momobs_jax.tuning.loss.Batch`).
+      dt: sample period (s).
+      delta: Theorem 1's ``(d1, d2, d3, d4)``.
+      weights: loss weights.
+      steps: the step budget; ``patience``: stop when the best loss has not improved by a
+        relative ``tol`` for that many steps.
+      learning_rate: Adam's initial rate on the log-gains, decayed exponentially to 10 %.
+      smoothing: width of the smooth surrogate (N·s, docs/observers.md).
+      discretization: ``"explicit"`` or ``"implicit"`` (the observer tuned and reported;
+        the implicit one is continuous, so its surrogate is the exact observer).
+      eval_every: every this many steps, the exact observer's loss of every start is
+        computed and each start's best iterate on it is kept (the result is the best of
+        those, never worse on the exact loss than the projected starts).
+      progress: show a progress bar (on a terminal).
+      checkpoint: a ``.npz`` file: the whole loop state is written there (atomically) at
+        every exact evaluation, and a run that finds it (same starts, batch and settings)
+        resumes from it, ending bit-identical to an uninterrupted run. A checkpoint that
+        is unreadable or another run's is renamed ``*.bad`` (with a warning) and ignored.
+      stop_after: return None after this many steps of this call (tests of resumption).
+    """
+    if not starts:
+        raise ValueError("give at least one starting gain set")
+    kinds = {type(g) for g in starts}
+    if len(kinds) != 1:
+        raise ValueError(
+            f"all starts must be one gain type, got {sorted(k.__name__ for k in kinds)}"
+        )
+    n = batch.inputs.tau.shape[-1]
+    delta = mo.Delta(*(jnp.broadcast_to(jnp.asarray(x, float), (n,)) for x in mo.Delta(*delta)))
+    params0 = jax.tree.map(lambda *xs: jnp.stack(xs), *[from_gains(g, delta, n) for g in starts])
+
+    schedule = optax.exponential_decay(
+        learning_rate, transition_steps=max(steps, 1), decay_rate=0.1
+    )
+    opt = optax.adam(schedule)
+    _, update = make_step(batch, dt, delta, opt, weights, smoothing, discretization)
+    exact = jax.jit(
+        jax.vmap(lambda p: loss(to_gains(p, delta), batch, dt, weights, None, discretization))
+    )
+
+    t0 = time.perf_counter()
+    params, state = params0, opt.init(params0)
+    history, best, since, taken = [], np.inf, 0, 0
+    # each start's best iterate judged on the *exact* observer, checked every `eval_every`
+    # steps: the surrogate ranks gains well only where its smoothing is small against the
+    # chattering, so the exact loss decides what is kept
+    best_exact, best_params = np.asarray(exact(params0)), params0
+    start_losses = best_exact.copy()
+    loop = _Loop(params, state, history, best, since, taken, best_exact, best_params, False)
+    identity = _identity(params0, batch, dt, delta, weights, steps, learning_rate, patience, tol,
+                         smoothing, eval_every, discretization)  # fmt: skip
+    if checkpoint is not None:
+        loop = _load_checkpoint(Path(checkpoint), identity, loop)
+    params, state, history, best, since, taken, best_exact, best_params, finished = loop
+    history = list(history)
+    bar = tqdm(range(taken, steps), desc="tuning", disable=None if progress else True,
+               leave=False)  # fmt: skip
+    this_call = 0
+    for step in [] if finished else bar:
+        if stop_after is not None and this_call >= stop_after:
+            bar.close()
+            return None
+        params, state, values = update(params, state)
+        values = np.asarray(values)
+        history.append(values)
+        taken += 1
+        this_call += 1
+        if (step + 1) % eval_every == 0 or step + 1 == steps:
+            current_exact = np.asarray(exact(params))
+            improved = current_exact < best_exact
+            best_exact = np.where(improved, current_exact, best_exact)
+            best_params = _select(jnp.asarray(improved), params, best_params)
+        current = float(np.min(values))
+        bar.set_postfix(loss=f"{current:.4g}", exact=f"{np.min(best_exact):.4g}", refresh=False)
+        if current < best * (1 - tol):
+            best, since = current, 0
+        else:
+            since += 1
+            if since >= patience:
+                finished = True
+        if checkpoint is not None and (finished or taken % eval_every == 0 or taken == steps):
+            _save_checkpoint(Path(checkpoint), identity, _Loop(
+                params, state, history, best, since, taken, best_exact, best_params,
+                finished or taken == steps))  # fmt: skip
+        if finished:
+            break
+    bar.close()
+    current_exact = np.asarray(exact(params))  # the last iterate too
+    improved = current_exact < best_exact
+    best_exact = np.where(improved, current_exact, best_exact)
+    best_params = _select(jnp.asarray(improved), params, best_params)
+    history = np.stack(history)
+    k = int(np.argmin(best_exact))
+    gains = to_gains(jax.tree.map(lambda x: x[k], best_params), delta)
+    return TuneResult(
+        gains=gains,
+        margins=None if isinstance(gains, mo.FirstOrderGains) else mo.theorem1(gains, delta),
+        delta=delta,
+        loss_history=history,
+        best_start=k,
+        loss_before=float(history[0, k]),
+        loss_after=float(loss(gains, batch, dt, weights, smoothing, discretization)),
+        metrics_before=evaluate(starts[0], batch, dt, weights, discretization),
+        metrics_after=evaluate(gains, batch, dt, weights, discretization),
+        start_losses=[float(x) for x in start_losses],
+        steps=taken,
+        wall_time=time.perf_counter() - t0,
+    )
