@@ -88,7 +88,7 @@ def solve(w, a, b, c):
 
 
 def update(S1, T1, S2, T2, p_hat, sigma, drive, p, dt):
-    """One implicit step on plain arrays (shared by :func:`step` and the fused kernel):
+    """One implicit step on plain arrays (:func:`step`'s arithmetic):
     returns ``(p~_k, sigma_k, p^_k, p_hat_dot_k)`` from ``p^_{k-1}``, ``sigma_{k-1}``,
     ``drive = tau_{k-1} + beta_{k-1}`` and the measured ``p_k``."""
     w = p_hat + dt * (drive + sigma) - p
@@ -108,5 +108,7 @@ def step(gains: SOSMLGains, state: ImplicitState, x: ObserverInput, dt, eps=None
     _, sigma, p_hat, p_hat_dot = update(
         g.S1, g.T1, g.S2, g.T2, state.p_hat, state.sigma, state.drive, x.p, dt
     )
-    new = ImplicitState(p_hat=p_hat, sigma=sigma, drive=x.tau + x.beta)
+    # the fused kernel steps (block, n) lanes on (1, n) rows: the state keeps the lanes' shape
+    drive = jnp.broadcast_to(x.tau + x.beta, jnp.shape(sigma))
+    new = ImplicitState(p_hat=p_hat, sigma=sigma, drive=drive)
     return new, Estimate(tau_ext=sigma, p_hat=p_hat, p_hat_dot=p_hat_dot)

@@ -12,10 +12,12 @@ joint,
 
 Two paths give the same numbers: the reference, ``vmap`` over gain sets (and seeds) of one
 ``lax.scan`` (:func:`stats_scan`), and, on GPUs, one Pallas (Triton) kernel holding the
-whole time loop with the state in registers (:func:`stats_fused`). Both run the same step
-functions (below). The dynamics (``inputs``) are computed once per trajectory and shared by
-every gain set; :func:`stats_metrics` turns the sums into RMSE, noise std, detection delay
-and false-alarm rate.
+whole time loop with the state in registers (:func:`stats_fused`). Both run the observers'
+own ``init``/``step`` (:mod:`momobs_jax.observers.first_order`, ``sliding_mode``,
+``implicit``: the functions :func:`momobs_jax.observe` scans), so the maths is written
+once. The dynamics (``inputs``) are computed once per trajectory and shared by every gain set;
+:func:`stats_metrics` turns the sums into RMSE, noise std, detection delay and false-alarm
+rate.
 """
 
 from __future__ import annotations
@@ -34,11 +36,10 @@ from momobs_jax._checks import (
     check_positive,
     is_concrete,
 )
-from momobs_jax.observers import implicit as _implicit
 from momobs_jax.observers.gains import FirstOrderGains, SOSMGains, SOSMLGains, as_sosml
 from momobs_jax.observers.implicit import check_discretization
 from momobs_jax.observers.inputs import ObserverInput
-from momobs_jax.observers.nonlinearities import sqrt_sign
+from momobs_jax.observers.rollout import FIRST_ORDER, SLIDING_MODE, SLIDING_MODE_IMPLICIT, Observer
 from momobs_jax.theory.stability import warn_unstable
 
 
@@ -52,54 +53,6 @@ class Stats(NamedTuple):
     alarms: jax.Array  # quiet samples above the threshold
 
 
-# --- the observers as (start, step) over a tuple of gain arrays ---------------------------
-# step(g, state, tau, beta, p, p0, dt) -> (estimate at this sample, next state); the same
-# functions run in the scan path and inside the kernel. |e|^1/2 sgn e is the library's
-# sqrt_sign (its custom JVP keeps the scan path's gradient finite at e = 0).
-def _sosml_start(p0):
-    return p0, jnp.zeros_like(p0)  # p_hat, sigma
-
-
-def _sosml_step(g, state, tau, beta, p, p0, dt):
-    S1, T1, S2, T2 = g
-    p_hat, sigma = state
-    e = p_hat - p
-    s = jnp.sign(e)
-    p_hat_dot = tau + beta - T1 * sqrt_sign(e) - T2 * e + sigma  # eq. (10a)
-    sigma_dot = -S1 * s - S2 * e  # eq. (10b)
-    return sigma, (p_hat + dt * p_hat_dot, sigma + dt * sigma_dot)
-
-
-def _fo_start(p0):
-    return (jnp.zeros_like(p0),)  # the integral I
-
-
-def _fo_step(g, state, tau, beta, p, p0, dt):
-    (K,) = g
-    (integral,) = state
-    r = K * (p - p0 - integral)  # eq. (5), sampled
-    return r, (integral + dt * (tau + beta + r),)
-
-
-def _implicit_start(p0):
-    z = jnp.zeros_like(p0)
-    return p0, z, z  # p_hat, sigma, tau + beta of the previous sample: see _implicit.init
-
-
-def _implicit_step(g, state, tau, beta, p, p0, dt):
-    S1, T1, S2, T2 = g
-    p_hat, sigma, drive = state
-    _, sigma, p_hat, _ = _implicit.update(S1, T1, S2, T2, p_hat, sigma, drive, p, dt)
-    return sigma, (p_hat, sigma, jnp.broadcast_to(tau + beta, jnp.shape(sigma)))
-
-
-_KINDS = {
-    "first_order": (_fo_start, _fo_step),
-    "sliding_mode": (_sosml_start, _sosml_step),
-    "sliding_mode_implicit": (_implicit_start, _implicit_step),
-}
-
-
 def _accumulate(acc, est, k, tr, wt, wq, wo, thr, never):
     sse, qs, qq, first, alarms = acc
     over = jnp.abs(est) > thr
@@ -110,52 +63,52 @@ def _accumulate(acc, est, k, tr, wt, wq, wo, thr, never):
     return sse, qs, qq, first, alarms
 
 
-def stats_scan(kind: str, g: tuple, inputs: ObserverInput, truth, track, quiet, onset,
+def stats_scan(observer: Observer, gains, inputs: ObserverInput, truth, track, quiet, onset,
                threshold, dt) -> Stats:  # fmt: skip
-    """Reference path: one gain set (tuple of ``(n,)`` arrays), one trajectory, one scan."""
-    start, step = _KINDS[kind]
+    """Reference path: one gain set (the observer's gain pytree, ``(n,)`` leaves), one
+    trajectory, one scan of the observer's own ``step``."""
     T = inputs.p.shape[0]
     dtype = inputs.p.dtype
-    p0 = inputs.p[0]
     never = jnp.asarray(T, dtype)
 
     def body(carry, x):
         state, acc = carry
         tau, beta, p, tr, wt, wq, wo, k = x
-        est, state = step(g, state, tau, beta, p, p0, dt)
-        return (state, _accumulate(acc, est, k, tr, wt, wq, wo, threshold, never)), None
+        state, est = observer.step(gains, state, ObserverInput(tau, beta, p), dt)
+        return (state, _accumulate(acc, est.tau_ext, k, tr, wt, wq, wo, threshold, never)), None
 
-    z = jnp.zeros_like(p0)
-    init = (start(p0), (z, z, z, z + never, z))
+    z = jnp.zeros_like(inputs.p[0])
+    init = (observer.init(gains, ObserverInput(*(x[0] for x in inputs))), (z, z, z, z + never, z))
     ks = jnp.arange(T, dtype=dtype)
     xs = (inputs.tau, inputs.beta, inputs.p, truth, track, quiet, onset, ks)
     (_, acc), _ = jax.lax.scan(body, init, xs)
     return Stats(*acc)
 
 
-def stats_fused(kind: str, g: tuple, inputs: ObserverInput, truth, track, quiet, onset,
-                threshold, dt, *, block: int = 128, num_warps: int = 4,
+def stats_fused(observer: Observer, gains, inputs: ObserverInput, truth, track, quiet,
+                onset, threshold, dt, *, block: int = 128, num_warps: int = 4,
                 interpret: bool = False) -> Stats:  # fmt: skip
     """One Pallas kernel: each program observes ``block`` gain sets of one seed over the
-    whole signal, the state and the sums in registers.
+    whole signal, the state and the sums in registers, stepping with the observer's own
+    ``init``/``step`` (the functions :func:`momobs_jax.rollout` scans) on the loaded rows.
 
-    Arguments as :func:`observe_stats` after normalisation: ``g`` a tuple of ``(B, n)``
-    arrays, signals ``(S, T, n)``, weights ``(S, T)``, ``threshold`` ``(n,)``. Gain sets
-    are padded to a multiple of ``block``, joints and time to powers of two (Triton blocks).
+    Arguments as :func:`observe_stats` after normalisation: ``gains`` the observer's gain
+    pytree with ``(B, n)`` leaves, signals ``(S, T, n)``, weights ``(S, T)``, ``threshold``
+    ``(n,)``. Gain sets are padded to a multiple of ``block``, joints and time to powers of
+    two (Triton blocks).
     ``interpret=True`` runs the kernel on any backend (the tests, on the CPU)."""
     from jax.experimental import pallas as pl
     from jax.experimental.pallas import triton as pltriton
 
-    start, step = _KINDS[kind]
-    B, n = g[0].shape
+    B, n = gains[0].shape
     S, T = track.shape
     npad = max(8, 1 << (n - 1).bit_length())
     tpad = 1 << (T - 1).bit_length()  # the loop stops at T
     bpad = -(-B // block) * block
     f32 = jnp.float32
     # padded gain sets repeat the last one (their results are dropped); padded joints are 0
-    gains = [jnp.pad(x.astype(f32), ((0, bpad - B), (0, 0)), mode="edge") for x in g]
-    gains = [jnp.pad(x, ((0, 0), (0, npad - n))) for x in gains]
+    lanes_g = [jnp.pad(x.astype(f32), ((0, bpad - B), (0, 0)), mode="edge") for x in gains]
+    lanes_g = [jnp.pad(x, ((0, 0), (0, npad - n))) for x in lanes_g]
     rows = [x.astype(f32) for x in (inputs.tau, inputs.beta, inputs.p, truth)]
     # per-sample weights as (S, T, npad) rows too: a row load is all the kernel does
     rows += [jnp.broadcast_to(w.astype(f32)[:, :, None], (S, T, n)) for w in (track, quiet, onset)]
@@ -164,23 +117,29 @@ def stats_fused(kind: str, g: tuple, inputs: ObserverInput, truth, track, quiet,
     dt32, never = float(dt), float(T)  # Python numbers: literals in the kernel
 
     def kernel(*refs):
-        gk = tuple(r[...] for r in refs[: len(gains)])
-        tau_r, beta_r, p_r, tr_r, wt_r, wq_r, wo_r, thr_r = refs[len(gains) : len(gains) + 8]
-        outs = refs[len(gains) + 8 :]
+        ng = len(lanes_g)
+        gk = type(gains)(*(r[...] for r in refs[:ng]))
+        tau_r, beta_r, p_r, tr_r, wt_r, wq_r, wo_r, thr_r = refs[ng : ng + 8]
+        outs = refs[ng + 8 :]
         thr_k = thr_r[...]
-        p0 = jnp.broadcast_to(p_r[pl.ds(0, 1), :], (block, npad))
+        signals = (tau_r, beta_r, p_r)
+        # the first sample on every lane, so that the state is (block, npad) from the start
+        first = ObserverInput(
+            *(jnp.broadcast_to(r[pl.ds(0, 1), :], (block, npad)) for r in signals)
+        )
         z = jnp.zeros((block, npad), f32)
 
         def body(k, carry):
             state, acc = carry
             row = lambda ref: ref[pl.ds(k, 1), :]  # noqa: E731  (1, npad), broadcast over gains
-            est, state = step(gk, state, row(tau_r), row(beta_r), row(p_r), p0, dt32)
+            state, est = observer.step(gk, state, ObserverInput(*(row(r) for r in signals)), dt32)
             kf = k.astype(f32)
-            acc = _accumulate(acc, est, kf, row(tr_r), row(wt_r), row(wq_r), row(wo_r), thr_k,
-                              never)  # fmt: skip
+            acc = _accumulate(acc, est.tau_ext, kf, row(tr_r), row(wt_r), row(wq_r), row(wo_r),
+                              thr_k, never)  # fmt: skip
             return state, acc
 
-        _, acc = jax.lax.fori_loop(0, T, body, (start(p0), (z, z, z, z + never, z)))
+        init = (observer.init(gk, first), (z, z, z, z + never, z))
+        _, acc = jax.lax.fori_loop(0, T, body, init)
         for ref, value in zip(outs, acc, strict=True):
             ref[...] = value
 
@@ -192,21 +151,22 @@ def stats_fused(kind: str, g: tuple, inputs: ObserverInput, truth, track, quiet,
     res = pl.pallas_call(
         kernel,
         grid=(S, bpad // block),
-        in_specs=[lanes] * len(gains) + [whole] * 7 + [one],
+        in_specs=[lanes] * len(lanes_g) + [whole] * 7 + [one],
         out_specs=[out_spec] * 5,
         out_shape=[out] * 5,
         interpret=interpret,
         compiler_params=None if interpret else pltriton.CompilerParams(num_warps=num_warps),
-    )(*gains, *sig, thr)
+    )(*lanes_g, *sig, thr)
     return Stats(*(x[:, :B, :n] for x in res))
 
 
-def _kind_and_gains(gains, discretization="explicit"):
+def _observer_and_gains(gains, discretization="explicit"):
+    """The observer that runs ``gains`` and the gain pytree its ``step`` takes."""
     if isinstance(gains, FirstOrderGains):
-        return "first_order", (gains.K,)
+        return FIRST_ORDER, gains
     if isinstance(gains, (SOSMGains, SOSMLGains)):
-        kind = "sliding_mode" if discretization == "explicit" else "sliding_mode_implicit"
-        return kind, tuple(as_sosml(gains))
+        observer = SLIDING_MODE if discretization == "explicit" else SLIDING_MODE_IMPLICIT
+        return observer, as_sosml(gains)
     raise TypeError(
         f"observe_stats takes FirstOrderGains, SOSMGains or SOSMLGains, got {type(gains).__name__}"
     )
@@ -246,7 +206,7 @@ def observe_stats(gains, inputs: ObserverInput, truth, track, quiet, dt, *, onse
         if is_concrete(x):
             as_numbers(f"gains.{field}", x)
     check_discretization(discretization)
-    kind, g = _kind_and_gains(gains, discretization)
+    observer, g = _observer_and_gains(gains, discretization)
     if not isinstance(inputs, ObserverInput):
         raise TypeError(f"inputs must be a momobs_jax.ObserverInput, got {type(inputs).__name__}")
     for field, x in zip(inputs._fields, inputs, strict=True):
@@ -285,9 +245,8 @@ def observe_stats(gains, inputs: ObserverInput, truth, track, quiet, dt, *, onse
     if g0.ndim not in (1, 2) or (g0.ndim == 2 and g0.shape[1] not in (1, n)):
         raise ValueError(f"gain leaves must be (B,) or (B, {n}), got shape {g0.shape}")
     B = g0.shape[0]
-    g = tuple(jnp.broadcast_to(jnp.asarray(x).reshape(B, -1), (B, n)) for x in g)
-    names = ("K",) if kind == "first_order" else ("S1", "T1", "S2", "T2")
-    for name, x in zip(names, g, strict=True):
+    g = type(g)(*(jnp.broadcast_to(jnp.asarray(x).reshape(B, -1), (B, n)) for x in g))
+    for name, x in zip(g._fields, g, strict=True):
         if name in ("K", "S1", "T1"):
             check_positive(f"gains.{name}", x)
         elif is_concrete(x) and not np.all(np.asarray(x) >= 0):
@@ -303,9 +262,9 @@ def observe_stats(gains, inputs: ObserverInput, truth, track, quiet, dt, *, onse
     if fused is None:
         fused = jax.default_backend() == "gpu" and dtype == jnp.float32
     cast = lambda x: jnp.asarray(x, dtype)  # noqa: E731
-    args = (tuple(cast(x) for x in g), inputs, truth, cast(track), cast(quiet), cast(onset),
+    args = (type(g)(*(cast(x) for x in g)), inputs, truth, cast(track), cast(quiet), cast(onset),
             cast(threshold))  # fmt: skip
-    one = functools.partial(stats_scan, kind)
+    one = functools.partial(stats_scan, observer)
     per_gain = jax.vmap(one, in_axes=(0,) + (None,) * 7)
     per_seed = jax.vmap(per_gain, in_axes=(None, 0, 0, 0, 0, 0, None, None))
     scan = lambda *a: per_seed(*a, cast(dt))  # noqa: E731
@@ -313,7 +272,7 @@ def observe_stats(gains, inputs: ObserverInput, truth, track, quiet, dt, *, onse
 
         @jax.custom_jvp
         def kernel(*a):
-            return stats_fused(kind, *a, dt, block=block, num_warps=num_warps,
+            return stats_fused(observer, *a, dt, block=block, num_warps=num_warps,
                                interpret=interpret)  # fmt: skip
 
         kernel.defjvp(lambda primals, tangents: jax.jvp(scan, primals, tangents))
