@@ -9,12 +9,8 @@ import pytest
 
 import momobs_jax as mo
 from momobs_jax import metrics
-from momobs_jax.observers.stats import (
-    _observer_and_gains,
-    observe_stats,
-    stats_fused,
-    stats_metrics,
-)
+from momobs_jax.observers.registry import observer_spec
+from momobs_jax.observers.stats import observe_stats, stats_fused, stats_metrics
 
 DT = 1e-3
 T, N, B, S = 400, 7, 100, 3  # B not a multiple of the kernel block: padding is exercised
@@ -85,7 +81,8 @@ def test_fused_kernel_equals_scan_bit_for_bit_in_interpret_mode(which, f32):
     (gains, disc), inputs, truth = _case(f32, which), f32["inputs"], f32["truth"]
     kw = dict(onset=f32["onset"], threshold=3.0, discretization=disc)
     ref = observe_stats(gains, inputs, truth, f32["track"], f32["quiet"], DT, fused=False, **kw)
-    observer, g = _observer_and_gains(gains, disc)
+    spec = observer_spec(gains)
+    observer, g = spec.observer(disc), spec.canonical(gains)
     w = [jnp.broadcast_to(f32[k], (S, T)) for k in ("track", "quiet", "onset")]
     got = stats_fused(
         observer, g, inputs, truth, *w, jnp.full(N, 3.0), DT, block=32, interpret=True

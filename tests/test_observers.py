@@ -1,5 +1,8 @@
 """The three observers against closed forms and an independent numpy reference."""
 
+import typing
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -7,6 +10,14 @@ import pytest
 from conftest import euler_momentum, step_signal
 
 import momobs_jax as mo
+from momobs_jax.observers.registry import (
+    FIRST_ORDER,
+    OBSERVERS,
+    SLIDING_MODE,
+    ObserverSpec,
+    observer_spec,
+    spec_named,
+)
 
 DT = 1e-3
 
@@ -254,3 +265,79 @@ def test_point_mass_dynamics_through_mjx():
     np.testing.assert_allclose(inp.p, 5.0, rtol=1e-6)
     np.testing.assert_allclose(inp.tau, 0.5, rtol=1e-6)
     np.testing.assert_allclose(inp.beta, 0.0, atol=1e-9)
+
+
+# --- the registry: one entry per gain type ----------------------------------------------
+def test_the_registry_holds_every_gain_type_once():
+    assert set(typing.get_args(mo.Gains)) == set(OBSERVERS)
+    assert (
+        [s.name for s in OBSERVERS.values()] == list(mo.PAPER_GAINS[1]) == ["FO", "SOSM", "SOSML"]
+    )
+    for spec in OBSERVERS.values():
+        assert spec_named(spec.name) is spec
+        assert observer_spec(mo.PAPER_GAINS[1][spec.name]) is spec
+        canon = spec.canonical(mo.PAPER_GAINS[1][spec.name])
+        assert spec.may_be_zero == tuple(f for f in ("S2", "T2") if f in canon._fields)
+    sosm = observer_spec(mo.SOSMGains(80.0, 22.4))
+    assert (
+        sosm.observer("explicit") is SLIDING_MODE and sosm.observer("implicit") is not SLIDING_MODE
+    )
+    assert spec_named("FO").observer("implicit") is FIRST_ORDER  # one form: FO ignores it
+    assert mo.SOSMLGains(80.0, 22.4, 0.0, 0.0) == sosm.canonical(mo.SOSMGains(80.0, 22.4))
+
+
+class _Other(NamedTuple):
+    K: float
+
+
+def test_an_unknown_gain_type_is_one_type_error_listing_the_known_ones():
+    x = inputs_from(step_signal(20, DT, 1.0, 0.01), np.float32)
+    known = r"^gains must be FirstOrderGains, SOSMGains or SOSMLGains, got _Other; build them"
+    calls = [
+        lambda: mo.observe(_Other(25.0), x, DT),
+        lambda: mo.observe_stats(_Other(jnp.ones(2)), x, x.p, jnp.ones(20), jnp.ones(20), DT),
+        lambda: mo.discrete_stability(_Other(25.0), DT),
+        lambda: mo.check_gains(_Other(25.0)),
+    ]
+    for call in calls:
+        with pytest.raises(TypeError, match=known):
+            call()
+    covered = r"^theorem1 needs SOSMLGains or SOSMGains \(the gains Theorem 1 covers\), got "
+    for g in (_Other(25.0), mo.FirstOrderGains(25.0)):
+        with pytest.raises(TypeError, match=covered + type(g).__name__):
+            mo.theorem1(g, (0, 0, 0, 0))
+    with pytest.raises(ValueError, match=r"^observer must be 'FO', 'SOSM' or 'SOSML', got 'X'"):
+        spec_named("X")
+
+
+class _TimeConstantGains(NamedTuple):
+    """A first-order observer given by its time constant ``1 / K`` (s): a new gain type."""
+
+    tau_c: float
+
+
+def test_a_new_gain_type_needs_one_registry_entry(monkeypatch, x64):
+    spec = ObserverSpec(
+        name="FOtc", gains=_TimeConstantGains, explicit=FIRST_ORDER, implicit=None,
+        canonical=lambda g: mo.FirstOrderGains(K=1.0 / jnp.asarray(g.tau_c)), may_be_zero=(),
+        appendix=None, example="_TimeConstantGains(tau_c=0.04)",
+    )  # fmt: skip
+    monkeypatch.setitem(OBSERVERS, _TimeConstantGains, spec)
+    A, tau_c, k0 = 7.5, 0.04, 100
+    x = inputs_from(step_signal(400, DT, A, k0 * DT))
+    est = mo.observe(_TimeConstantGains(tau_c), x, DT)
+    k = np.arange(400)
+    closed = np.where(k >= k0, A * (1 - (1 - DT / tau_c) ** np.maximum(k - k0, 0)), 0.0)
+    np.testing.assert_allclose(np.asarray(est.tau_ext[:, 0]), closed, rtol=0, atol=1e-12)
+    # observe_stats, scan and kernel, on three time constants, equal the FO of K = 1 / tau_c
+    tcs = jnp.asarray([[0.02], [0.04], [0.1]], jnp.float32)
+    x32 = mo.ObserverInput(*(a.astype(jnp.float32) for a in x))
+    w = jnp.asarray(k >= 200, jnp.float32)
+    args = (x32, x32.tau + A * w[:, None], w, 1 - w, DT)
+    want = mo.observe_stats(mo.FirstOrderGains(1.0 / tcs), *args, fused=False)
+    for fused in (False, True):
+        got = mo.observe_stats(_TimeConstantGains(tcs), *args, fused=fused, interpret=True, block=8)
+        for a, b in zip(got, want, strict=True):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert not bool(mo.discrete_stability(_TimeConstantGains(1e-4), DT).ok)  # K dt = 10 > 2
+    assert bool(mo.discrete_stability(_TimeConstantGains(0.04), DT).ok)

@@ -66,18 +66,11 @@ PAPER_GAINS = {
 
 
 def observer_name(gains: Gains) -> str:
-    """``"FO"``, ``"SOSM"`` or ``"SOSML"`` for a gain pytree; ``TypeError`` for anything else."""
-    if isinstance(gains, FirstOrderGains):
-        return "FO"
-    if isinstance(gains, SOSMGains):
-        return "SOSM"
-    if isinstance(gains, SOSMLGains):
-        return "SOSML"
-    raise TypeError(
-        "gains must be FirstOrderGains, SOSMGains or SOSMLGains, got "
-        f"{type(gains).__name__}; build them e.g. as momobs_jax.SOSMLGains(S1=80., T1=17.9, "
-        "S2=1600., T2=80.)"
-    )
+    """``"FO"``, ``"SOSM"`` or ``"SOSML"`` for a gain pytree; ``TypeError`` for anything else
+    (the names and types live in :mod:`momobs_jax.observers.registry`)."""
+    from momobs_jax.observers.registry import observer_spec  # the registry imports this module
+
+    return observer_spec(gains).name
 
 
 def check_gains(gains: Gains, n: int | None = None, *, batch_ndim: int = 0) -> None:
@@ -92,7 +85,7 @@ def check_gains(gains: Gains, n: int | None = None, *, batch_ndim: int = 0) -> N
       TypeError: not a gain pytree, or a non-floating leaf.
       ValueError: a leaf of the wrong shape, or a non-positive / non-finite gain.
     """
-    kind = observer_name(gains)
+    kind = observer_name(gains)  # TypeError for anything but a registered gain type
     for field, leaf in zip(gains._fields, gains, strict=True):
         name = f"{type(gains).__name__}.{field}"
         if leaf is None:

@@ -2,40 +2,23 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from typing import Any, NamedTuple
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from momobs_jax._checks import check_positive
-from momobs_jax.observers import first_order as _first_order
-from momobs_jax.observers import implicit as _implicit
-from momobs_jax.observers import sliding_mode as _sliding_mode
 from momobs_jax.observers.estimate import Estimate
-from momobs_jax.observers.gains import FirstOrderGains, Gains, as_sosml, check_gains, observer_name
-from momobs_jax.observers.implicit import check_discretization
+from momobs_jax.observers.gains import FirstOrderGains, Gains, check_gains
 from momobs_jax.observers.inputs import ObserverInput, check_inputs
 from momobs_jax.observers.nonlinearities import check_eps
+from momobs_jax.observers.registry import (
+    FIRST_ORDER,
+    SLIDING_MODE,
+    SLIDING_MODE_IMPLICIT,
+    Observer,
+    observer_spec,
+)
 from momobs_jax.theory.stability import warn_unstable
-
-
-class Observer(NamedTuple):
-    """A momentum observer as a pair of pure functions (optax-style).
-
-    Attributes:
-      init: ``init(gains, first_sample) -> state``.
-      step: ``step(gains, state, sample, dt, eps) -> (state, Estimate of that sample)``.
-    """
-
-    init: Callable[..., Any]
-    step: Callable[..., Any]
-
-
-FIRST_ORDER = Observer(_first_order.init, _first_order.step)
-SLIDING_MODE = Observer(_sliding_mode.init, _sliding_mode.step)  # SOSM and SOSML
-SLIDING_MODE_IMPLICIT = Observer(_implicit.init, _implicit.step)  # backward Euler
 
 
 def rollout(observer: Observer, gains, inputs: ObserverInput, dt, eps=None) -> Estimate:
@@ -116,12 +99,12 @@ def observe(
       >>> est.tau_ext.shape
       (1000, 1)
     """
-    kind = observer_name(gains)
+    spec = observer_spec(gains)
     _, n = check_inputs(inputs)
     check_gains(gains, n)
     check_positive("dt", dt)
     check_eps(smoothing)
-    check_discretization(discretization)
+    observer = spec.observer(discretization)  # checks discretization
     if jnp.ndim(dt) != 0:
         raise ValueError(f"dt must be a scalar sample period in seconds, got shape {jnp.shape(dt)}")
     if discretization == "explicit":  # backward Euler is stable for any gains > 0
@@ -131,10 +114,7 @@ def observe(
         jax.debug.callback(lambda *a: _host_check(*a, explicit=explicit), gains, inputs, dt)
     dtype = jnp.result_type(inputs.tau)
     dt = jnp.asarray(dt, dtype)
-    if kind == "FO":
-        return rollout(FIRST_ORDER, _prepare(gains, n, dtype), inputs, dt)
-    observer = SLIDING_MODE if discretization == "explicit" else SLIDING_MODE_IMPLICIT
-    return rollout(observer, _prepare(as_sosml(gains), n, dtype), inputs, dt, smoothing)
+    return rollout(observer, _prepare(spec.canonical(gains), n, dtype), inputs, dt, smoothing)
 
 
 __all__ = [

@@ -36,10 +36,9 @@ from momobs_jax._checks import (
     check_positive,
     is_concrete,
 )
-from momobs_jax.observers.gains import FirstOrderGains, SOSMGains, SOSMLGains, as_sosml
 from momobs_jax.observers.implicit import check_discretization
 from momobs_jax.observers.inputs import ObserverInput
-from momobs_jax.observers.rollout import FIRST_ORDER, SLIDING_MODE, SLIDING_MODE_IMPLICIT, Observer
+from momobs_jax.observers.registry import Observer, observer_spec
 from momobs_jax.theory.stability import warn_unstable
 
 
@@ -160,18 +159,6 @@ def stats_fused(observer: Observer, gains, inputs: ObserverInput, truth, track, 
     return Stats(*(x[:, :B, :n] for x in res))
 
 
-def _observer_and_gains(gains, discretization="explicit"):
-    """The observer that runs ``gains`` and the gain pytree its ``step`` takes."""
-    if isinstance(gains, FirstOrderGains):
-        return FIRST_ORDER, gains
-    if isinstance(gains, (SOSMGains, SOSMLGains)):
-        observer = SLIDING_MODE if discretization == "explicit" else SLIDING_MODE_IMPLICIT
-        return observer, as_sosml(gains)
-    raise TypeError(
-        f"observe_stats takes FirstOrderGains, SOSMGains or SOSMLGains, got {type(gains).__name__}"
-    )
-
-
 def observe_stats(gains, inputs: ObserverInput, truth, track, quiet, dt, *, onset=None,
                   threshold=3.0, fused=None, block=128, num_warps=4,
                   interpret=False, discretization="explicit") -> Stats:  # fmt: skip
@@ -206,7 +193,8 @@ def observe_stats(gains, inputs: ObserverInput, truth, track, quiet, dt, *, onse
         if is_concrete(x):
             as_numbers(f"gains.{field}", x)
     check_discretization(discretization)
-    observer, g = _observer_and_gains(gains, discretization)
+    spec = observer_spec(gains)
+    observer, g = spec.observer(discretization), spec.canonical(gains)
     if not isinstance(inputs, ObserverInput):
         raise TypeError(f"inputs must be a momobs_jax.ObserverInput, got {type(inputs).__name__}")
     for field, x in zip(inputs._fields, inputs, strict=True):
@@ -247,7 +235,7 @@ def observe_stats(gains, inputs: ObserverInput, truth, track, quiet, dt, *, onse
     B = g0.shape[0]
     g = type(g)(*(jnp.broadcast_to(jnp.asarray(x).reshape(B, -1), (B, n)) for x in g))
     for name, x in zip(g._fields, g, strict=True):
-        if name in ("K", "S1", "T1"):
+        if name not in spec.may_be_zero:
             check_positive(f"gains.{name}", x)
         elif is_concrete(x) and not np.all(np.asarray(x) >= 0):
             raise ValueError(f"gains.{name} must be >= 0 everywhere (0 gives the SOSM)")

@@ -57,6 +57,7 @@ from typing import NamedTuple
 import numpy as np
 
 from momobs_jax.observers.gains import SOSMGains, SOSMLGains
+from momobs_jax.observers.registry import appendix_names
 from momobs_jax.theory.theorem1 import as_delta
 
 _M = np.zeros((3, 3))
@@ -243,13 +244,8 @@ def certify(gains: SOSMLGains | SOSMGains, delta) -> Certificate:
             "certify needs cvxpy and an SDP solver: pip install 'momobs-jax[certify]'"
         ) from e
     d = as_delta(delta)
-    names: tuple[str | None, ...]
-    if isinstance(gains, SOSMLGains):
-        sosm, names = False, ("T1", "T2", "S1", "S2")
-    elif isinstance(gains, SOSMGains):
-        sosm, names = True, ("T", None, "S", None)
-    else:
-        raise TypeError(f"certify needs SOSMLGains or SOSMGains, got {type(gains).__name__}")
+    names = appendix_names(gains, "certify")  # (k1, k2, k3, k4); None: the SOSM's 0
+    sosm = names[1] is None
     leaves = []
     for name in names:
         if name is None:

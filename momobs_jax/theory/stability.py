@@ -36,7 +36,7 @@ import jax
 import numpy as np
 
 from momobs_jax._checks import as_numbers, is_concrete
-from momobs_jax.observers.gains import FirstOrderGains, SOSMGains, SOSMLGains, observer_name
+from momobs_jax.observers.registry import FIRST_ORDER, OBSERVERS, observer_spec
 
 
 class DiscretizationWarning(UserWarning):
@@ -77,18 +77,16 @@ def discrete_stability(gains, dt) -> DiscreteStability:
       >>> bool(discrete_stability(mo.FirstOrderGains(K=2001.0), 1e-3).ok)
       False
     """
-    kind = observer_name(gains)
+    spec = observer_spec(gains)
     dt = float(as_numbers("dt", dt))
     leaves = [as_numbers(f"{type(gains).__name__}.{f}", g).astype(float) for f, g in
               zip(gains._fields, gains, strict=True)]  # fmt: skip
-    if kind == "FO":
-        radius = np.abs(1.0 - leaves[0] * dt)
+    # the recursion's own gains (the SOSM: the SOSML's with S2 = T2 = 0, no linear part)
+    canonical = [np.asarray(x, float) for x in spec.canonical(type(gains)(*leaves))]
+    if spec.explicit is FIRST_ORDER:
+        radius = np.abs(1.0 - canonical[0] * dt)
         return DiscreteStability(radius, 1.0 - radius, radius < 1.0, 0.0 * radius)
-    if isinstance(gains, SOSMGains):
-        S, _ = np.broadcast_arrays(*leaves)
-        nan = np.full(S.shape, np.nan)
-        return DiscreteStability(nan, nan, np.ones(S.shape, bool), dt * S)
-    S1, _, S2, T2 = np.broadcast_arrays(*leaves)
+    S1, _, S2, T2 = np.broadcast_arrays(*canonical)
     a, b = dt * T2, dt**2 * S2
     disc = np.sqrt((2.0 - a) ** 2 - 4.0 * (1.0 - a + b) + 0j)
     full = np.maximum(np.abs((2.0 - a + disc) / 2), np.abs((2.0 - a - disc) / 2))
@@ -98,7 +96,7 @@ def discrete_stability(gains, dt) -> DiscreteStability:
 
 
 def _advice(gains, dt) -> str:
-    if isinstance(gains, FirstOrderGains):
+    if observer_spec(gains).explicit is FIRST_ORDER:
         return f"keep K*dt < 2 (K < {2 / dt:g} at dt = {dt:g} s) or sample faster"
     return (
         "keep dt*S2 < T2 and dt^2*S2 > 2*dt*T2 - 4 (critically damped S2 = T2^2/4: "
@@ -112,7 +110,7 @@ def warn_unstable(gains, dt, *, stacklevel: int = 2) -> DiscreteStability | None
     that are not numbers (the callers' checks report those)."""
     if not all(is_concrete(x) for x in (*jax.tree.leaves(gains), dt)):
         return None
-    if not isinstance(gains, (FirstOrderGains, SOSMGains, SOSMLGains)):
+    if not any(isinstance(gains, cls) for cls in OBSERVERS):
         return None
     try:
         s = discrete_stability(gains, dt)

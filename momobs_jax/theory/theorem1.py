@@ -86,6 +86,7 @@ import numpy as np
 
 from momobs_jax._checks import check_positive, is_concrete
 from momobs_jax.observers.gains import SOSMGains, SOSMLGains
+from momobs_jax.observers.registry import appendix_names
 
 FORMS = ("consistent", "printed")
 
@@ -215,18 +216,12 @@ def theorem1(gains: SOSMLGains | SOSMGains, delta, form: str = "consistent") -> 
     """
     _check_form(form)
     d = Delta(*(jnp.asarray(x) for x in as_delta(delta)))
-    sosm = isinstance(gains, SOSMGains)
-    if isinstance(gains, SOSMGains):
-        check_positive("gains.T", gains.T)
-        check_positive("gains.S", gains.S)
-        k1, k3 = jnp.asarray(gains.T), jnp.asarray(gains.S)
-        k2 = k4 = jnp.zeros_like(k1)
-    elif isinstance(gains, SOSMLGains):
-        for name in SOSMLGains._fields:
-            check_positive(f"gains.{name}", getattr(gains, name))
-        k1, k2, k3, k4 = (jnp.asarray(x) for x in (gains.T1, gains.T2, gains.S1, gains.S2))
-    else:
-        raise TypeError(f"theorem1 needs SOSMLGains or SOSMGains, got {type(gains).__name__}")
+    n1, n2, n3, n4 = appendix_names(gains, "theorem1")
+    for name in gains._fields:
+        check_positive(f"gains.{name}", getattr(gains, name))
+    k1, k3 = jnp.asarray(getattr(gains, n1)), jnp.asarray(getattr(gains, n3))
+    sosm = n2 is None  # the SOSM: the limits k2, k4 -> 0 (module docstring)
+    k2, k4 = (jnp.zeros_like(k1) if n is None else jnp.asarray(getattr(gains, n)) for n in (n2, n4))
     den1 = k1 / 2 - d.d1
     p1, p2 = _p(k1, k3, d)
     den2 = p1 - p2

@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 
 import momobs_jax as mo
+from momobs_jax.observers.registry import observer_spec
 
 
 class Batch(NamedTuple):
@@ -71,8 +72,9 @@ STABILITY_WEIGHT = 10.0
 def euler_penalty(gains, dt):
     """``sum relu(dt S2 / T2 - 0.9)``: explicit Euler of the SOSML's linear part is stable
     only for ``dt S2 < T2`` (``momobs_jax.theory.stability``); Theorem 1 pushes ``S2`` above a
-    multiple of ``T2^2``, so the tuner is kept inside with a 10 % margin. 0 for other gains."""
-    if not isinstance(gains, mo.SOSMLGains):
+    multiple of ``T2^2``, so the tuner is kept inside with a 10 % margin. 0 for gains without
+    that linear part (the SOSM, the first order)."""
+    if not observer_spec(gains).linear:
         return 0.0
     return jnp.sum(jax.nn.relu(dt * gains.S2 / gains.T2 - 0.9))
 

@@ -17,6 +17,7 @@ import optax
 from tqdm.auto import tqdm
 
 import momobs_jax as mo
+from momobs_jax.observers.registry import observer_spec
 from momobs_jax.studies.runner import set_aside
 from momobs_jax.tuning.loss import DEFAULT_WEIGHTS, Batch, LossWeights, evaluate, loss
 from momobs_jax.tuning.parametrize import from_gains, to_gains
@@ -259,7 +260,7 @@ def tune(
     gains = to_gains(jax.tree.map(lambda x: x[k], best_params), delta)
     return TuneResult(
         gains=gains,
-        margins=None if isinstance(gains, mo.FirstOrderGains) else mo.theorem1(gains, delta),
+        margins=None if observer_spec(gains).appendix is None else mo.theorem1(gains, delta),
         delta=delta,
         loss_history=history,
         best_start=k,

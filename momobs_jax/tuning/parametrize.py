@@ -18,6 +18,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 
 import momobs_jax as mo
+from momobs_jax.observers.registry import observer_spec
 
 _REL, _ABS = 1e-3, 1e-3
 
@@ -70,15 +71,16 @@ def from_gains(gains, delta, n: int):
     """Parameters whose gains are ``gains`` (each broadcast to ``(n,)``), or, where a gain
     violates its bound, the nearest feasible gain above it (projection onto the set)."""
     b = lambda x: jnp.broadcast_to(jnp.asarray(x, jnp.result_type(float)), (n,))  # noqa: E731
-    if isinstance(gains, mo.FirstOrderGains):
+    kind = observer_spec(gains).name  # TypeError naming the known gain types
+    if kind == "FO":
         return FOParams(K=jnp.log(b(gains.K)))
-    if isinstance(gains, mo.SOSMGains):
+    if kind == "SOSM":
         fT = _floor(mo.bound_T1(delta))
         rT = _raw(b(gains.T), fT)
         T = fT + jnp.exp(rT)
         fS = _floor(mo.bound_S1(T, jnp.zeros_like(T), delta, sosm=True))
         return SOSMParams(T=rT, S=_raw(b(gains.S), fS))
-    if isinstance(gains, mo.SOSMLGains):
+    if kind == "SOSML":
         f1 = _floor(mo.bound_T1(delta))
         r1 = _raw(b(gains.T1), f1)
         T1 = f1 + jnp.exp(r1)
@@ -90,4 +92,4 @@ def from_gains(gains, delta, n: int):
         S1 = f3 + jnp.exp(r3)
         f4 = _floor(mo.bound_S2(T1, T2, S1, delta))
         return SOSMLParams(T1=r1, T2=r2, S1=r3, S2=_raw(b(gains.S2), f4))
-    raise TypeError(f"unknown gain type {type(gains).__name__}")
+    raise TypeError(f"no parametrisation of {kind} gains (momobs_jax.tuning.parametrize)")
