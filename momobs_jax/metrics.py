@@ -16,16 +16,40 @@ def _weights(mask, like):
     return jnp.asarray(mask, dtype=jnp.result_type(like, jnp.float32))
 
 
-def _masked_mean(x, mask):
+# --- masked means (the one place they are written: metrics, observe_stats, the tuning loss) --
+def mean_of(total, count, empty=jnp.nan):
+    """The mean of a masked sum: ``total / count``, and ``empty`` where ``count`` is 0.
+
+    ``empty=None`` returns ``total / max(count, 1)`` everywhere instead (the sum itself for an
+    empty mask: 0 for finite values, no ``where``), what the tuning loss and
+    :func:`momobs_jax.stats_metrics` use. ``total`` and ``count`` broadcast.
+
+    Example:
+      >>> float(mean_of(6.0, 4.0)), float(mean_of(0.0, 0.0)), float(mean_of(0.0, 0.0, None))
+      (1.5, nan, 0.0)
+    """
+    mean = total / jnp.maximum(count, 1)
+    return mean if empty is None else jnp.where(count > 0, mean, empty)
+
+
+def masked_mean(x, mask, axis=None, empty=jnp.nan):
+    """``sum(x * mask) / sum(mask)`` over ``axis`` (all by default): the mean of the samples
+    a 0/1 (or bool) ``mask`` selects, ``empty`` for an empty mask (see :func:`mean_of`).
+    ``mask`` broadcasts against ``x``; its sum is over ``axis`` of the mask as given.
+
+    Example:
+      >>> import jax.numpy as jnp
+      >>> float(masked_mean(jnp.array([1.0, 2.0, 3.0, 10.0]), jnp.array([1, 1, 1, 0])))
+      2.0
+    """
     w = _weights(mask, x)
-    n = jnp.sum(w)
-    return jnp.where(n > 0, jnp.sum(x * w) / jnp.maximum(n, 1), jnp.nan)
+    return mean_of(jnp.sum(x * w, axis), jnp.sum(w, axis), empty)
 
 
 # --- accuracy -------------------------------------------------------------------------
 def rmse(estimate, truth, mask):
     """Root-mean-square error ``sqrt(mean((est - truth)^2))`` over the masked samples."""
-    return jnp.sqrt(_masked_mean((estimate - truth) ** 2, mask))
+    return jnp.sqrt(masked_mean((estimate - truth) ** 2, mask))
 
 
 def peak_error(estimate, truth, mask):
@@ -54,8 +78,8 @@ def lag(estimate, truth, dt, max_lag: int):
 # --- noise ----------------------------------------------------------------------------
 def noise_std(estimate, mask):
     """Standard deviation of the estimate in the masked (contact-free) samples."""
-    mean = _masked_mean(estimate, mask)
-    return jnp.sqrt(_masked_mean((estimate - mean) ** 2, mask))
+    mean = masked_mean(estimate, mask)
+    return jnp.sqrt(masked_mean((estimate - mean) ** 2, mask))
 
 
 def noise_peak_to_peak(estimate, mask):
@@ -126,7 +150,7 @@ def detection_delay(estimate, t, threshold, t_onset, window: float = jnp.inf):
 
 def false_positive_rate(estimate, threshold, mask):
     """Fraction of the masked (contact-free) samples where ``|est| > threshold``."""
-    return _masked_mean(jnp.abs(estimate) > threshold, mask)
+    return masked_mean(jnp.abs(estimate) > threshold, mask)
 
 
 # --- across runs ----------------------------------------------------------------------

@@ -98,3 +98,19 @@ def test_metrics_jit_and_vmap():
     est = jnp.asarray(np.random.default_rng(4).normal(size=(8, T.size)))
     f = jax.jit(jax.vmap(lambda e: M.noise_std(e, T > 0.5)))
     np.testing.assert_allclose(f(est), np.std(np.asarray(est)[:, T > 0.5], axis=1), rtol=1e-4)
+
+
+def test_masked_mean_per_axis_against_numpy_selection():
+    """The one masked mean (metrics, observe_stats, the tuning loss): numpy's mean of the
+    selected samples, per joint over runs and samples; an empty mask gives nan or 0."""
+    rng = np.random.default_rng(5)
+    x = rng.normal(size=(3, 50, 2))
+    mask = rng.uniform(size=(3, 50)) < 0.3
+    got = M.masked_mean(jnp.asarray(x), jnp.asarray(mask)[..., None], axis=(0, 1))
+    np.testing.assert_allclose(got, x[mask].mean(axis=0), rtol=1e-6)
+    assert got.shape == (2,)
+    assert np.isnan(float(M.masked_mean(jnp.ones(5), jnp.zeros(5))))
+    assert float(M.masked_mean(jnp.ones(5), jnp.zeros(5), empty=None)) == 0.0
+    assert float(M.masked_mean(jnp.arange(4.0), jnp.array([0, 1, 1, 0]), empty=None)) == 1.5
+    np.testing.assert_array_equal(M.mean_of(jnp.array([6.0, 0.0]), jnp.array([4, 0]), -1.0),
+                                  [1.5, -1.0])  # fmt: skip

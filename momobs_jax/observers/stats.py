@@ -36,6 +36,7 @@ from momobs_jax._checks import (
     check_positive,
     is_concrete,
 )
+from momobs_jax.metrics import mean_of
 from momobs_jax.observers.implicit import check_discretization
 from momobs_jax.observers.inputs import ObserverInput
 from momobs_jax.observers.registry import Observer, observer_spec
@@ -275,14 +276,13 @@ def stats_metrics(stats: Stats, track, quiet, onset_start: int | None, dt) -> di
     window), ``delay`` (s from ``onset_start`` to the first detection, inf if none),
     ``false_alarm`` (fraction of quiet samples above the threshold). ``track``/``quiet``
     are the weights given to :func:`observe_stats` (``(T,)``)."""
-    m_track = jnp.maximum(jnp.sum(jnp.asarray(track)), 1.0)
-    m_quiet = jnp.maximum(jnp.sum(jnp.asarray(quiet)), 1.0)
-    mean = stats.quiet_s / m_quiet
+    n_track, n_quiet = jnp.sum(jnp.asarray(track)), jnp.sum(jnp.asarray(quiet))
+    mean = mean_of(stats.quiet_s, n_quiet, None)  # the sums were accumulated in the loop
     T = jnp.asarray(track).shape[-1]
     out = {
-        "rmse": jnp.sqrt(stats.sse / m_track),
-        "noise_std": jnp.sqrt(jnp.maximum(stats.quiet_ss / m_quiet - mean**2, 0.0)),
-        "false_alarm": stats.alarms / m_quiet,
+        "rmse": jnp.sqrt(mean_of(stats.sse, n_track, None)),
+        "noise_std": jnp.sqrt(jnp.maximum(mean_of(stats.quiet_ss, n_quiet, None) - mean**2, 0.0)),
+        "false_alarm": mean_of(stats.alarms, n_quiet, None),
     }
     if onset_start is not None:
         out["delay"] = jnp.where(stats.first < T, (stats.first - onset_start) * dt, np.inf)

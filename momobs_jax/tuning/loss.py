@@ -54,15 +54,13 @@ def _estimates(gains, batch: Batch, dt, smoothing, discretization="explicit"):
 
 
 def _terms(est, batch: Batch, weights: LossWeights):
-    def masked_mean(x, mask):
-        m = mask[..., None]
-        return jnp.sum(x * m, axis=(0, 1)) / jnp.maximum(jnp.sum(m, axis=(0, 1)), 1.0)
+    def mean(x, mask):  # per joint over runs and samples; an empty window adds 0
+        return mo.metrics.masked_mean(x, mask, axis=(0, 1), empty=None)
 
-    track = masked_mean((est - batch.tau_ext) ** 2, batch.track)  # (n,)
-    noise = masked_mean(est**2, batch.quiet)
+    track = mean((est - batch.tau_ext) ** 2, batch.track[..., None])  # (n,)
+    noise = mean(est**2, batch.quiet[..., None])
     hit = (jnp.abs(batch.tau_ext) > weights.threshold) * batch.onset[..., None]
-    short = jax.nn.relu(weights.threshold - jnp.abs(est)) ** 2 * hit
-    delay = jnp.sum(short, axis=(0, 1)) / jnp.maximum(jnp.sum(hit, axis=(0, 1)), 1.0)
+    delay = mean(jax.nn.relu(weights.threshold - jnp.abs(est)) ** 2, hit)
     return track, noise, delay
 
 
