@@ -32,7 +32,7 @@ import numpy as np  # noqa: E402
 from _common import emit, header  # noqa: E402
 
 import momobs_jax as mo  # noqa: E402
-from momobs_jax import _scenarios  # noqa: E402
+from momobs_jax.sim import scenarios as _scenarios  # noqa: E402
 from momobs_jax.studies.runner import simulate_seed  # noqa: E402
 
 THRESHOLD = 3.0  # N·m, the paper's collision threshold

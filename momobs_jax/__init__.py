@@ -9,6 +9,7 @@ Nothing global happens at import: float64 stays opt-in (``jax.config.update(
 """
 
 from momobs_jax import metrics
+from momobs_jax.gains_file import GainsFileError, load_gains
 from momobs_jax.observers.estimate import Estimate
 from momobs_jax.observers.gains import (
     PAPER_GAINS,
@@ -51,6 +52,8 @@ from momobs_jax.sim.simulate import (
     sinusoid_reference,
     smooth_move_reference,
 )
+from momobs_jax.studies.config import StudyConfig
+from momobs_jax.studies.metrics import MetricKey
 from momobs_jax.studies.runner import (
     StudyConfigError,
     StudyResult,
@@ -131,6 +134,10 @@ __all__ = [
     "DiscretizationWarning",
     "discrete_stability",
     "StudyWarning",
+    "GainsFileError",
+    "MetricKey",
+    "StudyConfig",
+    "load_gains",
     "Estimate",
     "FirstOrderGains",
     "Gains",

@@ -327,14 +327,23 @@ def test_bad_chunks_are_named_set_aside_and_recomputed(whole, tmp_path):
         ({"track_after": -5.0}, r"\[study\] track_after must be >= 0, got -5\.0"),
         ({"seeds": 2.5}, r"\[study\] seeds must be an integer, got 2\.5"),
         ({"perturbations": [0.1, 0.1]}, r"\[study\] perturbations has repeated values"),
-        ({"scenario": {"t0": 0.5}}, r"scenario 'bump' t0 must be >= 0 and < 0\.4, got 0\.5"),
-        ({"scenario": {"width": -0.1}}, r"scenario 'bump' width must be > 0, got -0\.1"),
-        ({"scenario": {"amplitude": "ten"}}, r"scenario 'bump' amplitude must be a number, "
-                                             r"got 'ten' \(str\)"),
-        ({"scenario": {"joint": 1}}, r"scenario 'bump' joint must be >= 0 and <= 0, got 1"),
-        ({"scenario": {"t0": 0.35}}, r"event at 0\.35 s \+ track_after = 0\.1 s leaves no "
-                                     r"tracking window"),
-        ({"scenario": {"noise_power": -1e-9}}, r"scenario 'bump' noise_power must be >= 0"),
+        ({"scenario": {"t0": 0.5}}, r"\[\[scenarios\]\]\[0\] 'bump' \(joint_bump\) t0 must be >= 0 "
+                              r"and < 0\.4, got 0\.5"),
+        ({"scenario": {"width": -0.1}}, r"\[\[scenarios\]\]\[0\] 'bump' \(joint_bump\) width "
+                                 r"must be > 0, got -0\.1"),
+        ({"scenario": {"amplitude": "ten"}}, r"\[\[scenarios\]\]\[0\] 'bump' \(joint_bump\) "
+                                      r"amplitude must be a number, got 'ten' \(str\)"),
+        ({"scenario": {"joint": 1}}, r"\[\[scenarios\]\]\[0\] 'bump' joint must be >= 0 and <= 0, "
+                              r"got 1"),
+        ({"scenario": {"joint": "elbow"}}, r"\[\[scenarios\]\]\[0\] 'bump' joint 'elbow' is not "
+                                           r"a joint of point_mass\(1 kg\); its joints are "
+                                           r"\['x'\]"),
+        ({"scenario": {"joint": -1}}, r"\[\[scenarios\]\]\[0\] 'bump' \(joint_bump\) joint must be "
+                                      r"a name \(string\) or an index \(integer >= 0\), got -1"),
+        ({"scenario": {"t0": 0.35}}, r"\[\[scenarios\]\]\[0\] 'bump': the event at 0\.35 s \+ "
+                               r"track_after = 0\.1 s leaves no tracking window"),
+        ({"scenario": {"noise_power": -1e-9}}, r"\[\[scenarios\]\]\[0\] 'bump' \(joint_bump\) "
+                                        r"noise_power must be >= 0"),
         ({"gains": {"K": float("inf")}}, r"\[gains\.FO25\] K must be a finite number, got inf"),
         ({"gains": {"K": [25.0, 30.0]}}, r"\[gains\.FO25\] K has 2 entries but the robot has "
                                          r"1 joints"),

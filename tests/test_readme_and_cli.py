@@ -61,6 +61,33 @@ def test_demo_writes_png_json_and_report(tmp_path):
         assert all(x > 0 for x in o["calibrated_threshold_Nm_per_joint"])
     fo, sosml = report["observers"]["FO25"], report["observers"]["SOSML_set1"]
     assert max(fo["noise_std_Nm_mean_per_joint"]) < max(sosml["noise_std_Nm_mean_per_joint"])
+    # the sustained contact is one contact: from its first sample on, no sample out of
+    # contact and no sign flip of the most loaded joint's contact torque (it bounced before)
+    c = report["contact"]
+    assert c["press_start_s"] <= c["contact_start_s"] <= c["press_ramp_end_s"]
+    assert c["contact_gaps"] == 0 and c["contact_sign_flips"] == 0, c
+    assert f"in contact from {c['contact_start_s']:.3f} s" in md
+    # the report opens with its conclusion, and the numbers it quotes are the table's
+    assert md.split("\n\n")[2].startswith("**Conclusion.** ")
+    conclusion = report["conclusion"]
+    rows: dict = {}
+    for line in md.splitlines():  # the first table's rows (the calibrated one follows)
+        if line.startswith("| ") and "---" not in line:
+            rows.setdefault(line.split("|")[1].strip(), [x.strip() for x in line.split("|")[2:-1]])
+    noise = {name: float(r[0]) for name, r in rows.items() if name in report["observers"]}
+    rmse = {name: float(r[5]) for name, r in rows.items() if name in report["observers"]}
+    assert conclusion["quietest"] == min(noise, key=noise.get)
+    assert conclusion["closest_contact_tracking"] == min(rmse, key=rmse.get)
+    text = conclusion["text"]
+    for name in report["observers"]:
+        assert f"{name} {rows[name][5]} N·m" in text or f"RMSE {rows[name][5]} N·m" in text
+        assert f"({rows[name][0]} N·m)" in text or f"{name} {rows[name][0]} N·m" in text
+    first = conclusion["first_to_detect"]
+    if first is not None:
+        delays = {
+            n: float(r[3]) for n, r in rows.items() if n in report["observers"] and r[3] != "-"
+        }
+        assert first == min(delays, key=delays.get) and f"median delay {rows[first][3]} ms" in text
     png = tmp_path / "step_response.png"
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     summary = json.loads((tmp_path / "step_response.json").read_text())

@@ -89,8 +89,16 @@ def test_sharded_over_4_cpu_devices_equals_single_device(tmp_path):
         ({"study": {"thresholds": []}}, r"thresholds must be a non-empty list"),
         ({"study": {"perturbations": []}}, r"perturbations must be a non-empty list"),
         ({"scenarios": []}, r"no \[\[scenarios\]\]"),
-        ({"scenarios": [{"type": "earthquake"}]}, r"type 'earthquake' is not one of"),
-        ({"scenarios": [{"type": "free", "amplitude": 2}]}, r"unknown key\(s\) \['amplitude'\]"),
+        (
+            {"scenarios": [{"type": "earthquake"}]},
+            r"\[\[scenarios\]\]\[0\] type 'earthquake' is not "
+            r"one of",
+        ),
+        (
+            {"scenarios": [{"type": "free", "amplitude": 2}]},
+            r"unknown key 'amplitude' in \[\[scenarios\]\]\[0\] 'free0' \(free\); allowed: "
+            r"\['name', 'noise_power', 'type'\]",
+        ),
         ({"gains": {"x": {"K": -1.0}}}, r"\[gains.x\] K must be > 0"),
         ({"gains": {"x": {"S1": 1.0}}}, r"give K \(first order\), S and T"),
         ({"bogus": {}}, r"unknown section \[bogus\]"),
@@ -108,10 +116,20 @@ def test_bad_study_config_fails_before_compute(raw, message):
         check_study_config(base)
 
 
-def test_contact_scenario_needs_arm7_and_file_errors(tmp_path):
-    with pytest.raises(StudyConfigError, match="needs robot = 'arm7'"):
-        check_study_config({"study": {"robot": "point_mass"}, "scenarios": [{"type": "contact"}],
-                            "gains": {"g": {"K": 5.0}}})  # fmt: skip
+def test_contact_scenario_checks_the_robot_and_file_errors(tmp_path):
+    """A press the robot's joints cannot push (the point mass slides along x; the default
+    press is along -z) is refused naming the key; along x it is a valid press."""
+    raw = {"study": {"robot": "point_mass"}, "scenarios": [{"type": "contact"}],
+           "gains": {"g": {"K": 5.0}}}  # fmt: skip
+    with pytest.raises(StudyConfigError, match=r"\[\[scenarios\]\]\[0\] 'contact0': "
+                       r"press_direction \[0\.0, 0\.0, -1\.0\] moves no joint of "
+                       r"point_mass\(1 kg\) at body 'mass'"):  # fmt: skip
+        check_study_config(raw)
+    raw["scenarios"] = [{"type": "contact", "press_direction": [1.0, 0.0, 0.0]}]
+    assert check_study_config(raw).scenarios[0].body == "mass"
+    with pytest.raises(StudyConfigError, match=r"body: point_mass\(1 kg\) has no body 'hand'; "
+                       r"its bodies are \['mass'\]"):  # fmt: skip
+        check_study_config({**raw, "scenarios": [{"type": "impact", "body": "hand"}]})
     with pytest.raises(FileNotFoundError, match="momobs_jax/studies"):
         load_study_config(tmp_path / "nope.toml")
 
@@ -198,3 +216,135 @@ def test_claim3_lag_versus_noise_power(tmp_path):
     assert lag["FO25"][0] == pytest.approx(0.036, abs=0.002)
     assert all(a < b for a, b in zip(lag["SOSML80"], lag["SOSML80"][1:], strict=False))
     assert lag["SOSML80"][-1] > 5 * max(lag["SOSML80"][0], 1e-3)
+
+
+def test_typed_config_is_frozen_and_leaves_its_input_alone():
+    """check_study_config returns a frozen StudyConfig and does not modify the parsed
+    TOML it was given; metrics are named by a typed key whose str is the on-disk label."""
+    import copy
+    import dataclasses
+
+    from momobs_jax import MetricKey, StudyConfig
+
+    raw = {"study": {"robot": "point_mass", "seeds": 3, "thresholds": [3, 0.5]},
+           "scenarios": [{"type": "joint_bump", "joint": "x"}],
+           "gains": {"FO": {"K": 25.0},
+                     "tuned": {**SET1, "discretization": "implicit"}}}  # fmt: skip
+    before = copy.deepcopy(raw)
+    cfg = check_study_config(raw)
+    assert raw == before
+    assert isinstance(cfg, StudyConfig) and check_study_config(cfg) is cfg
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        cfg.study.seeds = 4  # type: ignore[misc]
+    assert cfg.study.thresholds == (3.0, 0.5) and cfg["study"]["seeds"] == 3
+    assert cfg.scenarios[0].joint == 0 and cfg.scenarios[0].name == "joint_bump0"
+    assert cfg.discretization == {"tuned": "implicit"}
+    assert cfg.with_seeds(2).study.seeds == 2 and cfg.study.seeds == 3
+    assert str(MetricKey("delay", 3.0)) == "delay@3" and str(MetricKey("rmse")) == "rmse"
+    assert str(MetricKey("first", 0.5)) == "first@0.5"
+    with pytest.raises(ValueError, match=r"no metric 'delay'; the metrics are"):
+        MetricKey("delay")
+
+
+URDF = Path(__file__).parent / "data" / "arm3.urdf"
+MJCF = """<mujoco model="two_link">
+  <option timestep="0.001" integrator="Euler"><flag eulerdamp="disable"/></option>
+  <worldbody>
+    <body name="upper" pos="0 0 0.5">
+      <joint name="shoulder" type="hinge" axis="0 1 0" armature="0.01"/>
+      <geom type="capsule" fromto="0 0 0 0.3 0 0" size="0.03" mass="1.0"/>
+      <body name="fore" pos="0.3 0 0">
+        <joint name="elbow" type="hinge" axis="0 1 0" armature="0.01"/>
+        <geom type="capsule" fromto="0 0 0 0.25 0 0" size="0.025" mass="0.6"/>
+        <site name="tip" pos="0.25 0 0"/>
+        <body name="left_finger" pos="0.25 0 0">
+          <joint name="grip" type="slide" axis="0 0 1" armature="0.01"/>
+          <geom type="box" size="0.01 0.01 0.02" mass="0.05"/>
+        </body>
+      </body>
+    </body>
+  </worldbody>
+</mujoco>
+"""
+
+
+def test_robot_files_and_generic_scenarios(tmp_path):
+    """[study] robot = a model file relative to the config (URDF or MJCF); joints by name,
+    impacts at a site, presses on a named or the default body (the deepest that is not a
+    finger); bad names are refused listing what exists."""
+    (tmp_path / "cfgs").mkdir()
+    (tmp_path / "cfgs" / "two_link.xml").write_text(MJCF)
+    (tmp_path / "cfgs" / "arm3.urdf").write_text(URDF.read_text())
+    text = textwrap.dedent("""
+        [study]
+        robot = "two_link.xml"
+        duration = 1.0
+        [[scenarios]]
+        type = "joint_bump"
+        joint = "elbow"
+        [[scenarios]]
+        type = "impact"
+        site = "tip"
+        [[scenarios]]
+        type = "contact"
+        t0 = 0.4
+        [gains.FO25]
+        K = 25.0
+    """)
+    (tmp_path / "cfgs" / "s.toml").write_text(text)
+    cfg = load_study_config(tmp_path / "cfgs" / "s.toml")
+    assert cfg.study.robot == str((tmp_path / "cfgs" / "two_link.xml").resolve())
+    bump, hit, press = cfg.scenarios
+    assert bump.joint == 1 and hit.body == "fore" and hit.site == "tip"
+    assert press.body == "fore"  # the deepest body that is not a finger
+    urdf = text.replace('"two_link.xml"', '"arm3.urdf"').replace('"elbow"', '"j3"')
+    urdf = urdf.replace('site = "tip"', 'body = "l3"')
+    (tmp_path / "cfgs" / "u.toml").write_text(urdf)
+    cfg = load_study_config(tmp_path / "cfgs" / "u.toml")
+    assert cfg.scenarios[0].joint == 2 and cfg.scenarios[2].body == "l2"  # l3 has no geoms
+    for change, message in [
+        (('"two_link.xml"', '"nope.xml"'), r"\[study\] robot = 'nope\.xml': no such model file"),
+        (('joint = "elbow"', 'joint = "wrist"'), r"joint 'wrist' is not a joint of two_link\.xml; "
+                                                 r"its joints are \['shoulder', 'elbow', 'grip'\]"),
+        (('site = "tip"', 'site = "toe"'), r"site: two_link\.xml has no site 'toe'"),
+        (('t0 = 0.4', 't0 = 0.4\nbody = "hand"'), r"body: two_link\.xml has no body 'hand'; its "
+                                                  r"bodies are \['upper', 'fore', 'left_finger'\]"),
+    ]:  # fmt: skip
+        (tmp_path / "cfgs" / "bad.toml").write_text(text.replace(*change))
+        with pytest.raises(StudyConfigError, match=message) as err:
+            load_study_config(tmp_path / "cfgs" / "bad.toml")
+        assert "\n" not in str(err.value)
+
+
+def test_press_on_the_point_mass_matches_its_static_balance(tmp_path):
+    """The contact scenario on the point mass, pressing along its slide (+x): the sphere is
+    placed 1 mm from the mass at the reference pose (closed form: centre at 0.05 + 0.001 +
+    radius), the ground truth is one continuous contact (no gap, no sign change) once it
+    begins, and once the force ramp has settled it balances the controller's push exactly
+    (static: tau_contact = -(F - Kp (q - q0)), Kp the default controller's)."""
+    import jax
+
+    import momobs_jax as mo
+    from momobs_jax.sim import scenarios
+
+    robot = mo.point_mass(1.0)
+    sc = scenarios.check_scenario(
+        {"name": "p", "type": "contact", "t0": 0.1, "force": 5.0, "ramp": 0.2,
+         "press_direction": [1.0, 0.0, 0.0], "radius": 0.04}, 0, robot, 1.5, "x", ValueError
+    )  # fmt: skip
+    b = scenarios.build(robot, sc, 1.5, 0.0)
+    m = b.plant.mj_model
+    gid = [i for i in range(m.ngeom) if m.geom_bodyid[i] == 0][0]
+    assert m.geom_pos[gid][0] == pytest.approx(0.05 + scenarios.GAP + 0.04, abs=1e-9)
+    assert m.geom_solref[gid][0] >= 2 * robot.dt
+    traj = mo.simulate(b.plant, b.reference, b.disturbance, jax.random.PRNGKey(0))
+    contact = np.asarray(traj.tau_contact[:, 0])
+    t = np.asarray(traj.t)
+    on = np.flatnonzero(np.abs(contact) > 1e-3)
+    assert on.size and 0.1 < t[on[0]] < 0.3  # touches during the ramp
+    held = contact[on[0] :]
+    assert np.all(held < 0)  # pushed back along -x, never let go
+    kp = float(mo.default_controller(b.plant).kp[0])
+    q = np.asarray(traj.q[:, 0])
+    static = -(5.0 - kp * (q - q[0]))
+    np.testing.assert_allclose(contact[t > 1.2], static[t > 1.2], rtol=2e-3)

@@ -1,6 +1,7 @@
 """Gain tuning under Theorem 1: feasibility by construction, exact gradients, improvement."""
 
 import json
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -106,15 +107,21 @@ def test_config_errors_name_the_fix(tmp_path):
         validate({"problem": {"seedz": 3}})
     with pytest.raises(ConfigError, match=r"unknown section \[optimiser\]"):
         validate({"optimiser": {}})
-    with pytest.raises(ConfigError, match=r"\[optimizer\] steps must be int, got '100'"):
+    with pytest.raises(
+        ConfigError, match=r"\[optimizer\] steps must be an integer, got '100' \(str\)"
+    ):
         validate({"optimizer": {"steps": "100"}})
-    with pytest.raises(ConfigError, match=r"\[observer\] kind must be SOSML, SOSM or FO"):
+    with pytest.raises(
+        ConfigError, match=r"\[observer\] kind must be one of 'SOSML', 'SOSM', 'FO', got 'PID'"
+    ):
         validate({"observer": {"kind": "PID"}})
     with pytest.raises(ConfigError, match=r"do not apply to robot 'arm7'"):
         validate({"problem": {"robot": "arm7", "mass": 2.0}})
     with pytest.raises(ConfigError, match=r"seeds must be >= 1"):
         validate({"problem": {"seeds": 0}})
-    with pytest.raises(ConfigError, match=r"compare_fo must be bool"):
+    with pytest.raises(
+        ConfigError, match=r"\[observer\] compare_fo must be true or false, got 1 \(int\)"
+    ):
         validate({"observer": {"compare_fo": 1}})
     bad = tmp_path / "bad.toml"
     bad.write_text("[problem\nrobot = 1")
@@ -209,3 +216,54 @@ def test_euler_penalty_marks_exactly_the_unstable_linear_parts():
     assert np.all((pen > 0) == (det > 1 - 0.1 * dt * T2))
     assert pen[3] > 0 and det[3] > 1  # the set the tuner reached without the penalty
     assert float(euler_penalty(mo.FirstOrderGains(25.0), dt)) == 0.0
+
+
+def test_tuning_config_is_typed_and_params_keep_the_gains_order(tmp_path):
+    """One loader for studies and tuning: a frozen TuningConfig, its input untouched, the
+    robot a model file relative to the config with [[scenarios]] checked as a study's; the
+    tuner's parameters list their fields in the gains' order."""
+    import copy
+    import dataclasses
+
+    raw = {"problem": {"robot": "point_mass", "seeds": 2}, "observer": {"safety": [1.5]}}
+    before = copy.deepcopy(raw)
+    cfg = validate(raw)
+    assert raw == before and cfg.problem.seeds == 2 and cfg.observer.safety == (1.5,)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        cfg.problem.seeds = 3  # type: ignore[misc]
+    assert SOSMLParams._fields == mo.SOSMLGains._fields
+    assert SOSMParams._fields == mo.SOSMGains._fields
+    (tmp_path / "arm3.urdf").write_text((Path(__file__).parent / "data" / "arm3.urdf").read_text())
+    text = ('[problem]\nrobot = "arm3.urdf"\nduration = 0.8\nlipschitz = 20.0\n'
+            '[[scenarios]]\ntype = "joint_bump"\njoint = "j2"\nt0 = 0.3\n')  # fmt: skip
+    (tmp_path / "t.toml").write_text(text)
+    cfg = load_config(tmp_path / "t.toml")
+    assert cfg.problem.robot == str((tmp_path / "arm3.urdf").resolve())
+    assert cfg.scenarios[0].joint == 1 and cfg.scenarios[0].type == "joint_bump"
+    (tmp_path / "bad.toml").write_text(text.replace('"j2"', '"j9"'))
+    with pytest.raises(ConfigError, match=r"\[\[scenarios\]\]\[0\] 'joint_bump0' joint 'j9' is "
+                       r"not a joint of arm3"):  # fmt: skip
+        load_config(tmp_path / "bad.toml")
+    with pytest.raises(ConfigError, match=r"\[\[scenarios\]\] apply to robots other than"):
+        validate({"scenarios": [{"type": "free"}]})
+
+
+@pytest.mark.slow
+def test_robot_problem_is_built_from_the_named_scenarios():
+    """The tuning batch of a robot comes from the scenarios studies run: a smooth bump on
+    joint j2 of the URDF arm3, holding still, gives a ground truth equal to the bump's
+    closed form on that joint (the arm is free: no contact) and 0 on the others."""
+    from momobs_jax.tuning.problems import robot_problem
+
+    path = Path(__file__).parent / "data" / "arm3.urdf"
+    sc = {"name": "b", "type": "joint_bump", "joint": "j2", "t0": 0.3, "width": 0.2,
+          "amplitude": 2.0}  # fmt: skip
+    p = robot_problem(str(path), [sc], duration=0.8, seeds=2, noise_power=0.0, lipschitz=20.0)
+    t = np.arange(round(0.8 / p.dt)) * p.dt  # the URDF's own timestep
+    bump = np.where((t >= 0.3) & (t < 0.5), 2.0 * np.sin(np.pi * (t - 0.3) / 0.2) ** 2, 0.0)
+    truth = np.asarray(p.batch.tau_ext)
+    assert truth.shape == (2, t.size, 3) and p.n == 3
+    np.testing.assert_allclose(truth[:, :, 1], np.broadcast_to(bump, (2, t.size)), atol=1e-5)
+    np.testing.assert_allclose(truth[:, :, [0, 2]], 0.0, atol=1e-5)
+    onset = np.asarray(p.batch.onset[0])
+    assert onset[(t >= 0.3) & (t < 0.35)].all() and not onset[t < 0.3].any()

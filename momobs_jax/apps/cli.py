@@ -74,16 +74,17 @@ def step_response_figure(out: Path) -> None:
     print(f"wrote {png} and {js}")
 
 
-def study(config: Path, out: Path, seeds: int | None = None, progress: bool = True):
-    """Run (or resume) a study; returns its checked config and result."""
+def study(config, out: Path, seeds: int | None = None, progress: bool = True):
+    """Run (or resume) a study (a config file, or a checked config); returns its checked
+    config and result."""
+    from momobs_jax.studies.config import StudyConfig
     from momobs_jax.studies.runner import load_study_config, run_study
 
-    cfg = load_study_config(config)  # fails before any compute
+    cfg = config if isinstance(config, StudyConfig) else load_study_config(config)
     if seeds is not None:
         if seeds < 1:
             raise ValueError(f"--seeds must be >= 1, got {seeds}")
-        cfg["study"]["seeds"] = seeds
-        cfg["study"]["chunk"] = min(cfg["study"]["chunk"], seeds)
+        cfg = cfg.with_seeds(seeds)
     t0 = time.perf_counter()
     chunks: dict = {}
     result = run_study(cfg, out, progress=progress, on_chunk=chunks.__setitem__)
@@ -96,19 +97,46 @@ def study(config: Path, out: Path, seeds: int | None = None, progress: bool = Tr
     return cfg, result
 
 
-def demo(out: Path, seeds: int | None = None, progress: bool = True) -> int:
-    """The main job: Fig. 5, then the arm7 study (FO vs SOSML vs tuned SOSML over noise
-    seeds, impact and sustained contact) and its report, all in ``out``."""
+def demo_config(robot: str | None = None):
+    """The demo study (``momobs_jax/studies/demo.toml``), on another robot if given (a
+    model file): its tuned gain set is kept only if it was tuned for that many joints."""
     from importlib import resources
 
+    from momobs_jax._toml import read_toml
+    from momobs_jax.gains_file import GainsFileError, load_gains
+    from momobs_jax.studies.config import StudyConfigError, check_study_config, study_robot
+
+    config = Path(str(resources.files("momobs_jax.studies") / "demo.toml"))
+    raw = read_toml(config, "study config", "reinstall momobs-jax", StudyConfigError)
+    if robot is None:
+        return check_study_config(raw, str(config), base=config.parent)
+    path = robot if robot in ("arm7", "point_mass") else str(Path(robot).resolve())
+    raw["study"]["robot"] = path
+    base = check_study_config({**raw, "gains": {"FO25": {"K": 25.0}}}, "--robot", config.parent)
+    n = study_robot(base.study).nv
+    for name, table in list(raw["gains"].items()):
+        if isinstance(table, dict) and "file" in table:
+            try:
+                load_gains(config.parent / table["file"], n)
+            except GainsFileError:
+                print(f"demo: {name} was tuned for another robot; left out for --robot {robot}")
+                del raw["gains"][name]
+    return check_study_config(raw, f"{config} with --robot {robot}", base=config.parent)
+
+
+def demo(
+    out: Path, seeds: int | None = None, progress: bool = True, robot: str | None = None
+) -> int:
+    """The main job: Fig. 5, then the demo study (arm7, or ``robot``: FO vs SOSML vs tuned
+    SOSML over noise seeds, impact and sustained contact) and its report, all in ``out``."""
     from momobs_jax.apps.report import build_report
 
     t0 = time.perf_counter()
+    cfg = demo_config(robot)  # fails before any compute
     out.mkdir(parents=True, exist_ok=True)
     step_response_figure(out)
-    config = Path(str(resources.files("momobs_jax.studies") / "demo.toml"))
     suffix = "" if seeds is None else f"_{seeds}seeds"
-    cfg, result = study(config, out / f"study{suffix}", seeds=seeds, progress=progress)
+    cfg, result = study(cfg, out / f"study{suffix}", seeds=seeds, progress=progress)
     report = build_report(cfg, result, out)
     for name, o in report["observers"].items():
         delay = o["impact_detection_delay_ms_median"]
@@ -146,7 +174,10 @@ def main(argv: list[str] | None = None) -> int:
     p_demo.add_argument("--out", type=Path, default=Path("out"), help="output folder (./out)")
     p_demo.add_argument("--seeds", type=int, default=None, help="noise seeds (default 256)")
     p_demo.add_argument("--quiet", action="store_true", help="no progress bar")
-    p_demo.set_defaults(handler=lambda a: demo(a.out, a.seeds, not a.quiet))
+    p_demo.add_argument(
+        "--robot", default=None, help="the study on another robot: an MJCF or URDF file"
+    )
+    p_demo.set_defaults(handler=lambda a: demo(a.out, a.seeds, not a.quiet, a.robot))
     p_study = sub.add_parser("study", help="run or resume a Monte Carlo study (TOML config)")
     p_study.add_argument("config", type=Path, help="a study config (see momobs_jax/studies/)")
     p_study.add_argument("--out", type=Path, required=True, help="output folder")

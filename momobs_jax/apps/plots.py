@@ -69,10 +69,8 @@ def plot_estimates(t, truth, estimates: dict, joints, path, title="") -> Path:
             ax.plot(t, est[:, j], color=c, lw=0.9, label=name)
         ax.set_ylabel(f"joint {j + 1} [N·m]")
         ax.grid(alpha=0.3)
-        # contact bounces spike the truth far beyond what any observer follows: frame the
-        # estimates, clip the spikes
-        lo = min(float(np.min(e[:, j])) for e in estimates.values())
-        hi = max(float(np.max(e[:, j])) for e in estimates.values())
+        lo = min(float(np.min(e[:, j])) for e in [truth, *estimates.values()])
+        hi = max(float(np.max(e[:, j])) for e in [truth, *estimates.values()])
         pad = 0.15 * (hi - lo) + 1e-3
         ax.set_ylim(lo - pad, hi + pad)
     axes[0].set_title(title)

@@ -29,11 +29,11 @@ def _lists(tree) -> dict:
 FORMAT = "momobs-tune/1"
 
 
-def _config_hash(cfg: dict) -> str:
-    return hashlib.sha256(json.dumps(cfg, sort_keys=True).encode()).hexdigest()[:16]
+def _config_hash(cfg) -> str:
+    return hashlib.sha256(json.dumps(cfg.as_dict(), sort_keys=True).encode()).hexdigest()[:16]
 
 
-def prepare_out(out: Path, cfg: dict) -> None:
+def prepare_out(out: Path, cfg) -> None:
     """Check ``--out`` before any compute and create it: new or empty, or holding this
     same tuning run (``tune.json`` with this config's hash: it resumes from its
     checkpoints). Refuses a file, a study folder, any other folder with files in it."""
@@ -42,7 +42,7 @@ def prepare_out(out: Path, cfg: dict) -> None:
     if out.exists() and not out.is_dir():
         raise ConfigError(f"--out {out} is a file, not a folder; choose a folder path")
     manifest = out / "tune.json"
-    this = {"format": FORMAT, "config_hash": _config_hash(cfg), "config": cfg}
+    this = {"format": FORMAT, "config_hash": _config_hash(cfg), "config": cfg.as_dict()}
     if manifest.is_file():
         try:
             old = json.loads(manifest.read_text())
@@ -84,12 +84,19 @@ def run(args: argparse.Namespace) -> int:
 
 
 def build_problem(cfg):
-    from momobs_jax.tuning.config import ROBOT_KEYS
-    from momobs_jax.tuning.problems import arm7_problem, point_mass_problem
+    """The batch a checked config describes: the point mass's random bumps, or the robot's
+    named scenarios (those of studies) x noise seeds."""
+    from momobs_jax.tuning.problems import point_mass_problem, robot_problem
 
-    robot = cfg["problem"]["robot"]
-    kwargs = {k: v for k, v in cfg["problem"].items() if k in ROBOT_KEYS[robot] and v is not None}
-    return point_mass_problem(**kwargs) if robot == "point_mass" else arm7_problem(**kwargs)
+    p = cfg.problem
+    if p.robot == "point_mass":
+        keys = ("mass", "duration", "lipschitz", "noise_power", "seeds", "scenarios", "settle",
+                "bumps", "seed")  # fmt: skip
+        kwargs = {k: p[k] for k in keys if p[k] is not None}
+        return point_mass_problem(**kwargs)
+    keys = ("duration", "noise_power", "seeds", "settle", "inertia_error", "seed")
+    kwargs = {k: p[k] for k in keys if p[k] is not None}
+    return robot_problem(p.robot, list(cfg.scenarios), lipschitz=p.lipschitz, **kwargs)
 
 
 def _finite_or_none(x):
@@ -117,7 +124,7 @@ def _check_result(kind: str, result, out: Path) -> None:
         )
 
 
-def tune_from_config(cfg: dict, out: Path, progress: bool = True) -> int:
+def tune_from_config(cfg, out: Path, progress: bool = True) -> int:
     import jax.numpy as jnp
 
     import momobs_jax as mo
@@ -184,7 +191,7 @@ def tune_from_config(cfg: dict, out: Path, progress: bool = True) -> int:
         "steps": result.steps,
         "best_start": result.best_start,
         "wall_time_s": result.wall_time,
-        "config": cfg,
+        "config": cfg.as_dict(),
     }
     curves = {kind: result.loss_history}
     if cfg["observer"]["compare_fo"] and kind != "FO":

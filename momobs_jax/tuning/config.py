@@ -1,183 +1,238 @@
-"""``momobs tune`` configuration files (TOML), checked before any compute."""
+"""``momobs tune`` configuration files (TOML) -> a frozen, typed :class:`TuningConfig`,
+checked before any compute by the loader studies use (:mod:`momobs_jax._toml`).
+
+Sections: ``[problem]`` (the robot and the batch), ``[[scenarios]]`` (robots other than the
+point mass: the named scenarios of :mod:`momobs_jax.sim.scenarios`, as in a study; default:
+one ``impact_contact`` from the ``impact_*`` and ``contact_move_start`` keys),
+``[observer]``, ``[loss]``, ``[optimizer]`` and ``[delta]``.
+"""
 
 from __future__ import annotations
 
+import dataclasses
 import inspect
 from pathlib import Path
+from typing import Any
 
-from momobs_jax._checks import check_number
-from momobs_jax._toml import read_toml
+from momobs_jax._toml import ConfigError, Key, Keyed, read_table, read_toml
 from momobs_jax.observers.implicit import DISCRETIZATIONS
 
-_NUMBER = (int, float)
+_POS: dict[str, Any] = {"low": 0, "low_open": True}
 
-#: section -> key -> (accepted types, default)
-SCHEMA: dict[str, dict[str, tuple]] = {
+#: section -> key -> its kind, default and range
+SCHEMA: dict[str, dict[str, Key]] = {
     "problem": {
-        "robot": ((str,), "point_mass"),
-        "mass": (_NUMBER, 1.0),
-        "duration": (_NUMBER, None),
-        "lipschitz": (_NUMBER, None),
-        "noise_power": (_NUMBER, 50e-9),
-        "seeds": ((int,), 8),
-        "scenarios": ((int,), 4),
-        "settle": (_NUMBER, 0.2),
-        "bumps": ((int,), 3),
-        "impact_time": (_NUMBER, 0.45),
-        "impact_peak": (_NUMBER, 30.0),
-        "impact_duration": (_NUMBER, 0.02),
-        "contact_move_start": (_NUMBER, 0.7),
-        "inertia_error": (_NUMBER, 0.0),
-        "seed": ((int,), 0),
+        "robot": Key("string", "point_mass"),
+        "mass": Key("number", 1.0, **_POS),
+        "duration": Key("number", None, **_POS),
+        "lipschitz": Key("number", None, **_POS),
+        "noise_power": Key("number", 50e-9, low=0),
+        "seeds": Key("integer", 8, low=1),
+        "scenarios": Key("integer", 4, low=1),
+        "settle": Key("number", 0.2, time=True),
+        "bumps": Key("integer", 3, low=1),
+        "impact_time": Key("number", 0.45, time=True),
+        "impact_peak": Key("number", 30.0),
+        "impact_duration": Key("number", 0.02, **_POS),
+        "contact_move_start": Key("number", 0.7, time=True),
+        "inertia_error": Key("number", 0.0, low=0, high=0.5, high_open=True),
+        "seed": Key("integer", 0, low=0),
     },
     "observer": {
-        "kind": ((str,), "SOSML"),
-        "safety": ((list,), [1.05, 1.3, 2.0]),
-        "compare_fo": ((bool,), True),
-        "discretization": ((str,), "explicit"),
+        "kind": Key("choice", "SOSML", choices=("SOSML", "SOSM", "FO")),
+        "safety": Key("numbers", [1.05, 1.3, 2.0], low=1, low_open=True),
+        "compare_fo": Key("bool", True),
+        "discretization": Key("choice", "explicit", choices=tuple(DISCRETIZATIONS)),
     },
     "loss": {
-        "noise_weight": (_NUMBER, 1.0),
-        "delay_weight": (_NUMBER, 0.0),
-        "threshold": (_NUMBER, 3.0),
+        "noise_weight": Key("number", 1.0, low=0),
+        "delay_weight": Key("number", 0.0, low=0),
+        "threshold": Key("number", 3.0, **_POS),
     },
     "optimizer": {
-        "steps": ((int,), 200),
-        "learning_rate": (_NUMBER, 0.05),
-        "patience": ((int,), 50),
-        "smoothing": (_NUMBER, 1e-3),
+        "steps": Key("integer", 200, low=1),
+        "learning_rate": Key("number", 0.05, **_POS),
+        "patience": Key("integer", 50, low=1),
+        "smoothing": Key("number", 1e-3, **_POS),
     },
-    "delta": {"d1": (_NUMBER, 0.0), "d3": (_NUMBER, 0.0), "d4": (_NUMBER, 0.0)},
-}
+    "delta": {"d1": Key("number", 0.0, low=0), "d3": Key("number", 0.0, low=0),
+              "d4": Key("number", 0.0, low=0)},
+}  # fmt: skip
 
+_ARM_KEYS = {"duration", "lipschitz", "noise_power", "seeds", "settle", "impact_time",
+             "impact_peak", "impact_duration", "contact_move_start", "inertia_error",
+             "seed"}  # fmt: skip
+#: the [problem] keys each kind of robot takes ("arm7": also any model file)
 ROBOT_KEYS = {
     "point_mass": {"mass", "duration", "lipschitz", "noise_power", "seeds", "scenarios",
                    "settle", "bumps", "seed"},
-    "arm7": {"duration", "lipschitz", "noise_power", "seeds", "settle", "impact_time",
-             "impact_peak", "impact_duration", "contact_move_start", "inertia_error", "seed"},
+    "arm7": _ARM_KEYS,
 }  # fmt: skip
 
 
-#: ranges of the numbers (check_number's keywords); "time": within [0, duration)
-RANGES = {
-    "problem": {
-        "mass": {"low": 0, "low_open": True}, "duration": {"low": 0, "low_open": True},
-        "lipschitz": {"low": 0, "low_open": True}, "noise_power": {"low": 0},
-        "seeds": {"low": 1}, "scenarios": {"low": 1}, "settle": "time", "bumps": {"low": 1},
-        "impact_time": "time", "impact_peak": {}, "impact_duration": {"low": 0, "low_open": True},
-        "contact_move_start": "time", "inertia_error": {"low": 0, "high": 0.5, "high_open": True},
-        "seed": {"low": 0},
-    },
-    "loss": {"noise_weight": {"low": 0}, "delay_weight": {"low": 0},
-             "threshold": {"low": 0, "low_open": True}},
-    "optimizer": {"steps": {"low": 1}, "learning_rate": {"low": 0, "low_open": True},
-                  "patience": {"low": 1}, "smoothing": {"low": 0, "low_open": True}},
-    "delta": {"d1": {"low": 0}, "d3": {"low": 0}, "d4": {"low": 0}},
-}  # fmt: skip
+def robot_keys(robot: str) -> set:
+    """The ``[problem]`` keys a robot takes (a model file: those of ``arm7``)."""
+    return ROBOT_KEYS["point_mass" if robot == "point_mass" else "arm7"]
 
 
-class ConfigError(ValueError):
-    """A bad configuration; the message names the file, the key and the fix."""
+@dataclasses.dataclass(frozen=True)
+class ProblemConfig(Keyed):
+    robot: str
+    mass: float
+    duration: float | None
+    lipschitz: float | None
+    noise_power: float
+    seeds: int
+    scenarios: int
+    settle: float
+    bumps: int
+    impact_time: float
+    impact_peak: float
+    impact_duration: float
+    contact_move_start: float
+    inertia_error: float
+    seed: int
+
+
+@dataclasses.dataclass(frozen=True)
+class ObserverConfig(Keyed):
+    kind: str
+    safety: tuple
+    compare_fo: bool
+    discretization: str
+
+
+@dataclasses.dataclass(frozen=True)
+class LossConfig(Keyed):
+    noise_weight: float
+    delay_weight: float
+    threshold: float
+
+
+@dataclasses.dataclass(frozen=True)
+class OptimizerConfig(Keyed):
+    steps: int
+    learning_rate: float
+    patience: int
+    smoothing: float
+
+
+@dataclasses.dataclass(frozen=True)
+class DeltaConfig(Keyed):
+    d1: float
+    d3: float
+    d4: float
+
+
+@dataclasses.dataclass(frozen=True)
+class TuningConfig(Keyed):
+    """A checked tuning config; ``scenarios``: the robot problem's named scenarios
+    (:class:`momobs_jax.sim.scenarios.ScenarioConfig`; empty for the point mass)."""
+
+    problem: ProblemConfig
+    observer: ObserverConfig
+    loss: LossConfig
+    optimizer: OptimizerConfig
+    delta: DeltaConfig
+    scenarios: tuple = ()
+
+    def as_dict(self) -> dict:
+        out = super().as_dict()
+        out["scenarios"] = [sc.as_json() for sc in self.scenarios]
+        if not out["scenarios"]:
+            del out["scenarios"]  # a point-mass run keeps the identity it had
+        return out
+
+
+_RECORDS = {"problem": ProblemConfig, "observer": ObserverConfig, "loss": LossConfig,
+            "optimizer": OptimizerConfig, "delta": DeltaConfig}  # fmt: skip
 
 
 def _default_duration(robot: str) -> float:
     """The problem builder's own default (read from its signature, not repeated here)."""
-    from momobs_jax.tuning.problems import arm7_problem, point_mass_problem
+    from momobs_jax.tuning.problems import point_mass_problem, robot_problem
 
-    builder = point_mass_problem if robot == "point_mass" else arm7_problem
+    builder = point_mass_problem if robot == "point_mass" else robot_problem
     return inspect.signature(builder).parameters["duration"].default
 
 
-def load_config(path: str | Path) -> dict:
-    """Read and validate a tuning config; returns ``{section: {key: value}}`` with defaults.
+def load_config(path: str | Path) -> TuningConfig:
+    """Read and validate a tuning config; a robot file is relative to the config's folder.
 
     Raises:
       FileNotFoundError: no such file.
       ConfigError: not TOML, an unknown section or key, a wrong type, a bad value.
     """
     raw = read_toml(path, "tuning config", "see tuning/configs/ for examples", ConfigError)
-    return validate(raw, str(path))
+    return validate(raw, str(path), base=Path(path).parent)
 
 
-def validate(raw: dict, where: str = "config") -> dict:
-    out: dict = {}
+def validate(raw: dict, where: str = "config", base=None) -> TuningConfig:
+    """Check a parsed tuning config (not modified) and fill in defaults."""
+    from momobs_jax.studies.config import robot_name
+
+    allowed = [*SCHEMA, "scenarios"]
     for section in raw:
-        if section not in SCHEMA:
+        if section not in allowed:
             raise ConfigError(
                 f"{where}: unknown section [{section}]; allowed: "
                 + ", ".join(f"[{s}]" for s in SCHEMA)
+                + ", [[scenarios]]"
             )
-    for section, keys in SCHEMA.items():
-        given = raw.get(section, {})
-        if not isinstance(given, dict):
-            raise ConfigError(f"{where}: [{section}] must be a table")
-        for key in given:
-            if key not in keys:
-                raise ConfigError(
-                    f"{where}: unknown key '{key}' in [{section}]; allowed: {', '.join(keys)}"
-                )
-        out[section] = {}
-        for key, (types, default) in keys.items():
-            value = given.get(key, default)
-            wrong = not isinstance(value, types) or (isinstance(value, bool) and bool not in types)
-            if value is not None and wrong:
-                names = " or ".join(t.__name__ for t in types)
-                raise ConfigError(
-                    f"{where}: [{section}] {key} must be {names}, "
-                    f"got {value!r} ({type(value).__name__})"
-                )
-            out[section][key] = value
-    robot = out["problem"]["robot"]
-    if robot not in ROBOT_KEYS:
-        raise ConfigError(
-            f"{where}: [problem] robot must be one of {sorted(ROBOT_KEYS)}, got '{robot}'"
-        )
-    extra = set(raw.get("problem", {})) - ROBOT_KEYS[robot] - {"robot"}
+    problem = raw.get("problem", {})
+    robot = problem.get("robot", "point_mass") if isinstance(problem, dict) else None
+    duration = problem.get("duration") if isinstance(problem, dict) else None
+    if not isinstance(duration, (int, float)) or isinstance(duration, bool) or duration <= 0:
+        duration = _default_duration(robot) if isinstance(robot, str) else None
+    values = {
+        section: read_table(raw.get(section, {}), keys, where, f"[{section}]", ConfigError,
+                            duration=duration)
+        for section, keys in SCHEMA.items()
+    }  # fmt: skip
+    p = values["problem"]
+    p["robot"] = robot_name(p["robot"], where, "[problem] robot", base, ConfigError)
+    extra = set(raw.get("problem", {})) - robot_keys(p["robot"]) - {"robot"}
     if extra:
         raise ConfigError(
             f"{where}: [problem] key(s) {sorted(extra)} do not apply to robot '{robot}'"
         )
-    kind = out["observer"]["kind"]
-    if kind not in ("SOSML", "SOSM", "FO"):
-        raise ConfigError(f"{where}: [observer] kind must be SOSML, SOSM or FO, got '{kind}'")
-    form = out["observer"]["discretization"]
-    if form not in DISCRETIZATIONS:
+    o = values["observer"]
+    if o["discretization"] != "explicit" and o["kind"] == "FO":
         raise ConfigError(
-            f"{where}: [observer] discretization must be one of {list(DISCRETIZATIONS)}, "
-            f"got {form!r}"
+            f"{where}: [observer] discretization = {o['discretization']!r} applies to SOSM "
+            "and SOSML only"
         )
-    if form != "explicit" and kind == "FO":
-        raise ConfigError(
-            f"{where}: [observer] discretization = {form!r} applies to SOSM and SOSML only"
-        )
-    safety = out["observer"]["safety"]
-    if not safety or not all(isinstance(x, _NUMBER) and not isinstance(x, bool) for x in safety):
-        raise ConfigError(
-            f"{where}: [observer] safety must be a list of numbers > 1, got {safety!r}"
-        )
-    for i, x in enumerate(safety):
-        check_number(f"{where}: [observer] safety[{i}]", x, low=1, low_open=True,
-                     error=ConfigError)  # fmt: skip
-    duration = out["problem"]["duration"]
-    if duration is None:
-        duration = _default_duration(robot)
-    for section, ranges in RANGES.items():
-        for key, limits in ranges.items():
-            value = out[section][key]
-            if value is None or (section == "problem" and key not in ROBOT_KEYS[robot]):
-                continue
-            if limits == "time":
-                limits = {"low": 0, "high": duration, "high_open": True}
-            integer = isinstance(SCHEMA[section][key][1], int) and section != "delta"
-            check_number(f"{where}: [{section}] {key}", value, integer=integer,
-                         error=ConfigError, **limits)  # fmt: skip
-            if key == "settle":  # (also inside [0, duration) above)
-                limits = {}
-    if robot == "arm7":
-        p = out["problem"]
-        if p["impact_time"] + p["impact_duration"] >= duration:
+    cfg = TuningConfig(**{s: _RECORDS[s](**v) for s, v in values.items()})
+    scenarios = raw.get("scenarios")
+    if p["robot"] == "point_mass":
+        if scenarios is not None:
+            raise ConfigError(
+                f"{where}: [[scenarios]] apply to robots other than the point mass (its "
+                "problem draws random bumps: [problem] scenarios, bumps, lipschitz)"
+            )
+        return cfg
+    return dataclasses.replace(cfg, scenarios=_robot_scenarios(cfg, scenarios, where))
+
+
+def _robot_scenarios(cfg: TuningConfig, scenarios, where: str) -> tuple:
+    """The robot problem's scenarios, checked for its robot as a study checks them."""
+    from momobs_jax.sim.scenarios import check_scenario
+    from momobs_jax.studies.config import _load
+
+    p = cfg.problem
+    duration = p.duration if p.duration is not None else _default_duration(p.robot)
+    if scenarios is None:
+        if p.impact_time + p.impact_duration >= duration:
             raise ConfigError(
                 f"{where}: [problem] impact_time + impact_duration must end before duration "
                 f"= {duration:g} s"
             )
-    return out
+        scenarios = [{"name": "impact_contact", "type": "impact_contact", "t0": p.impact_time,
+                      "peak": p.impact_peak, "duration": p.impact_duration,
+                      "contact_t0": p.contact_move_start}]  # fmt: skip
+    if not isinstance(scenarios, list) or not scenarios:
+        raise ConfigError(f"{where}: [[scenarios]] must be one or more tables")
+    robot = _load(p.robot, p.mass)
+    return tuple(
+        check_scenario(sc, i, robot, duration, where, ConfigError) for i, sc in enumerate(scenarios)
+    )

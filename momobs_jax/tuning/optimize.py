@@ -18,7 +18,7 @@ from tqdm.auto import tqdm
 
 import momobs_jax as mo
 from momobs_jax.observers.registry import observer_spec
-from momobs_jax.studies.runner import set_aside
+from momobs_jax.studies.storage import set_aside
 from momobs_jax.tuning.loss import DEFAULT_WEIGHTS, Batch, LossWeights, evaluate, loss
 from momobs_jax.tuning.parametrize import from_gains, to_gains
 

@@ -28,15 +28,20 @@ class FOParams(NamedTuple):
 
 
 class SOSMParams(NamedTuple):
-    T: jnp.ndarray
+    """Raw parameters of :class:`momobs_jax.SOSMGains`, fields in its order."""
+
     S: jnp.ndarray
+    T: jnp.ndarray
 
 
 class SOSMLParams(NamedTuple):
-    T1: jnp.ndarray
-    T2: jnp.ndarray
+    """Raw parameters of :class:`momobs_jax.SOSMLGains`, fields in its order (S1, T1, S2,
+    T2); the gains are built T1 -> T2 -> S1 -> S2 (each bound needs the earlier ones)."""
+
     S1: jnp.ndarray
+    T1: jnp.ndarray
     S2: jnp.ndarray
+    T2: jnp.ndarray
 
 
 def _floor(bound):
@@ -79,7 +84,7 @@ def from_gains(gains, delta, n: int):
         rT = _raw(b(gains.T), fT)
         T = fT + jnp.exp(rT)
         fS = _floor(mo.bound_S1(T, jnp.zeros_like(T), delta, sosm=True))
-        return SOSMParams(T=rT, S=_raw(b(gains.S), fS))
+        return SOSMParams(S=_raw(b(gains.S), fS), T=rT)
     if kind == "SOSML":
         f1 = _floor(mo.bound_T1(delta))
         r1 = _raw(b(gains.T1), f1)
@@ -91,5 +96,5 @@ def from_gains(gains, delta, n: int):
         r3 = _raw(b(gains.S1), f3)
         S1 = f3 + jnp.exp(r3)
         f4 = _floor(mo.bound_S2(T1, T2, S1, delta))
-        return SOSMLParams(T1=r1, T2=r2, S1=r3, S2=_raw(b(gains.S2), f4))
+        return SOSMLParams(S1=r3, T1=r1, S2=_raw(b(gains.S2), f4), T2=r2)
     raise TypeError(f"no parametrisation of {kind} gains (momobs_jax.tuning.parametrize)")

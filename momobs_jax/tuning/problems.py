@@ -7,7 +7,6 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
 
 import momobs_jax as mo
@@ -98,6 +97,107 @@ def point_mass_problem(
     return Problem(batch, dt, mo.delta_from_lipschitz(lipschitz), 1, desc)
 
 
+def _masks(b, t: np.ndarray, settle: float):
+    """``(track, quiet, onset)`` of one built scenario: quiet before any force and away
+    from the impact's ringing; onsets at the impact and over the press's build-up;
+    tracking where it is possible (quiet, after the impact has settled, once the press is
+    sustained)."""
+    settled = t > settle
+    quiet = settled.copy()
+    onset = np.zeros_like(settled)
+    busy = np.zeros_like(settled)
+    if b.impact is not None:
+        t0, t1 = b.impact
+        busy |= (t >= t0) & (t < t1 + 0.15)
+        onset |= (t >= t0) & (t < t0 + 0.03)
+    if b.press is not None:
+        t0, t1 = b.press
+        busy |= t >= t0
+        onset |= (t >= t0) & (t < t1)
+    if b.impact is None and b.press is None and np.isfinite(b.event_t0):
+        busy |= t >= b.event_t0  # a joint-torque profile: quiet before it, tracked after
+        onset |= (t >= b.event_t0) & (t < b.event_t0 + 0.05)
+    quiet &= ~busy
+    track = quiet.copy() if b.impact is not None or b.press is not None else settled.copy()
+    if b.press is not None:
+        track |= t > b.press[1] + 0.3
+    elif b.impact is not None:
+        track |= t >= b.impact[1] + 0.15
+    return track, quiet, onset
+
+
+def robot_problem(
+    robot="arm7",
+    scenarios=None,
+    duration=1.6,
+    noise_power=50e-9,
+    seeds=8,
+    settle=0.2,
+    lipschitz=50.0,
+    inertia_error=0.0,
+    seed=0,
+) -> Problem:
+    """A robot (``"arm7"``, a model file or a :class:`momobs_jax.Robot`) under the named
+    scenarios of :mod:`momobs_jax.sim.scenarios` (the ones studies run; default: one
+    ``impact_contact``), each with ``seeds`` noise seeds. The observer uses the robot (with
+    ``inertia_error`` relative inertial mismatch if > 0). ``delta2 = lipschitz`` (N·m/s):
+    the slope the observer is designed to track (a contact's build-up); an impact is
+    steeper on purpose (``pi * peak / duration``, about 4700 N/s), which is what detection
+    is about."""
+    from momobs_jax.sim import scenarios as named
+
+    arm = robot if isinstance(robot, mo.Robot) else mo.load_robot(robot)
+    dt = arm.dt
+    n_samples = int(round(duration / dt))
+    t = np.arange(n_samples) * dt
+    if scenarios is None:
+        scenarios = [{"name": "impact_contact", "type": "impact_contact"}]
+    checked = [
+        sc if isinstance(sc, named.ScenarioConfig)
+        else named.check_scenario(sc, i, arm, duration, "scenarios", ValueError)
+        for i, sc in enumerate(scenarios)
+    ]  # fmt: skip
+    observer = (
+        arm
+        if inertia_error <= 0
+        else mo.perturb_inertia(arm, jax.random.PRNGKey(seed + 1), inertia_error)
+    )
+    keys = jax.random.split(jax.random.PRNGKey(seed), seeds)
+    parts = []
+    for sc in checked:  # one compile per scenario (each its own plant)
+        b = named.build(arm, sc, duration, noise_power)
+        dists = jax.tree.map(lambda x: jnp.broadcast_to(x, (seeds,) + x.shape), b.disturbance)
+        inputs, tau_ext = _simulate_batch(
+            b.plant, observer, b.reference, dists, keys, mo.Noise(velocity_power=b.noise_power),
+            b.wrench_body,
+        )  # fmt: skip
+        masks = [np.broadcast_to(m, (seeds, n_samples)) for m in _masks(b, t, settle)]
+        parts.append((inputs, tau_ext, *masks))
+    cat = lambda *xs: jnp.concatenate([jnp.asarray(x) for x in xs])  # noqa: E731
+    inputs = jax.tree.map(cat, *[p[0] for p in parts])
+    tau_ext = cat(*[p[1] for p in parts])
+    as_mask = lambda k: jnp.asarray(np.concatenate([p[k] for p in parts]), inputs.tau.dtype)  # noqa: E731
+    batch = Batch(inputs, tau_ext, as_mask(2), as_mask(3), as_mask(4))
+    if lipschitz is None:  # the steepest impact's slope, mapped to the joints by |J^T|
+        hits = [sc for sc in checked if sc.peak is not None]
+        if not hits:
+            raise ValueError("lipschitz = None needs an impact scenario (its slope is used)")
+        q0 = jnp.asarray(named.reference_pose(arm))
+        slopes = [
+            np.pi * abs(sc.peak) / sc.duration
+            * np.abs(np.asarray(arm.jacobian(q0, arm.body_id(sc.body)))[:3].T @ named._unit(
+                sc.direction))
+            for sc in hits
+        ]  # fmt: skip
+        lipschitz = np.max(slopes, axis=0)
+    names = ", ".join(f"{sc.name} ({sc.type})" for sc in checked)
+    desc = (
+        f"{arm.name}: scenarios {names}; {seeds} seeds each, velocity noise {noise_power:g}, "
+        f"inertia error {100 * inertia_error:g} %"
+    )
+    return Problem(batch, dt, mo.delta_from_lipschitz(jnp.asarray(lipschitz)), arm.nv, desc)
+
+
 def arm7_problem(
     duration=1.6,
     noise_power=50e-9,
@@ -112,62 +212,13 @@ def arm7_problem(
     seed=0,
 ) -> Problem:
     """arm7 at rest, hit on link 7 by a padded impact (a half-sine force pulse along -x),
-    then moving onto a sphere and pressing on it (a sustained MJX contact), with velocity
-    noise; ``seeds`` noise seeds. The observer uses arm7 (with ``inertia_error`` relative
-    inertial mismatch if > 0). ``delta2 = lipschitz`` (N·m/s): the slope the observer is
-    designed to track (the contact's build-up); the impact is steeper on purpose (its slope
-    ``pi * peak / duration`` is about 4700 N/s), which is what detection is about. With
-    ``lipschitz=None`` the impact's slope mapped to the joints by ``|J^T|`` is used."""
-    arm = mo.load_robot("arm7")
-    dt = arm.dt
-    n_samples = int(round(duration / dt))
-    t = np.arange(n_samples) * dt
-    q0 = arm.mj_model.key_qpos[0]
-    q1 = q0 + np.array([0, 0.12, 0, 0, 0, 0, 0])
-    d = mujoco.MjData(arm.mj_model)
-    d.qpos[:] = q0
-    mujoco.mj_forward(arm.mj_model, d)
-    ee = d.site_xpos[arm.site_id("ee")].copy()
-    plant = mo.with_obstacle(arm, ee + np.array([0.03, 0, -0.09]), 0.04)
-    k0 = int(round(contact_move_start / dt))
-    move = mo.smooth_move_reference(q0, q1, 0.5, n_samples - k0, dt)
-    hold = mo.hold_reference(q0, k0)
-    ref = mo.Reference(jnp.concatenate([hold.q, move.q]), jnp.concatenate([hold.qd, move.qd]))
-    wrench = np.zeros((n_samples, 6))
-    wrench[:, 0] = -np.asarray(
-        mo.profiles.padded_impact(t, impact_time, impact_duration, impact_peak)
-    )
-    dists = mo.Disturbance(
-        jnp.zeros((seeds, n_samples, 7)),
-        jnp.broadcast_to(jnp.asarray(wrench), (seeds, n_samples, 6)),
-    )
-    keys = jax.random.split(jax.random.PRNGKey(seed), seeds)
-    observer = (
-        arm
-        if inertia_error <= 0
-        else mo.perturb_inertia(arm, jax.random.PRNGKey(seed + 1), inertia_error)
-    )
-    inputs, tau_ext = _simulate_batch(
-        plant, observer, ref, dists, keys, mo.Noise(velocity_power=noise_power), "link7"
-    )
-    if lipschitz is None:
-        J = np.asarray(arm.jacobian(jnp.asarray(q0), arm.body_id("link7")))
-        lipschitz = np.pi * impact_peak / impact_duration * np.abs(J[0])
-    quiet = (t > settle) & (
-        (t < impact_time) | ((t > impact_time + 0.15) & (t < contact_move_start))
-    )
-    onset = ((t >= impact_time) & (t < impact_time + 0.03)) | (
-        (t >= contact_move_start + 0.2) & (t < contact_move_start + 0.35)
-    )
-    # tracking counts where it is possible: before the impact, after it has settled, and
-    # once the contact is sustained (the move ends 0.5 s after it starts); the impact and
-    # the contact's build-up are the detection windows instead
-    track = quiet | (t > contact_move_start + 0.6)
-    b = lambda m: jnp.broadcast_to(jnp.asarray(m, inputs.tau.dtype), (seeds, n_samples))  # noqa: E731
-    batch = Batch(inputs, tau_ext, b(track), b(quiet), b(onset))
-    desc = (
-        f"arm7: padded impact {impact_peak:g} N / {1e3 * impact_duration:g} ms at "
-        f"{impact_time:g} s, then a sustained contact; {seeds} seeds, velocity noise "
-        f"{noise_power:g}, inertia error {100 * inertia_error:g} %"
-    )
-    return Problem(batch, dt, mo.delta_from_lipschitz(jnp.asarray(lipschitz)), 7, desc)
+    then pressing on a sphere (a sustained MJX contact): the ``impact_contact`` scenario
+    of :mod:`momobs_jax.sim.scenarios` (the demo study's), through :func:`robot_problem`."""
+    scenario = {"name": "impact_contact", "type": "impact_contact", "t0": impact_time,
+                "peak": impact_peak, "duration": impact_duration,
+                "contact_t0": contact_move_start}  # fmt: skip
+    if contact_move_start >= duration:  # a short batch: the impact alone
+        scenario = {"name": "impact", "type": "impact", "t0": impact_time, "peak": impact_peak,
+                    "duration": impact_duration}  # fmt: skip
+    return robot_problem("arm7", [scenario], duration, noise_power, seeds, settle, lipschitz,
+                         inertia_error, seed)  # fmt: skip

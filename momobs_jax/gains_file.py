@@ -1,0 +1,125 @@
+"""The tuner's ``gains.json``: the one form gains travel in, from ``momobs tune`` to studies,
+the demo and exporters.
+
+``momobs tune`` writes it (:mod:`momobs_jax.tuning.cli`): ``"observer"`` (``"FO"``,
+``"SOSM"`` or ``"SOSML"``), its gains as per-joint lists named as the gain types' fields
+(``S1``, ``T1``, ``S2``, ``T2`` for the SOSML, in :class:`momobs_jax.SOSMLGains`' order),
+``"joints"``, ``"discretization"``, ``"delta"``, Theorem 1's margins, the losses, and the
+tuned first-order gain under ``"first_order": {"K_after": [...]}``. :func:`load_gains`
+reads it back, checked.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from momobs_jax._checks import check_number
+from momobs_jax._toml import ConfigError
+from momobs_jax.observers.gains import FirstOrderGains, SOSMGains, SOSMLGains
+from momobs_jax.observers.implicit import DISCRETIZATIONS
+
+#: observer name -> gain type (the names ``momobs tune`` and the configs use)
+GAIN_KINDS: dict[str, Any] = {"FO": FirstOrderGains, "SOSM": SOSMGains, "SOSML": SOSMLGains}
+
+
+class GainsFileError(ConfigError):
+    """A gains file that cannot be used; the message names the file and the fix."""
+
+
+def gains_from_values(label: str, kind, values: dict, n: int, error=GainsFileError):
+    """A gain set of type ``kind`` from ``{field: number or per-joint list}``: every value
+    finite and > 0, scalar or one per joint of ``n``."""
+    out = {}
+    for key in kind._fields:
+        value = values[key]
+        vals = value if isinstance(value, list) else [value]
+        if isinstance(value, list) and len(value) not in (1, n):
+            raise error(
+                f"{label} {key} has {len(value)} entries but the robot has {n} joints; give one "
+                "per joint or a scalar"
+            )
+        if not vals:
+            raise error(f"{label} {key} is an empty list")
+        for x in vals:
+            check_number(f"{label} {key}", x, low=0, low_open=True, error=error)
+        out[key] = np.asarray(value, dtype=float)
+    return kind(**out)
+
+
+def read_gains_file(path, n: int | None, observer: str | None, error, what: str = "the robot"):
+    """The gains in ``path`` (``observer``: which of them; default the file's own) and its
+    metadata; ``n``: the joint count they must fit (None: the file's own)."""
+    path = Path(path)
+    if not path.is_file():
+        raise error(f"file '{path}' does not exist; run momobs tune first")
+    try:
+        data = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise error(
+            f"{path}: not valid JSON ({err}); expected the gains.json of momobs tune"
+        ) from None
+    if not isinstance(data, dict) or data.get("observer") not in GAIN_KINDS:
+        raise error(f"{path}: not a gains.json of momobs tune (no 'observer' of FO, SOSM or SOSML)")
+    observer = data["observer"] if observer is None else observer
+    if observer not in GAIN_KINDS:
+        raise error(f"observer must be FO, SOSM or SOSML, got {observer!r}")
+    if observer == data["observer"]:
+        values = data
+    elif observer == "FO" and isinstance(data.get("first_order"), dict):
+        values = {"K": data["first_order"].get("K_after")}
+    else:
+        held = [data["observer"]] + (["FO"] if "first_order" in data else [])
+        raise error(f"{path}: holds {held} gains, not {observer}; choose one of them")
+    joints = data.get("joints")
+    if joints is not None and (isinstance(joints, bool) or not isinstance(joints, int)):
+        raise error(f"{path}: 'joints' must be an integer, got {joints!r}")
+    if n is not None and joints is not None and joints != n:
+        raise error(f"{path}: tuned for {joints} joints, but {what} has {n}; tune for this robot")
+    kind = GAIN_KINDS[observer]
+    missing = [k for k in kind._fields if not isinstance(values.get(k), (list, int, float))]
+    if missing:
+        raise error(f"{path}: {observer} gains {missing} are missing or not numbers")
+    lengths = {len(values[k]) for k in kind._fields if isinstance(values[k], list)}
+    size = n if n is not None else (joints if joints is not None else max(lengths, default=1))
+    if lengths - {1, size}:
+        raise error(
+            f"{path}: gains for {sorted(lengths)} joints, but {what} has {size}; tune for this "
+            "robot"
+        )
+    form = data.get("discretization", "explicit") if values is data else "explicit"
+    if form not in DISCRETIZATIONS:
+        raise error(f"{path}: discretization must be one of {list(DISCRETIZATIONS)}")
+    gains = gains_from_values(f"{path}: {observer}", kind, values, size, error)
+    meta = {k: v for k, v in data.items() if k not in kind._fields}
+    meta.update(observer=observer, discretization=form, joints=size, path=str(path))
+    return gains, meta
+
+
+def load_gains(path, robot=None, *, observer: str | None = None):
+    """Read a ``gains.json`` written by ``momobs tune``: the gain set and its metadata.
+
+    Checked before use: the file exists and is the tuner's JSON, the gains are numbers,
+    finite and > 0, one per joint (or one for all), and fit ``robot`` if given.
+
+    Args:
+      path: the file.
+      robot: a :class:`momobs_jax.Robot` or a joint count the gains must fit (optional).
+      observer: ``"FO"`` reads the file's tuned first-order gain (``momobs tune`` with
+        ``compare_fo``); default: the file's own observer.
+
+    Returns:
+      ``(gains, metadata)``: a :class:`~momobs_jax.FirstOrderGains`,
+      :class:`~momobs_jax.SOSMGains` or :class:`~momobs_jax.SOSMLGains` of float arrays
+      ``(n,)``, and a dict with ``observer``, ``discretization`` (the form the gains were
+      tuned for), ``joints``, ``path`` and the file's other records (``delta``,
+      ``theorem1_ok``, losses, ``config``, ...).
+
+    Raises:
+      GainsFileError: naming the file and what is wrong.
+    """
+    n = None if robot is None else (robot if isinstance(robot, int) else robot.nv)
+    return read_gains_file(path, n, observer, GainsFileError)
