@@ -1,0 +1,303 @@
+/*
+ * momobs_observer.h -- momentum observers for a robot's real-time loop (momobs-jax).
+ *
+ * The first-order observer (FO, paper eqs. 5-6), the super-twisting SOSM (eq. 7) and the
+ * SOSML (eq. 10) of "Sliding Mode Momentum Observers for Estimation of External Torques and
+ * Joint Acceleration", in explicit Euler at the sample period, exactly as momobs-jax runs them
+ * (momobs_jax/observers/first_order.py, sliding_mode.py; docs/observers.md), with the same
+ * operation order, so that a double-precision run equals the library's float64 one.
+ *
+ * C99, one header, no dependency beyond <math.h> (link with -lm), no allocation, no globals:
+ * safe to call from a 1 kHz loop. Every function exists twice: `_d` (double) and `_f` (float).
+ *
+ *   In ONE .c file:      #define MOMOBS_IMPLEMENTATION
+ *                        #include "momobs_observer.h"
+ *   Everywhere else:     #include "momobs_observer.h"
+ *
+ *   momobs_config_d cfg;
+ *   momobs_d obs;
+ *   momobs_config_default_d(&cfg);          all zero: set kind, n, dt and the gains
+ *   cfg.kind = MOMOBS_SOSML; cfg.n = 7; cfg.dt = 1e-3;
+ *   ... cfg.S1[j], cfg.T1[j], cfg.S2[j], cfg.T2[j] for j < 7 ...
+ *   if (momobs_init_d(&obs, &cfg) != MOMOBS_OK) { ... momobs_status_string(code) ... }
+ *   each sample:  momobs_step_d(&obs, tau, beta, p, qd, tau_ext, flags);
+ *
+ * Inputs per sample, each of n joints, evaluated on the MEASURED state (docs/dynamics.md):
+ *   tau   known joint torque: motor torque + modelled passive torque        [N m or N]
+ *   beta  C(q, qd)^T qd - g(q)                                             [N m or N]
+ *   p     generalised momentum M(q) qd                                     [N m s or N s]
+ *   qd    joint velocity; read only when friction compensation is on (else may be NULL)
+ * Output: tau_ext, the external torque estimate at this sample [N m or N], and optionally
+ * flags[j] = 1 where |tau_ext[j]| > threshold[j] (0 everywhere when thresholds are off).
+ *
+ * Equations (p~ = p^ - p; per joint; dt is the period the update after this sample covers):
+ *   FO:     r_k = K ((p_k - p_0) - I_k);   I_{k+1} = I_k + dt ((tau_k + beta_k) + r_k);  out r_k
+ *   SOSML:  e = p^_k - p_k
+ *           p^_{k+1} = p^_k + dt ((((tau + beta) - T1 sgn(e) |e|^1/2) - T2 e) + sigma_k)
+ *           sigma_{k+1} = sigma_k + dt ((-S1) sgn(e) - S2 e);                    out sigma_k
+ *           p^_0 = p_0, sigma_0 = 0, I_0 = 0 (set by the first step after init/reset).
+ *   SOSM:   the SOSML with S2 = T2 = 0, gains S = S1, T = T1 (the library does the same).
+ * Friction compensation (optional, per joint), subtracted from tau before the observer:
+ *   tau_f = viscous qd + coulomb tanh(qd / v_c) + offset.
+ *
+ * Exact equality with the library needs the same rounding: compile without -ffast-math and
+ * with -ffp-contract=off (no fused multiply-add), as momobs-jax's tests do.
+ */
+#ifndef MOMOBS_OBSERVER_H
+#define MOMOBS_OBSERVER_H
+
+#define MOMOBS_ABI_VERSION 1
+
+/* Largest joint count a config can hold (storage is inline, no allocation). */
+#ifndef MOMOBS_MAX_JOINTS
+#define MOMOBS_MAX_JOINTS 16
+#endif
+
+#ifdef __cplusplus
+extern "C" {
+#endif
+
+enum momobs_kind { MOMOBS_FO = 0, MOMOBS_SOSM = 1, MOMOBS_SOSML = 2 };
+
+/* Return codes; steps return the number of flagged joints (>= 0) on success. */
+enum momobs_status {
+    MOMOBS_OK = 0,
+    MOMOBS_ERR_NULL = -1,      /* a required pointer is NULL */
+    MOMOBS_ERR_KIND = -2,      /* kind is not MOMOBS_FO, MOMOBS_SOSM or MOMOBS_SOSML */
+    MOMOBS_ERR_JOINTS = -3,    /* n outside 1..MOMOBS_MAX_JOINTS */
+    MOMOBS_ERR_DT = -4,        /* dt not finite and > 0 */
+    MOMOBS_ERR_GAIN = -5,      /* a gain not finite and > 0 (joint in error_joint) */
+    MOMOBS_ERR_THRESHOLD = -6, /* a threshold not finite and > 0 */
+    MOMOBS_ERR_FRICTION = -7,  /* viscous/coulomb < 0, v_c <= 0 or a non-finite value */
+    MOMOBS_ERR_STATE = -8      /* step on an observer whose init failed or never ran */
+};
+
+/* Configuration (per joint j < n). FO reads K; SOSM reads S1 (= S) and T1 (= T); SOSML reads
+ * S1, T1, S2, T2. Units as in the paper: K, T2 in 1/s, T1 in X^1/2/s, S1 in X/s^2, S2 in
+ * 1/s^2 (X = N m s or N s). */
+typedef struct {
+    int kind;
+    int n;
+    double dt; /* s, > 0 */
+    double K[MOMOBS_MAX_JOINTS];
+    double S1[MOMOBS_MAX_JOINTS];
+    double T1[MOMOBS_MAX_JOINTS];
+    double S2[MOMOBS_MAX_JOINTS];
+    double T2[MOMOBS_MAX_JOINTS];
+    int use_thresholds;                    /* 1: flags[j] = |tau_ext[j]| > threshold[j] */
+    double threshold[MOMOBS_MAX_JOINTS];   /* N m or N, > 0 */
+    int use_friction;                      /* 1: subtract tau_f from tau (needs qd) */
+    double viscous[MOMOBS_MAX_JOINTS];     /* N m s/rad, >= 0 */
+    double coulomb[MOMOBS_MAX_JOINTS];     /* N m, >= 0 */
+    double v_c[MOMOBS_MAX_JOINTS];         /* rad/s, > 0: width of the tanh */
+    double offset[MOMOBS_MAX_JOINTS];      /* N m, finite */
+} momobs_config_d;
+
+typedef struct {
+    momobs_config_d cfg;
+    double x[MOMOBS_MAX_JOINTS]; /* FO: I_k;  SOSM/SOSML: p^_k */
+    double y[MOMOBS_MAX_JOINTS]; /* FO: p_0;  SOSM/SOSML: sigma_k */
+    int ready;                   /* 1 after a successful init */
+    int started;                 /* 1 once the first sample set the initial state */
+    int error_joint;             /* joint of the last init error, -1 if none */
+} momobs_d;
+
+typedef struct {
+    int kind;
+    int n;
+    float dt;
+    float K[MOMOBS_MAX_JOINTS];
+    float S1[MOMOBS_MAX_JOINTS];
+    float T1[MOMOBS_MAX_JOINTS];
+    float S2[MOMOBS_MAX_JOINTS];
+    float T2[MOMOBS_MAX_JOINTS];
+    int use_thresholds;
+    float threshold[MOMOBS_MAX_JOINTS];
+    int use_friction;
+    float viscous[MOMOBS_MAX_JOINTS];
+    float coulomb[MOMOBS_MAX_JOINTS];
+    float v_c[MOMOBS_MAX_JOINTS];
+    float offset[MOMOBS_MAX_JOINTS];
+} momobs_config_f;
+
+typedef struct {
+    momobs_config_f cfg;
+    float x[MOMOBS_MAX_JOINTS];
+    float y[MOMOBS_MAX_JOINTS];
+    int ready;
+    int started;
+    int error_joint;
+} momobs_f;
+
+/* A readable name of a return code. */
+const char *momobs_status_string(int status);
+
+#define MOMOBS__DECLARE(real, sfx)                                                            \
+    /* Every field zero (kind FO, n 0, dt 0: init rejects it until you fill it in). */       \
+    void momobs_config_default##sfx(momobs_config##sfx *cfg);                                \
+    /* Check cfg and copy it; the next step is sample 0. MOMOBS_OK or an error code. */      \
+    int momobs_init##sfx(momobs##sfx *obs, const momobs_config##sfx *cfg);                   \
+    /* Forget the state: the next step is sample 0 again (the config is kept). */            \
+    void momobs_reset##sfx(momobs##sfx *obs);                                                 \
+    /* One sample at the configured dt; flags may be NULL. Flagged joints or an error. */    \
+    int momobs_step##sfx(momobs##sfx *obs, const real *tau, const real *beta, const real *p, \
+                         const real *qd, real *tau_ext, int *flags);                          \
+    /* One sample with its own dt (> 0), e.g. a measured period. */                          \
+    int momobs_step_dt##sfx(momobs##sfx *obs, real dt, const real *tau, const real *beta,    \
+                            const real *p, const real *qd, real *tau_ext, int *flags);
+
+MOMOBS__DECLARE(double, _d)
+MOMOBS__DECLARE(float, _f)
+
+#ifdef __cplusplus
+}
+#endif
+
+#endif /* MOMOBS_OBSERVER_H */
+
+/* ------------------------------------------------------------------------------------------ */
+#ifdef MOMOBS_IMPLEMENTATION
+#ifndef MOMOBS_IMPLEMENTATION_DONE
+#define MOMOBS_IMPLEMENTATION_DONE
+
+#include <math.h>
+#include <string.h>
+
+const char *momobs_status_string(int status)
+{
+    switch (status) {
+    case MOMOBS_OK: return "ok";
+    case MOMOBS_ERR_NULL: return "a required pointer is NULL";
+    case MOMOBS_ERR_KIND: return "kind must be MOMOBS_FO, MOMOBS_SOSM or MOMOBS_SOSML";
+    case MOMOBS_ERR_JOINTS: return "n must be between 1 and MOMOBS_MAX_JOINTS";
+    case MOMOBS_ERR_DT: return "dt must be finite and > 0";
+    case MOMOBS_ERR_GAIN: return "every gain must be finite and > 0";
+    case MOMOBS_ERR_THRESHOLD: return "every threshold must be finite and > 0";
+    case MOMOBS_ERR_FRICTION:
+        return "friction needs viscous >= 0, coulomb >= 0, v_c > 0, all finite";
+    case MOMOBS_ERR_STATE: return "the observer was not initialised (or its init failed)";
+    default: return "unknown status";
+    }
+}
+
+/* The body of both precisions: `real` the type, `sfx` the suffix, SQRT/FABS/TANH the libm
+ * functions of that type. The arithmetic below is written in the library's operation order
+ * (docs/observers.md); do not "simplify" it, or double runs stop equalling float64 ones. */
+#define MOMOBS__DEFINE(real, sfx, SQRT, FABS, TANH)                                           \
+    static int momobs__positive##sfx(real x) { return x > (real)0 && isfinite(x); }          \
+                                                                                              \
+    static real momobs__sign##sfx(real x)                                                     \
+    {                                                                                         \
+        return x > (real)0 ? (real)1 : (x < (real)0 ? (real)-1 : (real)0);                   \
+    }                                                                                         \
+                                                                                              \
+    void momobs_config_default##sfx(momobs_config##sfx *cfg)                                 \
+    {                                                                                         \
+        if (cfg) memset(cfg, 0, sizeof *cfg);                                                 \
+    }                                                                                         \
+                                                                                              \
+    void momobs_reset##sfx(momobs##sfx *obs)                                                  \
+    {                                                                                         \
+        if (obs) obs->started = 0;                                                            \
+    }                                                                                         \
+                                                                                              \
+    int momobs_init##sfx(momobs##sfx *obs, const momobs_config##sfx *cfg)                    \
+    {                                                                                         \
+        int j;                                                                                \
+        if (!obs) return MOMOBS_ERR_NULL;                                                     \
+        obs->ready = 0;                                                                       \
+        obs->started = 0;                                                                     \
+        obs->error_joint = -1;                                                                \
+        if (!cfg) return MOMOBS_ERR_NULL;                                                     \
+        if (cfg->kind != MOMOBS_FO && cfg->kind != MOMOBS_SOSM && cfg->kind != MOMOBS_SOSML)  \
+            return MOMOBS_ERR_KIND;                                                           \
+        if (cfg->n < 1 || cfg->n > MOMOBS_MAX_JOINTS) return MOMOBS_ERR_JOINTS;               \
+        if (!momobs__positive##sfx(cfg->dt)) return MOMOBS_ERR_DT;                            \
+        for (j = 0; j < cfg->n; ++j) {                                                        \
+            int ok;                                                                           \
+            obs->error_joint = j;                                                             \
+            if (cfg->kind == MOMOBS_FO)                                                       \
+                ok = momobs__positive##sfx(cfg->K[j]);                                        \
+            else                                                                              \
+                ok = momobs__positive##sfx(cfg->S1[j]) && momobs__positive##sfx(cfg->T1[j]) && \
+                     (cfg->kind == MOMOBS_SOSM || (momobs__positive##sfx(cfg->S2[j]) &&      \
+                                                   momobs__positive##sfx(cfg->T2[j])));       \
+            if (!ok) return MOMOBS_ERR_GAIN;                                                  \
+            if (cfg->use_thresholds && !momobs__positive##sfx(cfg->threshold[j]))             \
+                return MOMOBS_ERR_THRESHOLD;                                                  \
+            if (cfg->use_friction &&                                                          \
+                !(cfg->viscous[j] >= (real)0 && isfinite(cfg->viscous[j]) &&                  \
+                  cfg->coulomb[j] >= (real)0 && isfinite(cfg->coulomb[j]) &&                  \
+                  momobs__positive##sfx(cfg->v_c[j]) && isfinite(cfg->offset[j])))            \
+                return MOMOBS_ERR_FRICTION;                                                   \
+        }                                                                                     \
+        obs->error_joint = -1;                                                                \
+        obs->cfg = *cfg;                                                                      \
+        if (cfg->kind == MOMOBS_SOSM) { /* eq. 7 is eq. 10 with S2 = T2 = 0 */                \
+            for (j = 0; j < cfg->n; ++j) obs->cfg.S2[j] = obs->cfg.T2[j] = (real)0;          \
+        }                                                                                     \
+        obs->ready = 1;                                                                       \
+        return MOMOBS_OK;                                                                     \
+    }                                                                                         \
+                                                                                              \
+    int momobs_step_dt##sfx(momobs##sfx *obs, real dt, const real *tau, const real *beta,    \
+                            const real *p, const real *qd, real *tau_ext, int *flags)         \
+    {                                                                                         \
+        const momobs_config##sfx *c;                                                          \
+        int j, flagged = 0;                                                                   \
+        if (!obs || !tau || !beta || !p || !tau_ext) return MOMOBS_ERR_NULL;                  \
+        if (!obs->ready) return MOMOBS_ERR_STATE;                                             \
+        c = &obs->cfg;                                                                        \
+        if (c->use_friction && !qd) return MOMOBS_ERR_NULL;                                   \
+        if (!momobs__positive##sfx(dt)) return MOMOBS_ERR_DT;                                 \
+        if (!obs->started) { /* init(gains, first sample) of the library */                   \
+            for (j = 0; j < c->n; ++j) {                                                      \
+                obs->x[j] = c->kind == MOMOBS_FO ? (real)0 : p[j];                            \
+                obs->y[j] = c->kind == MOMOBS_FO ? p[j] : (real)0;                            \
+            }                                                                                 \
+            obs->started = 1;                                                                 \
+        }                                                                                     \
+        for (j = 0; j < c->n; ++j) {                                                          \
+            real t = tau[j], out;                                                             \
+            if (c->use_friction)                                                              \
+                t = t - ((c->viscous[j] * qd[j] + c->coulomb[j] * TANH(qd[j] / c->v_c[j])) +  \
+                         c->offset[j]);                                                       \
+            if (c->kind == MOMOBS_FO) {                                                       \
+                real r = c->K[j] * ((p[j] - obs->y[j]) - obs->x[j]); /* eq. 5 */              \
+                out = r;                                                                      \
+                obs->x[j] = obs->x[j] + dt * ((t + beta[j]) + r);                             \
+            } else {                                                                          \
+                real e = obs->x[j] - p[j];                                                    \
+                real s = momobs__sign##sfx(e);                                                \
+                real root = s * SQRT(FABS(e));                                                \
+                real p_hat_dot = (((t + beta[j]) - c->T1[j] * root) - c->T2[j] * e) +         \
+                                 obs->y[j]; /* eq. 10a */                                     \
+                real sigma_dot = (-c->S1[j]) * s - c->S2[j] * e; /* eq. 10b */                \
+                out = obs->y[j];                                                              \
+                obs->x[j] = obs->x[j] + dt * p_hat_dot;                                       \
+                obs->y[j] = obs->y[j] + dt * sigma_dot;                                       \
+            }                                                                                 \
+            tau_ext[j] = out;                                                                 \
+            if (c->use_thresholds) {                                                          \
+                int hit = FABS(out) > c->threshold[j];                                        \
+                flagged += hit;                                                               \
+                if (flags) flags[j] = hit;                                                    \
+            } else if (flags) {                                                               \
+                flags[j] = 0;                                                                 \
+            }                                                                                 \
+        }                                                                                     \
+        return flagged;                                                                       \
+    }                                                                                         \
+                                                                                              \
+    int momobs_step##sfx(momobs##sfx *obs, const real *tau, const real *beta, const real *p, \
+                         const real *qd, real *tau_ext, int *flags)                           \
+    {                                                                                         \
+        if (!obs) return MOMOBS_ERR_NULL;                                                     \
+        return momobs_step_dt##sfx(obs, obs->cfg.dt, tau, beta, p, qd, tau_ext, flags);       \
+    }
+
+MOMOBS__DEFINE(double, _d, sqrt, fabs, tanh)
+MOMOBS__DEFINE(float, _f, sqrtf, fabsf, tanhf)
+
+#endif /* MOMOBS_IMPLEMENTATION_DONE */
+#endif /* MOMOBS_IMPLEMENTATION */

@@ -1,0 +1,43 @@
+/*
+ * momobs_observer_lib.c -- the shared library momobs-jax builds from momobs_observer.h for
+ * Python (ctypes): the header's functions, plus whole-trajectory rollouts (the tests' and the
+ * benchmark's driver) and the sizes Python checks its struct mirrors against.
+ *
+ *   cc -std=c99 -O2 -ffp-contract=off -fPIC -shared momobs_observer_lib.c -o libmomobs.so -lm
+ */
+#define MOMOBS_IMPLEMENTATION
+#include "momobs_observer.h"
+
+#include <stddef.h>
+
+int momobs_abi_version(void) { return MOMOBS_ABI_VERSION; }
+int momobs_max_joints(void) { return MOMOBS_MAX_JOINTS; }
+size_t momobs_sizeof_config_d(void) { return sizeof(momobs_config_d); }
+size_t momobs_sizeof_observer_d(void) { return sizeof(momobs_d); }
+size_t momobs_sizeof_config_f(void) { return sizeof(momobs_config_f); }
+size_t momobs_sizeof_observer_f(void) { return sizeof(momobs_f); }
+
+/* T samples of row-major (T, n) inputs through a fresh observer: tau_ext (T, n) and, where
+ * flags is not NULL, flags (T, n). qd may be NULL without friction. Returns MOMOBS_OK or the
+ * first error code. */
+#define MOMOBS__ROLLOUT(real, sfx)                                                            \
+    int momobs_rollout##sfx(const momobs_config##sfx *cfg, long T, const real *tau,          \
+                            const real *beta, const real *p, const real *qd, real *tau_ext,   \
+                            int *flags)                                                       \
+    {                                                                                         \
+        momobs##sfx obs;                                                                      \
+        long k;                                                                               \
+        int n, status = momobs_init##sfx(&obs, cfg);                                          \
+        if (status != MOMOBS_OK) return status;                                               \
+        n = cfg->n;                                                                           \
+        for (k = 0; k < T; ++k) {                                                             \
+            long o = k * n;                                                                   \
+            status = momobs_step##sfx(&obs, tau + o, beta + o, p + o, qd ? qd + o : NULL,     \
+                                      tau_ext + o, flags ? flags + o : NULL);                 \
+            if (status < 0) return status;                                                    \
+        }                                                                                     \
+        return MOMOBS_OK;                                                                     \
+    }
+
+MOMOBS__ROLLOUT(double, _d)
+MOMOBS__ROLLOUT(float, _f)

@@ -1,0 +1,410 @@
+"""What gets deployed: a checked record of gains, sample period, thresholds and friction.
+
+Every exporter (ROS 2, libfranka, C header, JSON) and :class:`OnlineObserver` start from a
+:class:`Deployment` built by :func:`load_deployment`, which reads the tuner's ``gains.json``
+(or takes a gain pytree) and checks everything before anything is written:
+
+- gains finite and > 0 (always; a NaN gain cannot be forced through);
+- Theorem 1 (``momobs_jax.theorem1``, the consistent form) at the file's ``delta`` (or the
+  one given; ``delta = 0`` otherwise, said so in ``notes``) for SOSM/SOSML, and explicit
+  Euler's stability at ``dt`` (``discrete_stability``): refused unless ``force=True``;
+- the robot: a file tuned for another joint count is always refused; for another robot
+  (the file's robot name or joint names against ``robot=``) unless ``force=True``;
+- thresholds: never invented. They come from ``thresholds=`` (scalar or per joint, N·m or
+  N), else a calibration file (``calibration=``: JSON with ``"thresholds"`` and optionally
+  ``"wrench_thresholds"``), else the gains file's own ``"thresholds"``; with none, detection
+  is off and the record says so (``thresholds is None``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from momobs_jax.observers.gains import FirstOrderGains, Gains, SOSMGains, SOSMLGains
+
+_KINDS: dict[str, Any] = {"FO": FirstOrderGains, "SOSM": SOSMGains, "SOSML": SOSMLGains}
+
+
+class ExportError(ValueError):
+    """A gains file, an option or a value that cannot be exported (one line, naming it)."""
+
+
+class ObserverFriction(NamedTuple):
+    """Friction compensation of the deployed observer, per joint (scalars broadcast):
+    ``tau_f = viscous qd + coulomb tanh(qd / v_c) + offset``, subtracted from the known
+    torque (N·m s/rad, N·m, rad/s, N·m; or the slide-joint units)."""
+
+    viscous: Any = 0.0
+    coulomb: Any = 0.0
+    v_c: Any = 1e-2
+    offset: Any = 0.0
+
+
+class Deployment(NamedTuple):
+    """A checked gain set ready to export; arrays are float64 ``(n,)``."""
+
+    observer: str  # "FO", "SOSM" or "SOSML"
+    gains: Gains  # leaves float64 (n,)
+    n: int
+    dt: float | None  # s
+    discretization: str  # "explicit" or "implicit"
+    robot: str | None  # the robot it was tuned for / checked against
+    joint_names: tuple[str, ...] | None
+    thresholds: np.ndarray | None  # (n,) detection thresholds, N·m (N)
+    threshold_source: str | None
+    wrench_thresholds: np.ndarray | None  # (6,) Fx Fy Fz [N], Mx My Mz [N·m]
+    friction: ObserverFriction | None  # leaves (n,)
+    delta: tuple | None  # (d1, d2, d3, d4), each (n,), as checked
+    theorem1_ok: bool | None  # None for the FO (no such theorem)
+    source: str  # the file, or "python"
+    source_sha256: str | None
+    notes: tuple[str, ...]
+
+
+def _finite_list(where: str, value, n: int | None, *, positive: bool, allow_zero=False):
+    """A float64 ``(n,)`` from a scalar or list; ExportError naming ``where``."""
+    if isinstance(value, bool) or value is None:
+        raise ExportError(f"{where} must be a number or a list of numbers, got {value!r}")
+    try:
+        a = np.atleast_1d(np.asarray(value, dtype=np.float64))
+    except (TypeError, ValueError):
+        raise ExportError(f"{where} must be a number or a list of numbers, got {value!r}") from None
+    if a.ndim != 1 or a.size == 0:
+        raise ExportError(f"{where} must be a number or a flat list, got shape {a.shape}")
+    if n is not None:
+        if a.size == 1:
+            a = np.full(n, a[0])
+        elif a.size != n:
+            raise ExportError(f"{where} has {a.size} entries for {n} joints; give {n} or one")
+    if not np.all(np.isfinite(a)):
+        raise ExportError(f"{where} holds NaN or inf ({a.tolist()}); every value must be finite")
+    if positive and not np.all(a > 0 if not allow_zero else a >= 0):
+        bound = ">= 0" if allow_zero else "> 0"
+        raise ExportError(f"{where} must be {bound}, got {a.tolist()}")
+    return a
+
+
+def _read_json(path: Path, what: str) -> dict:
+    if not path.is_file():
+        raise ExportError(f"{what} '{path}' does not exist")
+    try:
+        data = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise ExportError(f"{path}: not valid JSON ({err}); expected {what}") from None
+    if not isinstance(data, dict):
+        raise ExportError(f"{path}: expected a JSON object ({what})")
+    return data
+
+
+def _gains_from_file(path: Path, observer: str | None):
+    """``(kind, values, data, sha256)`` from a ``momobs tune`` gains.json (strict)."""
+    data = _read_json(path, "a gains.json of momobs tune")
+    digest = hashlib.sha256(path.read_bytes()).hexdigest()
+    if data.get("observer") not in _KINDS:
+        raise ExportError(
+            f"{path}: not a gains.json of momobs tune (no 'observer' of FO, SOSM or SOSML)"
+        )
+    kind = observer or data["observer"]
+    if kind not in _KINDS:
+        raise ExportError(f"observer must be FO, SOSM or SOSML, got {kind!r}")
+    if kind == data["observer"]:
+        values = data
+    elif kind == "FO" and isinstance(data.get("first_order"), dict):
+        values = {"K": data["first_order"].get("K_after")}
+    else:
+        held = [data["observer"]] + (["FO"] if "first_order" in data else [])
+        raise ExportError(f"{path}: holds {held} gains, not {kind}; choose --observer from those")
+    missing = [k for k in _KINDS[kind]._fields if k not in values]
+    if missing:
+        raise ExportError(f"{path}: {kind} gains {missing} are missing")
+    return kind, values, data, digest
+
+
+def _file_robot(data: dict) -> str | None:
+    robot = data.get("robot")
+    if robot is None and isinstance(data.get("config"), dict):
+        problem = data["config"].get("problem")
+        if isinstance(problem, dict):
+            robot = problem.get("robot")
+    return robot if isinstance(robot, str) else None
+
+
+def _theorem_and_euler(dep: dict, gains: Gains, kind: str, delta, dt, force: bool, notes: list):
+    from momobs_jax.theory.stability import discrete_stability
+    from momobs_jax.theory.theorem1 import theorem1
+
+    n = dep["n"]
+    ok = None
+    if kind != "FO":
+        if delta is None:
+            delta = tuple(np.zeros(n) for _ in range(4))
+            notes.append("Theorem 1 checked at delta = 0 (no delta in the file or given)")
+        assert isinstance(gains, (SOSMGains, SOSMLGains))
+        margins = theorem1(gains, delta)
+        ok_joint = np.asarray(margins.ok)
+        ok = bool(np.all(ok_joint))
+        if not ok:
+            bad = np.flatnonzero(~np.broadcast_to(ok_joint, (n,))).tolist()
+            fails = [
+                f
+                for f in margins._fields[:-1]
+                if np.any(np.broadcast_to(np.asarray(getattr(margins, f)), (n,))[bad] <= 0)
+            ]
+            message = (
+                f"the {kind} gains fail Theorem 1 at joint(s) {bad} ({', '.join(fails)} <= 0; "
+                f"delta = {[np.asarray(d).tolist() for d in delta]})"
+            )
+            if not force:
+                raise ExportError(f"{message}; retune, or pass --force (force=True) to export")
+            notes.append(f"FORCED: {message}")
+    if dt is not None and dep["discretization"] == "explicit":
+        s = discrete_stability(gains, dt)
+        stable = np.broadcast_to(np.asarray(s.ok), (n,))
+        if not np.all(stable):
+            message = (
+                f"explicit Euler at dt = {dt:g} s is unstable for the {kind} gains at joint(s) "
+                f"{np.flatnonzero(~stable).tolist()} (spectral radius >= 1)"
+            )
+            if not force:
+                raise ExportError(f"{message}; sample faster or pass --force (force=True)")
+            notes.append(f"FORCED: {message}")
+    return delta, ok
+
+
+def _thresholds_from(thresholds, calibration, data, n, notes):
+    """``(thresholds, source, wrench)``."""
+    wrench = None
+    if calibration is not None:
+        path = Path(calibration)
+        cal = _read_json(path, "a calibration file")
+        if "thresholds" not in cal:
+            raise ExportError(f"{path}: no 'thresholds' key (one value per joint, N·m)")
+        cal_t = _finite_list(f"{path}: thresholds", cal["thresholds"], n, positive=True)
+        if cal.get("wrench_thresholds") is not None:
+            wrench = _finite_list(
+                f"{path}: wrench_thresholds", cal["wrench_thresholds"], 6, positive=True
+            )
+        if thresholds is None:
+            return cal_t, f"calibration file {path}", wrench
+        notes.append(f"thresholds given explicitly; {path}'s joint thresholds not used")
+    if thresholds is not None:
+        return _finite_list("thresholds", thresholds, n, positive=True), "given", wrench
+    if data is not None and data.get("thresholds") is not None:
+        t = _finite_list("gains file: thresholds", data["thresholds"], n, positive=True)
+        if data.get("wrench_thresholds") is not None:
+            wrench = _finite_list(
+                "gains file: wrench_thresholds", data["wrench_thresholds"], 6, positive=True
+            )
+        return t, "gains file", wrench
+    notes.append(
+        "no thresholds: detection off (pass thresholds=/--thresholds or a calibration file)"
+    )
+    return None, None, wrench
+
+
+def load_deployment(
+    gains,
+    *,
+    observer: str | None = None,
+    robot=None,
+    dt: float | None = None,
+    thresholds=None,
+    calibration=None,
+    wrench_thresholds=None,
+    friction: ObserverFriction | None = None,
+    delta=None,
+    force: bool = False,
+) -> Deployment:
+    """Read and check what is to be deployed (see the module docstring).
+
+    Args:
+      gains: a ``gains.json`` path (``momobs tune``'s), a gain pytree
+        (``FirstOrderGains``/``SOSMGains``/``SOSMLGains``), or a :class:`Deployment`
+        (returned as is).
+      observer: pick ``"FO"`` from a tuner file that also holds the tuned FO.
+      robot: a ``Robot``, or a name or path for ``load_robot``: the joint count must match,
+        and the file's robot (or joint names) too unless ``force``; gives joint names and,
+        without ``dt``, the sample period (the robot's timestep).
+      dt: sample period (s); default: the file's ``dt``, else the robot's timestep.
+      thresholds: detection thresholds, a scalar or one per joint (N·m or N), > 0.
+      calibration: a JSON file with ``"thresholds"`` (and optionally ``"wrench_thresholds"``:
+        Fx, Fy, Fz in N, Mx, My, Mz in N·m).
+      wrench_thresholds: 6 Cartesian thresholds (as above), e.g. for libfranka.
+      friction: :class:`ObserverFriction` (or ``momobs_jax.Friction``) to compensate.
+      delta: ``(d1, d2, d3, d4)`` for Theorem 1; default the file's.
+      force: export gains that fail Theorem 1 or Euler stability, or a file of another robot
+        with the same joint count (recorded in ``notes``). NaN/inf/<= 0 gains never pass.
+
+    Raises:
+      ExportError: with one line naming the file, key or argument and what to do.
+    """
+    if isinstance(gains, Deployment):
+        return gains
+    notes: list[str] = []
+    data = None
+    digest = None
+    if isinstance(gains, (str, os.PathLike)):
+        path = Path(gains)
+        kind, values, data, digest = _gains_from_file(path, observer)
+        source = str(path)
+    elif isinstance(gains, (FirstOrderGains, SOSMGains, SOSMLGains)):
+        kind = type(gains).__name__.replace("Gains", "").replace("FirstOrder", "FO")
+        values = gains._asdict()
+        source = "python"
+    else:
+        raise ExportError(
+            f"gains must be a gains.json path, a gain pytree or a Deployment, got "
+            f"{type(gains).__name__}"
+        )
+    fields = _KINDS[kind]._fields
+    sizes = {np.size(values[f]) for f in fields if np.ndim(values[f]) > 0}
+    file_n = data.get("joints") if data is not None else None
+    if file_n is not None and (isinstance(file_n, bool) or not isinstance(file_n, int)):
+        raise ExportError(f"{source}: 'joints' must be an integer, got {file_n!r}")
+    n_candidates = sizes - {1} or ({file_n} if file_n else set())
+    if len(n_candidates) > 1:
+        raise ExportError(f"{source}: gains of different lengths {sorted(sizes)}; one per joint")
+    n = n_candidates.pop() if n_candidates else None
+
+    robot_obj = None
+    if robot is not None:
+        from momobs_jax.robots.load import load_robot
+        from momobs_jax.robots.robot import Robot
+
+        robot_obj = robot if isinstance(robot, Robot) else load_robot(robot)
+        if n is None:
+            n = robot_obj.nv
+        if n != robot_obj.nv or (file_n is not None and file_n != robot_obj.nv):
+            raise ExportError(
+                f"{source}: gains for {file_n or n} joints, but robot {robot_obj.name} has "
+                f"{robot_obj.nv}; tune for this robot"
+            )
+    if n is None:
+        n = 1
+    if file_n is not None and file_n != n:
+        raise ExportError(f"{source}: 'joints' is {file_n} but the gains have {n} entries")
+    leaves = [_finite_list(f"{source}: {kind}.{f}", values[f], n, positive=True) for f in fields]
+    gains_np = _KINDS[kind](*leaves)
+
+    file_robot = _file_robot(data) if data is not None else None
+    file_names = None
+    if data is not None and data.get("joint_names") is not None:
+        names = data["joint_names"]
+        if not (isinstance(names, list) and all(isinstance(s, str) for s in names)):
+            raise ExportError(f"{source}: joint_names must be a list of strings")
+        if len(names) != n:
+            raise ExportError(f"{source}: {len(names)} joint_names for {n} joints")
+        file_names = tuple(names)
+    joint_names = file_names
+    robot_name = file_robot
+    if robot_obj is not None:
+        mismatch = None
+        if file_names is not None and tuple(robot_obj.joint_names) != file_names:
+            mismatch = f"joints {list(file_names)} vs the robot's {list(robot_obj.joint_names)}"
+        elif file_robot is not None and file_robot != robot_obj.name:
+            mismatch = f"tuned for robot '{file_robot}', not '{robot_obj.name}'"
+        if mismatch:
+            if not force:
+                raise ExportError(
+                    f"{source}: {mismatch}; tune for this robot, or pass --force (force=True)"
+                )
+            notes.append(f"FORCED: {mismatch}")
+        joint_names = tuple(robot_obj.joint_names)
+        robot_name = robot_obj.name
+
+    discretization = "explicit"
+    if data is not None and data.get("discretization") is not None:
+        discretization = data["discretization"]
+        if discretization not in ("explicit", "implicit"):
+            raise ExportError(f"{source}: discretization must be 'explicit' or 'implicit'")
+    if dt is None and data is not None and data.get("dt") is not None:
+        dt = data["dt"]
+        notes.append("dt from the gains file")
+    elif dt is None and robot_obj is not None:
+        dt = robot_obj.dt
+        notes.append(f"dt = the timestep of robot {robot_obj.name}")
+    if dt is not None:
+        if (
+            isinstance(dt, bool)
+            or not isinstance(dt, (int, float))
+            or not (math.isfinite(dt) and dt > 0)
+        ):
+            raise ExportError(f"dt must be a number of seconds > 0, got {dt!r}")
+        dt = float(dt)
+
+    if delta is None and data is not None and isinstance(data.get("delta"), dict):
+        d = data["delta"]
+        keys = ("d1", "d2", "d3", "d4")
+        if set(keys) - set(d):
+            raise ExportError(f"{source}: delta needs d1, d2, d3, d4")
+        delta = tuple(
+            _finite_list(f"{source}: delta.{k}", d[k], n, positive=True, allow_zero=True)
+            for k in keys
+        )
+    elif delta is not None:
+        if len(delta) != 4:
+            raise ExportError("delta must be (d1, d2, d3, d4)")
+        delta = tuple(
+            _finite_list(f"delta.d{i + 1}", x, n, positive=True, allow_zero=True)
+            for i, x in enumerate(delta)
+        )
+    record = {"n": n, "discretization": discretization}
+    delta, theorem_ok = _theorem_and_euler(record, gains_np, kind, delta, dt, force, notes)
+
+    t, t_source, wrench = _thresholds_from(thresholds, calibration, data, n, notes)
+    if wrench_thresholds is not None:
+        wrench = _finite_list("wrench_thresholds", wrench_thresholds, 6, positive=True)
+
+    fr = None
+    if friction is not None:
+        fr = ObserverFriction(
+            viscous=_finite_list(
+                "friction.viscous", friction.viscous, n, positive=True, allow_zero=True
+            ),  # fmt: skip
+            coulomb=_finite_list(
+                "friction.coulomb", friction.coulomb, n, positive=True, allow_zero=True
+            ),  # fmt: skip
+            v_c=_finite_list("friction.v_c", friction.v_c, n, positive=True),
+            offset=_finite_list(
+                "friction.offset", getattr(friction, "offset", 0.0), n, positive=False
+            ),  # fmt: skip
+        )
+    return Deployment(
+        observer=kind,
+        gains=gains_np,
+        n=n,
+        dt=dt,
+        discretization=discretization,
+        robot=robot_name,
+        joint_names=joint_names,
+        thresholds=t,
+        threshold_source=t_source,
+        wrench_thresholds=wrench,
+        friction=fr,
+        delta=delta,
+        theorem1_ok=theorem_ok,
+        source=source,
+        source_sha256=digest,
+        notes=tuple(notes),
+    )
+
+
+def require(dep: Deployment, what: str, target: str) -> None:
+    """ExportError if ``dep`` lacks ``what`` (``"dt"``) for ``target`` (``"the C header"``)."""
+    if what == "dt" and dep.dt is None:
+        raise ExportError(
+            f"{target} needs the sample period: pass --dt SECONDS (dt=) or --robot R "
+            "(its timestep); the gains file has no dt"
+        )
+    if what == "explicit" and dep.discretization != "explicit":
+        raise ExportError(
+            f"{target}: the C runtime runs explicit Euler only, and these gains were tuned for "
+            f"the {dep.discretization} form; tune with discretization = 'explicit'"
+        )

@@ -1,0 +1,255 @@
+"""``OnlineObserver``: the deployed observer one sample at a time, from Python.
+
+The same recursion as ``momobs_jax.observe`` (docs/observers.md), fed one sample per call, as
+a robot's control loop does. Two interchangeable backends with the same arithmetic in the
+same order, hence the same numbers: the C runtime (``momobs_observer.h``, compiled and cached
+on first use, called through ``ctypes``) and numpy. ``backend="auto"`` takes C when a
+compiler is available.
+
+The dynamics terms come either from a ``Robot`` (``step(q, qd, tau)``: ``M``, ``C^T qd``,
+``g`` and MuJoCo's passive torque at each sample, by the robot's single-sample functions
+under ``jax.jit``) or from the caller (``step_terms(tau, beta, p)``).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import math
+from typing import NamedTuple
+
+import numpy as np
+
+from momobs_jax.export import runtime as _rt
+from momobs_jax.export.deploy import Deployment, ExportError, load_deployment, require
+
+_C_FIELDS = {"FO": {"K": "K"}, "SOSM": {"S": "S1", "T": "T1"},
+             "SOSML": {"S1": "S1", "T1": "T1", "S2": "S2", "T2": "T2"}}  # fmt: skip
+
+
+class OnlineEstimate(NamedTuple):
+    """One sample's output."""
+
+    tau_ext: np.ndarray  # (n,) external torque estimate at this sample, N·m (N)
+    flags: np.ndarray  # (n,) bool: |tau_ext| > threshold (all False without thresholds)
+
+
+def c_config(dep: Deployment, dtype: str = "float64", runtime: _rt.Runtime | None = None):
+    """The runtime's ``momobs_config_d``/``_f`` struct of a deployment (ctypes)."""
+    runtime = runtime or _rt.load_runtime()
+    if dep.n > runtime.max_joints:
+        raise ExportError(
+            f"{dep.n} joints, but the C runtime holds {runtime.max_joints}; compile it with "
+            f"-DMOMOBS_MAX_JOINTS={dep.n}"
+        )
+    cfg = runtime.config[dtype]()
+    cfg.kind, cfg.n, cfg.dt = _rt.KINDS[dep.observer], dep.n, dep.dt
+    for name, field in _C_FIELDS[dep.observer].items():
+        getattr(cfg, field)[: dep.n] = getattr(dep.gains, name).tolist()
+    if dep.thresholds is not None:
+        cfg.use_thresholds = 1
+        cfg.threshold[: dep.n] = dep.thresholds.tolist()
+    if dep.friction is not None:
+        cfg.use_friction = 1
+        for field, values in dep.friction._asdict().items():
+            getattr(cfg, field)[: dep.n] = values.tolist()
+    return cfg
+
+
+def c_rollout(dep: Deployment, tau, beta, p, qd=None, dtype: str = "float64", runtime=None):
+    """Run the C runtime over a whole ``(T, n)`` trajectory; ``(tau_ext, flags)``."""
+    runtime = runtime or _rt.load_runtime()
+    np_dtype = np.dtype(dtype)
+    arrays = [np.ascontiguousarray(x, np_dtype) for x in (tau, beta, p)]
+    T = arrays[0].shape[0]
+    if qd is not None:
+        qd = np.ascontiguousarray(qd, np_dtype)
+    out = np.empty((T, dep.n), np_dtype)
+    flags = np.empty((T, dep.n), np.intc)
+    cfg = c_config(dep, dtype, runtime)
+    fn = getattr(runtime.lib, f"momobs_rollout_{'d' if dtype == 'float64' else 'f'}")
+    status = fn(
+        ctypes.addressof(cfg),
+        T,
+        *(a.ctypes.data for a in arrays),
+        None if qd is None else qd.ctypes.data,
+        out.ctypes.data,
+        flags.ctypes.data,
+    )
+    if status != 0:
+        raise ExportError(f"C runtime: {_rt.status_string(runtime, status)} (code {status})")
+    return out, flags.astype(bool)
+
+
+class OnlineObserver:
+    """A deployed observer fed one sample at a time.
+
+    Args:
+      gains: a gains.json path, a gain pytree or a :class:`Deployment`; any other
+        ``load_deployment`` argument (``thresholds``, ``calibration``, ``friction``,
+        ``force``, ...) can be given as a keyword.
+      dt: sample period (s); default the deployment's (the file's, or the robot's timestep).
+      robot: a ``Robot`` (or a name/path): enables :meth:`step` from ``(q, qd, tau)``.
+      backend: ``"auto"`` (C if a compiler is found, else numpy), ``"c"`` or ``"numpy"``.
+      dtype: ``"float64"`` (default) or ``"float32"`` (the runtime's ``_f`` functions).
+
+    Example:
+      >>> import momobs_jax as mo
+      >>> from momobs_jax.export import OnlineObserver
+      >>> obs = OnlineObserver(mo.FirstOrderGains(K=25.0), dt=1e-3, thresholds=3.0)
+      >>> est = obs.step_terms(tau=[0.0], beta=[0.0], p=[0.0])
+      >>> est.tau_ext.tolist(), est.flags.tolist()
+      ([0.0], [False])
+    """
+
+    def __init__(self, gains, dt=None, *, robot=None, backend: str = "auto",
+                 dtype: str = "float64", **kwargs):  # fmt: skip
+        if backend not in ("auto", "c", "numpy"):
+            raise ExportError(f"backend must be 'auto', 'c' or 'numpy', got {backend!r}")
+        if dtype not in ("float64", "float32"):
+            raise ExportError(f"dtype must be 'float64' or 'float32', got {dtype!r}")
+        dep = load_deployment(gains, robot=robot, dt=dt, **kwargs)
+        require(dep, "dt", "OnlineObserver")
+        require(dep, "explicit", "OnlineObserver")
+        self.deployment = dep
+        self.n = dep.n
+        self.dtype = np.dtype(dtype)
+        self._robot = None
+        if robot is not None:
+            from momobs_jax.robots.load import load_robot
+            from momobs_jax.robots.robot import Robot
+
+            self._robot = robot if isinstance(robot, Robot) else load_robot(robot)
+            self._terms = _terms_fn(self._robot)
+        self.backend = self._pick(backend)
+        self.reset()
+
+    # -- backends ---------------------------------------------------------------------
+    def _pick(self, backend: str) -> str:
+        if backend == "numpy":
+            return "numpy"
+        try:
+            runtime = _rt.load_runtime()
+        except _rt.CompilerError:
+            if backend == "c":
+                raise
+            return "numpy"
+        dep, sfx = self.deployment, "d" if self.dtype == np.float64 else "f"
+        self._runtime = runtime
+        self._cfg = c_config(dep, str(self.dtype), runtime)
+        words = -(-runtime.observer_size[str(self.dtype)] // 8)
+        self._obs = (ctypes.c_double * words)()  # 8-byte aligned storage for momobs_d / _f
+        status = getattr(runtime.lib, f"momobs_init_{sfx}")(
+            ctypes.addressof(self._obs), ctypes.addressof(self._cfg)
+        )
+        if status != 0:
+            raise ExportError(f"C runtime init: {_rt.status_string(runtime, status)}")
+        self._c_step = getattr(runtime.lib, f"momobs_step_dt_{sfx}")
+        self._c_reset = getattr(runtime.lib, f"momobs_reset_{sfx}")
+        self._buf = {k: np.zeros(dep.n, self.dtype) for k in ("tau", "beta", "p", "qd", "out")}
+        self._flags = np.zeros(dep.n, np.intc)
+        self._ptr = {k: v.ctypes.data for k, v in self._buf.items()}
+        self._ptr["flags"] = self._flags.ctypes.data
+        self._ptr["obs"] = ctypes.addressof(self._obs)
+        return "c"
+
+    def reset(self) -> None:
+        """Forget the state: the next sample is sample 0 again."""
+        if self.backend == "c":
+            self._c_reset(self._ptr["obs"])
+        self._started = False
+        self._x = np.zeros(self.n, self.dtype)
+        self._y = np.zeros(self.n, self.dtype)
+
+    # -- one sample -------------------------------------------------------------------
+    def step(self, q, qd, tau, dt=None) -> OnlineEstimate:
+        """One sample from measured ``q``, ``qd`` and motor torque ``tau`` (each ``(n,)``):
+        the robot gives ``tau + qfrc_passive``, ``beta = C^T qd - g`` and ``p = M qd``."""
+        if self._robot is None:
+            raise ExportError(
+                "step(q, qd, tau) needs a robot (OnlineObserver(..., robot=...)); without one "
+                "call step_terms(tau, beta, p)"
+            )
+        tau_known, beta, p = self._terms(np.asarray(q), np.asarray(qd), np.asarray(tau))
+        return self.step_terms(tau_known, beta, p, qd=qd, dt=dt)
+
+    def step_terms(self, tau, beta, p, qd=None, dt=None) -> OnlineEstimate:
+        """One sample from the known torque, ``beta = C^T qd - g`` and ``p = M qd`` (each
+        ``(n,)``); ``qd`` is needed with friction compensation; ``dt`` (s) is the period the
+        update after this sample covers (default the configured one)."""
+        dt = self.deployment.dt if dt is None else dt
+        if self.backend == "c":
+            b = self._buf
+            b["tau"][:] = tau
+            b["beta"][:] = beta
+            b["p"][:] = p
+            if qd is not None:
+                b["qd"][:] = qd
+            ptr = self._ptr
+            status = self._c_step(
+                ptr["obs"], dt, ptr["tau"], ptr["beta"], ptr["p"],
+                ptr["qd"] if qd is not None else None, ptr["out"], ptr["flags"],
+            )  # fmt: skip
+            if status < 0:
+                raise ExportError(f"C runtime step: {_rt.status_string(self._runtime, status)}")
+            return OnlineEstimate(b["out"].copy(), self._flags.astype(bool))
+        return self._numpy_step(tau, beta, p, qd, dt)
+
+    def _numpy_step(self, tau, beta, p, qd, dt) -> OnlineEstimate:
+        # the C runtime's arithmetic, element for element and in its order
+        dep, f = self.deployment, self.dtype.type
+        if not (isinstance(dt, (int, float, np.floating)) and math.isfinite(dt) and dt > 0):
+            raise ExportError(f"dt must be finite and > 0, got {dt!r}")
+        dt = f(dt)
+        tau, beta, p = (np.asarray(x, self.dtype).reshape(self.n) for x in (tau, beta, p))
+        if dep.friction is not None:
+            if qd is None:
+                raise ExportError("friction compensation needs qd (step_terms(..., qd=...))")
+            qd = np.asarray(qd, self.dtype).reshape(self.n)
+            fr = dep.friction
+            v, c, vc, o = (np.asarray(a, self.dtype) for a in fr)
+            # libm's tanh, as the C runtime calls it (numpy's SIMD tanh may round otherwise)
+            th = np.array([math.tanh(float(x)) for x in qd / vc], self.dtype)
+            tau = tau - ((v * qd + c * th) + o)
+        if not self._started:
+            if dep.observer == "FO":
+                self._x, self._y = np.zeros(self.n, self.dtype), p.copy()
+            else:
+                self._x, self._y = p.copy(), np.zeros(self.n, self.dtype)
+            self._started = True
+        g = {k: np.asarray(v, self.dtype) for k, v in dep.gains._asdict().items()}
+        if dep.observer == "FO":
+            out = g["K"] * ((p - self._y) - self._x)
+            self._x = self._x + dt * ((tau + beta) + out)
+        else:
+            S1, T1 = (g["S1"], g["T1"]) if "S1" in g else (g["S"], g["T"])
+            zero = np.zeros(self.n, self.dtype)
+            S2, T2 = (g["S2"], g["T2"]) if "S2" in g else (zero, zero)
+            e = self._x - p
+            s = np.sign(e)
+            root = s * np.sqrt(np.abs(e))
+            p_hat_dot = (((tau + beta) - T1 * root) - T2 * e) + self._y
+            sigma_dot = (-S1) * s - S2 * e
+            out = self._y
+            self._x = self._x + dt * p_hat_dot
+            self._y = self._y + dt * sigma_dot
+        if dep.thresholds is None:
+            flags = np.zeros(self.n, bool)
+        else:
+            flags = np.abs(out) > dep.thresholds.astype(self.dtype)
+        return OnlineEstimate(np.array(out, self.dtype), flags)
+
+
+def _terms_fn(robot):
+    """``(q, qd, tau) -> (tau + passive, C^T qd - g, M qd)`` at one sample, jitted, as numpy."""
+    import jax
+
+    @jax.jit
+    def terms(q, qd, tau):
+        t = robot.terms(q, qd)
+        return tau + t.passive, t.coriolis_transpose - t.gravity, t.M @ qd
+
+    def call(q, qd, tau):
+        out = terms(q, qd, tau)
+        return tuple(np.asarray(x, np.float64) for x in out)
+
+    return call

@@ -1,0 +1,211 @@
+"""Building and loading the C99 runtime (``momobs_jax/export/c/momobs_observer.h``) for Python.
+
+The shared library is compiled once per (sources, compiler, flags) and cached in the user's
+cache folder (``$MOMOBS_CACHE_DIR``, else ``$XDG_CACHE_HOME/momobs-jax/c``, else
+``~/.cache/momobs-jax/c``), under a name keyed by the SHA-256 of the header, the library
+source, the compiler's ``--version`` and the flags. The cache is never trusted blindly: a
+sidecar JSON records that key and the SHA-256 of the built file; a library whose key or hash
+does not match (edited sources, another compiler, a corrupted or replaced file) is rebuilt.
+Builds go to a temporary file renamed into place, so concurrent processes never load half
+a library.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import json
+import os
+import shutil
+import subprocess
+import tempfile
+from functools import cache
+from pathlib import Path
+from typing import NamedTuple
+
+#: The folder holding ``momobs_observer.h`` and its drivers (shipped in the wheel).
+C_DIR = Path(__file__).with_name("c")
+HEADER = C_DIR / "momobs_observer.h"
+LIBRARY_SOURCE = C_DIR / "momobs_observer_lib.c"
+DRIVER_SOURCE = C_DIR / "momobs_driver.c"
+
+#: What the runtime is compiled with: strict C99, warnings as errors, and no fused
+#: multiply-add contraction (``-ffp-contract=off``), so that the C arithmetic rounds as the
+#: library's float64 arithmetic does.
+CFLAGS = ("-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", "-pedantic", "-ffp-contract=off")
+
+ABI_VERSION = 1
+KINDS = {"FO": 0, "SOSM": 1, "SOSML": 2}
+
+
+class CompilerError(RuntimeError):
+    """No C compiler, or the runtime failed to compile."""
+
+
+def find_compiler() -> str | None:
+    """The C compiler to use: ``$CC`` if set, else the first of ``cc``, ``gcc``, ``clang``
+    on the PATH; ``None`` if there is none."""
+    cc = os.environ.get("CC")
+    if cc:
+        return shutil.which(cc) or None
+    for name in ("cc", "gcc", "clang"):
+        found = shutil.which(name)
+        if found:
+            return found
+    return None
+
+
+def cache_dir() -> Path:
+    """The folder the compiled library is cached in."""
+    if os.environ.get("MOMOBS_CACHE_DIR"):
+        return Path(os.environ["MOMOBS_CACHE_DIR"])
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache")
+    return Path(base) / "momobs-jax" / "c"
+
+
+def _sha256(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def _compiler_id(cc: str) -> str:
+    try:
+        out = subprocess.run([cc, "--version"], capture_output=True, text=True, timeout=30)
+    except (OSError, subprocess.TimeoutExpired) as err:
+        raise CompilerError(
+            f"C compiler {cc} does not run ({err}); set CC to one that does"
+        ) from None
+    return f"{cc}\n{out.stdout.strip()}"
+
+
+def build_key(cc: str) -> str:
+    """SHA-256 over the sources, the compiler's identity and the flags."""
+    parts = [HEADER.read_bytes(), LIBRARY_SOURCE.read_bytes(), _compiler_id(cc).encode()]
+    parts.append(" ".join(CFLAGS).encode())
+    return _sha256(b"\0".join(parts))
+
+
+def compile_c(cc: str, sources, out: Path, *, shared: bool, extra=()) -> None:
+    """Compile ``sources`` with :data:`CFLAGS` into ``out`` (a shared library or a program);
+    :class:`CompilerError` with the compiler's message on failure."""
+    cmd = [cc, *CFLAGS, "-I", str(C_DIR), *map(str, extra)]
+    if shared:
+        cmd += ["-fPIC", "-shared"]
+    cmd += [*map(str, sources), "-o", str(out), "-lm"]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    if res.returncode != 0:
+        raise CompilerError(
+            f"compiling {', '.join(Path(s).name for s in sources)} failed ({' '.join(cmd)}):\n"
+            f"{res.stderr.strip()}"
+        )
+
+
+def build_library(cc: str | None = None, directory: Path | None = None) -> Path:
+    """The path of the compiled runtime, building it if the cache holds no valid one.
+
+    Args:
+      cc: the compiler (default :func:`find_compiler`).
+      directory: the cache folder (default :func:`cache_dir`).
+
+    Raises:
+      CompilerError: no compiler, or the build failed.
+    """
+    cc = cc or find_compiler()
+    if cc is None:
+        raise CompilerError(
+            "no C compiler found (tried $CC, cc, gcc, clang); install one or use backend='numpy'"
+        )
+    directory = Path(directory) if directory is not None else cache_dir()
+    key = build_key(cc)
+    lib = directory / f"momobs_observer_{key[:16]}.so"
+    meta = lib.with_suffix(".json")
+    if lib.is_file() and meta.is_file():
+        try:
+            recorded = json.loads(meta.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError, OSError):
+            recorded = {}
+        if (
+            isinstance(recorded, dict)
+            and recorded.get("key") == key
+            and recorded.get("library_sha256") == _sha256(lib.read_bytes())
+        ):
+            return lib
+    directory.mkdir(parents=True, exist_ok=True)
+    fd, tmp_name = tempfile.mkstemp(prefix=".build-", suffix=".so", dir=directory)
+    os.close(fd)
+    tmp = Path(tmp_name)
+    try:
+        compile_c(cc, [LIBRARY_SOURCE], tmp, shared=True)
+        record = {
+            "key": key,
+            "library_sha256": _sha256(tmp.read_bytes()),
+            "compiler": _compiler_id(cc),
+            "flags": list(CFLAGS),
+        }
+        tmp.replace(lib)
+        meta_tmp = meta.with_name(f".{meta.name}.{os.getpid()}.tmp")
+        meta_tmp.write_text(json.dumps(record, indent=2) + "\n")
+        meta_tmp.replace(meta)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return lib
+
+
+def _config_type(real, joints: int):
+    arr = real * joints
+    fields = [("kind", ctypes.c_int), ("n", ctypes.c_int), ("dt", real)]
+    fields += [(name, arr) for name in ("K", "S1", "T1", "S2", "T2")]
+    fields += [("use_thresholds", ctypes.c_int), ("threshold", arr), ("use_friction", ctypes.c_int)]
+    fields += [(name, arr) for name in ("viscous", "coulomb", "v_c", "offset")]
+    return type(f"momobs_config_{real.__name__}", (ctypes.Structure,), {"_fields_": fields})
+
+
+class Runtime(NamedTuple):
+    """The loaded library and its struct mirrors, for one precision each."""
+
+    lib: ctypes.CDLL
+    path: Path
+    max_joints: int
+    config: dict  # "float64"/"float32" -> ctypes.Structure subclass
+    observer_size: dict  # bytes of momobs_d / momobs_f
+
+
+@cache
+def _load(path: str) -> Runtime:
+    lib = ctypes.CDLL(path)
+    if lib.momobs_abi_version() != ABI_VERSION:
+        raise CompilerError(f"{path}: ABI {lib.momobs_abi_version()}, expected {ABI_VERSION}")
+    joints = lib.momobs_max_joints()
+    for fn in ("config_d", "observer_d", "config_f", "observer_f"):
+        getattr(lib, f"momobs_sizeof_{fn}").restype = ctypes.c_size_t
+    config, size = {}, {}
+    for dtype, real, sfx in (("float64", ctypes.c_double, "d"), ("float32", ctypes.c_float, "f")):
+        cfg = _config_type(real, joints)
+        if ctypes.sizeof(cfg) != getattr(lib, f"momobs_sizeof_config_{sfx}")():
+            raise CompilerError(f"{path}: momobs_config_{sfx} layout differs from Python's mirror")
+        config[dtype] = cfg
+        size[dtype] = getattr(lib, f"momobs_sizeof_observer_{sfx}")()
+        ptr = ctypes.c_void_p
+        init = getattr(lib, f"momobs_init_{sfx}")
+        init.argtypes, init.restype = [ptr, ptr], ctypes.c_int
+        step = getattr(lib, f"momobs_step_dt_{sfx}")
+        step.argtypes, step.restype = [ptr, real, ptr, ptr, ptr, ptr, ptr, ptr], ctypes.c_int
+        reset = getattr(lib, f"momobs_reset_{sfx}")
+        reset.argtypes, reset.restype = [ptr], None
+        roll = getattr(lib, f"momobs_rollout_{sfx}")
+        roll.argtypes = [ptr, ctypes.c_long, ptr, ptr, ptr, ptr, ptr, ptr]
+        roll.restype = ctypes.c_int
+    lib.momobs_status_string.argtypes, lib.momobs_status_string.restype = (
+        [ctypes.c_int],
+        ctypes.c_char_p,
+    )
+    return Runtime(lib, Path(path), joints, config, size)
+
+
+def load_runtime(cc: str | None = None, directory: Path | None = None) -> Runtime:
+    """Build (or reuse from the cache) and load the runtime; :class:`CompilerError` if that
+    is impossible."""
+    return _load(str(build_library(cc, directory)))
+
+
+def status_string(runtime: Runtime, status: int) -> str:
+    return runtime.lib.momobs_status_string(status).decode()

@@ -1,0 +1,330 @@
+"""The C99 runtime (momobs_jax/export/c/momobs_observer.h) against the library's observers.
+
+References: the library's own float64 observers, run two ways. (1) In the same operation
+order: the library's ``step`` functions called sample by sample from Python, each jnp
+operation dispatched on its own (IEEE arithmetic op by op, no fusion): the C double runtime
+must equal it to 1e-12 over the whole run, chattering included (it is bit-identical here).
+(2) ``observe`` under ``jit``, where XLA fuses the step and rounds differently: the FO (smooth)
+still equals to 1e-12; the sliding-mode observers equal to 1e-12 until each joint's
+chattering starts (the first sign change of p~), and afterwards agree in distribution (50 ms
+window means and the chattering band). Inputs: a 7-joint explicit-Euler momentum plant
+(fast lane) and arm7 simulated by MJX (slow lane). float64 only inside ``jax.enable_x64``.
+"""
+
+import ctypes
+import json
+import math
+import subprocess
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import momobs_jax as mo
+from momobs_jax.export import (
+    ExportError,
+    ObserverFriction,
+    OnlineObserver,
+    c_rollout,
+    load_deployment,
+    to_c_header,
+)
+from momobs_jax.export import runtime as rt
+from momobs_jax.export.online import c_config
+
+DT = 1e-3
+FO = mo.FirstOrderGains(np.linspace(20.0, 80.0, 7))
+SOSM = mo.SOSMGains(np.linspace(60.0, 100.0, 7), np.linspace(15.0, 20.0, 7))
+SOSML = mo.SOSMLGains(np.linspace(60.0, 100.0, 7), np.linspace(15.0, 20.0, 7),
+                      np.full(7, 1600.0), np.full(7, 80.0))  # fmt: skip
+ALL = {"FO": FO, "SOSM": SOSM, "SOSML": SOSML}
+pytestmark = pytest.mark.skipif(rt.find_compiler() is None, reason="no C compiler")  # noqa
+
+
+@pytest.fixture(scope="session")
+def runtime(tmp_path_factory):
+    """The runtime compiled once for the session, into a fresh cache folder."""
+    return rt.load_runtime(directory=tmp_path_factory.mktemp("momobs_c_cache"))
+
+
+def plant(T=1500, n=7, seed=0):
+    """A 7-joint explicit-Euler momentum plant ``p_{k+1} = p_k + dt (tau + beta + tau_e)``
+    with a torque present from sample 0 (a clean reaching phase), steps and sines."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(T) * DT
+    tau_e = rng.uniform(2, 6, n) + 3.0 * (t[:, None] >= rng.uniform(0.3, 0.6, n))
+    tau_e = tau_e + 0.5 * np.sin(2 * np.pi * rng.uniform(0.5, 2, n) * t[:, None])
+    tau = np.sin(3 * t[:, None] + rng.uniform(0, 3, n))
+    beta = 0.3 * np.cos(2 * t[:, None] + rng.uniform(0, 3, n))
+    drive = tau + beta + tau_e
+    p = rng.normal(0, 0.1, n) + DT * np.concatenate([np.zeros((1, n)), np.cumsum(drive, 0)[:-1]])
+    qd = 0.5 * np.sin(1.5 * t[:, None] + rng.uniform(0, 3, n))
+    return tau, beta, p, qd, tau_e
+
+
+@pytest.fixture(scope="module")
+def synthetic():
+    return plant()
+
+
+def op_by_op(gains, tau, beta, p):
+    """The library's observer stepped from Python, each jnp operation on its own, float64."""
+    observer = mo.FIRST_ORDER if isinstance(gains, mo.FirstOrderGains) else mo.SLIDING_MODE
+    with jax.enable_x64(True):
+        g = type(gains)(*(jnp.asarray(x, jnp.float64) for x in gains))
+        if isinstance(g, mo.SOSMGains):
+            g = mo.SOSMLGains(g.S, g.T, jnp.zeros(7), jnp.zeros(7))
+        x = mo.ObserverInput(*(jnp.asarray(a, jnp.float64) for a in (tau, beta, p)))
+        state = observer.init(g, jax.tree_util.tree_map(lambda a: a[0], x))
+        out, p_hat = [], []
+        for k in range(tau.shape[0]):
+            state, est = observer.step(g, state, jax.tree_util.tree_map(lambda a, k=k: a[k], x), DT)
+            out.append(np.asarray(est.tau_ext))
+            p_hat.append(np.asarray(est.p_hat))
+    return np.array(out), np.array(p_hat)
+
+
+def jitted(gains, tau, beta, p):
+    with jax.enable_x64(True):
+        x = mo.ObserverInput(*(jnp.asarray(a, jnp.float64) for a in (tau, beta, p)))
+        est = jax.jit(mo.observe, static_argnums=2)(gains, x, DT)
+        return np.asarray(est.tau_ext), np.asarray(est.p_hat)
+
+
+def dep(gains, **kw):
+    return load_deployment(gains, dt=DT, force=True, **kw)
+
+
+def chattering_onset(p_hat, p):
+    """Per joint, the first sample at which p~ changes sign (sliding starts)."""
+    s = np.sign(p_hat - p)
+    flips = s[1:] * s[:-1] < 0
+    assert flips.any(0).all(), "every joint must reach its sliding regime in the run"
+    return flips.argmax(0) + 1
+
+
+@pytest.mark.parametrize("kind", ["FO", "SOSM", "SOSML"])
+def test_c_equals_library_in_the_same_operation_order(runtime, synthetic, kind):
+    tau, beta, p = (x[:500] for x in synthetic[:3])  # reaching, then 0.4 s of chattering
+    c, _ = c_rollout(dep(ALL[kind]), tau, beta, p, runtime=runtime)
+    ref, _ = op_by_op(ALL[kind], tau, beta, p)
+    assert np.max(np.abs(c - ref)) <= 1e-12  # chattering included (bit-identical here)
+
+
+def test_c_fo_equals_jitted_library(runtime, synthetic):
+    tau, beta, p, _, _ = synthetic
+    c, _ = c_rollout(dep(FO), tau, beta, p, runtime=runtime)
+    ref, _ = jitted(FO, tau, beta, p)
+    assert np.max(np.abs(c - ref)) <= 1e-12
+
+
+def window_means(x, w=50):
+    return x[: len(x) // w * w].reshape(-1, w, x.shape[1]).mean(1)
+
+
+def band(x, w=50):
+    """Peak-to-peak chattering inside each 50 ms window, around the window's trend."""
+    win = x[: len(x) // w * w].reshape(-1, w, x.shape[1])
+    detrended = win - np.linspace(win[:, 0], win[:, -1], w, axis=1)
+    return np.median(np.ptp(detrended, axis=1), axis=0)
+
+
+@pytest.mark.parametrize("kind", ["SOSM", "SOSML"])
+def test_c_sliding_mode_vs_jitted_library(runtime, synthetic, kind):
+    """Exact before chattering; equal in distribution after it (XLA rounds differently)."""
+    tau, beta, p, _, _ = synthetic
+    gains = ALL[kind]
+    c, _ = c_rollout(dep(gains), tau, beta, p, runtime=runtime)
+    ref, p_hat = jitted(gains, tau, beta, p)
+    onset = chattering_onset(p_hat, p)
+    assert np.all(onset > 20)  # a reaching phase of its own, long enough to mean something
+    for j in range(7):
+        assert np.max(np.abs(c[: onset[j], j] - ref[: onset[j], j])) <= 1e-12
+    # after 0.25 s every joint slides; one sample may differ by a whole band, but the
+    # estimate of tau_e over 50 ms and the band do not: a 1-ulp change of beta moves
+    # window means by up to ~0.02 N·m here, so allow a quarter of the band.
+    s1 = np.asarray(gains[0])
+    tol = 0.25 * 2.5 * s1 * DT
+    assert np.all(np.abs(window_means(c[250:]) - window_means(ref[250:])) <= tol)
+    np.testing.assert_allclose(band(c[250:]), band(ref[250:]), rtol=0.25)
+
+
+def test_float32_runtime_equals_library_float32(runtime, synthetic):
+    """The `_f` functions: the C float run vs the library's float32 op-by-op run."""
+    tau, beta, p, _, _ = synthetic
+    x = [a.astype(np.float32) for a in (tau, beta, p)]
+    c, _ = c_rollout(dep(FO), *x, dtype="float32", runtime=runtime)
+    assert c.dtype == np.float32
+    g = mo.FirstOrderGains(jnp.asarray(FO.K, jnp.float32))
+    ref = np.asarray(mo.observe(g, mo.ObserverInput(*map(jnp.asarray, x)), DT).tau_ext)
+    np.testing.assert_allclose(c, ref, rtol=0, atol=2e-4 * np.abs(ref).max())
+    c64, _ = c_rollout(dep(FO), tau, beta, p, runtime=runtime)
+    assert np.max(np.abs(c - c64)) > 0  # it really ran in float
+
+
+def test_thresholds_and_friction(runtime, synthetic):
+    tau, beta, p, qd, _ = synthetic
+    th = np.linspace(3.0, 6.0, 7)
+    fr = ObserverFriction(viscous=np.linspace(0.1, 0.7, 7), coulomb=0.4, v_c=0.05, offset=-0.2)
+    c, flags = c_rollout(dep(FO, thresholds=th, friction=fr), tau, beta, p, qd, runtime=runtime)
+    # friction compensation = the observer run on tau - tau_f (closed form of the model)
+    tau_f = fr.viscous * qd + 0.4 * np.tanh(qd / 0.05) - 0.2
+    ref, _ = jitted(FO, tau - tau_f, beta, p)
+    assert np.max(np.abs(c - ref)) <= 1e-12
+    np.testing.assert_array_equal(flags, np.abs(c) > th)
+    assert flags.any() and not flags.all()
+    with pytest.raises(ExportError, match="C runtime: a required pointer is NULL"):
+        c_rollout(dep(FO, friction=fr), tau, beta, p, None, runtime=runtime)
+
+
+def _init(runtime, **fields):
+    cfg = c_config(dep(SOSML), "float64", runtime)
+    for k, v in fields.items():
+        if isinstance(v, tuple):  # (index, value) of an array field
+            getattr(cfg, k)[v[0]] = v[1]
+        else:
+            setattr(cfg, k, v)
+    obs = (ctypes.c_double * (runtime.observer_size["float64"] // 8 + 1))()
+    status = runtime.lib.momobs_init_d(ctypes.addressof(obs), ctypes.addressof(cfg))
+    error_joint = None
+    return status, error_joint
+
+
+@pytest.mark.parametrize(
+    "fields, code",
+    [
+        ({}, 0),
+        ({"dt": 0.0}, -4),
+        ({"dt": -1e-3}, -4),
+        ({"dt": math.nan}, -4),
+        ({"dt": math.inf}, -4),
+        ({"S1": (3, 0.0)}, -5),
+        ({"T1": (0, -1.0)}, -5),
+        ({"S2": (6, math.nan)}, -5),
+        ({"T2": (2, math.inf)}, -5),
+        ({"n": 0}, -3),
+        ({"n": 10_000}, -3),
+        ({"kind": 7}, -2),
+        ({"use_thresholds": 1}, -6),  # thresholds left at 0
+        ({"use_friction": 1}, -7),  # v_c left at 0
+    ],
+)
+def test_init_rejects_bad_config(runtime, fields, code):
+    assert _init(runtime, **fields)[0] == code
+
+
+def test_init_rejects_fo_gain_and_names_joint(runtime):
+    cfg = c_config(dep(FO), "float64", runtime)
+    cfg.K[4] = -25.0
+    obs = (ctypes.c_double * (runtime.observer_size["float64"] // 8 + 1))()
+    assert runtime.lib.momobs_init_d(ctypes.addressof(obs), ctypes.addressof(cfg)) == -5
+    assert rt.status_string(runtime, -5) == "every gain must be finite and > 0"
+    # a step after a failed init is refused, not run on garbage
+    buf = np.zeros(7)
+    status = runtime.lib.momobs_step_dt_d(
+        ctypes.addressof(obs), DT, *(buf.ctypes.data,) * 3, None, buf.ctypes.data, None
+    )
+    assert status == -8
+
+
+def test_online_observer_c_equals_numpy(runtime, synthetic):
+    """OnlineObserver, one sample at a time, through ctypes and through numpy: the same
+    numbers (bit for bit, chattering included), and the C rollout's."""
+    tau, beta, p, qd, _ = synthetic
+    th = np.full(7, 4.0)
+    fr = ObserverFriction(viscous=0.2, coulomb=0.3, v_c=0.02, offset=0.1)
+    for gains in (FO, SOSM, SOSML):
+        for dtype in ("float64", "float32"):
+            kw = dict(thresholds=th, friction=fr, force=True, dtype=dtype)
+            a = OnlineObserver(gains, DT, backend="c", **kw)
+            b = OnlineObserver(gains, DT, backend="numpy", **kw)
+            assert (a.backend, b.backend) == ("c", "numpy")
+            ra = [a.step_terms(tau[k], beta[k], p[k], qd=qd[k]) for k in range(400)]
+            rb = [b.step_terms(tau[k], beta[k], p[k], qd=qd[k]) for k in range(400)]
+            ea, eb = np.array([r.tau_ext for r in ra]), np.array([r.tau_ext for r in rb])
+            assert ea.dtype == eb.dtype == np.dtype(dtype)
+            np.testing.assert_array_equal(ea, eb)
+            np.testing.assert_array_equal([r.flags for r in ra], [r.flags for r in rb])
+            x = [v[:400].astype(dtype) for v in (tau, beta, p, qd)]
+            roll, _ = c_rollout(a.deployment, *x, dtype=dtype, runtime=runtime)
+            np.testing.assert_array_equal(ea, roll)
+            a.reset()
+            assert np.array_equal(a.step_terms(tau[0], beta[0], p[0], qd=qd[0]).tau_ext, ea[0])
+
+
+def test_cache_is_reused_and_rebuilt_when_tampered(tmp_path):
+    lib = rt.build_library(directory=tmp_path)
+    meta = json.loads(lib.with_suffix(".json").read_text())
+    assert meta["flags"] == list(rt.CFLAGS)
+    mtime = lib.stat().st_mtime_ns
+    assert rt.build_library(directory=tmp_path) == lib and lib.stat().st_mtime_ns == mtime
+    lib.write_bytes(lib.read_bytes() + b"tampered")  # not the library that was built
+    assert rt.build_library(directory=tmp_path) == lib
+    assert rt._sha256(lib.read_bytes()) == meta["library_sha256"]
+
+
+def test_generated_header_and_driver_program(runtime, synthetic, tmp_path):
+    """`momobs export --to c` compiles with the driver under -Werror -pedantic, and the
+    program's estimates and flags equal the runtime's through Python."""
+    tau, beta, p, qd, _ = synthetic
+    th = np.linspace(3.0, 6.0, 7)
+    (tmp_path / "momobs_gains.h").write_text(to_c_header(SOSML, dt=DT, thresholds=th, force=True))
+    exe = tmp_path / "driver"
+    rt.compile_c(rt.find_compiler(), [rt.DRIVER_SOURCE], exe, shared=False,
+                 extra=["-I", tmp_path])  # fmt: skip
+    rows = np.concatenate([tau, beta, p, qd], axis=1)
+    rows.astype("<f8").tofile(tmp_path / "in.bin")
+    subprocess.run([exe, tmp_path / "in.bin", tmp_path / "out.bin"], check=True)
+    raw = (tmp_path / "out.bin").read_bytes()
+    T = len(tau)
+    est = np.frombuffer(raw[: T * 7 * 8], "<f8").reshape(T, 7)
+    flags = np.frombuffer(raw[T * 7 * 8 :], np.uint8).reshape(T, 7).astype(bool)
+    ref, ref_flags = c_rollout(dep(SOSML, thresholds=th), tau, beta, p, runtime=runtime)
+    np.testing.assert_array_equal(est, ref)
+    np.testing.assert_array_equal(flags, ref_flags)
+    # a header with a gain the runtime rejects makes the program fail with the message
+    bad = to_c_header(SOSML, dt=DT, force=True).replace("{60.0,", "{-60.0,")
+    (tmp_path / "momobs_gains.h").write_text(bad)
+    rt.compile_c(rt.find_compiler(), [rt.DRIVER_SOURCE], exe, shared=False,
+                 extra=["-I", tmp_path])  # fmt: skip
+    res = subprocess.run([exe, tmp_path / "in.bin", tmp_path / "o2.bin"], capture_output=True,
+                         text=True)  # fmt: skip
+    assert res.returncode == 1 and "every gain must be finite and > 0 (joint 0)" in res.stderr
+
+
+@pytest.fixture(scope="module")
+def arm7_run():
+    """arm7 along a sinusoid with a load hanging from link 7 and a bump on joint 4 (MJX,
+    float64): the observers' inputs on the measured state."""
+    with jax.enable_x64(True):
+        arm7 = mo.load_robot("arm7")
+        n, dt = 800, arm7.dt
+        t = np.arange(n) * dt
+        q0 = arm7.mj_model.key_qpos[0]
+        ref = mo.sinusoid_reference(q0, np.array([0.3, 0.2, 0, 0.2, 0, 0, 0]), 0.5, n, dt)
+        w = np.zeros((n, 6))
+        w[:, 2] = np.where(t >= 0.1, mo.profiles.mass_spring(t - 0.1, 1.0, 1.8, 0.01), 0.0)
+        tau_j = np.zeros((n, 7))
+        tau_j[:, 3] = mo.profiles.smooth_bump(t, 0.5, 0.2, 2.0)
+        dist = mo.Disturbance(jnp.asarray(tau_j), jnp.asarray(w))
+        traj = mo.simulate(arm7, ref, dist, jax.random.PRNGKey(0), wrench_body="link7")
+        x = arm7.observer_input(traj.q_mes, traj.qd_mes, traj.tau_mes)
+        assert x.p.dtype == jnp.float64
+        return dt, [np.asarray(a) for a in x], np.asarray(traj.tau_ext)
+
+
+@pytest.mark.slow
+def test_c_runtime_on_arm7_trajectory(runtime, arm7_run):
+    dt, (tau, beta, p), tau_ext = arm7_run
+    assert dt == DT
+    c_fo, _ = c_rollout(dep(FO), tau, beta, p, runtime=runtime)
+    assert np.max(np.abs(c_fo - jitted(FO, tau, beta, p)[0])) <= 1e-12
+    assert np.max(np.abs(tau_ext)) > 2.0  # the observers have something to estimate
+    for gains in (SOSM, SOSML):
+        c, _ = c_rollout(dep(gains), tau, beta, p, runtime=runtime)
+        assert np.max(np.abs(c - op_by_op(gains, tau, beta, p)[0])) <= 1e-12
+        ref, _ = jitted(gains, tau, beta, p)
+        s1 = np.asarray(gains[0])
+        tol = 0.25 * 2.5 * s1 * DT
+        assert np.all(np.abs(window_means(c[300:]) - window_means(ref[300:])) <= tol)
