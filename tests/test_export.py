@@ -231,3 +231,28 @@ def test_cli_writes_and_refuses(tmp_path, capsys):
     assert err.startswith("momobs export: error: libfranka export needs Cartesian thresholds")
     assert main(["export", TUNED, "--to", "c", "--robot", "arm7", "--thresholds", "3"]) == 0
     assert "#define MOMOBS_GAINS_N 7" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_thresholds_calibrated_from_noise_scale_as_eq_11():
+    """Calibrated from simulated contact-free runs: the FO's noise floor is K M eps (eq. 11),
+    so the thresholds double with K and with the noise's standard deviation (power x 4),
+    and the record says how they were made."""
+    from momobs_jax.export import calibrate_from_noise
+
+    robot = mo.point_mass(2.0)
+    kw = dict(seeds=4, duration=0.6, settle=0.2, margin=1.5)
+    a = calibrate_from_noise(mo.FirstOrderGains(10.0), robot, 5e-8, **kw)
+    b = calibrate_from_noise(mo.FirstOrderGains(20.0), robot, 5e-8, **kw)
+    c = calibrate_from_noise(mo.FirstOrderGains(10.0), robot, 2e-7, **kw)
+    ta, tb, tc = (np.asarray(r["thresholds"]) for r in (a, b, c))
+    np.testing.assert_allclose(tb / ta, 2.0, rtol=0.05)
+    np.testing.assert_allclose(tc / ta, 2.0, rtol=1e-4)  # linear in eps, same seeds
+    # the order of magnitude of eq. 11: margin x a few sigma of K M eps
+    sigma = 10.0 * 2.0 * np.sqrt(5e-8)
+    assert 1.5 * 2 * sigma < ta[0] < 1.5 * 5 * sigma
+    assert a["how"]["velocity_power"] == 5e-8 and a["how"]["seeds"] == 4
+    dep = load_deployment(mo.FirstOrderGains(10.0), dt=robot.dt, calibration=a)
+    assert dep.threshold_source.startswith("calibrated from noise (velocity_power=5e-08")
+    with pytest.raises(ExportError, match="margin is out of range"):
+        calibrate_from_noise(mo.FirstOrderGains(10.0), robot, 5e-8, margin=1.0)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 _SUFFIX = {"ros2": ".yaml", "franka": ".json", "c": ".h", "json": ".json"}
@@ -50,6 +51,18 @@ def register(subparsers) -> None:
         help="JSON with 'thresholds' (and optionally 'wrench_thresholds')",
     )
     p.add_argument(
+        "--noise-power",
+        type=float,
+        default=None,
+        help="calibrate the thresholds by simulating --robot (default: the file's) without "
+        "contact at this velocity-noise power, (rad/s)^2 per sample, e.g. 5e-8",
+    )
+    p.add_argument("--seeds", type=int, default=16, help="--noise-power: noise seeds (16)")
+    p.add_argument("--margin", type=float, default=1.5, help="--noise-power: x noise floor")
+    p.add_argument(
+        "--calibration-out", type=Path, default=None, help="--noise-power: save the calibration"
+    )
+    p.add_argument(
         "--force-thresholds",
         type=_numbers,
         default=None,
@@ -90,6 +103,8 @@ def run(args: argparse.Namespace) -> int:
         calibration=args.calibration,
         force=args.force,
     )
+    if args.noise_power is not None:
+        common["calibration"] = _calibrate(args, common)
     if args.to == "ros2":
         text = ex.to_ros2(args.gains, node=args.node, namespace=args.namespace, **common)
     elif args.to == "c":
@@ -117,3 +132,29 @@ def run(args: argparse.Namespace) -> int:
     tmp.replace(args.out)
     print(f"wrote {args.out} ({args.to})")
     return 0
+
+
+def _calibrate(args, common) -> dict:
+    from momobs_jax.export import ExportError, load_deployment
+    from momobs_jax.export.calibrate import calibrate_from_noise, write_calibration
+
+    if args.thresholds is not None or args.calibration is not None:
+        raise ExportError(
+            "--noise-power calibrates the thresholds: leave out --thresholds and --calibration"
+        )
+    robot = args.robot or load_deployment(args.gains, observer=args.observer, force=True).robot
+    if robot is None:
+        raise ExportError("--noise-power needs --robot (the gains file names none)")
+    print(
+        f"calibrating thresholds on {robot}: {args.seeds} contact-free runs at velocity noise "
+        f"{args.noise_power:g} (one MJX compile, tens of seconds)...",
+        file=sys.stderr,
+    )
+    kw = {k: v for k, v in common.items() if k not in ("robot", "thresholds", "calibration")}
+    record = calibrate_from_noise(
+        args.gains, robot, args.noise_power, seeds=args.seeds, margin=args.margin, **kw
+    )
+    if args.calibration_out is not None:
+        write_calibration(record, args.calibration_out)
+        print(f"wrote {args.calibration_out}", file=sys.stderr)
+    return record

@@ -10,6 +10,7 @@
   without a compiler; the same numbers).
 """
 
+from momobs_jax.export.calibrate import calibrate_from_noise, write_calibration
 from momobs_jax.export.cheader import to_c_header
 from momobs_jax.export.deploy import (
     Deployment,
@@ -43,6 +44,8 @@ __all__ = [
     "OnlineObserver",
     "build_library",
     "c_rollout",
+    "calibrate_from_noise",
+    "write_calibration",
     "find_compiler",
     "franka_cpp",
     "franka_thresholds",

@@ -104,27 +104,16 @@ def _read_json(path: Path, what: str) -> dict:
 
 
 def _gains_from_file(path: Path, observer: str | None):
-    """``(kind, values, data, sha256)`` from a ``momobs tune`` gains.json (strict)."""
-    data = _read_json(path, "a gains.json of momobs tune")
+    """``(kind, values, data, sha256)`` from a ``momobs tune`` gains.json, read and checked
+    by ``momobs_jax.load_gains`` (its errors re-raised as :class:`ExportError`)."""
+    from momobs_jax.gains_file import GainsFileError, load_gains
+
+    try:
+        gains, meta = load_gains(path, observer=observer)
+    except GainsFileError as err:
+        raise ExportError(str(err)) from None
     digest = hashlib.sha256(path.read_bytes()).hexdigest()
-    if data.get("observer") not in _KINDS:
-        raise ExportError(
-            f"{path}: not a gains.json of momobs tune (no 'observer' of FO, SOSM or SOSML)"
-        )
-    kind = observer or data["observer"]
-    if kind not in _KINDS:
-        raise ExportError(f"observer must be FO, SOSM or SOSML, got {kind!r}")
-    if kind == data["observer"]:
-        values = data
-    elif kind == "FO" and isinstance(data.get("first_order"), dict):
-        values = {"K": data["first_order"].get("K_after")}
-    else:
-        held = [data["observer"]] + (["FO"] if "first_order" in data else [])
-        raise ExportError(f"{path}: holds {held} gains, not {kind}; choose --observer from those")
-    missing = [k for k in _KINDS[kind]._fields if k not in values]
-    if missing:
-        raise ExportError(f"{path}: {kind} gains {missing} are missing")
-    return kind, values, data, digest
+    return meta["observer"], gains._asdict(), meta, digest
 
 
 def _file_robot(data: dict) -> str | None:
@@ -181,9 +170,18 @@ def _theorem_and_euler(dep: dict, gains: Gains, kind: str, delta, dt, force: boo
 def _thresholds_from(thresholds, calibration, data, n, notes):
     """``(thresholds, source, wrench)``."""
     wrench = None
-    if calibration is not None:
+    if isinstance(calibration, dict):  # a record of calibrate_from_noise
+        how = calibration.get("how", {})
+        label = "calibrated from noise" + (
+            f" ({', '.join(f'{k}={how[k]}' for k in ('velocity_power', 'seeds', 'margin'))})"
+            if isinstance(how, dict) and {"velocity_power", "seeds", "margin"} <= set(how)
+            else ""
+        )
+        cal, path = calibration, label
+    elif calibration is not None:
         path = Path(calibration)
         cal = _read_json(path, "a calibration file")
+    if calibration is not None:
         if "thresholds" not in cal:
             raise ExportError(f"{path}: no 'thresholds' key (one value per joint, N·m)")
         cal_t = _finite_list(f"{path}: thresholds", cal["thresholds"], n, positive=True)
@@ -192,7 +190,7 @@ def _thresholds_from(thresholds, calibration, data, n, notes):
                 f"{path}: wrench_thresholds", cal["wrench_thresholds"], 6, positive=True
             )
         if thresholds is None:
-            return cal_t, f"calibration file {path}", wrench
+            return cal_t, (path if isinstance(path, str) else f"calibration file {path}"), wrench
         notes.append(f"thresholds given explicitly; {path}'s joint thresholds not used")
     if thresholds is not None:
         return _finite_list("thresholds", thresholds, n, positive=True), "given", wrench
@@ -235,7 +233,8 @@ def load_deployment(
       dt: sample period (s); default: the file's ``dt``, else the robot's timestep.
       thresholds: detection thresholds, a scalar or one per joint (N·m or N), > 0.
       calibration: a JSON file with ``"thresholds"`` (and optionally ``"wrench_thresholds"``:
-        Fx, Fy, Fz in N, Mx, My, Mz in N·m).
+        Fx, Fy, Fz in N, Mx, My, Mz in N·m), or the record of
+        :func:`momobs_jax.export.calibrate_from_noise`.
       wrench_thresholds: 6 Cartesian thresholds (as above), e.g. for libfranka.
       friction: :class:`ObserverFriction` (or ``momobs_jax.Friction``) to compensate.
       delta: ``(d1, d2, d3, d4)`` for Theorem 1; default the file's.

@@ -143,13 +143,22 @@ class OnlineObserver:
         )
         if status != 0:
             raise ExportError(f"C runtime init: {_rt.status_string(runtime, status)}")
-        self._c_step = getattr(runtime.lib, f"momobs_step_dt_{sfx}")
         self._c_reset = getattr(runtime.lib, f"momobs_reset_{sfx}")
         self._buf = {k: np.zeros(dep.n, self.dtype) for k in ("tau", "beta", "p", "qd", "out")}
-        self._flags = np.zeros(dep.n, np.intc)
+        self._flags = np.zeros(dep.n, np.bool_)  # the runtime writes bytes 0/1
         self._ptr = {k: v.ctypes.data for k, v in self._buf.items()}
         self._ptr["flags"] = self._flags.ctypes.data
         self._ptr["obs"] = ctypes.addressof(self._obs)
+        size = getattr(runtime.lib, f"momobs_sizeof_bound_{sfx}")()
+        self._bound = (ctypes.c_double * -(-size // 8))()
+        # qd is bound always; the runtime reads it only with friction compensation on
+        getattr(runtime.lib, f"momobs_bind_{sfx}")(
+            ctypes.addressof(self._bound),
+            *(self._ptr[k] for k in ("obs", "tau", "beta", "p", "qd", "out", "flags")),
+        )
+        self._bound_ref = ctypes.c_void_p(ctypes.addressof(self._bound))
+        self._c_bound_step = getattr(runtime.lib, f"momobs_step_bound_{sfx}")
+        self._views = tuple(self._buf[k] for k in ("tau", "beta", "p", "qd", "out"))
         return "c"
 
     def reset(self) -> None:
@@ -176,22 +185,21 @@ class OnlineObserver:
         """One sample from the known torque, ``beta = C^T qd - g`` and ``p = M qd`` (each
         ``(n,)``); ``qd`` is needed with friction compensation; ``dt`` (s) is the period the
         update after this sample covers (default the configured one)."""
-        dt = self.deployment.dt if dt is None else dt
+        if dt is None:
+            dt = self.deployment.dt
         if self.backend == "c":
-            b = self._buf
-            b["tau"][:] = tau
-            b["beta"][:] = beta
-            b["p"][:] = p
+            b_tau, b_beta, b_p, b_qd, b_out = self._views
+            b_tau[:] = tau
+            b_beta[:] = beta
+            b_p[:] = p
             if qd is not None:
-                b["qd"][:] = qd
-            ptr = self._ptr
-            status = self._c_step(
-                ptr["obs"], dt, ptr["tau"], ptr["beta"], ptr["p"],
-                ptr["qd"] if qd is not None else None, ptr["out"], ptr["flags"],
-            )  # fmt: skip
+                b_qd[:] = qd
+            elif self.deployment.friction is not None:
+                raise ExportError("friction compensation needs qd (step_terms(..., qd=...))")
+            status = self._c_bound_step(self._bound_ref, dt)
             if status < 0:
                 raise ExportError(f"C runtime step: {_rt.status_string(self._runtime, status)}")
-            return OnlineEstimate(b["out"].copy(), self._flags.astype(bool))
+            return OnlineEstimate(b_out.copy(), self._flags.copy())
         return self._numpy_step(tau, beta, p, qd, dt)
 
     def _numpy_step(self, tau, beta, p, qd, dt) -> OnlineEstimate:

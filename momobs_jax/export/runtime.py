@@ -191,6 +191,11 @@ def _load(path: str) -> Runtime:
         step.argtypes, step.restype = [ptr, real, ptr, ptr, ptr, ptr, ptr, ptr], ctypes.c_int
         reset = getattr(lib, f"momobs_reset_{sfx}")
         reset.argtypes, reset.restype = [ptr], None
+        bind = getattr(lib, f"momobs_bind_{sfx}")
+        bind.argtypes, bind.restype = [ptr] * 8, None
+        bound = getattr(lib, f"momobs_step_bound_{sfx}")
+        bound.argtypes, bound.restype = [ptr, real], ctypes.c_int
+        getattr(lib, f"momobs_sizeof_bound_{sfx}").restype = ctypes.c_size_t
         roll = getattr(lib, f"momobs_rollout_{sfx}")
         roll.argtypes = [ptr, ctypes.c_long, ptr, ptr, ptr, ptr, ptr, ptr]
         roll.restype = ctypes.c_int

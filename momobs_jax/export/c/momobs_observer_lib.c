@@ -41,3 +41,40 @@ size_t momobs_sizeof_observer_f(void) { return sizeof(momobs_f); }
 
 MOMOBS__ROLLOUT(double, _d)
 MOMOBS__ROLLOUT(float, _f)
+
+/* Python's per-sample path: the buffers are bound once, so that one step is a ctypes call
+ * of two arguments (argument conversion dominates a call from Python), and the flags come
+ * out as bytes (0/1) that numpy reads as booleans without a conversion. */
+#define MOMOBS__BOUND(real, sfx)                                                              \
+    typedef struct {                                                                          \
+        momobs##sfx *obs;                                                                     \
+        const real *tau, *beta, *p, *qd;                                                      \
+        real *tau_ext;                                                                        \
+        unsigned char *flags;                                                                 \
+        int scratch[MOMOBS_MAX_JOINTS];                                                       \
+    } momobs_bound##sfx;                                                                      \
+    size_t momobs_sizeof_bound##sfx(void) { return sizeof(momobs_bound##sfx); }              \
+    void momobs_bind##sfx(momobs_bound##sfx *b, momobs##sfx *obs, const real *tau,           \
+                          const real *beta, const real *p, const real *qd, real *tau_ext,     \
+                          unsigned char *flags)                                               \
+    {                                                                                         \
+        b->obs = obs;                                                                         \
+        b->tau = tau;                                                                         \
+        b->beta = beta;                                                                       \
+        b->p = p;                                                                             \
+        b->qd = qd;                                                                           \
+        b->tau_ext = tau_ext;                                                                 \
+        b->flags = flags;                                                                     \
+    }                                                                                         \
+    int momobs_step_bound##sfx(momobs_bound##sfx *b, real dt)                                \
+    {                                                                                         \
+        int j, status = momobs_step_dt##sfx(b->obs, dt, b->tau, b->beta, b->p,               \
+                                            b->obs->cfg.use_friction ? b->qd : NULL,          \
+                                            b->tau_ext, b->scratch);                          \
+        if (status >= 0)                                                                      \
+            for (j = 0; j < b->obs->cfg.n; ++j) b->flags[j] = (unsigned char)b->scratch[j];  \
+        return status;                                                                        \
+    }
+
+MOMOBS__BOUND(double, _d)
+MOMOBS__BOUND(float, _f)
