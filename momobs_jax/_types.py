@@ -1,9 +1,28 @@
 """Shape-annotated array aliases used across the library (jaxtyping).
 
-``T`` is the number of samples, ``n`` the number of joints.
+``T`` is the number of samples, ``n`` the number of joints, ``R`` of runs, ``K`` of
+thresholds. The test session checks them at run time (jaxtyping's import hook with beartype,
+tests/conftest.py): within one call every dimension name binds to one size. Aliases live here,
+outside modules with ``from __future__ import annotations``, where the dimension strings
+would read as forward references.
 """
 
-from jaxtyping import Array, ArrayLike, Float
+from typing import Annotated, TypeVar
+
+from jaxtyping import Array, ArrayLike, Float, Int, Shaped
+
+_T = TypeVar("_T")
+
+
+class _Validated:
+    def __repr__(self) -> str:
+        return "VALIDATED"
+
+
+VALIDATED = _Validated()
+#: ``Validated[T]``: an argument the function checks itself, with a one-line message naming it
+#: (``T`` for the type checker); the tests' run-time check leaves it to that message.
+Validated = Annotated[_T, VALIDATED]
 
 Scalar = Float[ArrayLike, ""]
 GainLeaf = Float[ArrayLike, "*n"]  # a scalar (broadcast to every joint) or one value per joint
@@ -11,4 +30,36 @@ JointVector = Float[Array, "n"]
 JointMatrix = Float[Array, "n n"]
 Series = Float[Array, "T n"]
 
-__all__ = ["Array", "ArrayLike", "GainLeaf", "JointMatrix", "JointVector", "Scalar", "Series"]
+# metrics: one joint's (T,) series (an estimate, a truth, sample times), a (T,) mask
+Signal = Float[ArrayLike, "T"]
+Mask = Shaped[ArrayLike, "T"]  # bool or 0/1
+RunMask = Shaped[ArrayLike, "R T"]
+Runs = Float[ArrayLike, "R T n"]
+RunPeaks = Float[ArrayLike, "R"]
+Thresholds = Float[ArrayLike, "K"]
+Number = Float[Array, ""]
+Numbers = Float[Array, "..."]
+Index = Int[Array, ""]
+Values = Shaped[ArrayLike, "..."]  # any shape, any dtype (sums, counts, masks that broadcast)
+
+__all__ = [
+    "Array",
+    "ArrayLike",
+    "GainLeaf",
+    "Index",
+    "JointMatrix",
+    "JointVector",
+    "Mask",
+    "Number",
+    "Numbers",
+    "RunMask",
+    "RunPeaks",
+    "Runs",
+    "Scalar",
+    "Series",
+    "Signal",
+    "Thresholds",
+    "VALIDATED",
+    "Validated",
+    "Values",
+]

@@ -11,13 +11,30 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from momobs_jax._types import (
+    GainLeaf,
+    Index,
+    JointVector,
+    Mask,
+    Number,
+    Numbers,
+    RunMask,
+    RunPeaks,
+    Runs,
+    Scalar,
+    Series,
+    Signal,
+    Thresholds,
+    Values,
+)
+
 
 def _weights(mask, like):
     return jnp.asarray(mask, dtype=jnp.result_type(like, jnp.float32))
 
 
 # --- masked means (the one place they are written: metrics, observe_stats, the tuning loss) --
-def mean_of(total, count, empty=jnp.nan):
+def mean_of(total: Values, count: Values, empty=jnp.nan) -> Numbers:
     """The mean of a masked sum: ``total / count``, and ``empty`` where ``count`` is 0.
 
     ``empty=None`` returns ``total / max(count, 1)`` everywhere instead (the sum itself for an
@@ -32,7 +49,7 @@ def mean_of(total, count, empty=jnp.nan):
     return mean if empty is None else jnp.where(count > 0, mean, empty)
 
 
-def masked_mean(x, mask, axis=None, empty=jnp.nan):
+def masked_mean(x: Values, mask: Values, axis=None, empty=jnp.nan) -> Numbers:
     """``sum(x * mask) / sum(mask)`` over ``axis`` (all by default): the mean of the samples
     a 0/1 (or bool) ``mask`` selects, ``empty`` for an empty mask (see :func:`mean_of`).
     ``mask`` broadcasts against ``x``; its sum is over ``axis`` of the mask as given.
@@ -47,18 +64,18 @@ def masked_mean(x, mask, axis=None, empty=jnp.nan):
 
 
 # --- accuracy -------------------------------------------------------------------------
-def rmse(estimate, truth, mask):
+def rmse(estimate: Signal, truth: Signal, mask: Mask) -> Number:
     """Root-mean-square error ``sqrt(mean((est - truth)^2))`` over the masked samples."""
     return jnp.sqrt(masked_mean((estimate - truth) ** 2, mask))
 
 
-def peak_error(estimate, truth, mask):
+def peak_error(estimate: Signal, truth: Signal, mask: Mask) -> Number:
     """Largest absolute error ``max |est - truth|`` over the masked samples."""
     err = jnp.where(jnp.asarray(mask, bool), jnp.abs(estimate - truth), -jnp.inf)
     return jnp.where(jnp.any(jnp.asarray(mask, bool)), jnp.max(err), jnp.nan)
 
 
-def lag(estimate, truth, dt, max_lag: int):
+def lag(estimate: Signal, truth: Signal, dt: Scalar, max_lag: int) -> Number:
     """Delay of the estimate behind the truth (s): the shift ``L`` in ``0..max_lag`` samples
     that maximises the cross-correlation ``sum_k (truth_k - mean)(est_{k+L} - mean)``.
     ``max_lag`` is static (an int)."""
@@ -76,13 +93,13 @@ def lag(estimate, truth, dt, max_lag: int):
 
 
 # --- noise ----------------------------------------------------------------------------
-def noise_std(estimate, mask):
+def noise_std(estimate: Signal, mask: Mask) -> Number:
     """Standard deviation of the estimate in the masked (contact-free) samples."""
     mean = masked_mean(estimate, mask)
     return jnp.sqrt(masked_mean((estimate - mean) ** 2, mask))
 
 
-def noise_peak_to_peak(estimate, mask):
+def noise_peak_to_peak(estimate: Signal, mask: Mask) -> Number:
     """``max - min`` of the estimate in the masked (contact-free) samples."""
     m = jnp.asarray(mask, bool)
     hi = jnp.max(jnp.where(m, estimate, -jnp.inf))
@@ -90,20 +107,24 @@ def noise_peak_to_peak(estimate, mask):
     return jnp.where(jnp.any(m), hi - lo, jnp.nan)
 
 
-def masked_max_abs(estimate, mask):
+def masked_max_abs(estimate: Signal, mask: Mask) -> Number:
     """``max |est|`` over the masked samples (0 for an empty mask)."""
     return jnp.max(jnp.where(jnp.asarray(mask, bool), jnp.abs(estimate), 0.0))
 
 
 # --- time to converge, to detect ---------------------------------------------------------
-def convergence_time(estimate, t, target, t0, band: float = 0.01):
+def convergence_time(
+    estimate: Signal, t: Signal, target: Scalar, t0: Scalar, band: float = 0.01
+) -> Number:
     """Time from ``t0`` after which the estimate stays within ``band * |target|`` of
     ``target`` (a constant): the time of the first sample after the last one outside."""
     outside = (t >= t0) & (jnp.abs(estimate - target) > band * jnp.abs(target))
     return _settle_time(outside, t, t0)
 
 
-def convergence_time_to(estimate, truth, t, t0, band):
+def convergence_time_to(
+    estimate: Signal, truth: Signal, t: Signal, t0: Scalar, band: Scalar
+) -> Number:
     """Time from ``t0`` after which ``|est - truth| <= band`` (absolute, e.g. N·m) for good."""
     outside = (t >= t0) & (jnp.abs(estimate - truth) > band)
     return _settle_time(outside, t, t0)
@@ -118,7 +139,9 @@ def _settle_time(outside, t, t0):
     return jnp.where(converged, t_conv - t0, jnp.inf)
 
 
-def rise_time(estimate, t, target, t0, fraction: float = 0.9):
+def rise_time(
+    estimate: Signal, t: Signal, target: Scalar, t0: Scalar, fraction: float = 0.9
+) -> Number:
     """Time from ``t0`` until the estimate first reaches ``fraction * target`` (s)."""
     t = jnp.asarray(t)
     reached = (t >= t0) & (estimate * jnp.sign(target) >= fraction * jnp.abs(target))
@@ -126,7 +149,7 @@ def rise_time(estimate, t, target, t0, fraction: float = 0.9):
     return jnp.where(jnp.any(reached), t[k] - t0, jnp.inf)
 
 
-def peak_to_peak_after(estimate, t, t_start):
+def peak_to_peak_after(estimate: Signal, t: Signal, t_start: Scalar) -> Number:
     """``max - min`` of the estimate over ``t >= t_start`` (``nan`` if ``t_start`` is inf)."""
     mask = t >= t_start
     hi = jnp.max(jnp.where(mask, estimate, -jnp.inf))
@@ -134,27 +157,31 @@ def peak_to_peak_after(estimate, t, t_start):
     return jnp.where(jnp.isfinite(t_start) & jnp.any(mask), hi - lo, jnp.nan)
 
 
-def crossing_time(estimate, t, threshold, t0):
+def crossing_time(estimate: Signal, t: Signal, threshold: Scalar, t0: Scalar) -> Number:
     """First time ``t >= t0`` at which ``|est| > threshold`` (``inf`` if never)."""
     t = jnp.asarray(t)
     above = (t >= t0) & (jnp.abs(estimate) > threshold)
     return jnp.where(jnp.any(above), t[jnp.argmax(above)], jnp.inf)
 
 
-def detection_delay(estimate, t, threshold, t_onset, window: float = jnp.inf):
+def detection_delay(
+    estimate: Signal, t: Signal, threshold: Scalar, t_onset: Scalar, window: float = jnp.inf
+) -> Number:
     """Delay (s) from the contact's onset ``t_onset`` until ``|est|`` first exceeds
     ``threshold``; ``inf`` if not within ``window`` seconds after the onset."""
     d = crossing_time(estimate, t, threshold, t_onset) - t_onset
     return jnp.where(d <= window, d, jnp.inf)
 
 
-def false_positive_rate(estimate, threshold, mask):
+def false_positive_rate(estimate: Signal, threshold: Scalar, mask: Mask) -> Number:
     """Fraction of the masked (contact-free) samples where ``|est| > threshold``."""
     return masked_mean(jnp.abs(estimate) > threshold, mask)
 
 
 # --- across runs ----------------------------------------------------------------------
-def roc(quiet_max, event_max, thresholds):
+def roc(
+    quiet_max: RunPeaks, event_max: RunPeaks, thresholds: Thresholds
+) -> tuple[Numbers, Numbers]:
     """ROC curve of a threshold detector over runs.
 
     Args:
@@ -170,7 +197,7 @@ def roc(quiet_max, event_max, thresholds):
     return jnp.mean(quiet_max[None] > th, axis=1), jnp.mean(event_max[None] > th, axis=1)
 
 
-def first_joint(estimate, t, thresholds, t0):
+def first_joint(estimate: Series, t: Signal, thresholds: GainLeaf, t0: Scalar) -> Index:
     """Collision isolation: the joint whose ``|est|`` crosses its threshold first after
     ``t0`` (``estimate`` ``(T, n)``, ``thresholds`` scalar or ``(n,)``); -1 if none."""
     times = jax.vmap(crossing_time, in_axes=(1, None, 0, None))(
@@ -179,7 +206,7 @@ def first_joint(estimate, t, thresholds, t0):
     return jnp.where(jnp.isfinite(jnp.min(times)), jnp.argmin(times), -1)
 
 
-def calibrate_thresholds(estimates, mask, margin: float = 1.5):
+def calibrate_thresholds(estimates: Runs, mask: Mask | RunMask, margin: float = 1.5) -> JointVector:
     """Per-joint collision thresholds from contact-free runs: ``margin`` times the noise
     floor, the largest ``|est|`` seen over all runs and masked samples (what the paper
     does by hand).

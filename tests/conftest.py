@@ -8,6 +8,7 @@ do not know the flag and would refuse to start with it, so it is set for jaxlib 
 
 import importlib.metadata
 import os
+import typing
 
 
 def _jaxlib_older_than(major: int, minor: int) -> bool:
@@ -33,6 +34,42 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
     _cache_home = os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache")
     os.environ["JAX_COMPILATION_CACHE_DIR"] = os.path.join(_cache_home, "momobs-jax", "jax")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.2")
+
+# jaxtyping's shape annotations (momobs_jax._types) checked at run time by beartype: the hook
+# rewrites momobs_jax's modules as they are imported, so it is installed here, before anything
+# imports the package (this file is loaded first, by every xdist worker too). A wrong shape
+# fails the call with a jaxtyping.TypeCheckError naming the argument and its dimensions.
+# Arguments annotated Validated[...] are left to the function's own check (its one-line
+# message is the one users see); PEP 484's numeric tower is on (an int passes for a float).
+# Scope: the packages below (the rest of the package is not yet clean under it).
+TYPECHECKED = (
+    "momobs_jax.observers",
+    "momobs_jax.theory",
+    "momobs_jax.metrics",
+    "momobs_jax._checks",
+)
+
+
+def typechecked(fn):
+    """The hook's type checker: beartype on ``fn`` less its ``Validated[...]`` arguments."""
+    hints = getattr(fn, "__annotations__", None) or {}
+    kept = {name: hint for name, hint in hints.items() if not _validated(hint)}
+    if len(kept) < len(hints):
+        fn.__annotations__ = kept  # fn is the checking stub jaxtyping generates, not the source
+    return _beartype(fn)
+
+
+def _validated(hint) -> bool:
+    from momobs_jax._types import VALIDATED
+
+    return typing.get_origin(hint) is typing.Annotated and VALIDATED in hint.__metadata__
+
+
+import beartype  # noqa: E402
+from jaxtyping import install_import_hook  # noqa: E402
+
+_beartype = beartype.beartype(conf=beartype.BeartypeConf(is_pep484_tower=True))
+install_import_hook(list(TYPECHECKED), "conftest.typechecked")
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402

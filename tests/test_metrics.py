@@ -2,9 +2,11 @@
 
 import jax
 import jax.numpy as jnp
+import jaxtyping
 import numpy as np
 import pytest
 
+import momobs_jax as mo
 from momobs_jax import metrics as M
 
 DT = 1e-3
@@ -114,3 +116,19 @@ def test_masked_mean_per_axis_against_numpy_selection():
     assert float(M.masked_mean(jnp.arange(4.0), jnp.array([0, 1, 1, 0]), empty=None)) == 1.5
     np.testing.assert_array_equal(M.mean_of(jnp.array([6.0, 0.0]), jnp.array([4, 0]), -1.0),
                                   [1.5, -1.0])  # fmt: skip
+
+
+def test_shape_annotations_are_checked_at_run_time_in_the_tests():
+    """conftest installs jaxtyping's import hook (beartype): a (T,) signal beside a (T - 1,)
+    truth, or a (T, n) estimate where one joint's (T,) is annotated, fails the call, eagerly
+    and while tracing under jit; arguments a function validates itself keep its message."""
+    e = jnp.ones(10)
+    with pytest.raises(jaxtyping.TypeCheckError, match="truth"):
+        M.rmse(e, jnp.ones(9), e > 0)
+    with pytest.raises(jaxtyping.TypeCheckError, match="estimate"):
+        jax.jit(M.noise_std)(jnp.ones((10, 2)), e > 0)
+    with pytest.raises(jaxtyping.TypeCheckError, match="mask"):
+        M.calibrate_thresholds(jnp.ones((2, 10, 3)), jnp.ones((3, 10)))
+    assert float(M.rmse(e, 0 * e, e > 0)) == 1.0  # right shapes pass
+    with pytest.raises(TypeError, match="^gains must be FirstOrderGains, SOSMGains or SOSMLGains"):
+        mo.observe({"K": 25.0}, mo.ObserverInput(e[:, None], e[:, None], e[:, None]), DT)

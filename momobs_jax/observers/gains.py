@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from momobs_jax._checks import check_positive
-from momobs_jax._types import GainLeaf
+from momobs_jax._types import GainLeaf, Validated
 
 
 class FirstOrderGains(NamedTuple):
@@ -65,7 +65,7 @@ PAPER_GAINS = {
 }
 
 
-def observer_name(gains: Gains) -> str:
+def observer_name(gains: Validated[Gains]) -> str:
     """``"FO"``, ``"SOSM"`` or ``"SOSML"`` for a gain pytree; ``TypeError`` for anything else
     (the names and types live in :mod:`momobs_jax.observers.registry`)."""
     from momobs_jax.observers.registry import observer_spec  # the registry imports this module
@@ -73,7 +73,7 @@ def observer_name(gains: Gains) -> str:
     return observer_spec(gains).name
 
 
-def check_gains(gains: Gains, n: int | None = None, *, batch_ndim: int = 0) -> None:
+def check_gains(gains: Validated[Gains], n: int | None = None, *, batch_ndim: int = 0) -> None:
     """Validate a gain pytree: its type, each leaf's shape and (if concrete) its values.
 
     Args:

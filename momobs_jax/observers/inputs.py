@@ -7,7 +7,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 
 from momobs_jax._checks import check_finite, check_float_dtype
-from momobs_jax._types import Series
+from momobs_jax._types import Series, Validated
 
 
 class ObserverInput(NamedTuple):
@@ -27,7 +27,7 @@ class ObserverInput(NamedTuple):
     p: Series
 
 
-def check_inputs(inputs: ObserverInput) -> tuple[int, int]:
+def check_inputs(inputs: Validated[ObserverInput]) -> tuple[int, int]:
     """Validate an :class:`ObserverInput` and return ``(T, n)``.
 
     Shapes and dtypes are checked always (trace time); NaN/inf only where values are

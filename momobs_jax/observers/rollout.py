@@ -7,6 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from momobs_jax._checks import check_positive
+from momobs_jax._types import Validated
 from momobs_jax.observers.estimate import Estimate
 from momobs_jax.observers.gains import FirstOrderGains, Gains, check_gains
 from momobs_jax.observers.inputs import ObserverInput, check_inputs
@@ -53,13 +54,13 @@ def _host_check(gains, inputs, dt, explicit=True):
 
 
 def observe(
-    gains: Gains,
-    inputs: ObserverInput,
+    gains: Validated[Gains],
+    inputs: Validated[ObserverInput],
     dt,
     *,
-    smoothing: float | None = None,
+    smoothing: Validated[float | None] = None,
     debug: bool = False,
-    discretization: str = "explicit",
+    discretization: Validated[str] = "explicit",
 ) -> Estimate:
     """Estimate the external joint torque with the observer chosen by the gains' type.
 

@@ -36,6 +36,7 @@ from momobs_jax._checks import (
     check_positive,
     is_concrete,
 )
+from momobs_jax._types import Validated
 from momobs_jax.metrics import mean_of
 from momobs_jax.observers.implicit import check_discretization
 from momobs_jax.observers.inputs import ObserverInput
@@ -160,7 +161,7 @@ def stats_fused(observer: Observer, gains, inputs: ObserverInput, truth, track, 
     return Stats(*(x[:, :B, :n] for x in res))
 
 
-def observe_stats(gains, inputs: ObserverInput, truth, track, quiet, dt, *, onset=None,
+def observe_stats(gains, inputs: Validated[ObserverInput], truth, track, quiet, dt, *, onset=None,
                   threshold=3.0, fused=None, block=128, num_warps=4,
                   interpret=False, discretization="explicit") -> Stats:  # fmt: skip
     """Tracking, noise and detection statistics of ``B`` gain sets on one trajectory, or on

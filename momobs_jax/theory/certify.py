@@ -56,6 +56,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from momobs_jax._types import Validated
 from momobs_jax.observers.gains import SOSMGains, SOSMLGains
 from momobs_jax.observers.registry import appendix_names
 from momobs_jax.theory.theorem1 import as_delta
@@ -213,7 +214,7 @@ def _solver():
     return "CLARABEL" if "CLARABEL" in cp.installed_solvers() else "SCS"
 
 
-def certify(gains: SOSMLGains | SOSMGains, delta) -> Certificate:
+def certify(gains: Validated[SOSMLGains | SOSMGains], delta) -> Certificate:
     """A numerical proof of robust finite-time convergence of the SOSML/SOSM error dynamics
     (13)-(14) for the perturbation bounds ``delta``, per joint (module docstring: the theorem
     it rests on, the SDP, and how its answer is checked).

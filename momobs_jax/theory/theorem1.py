@@ -85,6 +85,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from momobs_jax._checks import check_positive, is_concrete
+from momobs_jax._types import Validated
 from momobs_jax.observers.gains import SOSMGains, SOSMLGains
 from momobs_jax.observers.registry import appendix_names
 
@@ -139,7 +140,7 @@ def as_delta(delta) -> Delta:
     return Delta(*parts)
 
 
-def _check_form(form: str) -> None:
+def _check_form(form: Validated[str]) -> None:
     if form not in FORMS:
         raise ValueError(
             f"form must be one of {FORMS} ('consistent' is the corrected one), got {form!r}"
@@ -187,7 +188,9 @@ def _b3(k1, d):
     return k1 * (d.d1 * k1 + d.d1**2 / 8 + d.d2) / (2 * (k1 / 2 - d.d1))
 
 
-def theorem1(gains: SOSMLGains | SOSMGains, delta, form: str = "consistent") -> Theorem1Margins:
+def theorem1(
+    gains: Validated[SOSMLGains | SOSMGains], delta, form: Validated[str] = "consistent"
+) -> Theorem1Margins:
     """Margins of every Appendix inequality and required-positive denominator, per joint.
 
     Pure, ``jit``/``vmap``/``grad``-able; margins are never clipped. See the module
