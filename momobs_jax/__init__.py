@@ -8,7 +8,7 @@ Nothing global happens at import: float64 stays opt-in (``jax.config.update(
 "jax_enable_x64", True)`` in your own code) and no XLA flags are set.
 """
 
-from momobs_jax import metrics
+from momobs_jax import logs, metrics
 from momobs_jax.gains_file import GainsFileError, load_gains
 from momobs_jax.observers.estimate import Estimate
 from momobs_jax.observers.gains import (
@@ -119,6 +119,7 @@ __all__ = [
     "estimate",
     "hold_reference",
     "no_disturbance",
+    "logs",
     "metrics",
     "profiles",
     "simulate",

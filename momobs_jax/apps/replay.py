@@ -1,0 +1,397 @@
+"""``momobs replay LOG --robot R --gains gains.json``: the observers on a real robot's log.
+
+A plugin of the ``momobs`` command (entry point group ``momobs.commands``). It reads the log
+(CSV with a mapping or preset, or a rosbag2), matches its joints to the robot's, reports and
+resamples its time stamps, derives velocities if the log has none, identifies (or loads)
+friction and offsets on the contact-free stretch and compensates them, runs the observer,
+calibrates per-joint thresholds on the contact-free stretch, lists the detections, compares
+with the log's own external-torque estimate, and writes ``report.md``, ``report.json`` and
+plots into ``--out`` (docs/logs.md, "Replay").
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "replay",
+        help="run an observer on a robot log (CSV, rosbag2): estimates, detections, report",
+        description="Run an observer on a real robot's log and write a report (docs/logs.md).",
+    )
+    p.add_argument("log", type=Path, help="a CSV file, or a rosbag2 (folder, .db3 or .mcap)")
+    p.add_argument("--robot", required=True, help="'arm7' or a path to an MJCF/URDF file")
+    p.add_argument("--gains", type=Path, required=True, help="a gains.json of momobs tune")
+    p.add_argument("--observer", choices=["FO", "SOSM", "SOSML"], default=None,
+                   help="which gains of the file (default: its own observer)")  # fmt: skip
+    p.add_argument("--out", type=Path, default=Path("replay"), help="output folder (./replay)")
+    p.add_argument("--friction", default=None,
+                   help="'identify' (on the contact-free stretch) or a friction.json")  # fmt: skip
+    p.add_argument("--preset", choices=["franka", "kuka_fri"], default=None, help="CSV layout")
+    p.add_argument("--mapping", type=Path, default=None, help="CSV column mapping (TOML)")
+    p.add_argument("--topic", default=None, help="the rosbag2's JointState topic")
+    p.add_argument("--stamp", choices=["header", "receive"], default="header",
+                   help="rosbag2 time stamps: messages' header.stamp or receive time")  # fmt: skip
+    p.add_argument("--nan", choices=["refuse", "skip"], default="refuse", help="rows with NaN")
+    p.add_argument("--gaps", choices=["refuse", "longest", "interpolate"], default="refuse",
+                   help="gaps in the time stamps")  # fmt: skip
+    p.add_argument("--dt", type=float, default=None, help="resample period (default: the log's)")
+    p.add_argument("--velocity", choices=["savgol", "central", "first_order"], default="savgol",
+                   help="differentiator when the log has no velocities")  # fmt: skip
+    p.add_argument("--quiet", default=None,
+                   help="contact-free time ranges (s from the log's start), e.g. '0:2,5:6'; "
+                   "default: the first 20 %% of the log, at most 2 s")  # fmt: skip
+    p.add_argument("--margin", type=float, default=1.5,
+                   help="thresholds: margin x the largest quiet |estimate|")  # fmt: skip
+    p.add_argument("--rate", type=float, default=None,
+                   help="instead: thresholds for this false-alarm rate per sample")  # fmt: skip
+    p.add_argument("--settle", type=float, default=0.2, help="observer settling time (s)")
+    p.add_argument("--merge", type=float, default=0.05,
+                   help="detections less than this apart (s) count as one")  # fmt: skip
+    p.add_argument("--v-c", dest="v_c", type=float, default=1e-2,
+                   help="width of the Coulomb friction's smoothed sign (rad/s) for --friction "
+                   "identify")  # fmt: skip
+    p.set_defaults(handler=run)
+
+
+def parse_ranges(text: str | None, duration: float) -> list[tuple[float, float]]:
+    """``'0:2,5:6'`` as ``[(0, 2), (5, 6)]``; default: the first 20 % of the log, <= 2 s."""
+    if text is None:
+        return [(0.0, min(0.2 * duration, 2.0))]
+    out = []
+    for part in text.split(","):
+        bits = part.split(":")
+        try:
+            a, b = (float(x) for x in bits)
+        except ValueError:
+            raise ValueError(
+                f"--quiet: {part!r} is not START:END in seconds (e.g. '0:2,5:6')"
+            ) from None
+        if not 0 <= a < b:
+            raise ValueError(f"--quiet: range {part!r} needs 0 <= START < END")
+        out.append((a, b))
+    return out
+
+
+def _load_gains(path: Path, n: int, observer: str | None):
+    """The gains of a tuner's ``gains.json`` (checked by :func:`momobs_jax.load_gains`), the
+    observer's name and the discretisation they were tuned for."""
+    from momobs_jax.gains_file import load_gains
+
+    gains, meta = load_gains(path, n, observer=observer)
+    return gains, meta["observer"], meta.get("discretization", "explicit")
+
+
+def _events(above: np.ndarray, t: np.ndarray, est: np.ndarray, joints, merge: float) -> list:
+    """Per joint, the stretches above threshold, those less than ``merge`` s apart joined
+    (a chattering estimate crosses its threshold many times during one contact)."""
+    out = []
+    for j, name in enumerate(joints):
+        a = np.concatenate([[False], above[:, j], [False]])
+        d = np.diff(a.astype(int))
+        starts, ends = np.flatnonzero(d == 1), np.flatnonzero(d == -1) - 1
+        if starts.size == 0:
+            continue
+        keep = np.concatenate([[True], t[starts[1:]] - t[ends[:-1]] >= merge])
+        s_idx = starts[keep]
+        e_idx = np.concatenate([ends[np.flatnonzero(keep)[1:] - 1], ends[-1:]])
+        for s, e in zip(s_idx, e_idx, strict=True):
+            k = s + int(np.argmax(np.abs(est[s : e + 1, j])))
+            out.append({"joint": name, "start_s": float(t[s]), "end_s": float(t[e]),
+                        "peak_Nm": float(est[k, j])})  # fmt: skip
+    return sorted(out, key=lambda x: x["start_s"])
+
+
+def _contacts(events: list, merge: float) -> list:
+    """Joint events that overlap (or lie within ``merge`` s) as one contact: its start, end,
+    the first joint to detect it (isolation) and every joint involved."""
+    out: list = []
+    for e in events:  # sorted by start
+        if out and e["start_s"] <= out[-1]["end_s"] + merge:
+            c = out[-1]
+            c["end_s"] = max(c["end_s"], e["end_s"])
+            if e["joint"] not in c["joints"]:
+                c["joints"].append(e["joint"])
+            continue
+        out.append({"start_s": e["start_s"], "end_s": e["end_s"], "first_joint": e["joint"],
+                    "joints": [e["joint"]]})  # fmt: skip
+    return out
+
+
+def replay(args) -> dict:
+    """The replay of ``args`` (as parsed by :func:`register`'s parser); returns the report."""
+    import jax.numpy as jnp
+
+    import momobs_jax as mo
+    from momobs_jax import logs, metrics
+
+    t_start = time.perf_counter()
+    out: Path = args.out
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} is a file; choose a folder")
+    if not args.margin > 1:
+        raise ValueError(f"--margin must be > 1, got {args.margin}")
+    robot = mo.load_robot(args.robot)
+    gains, observer, form = _load_gains(args.gains, robot.nv, args.observer)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", logs.LogWarning)
+        log = logs.read_log(
+            args.log, topic=args.topic, mapping=args.mapping, preset=args.preset,
+            joints=robot.joint_names if args.topic is None and not _is_bag(args.log) else None,
+            nan=args.nan,
+        )  # fmt: skip
+        log = logs.match_joints(log, robot.joint_names)
+        hinge = np.asarray(robot.mj_model.jnt_type) == 3  # mjJNT_HINGE
+        logs.check_units(log, revolute=hinge)
+        res = logs.resample(log, args.dt, gaps=args.gaps)
+        log, dt = res.log, res.dt
+        derived = log.qd is None
+        log = logs.with_velocities(log, args.velocity)
+        t = log.t - log.t[0]
+        ranges = parse_ranges(args.quiet, float(t[-1]))
+        quiet = logs.time_mask(t, ranges) & ~res.filled
+        if quiet.sum() < 10:
+            raise ValueError(f"--quiet {ranges} selects {quiet.sum()} samples; give longer ranges")
+        fit = None
+        friction = None
+        if args.friction == "identify":
+            fit = logs.identify_friction(log, robot, mask=quiet, v_c=args.v_c)
+            friction = fit.model
+        elif args.friction is not None:
+            friction = logs.load_friction(args.friction, robot.nv)
+        raw_log = log
+        if friction is not None:
+            log = logs.compensate(log, friction)
+    notes = [str(w.message) for w in caught]
+    est = mo.observe(gains, logs.observer_inputs(log, robot), dt, discretization=form)
+    tau_hat = np.asarray(est.tau_ext, np.float64)
+    calib = quiet & (t >= args.settle)
+    if calib.sum() < 10:
+        raise ValueError("the quiet stretch ends before the observer settles (--settle)")
+    if args.rate is not None:
+        thr = logs.thresholds_for_rate(tau_hat, calib, args.rate)
+        how = f"false-alarm rate {args.rate:g} per quiet sample"
+    else:
+        thr = np.asarray(
+            metrics.calibrate_thresholds(jnp.asarray(tau_hat[None]), calib, args.margin)
+        )
+        how = f"{args.margin:g} x the largest |estimate| on the quiet stretch"
+    judged = t >= args.settle
+    above = (np.abs(tau_hat) > thr) & judged[:, None]
+    events = _events(above & ~quiet[:, None], t, tau_hat, robot.joint_names, args.merge)
+    contacts = _contacts(events, args.merge)
+    comparison = None
+    if log.tau_ext_ref is not None:
+        ref = log.tau_ext_ref
+        m = judged
+        rmse = np.sqrt(np.mean((tau_hat[m] - ref[m]) ** 2, axis=0))
+        corr = [
+            float(np.corrcoef(tau_hat[m, j], ref[m, j])[0, 1])
+            if np.std(ref[m, j]) > 0 and np.std(tau_hat[m, j]) > 0 else float("nan")
+            for j in range(robot.nv)
+        ]  # fmt: skip
+        comparison = {"rmse_Nm": rmse.tolist(), "correlation": corr}
+        if np.nanmedian(corr) < -0.5:
+            notes.append(
+                "the log's own estimate is anti-correlated with ours (median correlation "
+                f"{np.nanmedian(corr):.2f}): its sign convention is likely the opposite; set "
+                "tau_ext_ref_sign = -1 in the CSV mapping"
+            )
+    out.mkdir(parents=True, exist_ok=True)
+    png = plot_replay(
+        t, tau_hat, thr, quiet, robot.joint_names, out / "estimates.png",
+        ref=log.tau_ext_ref, events=events, title=f"{observer} on {Path(args.log).name}",
+    )  # fmt: skip
+    figures = [png.name]
+    if fit is not None:
+        f_png = plot_friction(raw_log, fit, out / "friction.png")
+        figures.append(f_png.name)
+        logs.save_friction(fit.model, out / "friction.json", robot.joint_names,
+                           {"stderr": fit.stderr.as_dict(), "log": str(args.log)})  # fmt: skip
+    report = {
+        "log": str(args.log),
+        "source": log.source,
+        "robot": robot.name,
+        "observer": observer,
+        "discretization": form,
+        "gains": {k: np.asarray(v).tolist() for k, v in gains._asdict().items()},
+        "timing": res.report.as_dict(),
+        "resampled_dt_s": dt,
+        "velocities": f"derived ({args.velocity})" if derived else "logged",
+        "quiet_ranges_s": ranges,
+        "thresholds_Nm": thr.tolist(),
+        "thresholds_from": how,
+        "noise_std_Nm": np.std(tau_hat[calib], axis=0).tolist(),
+        "contacts": contacts,
+        "detections": events,
+        "comparison_with_log_estimate": comparison,
+        "friction": None if friction is None else friction.as_dict(),
+        "friction_fit": None
+        if fit is None
+        else {
+            "stderr": fit.stderr.as_dict(),
+            "residual_std_Nm": fit.residual_std.tolist(),
+            "r2": fit.r2.tolist(),
+            "windows": fit.windows,
+        },  # fmt: skip
+        "merge_s": args.merge,
+        "notes": notes,
+        "figures": figures,
+        "wall_time_s": time.perf_counter() - t_start,
+    }
+    (out / "report.json").write_text(
+        json.dumps(report, indent=2, allow_nan=False, default=_nan) + "\n"
+    )
+    (out / "report.md").write_text(_markdown(report, robot.joint_names, fit))
+    return report
+
+
+def plot_replay(t, est, thr, quiet, joints, path, *, ref=None, events=(), title=""):
+    """One panel per joint: the estimate, +-threshold, the log's own estimate, the quiet
+    stretch shaded, detections marked."""
+    from matplotlib.figure import Figure
+
+    n = est.shape[1]
+    fig = Figure(figsize=(10, 1.6 * n + 0.8), layout="constrained")
+    axes = fig.subplots(n, 1, sharex=True, squeeze=False)[:, 0]
+    for j, ax in enumerate(axes):
+        ax.fill_between(t, 0, 1, where=quiet, color="0.9", transform=ax.get_xaxis_transform(),
+                        label="quiet (calibration)" if j == 0 else None)  # fmt: skip
+        ax.plot(t, est[:, j], color="tab:red", lw=0.8, label="estimate" if j == 0 else None)
+        if ref is not None:
+            ax.plot(t, ref[:, j], color="tab:blue", lw=0.7, alpha=0.8,
+                    label="log's own estimate" if j == 0 else None)  # fmt: skip
+        for s in (1, -1):
+            ax.axhline(s * thr[j], color="k", ls="--", lw=0.6)
+        for e in events:
+            if e["joint"] == joints[j]:
+                ax.axvspan(e["start_s"], e["end_s"], color="tab:orange", alpha=0.3)
+        ax.set_ylabel(f"{joints[j]}\n[N·m]")
+        ax.grid(alpha=0.3)
+    axes[0].set_title(title)
+    axes[0].legend(loc="upper right", fontsize=7, ncol=3)
+    axes[-1].set_xlabel("time from the log's start [s]")
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    return path
+
+
+def plot_friction(log, fit, path):
+    """Per joint: the points the friction was fitted to (each window's unexplained torque
+    against its mean velocity) and the identified curve."""
+    from matplotlib.figure import Figure
+
+    from momobs_jax.logs import friction_torque
+
+    n = log.n
+    cols = min(n, 4)
+    rows = -(-n // cols)
+    fig = Figure(figsize=(3.2 * cols, 2.6 * rows), layout="constrained")
+    axes = fig.subplots(rows, cols, squeeze=False).ravel()
+    for j in range(n):
+        ax = axes[j]
+        v = fit.velocity[:, j]
+        ax.plot(v, fit.torque[:, j], ".", ms=2, color="tab:blue", alpha=0.5,
+                label=f"windows ({fit.window} samples)")  # fmt: skip
+        grid = np.linspace(v.min(), v.max(), 400)
+        curve = friction_torque(fit.model, np.repeat(grid[:, None], n, axis=1))
+        ax.plot(grid, curve[:, j], "k-", lw=1.2, label="identified")
+        ax.set_title(log.joints[j], fontsize=9)
+        ax.set_xlabel("qd [rad/s]")
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("unexplained torque [N·m]")
+    axes[0].legend(fontsize=7)
+    for ax in axes[n:]:
+        ax.set_visible(False)
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    return path
+
+
+def _nan(x):
+    raise TypeError(f"not JSON: {x!r}")
+
+
+def _is_bag(path: Path) -> bool:
+    return path.suffix in (".db3", ".mcap") or (path / "metadata.yaml").is_file()
+
+
+def _markdown(r: dict, joints, fit) -> str:
+    lines = [
+        f"# Replay: {r['observer']} on `{r['log']}`",
+        "",
+        f"Robot `{r['robot']}`, {r['observer']} ({r['discretization']}), velocities "
+        f"{r['velocities']}, friction "
+        + ("none" if r["friction"] is None else ("identified" if fit else "from file"))
+        + ".",
+        "",
+        "## Time stamps",
+        "",
+        _timing_text(r["timing"]) + f" Resampled at {1e3 * r['resampled_dt_s']:.4g} ms "
+        "(linear interpolation).",
+        "",
+        "## Estimates and detections",
+        "",
+        f"Contact-free (quiet) stretch: {r['quiet_ranges_s']} s. Thresholds: "
+        f"{r['thresholds_from']}.",
+        "",
+        "![estimates](estimates.png)",
+        "",
+        "| joint | threshold [N·m] | quiet noise std [N·m] |"
+        + (" RMSE vs log [N·m] | correlation |" if r["comparison_with_log_estimate"] else ""),
+        "|---|---|---|" + ("---|---|" if r["comparison_with_log_estimate"] else ""),
+    ]
+    cmp_ = r["comparison_with_log_estimate"]
+    for j, name in enumerate(joints):
+        row = f"| {name} | {r['thresholds_Nm'][j]:.3g} | {r['noise_std_Nm'][j]:.3g} |"
+        if cmp_:
+            row += f" {cmp_['rmse_Nm'][j]:.3g} | {cmp_['correlation'][j]:.3f} |"
+        lines.append(row)
+    lines += ["", f"{len(r['contacts'])} contact(s) detected outside the quiet stretch "
+              f"(detections less than {r['merge_s']:g} s apart joined):", ""]  # fmt: skip
+    if r["contacts"]:
+        lines += ["| start [s] | end [s] | first joint | joints (peak N·m) |", "|---|---|---|---|"]
+        for c in r["contacts"][:50]:
+            peaks: dict[str, float] = {}
+            for e in r["detections"]:
+                if c["start_s"] <= e["start_s"] <= c["end_s"]:
+                    old = peaks.get(e["joint"], 0.0)
+                    peaks[e["joint"]] = e["peak_Nm"] if abs(e["peak_Nm"]) > abs(old) else old
+            cells = ", ".join(f"{j} ({p:.3g})" for j, p in peaks.items())
+            lines.append(
+                f"| {c['start_s']:.3f} | {c['end_s']:.3f} | {c['first_joint']} | {cells} |"
+            )
+    if fit is not None:
+        lines += ["", "## Friction and offsets (identified)", "", fit.table(joints), "",
+                  "![friction](friction.png)"]  # fmt: skip
+    if r["notes"]:
+        lines += ["", "## Notes", ""] + [f"- {n}" for n in r["notes"]]
+    return "\n".join(lines) + "\n"
+
+
+def _timing_text(d: dict) -> str:
+    from momobs_jax.logs import TimingReport
+
+    d = dict(d)
+    d["gaps"] = tuple(tuple(g) for g in d["gaps"])
+    return TimingReport(**d).summary() + "."
+
+
+def run(args: argparse.Namespace) -> int:
+    r = replay(args)
+    n_det = len(r["detections"])
+    print(
+        f"replay: {r['observer']} on {r['log']}: {n_det} detection(s); thresholds "
+        + ", ".join(f"{x:.3g}" for x in r["thresholds_Nm"])
+        + f" N·m -> {args.out}/report.md ({r['wall_time_s']:.1f} s)"
+    )
+    for note in r["notes"]:
+        print(f"  note: {note}")
+    return 0

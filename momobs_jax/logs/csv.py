@@ -1,0 +1,264 @@
+"""CSV logs: a column mapping (TOML or a dict), with presets for libfranka and KUKA FRI.
+
+A mapping names the time column(s) and, for each signal, either a pattern with ``{i}`` (one
+column per joint, ``i`` counted from ``index_base``; the number of joints is found from the
+header) or an explicit list of column names (docs/logs.md, "CSV")::
+
+    [csv]                         # every key but q and tau is optional
+    time = "time"                 # or ["sec", "nanosec"]: summed after scaling
+    time_scale = 1e-3             # or one per time column; here ms -> s
+    q = "state.q[{i}]"            # or ["j1_pos", "j2_pos", ...]
+    qd = "state.dq[{i}]"
+    tau = "state.tau_J[{i}]"
+    tau_ext_ref = "state.tau_ext_hat_filtered[{i}]"
+    tau_ext_ref_sign = 1.0        # -1 if the log's estimate has the opposite sign to tau_e
+    index_base = 0
+    joints = ["fr3_joint1", ...]  # names of the columns' joints; default: the robot's, in order
+    delimiter = ","
+
+Presets (``preset="franka"`` / ``"kuka_fri"``) fill these for two vendors' layouts; see
+:data:`PRESETS` for exactly what each assumes.
+"""
+
+from __future__ import annotations
+
+import csv as _csv
+import re
+from pathlib import Path
+
+import numpy as np
+
+from momobs_jax._toml import read_toml
+from momobs_jax.logs.joint_log import JointLog, make_log
+
+#: Column layouts of two vendors' logs.
+#:
+#: ``franka``: the CSV that libfranka's ``franka::logToCSV`` writes (the robot-state log a
+#: ``ControlException`` carries, also written by many users' loggers): a header row
+#: ``time,success_rate,state.q[0..6],state.q_d[..],state.dq[..],state.dq_d[..],
+#: state.tau_J[..],state.tau_ext_hat_filtered[..],cmd....``, ``time`` in milliseconds
+#: (``Duration::toMSec``). Older libfranka releases separate with ``", "``; spaces around
+#: names are ignored. ``tau`` is ``tau_J`` (the measured link-side joint torque, gravity
+#: included); ``tau_ext_hat_filtered`` is the robot's own estimate. The columns are the
+#: joints 1..7 in order; their names are the robot's joint names (``joints`` overrides).
+#:
+#: ``kuka_fri``: KUKA ships no CSV logger with the FRI client SDK; this preset assumes one
+#: column per value of ``LBRState``'s getters, named after them:
+#: ``timestampSec, timestampNanoSec`` (Unix time), ``measuredJointPosition[0..6]``,
+#: ``measuredTorque[0..6]``, ``externalTorque[0..6]`` (optional). FRI gives no velocities:
+#: derive them (:func:`momobs_jax.logs.with_velocities`).
+PRESETS: dict[str, dict] = {
+    "franka": {
+        "time": "time",
+        "time_scale": 1e-3,
+        "q": "state.q[{i}]",
+        "qd": "state.dq[{i}]",
+        "tau": "state.tau_J[{i}]",
+        "tau_ext_ref": "state.tau_ext_hat_filtered[{i}]",
+        "index_base": 0,
+    },
+    "kuka_fri": {
+        "time": ["timestampSec", "timestampNanoSec"],
+        "time_scale": [1.0, 1e-9],
+        "q": "measuredJointPosition[{i}]",
+        "tau": "measuredTorque[{i}]",
+        "tau_ext_ref": "externalTorque[{i}]",
+        "index_base": 0,
+    },
+}
+
+_KEYS = {
+    "time", "time_scale", "q", "qd", "tau", "tau_ext_ref", "tau_ext_ref_sign", "index_base",
+    "joints", "delimiter", "preset",
+}  # fmt: skip
+_OPTIONAL_SIGNALS = ("qd", "tau_ext_ref")
+
+
+def load_mapping(path) -> dict:
+    """A mapping from a TOML file: its ``[csv]`` table (or the top level)."""
+    data = read_toml(path, "CSV mapping", "write one (docs/logs.md, 'CSV')")
+    return data.get("csv", data)
+
+
+def _mapping(mapping, preset) -> tuple[dict, str]:
+    if isinstance(mapping, (str, Path)):
+        where = str(mapping)
+        mapping = load_mapping(mapping)
+    else:
+        where = "mapping"
+    mapping = dict(mapping or {})
+    preset = mapping.pop("preset", preset)
+    if preset is not None:
+        if preset not in PRESETS:
+            raise ValueError(f"{where}: unknown preset {preset!r}; choose one of {sorted(PRESETS)}")
+        mapping = {**PRESETS[preset], **mapping}
+    unknown = sorted(set(mapping) - _KEYS)
+    if unknown:
+        raise ValueError(f"{where}: unknown key(s) {unknown}; allowed: {sorted(_KEYS)}")
+    for key in ("time", "q", "tau"):
+        if key not in mapping:
+            what = "a column name" if key == "time" else "a column pattern with {i}"
+            raise ValueError(
+                f"{where}: needs '{key}' ({what} or a list of columns), or preset = one of "
+                f"{sorted(PRESETS)}"
+            )
+    return mapping, where
+
+
+def _read_table(path: Path, delimiter: str) -> tuple[list[str], np.ndarray]:
+    with path.open(newline="") as f:
+        header = next(_csv.reader(f, delimiter=delimiter), None)
+    if not header:
+        raise ValueError(f"{path}: empty file; expected a header row of column names")
+    names = [h.strip() for h in header]
+    while names and names[-1] == "":  # a trailing delimiter
+        names.pop()
+    try:
+        data = np.genfromtxt(
+            path, delimiter=delimiter, skip_header=1, dtype=np.float64,
+            usecols=range(len(names)), ndmin=2,
+        )  # fmt: skip
+    except ValueError as err:  # rows with another number of cells
+        detail = " ".join(str(err).split())[:300]
+        raise ValueError(
+            f"{path}: rows do not match the header's {len(names)} columns ({detail})"
+        ) from None
+    return names, data
+
+
+def _columns(spec, names: list[str], key: str, base: int, where: str, path: Path) -> list[int]:
+    """Column indices of one signal: a pattern with ``{i}`` (all consecutive joints found) or
+    a list of names; ``ValueError`` naming what is missing."""
+    if isinstance(spec, str):
+        if "{i}" not in spec:
+            raise ValueError(f"{where}: {key} = {spec!r} needs '{{i}}' for the joint index")
+        cols, i = [], base
+        while spec.format(i=i) in names:
+            cols.append(names.index(spec.format(i=i)))
+            i += 1
+        if not cols:
+            similar = [n for n in names if re.sub(r"\d+", "", n) == spec.replace("{i}", "")]
+            raise ValueError(
+                f"{path}: no column {spec.format(i=base)!r} for {key} (pattern {spec!r}); "
+                f"columns like it: {similar[:8]}; the file's first columns: {names[:12]}"
+            )
+        return cols
+    if isinstance(spec, list) and spec and all(isinstance(s, str) for s in spec):
+        missing = [s for s in spec if s not in names]
+        if missing:
+            raise ValueError(
+                f"{path}: column(s) {missing} for {key} are missing; the file has {names[:20]}"
+                + (" ..." if len(names) > 20 else "")
+            )
+        return [names.index(s) for s in spec]
+    raise ValueError(f"{where}: {key} must be a column pattern with {{i}} or a list of names")
+
+
+def read_csv(
+    path,
+    mapping=None,
+    *,
+    preset: str | None = None,
+    joints=None,
+    nan: str = "refuse",
+) -> JointLog:
+    """Read a CSV log into a :class:`JointLog` (columns in the file's joint order).
+
+    Args:
+      path: the CSV file (a header row of column names, then one row per sample).
+      mapping: a dict or a TOML file (see the module doc), or None with ``preset``.
+      preset: ``"franka"`` or ``"kuka_fri"`` (:data:`PRESETS`); keys in ``mapping`` win.
+      joints: the joints' names in column order (e.g. a robot's ``joint_names``); wins over
+        the mapping's ``joints``; default ``joint0..``.
+      nan: ``"refuse"`` or ``"skip"`` rows with NaN/empty cells (see
+        :func:`momobs_jax.logs.make_log`).
+
+    Raises:
+      FileNotFoundError: no such file. ValueError: a missing column (named, with the file's
+      columns beside it), signals with different numbers of joints, NaN rows, time going
+      backwards.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no CSV log at '{path}'")
+    mapping, where = _mapping(mapping, preset)
+    delimiter = mapping.get("delimiter", ",")
+    names, data = _read_table(path, delimiter)
+    if data.size == 0:
+        raise ValueError(f"{path}: no data rows below the header")
+    base = int(mapping.get("index_base", 0))
+    tcols = mapping["time"] if isinstance(mapping["time"], list) else [mapping["time"]]
+    missing = [c for c in tcols if c not in names]
+    if missing:
+        raise ValueError(f"{path}: time column(s) {missing} are missing; the file has {names[:12]}")
+    scale = mapping.get("time_scale", 1.0)
+    scales = scale if isinstance(scale, list) else [scale] * len(tcols)
+    if len(scales) != len(tcols):
+        raise ValueError(f"{where}: time_scale needs one number per time column ({len(tcols)})")
+    t = sum(data[:, names.index(c)] * float(s) for c, s in zip(tcols, scales, strict=True))
+    signals: dict[str, np.ndarray | None] = {}
+    for key in ("q", "qd", "tau", "tau_ext_ref"):
+        spec = mapping.get(key)
+        if spec is None:
+            signals[key] = None
+            continue
+        try:
+            cols = _columns(spec, names, key, base, where, path)
+        except ValueError:
+            if key in _OPTIONAL_SIGNALS and preset_optional(mapping, key):
+                signals[key] = None
+                continue
+            raise
+        signals[key] = data[:, cols]
+    counts = {k: v.shape[1] for k, v in signals.items() if v is not None}
+    if len(set(counts.values())) != 1:
+        raise ValueError(f"{path}: signals have different numbers of joint columns: {counts}")
+    n = counts["q"]
+    names_j = joints if joints is not None else mapping.get("joints")
+    if names_j is not None and len(names_j) != n:
+        raise ValueError(
+            f"{path}: {len(names_j)} joint names given but the log has {n} joint columns"
+        )
+    if signals["tau_ext_ref"] is not None:
+        signals["tau_ext_ref"] = signals["tau_ext_ref"] * float(
+            mapping.get("tau_ext_ref_sign", 1.0)
+        )
+    return make_log(
+        t, signals["q"], signals["qd"], signals["tau"], signals["tau_ext_ref"], names_j,
+        f"{path}" + (f" (preset {preset})" if preset else ""), nan=nan,
+    )  # fmt: skip
+
+
+def preset_optional(mapping: dict, key: str) -> bool:
+    """A preset's optional signal (velocities, the log's own estimate) may be absent."""
+    return any(mapping.get(key) == p.get(key) for p in PRESETS.values())
+
+
+def write_csv(log: JointLog, path, preset: str = "franka") -> Path:
+    """Write ``log`` in a preset's layout (for tests, and to hand a log to other tools).
+
+    Time is written with the preset's scale (milliseconds for ``franka``; seconds and
+    nanoseconds for ``kuka_fri``); missing optional signals are left out."""
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; choose one of {sorted(PRESETS)}")
+    p = PRESETS[preset]
+    path = Path(path)
+    cols: list[str] = []
+    blocks: list[np.ndarray] = []
+    if isinstance(p["time"], list):  # seconds + nanoseconds
+        sec = np.floor(log.t)
+        cols += p["time"]
+        blocks += [sec[:, None], np.round((log.t - sec) * 1e9)[:, None]]
+    else:
+        cols.append(p["time"])
+        blocks.append((log.t / p["time_scale"])[:, None])
+    for key in ("q", "qd", "tau", "tau_ext_ref"):
+        x = getattr(log, key)
+        if key not in p or x is None:
+            continue
+        cols += [p[key].format(i=i + p["index_base"]) for i in range(log.n)]
+        blocks.append(x)
+    table = np.concatenate(blocks, axis=1)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savetxt(path, table, delimiter=",", header=",".join(cols), comments="", fmt="%.17g")
+    return path

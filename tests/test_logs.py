@@ -1,0 +1,462 @@
+"""Real robot logs (momobs_jax.logs): readers, time stamps, differentiators, friction
+identification, injection, thresholds.
+
+The logs are written here, into tmp_path, from one MuJoCo (MJX) simulation of arm7 with known
+friction, offsets, velocity and torque noise and a contact; each format is written the way its
+vendor's tool writes it (libfranka's logToCSV header, FRI getters, rosbags' own writer), so the
+readers are checked against the file layouts, not against their own writers.
+"""
+
+from __future__ import annotations
+
+import warnings
+from types import SimpleNamespace
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.signal
+
+import momobs_jax as mo
+from momobs_jax import logs
+
+N_SAMPLES = 3000  # 3 s at 1 kHz
+CONTACT = (2.2, 2.6)  # s: a smooth 25 N push on link 7
+TRUE_FRICTION = dict(
+    viscous=np.array([0.8, 0.8, 0.6, 0.6, 0.3, 0.3, 0.2]),
+    coulomb=np.array([1.0, 1.2, 0.8, 0.9, 0.5, 0.4, 0.3]),
+    offset=np.array([0.3, -0.2, 0.1, 0.25, -0.15, 0.1, 0.05]),
+)
+
+
+@pytest.fixture(scope="module")
+def sim():
+    """arm7 swinging every joint (velocities reverse), with friction + offsets, velocity noise
+    (the paper's power) and torque noise, pushed on link 7 from 2.2 to 2.6 s; float64."""
+    with jax.enable_x64(True):
+        arm = mo.load_robot("arm7")
+        true = logs.FrictionModel(**TRUE_FRICTION, stribeck=np.zeros(7), v_c=0.02)
+        friction, offset = logs.to_simulation(true, N_SAMPLES)
+        q0 = jnp.asarray(arm.mj_model.key_qpos[0])
+        ref = mo.sinusoid_reference(q0, 0.3, jnp.linspace(0.4, 0.9, 7), N_SAMPLES, arm.dt)
+        t = np.arange(N_SAMPLES) * arm.dt
+        wrench = np.zeros((N_SAMPLES, 6))
+        wrench[:, 0] = -np.asarray(mo.profiles.smooth_bump(t, CONTACT[0], 0.4, 25.0))
+        run = mo.simulate(
+            arm, ref, mo.Disturbance(offset, jnp.asarray(wrench)), jax.random.PRNGKey(3),
+            noise=mo.Noise(velocity_power=50e-9, torque_std=0.01), friction=friction,
+            wrench_body="link7",
+        )  # fmt: skip
+        run = jax.tree_util.tree_map(np.asarray, run)
+    return SimpleNamespace(arm=arm, run=run, true=true, t=t, names=arm.joint_names)
+
+
+def _clean_log(sim) -> logs.JointLog:
+    r = sim.run
+    # the log's own estimate: the true contact torque (what a vendor's observer aims at)
+    return logs.make_log(r.t, r.q_mes, r.qd_mes, r.tau_mes, r.tau_wrench, sim.names, "sim")
+
+
+# --- differentiators against closed forms ---------------------------------------------------
+def test_central_difference_is_the_closed_form_on_a_sine():
+    dt, w = 1e-3, 2 * np.pi * 7.0
+    t = np.arange(500) * dt
+    v = logs.central_difference(np.sin(w * t), dt)[:, 0]
+    exact = np.cos(w * t) * np.sin(w * dt) / dt  # (sin(w(t+h)) - sin(w(t-h))) / 2h
+    np.testing.assert_allclose(v[1:-1], exact[1:-1], rtol=0, atol=1e-9)
+    gain = v[1] / (w * np.cos(w * t[1]))  # the stated gain sin(w dt) / (w dt), not 1
+    assert gain == pytest.approx(np.sin(w * dt) / (w * dt), abs=1e-9) and gain < 1 - 1e-4
+
+
+def test_savitzky_golay_is_exact_for_polynomials_and_equals_scipy():
+    dt = 2e-3
+    t = np.arange(200) * dt
+    q = np.stack([1 + 2 * t - 3 * t**2 + 0.5 * t**3, np.cos(3 * t)], axis=1)
+    v = logs.savitzky_golay(q, dt, window=11, order=3)
+    np.testing.assert_allclose(v[:, 0], 2 - 6 * t + 1.5 * t**2, atol=1e-8)  # ends included
+    w = scipy.signal.savgol_coeffs(11, 3, deriv=1, delta=dt, use="dot")
+    np.testing.assert_allclose(logs.savgol_weights(11, 3) / dt, w, rtol=1e-10, atol=1e-8)
+    assert np.max(np.abs(v[5:-5, 1] + 3 * np.sin(3 * t[5:-5]))) < 1e-5
+
+
+def test_first_order_differentiator_matches_its_transfer_function(x64):
+    dt, fc, f = 1e-3, 20.0, 3.0
+    t = np.arange(4000) * dt
+    w = 2 * np.pi * f
+    v = logs.first_order(np.sin(w * t), dt, cutoff=fc)[:, 0]
+    a = np.exp(-2 * np.pi * fc * dt)
+    z = np.exp(1j * w * dt)
+    H = (1 - a) * (1 - 1 / z) / dt / (1 - a / z)  # backward difference, then the low pass
+    exact = np.imag(H * np.exp(1j * w * t))  # steady state of sin(w t) through H
+    np.testing.assert_allclose(v[2000:], exact[2000:], atol=1e-9)
+    # the stated lag: phase delay of H at low frequency
+    w0 = 2 * np.pi * 0.1
+    z0 = np.exp(1j * w0 * dt)
+    H0 = (1 - a) * (1 - 1 / z0) / dt / (1 - a / z0)
+    delay = (np.pi / 2 - np.angle(H0)) / w0
+    assert abs(delay - logs.first_order_lag(fc, dt)) < 1e-6
+
+
+# --- time stamps ----------------------------------------------------------------------------
+def test_timing_report_finds_jitter_gaps_repeats_and_backwards_steps():
+    rng = np.random.default_rng(0)
+    dt, sigma = 1e-3, 20e-6
+    t = np.arange(5000) * dt + rng.normal(0, sigma, 5000)
+    t = np.delete(t, np.arange(2000, 2030))  # 30 lost samples: a 31 ms gap after t = 1.999
+    t = np.insert(t, 100, t[100])  # a repeated stamp
+    rep = logs.timing_report(t)
+    assert rep.duplicates == 1 and rep.backwards == 0
+    assert len(rep.gaps) == 1
+    assert rep.gaps[0][0] == pytest.approx(1.999, abs=1e-4)
+    assert rep.gaps[0][1] == pytest.approx(0.031, abs=1e-4)
+    assert rep.dt == pytest.approx(dt, rel=1e-3)
+    # the std of a difference of two iid stamp errors is sqrt(2) sigma
+    assert rep.jitter_std == pytest.approx(np.sqrt(2) * sigma, rel=0.05)
+    assert "1 gap(s)" in rep.summary() and "31.0 ms at 1.999 s" in rep.summary()
+    back = t.copy()
+    back[50] = back[48]
+    assert logs.timing_report(back).backwards == 1
+
+
+def test_resample_interpolates_linearly_and_refuses_gaps():
+    rng = np.random.default_rng(1)
+    t = np.arange(1000) * 1e-3 + rng.uniform(-2e-4, 2e-4, 1000)
+    t = np.insert(t, 10, t[10])  # repeated stamp: dropped
+    q = np.stack([3 * t + 1, -t], axis=1)  # linear in time: interpolation is exact
+    log = logs.make_log(t, q, q * 0 + [3.0, -1.0], 2 * q, None, ["a", "b"], "jittery")
+    r = logs.resample(log, 1e-3)
+    np.testing.assert_allclose(np.diff(r.log.t), 1e-3, atol=1e-12)
+    np.testing.assert_allclose(r.log.q, np.stack([3 * r.log.t + 1, -r.log.t], 1), atol=1e-12)
+    np.testing.assert_allclose(r.log.tau, 2 * r.log.q, atol=1e-12)
+    assert r.report.duplicates == 1 and not r.filled.any()
+    gap = log.select(np.r_[0:400, 450:1001])
+    with pytest.raises(ValueError, match=r"1 gap\(s\).*gaps='longest'"):
+        logs.resample(gap, 1e-3)
+    longest = logs.resample(gap, 1e-3, gaps="longest")
+    assert longest.log.t[0] == pytest.approx(gap.t[400], abs=1e-12)  # 551 rows beat 400
+    bridged = logs.resample(gap, 1e-3, gaps="interpolate")
+    assert bridged.filled.sum() == pytest.approx(50, abs=1)
+
+
+def test_time_going_backwards_and_nan_rows_are_named():
+    t = np.arange(10) * 1e-3
+    q = np.zeros((10, 2))
+    back = t.copy()
+    back[6] = back[4]
+    with pytest.raises(ValueError, match=r"time goes backwards at row 6"):
+        logs.make_log(back, q, None, q, None, ["a", "b"])
+    bad = q.copy()
+    bad[3, 1] = np.nan
+    bad[7, 0] = np.inf
+    with pytest.raises(ValueError, match=r"2 of 10 rows hold NaN.*first at row 3.*nan='skip'"):
+        logs.make_log(t, bad, None, q, None, ["a", "b"])
+    with pytest.warns(logs.LogWarning, match="2 of 10 rows"):
+        kept = logs.make_log(t, bad, None, q, None, ["a", "b"], nan="skip")
+    assert kept.samples == 8 and 3e-3 not in kept.t
+
+
+def test_units_that_look_wrong_are_warned(sim):
+    log = _clean_log(sim)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert logs.check_units(log) == []  # the simulated log is in rad and rad/s
+    deg = log._replace(q=np.degrees(log.q))  # positions in degrees, velocities in rad/s
+    with pytest.warns(logs.LogWarning) as w:
+        msgs = logs.check_units(deg)
+    assert any("degrees" in m for m in msgs)  # |q| beyond two turns on joint4 (about -2.4 rad)
+    assert any("0.0175 x the derivative" in m or "x the derivative" in m for m in msgs)
+    assert len(w) == len(msgs)
+
+
+def test_joints_matched_by_name_in_any_order(sim):
+    log = _clean_log(sim)
+    order = [3, 0, 6, 1, 5, 2, 4]
+    shuffled = logs.make_log(
+        log.t, log.q[:, order], log.qd[:, order], log.tau[:, order], None,
+        [sim.names[i] for i in order],
+    )  # fmt: skip
+    back = logs.match_joints(shuffled, sim.names)
+    np.testing.assert_array_equal(back.q, log.q)
+    np.testing.assert_array_equal(back.tau, log.tau)
+    wrong = logs.rename_joints(shuffled, {sim.names[3]: "panda_joint4", sim.names[0]: "j1"})
+    with pytest.raises(ValueError) as err:
+        logs.match_joints(wrong, sim.names)
+    msg = str(err.value)
+    assert f"{[sim.names[0], sim.names[3]]} are not in the log" in msg
+    assert "unknown to the robot: ['panda_joint4', 'j1']" in msg
+
+
+# --- CSV ------------------------------------------------------------------------------------
+def _franka_csv(path, log, sep=","):
+    """A CSV as libfranka's franka::logToCSV writes it: time in ms, state then command."""
+
+    def names(prefix, k):
+        return [f"{prefix}[{i}]" for i in range(k)]
+
+    header = ["time", "success_rate"]
+    for f in ("state.q", "state.q_d", "state.dq", "state.dq_d", "state.tau_J",
+              "state.tau_ext_hat_filtered", "cmd.q_d", "cmd.dq_d"):  # fmt: skip
+        header += names(f, 7)
+    header += names("cmd.O_T_EE_d", 16) + names("cmd.O_dP_EE_d", 6) + names("cmd.tau_J_d", 7)
+    T = log.samples
+    z7 = np.zeros((T, 7))
+    body = np.concatenate(
+        [np.round(log.t * 1e3)[:, None], np.ones((T, 1)), log.q, log.q, log.qd, z7, log.tau,
+         log.tau_ext_ref, z7, z7, np.zeros((T, 16 + 6 + 7))], axis=1,
+    )  # fmt: skip
+    rows = [sep.join(header)] + [sep.join(f"{x:.17g}" for x in r) for r in body]
+    path.write_text("\n".join(rows) + "\n")
+    return path
+
+
+def test_franka_preset_reads_logtocsv_files(sim, tmp_path):
+    log = _clean_log(sim)
+    for sep in (",", ", "):  # current libfranka, and releases that wrote ", "
+        path = _franka_csv(tmp_path / f"franka{len(sep)}.csv", log, sep)
+        got = logs.read_csv(path, preset="franka", joints=sim.names)
+        np.testing.assert_allclose(got.t, np.round(log.t * 1e3) * 1e-3, atol=1e-12)
+        for k in ("q", "qd", "tau", "tau_ext_ref"):
+            np.testing.assert_array_equal(getattr(got, k), getattr(log, k))
+        assert got.joints == tuple(sim.names)
+
+
+def test_missing_columns_and_bad_rows_are_named(sim, tmp_path):
+    log = _clean_log(sim).select(slice(0, 50))
+    path = _franka_csv(tmp_path / "f.csv", log)
+    text = path.read_text().replace("state.tau_J[", "state.tauJ[")
+    path.write_text(text)
+    with pytest.raises(ValueError, match=r"no column 'state.tau_J\[0\]' for tau"):
+        logs.read_csv(path, preset="franka")
+    with pytest.raises(
+        ValueError, match=r"column\(s\) \['effort_1', 'effort_2'\] for tau are missing"
+    ):
+        logs.read_csv(path, {"time": "time", "q": "state.q[{i}]", "tau": ["effort_1", "effort_2"]})
+    with pytest.raises(ValueError, match=r"unknown key\(s\) \['torque'\]"):
+        logs.read_csv(path, {"time": "time", "q": "state.q[{i}]", "torque": "x"})
+    lines = _franka_csv(tmp_path / "g.csv", log).read_text().splitlines()
+    lines[5] = ",".join(lines[5].split(",")[:-3])  # a truncated row
+    (tmp_path / "g.csv").write_text("\n".join(lines) + "\n")
+    with pytest.raises(
+        ValueError, match=r"g.csv: rows do not match the header's 87 columns.*Line #6"
+    ):
+        logs.read_csv(tmp_path / "g.csv", preset="franka")
+
+
+def test_kuka_fri_layout_with_derived_velocities(sim, tmp_path):
+    """FRI logs positions and torques only, on the controller's Unix clock (with jitter)."""
+    log = _clean_log(sim)
+    rng = np.random.default_rng(2)
+    stamps = 1.7e9 + log.t + rng.normal(0, 30e-6, log.samples)
+    sec = np.floor(stamps)
+    cols = ["timestampSec", "timestampNanoSec"]
+    cols += [f"measuredJointPosition[{i}]" for i in range(7)]
+    cols += [f"measuredTorque[{i}]" for i in range(7)]
+    body = np.concatenate(
+        [sec[:, None], np.round((stamps - sec) * 1e9)[:, None], log.q, log.tau], 1
+    )
+    path = tmp_path / "fri.csv"
+    np.savetxt(path, body, delimiter=",", header=",".join(cols), comments="", fmt="%.17g")
+    got = logs.read_csv(path, preset="kuka_fri", joints=sim.names)
+    assert got.qd is None and got.tau_ext_ref is None  # FRI has no velocities; no externalTorque
+    r = logs.resample(got)
+    assert r.report.jitter_std == pytest.approx(np.sqrt(2) * 30e-6, rel=0.1)
+    assert r.dt == pytest.approx(1e-3, rel=1e-3)
+    v = logs.with_velocities(r.log, "savgol", window=21, order=2)
+    truth = np.stack([np.interp(r.log.t - 1.7e9, sim.t, sim.run.qd[:, j]) for j in range(7)], 1)
+    err = np.abs(v.qd - truth)[20:-20]
+    # interpolating jittered stamps costs about sigma * |qdd| per sample; still 1e-2 rad/s
+    assert err.max() < 2e-2 and np.sqrt(np.mean(err**2)) < 3e-3
+
+
+def test_csv_mapping_from_toml(sim, tmp_path):
+    log = _clean_log(sim).select(slice(0, 100))
+    cols = ["stamp_us"] + [f"pos{i + 1}" for i in range(7)] + [f"eff{i + 1}" for i in range(7)]
+    body = np.concatenate([log.t[:, None] * 1e6, log.q, log.tau], axis=1)
+    path = tmp_path / "mine.csv"
+    np.savetxt(path, body, delimiter=";", header=";".join(cols), comments="", fmt="%.17g")
+    toml = tmp_path / "map.toml"
+    toml.write_text(
+        '[csv]\ntime = "stamp_us"\ntime_scale = 1e-6\nq = "pos{i}"\ntau = "eff{i}"\n'
+        'index_base = 1\ndelimiter = ";"\njoints = ' + str(list(sim.names)).replace("'", '"') + "\n"
+    )
+    got = logs.read_csv(path, toml)
+    np.testing.assert_allclose(got.t, log.t, atol=1e-12)
+    np.testing.assert_array_equal(got.tau, log.tau)
+    assert got.joints == tuple(sim.names)
+
+
+# --- rosbag2 --------------------------------------------------------------------------------
+@pytest.mark.parametrize("storage", ["sqlite3", "mcap"])
+def test_rosbag2_joint_states_any_order_topic_choice(sim, tmp_path, storage):
+    log = _clean_log(sim).select(slice(0, 200))
+    order = [6, 5, 4, 3, 2, 1, 0]
+    bag_log = logs.make_log(
+        log.t, np.c_[log.q[:, order], np.full(200, 0.04)], np.c_[log.qd[:, order], np.zeros(200)],
+        np.c_[log.tau[:, order], np.ones(200)], None,
+        [sim.names[i] for i in order] + ["finger_joint1"],
+    )  # fmt: skip
+    other = logs.make_log(log.t[::10], log.q[::10, :2], None, log.tau[::10, :2], None, ["x", "y"])
+    bag = logs.write_rosbag(
+        bag_log, tmp_path / "bag", storage=storage, extra_topics={"/gripper/joint_states": other}
+    )
+    suffix = {"sqlite3": ".db3", "mcap": ".mcap"}[storage]
+    assert any(p.suffix == suffix for p in bag.iterdir())
+    with pytest.raises(ValueError, match=r"2 sensor_msgs/msg/JointState topics.*/gripper"):
+        logs.read_rosbag(bag)
+    with pytest.raises(ValueError, match=r"no topic '/joint_state'; the bag's topics: "):
+        logs.read_rosbag(bag, "/joint_state")
+    got = logs.match_joints(logs.read_rosbag(bag, "/joint_states"), sim.names)
+    np.testing.assert_allclose(got.t, log.t, atol=1e-9)  # ns stamps
+    np.testing.assert_array_equal(got.q, log.q)
+    np.testing.assert_array_equal(got.qd, log.qd)
+    np.testing.assert_array_equal(got.tau, log.tau)
+    single = next(p for p in bag.iterdir() if p.suffix == suffix)  # the storage file alone
+    assert logs.read_log(single, topic="/gripper/joint_states").joints == ("x", "y")
+
+
+# --- friction and offsets -------------------------------------------------------------------
+def test_friction_model_is_simulates_friction_plus_offset(sim):
+    """to_simulation maps the model onto simulate's Friction + an injected joint torque: the
+    simulator's own record of them equals the model's torque at the true velocities."""
+    r = sim.run
+    np.testing.assert_allclose(
+        r.tau_friction + r.tau_joint, logs.friction_torque(sim.true, r.qd), atol=1e-12
+    )
+    with pytest.raises(ValueError, match="Stribeck"):
+        logs.to_simulation(sim.true._replace(stribeck=np.ones(7)), 10)
+
+
+def test_friction_identified_within_a_few_percent(sim, x64):
+    log = _clean_log(sim)
+    quiet = log.t < CONTACT[0] - 0.05
+    fit = logs.identify_friction(log, sim.arm, mask=quiet, window=20, v_c=0.02)
+    for k in ("viscous", "coulomb", "offset"):
+        true, got, se = (getattr(m, k) for m in (sim.true, fit.model, fit.stderr))
+        assert np.all(np.abs(got - true) <= 0.05 * np.abs(true)), (k, got, true)
+        assert np.all(np.abs(got - true) <= 4 * se), (k, (got - true) / se)  # honest errors
+        assert np.all(se < 0.02 * np.abs(true) + 0.01)
+    assert fit.windows == pytest.approx(quiet.sum() / 21, abs=2)
+    assert fit.table(sim.names).splitlines()[2].startswith(f"| {sim.names[0]} | 0.8")
+    # without the contact mask, the push biases the fit of the joints it loads
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", logs.LogWarning)  # it says its fit is poor: it is
+        biased = logs.identify_friction(log, sim.arm, window=20, v_c=0.02)
+    assert np.max(np.abs(biased.model.offset - sim.true.offset)) > 0.1
+
+
+def test_compensated_log_leaves_the_contact_to_the_observer(sim, x64):
+    log = _clean_log(sim)
+    quiet = log.t < CONTACT[0] - 0.05
+    fit = logs.identify_friction(log, sim.arm, mask=quiet, window=20, v_c=0.02)
+    gains = mo.FirstOrderGains(K=40.0)
+    raw = mo.observe(gains, logs.observer_inputs(log, sim.arm), 1e-3).tau_ext
+    clean = logs.compensate(log, fit.model)
+    est = mo.observe(gains, logs.observer_inputs(clean, sim.arm), 1e-3).tau_ext
+    # what is left is the push alone, seen through the FO's own first-order lag (eqs. 5-6)
+    K, dt = 40.0, 1e-3
+    seen = scipy.signal.lfilter([0.0, K * dt], [1.0, -(1 - K * dt)], sim.run.tau_wrench, axis=0)
+    settled = log.t > 0.3
+    err_raw = np.sqrt(np.mean((np.asarray(raw) - seen)[settled] ** 2))
+    err = np.sqrt(np.mean((np.asarray(est) - seen)[settled] ** 2))
+    assert err_raw > 0.5 and err < 0.05
+
+
+# --- injection and thresholds ---------------------------------------------------------------
+def test_injection_is_exact_for_the_first_order_observer(sim, x64):
+    """observer(tau - tau_inj) - observer(tau) is the FO's response to tau_inj alone:
+    r[k+1] = (1 - K dt) r[k] + K dt tau_inj[k] (the discrete FO, eqs. 5-6, at rest)."""
+    log = _clean_log(sim)
+    K, dt = 30.0, 1e-3
+    tau_inj, _ = logs.synthetic_contacts(log.t, 7, log.t > 0.2, contacts=1, bumps=3, seed=4)
+    tau_inj = tau_inj[0]
+    assert np.abs(tau_inj).max() > 1.0
+    gains = mo.FirstOrderGains(K=K)
+    base = mo.observe(gains, logs.observer_inputs(log, sim.arm), dt).tau_ext
+    hit = logs.inject(log, tau_inj)
+    moved = mo.observe(gains, logs.observer_inputs(hit, sim.arm), dt).tau_ext
+    response = scipy.signal.lfilter([0.0, K * dt], [1.0, -(1 - K * dt)], tau_inj, axis=0)
+    np.testing.assert_allclose(np.asarray(moved) - np.asarray(base), response, atol=1e-9)
+
+
+def test_thresholds_for_a_false_alarm_rate():
+    rng = np.random.default_rng(5)
+    est = rng.normal(0, [0.1, 0.5], (20000, 2))
+    mask = np.ones(20000, bool)
+    mask[:1000] = False
+    est[:1000] = 50.0  # outside the mask: ignored
+    thr = logs.thresholds_for_rate(est, mask, rate=1e-2)
+    fpr = [float(mo.metrics.false_positive_rate(est[:, j], thr[j], mask)) for j in range(2)]
+    assert all(1e-2 - 1 / 19000 <= f <= 1e-2 for f in fpr)
+    # Gaussian: the two-sided 1 % point is 2.576 sigma
+    np.testing.assert_allclose(thr, 2.576 * np.array([0.1, 0.5]), rtol=0.05)
+    np.testing.assert_allclose(
+        logs.thresholds_for_rate(est, mask, 0.0),
+        mo.metrics.calibrate_thresholds(jnp.asarray(est[None]), mask, margin=1.0),
+        rtol=1e-6,
+    )
+
+
+def test_tuning_batch_from_a_log_feeds_the_tuners_loss(sim, x64):
+    from momobs_jax.tuning.loss import evaluate
+
+    log = _clean_log(sim)
+    quiet = log.t < CONTACT[0] - 0.05
+    fit = logs.identify_friction(log, sim.arm, mask=quiet, window=20, v_c=0.02)
+    prob = logs.tuning_batch(log, sim.arm, quiet=quiet, friction=fit.model, contacts=3, seed=1)
+    b = prob.batch
+    assert b.inputs.tau.shape == (3, N_SAMPLES, 7) and b.tau_ext.shape == (3, N_SAMPLES, 7)
+    np.testing.assert_array_equal(np.asarray(b.tau_ext), prob.tau_inj)
+    assert np.all(prob.tau_inj[:, ~quiet] == 0)  # contacts only where the log is contact-free
+    onset = np.asarray(b.onset, bool)
+    active = np.any(prob.tau_inj != 0, axis=2)
+    assert onset.any() and np.all(active[onset] | (np.roll(active, -1, axis=1)[onset]))
+    assert not np.any(np.asarray(b.quiet, bool) & active)
+    fo = evaluate(mo.FirstOrderGains(K=jnp.full(7, 40.0)), b, prob.dt)
+    # the FO tracks the injected bumps (rising in >= 50 ms) with a lag of 1/K = 25 ms
+    assert max(fo["rmse"]) < 0.5 and max(fo["noise_std"]) < 0.05
+
+
+# --- momobs replay --------------------------------------------------------------------------
+def _replay_inputs(sim, tmp_path):
+    log = _clean_log(sim)
+    rng = np.random.default_rng(6)
+    # the robot's own estimate: the push plus its own noise; two lost packets (a 3 ms step)
+    log = log._replace(tau_ext_ref=log.tau_ext_ref + rng.normal(0, 0.05, log.q.shape))
+    log = log.select(np.r_[0:1200, 1202:N_SAMPLES])
+    return _franka_csv(tmp_path / "panda.csv", log)
+
+
+@pytest.mark.slow
+def test_replay_command_reports_the_contact(sim, tmp_path, x64):
+    from importlib import resources
+
+    from momobs_jax.apps.cli import main
+
+    csv = _replay_inputs(sim, tmp_path)
+    gains = resources.files("momobs_jax.studies") / "tuned" / "arm7_contact_impact.json"
+    out = tmp_path / "replay"
+    base = ["replay", str(csv), "--robot", "arm7", "--gains", str(gains), "--out", str(out)]
+    assert main(base + ["--quiet", "0:2.1"]) == 2  # no layout given: refused before compute
+    assert main(base + ["--preset", "franka", "--quiet", "0:2.1"]) == 2  # the gap: refused
+    rc = main(base + ["--preset", "franka", "--quiet", "0:2.1", "--gaps", "interpolate",
+                      "--friction", "identify"])  # fmt: skip
+    assert rc == 0
+    import json
+
+    rep = json.loads((out / "report.json").read_text())
+    assert {"estimates.png", "friction.png"} <= {p.name for p in out.iterdir()}
+    assert rep["timing"]["gaps"] == [[pytest.approx(1.199), pytest.approx(0.003)]]
+    (contact,) = rep["contacts"]  # one push, no false alarm; chattering crossings joined
+    assert CONTACT[0] < contact["start_s"] < CONTACT[0] + 0.15  # within 150 ms of its start
+    assert contact["end_s"] < CONTACT[1] + 0.1
+    big = np.argmax(np.abs(sim.run.tau_wrench).max(axis=0))
+    assert contact["first_joint"] == sim.names[big]  # isolation: the most loaded joint
+    loaded = np.abs(sim.run.tau_wrench).max(axis=0) > 2.0  # joints the push loads
+    corr = np.asarray(rep["comparison_with_log_estimate"]["correlation"])
+    assert loaded.sum() >= 2 and np.all(corr[loaded] > 0.8)
+    fric = logs.load_friction(out / "friction.json", 7)
+    np.testing.assert_allclose(fric.viscous, sim.true.viscous, rtol=0.1)
+    md = (out / "report.md").read_text()
+    assert "![estimates](estimates.png)" in md and "1 gap(s)" in md
+    assert "1 contact(s) detected" in md
