@@ -109,7 +109,9 @@ def test_c_equals_library_in_the_same_operation_order(runtime, synthetic, kind):
     tau, beta, p = (x[:500] for x in synthetic[:3])  # reaching, then 0.4 s of chattering
     c, _ = c_rollout(dep(ALL[kind]), tau, beta, p, runtime=runtime)
     ref, _ = op_by_op(ALL[kind], tau, beta, p)
-    assert np.max(np.abs(c - ref)) <= 1e-12  # chattering included (bit-identical here)
+    # bit-identical, chattering included: a change of operation order that moves one
+    # rounding shows here even where it flips no sign decision (1e-12 would hide it)
+    np.testing.assert_array_equal(c, ref)
 
 
 def test_c_fo_equals_jitted_library(runtime, synthetic):

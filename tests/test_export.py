@@ -48,6 +48,7 @@ def test_ros2_parameters_file(tuned):
         assert got == tuned[k]  # exact float round trip
         assert all(type(v) is float for v in got)  # double[] for ROS 2, no int mixed in
     assert params["detection"] == {"enabled": True, "thresholds": th, "threshold_source": "given"}
+    assert all(type(v) is float for v in params["detection"]["thresholds"])  # 3.0, not 3
     # no namespace: the node's absolute name is the top key
     doc = yaml.safe_load(to_ros2(TUNED, dt=1e-3))
     assert list(doc) == ["/momobs_observer"]
@@ -64,6 +65,7 @@ def test_small_numbers_stay_floats_in_yaml():
     g = mo.FirstOrderGains(np.array([1e-05, 3.0, 1.25e3]))
     doc = yaml.safe_load(to_ros2(g, dt=1e-4))
     assert doc["/momobs_observer"]["ros__parameters"]["gains"]["K"] == [1e-05, 3.0, 1250.0]
+    assert all(type(v) is float for v in doc["/momobs_observer"]["ros__parameters"]["gains"]["K"])
     assert doc["/momobs_observer"]["ros__parameters"]["dt"] == 1e-4
 
 

@@ -8,7 +8,8 @@ import math
 
 
 def real(x: float) -> str:
-    """``170.59`` -> ``"170.59"``, ``1e-05`` -> ``"1.0e-05"``, ``3`` -> ``"3.0"``."""
+    """``170.59`` -> ``"170.59"``, ``1e-05`` -> ``"1.0e-05"``, ``3`` -> ``"3.0"``
+    (PyYAML reads ``1e-05`` as a string: YAML 1.1 floats need the ``.``)."""
     x = float(x)
     if not math.isfinite(x):
         raise ValueError(f"cannot export a non-finite number ({x})")
@@ -18,9 +19,7 @@ def real(x: float) -> str:
         if "." not in mantissa:
             mantissa += ".0"
         s = f"{mantissa}e{exponent}"
-    elif "." not in s:
-        s += ".0"
-    return s
+    return s  # repr of a finite float always has a "." or an exponent
 
 
 def reals(xs, sep: str = ", ") -> str:
