@@ -51,8 +51,8 @@ fig, axes = plt.subplots(1, 3, figsize=(14, 4))
 grid = np.linspace(0.02, 6.0, 150)
 summary = {}
 for g, c in (("FO25", "tab:blue"), ("SOSML_set1", "tab:red")):
-    delay = np.array([np.median(sel(g, "impact", f"delay@{th:g}").min(axis=1)) for th in THRESHOLDS])
-    fp = np.array([np.mean(sel(g, "free", f"false_positive@{th:g}").max(axis=1) > 0) for th in THRESHOLDS])
+    delay = np.array([np.median(sel(g, "impact", mo.MetricKey("delay", th)).min(axis=1)) for th in THRESHOLDS])
+    fp = np.array([np.mean(sel(g, "free", mo.MetricKey("false_positive", th)).max(axis=1) > 0) for th in THRESHOLDS])
     fpr, tpr = mo.metrics.roc(sel(g, "free", "quiet_max").max(axis=1), sel(g, "impact", "event_max").max(axis=1), grid)
     axes[0].plot(THRESHOLDS, 1e3 * delay, "o-", color=c, label=g)
     axes[1].plot(THRESHOLDS, fp, "o-", color=c, label=g)

@@ -448,6 +448,20 @@ def test_gain_set_from_a_tune_file(tmp_path):
         with pytest.raises(StudyConfigError, match=message) as err:
             check_study_config(raw, "cfg.toml", base=folder)
         one_line(err)
+    # the same file, read as exporters read it: the gains and their metadata
+    gains, meta = mo.load_gains(folder / "gains.json", mo.point_mass(1.0))
+    assert type(gains) is mo.SOSMLGains and gains.S1.tolist() == [31.0]
+    assert meta["observer"] == "SOSML" and meta["discretization"] == "explicit"
+    assert meta["joints"] == 1 and "S1" not in meta
+    fo, _ = mo.load_gains(folder / "gains.json", observer="FO")
+    assert fo.K.tolist() == [115.0]
+    with pytest.raises(mo.GainsFileError, match=r"tuned for 1 joints, but the robot has 7") as e:
+        mo.load_gains(folder / "gains.json", 7)
+    one_line(e)
+    for name, message in cases.items():
+        with pytest.raises(mo.GainsFileError, match=message.replace("the study's robot",
+                                                                    "the robot")):  # fmt: skip
+            mo.load_gains(folder / name, 1)
 
 
 # concurrency
