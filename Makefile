@@ -8,6 +8,8 @@ export XLA_FLAGS ?= --xla_cpu_use_fusion_emitters=false
 # pytest workers for `make test` (pytest-xdist); `make test PYTEST_WORKERS=0` runs in-process.
 PYTEST_WORKERS ?= 2
 WHEEL_DIR := build/wheel-check
+# The docstrings' examples run with the suite (pytest's doctest collection over the package).
+DOCTESTS := --doctest-modules tests momobs_jax
 
 .PHONY: demo test test-fast lint typecheck venv constraints wheel-check bench notebooks clean
 
@@ -35,12 +37,12 @@ typecheck: $(BIN)/.installed
 # The tests keep JAX's compilation cache in ~/.cache/momobs-jax/jax (tests/conftest.py): a
 # CI runner that keeps that folder between runs compiles the MJX rollouts only once.
 test: lint typecheck
-	$(BIN)/python -m pytest -q -n $(PYTEST_WORKERS) --dist loadgroup --no-loadscope-reorder --durations=20
+	$(BIN)/python -m pytest -q -n $(PYTEST_WORKERS) --dist loadgroup --no-loadscope-reorder --durations=20 $(DOCTESTS)
 
 # The edit loop: every test not marked slow (the notebooks, the demo and CLI runs, the long
 # MJX rollouts and studies), in one process.
 test-fast: $(BIN)/.installed
-	$(BIN)/python -m pytest -q -m "not slow"
+	$(BIN)/python -m pytest -q -m "not slow" $(DOCTESTS)
 
 # Rewrites constraints.txt from what the venv has installed (after an upgrade that passes).
 constraints: $(BIN)/.installed

@@ -65,7 +65,19 @@ def masked_mean(x: Values, mask: Values, axis=None, empty=jnp.nan) -> Numbers:
 
 # --- accuracy -------------------------------------------------------------------------
 def rmse(estimate: Signal, truth: Signal, mask: Mask) -> Number:
-    """Root-mean-square error ``sqrt(mean((est - truth)^2))`` over the masked samples."""
+    """Root-mean-square error ``sqrt(mean((est - truth)^2))`` over the masked samples.
+
+    Example:
+      A sine estimated 1.0 too high for 0.5 s, then 0.1 too high: over the second half the
+      RMSE is the offset.
+
+      >>> import jax.numpy as jnp
+      >>> t = jnp.arange(1000) * 1e-3; truth = jnp.sin(2 * jnp.pi * t)
+      >>> estimate = truth + jnp.where(t < 0.5, 1.0, 0.1)
+      >>> late, all_ = t >= 0.5, t >= 0  # sqrt(0.5 * 1.0**2 + 0.5 * 0.1**2) = 0.7106
+      >>> round(float(rmse(estimate, truth, late)), 6), round(float(rmse(estimate, truth, all_)), 4)
+      (0.1, 0.7106)
+    """
     return jnp.sqrt(masked_mean((estimate - truth) ** 2, mask))
 
 
@@ -94,7 +106,14 @@ def lag(estimate: Signal, truth: Signal, dt: Scalar, max_lag: int) -> Number:
 
 # --- noise ----------------------------------------------------------------------------
 def noise_std(estimate: Signal, mask: Mask) -> Number:
-    """Standard deviation of the estimate in the masked (contact-free) samples."""
+    """Standard deviation of the estimate in the masked (contact-free) samples.
+
+    Example:
+      >>> import jax.numpy as jnp
+      >>> k = jnp.arange(1000); estimate = 3.0 + 0.5 * (-1.0) ** k  # 3 +- 0.5, alternating
+      >>> float(noise_std(estimate, k < 500))
+      0.5
+    """
     mean = masked_mean(estimate, mask)
     return jnp.sqrt(masked_mean((estimate - mean) ** 2, mask))
 

@@ -94,11 +94,26 @@ def observe(
       TypeError, ValueError: naming the argument to fix (shapes, lengths, values).
 
     Example:
+      A constant 2 N push on the paper's point mass (no gravity, no motor force): its
+      momentum is ``p_k = 2 dt k`` (explicit Euler). The first-order estimate follows eq.
+      (6)'s closed form ``2 (1 - (1 - K dt)^k)`` and settles on the push; the SOSML's mean
+      is the push too, chattering by about ``S1 dt = 0.08`` N in explicit Euler and not at
+      all in the implicit form (float32, the inputs' dtype).
+
       >>> import jax.numpy as jnp, momobs_jax as mo
-      >>> T = 1000; tau_e = jnp.ones((T, 1)); p = jnp.cumsum(tau_e, 0) * 1e-3 - 1e-3
-      >>> est = mo.observe(mo.FirstOrderGains(K=25.), mo.ObserverInput(0 * p, 0 * p, p), 1e-3)
-      >>> est.tau_ext.shape
-      (1000, 1)
+      >>> dt = 1e-3; p = 2.0 * dt * jnp.arange(2000.0)[:, None]  # (T, n) = (2000, 1)
+      >>> x = mo.ObserverInput(tau=0 * p, beta=0 * p, p=p)
+      >>> fo = mo.observe(mo.FirstOrderGains(K=25.0), x, dt).tau_ext
+      >>> fo.shape, round(float(fo[100, 0]), 4), round(2 * (1 - (1 - 25 * dt) ** 100), 4)
+      ((2000, 1), 1.841, 1.841)
+      >>> round(float(fo[-1, 0]), 3)
+      2.0
+      >>> for form in ("explicit", "implicit"):
+      ...     e = mo.observe(mo.PAPER_GAINS[1]["SOSML"], x, dt, discretization=form).tau_ext
+      ...     e = e[1000:]  # the last second
+      ...     print(f"{form}: mean {float(e.mean()):.2f} N, band {float(e.max() - e.min()):.2f} N")
+      explicit: mean 2.00 N, band 0.08 N
+      implicit: mean 2.00 N, band 0.00 N
     """
     spec = observer_spec(gains)
     _, n = check_inputs(inputs)

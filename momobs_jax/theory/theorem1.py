@@ -216,6 +216,13 @@ def theorem1(
       False
       >>> bool(mo.theorem1(mo.SOSMLGains(80., 10.0, 7e4, 80.), (0., 0., 0., 0.)).ok)
       True
+
+      The paper's set 1 sits just outside: at ``delta = 0``, ``p1 - p2 = (T1/2)(S1 - T1^2/4)``
+      must be > 0, i.e. ``T1 < 2 sqrt(S1) = 17.889``, and its ``T1 = 17.9``:
+
+      >>> m = mo.theorem1(mo.PAPER_GAINS[1]["SOSML"], (0.0, 0.0, 0.0, 0.0))
+      >>> bool(m.ok), round(float(m.p1_minus_p2), 2), round(17.9 / 2 * (80 - 17.9**2 / 4), 2)
+      (False, -0.92, -0.92)
     """
     _check_form(form)
     d = Delta(*(jnp.asarray(x) for x in as_delta(delta)))
