@@ -39,7 +39,6 @@ SOSM = mo.SOSMGains(np.linspace(60.0, 100.0, 7), np.linspace(15.0, 20.0, 7))
 SOSML = mo.SOSMLGains(np.linspace(60.0, 100.0, 7), np.linspace(15.0, 20.0, 7),
                       np.full(7, 1600.0), np.full(7, 80.0))  # fmt: skip
 ALL = {"FO": FO, "SOSM": SOSM, "SOSML": SOSML}
-pytestmark = pytest.mark.skipif(rt.find_compiler() is None, reason="no C compiler")  # noqa
 
 
 @pytest.fixture(scope="session")
@@ -180,17 +179,27 @@ def test_thresholds_and_friction(runtime, synthetic):
         c_rollout(dep(FO, friction=fr), tau, beta, p, None, runtime=runtime)
 
 
-def _init(runtime, **fields):
-    cfg = c_config(dep(SOSML), "float64", runtime)
+def _observer_struct(runtime):
+    """A ctypes mirror of ``momobs_d`` (header layout), checked against the library's size."""
+    M = runtime.max_joints
+    fields = [("cfg", runtime.config["float64"]), ("x", ctypes.c_double * M),
+              ("y", ctypes.c_double * M), ("ready", ctypes.c_int), ("started", ctypes.c_int),
+              ("error_joint", ctypes.c_int)]  # fmt: skip
+    cls = type("momobs_d", (ctypes.Structure,), {"_fields_": fields})
+    assert ctypes.sizeof(cls) == runtime.observer_size["float64"]
+    return cls()
+
+
+def _init(runtime, gains=SOSML, **fields):
+    cfg = c_config(dep(gains), "float64", runtime)
     for k, v in fields.items():
         if isinstance(v, tuple):  # (index, value) of an array field
             getattr(cfg, k)[v[0]] = v[1]
         else:
             setattr(cfg, k, v)
-    obs = (ctypes.c_double * (runtime.observer_size["float64"] // 8 + 1))()
+    obs = _observer_struct(runtime)
     status = runtime.lib.momobs_init_d(ctypes.addressof(obs), ctypes.addressof(cfg))
-    error_joint = None
-    return status, error_joint
+    return status, obs
 
 
 @pytest.mark.parametrize(
@@ -213,14 +222,16 @@ def _init(runtime, **fields):
     ],
 )
 def test_init_rejects_bad_config(runtime, fields, code):
-    assert _init(runtime, **fields)[0] == code
+    status, obs = _init(runtime, **fields)
+    assert status == code and obs.ready == (code == 0)
+    for value in fields.values():
+        if isinstance(value, tuple) and code in (-5, -6, -7):
+            assert obs.error_joint == value[0]  # the joint at fault
 
 
 def test_init_rejects_fo_gain_and_names_joint(runtime):
-    cfg = c_config(dep(FO), "float64", runtime)
-    cfg.K[4] = -25.0
-    obs = (ctypes.c_double * (runtime.observer_size["float64"] // 8 + 1))()
-    assert runtime.lib.momobs_init_d(ctypes.addressof(obs), ctypes.addressof(cfg)) == -5
+    status, obs = _init(runtime, FO, K=(4, -25.0))
+    assert status == -5 and obs.error_joint == 4 and not obs.ready
     assert rt.status_string(runtime, -5) == "every gain must be finite and > 0"
     # a step after a failed init is refused, not run on garbage
     buf = np.zeros(7)

@@ -6,7 +6,6 @@ is written."""
 
 import json
 import math
-import shutil
 import subprocess
 
 import numpy as np
@@ -132,7 +131,6 @@ struct Robot {
 """
 
 
-@pytest.mark.skipif(shutil.which("c++") is None, reason="no C++ compiler")  # noqa
 def test_franka_cpp_snippet_compiles_and_passes_the_arrays(tmp_path):
     """The snippet against a header declaring libfranka's real signature (argument order and
     types): it compiles, and the values it passes are the JSON's, in libfranka's order."""
