@@ -31,8 +31,9 @@ def _problem(dtype):
     fo = mo.FirstOrderGains(jnp.asarray(rng.uniform(10, 100, (B, N)), dtype))
     w = lambda m: jnp.asarray(m, dtype)  # noqa: E731
     truth = jnp.broadcast_to(jnp.asarray(tau_e, dtype), (S, T, N))
+    sosm = mo.SOSMGains(sosml.S1, sosml.T1)  # runs as the SOSML with S2 = T2 = 0 (registry)
     return dict(
-        sosml=sosml, fo=fo, inputs=inputs, truth=truth, t=t,
+        sosml=sosml, sosm=sosm, fo=fo, inputs=inputs, truth=truth, t=t,
         track=w(t > 0.3), quiet=w(t < 0.1), onset=w((t >= 0.1) & (t < 0.2)),
     )  # fmt: skip
 
@@ -42,7 +43,7 @@ def f32():
     return _problem(jnp.float32)
 
 
-CASES = ["sosml", "fo", "sosml_implicit"]
+CASES = ["sosml", "sosm", "fo", "sosml_implicit"]
 
 
 def _case(pb, which):
