@@ -41,13 +41,12 @@ os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.2")
 # fails the call with a jaxtyping.TypeCheckError naming the argument and its dimensions.
 # Arguments annotated Validated[...] are left to the function's own check (its one-line
 # message is the one users see); PEP 484's numeric tower is on (an int passes for a float).
-# Scope: the packages below (the rest of the package is not yet clean under it).
-TYPECHECKED = (
-    "momobs_jax.observers",
-    "momobs_jax.theory",
-    "momobs_jax.metrics",
-    "momobs_jax._checks",
-)
+# Scope: the packages below (the rest of the package is not yet clean under it), or the
+# comma-separated module prefixes in MOMOBS_TYPECHECK_SCOPE (e.g. "momobs_jax" for all of it).
+TYPECHECKED = os.environ.get(
+    "MOMOBS_TYPECHECK_SCOPE",
+    "momobs_jax.observers,momobs_jax.theory,momobs_jax.metrics,momobs_jax._checks",
+).split(",")
 
 
 def typechecked(fn):
@@ -69,7 +68,7 @@ import beartype  # noqa: E402
 from jaxtyping import install_import_hook  # noqa: E402
 
 _beartype = beartype.beartype(conf=beartype.BeartypeConf(is_pep484_tower=True))
-install_import_hook(list(TYPECHECKED), "conftest.typechecked")
+install_import_hook(TYPECHECKED, "conftest.typechecked")
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
