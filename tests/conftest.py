@@ -59,9 +59,10 @@ def typechecked(fn):
 
 
 def _validated(hint) -> bool:
-    from momobs_jax._types import VALIDATED
-
-    return typing.get_origin(hint) is typing.Annotated and VALIDATED in hint.__metadata__
+    # by name: momobs_jax._types may be mid-import (itself under the hook) when this runs
+    marks = hint.__metadata__ if typing.get_origin(hint) is typing.Annotated else ()
+    return any(f"{type(m).__module__}.{type(m).__name__}" == "momobs_jax._types._Validated"
+               for m in marks)  # fmt: skip
 
 
 import beartype  # noqa: E402
