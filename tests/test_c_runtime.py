@@ -264,6 +264,14 @@ def test_online_observer_c_equals_numpy(runtime, synthetic):
             np.testing.assert_array_equal(ea, roll)
             a.reset()
             assert np.array_equal(a.step_terms(tau[0], beta[0], p[0], qd=qd[0]).tau_ext, ea[0])
+            for obs in (a, b):  # the in-place path: write the inputs, step, read the outputs
+                obs.reset()
+                got = []
+                for k in range(400):
+                    for buf, v in zip(obs.inputs, (tau, beta, p, qd), strict=True):
+                        buf[:] = v[k]
+                    got.append(obs.step_inputs().tau_ext.copy())
+                np.testing.assert_array_equal(got, ea)
 
 
 def test_cache_is_reused_and_rebuilt_when_tampered(tmp_path):

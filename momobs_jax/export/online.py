@@ -161,11 +161,35 @@ class OnlineObserver:
         self._views = tuple(self._buf[k] for k in ("tau", "beta", "p", "qd", "out"))
         return "c"
 
+    @property
+    def inputs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The ``(n,)`` input buffers ``(tau, beta, p, qd)`` that :meth:`step_inputs` reads:
+        write a sample into them in place (``obs.inputs[0][:] = tau``), then step."""
+        if self.backend == "c":
+            return self._views[0], self._views[1], self._views[2], self._views[3]
+        return self._np_in
+
+    def step_inputs(self, dt=None) -> OnlineEstimate:
+        """One sample from :attr:`inputs`, without copying anything: the fastest call from
+        Python. The estimate's arrays are the observer's own output buffers, overwritten by
+        the next step (copy them to keep them)."""
+        if dt is None:
+            dt = self.deployment.dt
+        if self.backend == "c":
+            status = self._c_bound_step(self._bound_ref, dt)
+            if status < 0:
+                raise ExportError(f"C runtime step: {_rt.status_string(self._runtime, status)}")
+            return OnlineEstimate(self._views[4], self._flags)
+        tau, beta, p, qd = self._np_in
+        return self._numpy_step(tau, beta, p, qd if self.deployment.friction else None, dt)
+
     def reset(self) -> None:
         """Forget the state: the next sample is sample 0 again."""
         if self.backend == "c":
             self._c_reset(self._ptr["obs"])
         self._started = False
+        if not hasattr(self, "_np_in"):
+            self._np_in = tuple(np.zeros(self.n, self.dtype) for _ in range(4))
         self._x = np.zeros(self.n, self.dtype)
         self._y = np.zeros(self.n, self.dtype)
 
