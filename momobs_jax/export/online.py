@@ -189,7 +189,8 @@ class OnlineObserver:
             self._c_reset(self._ptr["obs"])
         self._started = False
         if not hasattr(self, "_np_in"):
-            self._np_in = tuple(np.zeros(self.n, self.dtype) for _ in range(4))
+            z = [np.zeros(self.n, self.dtype) for _ in range(4)]
+            self._np_in = (z[0], z[1], z[2], z[3])
         self._x = np.zeros(self.n, self.dtype)
         self._y = np.zeros(self.n, self.dtype)
 
