@@ -117,13 +117,15 @@ def test_timing_report_finds_jitter_gaps_repeats_and_backwards_steps():
     back = t.copy()
     back[50] = back[48]
     assert logs.timing_report(back).backwards == 1
+    assert logs.timing_report(back).duplicates == 1  # the one at row 100, not the step back
 
 
 def test_resample_interpolates_linearly_and_refuses_gaps():
     rng = np.random.default_rng(1)
     t = np.arange(1000) * 1e-3 + rng.uniform(-2e-4, 2e-4, 1000)
-    t = np.insert(t, 10, t[10])  # repeated stamp: dropped
     q = np.stack([3 * t + 1, -t], axis=1)  # linear in time: interpolation is exact
+    # a repeated stamp whose row differs (a logger writing a newer state late): dropped
+    t, q = np.insert(t, 11, t[10]), np.insert(q, 11, q[10] + 5.0, axis=0)
     log = logs.make_log(t, q, q * 0 + [3.0, -1.0], 2 * q, None, ["a", "b"], "jittery")
     r = logs.resample(log, 1e-3)
     np.testing.assert_allclose(np.diff(r.log.t), 1e-3, atol=1e-12)
@@ -452,6 +454,8 @@ def test_replay_command_reports_the_contact(sim, tmp_path, x64):
     assert contact["end_s"] < CONTACT[1] + 0.1
     big = np.argmax(np.abs(sim.run.tau_wrench).max(axis=0))
     assert contact["first_joint"] == sim.names[big]  # isolation: the most loaded joint
+    joints = [e["joint"] for e in rep["detections"]]
+    assert len(joints) == len(set(joints)) >= 4  # each joint's crossings joined into one
     loaded = np.abs(sim.run.tau_wrench).max(axis=0) > 2.0  # joints the push loads
     corr = np.asarray(rep["comparison_with_log_estimate"]["correlation"])
     assert loaded.sum() >= 2 and np.all(corr[loaded] > 0.8)
@@ -460,3 +464,50 @@ def test_replay_command_reports_the_contact(sim, tmp_path, x64):
     md = (out / "report.md").read_text()
     assert "![estimates](estimates.png)" in md and "1 gap(s)" in md
     assert "1 contact(s) detected" in md
+
+
+# --- identification algebra on an exact plant -----------------------------------------------
+def _point_mass_log(robot, model, qd, dt, noise=0.0, rng=None):
+    """A point mass (p = m qd, beta = 0) whose logged force makes explicit Euler exact:
+    m (qd[k+1] - qd[k]) / dt = tau[k] + f(qd[k]); velocity noise added after."""
+    m = float(robot.mj_model.body_mass[-1])
+    tau = m * np.diff(qd, axis=0) / dt - logs.friction_torque(model, qd[:-1])
+    T = tau.shape[0]
+    q = np.cumsum(qd[:T], axis=0) * dt
+    meas = qd[:T] + (0 if rng is None else rng.normal(0, noise, (T, 1)))
+    return logs.make_log(np.arange(T) * dt, q, meas, tau, None, robot.joint_names)
+
+
+def test_identification_is_exact_on_an_euler_plant_with_stribeck(x64):
+    robot = mo.point_mass(2.0)
+    dt = 1e-3
+    t = np.arange(4001) * dt
+    qd = (0.3 * np.sin(2 * np.pi * 0.7 * t) + 0.05 * np.sin(2 * np.pi * 3.1 * t))[:, None]
+    true = logs.FrictionModel(
+        np.array([0.7]), np.array([1.1]), np.array([-0.4]), np.array([0.5]), v_c=0.01, v_s=0.05
+    )
+    fit = logs.identify_friction(
+        _point_mass_log(robot, true, qd, dt), robot, window=10, v_c=0.01, stribeck=True, v_s=0.05
+    )
+    for k in ("viscous", "coulomb", "offset", "stribeck"):
+        np.testing.assert_allclose(getattr(fit.model, k), getattr(true, k), atol=1e-8)
+    assert fit.r2[0] == pytest.approx(1.0, abs=1e-12)
+
+
+def test_friction_standard_errors_are_calibrated(x64):
+    """Over 200 noise seeds, (estimate - truth) / stderr has unit spread for each parameter."""
+    robot = mo.point_mass(1.0)
+    dt = 1e-3
+    t = np.arange(2001) * dt
+    qd = (0.4 * np.sin(2 * np.pi * 1.3 * t))[:, None]
+    true = logs.FrictionModel(np.array([0.5]), np.array([0.8]), np.array([0.2]), np.zeros(1))
+    rng = np.random.default_rng(7)
+    z = []
+    for _ in range(200):
+        log = _point_mass_log(robot, true, qd, dt, noise=2e-3, rng=rng)
+        fit = logs.identify_friction(log, robot, window=10)
+        z.append([(getattr(fit.model, k) - getattr(true, k))[0] / getattr(fit.stderr, k)[0]
+                  for k in ("viscous", "coulomb", "offset")])  # fmt: skip
+    z = np.asarray(z)
+    assert np.all(np.abs(z.mean(axis=0)) < 0.3)
+    assert np.all((0.8 < z.std(axis=0)) & (z.std(axis=0) < 1.25)), z.std(axis=0)
