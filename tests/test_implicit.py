@@ -190,9 +190,9 @@ def test_study_runs_implicit_gain_sets_beside_explicit_ones(tmp_path):
 def test_tuning_the_implicit_observer():
     """The tuner runs the implicit form end to end (no smoothing needed): feasible gains, an
     exact loss never worse than its starts; configs name the form, the FO has none."""
+    from momobs_jax.tuning import tune
     from momobs_jax.tuning.config import ConfigError, validate
     from momobs_jax.tuning.problems import point_mass_problem
-    from tuning import tune
 
     problem = point_mass_problem(seeds=2, scenarios=2, lipschitz=10.0, duration=1.5)
     starts = [mo.min_feasible_gains(problem.delta, s) for s in (1.05, 1.5)]
@@ -201,7 +201,7 @@ def test_tuning_the_implicit_observer():
     assert bool(np.all(res.margins.ok))
     assert res.metrics_after["loss"] <= min(res.start_losses) + 1e-12
     cfg = validate({"problem": {"robot": "point_mass"}, "observer": {"discretization": "implicit"}})
-    assert cfg["observer"]["discretization"] == "implicit"
+    assert cfg.observer.discretization == "implicit"
     with pytest.raises(ConfigError, match=r"discretization must be one of"):
         validate({"problem": {"robot": "point_mass"}, "observer": {"discretization": "bdf"}})
     with pytest.raises(ConfigError, match=r"SOSM and SOSML only"):
