@@ -48,6 +48,11 @@ def test_demo_writes_png_json_and_report(tmp_path):
     from momobs_jax.apps.cli import main
 
     assert main(["demo", "--out", str(tmp_path), "--seeds", "4", "--quiet"]) == 0
+    check_demo_outputs(tmp_path)
+
+
+def check_demo_outputs(tmp_path):
+    """What `momobs demo --seeds 4` must have written to ``tmp_path``."""
     report = json.loads((tmp_path / "report.json").read_text())
     assert set(report["observers"]) == {"FO25", "SOSML_set1", "SOSML_tuned"}
     assert report["seeds"] == 4
@@ -66,7 +71,7 @@ def test_demo_writes_png_json_and_report(tmp_path):
     c = report["contact"]
     assert c["press_start_s"] <= c["contact_start_s"] <= c["press_ramp_end_s"]
     assert c["contact_gaps"] == 0 and c["contact_sign_flips"] == 0, c
-    assert f"in contact from {c['contact_start_s']:.3f} s" in md
+    assert f"the contact from {c['contact_start_s']:.3f} s on" in md
     # the report opens with its conclusion, and the numbers it quotes are the table's
     assert md.split("\n\n")[2].startswith("**Conclusion.** ")
     conclusion = report["conclusion"]
@@ -83,11 +88,10 @@ def test_demo_writes_png_json_and_report(tmp_path):
         assert f"{name} {rows[name][5]} N·m" in text or f"RMSE {rows[name][5]} N·m" in text
         assert f"({rows[name][0]} N·m)" in text or f"{name} {rows[name][0]} N·m" in text
     first = conclusion["first_to_detect"]
-    if first is not None:
-        delays = {
-            n: float(r[3]) for n, r in rows.items() if n in report["observers"] and r[3] != "-"
-        }
-        assert first == min(delays, key=delays.get) and f"median delay {rows[first][3]} ms" in text
+    if first is not None:  # detected in the most runs, then the shortest median delay
+        names = [n for n in report["observers"] if rows[n][3] != "-"]
+        best = min(names, key=lambda n: (-float(rows[n][2]), float(rows[n][3])))
+        assert first == best and f"median delay {rows[first][3]} ms" in text
     png = tmp_path / "step_response.png"
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     summary = json.loads((tmp_path / "step_response.json").read_text())
@@ -105,3 +109,21 @@ def test_demo_writes_png_json_and_report(tmp_path):
         assert m["convergence_time_1pct_s"] is not None, name
     # the finite-time observers settle within a chattering band of a few S1 dt
     assert obs["set1/SOSML"]["chattering_peak_to_peak_N"] < 3 * 80.0 * 1e-3
+
+
+@pytest.mark.slow
+def test_demo_on_another_robot_is_configured_for_it(capsys):
+    """``momobs demo --robot PATH``: the demo study on the URDF arm3, its scenarios on arm3's
+    bodies (the impact on the last body, the press on the deepest one with geometry), the
+    gain set tuned for arm7's 7 joints left out with a note; a missing file is one line."""
+    from momobs_jax.apps.cli import demo_config, main
+
+    cfg = demo_config(str(ROOT / "tests" / "data" / "arm3.urdf"))
+    assert cfg.gain_names == ["FO25", "SOSML_set1"]
+    assert "SOSML_tuned was tuned for another robot" in capsys.readouterr().out
+    by_name = {sc.name: sc for sc in cfg.scenarios}
+    assert by_name["impact"].body == "l3" and by_name["impact_contact"].body == "l2"
+    assert demo_config().gain_names == ["FO25", "SOSML_set1", "SOSML_tuned"]
+    assert main(["demo", "--robot", "nowhere.xml", "--out", "/tmp/momobs_never"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "robot = " in err[0] and "no such model file" in err[0], err

@@ -316,9 +316,10 @@ def test_robot_files_and_generic_scenarios(tmp_path):
         assert "\n" not in str(err.value)
 
 
+@pytest.mark.slow
 def test_press_on_the_point_mass_matches_its_static_balance(tmp_path):
     """The contact scenario on the point mass, pressing along its slide (+x): the sphere is
-    placed 1 mm from the mass at the reference pose (closed form: centre at 0.05 + 0.001 +
+    placed 10 µm from the mass at the reference pose (closed form: centre at 0.05 + GAP +
     radius), the ground truth is one continuous contact (no gap, no sign change) once it
     begins, and once the force ramp has settled it balances the controller's push exactly
     (static: tau_contact = -(F - Kp (q - q0)), Kp the default controller's)."""

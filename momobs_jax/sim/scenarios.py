@@ -10,7 +10,7 @@ A scenario is a ``[[scenarios]]`` table (checked into a :class:`ScenarioConfig`)
 - ``impact``: a padded impact, a half-sine force of ``peak`` N for ``duration`` s at ``t0``
   along ``direction`` on ``body`` (or at ``site``; default: the last body of the kinematic
   chain that is not a finger, :func:`default_body`);
-- ``contact``: a press on a sphere (``radius`` m), placed at the reference pose 1 mm from
+- ``contact``: a press on a sphere (``radius`` m), placed at the reference pose 10 µm from
   the robot along ``press_direction`` from ``body`` (or ``site``): from ``t0`` the
   controller pushes the body along that direction with a force that ramps smoothly to
   ``force`` N in ``ramp`` s (a reference offset ``Kp^-1 J^T F``) and holds it, a sustained
@@ -72,8 +72,8 @@ TYPES: dict[str, dict] = {
     "impact_contact": {**_IMPACT, "contact_t0": 0.7, **_PRESS},
 }
 COMMON = {"name", "type", "noise_power"}
-#: gap between the sphere and the robot at the reference pose (m)
-GAP = 1e-3
+#: gap between the sphere and the robot at the reference pose (m): touching, not pressed
+GAP = 1e-5
 
 
 @dataclasses.dataclass(frozen=True)

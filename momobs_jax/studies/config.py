@@ -98,6 +98,10 @@ class StudyConfig(Keyed):
     def keys(self) -> list[str]:
         return ["study", "scenarios", "gains", "gain_files", "discretization"]
 
+    def as_dict(self) -> dict:
+        """The config as JSON (what the study's manifest records)."""
+        return jsonable_config(self)
+
     @property
     def gains(self):
         """``{name: gains}`` (read-only), in the config's order."""
