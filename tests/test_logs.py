@@ -511,3 +511,42 @@ def test_friction_standard_errors_are_calibrated(x64):
     z = np.asarray(z)
     assert np.all(np.abs(z.mean(axis=0)) < 0.3)
     assert np.all((0.8 < z.std(axis=0)) & (z.std(axis=0) < 1.25)), z.std(axis=0)
+
+
+def test_replay_refuses_bad_input_before_compute(sim, tmp_path, capsys):
+    from importlib import resources
+
+    from momobs_jax.apps.cli import main
+
+    gains = str(resources.files("momobs_jax.studies") / "tuned" / "arm7_contact_impact.json")
+    log = _clean_log(sim).select(slice(0, 300))
+    bag = logs.write_rosbag(log, tmp_path / "bag", topic="/franka/joint_states")
+    base = ["--robot", "arm7", "--gains", gains, "--out", str(tmp_path / "o")]
+    assert main(["replay", str(bag), "--topic", "/joint_states", *base]) == 2
+    assert "no topic '/joint_states'; the bag's topics: /franka/joint_states" in (
+        capsys.readouterr().err
+    )
+    csv = _franka_csv(tmp_path / "p.csv", log)
+    assert main(["replay", str(csv), *base]) == 2  # a CSV needs a layout
+    assert "needs 'time'" in capsys.readouterr().err
+    assert main(["replay", str(csv), "--preset", "franka", "--quiet", "2-3", *base]) == 2
+    assert "--quiet: '2-3' is not START:END" in capsys.readouterr().err
+    assert main(["replay", str(csv), "--preset", "franka", "--observer", "SOSM", *base]) == 2
+    assert "holds ['SOSML', 'FO'] gains, not SOSM" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_gains_tuned_on_a_log_with_injected_contacts(sim, x64):
+    """The tuner's own optimiser on a LogProblem: after 40 steps the first-order gain has a
+    lower exact loss on the log's noise and injected bumps than where it started (too slow)."""
+    from momobs_jax.tuning.optimize import tune
+
+    log = _clean_log(sim)
+    quiet = log.t < CONTACT[0] - 0.05
+    fit = logs.identify_friction(log, sim.arm, mask=quiet, window=20, v_c=0.02)
+    prob = logs.tuning_batch(log, sim.arm, quiet=quiet, friction=fit.model, contacts=2, seed=2)
+    start = mo.FirstOrderGains(K=jnp.full(7, 5.0))  # too slow for 50-300 ms bumps
+    res = tune([start], prob.batch, prob.dt, prob.delta, steps=40, patience=40, progress=False)
+    assert res.metrics_after["loss"] < 0.85 * res.metrics_before["loss"]
+    hit = np.any(prob.tau_inj != 0, axis=(0, 1))  # joints with injected contacts
+    assert np.all(np.asarray(res.gains.K)[hit] > 5.5)
