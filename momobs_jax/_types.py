@@ -7,7 +7,7 @@ outside modules with ``from __future__ import annotations``, where the dimension
 would read as forward references.
 """
 
-from typing import Annotated, TypeVar
+from typing import TYPE_CHECKING, Annotated, TypeAlias, TypeVar
 
 from jaxtyping import Array, ArrayLike, Float, Int, Shaped
 
@@ -30,17 +30,28 @@ JointVector = Float[Array, "n"]
 JointMatrix = Float[Array, "n n"]
 Series = Float[Array, "T n"]
 
-# metrics: one joint's (T,) series (an estimate, a truth, sample times), a (T,) mask
-Signal = Float[ArrayLike, "T"]
-Mask = Shaped[ArrayLike, "T"]  # bool or 0/1
-RunMask = Shaped[ArrayLike, "R T"]
-Runs = Float[ArrayLike, "R T n"]
-RunPeaks = Float[ArrayLike, "R"]
-Thresholds = Float[ArrayLike, "K"]
 Number = Float[Array, ""]
 Numbers = Float[Array, "..."]
 Index = Int[Array, ""]
-Values = Shaped[ArrayLike, "..."]  # any shape, any dtype (sums, counts, masks that broadcast)
+if TYPE_CHECKING:
+    # for mypy, jax arrays: the ArrayLike union (Python bools, complex...) has no common
+    # arithmetic; at run time numpy arrays and Python numbers pass as well
+    Signal: TypeAlias = Array
+    Mask: TypeAlias = Array
+    RunMask: TypeAlias = Array
+    Runs: TypeAlias = Array
+    RunPeaks: TypeAlias = Array
+    Thresholds: TypeAlias = Array
+    Values: TypeAlias = Array
+else:
+    # metrics: one joint's (T,) series (an estimate, a truth, sample times), a (T,) mask
+    Signal = Float[ArrayLike, "T"]
+    Mask = Shaped[ArrayLike, "T"]  # bool or 0/1
+    RunMask = Shaped[ArrayLike, "R T"]
+    Runs = Float[ArrayLike, "R T n"]
+    RunPeaks = Float[ArrayLike, "R"]
+    Thresholds = Float[ArrayLike, "K"]
+    Values = Shaped[ArrayLike, "..."]  # any shape and dtype (sums, counts, masks that broadcast)
 
 __all__ = [
     "Array",
