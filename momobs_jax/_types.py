@@ -9,6 +9,7 @@ would read as forward references.
 
 from typing import TYPE_CHECKING, Annotated, TypeAlias, TypeVar
 
+import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Int, Shaped
 
 _T = TypeVar("_T")
@@ -36,13 +37,13 @@ Index = Int[Array, ""]
 if TYPE_CHECKING:
     # for mypy, jax arrays: the ArrayLike union (Python bools, complex...) has no common
     # arithmetic; at run time numpy arrays and Python numbers pass as well
-    Signal: TypeAlias = Array
-    Mask: TypeAlias = Array
-    RunMask: TypeAlias = Array
-    Runs: TypeAlias = Array
-    RunPeaks: TypeAlias = Array
-    Thresholds: TypeAlias = Array
-    Values: TypeAlias = Array
+    Signal: TypeAlias = Array | np.ndarray
+    Mask: TypeAlias = Array | np.ndarray
+    RunMask: TypeAlias = Array | np.ndarray
+    Runs: TypeAlias = Array | np.ndarray
+    RunPeaks: TypeAlias = Array | np.ndarray
+    Thresholds: TypeAlias = Array | np.ndarray
+    Values: TypeAlias = Array | np.ndarray
 else:
     # metrics: one joint's (T,) series (an estimate, a truth, sample times), a (T,) mask
     Signal = Float[ArrayLike, "T"]

@@ -45,7 +45,7 @@ def mean_of(total: Values, count: Values, empty=jnp.nan) -> Numbers:
       >>> float(mean_of(6.0, 4.0)), float(mean_of(0.0, 0.0)), float(mean_of(0.0, 0.0, None))
       (1.5, nan, 0.0)
     """
-    mean = total / jnp.maximum(count, 1)
+    mean = jnp.asarray(total) / jnp.maximum(count, 1)
     return mean if empty is None else jnp.where(count > 0, mean, empty)
 
 
