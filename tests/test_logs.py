@@ -221,6 +221,11 @@ def test_franka_preset_reads_logtocsv_files(sim, tmp_path):
         for k in ("q", "qd", "tau", "tau_ext_ref"):
             np.testing.assert_array_equal(getattr(got, k), getattr(log, k))
         assert got.joints == tuple(sim.names)
+    flipped = logs.read_csv(path, {"preset": "franka", "tau_ext_ref_sign": -1.0})
+    np.testing.assert_array_equal(flipped.tau_ext_ref, -log.tau_ext_ref)
+    assert flipped.joints == tuple(f"#{i}" for i in range(7))  # the file names no joints
+    with pytest.raises(ValueError, match=r"7 joint columns carry no names \(#0..#6\)"):
+        logs.match_joints(flipped, sim.names)
 
 
 def test_missing_columns_and_bad_rows_are_named(sim, tmp_path):

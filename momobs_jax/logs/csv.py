@@ -169,7 +169,7 @@ def read_csv(
       mapping: a dict or a TOML file (see the module doc), or None with ``preset``.
       preset: ``"franka"`` or ``"kuka_fri"`` (:data:`PRESETS`); keys in ``mapping`` win.
       joints: the joints' names in column order (e.g. a robot's ``joint_names``); wins over
-        the mapping's ``joints``; default ``joint0..``.
+        the mapping's ``joints``; default: unnamed (``#0..``, which ``match_joints`` refuses).
       nan: ``"refuse"`` or ``"skip"`` rows with NaN/empty cells (see
         :func:`momobs_jax.logs.make_log`).
 

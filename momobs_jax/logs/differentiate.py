@@ -103,7 +103,8 @@ def first_order_lag(cutoff: float, dt: float) -> float:
 
 def first_order(q, dt: float, cutoff: float = 50.0) -> np.ndarray:
     """``(T, n)`` causal velocities: backward difference, first-order low pass at ``cutoff``
-    Hz, started at the first difference (no start-up transient on a ramp)."""
+    Hz, started at the first difference (no start-up transient on a ramp). The recursion runs
+    as a ``lax.scan`` in JAX's default float (float32 unless float64 is enabled)."""
     q = _check(q, dt, "first_order")
     a = first_order_coefficient(cutoff, dt)
     raw = np.diff(q, axis=0) / dt

@@ -74,7 +74,8 @@ def make_log(t, q, qd, tau, tau_ext_ref=None, joints=None, source="", *, nan="re
 
     Args:
       t: ``(T,)`` seconds; q, tau: ``(T, n)``; qd, tau_ext_ref: ``(T, n)`` or ``None``.
-      joints: ``n`` names (default ``joint0 .. joint{n-1}``).
+      joints: ``n`` names (default the positional labels ``#0 .. #{n-1}``, which
+        :func:`match_joints` refuses to guess from).
       source: a label.
       nan: ``"refuse"`` (default) raises on rows with NaN/inf, saying how many and where;
         ``"skip"`` drops those rows (a warning says how many).
@@ -107,7 +108,9 @@ def make_log(t, q, qd, tau, tau_ext_ref=None, joints=None, source="", *, nan="re
     for name, a in arrays.items():
         if a is not None and a.shape[1] != n:
             raise ValueError(f"{name} has {a.shape[1]} joints but q has {n}")
-    names = tuple(f"joint{i}" for i in range(n)) if joints is None else tuple(map(str, joints))
+    # unnamed columns get positional labels no robot joint is called, so that matching them
+    # by name fails loudly instead of shifting columns onto look-alike names
+    names = tuple(f"#{i}" for i in range(n)) if joints is None else tuple(map(str, joints))
     if len(names) != n:
         raise ValueError(f"joints has {len(names)} names but the signals have {n} columns")
     if len(set(names)) != n:
@@ -208,6 +211,12 @@ def match_joints(log: JointLog, robot_joints, *, source: str | None = None) -> J
     """
     robot_joints = tuple(robot_joints)
     missing = [j for j in robot_joints if j not in log.joints]
+    if missing and all(j.startswith("#") for j in log.joints):
+        raise ValueError(
+            f"{source or log.source or 'log'}: the log's {log.n} joint columns carry no names "
+            f"({log.joints[0]}..{log.joints[-1]}); give them in column order (joints=[...] or "
+            f"'joints' in the CSV mapping), e.g. the robot's {list(robot_joints)}"
+        )
     if missing:
         unknown = [j for j in log.joints if j not in robot_joints]
         raise ValueError(
