@@ -31,6 +31,12 @@ from momobs_jax.observers.rollout import (
 )
 from momobs_jax.observers.stats import Stats, observe_stats, stats_metrics
 from momobs_jax.robots.bundled import point_mass
+from momobs_jax.robots.edit import (
+    with_contact_geometry,
+    with_friction_loss,
+    with_options,
+    with_torque_control,
+)
 from momobs_jax.robots.estimation import RobotEstimate, acceleration, estimate, wrench
 from momobs_jax.robots.load import load_robot
 from momobs_jax.robots.perturb import perturb_inertia
@@ -42,11 +48,13 @@ from momobs_jax.sim.simulate import (
     Controller,
     Disturbance,
     Friction,
+    GroundTruth,
     Noise,
     Reference,
     Trajectory,
     default_controller,
     hold_reference,
+    loop_radius,
     no_disturbance,
     simulate,
     sinusoid_reference,
@@ -127,6 +135,12 @@ __all__ = [
     "smooth_move_reference",
     "step_response",
     "with_obstacle",
+    "with_contact_geometry",
+    "with_friction_loss",
+    "with_options",
+    "with_torque_control",
+    "GroundTruth",
+    "loop_radius",
     "wrench",
     "PAPER_GAINS",
     "SLIDING_MODE",

@@ -32,6 +32,7 @@ def point_mass(mass: float = 1.0, dt: float = 1e-3) -> Robot:
     check_positive("mass", mass)
     check_positive("dt", dt)
     xml = _POINT_MASS.format(mass=float(mass), dt=float(dt))
+    spec = mujoco.MjSpec.from_string(xml)
     return Robot.from_mj_model(
-        mujoco.MjModel.from_xml_string(xml), name=f"point_mass({mass:g} kg)", source=xml
+        spec.compile(), name=f"point_mass({mass:g} kg)", source=xml, spec=spec
     )

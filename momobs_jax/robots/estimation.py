@@ -2,14 +2,18 @@
 
 from __future__ import annotations
 
+from functools import partial
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 
-from momobs_jax.observers.gains import Gains
+from momobs_jax._checks import check_positive
+from momobs_jax.observers.gains import Gains, check_gains
+from momobs_jax.observers.nonlinearities import check_eps
 from momobs_jax.observers.rollout import observe
 from momobs_jax.robots.robot import Robot
+from momobs_jax.theory.stability import warn_unstable
 
 
 class RobotEstimate(NamedTuple):
@@ -42,6 +46,9 @@ def acceleration(robot: Robot, q, qd, p_hat_dot):
 def estimate(robot: Robot, gains: Gains, q, qd, tau, dt, *, smoothing=None) -> RobotEstimate:
     """Turn measurements into estimates: ``tau^_e`` from any observer and ``qdd^`` (eq. 9).
 
+    Compiled once per robot, gain type, shapes, ``dt`` and ``smoothing`` (``jax.jit``, cached),
+    so repeated calls on the same robot cost the run, not a new trace.
+
     Args:
       robot: the observer's model of the robot.
       gains: ``FirstOrderGains``, ``SOSMGains`` or ``SOSMLGains``.
@@ -49,6 +56,17 @@ def estimate(robot: Robot, gains: Gains, q, qd, tau, dt, *, smoothing=None) -> R
       dt: sample period (s).
       smoothing: see :func:`momobs_jax.observe`.
     """
+    robot.check_measurements(q, qd, tau)  # clear errors before compiling, as observe's:
+    check_gains(gains, robot.nv)
+    check_positive("dt", dt)
+    check_eps(smoothing)
+    warn_unstable(gains, dt, stacklevel=3)
+    return _estimate(robot, gains, jnp.asarray(q), jnp.asarray(qd), jnp.asarray(tau), float(dt),
+                     smoothing)  # fmt: skip
+
+
+@partial(jax.jit, static_argnums=(5, 6))
+def _estimate(robot: Robot, gains: Gains, q, qd, tau, dt, smoothing) -> RobotEstimate:
     inputs = robot.observer_input(q, qd, tau)
     est = observe(gains, inputs, dt, smoothing=smoothing)
     qacc = jax.vmap(lambda a, b, c: acceleration(robot, a, b, c))(

@@ -14,7 +14,8 @@ def perturb_inertia(robot: Robot, key: jax.Array, relative: float = 0.05) -> Rob
     """A copy of ``robot`` whose link masses and inertias are scaled by ``1 + relative * N(0, 1)``
     (one factor per body, the same for its mass and its rotational inertia so that the
     inertia stays physical; centres of mass unchanged). Use it as the observer's model of a
-    plant simulated with the nominal one.
+    plant simulated with the nominal one. The robot keeps its ``MjSpec``: later edits
+    (``with_obstacle``, ``with_torque_control``, ...) keep the error (``robots/edit.py``).
 
     Args:
       robot: the nominal robot.

@@ -44,18 +44,27 @@ class Robot:
       mj_model: the ``mujoco.MjModel`` (for the C library and for simulation set-up).
       model: the ``mjx.Model`` placed on the default device (its dtype is float64 only if
         float64 was enabled when the robot was loaded).
-      source: the model's file path or XML text, for building scenes from it
-        (:func:`momobs_jax.with_obstacle`); empty if unknown.
+      source: the model's file path or XML text; empty if unknown.
+      spec: the ``mujoco.MjSpec`` the model was compiled from (or None): model edits
+        (``momobs_jax.robots.edit``) start from a copy of it with the compiled model's
+        current values copied back, so edits compose whatever the robot came from.
     """
 
     name: str
     mj_model: mujoco.MjModel
     model: mjx.Model
     source: str = ""
+    spec: mujoco.MjSpec | None = None
 
     @staticmethod
-    def from_mj_model(mj_model: mujoco.MjModel, name: str = "robot", source: str = "") -> Robot:
-        """Wrap an ``MjModel``; ``ValueError`` naming any free or ball joint."""
+    def from_mj_model(
+        mj_model: mujoco.MjModel,
+        name: str = "robot",
+        source: str = "",
+        spec: mujoco.MjSpec | None = None,
+    ) -> Robot:
+        """Wrap an ``MjModel`` (and the ``MjSpec`` it was compiled from, if known);
+        ``ValueError`` naming any free or ball joint."""
         bad = [
             (mujoco.mj_id2name(mj_model, mujoco.mjtObj.mjOBJ_JOINT, j) or f"joint #{j}", t)
             for j, t in enumerate(mj_model.jnt_type.tolist())
@@ -74,11 +83,20 @@ class Robot:
             )
         if mj_model.nv == 0:
             raise ValueError(f"{name}: the model has no degrees of freedom")
-        return Robot(name=name, mj_model=mj_model, model=mjx.put_model(mj_model), source=source)
+        return Robot(
+            name=name, mj_model=mj_model, model=mjx.put_model(mj_model), source=source, spec=spec
+        )
+
+    @staticmethod
+    def from_spec(spec: mujoco.MjSpec, name: str | None = None, source: str = "") -> Robot:
+        """Compile an ``MjSpec`` into a robot that keeps the spec for later edits."""
+        return Robot.from_mj_model(spec.compile(), name or spec.modelname or "robot", source, spec)
 
     def with_model(self, mj_model: mujoco.MjModel, name: str | None = None) -> Robot:
-        """The same robot (name, source) with another compiled ``MjModel``."""
-        return Robot.from_mj_model(mj_model, name or self.name, self.source)
+        """The same robot (name, source, spec) with another compiled ``MjModel`` of the same
+        structure (e.g. with edited parameters: they are copied back into the spec by the
+        next MjSpec edit)."""
+        return Robot.from_mj_model(mj_model, name or self.name, self.source, self.spec)
 
     # --- sizes and names -------------------------------------------------------------
     @property
@@ -97,6 +115,34 @@ class Robot:
     def dt(self) -> float:
         """The model's simulation timestep (``opt.timestep``), seconds."""
         return float(self.mj_model.opt.timestep)
+
+    @property
+    def end_body(self) -> str:
+        """Name of :attr:`end_body_id` (``body<i>`` if it has none)."""
+        b = self.end_body_id
+        return mujoco.mj_id2name(self.mj_model, mujoco.mjtObj.mjOBJ_BODY, b) or f"body{b}"
+
+    @property
+    def end_body_id(self) -> int:
+        """Id of the body a tool or a load sits on: walking from the base, the last body of the
+        unbranched chain of bodies with joints below them. The walk stops before a branching,
+        so on an arm with a gripper it is the hand, not a finger; on a serial arm, the last
+        link. ``ValueError`` if the base itself branches (several robots in one model)."""
+        m = self.mj_model
+        has_dof = m.body_dofnum.astype(bool).copy()
+        for b in range(m.nbody - 1, 0, -1):  # children come after their parents
+            has_dof[m.body_parentid[b]] |= has_dof[b]
+        b = 0
+        while True:
+            kids = [c for c in range(1, m.nbody) if m.body_parentid[c] == b and has_dof[c]]
+            if len(kids) != 1:
+                break
+            b = kids[0]
+        if b == 0:
+            raise ValueError(
+                f"{self.name}: several chains start at the world; name the body (wrench_body=)"
+            )
+        return b
 
     def body_id(self, name: str) -> int:
         """Id of a body by name; ``ValueError`` listing the bodies if there is none."""
@@ -205,16 +251,8 @@ class Robot:
         return RobotTerms(M, g, ct, passive)
 
     # --- trajectories ---------------------------------------------------------------
-    def observer_input(self, q, qd, tau) -> ObserverInput:
-        """The observer's inputs along a measured trajectory (vmapped over samples).
-
-        Args:
-          q, qd: ``(T, n)`` measured joint positions and velocities.
-          tau: ``(T, n)`` motor torques; ``qfrc_passive`` is added to form the known torque.
-
-        Returns:
-          ``ObserverInput(tau + qfrc_passive, C^T qd - g, M qd)``, each ``(T, n)``.
-        """
+    def check_measurements(self, q, qd, tau) -> None:
+        """``ValueError`` unless ``q``, ``qd``, ``tau`` are each ``(T, n)`` for this robot."""
         for name, x in (("q", q), ("qd", qd), ("tau", tau)):
             if jnp.ndim(x) != 2 or jnp.shape(x)[1] != self.nv:
                 raise ValueError(
@@ -226,6 +264,18 @@ class Robot:
                 f"q, qd and tau must have the same (T, n) shape, got {jnp.shape(q)}, "
                 f"{jnp.shape(qd)}, {jnp.shape(tau)}"
             )
+
+    def observer_input(self, q, qd, tau) -> ObserverInput:
+        """The observer's inputs along a measured trajectory (vmapped over samples).
+
+        Args:
+          q, qd: ``(T, n)`` measured joint positions and velocities.
+          tau: ``(T, n)`` motor torques; ``qfrc_passive`` is added to form the known torque.
+
+        Returns:
+          ``ObserverInput(tau + qfrc_passive, C^T qd - g, M qd)``, each ``(T, n)``.
+        """
+        self.check_measurements(q, qd, tau)
         return _observer_input(self, jnp.asarray(q), jnp.asarray(qd), jnp.asarray(tau))
 
 
@@ -239,7 +289,7 @@ class RobotTerms(NamedTuple):
 
 
 jax.tree_util.register_dataclass(
-    Robot, data_fields=["model"], meta_fields=["name", "mj_model", "source"]
+    Robot, data_fields=["model"], meta_fields=["name", "mj_model", "source", "spec"]
 )
 
 

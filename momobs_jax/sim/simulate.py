@@ -6,19 +6,30 @@ discrete momentum balance closes, docs/dynamics.md). Per sample ``k``:
 
 1. measure: ``q_mes = q`` quantised to the encoder resolution, ``qd_mes = qd + eps``
    (``eps ~ N(0, P)``, ``P`` the velocity-noise power per sample, docs/dynamics.md, noise);
-2. control (on the measurements): ``tau = Kp (q_ref - q_mes) + Kd (qd_ref - qd_mes) + g(q_mes)``;
-   the observer sees ``tau_mes = tau + N(0, torque_std^2)``;
-3. apply: ``qfrc_applied = tau + tau_joint + tau_friction`` (``tau_friction = -b qd - c
-   tanh(qd / v_c)``, unmodelled), the wrench on a body through ``xfrc_applied``;
-4. ``mjx.forward``, record, then ``mjx.euler`` (or the model's integrator).
+2. control (on the measurements): the library's ``tau_c = Kp (q_ref - q_mes) + Kd (qd_ref -
+   qd_mes) + g(q_mes)``. A joint driven by one of the model's own actuators gets it through
+   the actuator: its set-point (``ctrl``) is chosen so that at the reference state it applies
+   ``g(q_mes)`` plus the PD terms it lacks (a position servo its stiffness, a motor both), and
+   its own gains act on the rest (``robots/actuators.py``); other joints get ``tau_c``
+   through ``qfrc_applied``;
+3. apply: ``qfrc_applied += tau_joint + tau_friction`` (``tau_friction = -b qd - c tanh(qd /
+   v_c)``, unmodelled), the wrench on a body through ``xfrc_applied``;
+4. ``mjx.forward``, record, then the model's integrator (``Euler`` or ``implicitfast``).
 
-Ground truth (docs/dynamics.md): ``tau_ext = qfrc_constraint + J^T w + tau_joint +
-tau_friction``, i.e. everything the rigid-body model (with its passive forces) does not
-explain, acting over ``[t_k, t_k+1)``.
+The recorded motor torque ``tau`` is what the actuators (``qfrc_actuator``) and the library
+controller applied, plus, for an implicit integrator, the implicit part of the velocity
+forces (``tau_implicit = M a - f``, ``a`` the acceleration the step used): the observer then
+sees exactly the forces the step integrated. The observer sees ``tau_mes = tau + N(0,
+torque_std^2)``.
+
+Ground truth (docs/dynamics.md, :class:`GroundTruth`): ``tau_ext = contacts + joint limits +
+equality constraints + J^T w + tau_joint + tau_friction``; friction loss (a constraint in
+MuJoCo) is reported apart and by default *not* counted as external (``friction_loss=``).
 """
 
 from __future__ import annotations
 
+import warnings
 from typing import NamedTuple
 
 import jax
@@ -28,7 +39,10 @@ import numpy as np
 
 from momobs_jax._checks import check_finite, check_float_dtype
 from momobs_jax._mjx import mjx
+from momobs_jax.robots.actuators import Servos, servos, set_points
 from momobs_jax.robots.robot import Robot
+
+FRICTION_LOSS = ("apart", "known", "external")
 
 
 class Controller(NamedTuple):
@@ -88,6 +102,22 @@ class Friction(NamedTuple):
 NO_FRICTION = Friction()
 
 
+class GroundTruth(NamedTuple):
+    """The joint torques the rigid-body model does not explain, by origin; each ``(T, n)``.
+
+    ``contact``, ``limit``, ``friction_loss`` and ``equality`` split MuJoCo's
+    ``qfrc_constraint`` by constraint row (their sum is ``qfrc_constraint``).
+    """
+
+    contact: jax.Array  # contacts (with obstacles, self-collisions)
+    limit: jax.Array  # joint and tendon limits
+    friction_loss: jax.Array  # joint and tendon frictionloss (a constraint in MuJoCo)
+    equality: jax.Array  # equality constraints (e.g. coupled fingers)
+    wrench: jax.Array  # J^T w of xfrc_applied
+    joint: jax.Array  # injected joint torque
+    friction: jax.Array  # the plant's unmodelled Friction (viscous + Coulomb)
+
+
 class Trajectory(NamedTuple):
     """A simulated run; every field ``(T, n)`` unless stated. Sample ``k`` is the state at
     ``t_k`` and the forces acting over ``[t_k, t_k+1)``."""
@@ -97,14 +127,17 @@ class Trajectory(NamedTuple):
     qd: jax.Array  # true velocities
     q_mes: jax.Array  # measured (quantised) positions
     qd_mes: jax.Array  # measured (noisy) velocities
-    tau: jax.Array  # motor torque applied to the plant
+    tau: jax.Array  # motor torque the step integrated (actuators + controller + tau_implicit)
     tau_mes: jax.Array  # motor torque as measured
-    qacc: jax.Array  # true acceleration of the step from t_k
-    tau_ext: jax.Array  # ground truth external torque (the sum of the four below)
-    tau_contact: jax.Array  # qfrc_constraint: contacts, joint limits, friction loss
-    tau_wrench: jax.Array  # J^T w of xfrc_applied
-    tau_joint: jax.Array  # injected joint torque
-    tau_friction: jax.Array  # unmodelled friction
+    qacc: jax.Array  # true acceleration of the step from t_k (the one the integrator used)
+    tau_ext: jax.Array  # ground truth external torque: what the observer should estimate
+    tau_contact: jax.Array  # qfrc_constraint: contacts, limits, friction loss, equalities
+    tau_wrench: jax.Array  # J^T w of xfrc_applied (= truth.wrench)
+    tau_joint: jax.Array  # injected joint torque (= truth.joint)
+    tau_friction: jax.Array  # unmodelled friction (= truth.friction)
+    tau_implicit: jax.Array  # implicit integrator's velocity-force correction (in tau)
+    ctrl: jax.Array  # (T, nu) the actuators' controls (servo set-points)
+    truth: GroundTruth  # tau_ext by origin
 
 
 def hold_reference(q0, n_samples: int) -> Reference:
@@ -138,19 +171,103 @@ def no_disturbance(n_samples: int, nv: int) -> Disturbance:
     return Disturbance(jnp.zeros((n_samples, nv)), jnp.zeros((n_samples, 6)))
 
 
-def default_controller(robot: Robot, bandwidth: float = 5.0) -> Controller:
-    """PD gains scaled by each joint's inertia at the model's default pose: a critically
-    damped joint loop of ``bandwidth`` Hz (compliant enough for sustained contacts)."""
-    m = robot.mj_model
+def _pose(m: mujoco.MjModel) -> mujoco.MjData:
     d = mujoco.MjData(m)
     if m.nkey:
         mujoco.mj_resetDataKeyframe(m, d, 0)
     mujoco.mj_forward(m, d)
+    return d
+
+
+def _servos(plant: Robot) -> Servos | None:
+    return servos(plant.mj_model, plant.name) if plant.mj_model.nu else None
+
+
+def loop_radius(plant: Robot, controller: Controller) -> float:
+    """Spectral radius of the closed loop, linearised at the model's default pose (keyframe
+    0, else ``qpos0``), one step of the model's integrator at its timestep: < 1 is stable.
+
+    The loop is ``M e'' = -K e - C e'`` with ``K`` the library's ``kp`` on joints without a
+    position servo plus the servos' stiffness, and ``C`` the library's ``kd`` (on joints
+    without velocity feedback), the servos' damping and the joint damping. Euler is
+    semi-implicit (``v+ = v + h a``, ``e+ = e + h v+``); its implicit damping (``eulerdamp``)
+    and ``implicitfast`` (damping and servo damping) solve ``(M + h C_implicit) a = f``.
+    Gravity's stiffness and contacts are not in it.
+    """
+    m = plant.mj_model
+    nv, h = m.nv, float(m.opt.timestep)
+    full = np.zeros((nv, nv))
+    mujoco.mj_fullM(m, _pose(m), full)
+    sv = _servos(plant)
+    kp_s = sv.kp if sv is not None else np.zeros(nv)
+    kv_s = sv.kv if sv is not None else np.zeros(nv)
+    kp_lib = np.where(kp_s != 0, 0.0, np.broadcast_to(np.asarray(controller.kp, float), (nv,)))
+    kd_lib = np.where(kv_s != 0, 0.0, np.broadcast_to(np.asarray(controller.kd, float), (nv,)))
+    damping = np.asarray(m.dof_damping, float)
+    implicit_fast = m.opt.integrator == mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+    eulerdamp = not int(m.opt.disableflags) & int(mujoco.mjtDisableBit.mjDSBL_EULERDAMP)
+    c_imp = damping * (implicit_fast or eulerdamp) + kv_s * implicit_fast
+    K = np.diag(kp_lib + kp_s)
+    C = np.diag(kd_lib + kv_s + damping)
+    X = np.linalg.inv(full + h * np.diag(c_imp))
+    eye = np.eye(nv)
+    A = np.block([[eye - h * h * X @ K, h * (eye - h * X @ C)], [-h * X @ K, eye - h * X @ C]])
+    return float(np.max(np.abs(np.linalg.eigvals(A))))
+
+
+def _pd(robot: Robot, bandwidth: float) -> Controller:
+    m = robot.mj_model
     full = np.zeros((m.nv, m.nv))
-    mujoco.mj_fullM(m, d, full)
+    mujoco.mj_fullM(m, _pose(m), full)
     inertia = jnp.asarray(np.diag(full))
     w = 2 * np.pi * bandwidth
     return Controller(kp=inertia * w**2, kd=2 * inertia * w)
+
+
+def default_controller(robot: Robot, bandwidth: float = 5.0) -> Controller:
+    """PD gains scaled by each joint's inertia at the model's default pose: a critically
+    damped joint loop of ``bandwidth`` Hz (compliant enough for sustained contacts).
+
+    The loop's stability at the model's timestep is checked (:func:`loop_radius`, with the
+    model's own servos and damping): if it is unstable, a ``UserWarning`` says so and the
+    largest stable bandwidth among ``bandwidth / 2**k`` is used; if even a vanishing
+    bandwidth is unstable (the model's servos are too stiff for its integrator at its
+    timestep), the warning says what to change.
+    """
+    if not (np.isfinite(bandwidth) and bandwidth > 0):
+        raise ValueError(f"bandwidth must be a finite number of Hz > 0, got {bandwidth!r}")
+    ctrl = _pd(robot, bandwidth)
+    rho = loop_radius(robot, ctrl)
+    if rho < 1.0:
+        return ctrl
+    for k in range(1, 21):
+        bw = bandwidth / 2**k
+        trial = _pd(robot, bw)
+        if loop_radius(robot, trial) < 1.0:
+            warnings.warn(
+                f"{robot.name}: a {bandwidth:g} Hz joint PD is unstable at the model's "
+                f"timestep {robot.dt:g} s (loop spectral radius {rho:.3g} >= 1); using "
+                f"{bw:.3g} Hz. A smaller timestep (momobs_jax.robots.edit.with_options) keeps "
+                "the bandwidth",
+                UserWarning,
+                stacklevel=2,
+            )
+            return trial
+    rho0 = loop_radius(robot, _pd(robot, bandwidth / 2**20))
+    warnings.warn(
+        f"{robot.name}: the closed loop is unstable at the model's timestep {robot.dt:g} s "
+        f"whatever the PD bandwidth (spectral radius {rho0:.3g} with a vanishing PD): the "
+        "model's own servo gains or joint damping are too stiff for its integrator. Use "
+        "with_options(robot, integrator='implicitfast') or a smaller timestep, or "
+        "load_robot(..., actuation='torque')",
+        UserWarning,
+        stacklevel=2,
+    )
+    return ctrl
+
+
+def _is_traced(x) -> bool:
+    return isinstance(x, jax.core.Tracer)
 
 
 def simulate(
@@ -163,6 +280,7 @@ def simulate(
     noise: Noise = NO_NOISE,
     friction: Friction = NO_FRICTION,
     wrench_body: str | None = None,
+    friction_loss: str = "apart",
 ) -> Trajectory:
     """Simulate the plant following ``reference`` under ``disturbance``; see the module doc.
 
@@ -171,17 +289,30 @@ def simulate(
 
     Args:
       plant: the simulated robot (e.g. ``with_obstacle(load_robot("arm7"), ...)``); its
-        ``opt.timestep`` is the sample period.
+        ``opt.timestep`` is the sample period. Its own actuators, if any, drive their joints
+        (``robots/actuators.py``: joint transmissions with affine force; others are refused
+        with their name; ``load_robot(..., actuation="torque")`` removes them).
       reference: ``(T, n)`` positions and velocities to follow; ``q[0]``, ``qd[0]`` is the
         initial state.
       disturbance: external joint torques ``(T, n)`` and a wrench ``(T, 6)``.
       key: PRNG key of the measurement noise.
-      controller: PD gains; :func:`default_controller` if None.
+      controller: PD gains; :func:`default_controller` (stability-checked) if None.
       noise, friction: measurement models and unmodelled plant friction.
-      wrench_body: body that ``disturbance.wrench`` acts on (default: the last body).
+      wrench_body: body that ``disturbance.wrench`` acts on (at its centre of mass); default
+        :attr:`Robot.end_body` (the last link of the arm, the hand on an arm with a gripper).
+      friction_loss: where MuJoCo's joint ``frictionloss`` goes: ``"apart"`` (default) only
+        in ``truth.friction_loss``, not in ``tau_ext`` (it is the robot's own friction, a
+        model error the observer sees, not an external torque); ``"known"``: also added to
+        the recorded ``tau`` and ``tau_mes``, as a perfectly identified friction model
+        would; ``"external"``: counted in ``tau_ext``.
 
     Returns:
       a :class:`Trajectory`.
+
+    Raises:
+      ValueError: bad shapes or dtypes, unsupported integrator or actuators, and, when
+        called outside ``jit``/``vmap``, a state that became non-finite (naming the first
+        bad sample and the likely cause).
     """
     nv = plant.nv
     for name, x in (("reference.q", reference.q), ("reference.qd", reference.qd),
@@ -202,25 +333,123 @@ def simulate(
         if jnp.shape(x) != shape:
             raise ValueError(f"{name} must have shape {shape} (T, ...), got {jnp.shape(x)}")
         check_finite(name, x)
+    if friction_loss not in FRICTION_LOSS:
+        raise ValueError(f"friction_loss must be one of {FRICTION_LOSS}, got {friction_loss!r}")
     if plant.mj_model.opt.integrator not in (
         mujoco.mjtIntegrator.mjINT_EULER,
         mujoco.mjtIntegrator.mjINT_IMPLICITFAST,
     ):
         raise ValueError(
             f"{plant.name}: integrator {mujoco.mjtIntegrator(plant.mj_model.opt.integrator).name} "
-            "is not supported by this simulator; use Euler (eulerdamp disabled) or implicitfast"
+            "is not supported by this simulator; use Euler or implicitfast "
+            "(momobs_jax.robots.edit.with_options(robot, integrator=...))"
         )
-    body = plant.mj_model.nbody - 1 if wrench_body is None else plant.body_id(wrench_body)
+    _servos(plant)  # ValueError naming an unsupported actuator, before any compute
+    body = plant.end_body_id if wrench_body is None else plant.body_id(wrench_body)
     controller = default_controller(plant) if controller is None else controller
-    return _simulate(plant, reference, disturbance, key, controller, noise, friction, body)
+    traj = _simulate(
+        plant, reference, disturbance, key, controller, noise, friction, body, friction_loss
+    )
+    if not _is_traced(traj.qd):
+        _check_finite_run(plant, traj, controller)
+    return traj
+
+
+def _check_finite_run(plant: Robot, traj: Trajectory, controller: Controller) -> None:
+    """On the host, after the scan: the first sample whose state is not finite, if any."""
+    state = np.concatenate([np.asarray(traj.q), np.asarray(traj.qd)], axis=-1)
+    bad = ~np.isfinite(state).reshape(-1, state.shape[-1]).all(axis=-1)
+    if not bad.any():
+        return
+    k = int(np.argmax(bad))
+    n_t = state.shape[-2] if state.ndim >= 2 else 1
+    sample, run = k % n_t, k // n_t
+    qd = np.abs(np.asarray(traj.qd)).reshape(-1, plant.nv)
+    before = qd[max(k - 1, 0)]
+    rho = loop_radius(plant, jax.tree.map(np.asarray, controller))
+    if rho >= 1.0:
+        cause = (
+            f"the closed loop is unstable at dt = {plant.dt:g} s (spectral radius {rho:.3g}): "
+            "lower the controller's gains, use default_controller(), a smaller timestep or "
+            "implicitfast"
+        )
+    elif np.nanmax(before) > 1e3:
+        cause = (
+            f"|qd| had grown to {np.nanmax(before):.3g} before: an instability the linear "
+            "check does not see (stiff contacts or servos for this timestep, or huge inputs)"
+        )
+    else:
+        cause = "a sudden blow-up: check the disturbance and the contact parameters"
+    where = f"run {run}, " if state.ndim > 2 else ""
+    raise ValueError(
+        f"simulate: the state of {plant.name} is not finite from {where}sample {sample} "
+        f"(t = {sample * plant.dt:.4g} s) on; likely cause: {cause}"
+    )
+
+
+def _constraint_masks(m: mujoco.MjModel):
+    """Static row masks of ``efc`` by origin: contact, limit, friction loss, equality."""
+    from mujoco.mjx._src import constraint  # type: ignore[import-untyped]  # MJX row layout
+
+    t = constraint.make_efc_type(m)
+    c = mujoco.mjtConstraint
+    contact = np.isin(t, [c.mjCNSTR_CONTACT_FRICTIONLESS, c.mjCNSTR_CONTACT_PYRAMIDAL,
+                          c.mjCNSTR_CONTACT_ELLIPTIC])  # fmt: skip
+    limit = np.isin(t, [c.mjCNSTR_LIMIT_JOINT, c.mjCNSTR_LIMIT_TENDON])
+    floss = np.isin(t, [c.mjCNSTR_FRICTION_DOF, c.mjCNSTR_FRICTION_TENDON])
+    equality = t == c.mjCNSTR_EQUALITY
+    return contact, limit, floss, equality
+
+
+def _needs_implicit_correction(m: mujoco.MjModel) -> bool:
+    if m.opt.integrator == mujoco.mjtIntegrator.mjINT_IMPLICITFAST:
+        return True
+    eulerdamp = not int(m.opt.disableflags) & int(mujoco.mjtDisableBit.mjDSBL_EULERDAMP)
+    return bool(eulerdamp and np.any(m.dof_damping > 0))
 
 
 def _simulate_impl(plant, reference, disturbance, key, controller, noise, friction, body):
     m = plant.model
+    mj = plant.mj_model
     dtype = jnp.result_type(m.body_mass)
+    nv, h = plant.nv, float(mj.opt.timestep)
+    sv = _servos(plant)
+    masks = _constraint_masks(mj)
+    correct = _needs_implicit_correction(mj)
+    if sv is not None:
+        driven = jnp.asarray(sv.driven)
+        pos_fb, vel_fb = jnp.asarray(sv.kp != 0), jnp.asarray(sv.kv != 0)
+        integ = np.flatnonzero(sv.integrator)
+        act_adr = mj.actuator_actadr[integ]
+    else:
+        driven = pos_fb = vel_fb = jnp.zeros(nv, bool)
+
+    def controls(q_ref, qd_ref, q_mes, qd_mes, act):
+        """The library's torque on undriven joints; the actuators' controls."""
+        g = plant.gravity(q_mes)
+        e_p = controller.kp * (q_ref - q_mes)
+        e_d = controller.kd * (qd_ref - qd_mes)
+        tau_c = (e_p + e_d + g).astype(dtype)
+        if sv is None:
+            return tau_c, jnp.zeros(0, dtype)
+        tau_des = g + jnp.where(pos_fb, 0.0, e_p) + jnp.where(vel_fb, 0.0, e_d)
+        ctrl = set_points(sv, tau_des, q_ref, qd_ref).astype(dtype)
+        if integ.size:  # intvelocity: reach the activation in one step
+            ctrl = ctrl.at[integ].set((ctrl[integ] - act[act_adr]) / h)
+        return jnp.where(driven, 0.0, tau_c), ctrl
+
     d0 = mjx.make_data(m)
     d0 = d0.replace(qpos=reference.q[0].astype(dtype), qvel=reference.qd[0].astype(dtype))
-    nv = plant.nv
+    if sv is not None and integ.size:
+        g0 = plant.gravity(reference.q[0])
+        target = set_points(sv, g0, reference.q[0], reference.qd[0]).astype(dtype)
+        d0 = d0.replace(act=d0.act.at[act_adr].set(target[integ]))
+
+    def split(d, mask):
+        if not mask.any():
+            return jnp.zeros(nv, dtype)
+        idx = np.flatnonzero(mask)
+        return d._impl.efc_J[idx].T @ d._impl.efc_force[idx]
 
     def step(carry, xs):
         d, key = carry
@@ -232,41 +461,35 @@ def _simulate_impl(plant, reference, disturbance, key, controller, noise, fricti
         q_mes = jnp.where(res > 0, jnp.round(q / safe_res) * safe_res, q)
         sigma_v = jnp.sqrt(jnp.asarray(noise.velocity_power, dtype))
         qd_mes = qd + sigma_v * jax.random.normal(k_v, (nv,), dtype)
-        tau = (
-            controller.kp * (q_ref - q_mes)
-            + controller.kd * (qd_ref - qd_mes)
-            + plant.gravity(q_mes)
-        ).astype(dtype)
-        tau_mes = tau + jnp.asarray(noise.torque_std, dtype) * jax.random.normal(k_t, (nv,), dtype)
+        tau_c, ctrl = controls(q_ref, qd_ref, q_mes, qd_mes, d.act)
         tau_fric = -(friction.viscous * qd + friction.coulomb * jnp.tanh(qd / friction.v_c))
         tau_fric = jnp.broadcast_to(tau_fric, (nv,)).astype(dtype)
+        tau_joint = tau_joint.astype(dtype)
         d = d.replace(
-            qfrc_applied=tau + tau_joint.astype(dtype) + tau_fric,
+            ctrl=ctrl,
+            qfrc_applied=tau_c + tau_joint + tau_fric,
             xfrc_applied=jnp.zeros((m.nbody, 6), dtype).at[body].set(wrench.astype(dtype)),
         )
         d = mjx.forward(m, d)
-        tau_wrench = mjx.xfrc_accumulate(m, d)
-        tau_contact = d.qfrc_constraint
-        tau_ext = tau_contact + tau_wrench + tau_joint.astype(dtype) + tau_fric
-        out = (
-            q,
-            qd,
-            q_mes,
-            qd_mes,
-            tau,
-            tau_mes,
-            d.qacc,
-            tau_ext,
-            tau_contact,
-            tau_wrench,
-            tau_joint.astype(dtype),
-            tau_fric,
+        d_next = (
+            mjx.euler(m, d)
+            if mj.opt.integrator == mujoco.mjtIntegrator.mjINT_EULER
+            else (mjx.implicit(m, d))
         )
-        if m.opt.integrator == mujoco.mjtIntegrator.mjINT_EULER:
-            d = mjx.euler(m, d)
+        if correct:
+            qacc = (d_next.qvel - qd) / h
+            M = mjx.full_m(m, d)
+            tau_implicit = M @ qacc - (d.qfrc_smooth + d.qfrc_constraint)
         else:
-            d = mjx.implicit(m, d)
-        return (d, key), out
+            qacc, tau_implicit = d.qacc, jnp.zeros(nv, dtype)
+        tau_wrench = mjx.xfrc_accumulate(m, d)
+        truth = GroundTruth(*(split(d, mk) for mk in masks), tau_wrench, tau_joint, tau_fric)
+        tau = d.qfrc_actuator + tau_c + tau_implicit
+        tau_ext = truth.contact + truth.limit + truth.equality + tau_wrench + tau_joint + tau_fric
+        tau_mes = tau + jnp.asarray(noise.torque_std, dtype) * jax.random.normal(k_t, (nv,), dtype)
+        out = (q, qd, q_mes, qd_mes, tau, tau_mes, qacc, tau_ext, d.qfrc_constraint,
+               tau_wrench, tau_joint, tau_fric, tau_implicit, ctrl, truth)  # fmt: skip
+        return (d_next, key), out
 
     xs = (reference.q, reference.qd, disturbance.joint_torque, disturbance.wrench)
     _, outs = jax.lax.scan(step, (d0, key), xs)
@@ -274,4 +497,15 @@ def _simulate_impl(plant, reference, disturbance, key, controller, noise, fricti
     return Trajectory(t, *outs)
 
 
-_simulate = jax.jit(_simulate_impl, static_argnames=("body",))
+_simulate_scan = jax.jit(_simulate_impl, static_argnames=("body",))
+
+
+def _simulate(plant, reference, disturbance, key, controller, noise, friction, body, friction_loss):
+    """The scan (compiled once whatever ``friction_loss``), then the friction loss placed."""
+    traj = _simulate_scan(plant, reference, disturbance, key, controller, noise, friction, body)
+    fl = traj.truth.friction_loss
+    if friction_loss == "known":  # the observer is told it, as a perfect friction model would
+        traj = traj._replace(tau=traj.tau + fl, tau_mes=traj.tau_mes + fl)
+    elif friction_loss == "external":
+        traj = traj._replace(tau_ext=traj.tau_ext + fl)
+    return traj
