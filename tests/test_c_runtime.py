@@ -332,12 +332,13 @@ def arm7_run():
         traj = mo.simulate(arm7, ref, dist, jax.random.PRNGKey(0), wrench_body="link7")
         x = arm7.observer_input(traj.q_mes, traj.qd_mes, traj.tau_mes)
         assert x.p.dtype == jnp.float64
-        return dt, [np.asarray(a) for a in x], np.asarray(traj.tau_ext)
+        measured = [np.asarray(a) for a in (traj.q_mes, traj.qd_mes, traj.tau_mes)]
+        return dt, [np.asarray(a) for a in x], np.asarray(traj.tau_ext), arm7, measured
 
 
 @pytest.mark.slow
 def test_c_runtime_on_arm7_trajectory(runtime, arm7_run):
-    dt, (tau, beta, p), tau_ext = arm7_run
+    dt, (tau, beta, p), tau_ext, _, _ = arm7_run
     assert dt == DT
     c_fo, _ = c_rollout(dep(FO), tau, beta, p, runtime=runtime)
     assert np.max(np.abs(c_fo - jitted(FO, tau, beta, p)[0])) <= 1e-12
@@ -349,3 +350,18 @@ def test_c_runtime_on_arm7_trajectory(runtime, arm7_run):
         s1 = np.asarray(gains[0])
         tol = 0.25 * 2.5 * s1 * DT
         assert np.all(np.abs(window_means(c[300:]) - window_means(ref[300:])) <= tol)
+
+
+@pytest.mark.slow
+def test_online_observer_with_the_robots_dynamics(runtime, arm7_run):
+    """step(q, qd, tau): M, C^T qd, g and the passive torque from the robot at each sample
+    (its single-sample functions, jitted), then the C runtime: equal to the runtime fed the
+    library's vmapped robot.observer_input on the same measured signals (FO, float64)."""
+    dt, (tau_k, beta, p), _, arm7, (q, qd, tau) = arm7_run
+    T = 200  # the load hangs from link 7 from sample 100
+    with jax.enable_x64(True):
+        obs = OnlineObserver(FO, dt, robot=arm7, backend="c", force=True)
+        online = np.array([obs.step(q[k], qd[k], tau[k]).tau_ext for k in range(T)])
+    ref, _ = c_rollout(dep(FO), tau_k[:T], beta[:T], p[:T], runtime=runtime)
+    assert np.max(np.abs(ref)) > 0.1
+    assert np.max(np.abs(online - ref)) <= 1e-10
