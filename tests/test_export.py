@@ -256,3 +256,10 @@ def test_thresholds_calibrated_from_noise_scale_as_eq_11():
     assert dep.threshold_source.startswith("calibrated from noise (velocity_power=5e-08")
     with pytest.raises(ExportError, match="margin is out of range"):
         calibrate_from_noise(mo.FirstOrderGains(10.0), robot, 5e-8, margin=1.0)
+
+
+def test_scalar_gains_need_a_joint_count():
+    dep = load_deployment(mo.SOSMLGains(80.0, 10.0, 7e4, 80.0), dt=1e-3, joints=7)
+    assert dep.n == 7 and dep.gains.S1.tolist() == [80.0] * 7
+    with pytest.raises(ExportError, match="joints = 3, but the gains"):
+        load_deployment(mo.FirstOrderGains(np.ones(7)), dt=1e-3, joints=3)

@@ -218,6 +218,7 @@ def load_deployment(
     wrench_thresholds=None,
     friction: ObserverFriction | None = None,
     delta=None,
+    joints: int | None = None,
     force: bool = False,
 ) -> Deployment:
     """Read and check what is to be deployed (see the module docstring).
@@ -238,6 +239,7 @@ def load_deployment(
       wrench_thresholds: 6 Cartesian thresholds (as above), e.g. for libfranka.
       friction: :class:`ObserverFriction` (or ``momobs_jax.Friction``) to compensate.
       delta: ``(d1, d2, d3, d4)`` for Theorem 1; default the file's.
+      joints: the joint count when neither the gains (all scalars) nor a robot give it.
       force: export gains that fail Theorem 1 or Euler stability, or a file of another robot
         with the same joint count (recorded in ``notes``). NaN/inf/<= 0 gains never pass.
 
@@ -285,6 +287,12 @@ def load_deployment(
                 f"{source}: gains for {file_n or n} joints, but robot {robot_obj.name} has "
                 f"{robot_obj.nv}; tune for this robot"
             )
+    if joints is not None:
+        if isinstance(joints, bool) or not isinstance(joints, int) or joints < 1:
+            raise ExportError(f"joints must be an integer >= 1, got {joints!r}")
+        if n is not None and n != joints:
+            raise ExportError(f"joints = {joints}, but the gains (or the robot) have {n}")
+        n = joints
     if n is None:
         n = 1
     if file_n is not None and file_n != n:
