@@ -110,7 +110,7 @@ def test_timing_report_finds_jitter_gaps_repeats_and_backwards_steps():
     assert len(rep.gaps) == 1
     assert rep.gaps[0][0] == pytest.approx(1.999, abs=1e-4)
     assert rep.gaps[0][1] == pytest.approx(0.031, abs=1e-4)
-    assert rep.dt == pytest.approx(dt, rel=1e-3)
+    assert rep.dt == pytest.approx(dt, rel=1e-5)  # the mean step: jitter averages out
     # the std of a difference of two iid stamp errors is sqrt(2) sigma
     assert rep.jitter_std == pytest.approx(np.sqrt(2) * sigma, rel=0.05)
     assert "1 gap(s)" in rep.summary() and "31.0 ms at 1.999 s" in rep.summary()

@@ -150,9 +150,12 @@ class FrictionFit(NamedTuple):
 
 def uniform_dt(t, what: str = "log", rtol: float = 1e-6) -> float:
     """The period of uniform stamps ``t``; ``ValueError`` if they are not uniform."""
-    steps = np.diff(np.asarray(t, np.float64))
+    t = np.asarray(t, np.float64)
+    steps = np.diff(t)
     dt = float(np.mean(steps))
-    if not np.all(np.abs(steps - dt) <= rtol * max(dt, 1e-12) + 1e-12):
+    # stamps in Unix time (1.7e9 s) carry ~2e-7 s of rounding per sample: allow a few ulps
+    slack = rtol * abs(dt) + 8 * float(np.spacing(np.max(np.abs(t))))
+    if not np.all(np.abs(steps - dt) <= slack):
         raise ValueError(
             f"{what}: time stamps are not uniform (steps {steps.min():.6g}..{steps.max():.6g} s); "
             "resample the log first (momobs_jax.logs.resample)"

@@ -30,7 +30,7 @@ class TimingReport(NamedTuple):
     Attributes:
       samples: rows of the log.
       duration: ``t[-1] - t[0]`` (s).
-      dt: nominal sample period: the median of the positive steps (s).
+      dt: nominal sample period: the mean of the positive steps that are not gaps (s).
       rate: ``1 / dt`` (Hz).
       jitter_std: standard deviation of the positive steps that are not gaps, minus ``dt`` (s).
       jitter_max: largest ``|step - dt|`` over those steps (s).
@@ -87,9 +87,12 @@ def timing_report(t, gap_factor: float = 1.5) -> TimingReport:
     pos = steps[steps > 0]
     if pos.size == 0:
         raise ValueError("t never advances: every time stamp is the same")
-    dt = float(np.median(pos))
-    is_gap = steps > gap_factor * dt
+    # the median finds the gaps; the mean of the regular steps is the period (their sum
+    # telescopes, so stamp jitter of std s costs only ~ s / count, where the median's error
+    # is ~ s / sqrt(count))
+    is_gap = steps > gap_factor * float(np.median(pos))
     regular = steps[(steps > 0) & ~is_gap]
+    dt = float(np.mean(regular))
     dev = regular - dt
     gaps = tuple((float(t[k]), float(steps[k])) for k in np.flatnonzero(is_gap))
     return TimingReport(
@@ -140,7 +143,7 @@ def resample(
 
     Args:
       log: any :class:`JointLog` (time must not go backwards).
-      dt: the grid's period (s); default: the log's nominal period (median step).
+      dt: the grid's period (s); default: the log's nominal period (mean regular step).
       gaps: ``"refuse"`` (default: ``ValueError`` listing the gaps), ``"longest"`` (keep the
         longest stretch without gaps) or ``"interpolate"`` (bridge them).
       gap_factor: a step longer than ``gap_factor * dt`` (the nominal dt) is a gap.
