@@ -305,7 +305,11 @@ def test_rosbag2_joint_states_any_order_topic_choice(sim, tmp_path, storage):
     )  # fmt: skip
     other = logs.make_log(log.t[::10], log.q[::10, :2], None, log.tau[::10, :2], None, ["x", "y"])
     bag = logs.write_rosbag(
-        bag_log, tmp_path / "bag", storage=storage, extra_topics={"/gripper/joint_states": other}
+        bag_log,
+        tmp_path / "bag",
+        storage=storage,
+        extra_topics={"/gripper/joint_states": other},
+        receive_delay=3e-3,
     )
     suffix = {"sqlite3": ".db3", "mcap": ".mcap"}[storage]
     assert any(p.suffix == suffix for p in bag.iterdir())
@@ -318,6 +322,8 @@ def test_rosbag2_joint_states_any_order_topic_choice(sim, tmp_path, storage):
     np.testing.assert_array_equal(got.q, log.q)
     np.testing.assert_array_equal(got.qd, log.qd)
     np.testing.assert_array_equal(got.tau, log.tau)
+    received = logs.read_log(bag, topic="/joint_states", stamp="receive")
+    np.testing.assert_allclose(received.t, log.t + 3e-3, atol=1e-9)  # the bag's clock
     single = next(p for p in bag.iterdir() if p.suffix == suffix)  # the storage file alone
     assert logs.read_log(single, topic="/gripper/joint_states").joints == ("x", "y")
 

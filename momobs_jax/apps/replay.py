@@ -145,7 +145,7 @@ def replay(args) -> dict:
         log = logs.read_log(
             args.log, topic=args.topic, mapping=args.mapping, preset=args.preset,
             joints=robot.joint_names if args.topic is None and not _is_bag(args.log) else None,
-            nan=args.nan,
+            nan=args.nan, stamp=args.stamp,
         )  # fmt: skip
         log = logs.match_joints(log, robot.joint_names)
         hinge = np.asarray(robot.mj_model.jnt_type) == 3  # mjJNT_HINGE

@@ -56,16 +56,19 @@ from momobs_jax.logs.tuning import (
 )
 
 
-def read_log(path, *, topic=None, mapping=None, preset=None, joints=None, nan="refuse"):
+def read_log(
+    path, *, topic=None, mapping=None, preset=None, joints=None, nan="refuse", stamp="header"
+):
     """Read a log by its kind: a rosbag2 (a folder with ``metadata.yaml``, a ``.db3`` or an
-    ``.mcap``) or a CSV (anything else, with ``mapping`` / ``preset``)."""
+    ``.mcap``; ``topic``, ``stamp`` as :func:`read_rosbag`) or a CSV (anything else, with
+    ``mapping`` / ``preset`` / ``joints`` as :func:`read_csv`)."""
     from pathlib import Path
 
     p = Path(path)
     if (p.is_dir() and (p / "metadata.yaml").is_file()) or p.suffix in (".db3", ".mcap"):
         if mapping is not None or preset is not None:
             raise ValueError(f"{p} is a rosbag2: mapping/preset apply to CSV logs only")
-        return read_rosbag(p, topic, nan=nan)
+        return read_rosbag(p, topic, stamp=stamp, nan=nan)
     if p.is_dir():
         raise ValueError(f"{p} is a folder without metadata.yaml: not a rosbag2")
     if topic is not None:

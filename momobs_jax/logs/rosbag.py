@@ -133,11 +133,13 @@ def write_rosbag(
     topic: str = "/joint_states",
     storage: str = "sqlite3",
     extra_topics: dict[str, JointLog] | None = None,
+    receive_delay: float = 0.0,
 ) -> Path:
     """Write ``log`` as ``JointState`` messages into a new rosbag2 folder ``path``
     (``storage="sqlite3"`` gives a ``.db3``, ``"mcap"`` a ``.mcap``). Stamps: ``log.t`` as
-    both ``header.stamp`` and receive time. ``extra_topics`` adds more topics (for tests of
-    topic selection). Returns the folder."""
+    ``header.stamp``, and ``log.t + receive_delay`` as the bag's receive time (transport
+    latency). ``extra_topics`` adds more topics (for tests of topic selection). Returns the
+    folder."""
     _, Writer, StoragePlugin, Stores, get_typestore = _rosbags()
     plugins = {"sqlite3": StoragePlugin.SQLITE3, "mcap": StoragePlugin.MCAP}
     if storage not in plugins:
@@ -165,5 +167,6 @@ def write_rosbag(
                 else np.ascontiguousarray(lg.qd[k], np.float64),
                 effort=np.ascontiguousarray(lg.tau[k], np.float64),
             )
-            writer.write(conns[name], ns, store.serialize_cdr(msg, JOINT_STATE))
+            received = ns + int(round(receive_delay * 1e9))
+            writer.write(conns[name], received, store.serialize_cdr(msg, JOINT_STATE))
     return path
