@@ -442,12 +442,16 @@ def _replay_inputs(sim, tmp_path):
 
 @pytest.mark.slow
 def test_replay_command_reports_the_contact(sim, tmp_path, x64):
-    from importlib import resources
+    import json
 
     from momobs_jax.apps.cli import main
 
     csv = _replay_inputs(sim, tmp_path)
-    gains = resources.files("momobs_jax.studies") / "tuned" / "arm7_contact_impact.json"
+    # the paper's set 1 (it chatters: crossings to join), in the tuner's gains.json form
+    gains = tmp_path / "gains.json"
+    set1 = {"S1": 80.0, "T1": 17.9, "S2": 1600.0, "T2": 80.0}
+    gains.write_text(json.dumps({"observer": "SOSML", "joints": 7,
+                                 **{k: [v] * 7 for k, v in set1.items()}}))  # fmt: skip
     out = tmp_path / "replay"
     base = ["replay", str(csv), "--robot", "arm7", "--gains", str(gains), "--out", str(out)]
     assert main(base + ["--quiet", "0:2.1"]) == 2  # no layout given: refused before compute
@@ -455,8 +459,6 @@ def test_replay_command_reports_the_contact(sim, tmp_path, x64):
     rc = main(base + ["--preset", "franka", "--quiet", "0:2.1", "--gaps", "interpolate",
                       "--friction", "identify"])  # fmt: skip
     assert rc == 0
-    import json
-
     rep = json.loads((out / "report.json").read_text())
     assert {"estimates.png", "friction.png"} <= {p.name for p in out.iterdir()}
     assert rep["timing"]["gaps"] == [[pytest.approx(1.199), pytest.approx(0.003)]]
