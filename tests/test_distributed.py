@@ -1,12 +1,21 @@
 """Several processes on one study (``jax.distributed``), proven with local CPU processes."""
 
+import os
+import signal
 import socket
+import subprocess
+import sys
 import threading
 import time
+from pathlib import Path
 
+import numpy as np
 import pytest
 
 from momobs_jax.studies import distributed as dist
+from momobs_jax.studies.runner import load_study, load_study_config, run_study
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def _free_port() -> int:
@@ -99,3 +108,127 @@ def test_rendezvous_of_three_processes():
 def test_chunk_owners_are_fixed_and_cover_every_chunk():
     owners = [dist.owner(c, 3) for c in range(10)]
     assert owners == [0, 1, 2, 0, 1, 2, 0, 1, 2, 0]
+
+
+STUDY_TOML = """
+[study]
+robot = "point_mass"
+duration = 0.8
+seeds = 12
+chunk = 2
+settle = 0.1
+thresholds = [0.5]
+
+[[scenarios]]
+name = "bump"
+type = "joint_bump"
+amplitude = 3.0
+width = 0.1
+t0 = 0.2
+
+[gains.FO25]
+K = 25.0
+
+[gains.set1]
+S1 = 80.0
+T1 = 17.9
+S2 = 1600.0
+T2 = 80.0
+"""
+
+# one process of a two-process study; with KILL it SIGKILLs itself after its first chunk
+WORKER = """
+import os, signal, sys
+from momobs_jax.studies import distributed
+from momobs_jax.studies.runner import load_study_config, run_study
+
+config, out, coordinator, pid, kill = sys.argv[1:]
+distributed.initialize(distributed.Cluster(coordinator, 2, int(pid)), timeout=120)
+
+def on_chunk(c, how):
+    if kill == "1" and how == "computed":
+        os.kill(os.getpid(), signal.SIGKILL)  # dies with its first chunk on disk
+
+run_study(load_study_config(config), out, progress=False, on_chunk=on_chunk)
+"""
+
+
+def _env():
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    env["JAX_PLATFORMS"] = "cpu"
+    return env
+
+
+@pytest.mark.slow
+def test_two_processes_killed_and_resumed_equal_one_process_bit_for_bit(tmp_path):
+    """Two local CPU processes under ``jax.distributed``: one is SIGKILLed after its first
+    chunk (the other is killed too, as a scheduler would), both are started again through
+    ``momobs study --coordinator``; the finished chunks are not recomputed and the results
+    equal a single-process run bit for bit, written by process 0 alone."""
+    config = tmp_path / "study.toml"
+    config.write_text(STUDY_TOML)
+    single = run_study(load_study_config(config), tmp_path / "single", progress=False)
+    out = tmp_path / "two"
+    worker = tmp_path / "worker.py"
+    worker.write_text(WORKER)
+    port = _free_port()
+    args = [str(config), str(out), f"127.0.0.1:{port}"]
+    procs = [
+        subprocess.Popen([sys.executable, str(worker), *args, str(i), str(i)], env=_env(), cwd=ROOT)
+        for i in (0, 1)
+    ]
+    assert procs[1].wait(timeout=300) == -signal.SIGKILL
+    deadline = time.monotonic() + 300
+    while len(list((out / "chunks").glob("chunk_*.npz"))) < 1 + 3 and time.monotonic() < deadline:
+        time.sleep(0.2)  # process 0 finishes its 3 chunks, then waits for the dead one
+    procs[0].kill()
+    procs[0].wait(timeout=60)
+    chunks = sorted((out / "chunks").glob("chunk_*.npz"))
+    owners = sorted(int(p.stem.split("_")[1]) % 2 for p in chunks)
+    assert owners == [0, 0, 0, 1], [p.name for p in chunks]  # 3 of process 0, 1 of process 1
+    assert not (out / "results.npz").exists()
+    stamps = {p.name: p.stat().st_mtime_ns for p in chunks}
+
+    port = _free_port()
+    cli = [sys.executable, "-m", "momobs_jax.apps.cli", "study", str(config), "--out", str(out),
+           "--quiet", "--coordinator", f"127.0.0.1:{port}", "--processes", "2"]  # fmt: skip
+    again = [
+        subprocess.Popen(
+            [*cli, "--process-id", str(i)],
+            env=_env(),
+            cwd=ROOT,
+            text=True,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+        )  # fmt: skip
+        for i in (0, 1)
+    ]
+    logs = [p.communicate(timeout=300) for p in again]
+    assert [p.returncode for p in again] == [0, 0], logs
+    assert "(0 of 3 chunks computed" in logs[0][0], logs[0]  # process 0 had all of its own
+    assert "(2 of 3 chunks computed" in logs[1][0], logs[1]  # process 1 lost none it finished
+    for p in chunks:  # finished chunks were not recomputed
+        assert p.stat().st_mtime_ns == stamps[p.name]
+    two = load_study(out)
+    np.testing.assert_array_equal(two.values, single.values)
+    assert two.coords == single.coords
+
+
+@pytest.mark.slow
+def test_cli_fails_clearly_when_the_coordinator_is_unreachable(tmp_path):
+    config = tmp_path / "study.toml"
+    config.write_text(STUDY_TOML)
+    cli = [sys.executable, "-m", "momobs_jax.apps.cli", "study", str(config), "--out",
+           str(tmp_path / "o"), "--coordinator", f"127.0.0.1:{_free_port()}", "--processes",
+           "2", "--process-id", "1", "--timeout", "2"]  # fmt: skip
+    t0 = time.monotonic()
+    done = subprocess.run(cli, env=_env(), cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2, done
+    assert (
+        done.stderr.strip()
+        .splitlines()[-1]
+        .startswith("momobs study: error: process 1: could not reach the coordinator at 127.0.0.1:")
+    ), done.stderr
+    assert time.monotonic() - t0 < 60
+    assert not (tmp_path / "o").exists()  # nothing started

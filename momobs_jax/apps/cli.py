@@ -152,6 +152,11 @@ def demo(
 
 
 def _study_command(args) -> int:
+    from momobs_jax.studies import distributed
+
+    cluster = distributed.cluster_from(args.coordinator, args.processes, args.process_id)
+    if cluster is not None:  # before anything runs on a JAX device
+        distributed.initialize(cluster, timeout=args.timeout)
     study(args.config, args.out, args.seeds, not args.quiet)
     return 0
 
@@ -183,6 +188,21 @@ def main(argv: list[str] | None = None) -> int:
     p_study.add_argument("--out", type=Path, required=True, help="output folder")
     p_study.add_argument("--seeds", type=int, default=None, help="override the number of seeds")
     p_study.add_argument("--quiet", action="store_true", help="no progress bar")
+    p_study.add_argument(
+        "--coordinator",
+        default=None,
+        help="several processes/hosts: HOST:PORT of process 0 (port + 1 is used too), or "
+        "'auto' for JAX's cluster detection (SLURM, ...); also MOMOBS_COORDINATOR",
+    )
+    p_study.add_argument(
+        "--processes", type=int, default=None, help="number of processes (MOMOBS_NUM_PROCESSES)"
+    )
+    p_study.add_argument(
+        "--process-id", type=int, default=None, help="this process, 0..N-1 (MOMOBS_PROCESS_ID)"
+    )
+    p_study.add_argument(
+        "--timeout", type=float, default=60.0, help="seconds to wait for the other processes"
+    )
     p_study.set_defaults(handler=_study_command)
     _plugins(sub)
     args = parser.parse_args(argv)

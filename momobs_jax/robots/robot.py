@@ -83,9 +83,10 @@ class Robot:
             )
         if mj_model.nv == 0:
             raise ValueError(f"{name}: the model has no degrees of freedom")
-        return Robot(
-            name=name, mj_model=mj_model, model=mjx.put_model(mj_model), source=source, spec=spec
-        )
+        # on this process's device: MJX's default is jax.devices()[0], another process's
+        # device under jax.distributed
+        model = mjx.put_model(mj_model, device=jax.local_devices()[0])
+        return Robot(name=name, mj_model=mj_model, model=model, source=source, spec=spec)
 
     @staticmethod
     def from_spec(spec: mujoco.MjSpec, name: str | None = None, source: str = "") -> Robot:

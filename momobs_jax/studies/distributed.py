@@ -32,8 +32,9 @@ import numpy as np
 ENV = ("MOMOBS_COORDINATOR", "MOMOBS_NUM_PROCESSES", "MOMOBS_PROCESS_ID")
 
 
-class DistributedError(RuntimeError):
-    """A multi-process study could not start: a peer missing, an address unreachable."""
+class DistributedError(ConnectionError):
+    """A multi-process study could not start: a peer missing, an address unreachable, a
+    flag missing (an ``OSError``: the command line prints it as one line)."""
 
 
 class Cluster(NamedTuple):
@@ -138,20 +139,21 @@ def rendezvous(cluster: Cluster, timeout: float = 60.0) -> None:
                     conn.close()
         return
     while True:
+        answer = b""
         try:
             with socket.create_connection((host, port + 1), timeout=1.0) as conn:
                 conn.sendall(cluster.process_id.to_bytes(4, "big"))
                 conn.settimeout(max(deadline - time.monotonic(), 0.1))
                 answer = conn.recv(2)
-                if answer == b"go":
-                    return
-                if answer == b"no":
-                    raise DistributedError(
-                        f"process {cluster.process_id}: the coordinator at {host}:{port + 1} gave "
-                        "up waiting for the other processes (its own error names them)"
-                    )
         except OSError:
-            pass
+            pass  # not listening yet: try again until the deadline
+        if answer == b"go":
+            return
+        if answer == b"no":
+            raise DistributedError(
+                f"process {cluster.process_id}: the coordinator at {host}:{port + 1} gave up "
+                "waiting for the other processes (its own error names them)"
+            )
         if time.monotonic() > deadline:
             raise DistributedError(
                 f"process {cluster.process_id}: could not reach the coordinator at "
@@ -163,15 +165,17 @@ def rendezvous(cluster: Cluster, timeout: float = 60.0) -> None:
 
 def initialize(cluster: Cluster, timeout: float = 60.0) -> None:
     """``jax.distributed.initialize`` for ``cluster``, after :func:`rendezvous` (unless the
-    cluster is auto-detected); CPU processes use gloo collectives."""
+    cluster is auto-detected); CPU processes use gloo collectives. Call it before anything
+    runs on a JAX device (``momobs study`` does)."""
     import jax
 
     if jax.distributed.is_initialized():
         return
     if cluster.coordinator is not None:
         rendezvous(cluster, timeout)
-    if jax.default_backend() == "cpu" or os.environ.get("JAX_PLATFORMS", "") == "cpu":
-        jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    # CPU devices talk through gloo (GPUs through NCCL, unaffected); asking which backend
+    # runs would start it, which jax.distributed must precede
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
     if cluster.coordinator is None:
         jax.distributed.initialize(initialization_timeout=int(timeout))
     else:
@@ -181,6 +185,11 @@ def initialize(cluster: Cluster, timeout: float = 60.0) -> None:
             process_id=cluster.process_id,
             initialization_timeout=int(timeout),
         )
+    # the first collective sets up the communicators and gives up after 30 s; done here,
+    # while every process is present, the final gather may wait for slower peers
+    from jax.experimental import multihost_utils
+
+    multihost_utils.process_allgather(np.zeros(1, np.float32))
 
 
 def owner(chunk: int, num_processes: int) -> int:

@@ -33,6 +33,7 @@ from momobs_jax.observers.rollout import observe
 from momobs_jax.robots.perturb import perturb_inertia
 from momobs_jax.sim import scenarios as _scenarios
 from momobs_jax.sim.simulate import Noise, Trajectory, default_controller, simulate
+from momobs_jax.studies import distributed
 from momobs_jax.studies.config import (  # noqa: F401  (the former single module's names)
     StudyConfig,
     StudyConfigError,
@@ -223,7 +224,10 @@ def run_study(
     chunk's or another study's) is named in a :class:`StudyWarning`, renamed
     ``*.npz.bad`` and recomputed. Several processes may run on one folder at once: each
     claims a chunk (an ``flock``) before computing it, so they share the work, and each
-    waits for the others' chunks before assembling the results.
+    waits for the others' chunks before assembling the results. Under ``jax.distributed``
+    (:mod:`momobs_jax.studies.distributed`, initialised before this is called) process
+    ``i`` of ``N`` computes the chunks ``c`` with ``c mod N = i``, the chunks are gathered
+    to every process at the end, and process 0 alone writes ``results.npz``.
 
     Args:
       cfg: from :func:`load_study_config` / :func:`check_study_config`.
@@ -293,9 +297,10 @@ def run_study(
             set_aside(path, why)
         return values
 
+    me, count = jax.process_index(), jax.process_count()
+    pending = [c for c in range(n_chunks) if distributed.owner(c, count) == me]
     parts, done = {}, 0
-    bar = tqdm(total=n_chunks, desc="study", unit="chunk", disable=None if progress else True)
-    pending = list(range(n_chunks))
+    bar = tqdm(total=len(pending), desc="study", unit="chunk", disable=None if progress else True)
     while pending:
         progressed = False
         for c in list(pending):
@@ -327,6 +332,12 @@ def run_study(
         if pending and not progressed:
             time.sleep(poll)  # the rest are being computed by other processes
     bar.close()
+    if count > 1:  # every process gets every chunk; process 0 writes the results
+        dtype = jax.dtypes.canonicalize_dtype(np.float64)
+        full = distributed.gather(parts, n_chunks, lambda c: expected(c)[3], dtype)
+        if me != 0:
+            return StudyResult(np.concatenate(full, axis=1), coords, manifest)
+        return assemble(out, manifest, full)
     return assemble(out, manifest, [parts[c] for c in range(n_chunks)])
 
 
