@@ -192,7 +192,8 @@ def test_two_processes_killed_and_resumed_equal_one_process_bit_for_bit(tmp_path
 
     port = _free_port()
     cli = [sys.executable, "-m", "momobs_jax.apps.cli", "study", str(config), "--out", str(out),
-           "--quiet", "--coordinator", f"127.0.0.1:{port}", "--processes", "2"]  # fmt: skip
+           "--quiet", "--netcdf", "--coordinator", f"127.0.0.1:{port}",
+           "--processes", "2"]  # fmt: skip
     again = [
         subprocess.Popen(
             [*cli, "--process-id", str(i)],
@@ -213,6 +214,11 @@ def test_two_processes_killed_and_resumed_equal_one_process_bit_for_bit(tmp_path
     two = load_study(out)
     np.testing.assert_array_equal(two.values, single.values)
     assert two.coords == single.coords
+    import xarray as xr
+
+    with xr.open_dataset(out / "results.nc", engine="scipy") as ds:  # written by process 0
+        np.testing.assert_array_equal(ds["values"].values, single.values)
+        assert list(ds["gain_set"].values) == ["FO25", "set1"]
 
 
 @pytest.mark.slow

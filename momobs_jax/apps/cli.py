@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import importlib.metadata
+import importlib.util
 import json
 import os
 import sys
@@ -151,13 +152,27 @@ def demo(
     return 0
 
 
+def jax_process_index() -> int:
+    import jax
+
+    return jax.process_index()
+
+
 def _study_command(args) -> int:
     from momobs_jax.studies import distributed
 
+    if args.netcdf and importlib.util.find_spec("xarray") is None:  # before any compute
+        raise ValueError("--netcdf needs xarray: pip install 'momobs-jax[studies]'")
     cluster = distributed.cluster_from(args.coordinator, args.processes, args.process_id)
     if cluster is not None:  # before anything runs on a JAX device
         distributed.initialize(cluster, timeout=args.timeout)
-    study(args.config, args.out, args.seeds, not args.quiet)
+    _, result = study(args.config, args.out, args.seeds, not args.quiet)
+    if args.netcdf and jax_process_index() == 0:  # process 0 writes, as results.npz
+        path = args.out / "results.nc"
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        result.to_xarray().to_netcdf(tmp, engine="scipy")
+        os.replace(tmp, path)
+        print(f"study: wrote {path} (xarray.open_dataset reads it)")
     return 0
 
 
@@ -202,6 +217,11 @@ def main(argv: list[str] | None = None) -> int:
     )
     p_study.add_argument(
         "--timeout", type=float, default=60.0, help="seconds to wait for the other processes"
+    )
+    p_study.add_argument(
+        "--netcdf",
+        action="store_true",
+        help="also write results.nc (an xarray Dataset; needs momobs-jax[studies])",
     )
     p_study.set_defaults(handler=_study_command)
     _plugins(sub)

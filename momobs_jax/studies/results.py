@@ -3,6 +3,7 @@ joint, metric]``, read back from its folder, and its summary over seeds."""
 
 from __future__ import annotations
 
+import json
 import os
 import warnings
 import zipfile
@@ -41,6 +42,29 @@ class StudyResult(NamedTuple):
             else:
                 index.append(slice(None))
         return self.values[tuple(index)]
+
+    def to_xarray(self):
+        """The results as a labelled ``xarray.Dataset``: the variable ``values`` over
+        :data:`DIMS` with one coordinate per dimension (metric labels as strings, e.g.
+        ``"delay@3"``), the manifest (config, versions) as a JSON attribute. Write it with
+        ``.to_netcdf("study.nc")`` (netCDF3 through scipy, no other library) or
+        ``.to_zarr(...)`` if zarr is installed; ``momobs study ... --netcdf`` writes
+        ``results.nc`` beside ``results.npz``. Needs the ``studies`` extra (xarray)."""
+        try:
+            import xarray as xr
+        except ModuleNotFoundError:
+            raise ModuleNotFoundError(
+                "to_xarray needs xarray: pip install 'momobs-jax[studies]'"
+            ) from None
+        coords = {dim: list(self.coords[dim]) for dim in DIMS}
+        coords["metric"] = [str(m) for m in coords["metric"]]
+        coords["gain_set"] = [str(g) for g in coords["gain_set"]]
+        coords["scenario"] = [str(s) for s in coords["scenario"]]
+        coords["joint"] = [str(j) for j in coords["joint"]]
+        attrs = {"manifest": json.dumps(self.manifest, allow_nan=False), "dims": " ".join(DIMS)}
+        if "config_hash" in self.manifest:
+            attrs["config_hash"] = str(self.manifest["config_hash"])
+        return xr.Dataset({"values": (DIMS, self.values)}, coords=coords, attrs=attrs)
 
 
 def assemble(out: Path, manifest: dict, parts: list) -> StudyResult:
