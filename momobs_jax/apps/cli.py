@@ -34,6 +34,21 @@ def _set_xla_flags() -> None:
         os.environ["XLA_FLAGS"] = f"{flags} {_CPU_FLAG}".strip()
 
 
+def _compilation_cache() -> None:
+    """JAX's persistent compilation cache on for every command: a second run of the same
+    study, demo or tuning compiles nothing (the same executables, so the same results).
+    The folder: ``JAX_COMPILATION_CACHE_DIR`` if set (JAX reads it itself; ``""`` turns the
+    cache off), else ``$XDG_CACHE_HOME/momobs-jax/jax`` (``~/.cache/...``);
+    ``MOMOBS_NO_CACHE=1`` turns it off."""
+    if "JAX_COMPILATION_CACHE_DIR" in os.environ or os.environ.get("MOMOBS_NO_CACHE") == "1":
+        return
+    import jax
+
+    home = os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache")
+    jax.config.update("jax_compilation_cache_dir", os.path.join(home, "momobs-jax", "jax"))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
+
+
 def step_response_figure(out: Path) -> None:
     """The paper's Fig. 5: ``step_response.png`` and ``.json`` in ``out``."""
     from momobs_jax.apps.plots import plot_step_response
@@ -186,6 +201,7 @@ def _plugins(sub) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     _set_xla_flags()
+    _compilation_cache()
     parser = argparse.ArgumentParser(prog="momobs", description="momentum observers (momobs-jax)")
     sub = parser.add_subparsers(dest="command", required=True)
     p_demo = sub.add_parser(
