@@ -145,24 +145,124 @@ def test_one_trajectory_sosm_and_bad_inputs(f32):
         observe_stats(g, inputs, truth.at[5, 2].set(jnp.nan), track, quiet, DT)
 
 
-def test_gradients_through_the_fused_path_come_from_the_scan_path(f32):
-    """The kernel has no derivative of its own: jax.grad through fused=True must equal the
-    scan path's gradient (and that one is checked against central differences)."""
+@pytest.mark.parametrize("fused", [False, True], ids=["scan", "kernel"])
+def test_statistics_subset_is_bit_identical_to_the_full_call(fused, f32):
+    """A subset skips the other sums (None) and leaves the kept ones bit for bit."""
+    kw = dict(onset=f32["onset"], threshold=3.0, fused=fused, block=32, interpret=True)
+    args = (f32["inputs"], f32["truth"], f32["track"], f32["quiet"], DT)
+    for which in ("sosml", "fo", "sosml_implicit"):
+        gains, disc = _case(f32, which)
+        full = observe_stats(gains, *args, discretization=disc, **kw)
+        for subset, fields in ((("rmse",), ("sse",)),
+                               (("delay", "false_alarm"), ("first", "alarms")),
+                               (("noise_std", "sse"), ("sse", "quiet_s", "quiet_ss"))):  # fmt: skip
+            got = observe_stats(gains, *args, discretization=disc, statistics=subset, **kw)
+            for name in got._fields:
+                if name in fields:
+                    np.testing.assert_array_equal(getattr(got, name), getattr(full, name))
+                else:
+                    assert getattr(got, name) is None
+    m = stats_metrics(got, f32["track"], f32["quiet"], onset_start=100, dt=DT)
+    assert set(m) == {"rmse", "noise_std"}
+    with pytest.raises(ValueError, match="statistics must be a tuple of names among 'rmse'.*"
+                                         "unknown: 'rsme'"):  # fmt: skip
+        observe_stats(f32["sosml"], *args, statistics=("rsme",))
+    with pytest.raises(ValueError, match="derivative must be 'forward'"):
+        observe_stats(f32["sosml"], *args, derivative="reverse")
+
+
+def _small(dtype):
+    """2 seeds x 8 gain sets x 3 joints x 200 samples: the gradient tests' problem."""
+    pb = _problem(dtype)
+    cut = lambda x: x[:2, :200, :3]  # noqa: E731
+    inputs = mo.ObserverInput(*(cut(x) for x in pb["inputs"]))
+    lanes = lambda g: type(g)(*(x[:8, :3] for x in g))  # noqa: E731
+    return dict(inputs=inputs, truth=cut(pb["truth"]), track=pb["track"][:200] + 0.5,
+                quiet=pb["quiet"][:200], onset=pb["onset"][:200],
+                sosml=lanes(pb["sosml"]), sosm=lanes(pb["sosm"]), fo=lanes(pb["fo"]))  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    ("which", "dtype"),
+    [(c, "float32") for c in CASES] + [("sosml", "float64"), ("sosml_implicit", "float64")],
+)
+def test_forward_sensitivities_equal_the_scans_autodiff(which, dtype, request):
+    """derivative='forward' (tangents carried in the loop: the scan, and the kernel in
+    interpret mode) against JAX's reverse-mode autodiff of the plain scan, on the smoothed
+    observer: jax.grad, jax.jvp along a random tangent, and jax.jacfwd, to 1e-4."""
+    if dtype == "float64":
+        request.getfixturevalue("x64")
+    pb = _small(getattr(jnp, dtype))
+    gains, disc = _case(pb, which)
+
+    def total(g, derivative, fused=False):
+        st = observe_stats(g, pb["inputs"], pb["truth"], pb["track"], pb["quiet"], DT,
+                           onset=pb["onset"], smoothing=1e-3, derivative=derivative, fused=fused,
+                           block=8, interpret=True, discretization=disc)  # fmt: skip
+        return jnp.sum(st.sse) + 0.1 * jnp.sum(st.quiet_ss) + jnp.sum(st.quiet_s)
+
+    ref = jax.grad(total)(gains, "autodiff")
+    paths = [False, True] if dtype == "float32" else [False]  # the kernel computes in float32
+    rng = np.random.default_rng(1)
+    dg = type(gains)(*(jnp.asarray(rng.normal(size=x.shape), x.dtype) for x in gains))
+    _, jvp_ref = jax.jvp(lambda g: total(g, "autodiff"), (gains,), (dg,))
+    for fused in paths:
+        got = jax.grad(total)(gains, "forward", fused)
+        for a, b in zip(got, ref, strict=True):
+            assert a.dtype == b.dtype
+            scale = float(jnp.max(jnp.abs(b)))
+            assert scale > 0
+            np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4 * scale)
+        _, jvp = jax.jvp(lambda g: total(g, "forward", fused), (gains,), (dg,))  # noqa: B023
+        np.testing.assert_allclose(jvp, jvp_ref, rtol=1e-4)
+    if which == "sosml":  # the whole (lane-diagonal) Jacobian of one sum, by jacfwd
+
+        def sse(g, d):
+            st = observe_stats(g, pb["inputs"], pb["truth"], pb["track"], pb["quiet"], DT,
+                               smoothing=1e-3, derivative=d)  # fmt: skip
+            return st.sse
+
+        J = jax.jacfwd(sse)(gains, "forward").S1
+        np.testing.assert_allclose(J, jax.jacrev(sse)(gains, "autodiff").S1, rtol=1e-4,
+                                   atol=1e-4 * float(jnp.max(jnp.abs(J))))  # fmt: skip
+
+
+def test_forward_derivatives_with_respect_to_the_signals_come_from_the_scan(f32, x64):
+    """Tangents on the signals (here truth) fall back to the scan's own forward mode: equal
+    to reverse mode, and to central differences."""
+    pb = _small(jnp.float64)
+
+    def total(truth, derivative):
+        st = observe_stats(pb["sosml"], pb["inputs"], truth, pb["track"], pb["quiet"], DT,
+                           smoothing=1e-3, derivative=derivative)  # fmt: skip
+        return jnp.sum(st.sse)
+
+    g_fwd = jax.grad(total)(pb["truth"], "forward")
+    g_rev = jax.grad(total)(pb["truth"], "autodiff")
+    np.testing.assert_allclose(g_fwd, g_rev, rtol=1e-9, atol=1e-12 * float(jnp.max(jnp.abs(g_rev))))
+    h, bump = 1e-4, jnp.zeros_like(pb["truth"]).at[1, 150, 2].set(1e-4)
+    fd = (total(pb["truth"] + bump, "forward") - total(pb["truth"] - bump, "forward")) / (2 * h)
+    np.testing.assert_allclose(g_fwd[1, 150, 2], fd, rtol=1e-6)
+
+
+def test_gradients_through_the_fused_path_equal_finite_differences(f32):
+    """jax.grad through the kernel (its own forward sensitivities) equals the scan path's
+    gradient, and central differences."""
     inputs = mo.ObserverInput(*(x[0, :200] for x in f32["inputs"]))
     truth, track, quiet = f32["truth"][0, :200], f32["track"][:200], f32["quiet"][:200]
     fo = jax.tree.map(lambda x: x[:4], f32["fo"])
 
-    def total(g, fused):
+    def total(g, fused, derivative="forward"):
         st = observe_stats(g, inputs, truth, track + 1.0, quiet, DT, fused=fused, block=8,
-                           interpret=True)  # fmt: skip
+                           interpret=True, derivative=derivative)  # fmt: skip
         return jnp.sum(st.sse) + jnp.sum(st.quiet_ss)
 
     g_fused = jax.grad(total)(fo, True).K
-    g_scan = jax.grad(total)(fo, False).K
-    np.testing.assert_array_equal(np.asarray(g_fused), np.asarray(g_scan))
+    g_scan = jax.grad(total)(fo, False, "autodiff").K
+    np.testing.assert_allclose(np.asarray(g_fused), np.asarray(g_scan), rtol=1e-5)
     assert np.all(np.abs(np.asarray(g_scan)) > 0)
     h = 1e-2
     bump = jnp.zeros_like(fo.K).at[1, 2].set(h)
     fd = (total(mo.FirstOrderGains(fo.K + bump), False)
           - total(mo.FirstOrderGains(fo.K - bump), False)) / (2 * h)  # fmt: skip
-    np.testing.assert_allclose(g_scan[1, 2], fd, rtol=2e-2)
+    np.testing.assert_allclose(g_fused[1, 2], fd, rtol=2e-2)

@@ -107,3 +107,57 @@ def test_per_joint_gradients_float32():
         assert leaf.dtype == jnp.float32
         assert np.isfinite(leaf[0]) and leaf[0] != 0
         assert leaf[1] == 0
+
+
+def _tuning_batch(dtype=np.float64):
+    """2 runs x 400 samples x 2 joints: a step and a ramp torque under noise (point mass)."""
+    from momobs_jax.tuning.loss import Batch
+
+    rng = np.random.default_rng(0)
+    t = np.arange(400) * DT
+    tau_e = np.stack([step_signal(400, DT, 8.0, 0.15, 2), np.outer(t, [20.0, -30.0])])
+    tau = rng.normal(size=tau_e.shape)
+    p = np.stack([euler_momentum(tau_e[r], DT, tau[r]) for r in range(2)])
+    p = p + 1e-4 * rng.normal(size=p.shape)  # measurement noise: chattering, not a clean step
+    z = jnp.zeros(p.shape, dtype)
+    inputs = mo.ObserverInput(jnp.asarray(tau, dtype), z, jnp.asarray(p, dtype))
+    w = lambda m: jnp.asarray(np.broadcast_to(m, (2, 400)), dtype)  # noqa: E731
+    return Batch(inputs, jnp.asarray(tau_e, dtype), w(t > 0.2), w(t < 0.1), w(t < 0))
+
+
+@pytest.mark.parametrize("kind", ["SOSML", "SOSM", "FO"])
+def test_forward_tuning_step_equals_the_reverse_mode_step(kind, x64):
+    """make_step(gradient='forward') (stats_loss: observe_stats' forward sensitivities over
+    all starts at once) gives the losses and the gradient step of reverse-mode autodiff of
+    the rollout loss (tuning.loss.loss), per start."""
+    import optax
+
+    from momobs_jax.tuning.loss import LossWeights, loss, stats_loss
+    from momobs_jax.tuning.optimize import make_step
+    from momobs_jax.tuning.parametrize import from_gains, to_gains
+
+    batch = _tuning_batch()
+    delta = mo.Delta(*(jnp.full(2, x) for x in (0.2, 30.0, 0.1, 0.5)))
+    make = {"SOSML": lambda s: mo.min_feasible_gains(delta, s),
+            "SOSM": lambda s: mo.SOSMGains(60.0 * s, 15.0 * s),
+            "FO": lambda s: mo.FirstOrderGains(30.0 * s)}[kind]  # fmt: skip
+    starts = [from_gains(make(s), delta, 2) for s in (1.1, 1.5, 2.3)]
+    params = jax.tree.map(lambda *xs: jnp.stack(xs), *starts)
+    weights = LossWeights(noise=0.5)
+    gains = jax.vmap(lambda p: to_gains(p, delta))(params)
+    per_start = jax.vmap(lambda p: loss(to_gains(p, delta), batch, DT, weights))(params)
+    np.testing.assert_allclose(stats_loss(gains, batch, DT, weights), per_start, rtol=1e-10)
+    opt = optax.sgd(1.0)  # the update is minus the gradient
+    new = {}
+    for gradient in ("reverse", "forward"):
+        _, update = make_step(batch, DT, delta, opt, weights, gradient=gradient)
+        p1, _, values = update(params, opt.init(params))
+        np.testing.assert_allclose(values, per_start, rtol=1e-10)
+        new[gradient] = jax.tree.map(lambda a, b: a - b, p1, params)
+    for a, b in zip(new["forward"], new["reverse"], strict=True):
+        assert np.all(np.abs(np.asarray(b)) > 0)
+        np.testing.assert_allclose(a, b, rtol=1e-6)
+    with pytest.raises(ValueError, match="weights.delay must be 0"):
+        stats_loss(gains, batch, DT, LossWeights(delay=1.0))
+    with pytest.raises(ValueError, match="gradient must be 'reverse' or 'forward'"):
+        make_step(batch, DT, delta, opt, gradient="jvp")

@@ -40,12 +40,14 @@ from momobs_jax._types import Validated
 from momobs_jax.metrics import mean_of
 from momobs_jax.observers.implicit import check_discretization
 from momobs_jax.observers.inputs import ObserverInput
+from momobs_jax.observers.nonlinearities import check_eps
 from momobs_jax.observers.registry import Observer, observer_spec
 from momobs_jax.theory.stability import warn_unstable
 
 
 class Stats(NamedTuple):
-    """Accumulated statistics, each ``(B, n)`` (or ``(S, B, n)`` with a seed axis)."""
+    """Accumulated statistics, each ``(B, n)`` (or ``(S, B, n)`` with a seed axis); a
+    statistic left out of ``observe_stats(..., statistics=...)`` is ``None``."""
 
     sse: jax.Array
     quiet_s: jax.Array
@@ -54,50 +56,158 @@ class Stats(NamedTuple):
     alarms: jax.Array  # quiet samples above the threshold
 
 
-def _accumulate(acc, est, k, tr, wt, wq, wo, thr, never):
-    sse, qs, qq, first, alarms = acc
-    over = jnp.abs(est) > thr
-    sse = sse + wt * (est - tr) ** 2
-    qs, qq = qs + wq * est, qq + wq * est**2
-    first = jnp.minimum(first, jnp.where(over & (wo > 0), k, never))
-    alarms = alarms + jnp.where(over, wq, 0 * wq)
-    return sse, qs, qq, first, alarms
+FIELDS = Stats._fields
+SMOOTH = ("sse", "quiet_s", "quiet_ss")  # differentiable in the gains (first, alarms: steps)
+METRICS = {  # stats_metrics' names -> the sums each one needs
+    "rmse": ("sse",),
+    "noise_std": ("quiet_s", "quiet_ss"),
+    "delay": ("first",),
+    "false_alarm": ("alarms",),
+}
+DERIVATIVES = ("forward", "autodiff")
 
 
-def stats_scan(observer: Observer, gains, inputs: ObserverInput, truth, track, quiet, onset,
-               threshold, dt) -> Stats:  # fmt: skip
-    """Reference path: one gain set (the observer's gain pytree, ``(n,)`` leaves), one
-    trajectory, one scan of the observer's own ``step``."""
+def stats_fields(statistics) -> tuple[str, ...]:
+    """The :class:`Stats` fields to accumulate for ``statistics`` (``None``: all), in the
+    fields' order. Names are :func:`stats_metrics`' (``"rmse"``, ``"noise_std"``,
+    ``"delay"``, ``"false_alarm"``) or the fields themselves (``"sse"``...).
+
+    Raises:
+      ValueError: an unknown name, or none at all (the message lists the known ones).
+    """
+    if statistics is None:
+        return FIELDS
+    names = (statistics,) if isinstance(statistics, str) else tuple(statistics)
+    known = tuple(METRICS) + FIELDS
+    bad = [s for s in names if s not in known]
+    if bad or not names:
+        raise ValueError(
+            f"statistics must be a tuple of names among {', '.join(map(repr, known))}, "
+            f"got {statistics!r}" + (f" (unknown: {', '.join(map(repr, bad))})" if bad else "")
+        )
+    wanted = {f for s in names for f in METRICS.get(s, (s,))}
+    return tuple(f for f in FIELDS if f in wanted)
+
+
+def _needs(keep) -> set[str]:
+    """The per-sample rows the kept sums read (besides the observer's inputs)."""
+    rows = set()
+    if "sse" in keep:
+        rows |= {"truth", "track"}
+    if {"quiet_s", "quiet_ss", "alarms"} & set(keep):
+        rows.add("quiet")
+    if "first" in keep:
+        rows.add("onset")
+    return rows
+
+
+def _accumulate(keep, acc, est, k, r, thr, never):
+    """Add sample ``k`` (estimate ``est``, rows ``r``) to the kept sums ``acc``."""
+    a = dict(zip(keep, acc, strict=True))
+    if "first" in a or "alarms" in a:
+        over = jnp.abs(est) > thr
+    if "sse" in a:
+        a["sse"] = a["sse"] + r["track"] * (est - r["truth"]) ** 2
+    if "quiet_s" in a:
+        a["quiet_s"] = a["quiet_s"] + r["quiet"] * est
+    if "quiet_ss" in a:
+        a["quiet_ss"] = a["quiet_ss"] + r["quiet"] * est**2
+    if "first" in a:
+        a["first"] = jnp.minimum(a["first"], jnp.where(over & (r["onset"] > 0), k, never))
+    if "alarms" in a:
+        a["alarms"] = a["alarms"] + jnp.where(over, r["quiet"], 0 * r["quiet"])
+    return tuple(a[f] for f in keep)
+
+
+def _accumulate_tangent(keep, dacc, est, dest, r):
+    """The tangents of the smooth sums (``keep`` among :data:`SMOOTH`) along ``dest``."""
+    a = dict(zip(keep, dacc, strict=True))
+    if "sse" in a:
+        a["sse"] = a["sse"] + r["track"] * (2 * (est - r["truth"]) * dest)
+    if "quiet_s" in a:
+        a["quiet_s"] = a["quiet_s"] + r["quiet"] * dest
+    if "quiet_ss" in a:
+        a["quiet_ss"] = a["quiet_ss"] + r["quiet"] * (2 * est * dest)
+    return tuple(a[f] for f in keep)
+
+
+def _direction(gains, direction):
+    """A gain tangent: each entry an array like the gain or a number (every lane)."""
+    return type(gains)(*(jnp.broadcast_to(jnp.asarray(d, g.dtype), jnp.shape(g))
+                         for g, d in zip(gains, direction, strict=True)))  # fmt: skip
+
+
+def _loop(observer, eps, keep, directions, gains, rows, k, thr, never, dt, state_acc):
+    """One sample of the recursion, shared by the scan and the kernel: the observer's
+    ``step``, the kept sums, and for each gain ``direction`` the state's tangent (``jax.jvp``
+    of the same ``step``) and the smooth sums' tangents."""
+    smooth = tuple(f for f in keep if f in SMOOTH)
+    state, acc, dstates, daccs = state_acc
+    x = ObserverInput(rows["tau"], rows["beta"], rows["p"])
+
+    def step(g, s):
+        return observer.step(g, s, x, dt, eps)
+
+    new, est = step(gains, state)
+    acc = _accumulate(keep, acc, est.tau_ext, k, rows, thr, never)
+    out_s, out_a = [], []
+    for dg, ds, da in zip(directions, dstates, daccs, strict=True):
+        _, (ds, dest) = jax.jvp(step, (gains, state), (dg, ds))
+        out_s.append(ds)
+        out_a.append(_accumulate_tangent(smooth, da, est.tau_ext, dest.tau_ext, rows))
+    return new, acc, tuple(out_s), tuple(out_a)
+
+
+def _start(observer, keep, directions, gains, first, z, never):
+    """The carry before sample 0: the observer's ``init`` (and its tangents), zero sums."""
+    init = lambda g: observer.init(g, first)  # noqa: E731
+    zero = {"sse": z, "quiet_s": z, "quiet_ss": z, "first": z + never, "alarms": z}
+    smooth = tuple(f for f in keep if f in SMOOTH)
+    state = init(gains)
+    dstates = tuple(jax.jvp(init, (gains,), (dg,))[1] for dg in directions)
+    daccs = tuple(tuple(z for _ in smooth) for _ in directions)
+    return state, tuple(zero[f] for f in keep), dstates, daccs
+
+
+def _scan(observer, gains, inputs, truth, track, quiet, onset, threshold, dt, *, keep=FIELDS,
+          eps=None, directions=()):  # fmt: skip
     T = inputs.p.shape[0]
     dtype = inputs.p.dtype
     never = jnp.asarray(T, dtype)
+    dirs = tuple(_direction(gains, d) for d in directions)
+    signals = dict(tau=inputs.tau, beta=inputs.beta, p=inputs.p, truth=truth, track=track,
+                   quiet=quiet, onset=onset)  # fmt: skip
+    xs = {name: signals[name] for name in ("tau", "beta", "p", *sorted(_needs(keep)))}
+    xs["k"] = jnp.arange(T, dtype=dtype)
 
-    def body(carry, x):
-        state, acc = carry
-        tau, beta, p, tr, wt, wq, wo, k = x
-        state, est = observer.step(gains, state, ObserverInput(tau, beta, p), dt)
-        return (state, _accumulate(acc, est.tau_ext, k, tr, wt, wq, wo, threshold, never)), None
+    def body(carry, r):
+        return _loop(observer, eps, keep, dirs, gains, r, r["k"], threshold, never, dt,
+                     carry), None  # fmt: skip
 
     z = jnp.zeros_like(inputs.p[0])
-    init = (observer.init(gains, ObserverInput(*(x[0] for x in inputs))), (z, z, z, z + never, z))
-    ks = jnp.arange(T, dtype=dtype)
-    xs = (inputs.tau, inputs.beta, inputs.p, truth, track, quiet, onset, ks)
-    (_, acc), _ = jax.lax.scan(body, init, xs)
-    return Stats(*acc)
+    first = ObserverInput(*(x[0] for x in inputs))
+    (_, acc, _, daccs), _ = jax.lax.scan(body, _start(observer, keep, dirs, gains, first, z,
+                                                      never), xs)  # fmt: skip
+    return acc, daccs
 
 
-def stats_fused(observer: Observer, gains, inputs: ObserverInput, truth, track, quiet,
-                onset, threshold, dt, *, block: int = 128, num_warps: int = 4,
-                interpret: bool = False) -> Stats:  # fmt: skip
-    """One Pallas kernel: each program observes ``block`` gain sets of one seed over the
-    whole signal, the state and the sums in registers, stepping with the observer's own
-    ``init``/``step`` (the functions :func:`momobs_jax.rollout` scans) on the loaded rows.
+def stats_scan(observer: Observer, gains, inputs: ObserverInput, truth, track, quiet, onset,
+               threshold, dt, *, statistics=None, eps=None) -> Stats:  # fmt: skip
+    """Reference path: one gain set (the observer's gain pytree, ``(n,)`` leaves), one
+    trajectory, one scan of the observer's own ``step`` (``eps``: its smoothing)."""
+    keep = stats_fields(statistics)
+    acc, _ = _scan(observer, gains, inputs, truth, track, quiet, onset, threshold, dt,
+                   keep=keep, eps=eps)  # fmt: skip
+    return _as_stats(keep, acc)
 
-    Arguments as :func:`observe_stats` after normalisation: ``gains`` the observer's gain
-    pytree with ``(B, n)`` leaves, signals ``(S, T, n)``, weights ``(S, T)``, ``threshold``
-    ``(n,)``. Gain sets are padded to a multiple of ``block``, joints and time to powers of
-    two (Triton blocks).
-    ``interpret=True`` runs the kernel on any backend (the tests, on the CPU)."""
+
+def _as_stats(keep, values) -> Stats:
+    d = dict(zip(keep, values, strict=True))
+    return Stats(*(d.get(f) for f in FIELDS))
+
+
+def _fused(observer, gains, inputs, truth, track, quiet, onset, threshold, dt, *, keep=FIELDS,
+           eps=None, directions=(), block=128, num_warps=4, interpret=False):  # fmt: skip
     from jax.experimental import pallas as pl
     from jax.experimental.pallas import triton as pltriton
 
@@ -107,41 +217,54 @@ def stats_fused(observer: Observer, gains, inputs: ObserverInput, truth, track, 
     tpad = 1 << (T - 1).bit_length()  # the loop stops at T
     bpad = -(-B // block) * block
     f32 = jnp.float32
+    smooth = tuple(f for f in keep if f in SMOOTH)
+    lane = lambda x: jnp.pad(  # noqa: E731
+        jnp.pad(jnp.asarray(x, f32), ((0, bpad - B), (0, 0)), mode="edge"),
+        ((0, 0), (0, npad - n)),
+    )
     # padded gain sets repeat the last one (their results are dropped); padded joints are 0
-    lanes_g = [jnp.pad(x.astype(f32), ((0, bpad - B), (0, 0)), mode="edge") for x in gains]
-    lanes_g = [jnp.pad(x, ((0, 0), (0, npad - n))) for x in lanes_g]
-    rows = [x.astype(f32) for x in (inputs.tau, inputs.beta, inputs.p, truth)]
+    lanes_g = [lane(x) for x in gains]
+    # a direction's entries: (B, n) arrays go in as lanes, numbers stay literals
+    lanes_d = [lane(d) for dirn in directions for d in dirn if not isinstance(d, (int, float))]
+    signals = dict(tau=inputs.tau, beta=inputs.beta, p=inputs.p, truth=truth)
     # per-sample weights as (S, T, npad) rows too: a row load is all the kernel does
-    rows += [jnp.broadcast_to(w.astype(f32)[:, :, None], (S, T, n)) for w in (track, quiet, onset)]
-    sig = [jnp.pad(x, ((0, 0), (0, tpad - T), (0, npad - n))) for x in rows]
+    for name, w in (("track", track), ("quiet", quiet), ("onset", onset)):
+        signals[name] = jnp.broadcast_to(jnp.asarray(w, f32)[:, :, None], (S, T, n))
+    names = ("tau", "beta", "p", *sorted(_needs(keep)))
+    sig = [jnp.pad(jnp.asarray(signals[k], f32), ((0, 0), (0, tpad - T), (0, npad - n)))
+           for k in names]  # fmt: skip
     thr = jnp.pad(jnp.asarray(threshold, f32)[None, :], ((0, 0), (0, npad - n)))
     dt32, never = float(dt), float(T)  # Python numbers: literals in the kernel
+    n_out = len(keep) + len(directions) * len(smooth)
 
     def kernel(*refs):
-        ng = len(lanes_g)
+        ng, nd, ns = len(lanes_g), len(lanes_d), len(names)
         gk = type(gains)(*(r[...] for r in refs[:ng]))
-        tau_r, beta_r, p_r, tr_r, wt_r, wq_r, wo_r, thr_r = refs[ng : ng + 8]
-        outs = refs[ng + 8 :]
-        thr_k = thr_r[...]
-        signals = (tau_r, beta_r, p_r)
+        d_refs = iter(refs[ng : ng + nd])
+        dirs = tuple(
+            type(gains)(*(jnp.full((block, npad), d, f32) if isinstance(d, (int, float))
+                          else next(d_refs)[...] for d in dirn))
+            for dirn in directions
+        )  # fmt: skip
+        row_refs = dict(zip(names, refs[ng + nd : ng + nd + ns], strict=True))
+        thr_k = refs[ng + nd + ns][...]
+        outs = refs[ng + nd + ns + 1 :]
         # the first sample on every lane, so that the state is (block, npad) from the start
         first = ObserverInput(
-            *(jnp.broadcast_to(r[pl.ds(0, 1), :], (block, npad)) for r in signals)
-        )
+            *(jnp.broadcast_to(row_refs[r][pl.ds(0, 1), :], (block, npad))
+              for r in ("tau", "beta", "p"))
+        )  # fmt: skip
         z = jnp.zeros((block, npad), f32)
 
         def body(k, carry):
-            state, acc = carry
-            row = lambda ref: ref[pl.ds(k, 1), :]  # noqa: E731  (1, npad), broadcast over gains
-            state, est = observer.step(gk, state, ObserverInput(*(row(r) for r in signals)), dt32)
-            kf = k.astype(f32)
-            acc = _accumulate(acc, est.tau_ext, kf, row(tr_r), row(wt_r), row(wq_r), row(wo_r),
-                              thr_k, never)  # fmt: skip
-            return state, acc
+            rows = {name: ref[pl.ds(k, 1), :] for name, ref in row_refs.items()}  # (1, npad)
+            return _loop(observer, eps, keep, dirs, gk, rows, k.astype(f32), thr_k,
+                         never, dt32, carry)  # fmt: skip
 
-        init = (observer.init(gk, first), (z, z, z, z + never, z))
-        _, acc = jax.lax.fori_loop(0, T, body, init)
-        for ref, value in zip(outs, acc, strict=True):
+        init = _start(observer, keep, dirs, gk, first, z, never)
+        _, acc, _, daccs = jax.lax.fori_loop(0, T, body, init)
+        values = list(acc) + [x for da in daccs for x in da]
+        for ref, value in zip(outs, values, strict=True):
             ref[...] = value
 
     lanes = pl.BlockSpec((block, npad), lambda s, i: (i, 0))
@@ -152,18 +275,41 @@ def stats_fused(observer: Observer, gains, inputs: ObserverInput, truth, track, 
     res = pl.pallas_call(
         kernel,
         grid=(S, bpad // block),
-        in_specs=[lanes] * len(lanes_g) + [whole] * 7 + [one],
-        out_specs=[out_spec] * 5,
-        out_shape=[out] * 5,
+        in_specs=[lanes] * (len(lanes_g) + len(lanes_d)) + [whole] * len(sig) + [one],
+        out_specs=[out_spec] * n_out,
+        out_shape=[out] * n_out,
         interpret=interpret,
         compiler_params=None if interpret else pltriton.CompilerParams(num_warps=num_warps),
-    )(*lanes_g, *sig, thr)
-    return Stats(*(x[:, :B, :n] for x in res))
+    )(*lanes_g, *lanes_d, *sig, thr)
+    res = [x[:, :B, :n] for x in res]
+    m = len(smooth)
+    return res[: len(keep)], [res[len(keep) + i * m : len(keep) + (i + 1) * m]
+                              for i in range(len(directions))]  # fmt: skip
+
+
+def stats_fused(observer: Observer, gains, inputs: ObserverInput, truth, track, quiet,
+                onset, threshold, dt, *, statistics=None, eps=None, block: int = 128,
+                num_warps: int = 4, interpret: bool = False) -> Stats:  # fmt: skip
+    """One Pallas kernel: each program observes ``block`` gain sets of one seed over the
+    whole signal, the state and the sums in registers, stepping with the observer's own
+    ``init``/``step`` (the functions :func:`momobs_jax.rollout` scans) on the loaded rows.
+
+    Arguments as :func:`observe_stats` after normalisation: ``gains`` the observer's gain
+    pytree with ``(B, n)`` leaves, signals ``(S, T, n)``, weights ``(S, T)``, ``threshold``
+    ``(n,)``. Gain sets are padded to a multiple of ``block``, joints and time to powers of
+    two (Triton blocks); only the rows the kept ``statistics`` read are loaded.
+    ``interpret=True`` runs the kernel on any backend (the tests, on the CPU)."""
+    keep = stats_fields(statistics)
+    acc, _ = _fused(observer, gains, inputs, truth, track, quiet, onset, threshold, dt,
+                    keep=keep, eps=eps, block=block, num_warps=num_warps,
+                    interpret=interpret)  # fmt: skip
+    return _as_stats(keep, acc)
 
 
 def observe_stats(gains, inputs: Validated[ObserverInput], truth, track, quiet, dt, *, onset=None,
-                  threshold=3.0, fused=None, block=128, num_warps=4,
-                  interpret=False, discretization="explicit") -> Stats:  # fmt: skip
+                  threshold=3.0, statistics=None, smoothing=None, derivative="forward",
+                  fused=None, block=128, num_warps=4, interpret=False,
+                  discretization="explicit") -> Stats:  # fmt: skip
     """Tracking, noise and detection statistics of ``B`` gain sets on one trajectory, or on
     each of ``S`` trajectories (noise seeds), without storing any estimate.
 
@@ -178,19 +324,44 @@ def observe_stats(gains, inputs: Validated[ObserverInput], truth, track, quiet, 
       dt: sample period (s).
       onset: ``(T,)`` or ``(S, T)``: the detection window (``first``); default none.
       threshold: detection threshold, a scalar or ``(n,)``.
+      statistics: which sums to accumulate, a tuple of :func:`stats_metrics`' names
+        (``"rmse"``, ``"noise_std"``, ``"delay"``, ``"false_alarm"``) or of
+        :class:`Stats` fields; ``None`` (default) all of them. The others are ``None`` in
+        the result and cost nothing (their rows are not even loaded); the kept ones are
+        bit-identical to the full call's.
+      smoothing: ``None`` (exact observer) or the width (N·s) of the smooth surrogate of
+        the SOSM/SOSML's ``sgn`` and ``|.|^1/2 sgn``, as in :func:`momobs_jax.observe`
+        (for gradients; the implicit and first-order observers ignore it).
+      derivative: how ``jax.jvp``/``jax.grad``/``jax.jacfwd`` differentiate with respect to
+        the gains. ``"forward"`` (default): the tangent states of every gain field (one
+        direction per field, 1 to 4) are carried alongside the states in the same loop, in
+        the kernel's registers or the scan's carry, so the derivatives cost one pass and
+        memory O(lanes), not a reverse-mode tape of O(T lanes); every gain set and joint
+        is an independent observer, so those per-lane sensitivities are the whole
+        Jacobian, and any transform (``grad``, ``vmap``, ``jit``) composes with it. For
+        derivatives with respect to the signals (``inputs``, ``truth``, weights, threshold)
+        the scan path's own forward mode is used. ``"autodiff"``: JAX differentiates the
+        scan (reverse mode stores the trajectory); the kernel's derivative then comes from
+        the scan.
       fused: ``True`` for the Pallas kernel, ``False`` for ``vmap(lax.scan)``; ``None``
-        (default) picks the kernel on a GPU in float32 and the scan elsewhere. The kernel
-        has no derivative of its own: under ``jax.grad``/``jvp`` the derivative (and the
-        primal) come from the scan path, automatically.
+        (default) picks the kernel on a GPU in float32 and the scan elsewhere.
       block, num_warps: the kernel's gain sets per program and warps per program.
       interpret: run the kernel in Pallas interpret mode (any backend, slow; for tests).
       discretization: ``"explicit"`` or ``"implicit"`` for the SOSM/SOSML, as in
         :func:`momobs_jax.observe` (both paths run the same step functions).
 
     Returns:
-      :class:`Stats` with ``(B, n)`` leaves, ``(S, B, n)`` with a seed axis.
-      :func:`stats_metrics` turns them into RMSE, noise std, delay and false-alarm rate.
+      :class:`Stats` with ``(B, n)`` leaves, ``(S, B, n)`` with a seed axis (``None`` for
+      the statistics left out). :func:`stats_metrics` turns them into RMSE, noise std,
+      delay and false-alarm rate.
     """
+    keep = stats_fields(statistics)
+    check_eps(smoothing)
+    if derivative not in DERIVATIVES:
+        raise ValueError(
+            f"derivative must be 'forward' (tangents carried in the loop) or 'autodiff' (JAX "
+            f"differentiates the scan), got {derivative!r}"
+        )
     for field, x in zip(getattr(gains, "_fields", ()), gains, strict=False):
         if is_concrete(x):
             as_numbers(f"gains.{field}", x)
@@ -254,37 +425,80 @@ def observe_stats(gains, inputs: Validated[ObserverInput], truth, track, quiet, 
     cast = lambda x: jnp.asarray(x, dtype)  # noqa: E731
     args = (type(g)(*(cast(x) for x in g)), inputs, truth, cast(track), cast(quiet), cast(onset),
             cast(threshold))  # fmt: skip
-    one = functools.partial(stats_scan, observer)
-    per_gain = jax.vmap(one, in_axes=(0,) + (None,) * 7)
-    per_seed = jax.vmap(per_gain, in_axes=(None, 0, 0, 0, 0, 0, None, None))
-    scan = lambda *a: per_seed(*a, cast(dt))  # noqa: E731
-    if fused:
+    kw = dict(keep=keep, eps=smoothing)
 
-        @jax.custom_jvp
-        def kernel(*a):
-            return stats_fused(observer, *a, dt, block=block, num_warps=num_warps,
-                               interpret=interpret)  # fmt: skip
+    def scan(*a, directions=()):  # vmap over gain sets, then seeds, of one scan
+        one = lambda g, *r: _scan(observer, g, *r, cast(dt), directions=directions, **kw)  # noqa: E731
+        per_gain = jax.vmap(one, in_axes=(0,) + (None,) * 6)
+        per_seed = jax.vmap(per_gain, in_axes=(None, 0, 0, 0, 0, 0, None))
+        return per_seed(*a)
 
-        kernel.defjvp(lambda primals, tangents: jax.jvp(scan, primals, tangents))
-        out = kernel(*args)
+    def kernel(*a, directions=()):
+        return _fused(observer, *a, dt, directions=directions, block=block,
+                      num_warps=num_warps, interpret=interpret, **kw)  # fmt: skip
+
+    run = kernel if fused else scan
+    primal = lambda *a: tuple(run(*a)[0])  # noqa: E731
+    plain_scan = lambda *a: tuple(scan(*a)[0])  # noqa: E731
+    if derivative == "autodiff" and not fused:
+        out = plain_scan(*args)
     else:
-        out = scan(*args)
-    return out if seeded else Stats(*(x[0] for x in out))
+        f = jax.custom_jvp(primal)
+        if derivative == "autodiff":  # the kernel: the scan's derivative (and primal)
+            f.defjvp(lambda primals, tangents: jax.jvp(plain_scan, primals, tangents))
+        else:
+            f.defjvp(functools.partial(_forward_jvp, run, plain_scan, keep), symbolic_zeros=True)
+        out = f(*args)
+    stats = _as_stats(keep, out)
+    return stats if seeded else Stats(*(None if x is None else x[0] for x in stats))
+
+
+def _forward_jvp(run, plain_scan, keep, primals, tangents):
+    """The custom JVP of ``observe_stats(..., derivative="forward")``: one pass carrying one
+    tangent direction per gain field with a nonzero tangent (a unit tangent on every lane),
+    then ``d stats = sum_f (d stats / d g_f) * d g_f`` lane by lane, linear in the tangents
+    (so ``jax.grad`` transposes it)."""
+    zero = jax.custom_derivatives.SymbolicZero
+    g, dg = primals[0], tangents[0]
+    signal_tangents = jax.tree.leaves(tangents[1:], is_leaf=lambda x: isinstance(x, zero))
+    if any(not isinstance(t, zero) for t in signal_tangents):
+        # derivatives with respect to the signals: the scan's own forward mode
+        dense = [jax.tree.map(lambda p, t: jnp.zeros_like(p) if isinstance(t, zero) else t, p, t,
+                              is_leaf=lambda x: isinstance(x, zero))
+                 for p, t in zip(primals, tangents, strict=True)]  # fmt: skip
+        return jax.jvp(plain_scan, primals, tuple(dense))
+    live = [i for i, t in enumerate(dg) if not isinstance(t, zero)]
+    directions = [tuple(1.0 if j == i else 0.0 for j in range(len(g))) for i in live]
+    out, sens = run(*primals, directions=directions)
+    smooth = [f for f in keep if f in SMOOTH]
+    tangent = []
+    for f, value in zip(keep, out, strict=True):
+        if f not in SMOOTH:
+            tangent.append(jnp.zeros_like(value))
+            continue
+        m = smooth.index(f)
+        tangent.append(sum(sens[d][m] * dg[i] for d, i in enumerate(live)))
+    return tuple(out), tuple(tangent)
 
 
 def stats_metrics(stats: Stats, track, quiet, onset_start: int | None, dt) -> dict:
     """Per gain set (and seed) and joint: ``rmse`` (tracking), ``noise_std`` (quiet
     window), ``delay`` (s from ``onset_start`` to the first detection, inf if none),
     ``false_alarm`` (fraction of quiet samples above the threshold). ``track``/``quiet``
-    are the weights given to :func:`observe_stats` (``(T,)``)."""
+    are the weights given to :func:`observe_stats` (``(T,)``); a metric whose sums were left
+    out (``statistics=...``) is absent."""
     n_track, n_quiet = jnp.sum(jnp.asarray(track)), jnp.sum(jnp.asarray(quiet))
-    mean = mean_of(stats.quiet_s, n_quiet, None)  # the sums were accumulated in the loop
     T = jnp.asarray(track).shape[-1]
-    out = {
-        "rmse": jnp.sqrt(mean_of(stats.sse, n_track, None)),
-        "noise_std": jnp.sqrt(jnp.maximum(mean_of(stats.quiet_ss, n_quiet, None) - mean**2, 0.0)),
-        "false_alarm": mean_of(stats.alarms, n_quiet, None),
-    }
-    if onset_start is not None:
+    out = {}
+    if stats.sse is not None:
+        out["rmse"] = jnp.sqrt(mean_of(stats.sse, n_track, None))
+    if stats.quiet_s is not None and stats.quiet_ss is not None:
+        mean = mean_of(stats.quiet_s, n_quiet, None)  # the sums were accumulated in the loop
+        out["noise_std"] = jnp.sqrt(
+            jnp.maximum(mean_of(stats.quiet_ss, n_quiet, None) - mean**2, 0.0)
+        )
+    if stats.alarms is not None:
+        out["false_alarm"] = mean_of(stats.alarms, n_quiet, None)
+    if onset_start is not None and stats.first is not None:
         out["delay"] = jnp.where(stats.first < T, (stats.first - onset_start) * dt, np.inf)
     return out

@@ -106,6 +106,34 @@ def loss(
     return jnp.where(jnp.isfinite(total), total, UNSTABLE_LOSS)
 
 
+def stats_loss(gains, batch: Batch, dt, weights: LossWeights = DEFAULT_WEIGHTS, smoothing=1e-3,
+               discretization: str = "explicit", fused=None):  # fmt: skip
+    """:func:`loss` of ``B`` gain sets at once (gain leaves ``(B, n)``; returns ``(B,)``),
+    through :func:`momobs_jax.observe_stats`: the estimates are never stored, the kernel
+    runs on a GPU (``fused``), and ``jax.grad`` takes the observer's forward sensitivities
+    (tangents carried in the loop, memory O(gain sets), no reverse-mode tape). The same
+    value as :func:`loss` per gain set (to rounding); no detection-delay term.
+
+    Raises:
+      ValueError: ``weights.delay`` is not 0 (that term needs per-joint onset masks; use
+        :func:`loss`).
+    """
+    if weights.delay != 0:
+        raise ValueError(
+            f"stats_loss has no detection-delay term: weights.delay must be 0, got "
+            f"{weights.delay!r} (use momobs_jax.tuning.loss.loss, reverse-mode gradients)"
+        )
+    st = mo.observe_stats(gains, batch.inputs, batch.tau_ext, batch.track, batch.quiet, dt,
+                          statistics=("sse", "quiet_ss"), smoothing=smoothing, fused=fused,
+                          discretization=discretization)  # fmt: skip
+    track = mo.metrics.mean_of(jnp.sum(st.sse, 0), jnp.sum(batch.track), None)  # (B, n)
+    noise = mo.metrics.mean_of(jnp.sum(st.quiet_ss, 0), jnp.sum(batch.quiet), None)
+    total = jnp.sum(track + weights.noise * noise, axis=-1)
+    if discretization == "explicit":
+        total = total + STABILITY_WEIGHT * jax.vmap(euler_penalty, (0, None))(gains, dt)
+    return jnp.where(jnp.isfinite(total), total, UNSTABLE_LOSS)
+
+
 def evaluate(
     gains, batch: Batch, dt, weights: LossWeights = DEFAULT_WEIGHTS, discretization="explicit"
 ) -> dict:

@@ -19,7 +19,14 @@ from tqdm.auto import tqdm
 import momobs_jax as mo
 from momobs_jax.observers.registry import observer_spec
 from momobs_jax.studies.storage import set_aside
-from momobs_jax.tuning.loss import DEFAULT_WEIGHTS, Batch, LossWeights, evaluate, loss
+from momobs_jax.tuning.loss import (
+    DEFAULT_WEIGHTS,
+    Batch,
+    LossWeights,
+    evaluate,
+    loss,
+    stats_loss,
+)
 from momobs_jax.tuning.parametrize import from_gains, to_gains
 
 
@@ -123,17 +130,31 @@ def _load_checkpoint(path: Path, identity: str, fresh: _Loop) -> _Loop:
 
 
 def make_step(batch: Batch, dt, delta, opt, weights=DEFAULT_WEIGHTS, smoothing=1e-3,
-              discretization="explicit"):  # fmt: skip
+              discretization="explicit", gradient="reverse"):  # fmt: skip
     """The surrogate objective of one start's parameters, and the jitted optimiser step
     ``update(params, state) -> (params, state, losses)`` over a leading axis of starts
-    (loss and gradient over the whole batch of scenarios x seeds, vmapped over starts)."""
+    (loss and gradient over the whole batch of scenarios x seeds, vmapped over starts).
+
+    ``gradient="reverse"`` (default): reverse-mode autodiff through the observer's scan;
+    ``"forward"``: every start at once through :func:`momobs_jax.tuning.loss.stats_loss`
+    (``observe_stats``' forward sensitivities; the Pallas kernel on a GPU; no delay term)."""
+    if gradient not in ("reverse", "forward"):
+        raise ValueError(f"gradient must be 'reverse' or 'forward', got {gradient!r}")
 
     def objective(p):
         return loss(to_gains(p, delta), batch, dt, weights, smoothing, discretization)
 
+    def objectives(params):  # (starts,): the starts are independent, so grad(sum) is theirs
+        gains = jax.vmap(lambda p: to_gains(p, delta))(params)
+        values = stats_loss(gains, batch, dt, weights, smoothing, discretization)
+        return jnp.sum(values), values
+
     @jax.jit
     def update(params, state):
-        values, grads = jax.vmap(jax.value_and_grad(objective))(params)
+        if gradient == "forward":
+            (_, values), grads = jax.value_and_grad(objectives, has_aux=True)(params)
+        else:
+            values, grads = jax.vmap(jax.value_and_grad(objective))(params)
         grads = jax.tree.map(lambda g: jnp.nan_to_num(g, nan=0.0, posinf=0.0, neginf=0.0), grads)
         updates, state = opt.update(grads, state, params)
         return optax.apply_updates(params, updates), state, values
