@@ -3,8 +3,10 @@
 bodies a scenario needs), on the same arm pressing on the same sphere.
 
 The mesh model is arm7 with each collision capsule replaced by a mesh of that capsule's
-surface (``--vertices`` points, a convex hull MuJoCo computes at compile): the geometry of a
-published arm with convex collision meshes, at arm7's dynamics. Compile and run are timed
+surface (``--vertices`` points, a convex hull MuJoCo computes at compile) and the links
+colliding with each other (mesh-mesh pairs, as in a published model whose geoms keep MuJoCo's
+default contype/conaffinity): the geometry of a published arm with convex collision meshes,
+at arm7's dynamics. Compile and run are timed
 separately (``block_until_ready``); the baseline in the same run is the mesh model.
 
     XLA_FLAGS=--xla_cpu_use_fusion_emitters=false python benchmarks/contact_geometry.py
@@ -41,7 +43,8 @@ def capsule_vertices(radius: float, half: float, ring: int, rows: int) -> np.nda
 
 
 def mesh_arm(vertices: int) -> mo.Robot:
-    """arm7 with its collision capsules as meshes of about ``vertices`` points each."""
+    """arm7 with its collision capsules as meshes of about ``vertices`` points each, every
+    link colliding with the non-adjacent ones (MuJoCo's default contype = conaffinity = 1)."""
     arm = mo.load_robot("arm7")
     spec = edit.spec_of(arm)
     m = arm.mj_model
@@ -59,6 +62,7 @@ def mesh_arm(vertices: int) -> mo.Robot:
         spec.add_mesh(name=name, uservert=pts.ravel().tolist())
         g.type, g.meshname = mujoco.mjtGeom.mjGEOM_MESH, name
         g.pos, g.quat, g.fromto = [0, 0, 0], [1, 0, 0, 0], [np.nan] * 6
+        g.contype, g.conaffinity = 1, 1  # links collide with each other, as published models do
     return mo.Robot.from_mj_model(spec.compile(), "arm7 (mesh collisions)", arm.source, spec)
 
 
@@ -72,7 +76,7 @@ def press(robot: mo.Robot, n: int):
     plant = mo.with_obstacle(robot, ee + np.array([0.03, 0, -0.09]), 0.04)
     # start already on the way down, so that every timed step is in contact
     q1 = q0 + np.array([0, 0.12, 0, 0, 0, 0, 0])
-    ref = mo.smooth_move_reference(q0 + 0.6 * (q1 - q0), q1, n * robot.dt, n, robot.dt)
+    ref = mo.smooth_move_reference(q0 + 0.8 * (q1 - q0), q1, n * robot.dt, n, robot.dt)
     return plant, ref
 
 

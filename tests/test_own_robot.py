@@ -444,3 +444,16 @@ def test_contact_geometry_options():
         edit.with_contact_geometry(meshy, "convex")
     with pytest.raises(ValueError, match="has no body 'hand'"):
         edit.with_contact_geometry(meshy, "none", keep=["hand"])
+
+
+def test_c_level_output_is_captured():
+    """What C code writes to the stdout/stderr file descriptors during a compile (MuJoCo's
+    mesh warnings) is collected, not printed; load_robot turns it into one warning."""
+    import os
+
+    from momobs_jax.robots.load import _captured_c_output
+
+    with _captured_c_output() as text:
+        os.write(1, b"WARNING: mesh 'a' has faces of zero area\n")
+        os.write(2, b"WARNING: mesh 'a' has faces of zero area\n")
+    assert "".join(text).count("zero area") == 2
