@@ -113,6 +113,15 @@ def test_fused_kernel_lowers_to_triton_for_cuda(which, f32):
     text = jax.export.export(fn, platforms=["cuda"], disabled_checks=check)(gains).mlir_module()
     assert "__gpu$xla.gpu.triton" in text
 
+    # the forward sensitivities (tangent states in the kernel) and a statistics subset lower too
+    def total(g):
+        st = observe_stats(g, inputs, truth, f32["track"], f32["quiet"], DT, fused=True,
+                           smoothing=1e-3, statistics=("rmse",), discretization=disc)  # fmt: skip
+        return jnp.sum(st.sse)
+
+    grad = jax.export.export(jax.jit(jax.grad(total)), platforms=["cuda"], disabled_checks=check)
+    assert "__gpu$xla.gpu.triton" in grad(gains).mlir_module()
+
 
 def test_one_trajectory_sosm_and_bad_inputs(f32):
     inputs = mo.ObserverInput(*(x[0] for x in f32["inputs"]))
