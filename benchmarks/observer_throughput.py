@@ -10,6 +10,10 @@ same run (compile and run separately, block_until_ready, best of 3 runs):
 - scan: ``observe_stats(..., fused=False)``, ``jit(vmap(lax.scan))`` (the reference path);
 - fused: ``observe_stats(..., fused=True)``, one Pallas (Triton) kernel (GPU, float32).
 
+``--subset rmse`` adds the statistics-subset case: the same paths accumulating only the
+named statistics (a tracking-only sweep) against all five sums, at the largest B and T, in
+the same run (the kept sums checked bit-identical to the full call's).
+
     python benchmarks/observer_throughput.py --B 1000,10000 --T 1000 [--x64] [--out FILE]
 
 Prints a markdown table (and writes it to --out if given).
@@ -162,6 +166,33 @@ def measure(kind, T, B, data, dtype, gpu, numpy_max_work, fused_config):
     return row
 
 
+def measure_subset(kind, T, B, data, dtype, gpu, statistics, fused_config):
+    """All five sums against ``statistics`` only, scan (and kernel on a GPU): one row each."""
+    tau, beta, p, tau_e, track, quiet, onset = data
+    inp = mo.ObserverInput(*(jnp.asarray(x, dtype) for x in (tau, beta, p)))
+    truth, tr, qu, on = (jnp.asarray(x, dtype) for x in (tau_e, track, quiet, onset))
+    g = to_gains(kind, gain_arrays(kind, B), dtype)
+    paths = [("scan", dict(fused=False))]
+    if gpu and dtype == np.float32:
+        block, warps = fused_config
+        paths.append(("fused", dict(fused=True, block=block, num_warps=warps)))
+    rows = []
+    for name, kw in paths:
+        kw = dict(kw, discretization=discretization(kind))
+        full = jax.jit(lambda g, kw=kw: observe_stats_all(g, inp, truth, tr, qu, on, **kw))
+        part = jax.jit(lambda g, kw=kw: observe_stats_all(g, inp, truth, tr, qu, on,
+                                                           statistics=statistics, **kw))  # fmt: skip
+        _, t_full = timed(full, g)
+        c_part, t_part = timed(part, g)
+        a, b = full(g), part(g)
+        same = "; ".join(f"{f} {compare(getattr(a, f), getattr(b, f))}"
+                         for f in b._fields if getattr(b, f) is not None)  # fmt: skip
+        rows.append(f"| {kind} | {name} | {T} | {B:.0e} | {T * B / t_full:.3g} | "
+                    f"{T * B / t_part:.3g} ({c_part:.1f}) | {t_full / t_part:.2f}x | {same} |")  # fmt: skip
+        print(rows[-1], flush=True)
+    return rows
+
+
 def observe_stats_all(g, inp, truth, tr, qu, on, **kw):
     return mo.observe_stats(g, inp, truth, tr, qu, DT, onset=on, threshold=THRESHOLD, **kw)
 
@@ -194,6 +225,11 @@ def main():
         default="",
         help="e.g. 32x1,64x2,128x4: the kernel at the largest B and T, per config",
     )
+    ap.add_argument(
+        "--subset",
+        default="",
+        help="e.g. rmse: also time these statistics only against all five (largest B, T)",
+    )
     ap.add_argument("--x64", action="store_true")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
@@ -221,6 +257,16 @@ def main():
             rate = f"{T * B / r['fused_run']:.3g}" if "fused_run" in r else r["fused_equal"]
             table += f"| {c} | {rate} | {r.get('fused_compile', float('nan')):.1f} |\n"
             print(table.splitlines()[-1], flush=True)
+    if args.subset:
+        T, B = max(map(int, args.T.split(","))), max(map(int, args.B.split(",")))
+        data, stats = problem(T), tuple(args.subset.split(","))
+        table += (f"\nStatistics subset: statistics={stats} against all five sums, same run:\n\n"
+                  "| observer | path | T | B lanes | all five lane-steps/s | subset lane-steps/s "
+                  "(compile s) | subset / all | kept sums vs the full call |\n"
+                  "|---|---|---|---|---|---|---|---|\n")  # fmt: skip
+        for kind in args.kinds.split(","):
+            rows_s = measure_subset(kind, T, B, data, dtype, gpu, stats, config)
+            table += "\n".join(rows_s) + "\n"
     emit(table, args.out)
 
 
