@@ -11,7 +11,7 @@ python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upg
   --target /tmp/site .whl/*.whl || exit 1
 export PYTHONPATH=/tmp/site:$PWD
 export XLA_FLAGS=""  # the CPU-only MJX flag of jax 0.10 is unknown to newer jaxlibs
-only=" ${*:-kernel_check throughput monte_carlo monte_carlo_scan tuning_step configs profile mc_impact mc_cache_fill mc_cache_warm mc_noautotune tuning_large} "
+only=" ${*:-kernel_check throughput subset monte_carlo monte_carlo_scan tuning_step configs profile mc_impact mc_cache_fill mc_cache_warm mc_noautotune tuning_large} "
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$OUT/gpu.txt" 2>&1
 run() {  # run NAME SECONDS CMD...: log to $OUT/NAME.log, never stop the others
   local name=$1 limit=$2; shift 2
@@ -25,12 +25,14 @@ run() {  # run NAME SECONDS CMD...: log to $OUT/NAME.log, never stop the others
 run kernel_check 120 python3 benchmarks/kernel_check.py
 run throughput 200 python3 benchmarks/observer_throughput.py --B 1024,16384,131072,1048576 \
   --T 1000,10000 --numpy-max-work 1.5e8 --out "$OUT/throughput.md"
+run subset 120 python3 benchmarks/observer_throughput.py --kinds SOSML,FO --B 1048576 \
+  --T 1000 --numpy-max-work 0 --subset rmse --out "$OUT/subset.md"
 run monte_carlo 180 python3 benchmarks/monte_carlo.py --gains 10000 --seeds 1000 \
   --duration 2.0 --out "$OUT/monte_carlo.md"
 run monte_carlo_scan 120 python3 benchmarks/monte_carlo.py --gains 10000 --seeds 1000 \
   --duration 2.0 --fused no --out "$OUT/monte_carlo_scan.md"
-run tuning_step 100 python3 benchmarks/tuning_step.py --seeds 64 --starts 8 \
-  --out "$OUT/tuning_step.md"
+run tuning_step 260 python3 benchmarks/tuning_step.py --seeds 64 --starts 8,64,256,1024 \
+  --reverse-max-starts 64 --out "$OUT/tuning_step.md"
 run configs 90 python3 benchmarks/observer_throughput.py --kinds SOSML --B 1048576 --T 1000 \
   --numpy-max-work 0 --sweep-configs 32x1,64x1,64x2,128x2,128x4,256x4,256x8 \
   --out "$OUT/configs.md"
