@@ -131,16 +131,17 @@ def _accumulate_tangent(keep, dacc, est, dest, r):
     return tuple(a[f] for f in keep)
 
 
-def _direction(gains, direction):
-    """A gain tangent: each entry an array like the gain or a number (every lane)."""
-    return type(gains)(*(jnp.broadcast_to(jnp.asarray(d, g.dtype), jnp.shape(g))
-                         for g, d in zip(gains, direction, strict=True)))  # fmt: skip
+def _along(gains, i):
+    """``g -> gains`` with field ``i`` replaced by ``g``: the one gain a direction moves (the
+    other fields stay constants, so their tangents cost nothing)."""
+    return lambda g: type(gains)(*(g if j == i else x for j, x in enumerate(gains)))
 
 
 def _loop(observer, eps, keep, directions, gains, rows, k, thr, never, dt, state_acc):
     """One sample of the recursion, shared by the scan and the kernel: the observer's
-    ``step``, the kept sums, and for each gain ``direction`` the state's tangent (``jax.jvp``
-    of the same ``step``) and the smooth sums' tangents."""
+    ``step``, the kept sums, and for each direction (a gain field's index: a unit tangent of
+    that gain on every lane) the state's tangent (``jax.jvp`` of the same ``step``) and the
+    smooth sums' tangents."""
     smooth = tuple(f for f in keep if f in SMOOTH)
     state, acc, dstates, daccs = state_acc
     x = ObserverInput(rows["tau"], rows["beta"], rows["p"])
@@ -151,8 +152,10 @@ def _loop(observer, eps, keep, directions, gains, rows, k, thr, never, dt, state
     new, est = step(gains, state)
     acc = _accumulate(keep, acc, est.tau_ext, k, rows, thr, never)
     out_s, out_a = [], []
-    for dg, ds, da in zip(directions, dstates, daccs, strict=True):
-        _, (ds, dest) = jax.jvp(step, (gains, state), (dg, ds))
+    for i, ds, da in zip(directions, dstates, daccs, strict=True):
+        moved = _along(gains, i)
+        unit = jnp.ones_like(gains[i])
+        _, (ds, dest) = jax.jvp(lambda g, s: step(moved(g), s), (gains[i], state), (unit, ds))  # noqa: B023
         out_s.append(ds)
         out_a.append(_accumulate_tangent(smooth, da, est.tau_ext, dest.tau_ext, rows))
     return new, acc, tuple(out_s), tuple(out_a)
@@ -164,7 +167,9 @@ def _start(observer, keep, directions, gains, first, z, never):
     zero = {"sse": z, "quiet_s": z, "quiet_ss": z, "first": z + never, "alarms": z}
     smooth = tuple(f for f in keep if f in SMOOTH)
     state = init(gains)
-    dstates = tuple(jax.jvp(init, (gains,), (dg,))[1] for dg in directions)
+    unit = lambda i: jnp.ones_like(gains[i])  # noqa: E731
+    dstates = tuple(jax.jvp(lambda g, i=i: init(_along(gains, i)(g)), (gains[i],), (unit(i),))[1]
+                    for i in directions)  # fmt: skip
     daccs = tuple(tuple(z for _ in smooth) for _ in directions)
     return state, tuple(zero[f] for f in keep), dstates, daccs
 
@@ -174,7 +179,7 @@ def _scan(observer, gains, inputs, truth, track, quiet, onset, threshold, dt, *,
     T = inputs.p.shape[0]
     dtype = inputs.p.dtype
     never = jnp.asarray(T, dtype)
-    dirs = tuple(_direction(gains, d) for d in directions)
+    dirs = tuple(directions)
     signals = dict(tau=inputs.tau, beta=inputs.beta, p=inputs.p, truth=truth, track=track,
                    quiet=quiet, onset=onset)  # fmt: skip
     xs = {name: signals[name] for name in ("tau", "beta", "p", *sorted(_needs(keep)))}
@@ -224,8 +229,6 @@ def _fused(observer, gains, inputs, truth, track, quiet, onset, threshold, dt, *
     )
     # padded gain sets repeat the last one (their results are dropped); padded joints are 0
     lanes_g = [lane(x) for x in gains]
-    # a direction's entries: (B, n) arrays go in as lanes, numbers stay literals
-    lanes_d = [lane(d) for dirn in directions for d in dirn if not isinstance(d, (int, float))]
     signals = dict(tau=inputs.tau, beta=inputs.beta, p=inputs.p, truth=truth)
     # per-sample weights as (S, T, npad) rows too: a row load is all the kernel does
     for name, w in (("track", track), ("quiet", quiet), ("onset", onset)):
@@ -238,17 +241,12 @@ def _fused(observer, gains, inputs, truth, track, quiet, onset, threshold, dt, *
     n_out = len(keep) + len(directions) * len(smooth)
 
     def kernel(*refs):
-        ng, nd, ns = len(lanes_g), len(lanes_d), len(names)
+        ng, ns = len(lanes_g), len(names)
         gk = type(gains)(*(r[...] for r in refs[:ng]))
-        d_refs = iter(refs[ng : ng + nd])
-        dirs = tuple(
-            type(gains)(*(jnp.full((block, npad), d, f32) if isinstance(d, (int, float))
-                          else next(d_refs)[...] for d in dirn))
-            for dirn in directions
-        )  # fmt: skip
-        row_refs = dict(zip(names, refs[ng + nd : ng + nd + ns], strict=True))
-        thr_k = refs[ng + nd + ns][...]
-        outs = refs[ng + nd + ns + 1 :]
+        dirs = tuple(directions)
+        row_refs = dict(zip(names, refs[ng : ng + ns], strict=True))
+        thr_k = refs[ng + ns][...]
+        outs = refs[ng + ns + 1 :]
         # the first sample on every lane, so that the state is (block, npad) from the start
         first = ObserverInput(
             *(jnp.broadcast_to(row_refs[r][pl.ds(0, 1), :], (block, npad))
@@ -275,12 +273,12 @@ def _fused(observer, gains, inputs, truth, track, quiet, onset, threshold, dt, *
     res = pl.pallas_call(
         kernel,
         grid=(S, bpad // block),
-        in_specs=[lanes] * (len(lanes_g) + len(lanes_d)) + [whole] * len(sig) + [one],
+        in_specs=[lanes] * len(lanes_g) + [whole] * len(sig) + [one],
         out_specs=[out_spec] * n_out,
         out_shape=[out] * n_out,
         interpret=interpret,
         compiler_params=None if interpret else pltriton.CompilerParams(num_warps=num_warps),
-    )(*lanes_g, *lanes_d, *sig, thr)
+    )(*lanes_g, *sig, thr)
     res = [x[:, :B, :n] for x in res]
     m = len(smooth)
     return res[: len(keep)], [res[len(keep) + i * m : len(keep) + (i + 1) * m]
@@ -459,7 +457,7 @@ def _forward_jvp(run, plain_scan, keep, primals, tangents):
     then ``d stats = sum_f (d stats / d g_f) * d g_f`` lane by lane, linear in the tangents
     (so ``jax.grad`` transposes it)."""
     zero = jax.custom_derivatives.SymbolicZero
-    g, dg = primals[0], tangents[0]
+    dg = tangents[0]
     signal_tangents = jax.tree.leaves(tangents[1:], is_leaf=lambda x: isinstance(x, zero))
     if any(not isinstance(t, zero) for t in signal_tangents):
         # derivatives with respect to the signals: the scan's own forward mode
@@ -468,8 +466,7 @@ def _forward_jvp(run, plain_scan, keep, primals, tangents):
                  for p, t in zip(primals, tangents, strict=True)]  # fmt: skip
         return jax.jvp(plain_scan, primals, tuple(dense))
     live = [i for i, t in enumerate(dg) if not isinstance(t, zero)]
-    directions = [tuple(1.0 if j == i else 0.0 for j in range(len(g))) for i in live]
-    out, sens = run(*primals, directions=directions)
+    out, sens = run(*primals, directions=tuple(live))
     smooth = [f for f in keep if f in SMOOTH]
     tangent = []
     for f, value in zip(keep, out, strict=True):
