@@ -220,7 +220,12 @@ def tune(
         learning_rate, transition_steps=max(steps, 1), decay_rate=0.1
     )
     opt = optax.adam(schedule)
-    _, update = make_step(batch, dt, delta, opt, weights, smoothing, discretization)
+    # on a GPU, gradients by the kernel's forward sensitivities (every start in one kernel;
+    # benchmarks/RESULTS.md: 13x the reverse-mode step at 64 starts x 64 seeds on an H100);
+    # they need no delay term, and the CPU keeps reverse mode (faster there)
+    gpu = jax.default_backend() == "gpu" and weights.delay == 0
+    _, update = make_step(batch, dt, delta, opt, weights, smoothing, discretization,
+                          gradient="forward" if gpu else "reverse")  # fmt: skip
     exact = jax.jit(
         jax.vmap(lambda p: loss(to_gains(p, delta), batch, dt, weights, None, discretization))
     )
