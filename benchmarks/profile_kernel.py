@@ -23,12 +23,13 @@ import momobs_jax.observers.stats as fused
 FULL = fused._accumulate
 
 
-def sse_only(acc, est, k, tr, wt, wq, wo, thr, never):
-    sse, *rest = acc
-    return (sse + wt * (est - tr) ** 2, *rest)
+def sse_only(keep, acc, est, k, r, thr, never):
+    """The SSE alone; the other sums pass through (the library's own tracking-only option,
+    ``statistics=("rmse",)``, is timed by ``observer_throughput.py --subset``)."""
+    return (*FULL(keep[:1], acc[:1], est, k, r, thr, never), *acc[1:])
 
 
-def nothing(acc, est, k, tr, wt, wq, wo, thr, never):
+def nothing(keep, acc, est, k, r, thr, never):
     return (est, *acc[1:])  # keeps the recursion alive, adds no work
 
 
