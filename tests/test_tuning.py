@@ -131,13 +131,22 @@ def test_config_errors_name_the_fix(tmp_path):
         load_config(tmp_path / "missing.toml")
 
 
-def test_example_configs_are_valid():
+def test_example_configs_are_valid(tmp_path):
+    import shutil
+    import tomllib
     from pathlib import Path
 
     configs = sorted((Path(__file__).parents[1] / "tuning" / "configs").glob("*.toml"))
-    assert {c.stem for c in configs} >= {"point_mass", "arm7_contact_impact"}
+    assert {c.stem for c in configs} >= {"point_mass", "arm7_contact_impact", "franka_log"}
     for c in configs:
-        load_config(c)
+        log = tomllib.loads(c.read_text()).get("log")
+        if log is None:
+            load_config(c)
+            continue
+        # no log ships: the config read beside a file of the name it gives
+        shutil.copy(c, tmp_path / c.name)
+        (tmp_path / log["path"]).write_text("")
+        assert load_config(tmp_path / c.name).log.path == str((tmp_path / log["path"]).resolve())
 
 
 @pytest.mark.slow

@@ -47,16 +47,22 @@ def inject(log: JointLog, tau_inj) -> JointLog:
 
 def thresholds_for_rate(estimates, mask, rate: float = 1e-3) -> np.ndarray:
     """Per-joint thresholds with at most a fraction ``rate`` of the masked (contact-free)
-    samples above them: the ``(1 - rate)`` quantile of ``|estimate|`` per joint (the smallest
-    sample value meeting the rate; ``rate = 0`` gives the largest, as
-    :func:`momobs_jax.metrics.calibrate_thresholds` with margin 1).
+    samples above them: the ``(1 - rate)`` quantile of ``|estimate|`` per joint, set midway
+    between the largest sample it must pass and the smallest it may leave above, and at least
+    8 ulps (of the estimates' float type) above the former, so that a rerun whose estimates
+    differ by rounding (a chattering observer's do, by an ulp or two) counts no more samples
+    above (pass the estimates in their own float type); ``rate = 0`` (or fewer than
+    ``1 / rate`` samples) gives the largest, as :func:`momobs_jax.metrics.calibrate_thresholds`
+    with margin 1.
 
     Args:
       estimates: ``(T, n)`` or ``(R, T, n)`` estimates on contact-free data.
       mask: ``(T,)`` or ``(R, T)`` samples to count.
       rate: the target false-alarm rate per sample, in ``[0, 1)``.
     """
-    e = np.abs(np.asarray(estimates, np.float64))
+    raw = np.asarray(estimates)
+    eps = np.finfo(raw.dtype if raw.dtype.kind == "f" else np.float64).eps
+    e = np.abs(raw.astype(np.float64))
     if e.ndim == 2:
         e = e[None]
     m = np.broadcast_to(np.asarray(mask, bool), e.shape[:2])
@@ -67,7 +73,11 @@ def thresholds_for_rate(estimates, mask, rate: float = 1e-3) -> np.ndarray:
         raise ValueError("the mask selects no contact-free samples to calibrate on")
     k = int(np.floor(rate * x.shape[0]))  # samples allowed strictly above the threshold
     s = np.sort(x, axis=0)[::-1]  # descending
-    return s[min(k, x.shape[0] - 1)]
+    if k == 0:
+        return s[0]
+    k = min(k, x.shape[0] - 1)
+    # at most k samples above: s[0 .. k-1] (fewer where ties or rounding-level gaps meet)
+    return np.maximum(0.5 * (s[k] + s[k - 1]), s[k] * (1 + 8 * eps))
 
 
 class LogProblem(NamedTuple):

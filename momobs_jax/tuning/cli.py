@@ -79,15 +79,131 @@ def run(args: argparse.Namespace) -> int:
     from momobs_jax.tuning.config import load_config
 
     cfg = load_config(args.config)  # fails before any compute
+    log = read_config_log(cfg) if cfg.log is not None else None  # the log's errors, too
     prepare_out(args.out, cfg)  # so does a bad --out; nothing is created before
-    return tune_from_config(cfg, args.out, progress=not args.quiet)
+    return tune_from_config(cfg, args.out, progress=not args.quiet, log=log)
 
 
-def build_problem(cfg):
-    """The batch a checked config describes: the point mass's random bumps, or the robot's
-    named scenarios (those of studies) x noise seeds."""
+class ConfigLog:
+    """A ``[log]`` read and prepared for tuning: the robot, the log (resampled, joints in the
+    robot's order, with velocities, not compensated), its quiet mask ``(T,)``, the friction
+    model (None, loaded or identified), the timing report and notes."""
+
+    def __init__(self, robot, log, dt, quiet, ranges, friction, fit, report, notes):
+        self.robot, self.log, self.dt, self.quiet, self.ranges = robot, log, dt, quiet, ranges
+        self.friction, self.fit, self.report, self.notes = friction, fit, report, notes
+
+
+def read_config_log(cfg) -> ConfigLog:
+    """Read ``cfg.log`` as ``momobs replay`` reads a log (match the joints, check units,
+    resample, derive velocities, friction) and check its quiet ranges against the log's
+    length; every error is a :class:`ConfigError` naming the ``[log]`` key. No JAX compute."""
+    import warnings
+
+    import momobs_jax as mo
+    from momobs_jax import logs
+    from momobs_jax.apps.replay import parse_ranges
+    from momobs_jax.tuning.config import ConfigError
+
+    c = cfg.log
+    robot = mo.load_robot(c.robot)
+    preset = c.format if c.format in ("franka", "kuka_fri") else None
+    bag = c.format == "rosbag"  # the config resolved "auto"
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", logs.LogWarning)
+        try:
+            if bag:
+                log = logs.read_rosbag(c.path, c.topic, stamp=c.stamp, nan=c.nan)
+            else:
+                log = logs.read_csv(c.path, c.mapping, preset=preset, nan=c.nan,
+                                    joints=robot.joint_names)  # fmt: skip
+            log = logs.match_joints(log, robot.joint_names)
+            hinge = np.asarray(robot.mj_model.jnt_type) == 3  # mjJNT_HINGE
+            logs.check_units(log, revolute=hinge)
+            res = logs.resample(log, c.dt, gaps=c.gaps)
+        except (ValueError, FileNotFoundError) as err:
+            raise ConfigError(f"[log] path {c.path}: {err}") from None
+        log = logs.with_velocities(res.log, c.velocity)
+        t = log.t - log.t[0]
+        end = float(t[-1])
+        ranges = list(c.quiet) if c.quiet is not None else parse_ranges(None, end)
+        for i, (a, b) in enumerate(ranges):
+            if b > end + 0.5 * res.dt:
+                raise ConfigError(
+                    f"[log] quiet[{i}] = [{a:g}, {b:g}] s lies outside the log (0 to {end:g} s "
+                    "from its start); give ranges within it"
+                )
+        quiet = logs.time_mask(t, ranges) & ~res.filled
+        if (quiet & (t >= c.settle)).sum() < 10:
+            raise ConfigError(
+                f"[log] quiet {ranges} holds {int((quiet & (t >= c.settle)).sum())} samples after "
+                f"settle = {c.settle:g} s; give longer contact-free ranges"
+            )
+        fit, friction = None, None
+        if c.friction == "identify":
+            fit = logs.identify_friction(log, robot, mask=quiet, v_c=c.v_c)
+            friction = fit.model
+        elif c.friction is not None:
+            try:
+                friction = logs.load_friction(c.friction, robot.nv)
+            except ValueError as err:
+                raise ConfigError(f"[log] friction: {err}") from None
+    notes = [str(w.message) for w in caught]
+    return ConfigLog(robot, log, res.dt, quiet, ranges, friction, fit, res.report, notes)
+
+
+def log_problem(cfg, data: ConfigLog):
+    """The tuner's problem from a read log: its quiet stretch with synthetic contacts
+    (:func:`momobs_jax.logs.tuning_batch`)."""
+    from momobs_jax import logs
+    from momobs_jax.tuning.config import ConfigError
+
+    c = cfg.log
+    try:
+        return logs.tuning_batch(
+            data.log, data.robot, quiet=data.quiet, friction=data.friction,
+            contacts=c.contacts, bumps=c.bumps, amplitude=c.amplitude, width=c.width,
+            settle=c.settle, onset_window=c.onset_window, seed=c.seed,
+        )  # fmt: skip
+    except ValueError as err:
+        raise ConfigError(f"[log] quiet {data.ranges}: {err}") from None
+
+
+def log_thresholds(cfg, data: ConfigLog, gains, form: str) -> dict:
+    """Per-joint thresholds for ``[log] false_alarm_rate`` on the quiet stretch after
+    ``settle`` (the log without injected contacts, friction compensated), for gains.json."""
+    import momobs_jax as mo
+    from momobs_jax import logs
+
+    c = cfg.log
+    log = data.log if data.friction is None else logs.compensate(data.log, data.friction)
+    est = mo.observe(gains, logs.observer_inputs(log, data.robot), data.dt, discretization=form)
+    tau_hat = np.asarray(est.tau_ext)  # its own float type: the margin is in its ulps
+    t = log.t - log.t[0]
+    calib = data.quiet & (t >= c.settle)
+    thr = logs.thresholds_for_rate(tau_hat, calib, c.false_alarm_rate)
+    rate = np.mean(np.abs(tau_hat[calib]) > thr, axis=0)
+    return {
+        "thresholds": thr.tolist(),
+        "thresholds_definition": f"per joint, at most a fraction {c.false_alarm_rate:g} of the "
+        f"log's quiet samples after settling ({int(calib.sum())} samples, {c.settle:g} s "
+        "settle) have |estimate| above it (the tuned gains on the log without injected "
+        "contacts" + (", friction compensated)" if data.friction is not None else ")"),
+        "false_alarm_rate": c.false_alarm_rate,
+        "false_alarm_rate_measured": rate.tolist(),
+        "quiet_ranges_s": [list(r) for r in data.ranges],
+        "noise_std_Nm": np.std(tau_hat[calib], axis=0).tolist(),
+    }
+
+
+def build_problem(cfg, log: ConfigLog | None = None):
+    """The batch a checked config describes: the point mass's random bumps, the robot's
+    named scenarios (those of studies) x noise seeds, or a log's quiet stretch with
+    synthetic contacts (``[log]``; ``log``: its :func:`read_config_log`, read if None)."""
     from momobs_jax.tuning.problems import point_mass_problem, robot_problem
 
+    if cfg.log is not None:
+        return log_problem(cfg, log if log is not None else read_config_log(cfg))
     p = cfg.problem
     if p.robot == "point_mass":
         keys = ("mass", "duration", "lipschitz", "noise_power", "seeds", "scenarios", "settle",
@@ -124,7 +240,7 @@ def _check_result(kind: str, result, out: Path) -> None:
         )
 
 
-def tune_from_config(cfg, out: Path, progress: bool = True) -> int:
+def tune_from_config(cfg, out: Path, progress: bool = True, log: ConfigLog | None = None) -> int:
     import jax.numpy as jnp
 
     import momobs_jax as mo
@@ -133,8 +249,14 @@ def tune_from_config(cfg, out: Path, progress: bool = True) -> int:
     from momobs_jax.tuning.loss import LossWeights
     from momobs_jax.tuning.optimize import tune
 
-    problem = build_problem(cfg)
+    if cfg.log is not None and log is None:
+        log = read_config_log(cfg)
+    problem = build_problem(cfg, log)
     print(f"problem: {problem.description}")
+    if log is not None:
+        print(f"log: {log.report.summary()}; quiet {log.ranges} s")
+        for note in log.notes:
+            print(f"  note: {note}")
     d = cfg["delta"]
     delta = mo.Delta(d["d1"], problem.delta.d2, d["d3"], d["d4"])
     weights = LossWeights(
@@ -193,6 +315,18 @@ def tune_from_config(cfg, out: Path, progress: bool = True) -> int:
         "wall_time_s": result.wall_time,
         "config": cfg.as_dict(),
     }
+    if log is not None:
+        summary.update(robot=log.robot.name, joint_names=list(log.robot.joint_names),
+                       dt=problem.dt, log=cfg.log.path)  # fmt: skip
+        summary.update(log_thresholds(cfg, log, result.gains, form))
+        if log.fit is not None:
+            from momobs_jax import logs
+
+            meta = {"stderr": log.fit.stderr.as_dict(), "log": cfg.log.path}
+            logs.save_friction(log.fit.model, out / "friction.json", log.robot.joint_names, meta)
+            summary["friction"] = "friction.json (identified on the quiet stretch)"
+        elif log.friction is not None:
+            summary["friction"] = cfg.log.friction
     curves = {kind: result.loss_history}
     if cfg["observer"]["compare_fo"] and kind != "FO":
         fo = tune([mo.PAPER_GAINS[1]["FO"]], problem.batch, problem.dt, delta,
@@ -219,5 +353,8 @@ def tune_from_config(cfg, out: Path, progress: bool = True) -> int:
         f = summary["first_order"]
         k = ", ".join(f"{x:.3g}" for x in f["K_after"])
         print(f"FO: loss {f['loss_before']:.4g} (K_O = 25) -> {f['loss_after']:.4g} (K_O = {k})")
+    if "thresholds" in summary:
+        thr = ", ".join(f"{x:.3g}" for x in summary["thresholds"])
+        print(f"{kind}: thresholds for a false-alarm rate {cfg.log.false_alarm_rate:g}: {thr} N·m")
     print(f"wrote {out / 'gains.json'} and {out / 'loss.png'}")
     return 0

@@ -4,7 +4,10 @@ checked before any compute by the loader studies use (:mod:`momobs_jax._toml`).
 Sections: ``[problem]`` (the robot and the batch), ``[[scenarios]]`` (robots other than the
 point mass: the named scenarios of :mod:`momobs_jax.sim.scenarios`, as in a study; default:
 one ``impact_contact`` from the ``impact_*`` and ``contact_move_start`` keys),
-``[observer]``, ``[loss]``, ``[optimizer]`` and ``[delta]``.
+``[observer]``, ``[loss]``, ``[optimizer]`` and ``[delta]``. Instead of ``[problem]`` and
+``[[scenarios]]``, a ``[log]`` table tunes on a robot's log (docs/logs.md, "Tuning on a log"):
+its contact-free stretches with synthetic contacts injected, and per-joint thresholds for a
+target false-alarm rate.
 """
 
 from __future__ import annotations
@@ -14,7 +17,7 @@ import inspect
 from pathlib import Path
 from typing import Any
 
-from momobs_jax._toml import ConfigError, Key, Keyed, read_table, read_toml
+from momobs_jax._toml import ConfigError, Key, Keyed, check_value, read_table, read_toml
 from momobs_jax.observers.implicit import DISCRETIZATIONS
 
 _POS: dict[str, Any] = {"low": 0, "low_open": True}
@@ -58,6 +61,35 @@ SCHEMA: dict[str, dict[str, Key]] = {
     "delta": {"d1": Key("number", 0.0, low=0), "d3": Key("number", 0.0, low=0),
               "d4": Key("number", 0.0, low=0)},
 }  # fmt: skip
+
+#: log formats of ``[log] format``: "auto" = a rosbag2 by its suffix (.db3, .mcap, a bag
+#: folder), else a CSV read with ``mapping``
+LOG_FORMATS = ("auto", "franka", "kuka_fri", "csv", "rosbag")
+
+#: the ``[log]`` table (tuning on a robot's log; exclusive with ``[problem]``, ``[[scenarios]]``)
+LOG_SCHEMA: dict[str, Key] = {
+    "path": Key("string"),
+    "robot": Key("string"),
+    "format": Key("choice", "auto", choices=LOG_FORMATS),
+    "mapping": Key("string", None),
+    "topic": Key("string", None),
+    "stamp": Key("choice", "header", choices=("header", "receive")),
+    "nan": Key("choice", "refuse", choices=("refuse", "skip")),
+    "gaps": Key("choice", "refuse", choices=("refuse", "longest", "interpolate")),
+    "dt": Key("number", None, **_POS),
+    "velocity": Key("choice", "savgol", choices=("savgol", "central", "first_order")),
+    "quiet": Key("numbers", None),  # checked by _quiet_ranges: [[t0, t1], ...]
+    "friction": Key("string", None),
+    "v_c": Key("number", 1e-2, **_POS),
+    "contacts": Key("integer", 8, low=1),
+    "bumps": Key("integer", 2, low=1),
+    "amplitude": Key("numbers", [2.0, 10.0], **_POS),
+    "width": Key("numbers", [0.05, 0.3], **_POS),
+    "settle": Key("number", 0.2, low=0),
+    "onset_window": Key("number", 0.05, **_POS),
+    "seed": Key("integer", 0, low=0),
+    "false_alarm_rate": Key("number", 1e-3, low=0, low_open=True, high=1, high_open=True),
+}
 
 _ARM_KEYS = {"duration", "lipschitz", "noise_power", "seeds", "settle", "impact_time",
              "impact_peak", "impact_duration", "contact_move_start", "inertia_error",
@@ -125,9 +157,42 @@ class DeltaConfig(Keyed):
 
 
 @dataclasses.dataclass(frozen=True)
+class LogConfig(Keyed):
+    """``[log]``: a robot log to tune on. ``path``, ``mapping``, ``friction`` (a file) and
+    ``robot`` (a model file) are absolute (given relative to the config's folder);
+    ``friction``: None, ``"identify"`` (on the quiet stretch) or a ``friction.json``;
+    ``quiet``: ``((t0, t1), ...)`` seconds from the log's start, or None (replay's default:
+    the first 20 % of the log, at most 2 s)."""
+
+    path: str
+    robot: str
+    format: str
+    mapping: str | None
+    topic: str | None
+    stamp: str
+    nan: str
+    gaps: str
+    dt: float | None
+    velocity: str
+    quiet: tuple | None
+    friction: str | None
+    v_c: float
+    contacts: int
+    bumps: int
+    amplitude: tuple
+    width: tuple
+    settle: float
+    onset_window: float
+    seed: int
+    false_alarm_rate: float
+
+
+@dataclasses.dataclass(frozen=True)
 class TuningConfig(Keyed):
     """A checked tuning config; ``scenarios``: the robot problem's named scenarios
-    (:class:`momobs_jax.sim.scenarios.ScenarioConfig`; empty for the point mass)."""
+    (:class:`momobs_jax.sim.scenarios.ScenarioConfig`; empty for the point mass);
+    ``log``: the ``[log]`` table when tuning on a log (then ``problem`` holds only the
+    defaults and the log's robot)."""
 
     problem: ProblemConfig
     observer: ObserverConfig
@@ -135,12 +200,17 @@ class TuningConfig(Keyed):
     optimizer: OptimizerConfig
     delta: DeltaConfig
     scenarios: tuple = ()
+    log: LogConfig | None = None
 
     def as_dict(self) -> dict:
         out = super().as_dict()
         out["scenarios"] = [sc.as_json() for sc in self.scenarios]
         if not out["scenarios"]:
             del out["scenarios"]  # a point-mass run keeps the identity it had
+        if self.log is None:
+            del out["log"]  # as do the simulated problems
+        else:
+            del out["problem"]  # the log is the problem
         return out
 
 
@@ -171,14 +241,16 @@ def validate(raw: dict, where: str = "config", base=None) -> TuningConfig:
     """Check a parsed tuning config (not modified) and fill in defaults."""
     from momobs_jax.studies.config import robot_name
 
-    allowed = [*SCHEMA, "scenarios"]
+    allowed = [*SCHEMA, "scenarios", "log"]
     for section in raw:
         if section not in allowed:
             raise ConfigError(
                 f"{where}: unknown section [{section}]; allowed: "
                 + ", ".join(f"[{s}]" for s in SCHEMA)
-                + ", [[scenarios]]"
+                + ", [[scenarios]], [log]"
             )
+    if "log" in raw:
+        return _log_config(raw, where, base)
     problem = raw.get("problem", {})
     robot = problem.get("robot", "point_mass") if isinstance(problem, dict) else None
     duration = problem.get("duration") if isinstance(problem, dict) else None
@@ -236,3 +308,99 @@ def _robot_scenarios(cfg: TuningConfig, scenarios, where: str) -> tuple:
     return tuple(
         check_scenario(sc, i, robot, duration, where, ConfigError) for i, sc in enumerate(scenarios)
     )
+
+
+def _quiet_ranges(value, where: str) -> tuple | None:
+    """``[log] quiet``: a non-empty list of ``[start, end]`` pairs, ``0 <= start < end``."""
+    if value is None:
+        return None
+    label = f"{where}: [log] quiet"
+    if not isinstance(value, list) or not value:
+        raise ConfigError(f"{label} must be a list of [start, end] pairs (s), got {value!r}")
+    out = []
+    for i, r in enumerate(value):
+        if not (isinstance(r, list) and len(r) == 2):
+            raise ConfigError(f"{label}[{i}] must be a [start, end] pair (s), got {r!r}")
+        a, b = (check_value(f"{label}[{i}]", x, Key("number", low=0), ConfigError) for x in r)
+        if not a < b:
+            raise ConfigError(f"{label}[{i}] = {r!r} needs start < end")
+        out.append((a, b))
+    return tuple(out)
+
+
+def _file(value, key: str, where: str, base) -> str:
+    """A ``[log]`` file key, relative to the config's folder, that must exist."""
+    path = Path(value)
+    path = path if path.is_absolute() or base is None else Path(base) / path
+    if not path.exists():
+        raise ConfigError(
+            f"{where}: [log] {key} = {value!r}: no such file ({path}); paths are relative to "
+            "the config's folder"
+        )
+    return str(path.resolve())
+
+
+def _log_config(raw: dict, where: str, base) -> TuningConfig:
+    """A config with ``[log]``: the log's table checked, the other sections as usual."""
+    from momobs_jax.studies.config import robot_name
+
+    if "scenarios" in raw:
+        raise ConfigError(
+            f"{where}: [log] and [[scenarios]] exclude each other (a log is tuned on its own "
+            "motion with injected contacts); remove one"
+        )
+    if "problem" in raw:
+        raise ConfigError(
+            f"{where}: [problem] does not apply with [log] (the log is the problem); put robot, "
+            "settle and seed in [log]"
+        )
+    given = raw["log"]
+    v = read_table(given, LOG_SCHEMA, where, "[log]", ConfigError, skip=("quiet",))
+    v["quiet"] = _quiet_ranges(v["quiet"], where)
+    for key in ("amplitude", "width"):
+        x = v[key]
+        if len(x) != 2 or not x[0] <= x[1]:
+            raise ConfigError(
+                f"{where}: [log] {key} must be [low, high] with low <= high, got {list(x)}"
+            )
+    v["amplitude"], v["width"] = tuple(v["amplitude"]), tuple(v["width"])
+    v["robot"] = robot_name(v["robot"], where, "[log] robot", base, ConfigError)
+    v["path"] = _file(v["path"], "path", where, base)
+    if v["mapping"] is not None:
+        v["mapping"] = _file(v["mapping"], "mapping", where, base)
+    if v["friction"] not in (None, "identify"):
+        v["friction"] = _file(v["friction"], "friction", where, base)
+    fmt, path = v["format"], Path(v["path"])
+    bag = path.suffix in (".db3", ".mcap") or (path / "metadata.yaml").is_file()
+    if fmt == "auto":
+        fmt = "rosbag" if bag else "csv"
+    if fmt == "rosbag" and not bag:
+        raise ConfigError(
+            f"{where}: [log] format = 'rosbag' but {path} is not a rosbag2 (.db3, .mcap or a "
+            "folder with metadata.yaml)"
+        )
+    if fmt == "csv" and v["mapping"] is None:
+        raise ConfigError(
+            f"{where}: [log] path {path.name} is a CSV: give mapping = 'columns.toml' or "
+            "format = 'franka' / 'kuka_fri' (a preset)"
+        )
+    if fmt != "rosbag" and v["topic"] is not None:
+        raise ConfigError(f"{where}: [log] topic applies to rosbag2 logs only")
+    if fmt == "rosbag" and v["mapping"] is not None:
+        raise ConfigError(f"{where}: [log] mapping applies to CSV logs only")
+    v["format"] = fmt
+    values = {
+        section: read_table(raw.get(section, {}), keys, where, f"[{section}]", ConfigError)
+        for section, keys in SCHEMA.items()
+        if section != "problem"
+    }
+    values["problem"] = read_table({}, SCHEMA["problem"], where, "[problem]", ConfigError)
+    values["problem"]["robot"] = v["robot"]
+    o = values["observer"]
+    if o["discretization"] != "explicit" and o["kind"] == "FO":
+        raise ConfigError(
+            f"{where}: [observer] discretization = {o['discretization']!r} applies to SOSM "
+            "and SOSML only"
+        )
+    records = {s: _RECORDS[s](**x) for s, x in values.items()}
+    return TuningConfig(**records, log=LogConfig(**v))  # type: ignore[arg-type]

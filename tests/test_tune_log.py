@@ -1,0 +1,174 @@
+"""``momobs tune`` on a robot log (a ``[log]`` table, docs/logs.md "Tuning on a log").
+
+The log is the simulated arm7 log of ``tests/test_logs.py`` (its fixture and writers imported,
+not copied): friction, offsets, noise and a 25 N push from 2.2 to 2.6 s, written as
+libfranka's ``logToCSV`` writes it. The checks are independent of the command: Theorem 1's
+inequalities written out here, the loss re-evaluated through the library on the same
+problem, the false alarms counted on an observer run made here.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from test_logs import CONTACT, _clean_log, _franka_csv, sim  # noqa: F401 (sim: a fixture)
+
+import momobs_jax as mo
+from momobs_jax import logs
+from momobs_jax.apps.cli import main
+from momobs_jax.tuning.config import ConfigError, load_config
+
+QUIET = (0.0, 2.1)  # s: contact-free (the push starts at 2.2 s)
+RATE = 0.01
+
+
+def _theorem1_by_hand(g, d2) -> np.ndarray:
+    """The Appendix's inequalities (1)-(7) with d1 = d3 = d4 = 0, as printed in
+    ``momobs_jax.theory.theorem1``'s docstring, evaluated here on numpy arrays."""
+    k1, k2, k3, k4 = (np.asarray(x, np.float64) for x in (g.T1, g.T2, g.S1, g.S2))
+    p1 = k1 * (k1**2 / 4 - d2) + (k1 / 4) * (2 * k3 + k1**2 / 2)
+    p2 = 0.5 * k1 * k1**2
+    p3 = k2
+    ok = (k1 > 2 * np.sqrt(d2)) & (k2 > 0) & (p1 - p2 > 0) & (p3 > 0)
+    ok &= k3 > k1 * d2 / (2 * (k1 / 2))  # (3)
+    ok &= k4 > k1 * (p2 * 2 * k2**2 + 2.5 * k2**2 * p1) / (2 * (p1 - p2) * (k1 / 2)) - k2**2 / 2
+    ok &= k4 > k2 * k2 * k2 / p3  # (6)
+    ok &= k3 > (d2 * k2 - 2 * k1**2 * k2) / p3  # (7)
+    return ok
+
+
+def _write_config(tmp_path, log_table: str, extra: str = "") -> str:
+    cfg = tmp_path / "tune_log.toml"
+    cfg.write_text(f"[log]\n{log_table}\n{extra}")
+    return str(cfg)
+
+
+def _log_files(sim, tmp_path):  # noqa: F811
+    """The arm7 log as a franka CSV, and the friction identified on its quiet stretch."""
+    log = _clean_log(sim)
+    csv = _franka_csv(tmp_path / "panda.csv", log)
+    quiet = logs.time_mask(log.t, [QUIET])
+    fit = logs.identify_friction(log, sim.arm, mask=quiet, window=20, v_c=0.02)
+    logs.save_friction(fit.model, tmp_path / "friction.json", sim.names)
+    return csv
+
+
+@pytest.mark.slow
+def test_momobs_tune_on_a_log_writes_gains_and_thresholds(sim, tmp_path):  # noqa: F811
+    from momobs_jax.export.deploy import load_deployment
+    from momobs_jax.tuning.loss import LossWeights, evaluate
+
+    _log_files(sim, tmp_path)
+    table = (
+        'path = "panda.csv"\nformat = "franka"\nrobot = "arm7"\nfriction = "friction.json"\n'
+        f"quiet = [[{QUIET[0]}, {QUIET[1]}]]\ncontacts = 2\nseed = 1\n"
+        f"false_alarm_rate = {RATE}\n"
+    )
+    extra = (
+        '[observer]\nkind = "SOSML"\nsafety = [1.3]\ncompare_fo = false\n'
+        "[optimizer]\nsteps = 6\npatience = 6\nlearning_rate = 0.1\n"
+    )
+    cfg = _write_config(tmp_path, table, extra)
+    out = tmp_path / "out"
+    assert main(["tune", cfg, "--out", str(out), "--quiet"]) == 0
+    gains, meta = mo.load_gains(out / "gains.json", sim.arm)
+    data = json.loads((out / "gains.json").read_text())
+    assert meta["observer"] == "SOSML" and data["dt"] == pytest.approx(sim.arm.dt)
+    assert data["joint_names"] == list(sim.names) and data["robot"] == "arm7"
+
+    # Theorem 1 for the tuned gains and the file's delta, the inequalities written out here
+    d = data["delta"]
+    assert all(x == 0 for k in ("d1", "d3", "d4") for x in d[k])
+    d2 = np.asarray(d["d2"])
+    assert np.all(d2 > 0) and np.all(_theorem1_by_hand(gains, d2))
+
+    # the loss went down from the feasible starts (the paper's set 1, outside Theorem 1's
+    # set, is not one): the tuned gains re-evaluated on the same log problem
+    log = logs.read_csv(tmp_path / "panda.csv", preset="franka", joints=sim.names)
+    log = logs.resample(log).log
+    quiet = logs.time_mask(log.t - log.t[0], [QUIET])
+    friction = logs.load_friction(tmp_path / "friction.json", 7)
+    prob = logs.tuning_batch(log, sim.arm, quiet=quiet, friction=friction, contacts=2, seed=1)
+    weights = LossWeights(1.0, 0.0, 3.0)  # the config's [loss] defaults
+    after = evaluate(gains, prob.batch, prob.dt, weights)["loss"]
+    assert after == pytest.approx(data["loss_after"], rel=1e-3)
+    assert after < min(data["start_losses"])
+
+    # the thresholds: at most RATE false alarms on the quiet stretch after settling (counted
+    # here, on an observer run made here), and tight: 0.1 % lower, each joint would pass RATE
+    est = mo.observe(gains, logs.observer_inputs(logs.compensate(log, friction), sim.arm),
+                     prob.dt)  # fmt: skip
+    tau_hat = np.asarray(est.tau_ext, np.float64)
+    t = log.t - log.t[0]
+    calib = quiet & (t >= 0.2)
+    thr = np.asarray(data["thresholds"])
+    assert thr.shape == (7,) and np.all(thr > 0)
+    rate = (np.abs(tau_hat[calib]) > thr).mean(axis=0)
+    assert np.all(rate <= RATE), rate
+    lower = (np.abs(tau_hat[calib]) > 0.999 * thr).mean(axis=0)
+    assert np.all(lower > RATE), lower
+    push = (t >= CONTACT[0]) & (t < CONTACT[1])
+    assert np.any(np.abs(tau_hat[push]) > thr)  # the real push is detected at them
+    # momobs export reads them from the gains file
+    dep = load_deployment(out / "gains.json", robot=sim.arm)
+    np.testing.assert_array_equal(dep.thresholds, thr)
+    assert dep.dt == pytest.approx(sim.arm.dt)
+
+
+def _small_csv(tmp_path, seconds=1.0):
+    """A short arm7 log at rest (its key pose, gravity torques), as a franka CSV."""
+    arm = mo.load_robot("arm7")
+    T = int(seconds / arm.dt)
+    q = np.tile(np.asarray(arm.mj_model.key_qpos[0]), (T, 1))
+    log = logs.make_log(np.arange(T) * arm.dt, q, 0 * q, 0 * q, 0 * q, arm.joint_names)
+    return logs.write_csv(log, tmp_path / "rest.csv", "franka")
+
+
+def test_log_config_errors_name_the_key(tmp_path, capsys):
+    _small_csv(tmp_path)
+    good = 'path = "rest.csv"\nformat = "franka"\nrobot = "arm7"\n'
+    cases = [
+        ('path = "missing.csv"\nformat = "franka"\nrobot = "arm7"\n', "",
+         r"\[log\] path = 'missing.csv': no such file"),
+        (good, "[[scenarios]]\nname = 'hit'\ntype = 'impact'\n",
+         r"\[log\] and \[\[scenarios\]\] exclude each other"),
+        (good, "[problem]\nseeds = 2\n", r"\[problem\] does not apply with \[log\]"),
+        (good + "false_alarm_rate = 1.0\n", "", r"\[log\] false_alarm_rate must be .*< 1"),
+        (good + "false_alarm_rate = 0\n", "", r"\[log\] false_alarm_rate must be .*> 0"),
+        (good + "quiet = [[0.5, 0.2]]\n", "", r"\[log\] quiet\[0\] = \[0.5, 0.2\] needs start"),
+        (good + "quiet = [0.5, 0.2]\n", "", r"\[log\] quiet\[0\] must be a \[start, end\] pair"),
+        (good + "amplitude = [5.0]\n", "", r"\[log\] amplitude must be \[low, high\]"),
+        ('path = "rest.csv"\nrobot = "arm7"\n', "", r"is a CSV: give mapping"),
+        (good + "topic = '/joint_states'\n", "", r"\[log\] topic applies to rosbag2"),
+        ('path = "rest.csv"\nformat = "franka"\n', "", r"\[log\] needs robot"),
+    ]  # fmt: skip
+    for table, extra, match in cases:
+        with pytest.raises(ConfigError, match=match) as err:
+            load_config(_write_config(tmp_path, table, extra))
+        assert "\n" not in str(err.value)
+    cfg = load_config(_write_config(tmp_path, good))
+    assert cfg.log.format == "franka" and cfg.log.path == str((tmp_path / "rest.csv").resolve())
+    assert "problem" not in cfg.as_dict() and cfg.as_dict()["log"]["false_alarm_rate"] == 1e-3
+    # a quiet range beyond the log's 1 s: refused by the command before any compute, and
+    # nothing written to --out
+    bad = _write_config(tmp_path, good + "quiet = [[0.2, 0.5], [0.6, 4.0]]\n")
+    out = tmp_path / "o"
+    assert main(["tune", bad, "--out", str(out)]) == 2
+    msg = capsys.readouterr().err
+    assert "[log] quiet[1] = [0.6, 4] s lies outside the log (0 to 0.999 s" in msg
+    assert len(msg.strip().splitlines()) == 1 and not out.exists()
+
+
+def test_thresholds_survive_rounding_of_a_rerun():
+    """Calibrated at the boundary sample itself, a threshold is passed by a rerun whose
+    estimates are one float32 ulp larger (a chattering observer's rerun can be); set midway
+    (and 8 ulps above), it is not: at most the rate, on both runs."""
+    rng = np.random.default_rng(0)
+    x = np.round(np.abs(rng.normal(0, 1, (2000, 2))), 2).astype(np.float32)  # many ties
+    mask = np.ones(2000, bool)
+    thr = logs.thresholds_for_rate(x, mask, RATE)
+    for est in (x, np.nextafter(x, np.float32(np.inf))):
+        assert np.all((est > thr.astype(np.float32)).mean(axis=0) <= RATE)
+    assert np.all((x > thr).mean(axis=0) >= RATE / 2)
