@@ -58,7 +58,7 @@ def step_response_figure(out: Path) -> None:
     out.mkdir(parents=True, exist_ok=True)
     result = step_response()
     png = plot_step_response(result, out / "step_response.png")
-    summary = {
+    summary: dict = {
         "figure": "paper Fig. 5: step response, single joint",
         "mass_kg": result.mass,
         "step_N": result.amplitude,
@@ -104,6 +104,7 @@ def study(config, out: Path, seeds: int | None = None, progress: bool = True):
     t0 = time.perf_counter()
     chunks: dict = {}
     result = run_study(cfg, out, progress=progress, on_chunk=chunks.__setitem__)
+    assert result is not None  # None only with stop_after
     computed = sum(how == "computed" for how in chunks.values())
     print(
         f"study: {result.values.shape} values {tuple(result.manifest['dims'])} in "

@@ -91,7 +91,7 @@ def plot_distributions(data: dict, path, xlabel: str, title: str) -> Path:
     )
     bins = np.linspace(allv.min(), allv.max() + 1e-12, 40)
     for (name, _), f in zip(data.items(), finite, strict=True):
-        ax.hist(f, bins=bins, alpha=0.55, label=f"{name} (n={f.size})")
+        ax.hist(f, bins=bins.tolist(), alpha=0.55, label=f"{name} (n={f.size})")
     ax.set_xlabel(xlabel)
     ax.set_ylabel("runs")
     ax.set_title(title)

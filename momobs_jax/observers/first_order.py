@@ -35,4 +35,5 @@ def step(gains: FirstOrderGains, state: FirstOrderState, x: ObserverInput, dt, e
     r = gains.K * (x.p - state.p0 - state.integral)  # eq. (5), sampled
     p_hat_dot = x.tau + x.beta + r  # the integrand of eq. (5)
     new = FirstOrderState(integral=state.integral + dt * p_hat_dot, p0=state.p0)
-    return new, Estimate(tau_ext=r, p_hat=state.p0 + state.integral, p_hat_dot=p_hat_dot)
+    est = Estimate(tau_ext=r, p_hat=state.p0 + state.integral, p_hat_dot=p_hat_dot)  # type: ignore[arg-type]
+    return new, est

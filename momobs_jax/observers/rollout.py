@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -127,7 +129,8 @@ def observe(
         warn_unstable(gains, dt)
     if debug:
         explicit = discretization == "explicit"
-        jax.debug.callback(lambda *a: _host_check(*a, explicit=explicit), gains, inputs, dt)
+        check = functools.partial(_host_check, explicit=explicit)
+        jax.debug.callback(check, gains, inputs, dt)
     dtype = jnp.result_type(inputs.tau)
     dt = jnp.asarray(dt, dtype)
     return rollout(observer, _prepare(spec.canonical(gains), n, dtype), inputs, dt, smoothing)

@@ -39,6 +39,6 @@ def step(gains: SOSMLGains, state: SlidingModeState, x: ObserverInput, dt, eps=N
     """
     e = state.p_hat - x.p  # p~_k
     p_hat_dot = x.tau + x.beta - gains.T1 * root(e, eps) - gains.T2 * e + state.sigma  # eq. (10a)
-    sigma_dot = -gains.S1 * sign(e, eps) - gains.S2 * e  # eq. (10b)
+    sigma_dot = -gains.S1 * sign(e, eps) - gains.S2 * e  # type: ignore[operator]  # eq. (10b)
     new = SlidingModeState(p_hat=state.p_hat + dt * p_hat_dot, sigma=state.sigma + dt * sigma_dot)
     return new, Estimate(tau_ext=state.sigma, p_hat=state.p_hat, p_hat_dot=p_hat_dot)

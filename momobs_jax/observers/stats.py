@@ -49,11 +49,11 @@ class Stats(NamedTuple):
     """Accumulated statistics, each ``(B, n)`` (or ``(S, B, n)`` with a seed axis); a
     statistic left out of ``observe_stats(..., statistics=...)`` is ``None``."""
 
-    sse: jax.Array
-    quiet_s: jax.Array
-    quiet_ss: jax.Array
-    first: jax.Array  # sample index of the first detection in the onset window; T if none
-    alarms: jax.Array  # quiet samples above the threshold
+    sse: jax.Array | None
+    quiet_s: jax.Array | None
+    quiet_ss: jax.Array | None
+    first: jax.Array | None  # sample index of the first detection in the onset window; T if none
+    alarms: jax.Array | None  # quiet samples above the threshold
 
 
 FIELDS = Stats._fields

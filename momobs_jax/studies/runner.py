@@ -31,6 +31,7 @@ import numpy as np
 from momobs_jax.observers.gains import check_gains
 from momobs_jax.observers.rollout import observe
 from momobs_jax.robots.perturb import perturb_inertia
+from momobs_jax.robots.robot import Robot
 from momobs_jax.sim import scenarios as _scenarios
 from momobs_jax.sim.simulate import Noise, Trajectory, default_controller, simulate
 from momobs_jax.studies import distributed
@@ -82,7 +83,7 @@ class Plan(NamedTuple):
     """A study made concrete: the robot, one observer model per perturbation, the built
     scenarios, and the gain sets stacked by (type, discretisation)."""
 
-    robot: object
+    robot: Robot
     observers: list  # per perturbation
     scenarios: list  # BuiltScenario
     gain_names: list
@@ -156,7 +157,7 @@ class Run(NamedTuple):
     scenario: _scenarios.BuiltScenario
     trajectory: Trajectory
     estimates: dict  # gain-set name -> (T, n) estimate
-    robot: object
+    robot: Robot
 
 
 def simulate_run(cfg: StudyConfig, scenario: str, seed: int = 0, perturbation: float = 0.0) -> Run:
@@ -216,7 +217,7 @@ def run_study(
     stop_after: int | None = None,
     poll: float = 0.5,
     on_chunk=None,
-) -> StudyResult:
+) -> StudyResult | None:
     """Run (or resume) a checked study config into folder ``out``.
 
     Every chunk file carries the study's hash, its index, its seeds and a checksum; on

@@ -69,7 +69,7 @@ def step_response(
       gains: ``{(label, kind): gains}``; the paper's sets 1 and 2 by default.
     """
     if gains is None:
-        gains = {(s, k): g for s, kinds in PAPER_GAINS.items() for k, g in kinds.items()}
+        gains = {(s, k): g for s, kinds in PAPER_GAINS.items() for k, g in kinds.items()}  # type: ignore[misc]
     robot = point_mass(mass, dt)
     n_samples = int(round(duration / dt))
     t = jnp.arange(n_samples) * dt

@@ -126,6 +126,7 @@ def stats_loss(gains, batch: Batch, dt, weights: LossWeights = DEFAULT_WEIGHTS, 
     st = mo.observe_stats(gains, batch.inputs, batch.tau_ext, batch.track, batch.quiet, dt,
                           statistics=("sse", "quiet_ss"), smoothing=smoothing, fused=fused,
                           discretization=discretization)  # fmt: skip
+    assert st.sse is not None and st.quiet_ss is not None  # the two asked for
     track = mo.metrics.mean_of(jnp.sum(st.sse, 0), jnp.sum(batch.track), None)  # (B, n)
     noise = mo.metrics.mean_of(jnp.sum(st.quiet_ss, 0), jnp.sum(batch.quiet), None)
     total = jnp.sum(track + weights.noise * noise, axis=-1)
