@@ -19,11 +19,12 @@ import numpy as np
 
 from momobs_jax._checks import check_number
 from momobs_jax._toml import ConfigError
-from momobs_jax.observers.gains import FirstOrderGains, SOSMGains, SOSMLGains
 from momobs_jax.observers.implicit import DISCRETIZATIONS
+from momobs_jax.observers.registry import OBSERVERS
 
-#: observer name -> gain type (the names ``momobs tune`` and the configs use)
-GAIN_KINDS: dict[str, Any] = {"FO": FirstOrderGains, "SOSM": SOSMGains, "SOSML": SOSMLGains}
+#: observer name -> gain type (the names ``momobs tune`` and the configs use), from the
+#: observers' registry
+GAIN_KINDS: dict[str, Any] = {spec.name: cls for cls, spec in OBSERVERS.items()}
 
 
 class GainsFileError(ConfigError):

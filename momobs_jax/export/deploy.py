@@ -27,9 +27,10 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from momobs_jax.gains_file import GAIN_KINDS
 from momobs_jax.observers.gains import FirstOrderGains, Gains, SOSMGains, SOSMLGains
 
-_KINDS: dict[str, Any] = {"FO": FirstOrderGains, "SOSM": SOSMGains, "SOSML": SOSMLGains}
+_KINDS = GAIN_KINDS  # observer name -> gain type (the observers' registry)
 
 
 class ExportError(ValueError):
