@@ -13,7 +13,13 @@ import json
 
 import numpy as np
 import pytest
-from test_logs import CONTACT, _clean_log, _franka_csv, sim  # noqa: F401 (sim: a fixture)
+from test_logs import (  # noqa: F401 (sim: a fixture)
+    CONTACT,
+    TRUE_FRICTION,
+    _clean_log,
+    _franka_csv,
+    sim,
+)
 
 import momobs_jax as mo
 from momobs_jax import logs
@@ -172,3 +178,30 @@ def test_thresholds_survive_rounding_of_a_rerun():
     for est in (x, np.nextafter(x, np.float32(np.inf))):
         assert np.all((est > thr.astype(np.float32)).mean(axis=0) <= RATE)
     assert np.all((x > thr).mean(axis=0) >= RATE / 2)
+
+
+@pytest.mark.slow  # 13 s, and 7 s for the arm7 log
+def test_log_table_reads_csv_and_rosbag_alike_and_identifies_friction(sim, tmp_path):  # noqa: F811
+    """``friction = "identify"`` fits the simulated friction on the quiet stretch (within 10 %
+    of the simulated values); a rosbag2 of the same log, format found from the folder, gives
+    the same samples; without ``quiet``, replay's default (first 20 %, at most 2 s)."""
+    from momobs_jax.tuning.cli import read_config_log
+
+    log = _clean_log(sim)
+    _franka_csv(tmp_path / "panda.csv", log)
+    logs.write_rosbag(log, tmp_path / "bag", topic="/joint_states")
+    common = f'robot = "arm7"\nquiet = [[{QUIET[0]}, {QUIET[1]}]]\n'
+    csv = load_config(_write_config(tmp_path, 'path = "panda.csv"\nformat = "franka"\n'
+                                    + common + 'friction = "identify"\nv_c = 0.02\n'))  # fmt: skip
+    got = read_config_log(csv)
+    assert got.fit is not None and got.ranges == [QUIET]
+    for key in ("viscous", "coulomb", "offset"):
+        np.testing.assert_allclose(getattr(got.friction, key), TRUE_FRICTION[key], rtol=0.1)
+    bag = load_config(_write_config(tmp_path, 'path = "bag"\n' + common))
+    assert bag.log.format == "rosbag"
+    from_bag = read_config_log(bag)
+    np.testing.assert_allclose(from_bag.log.q, got.log.q, atol=1e-12)
+    np.testing.assert_allclose(from_bag.log.tau, got.log.tau, atol=1e-12)
+    assert np.array_equal(from_bag.quiet, got.quiet) and from_bag.friction is None
+    plain = load_config(_write_config(tmp_path, 'path = "bag"\nrobot = "arm7"\n'))
+    assert read_config_log(plain).ranges == [(0.0, pytest.approx(0.2 * log.t[-1]))]
