@@ -45,6 +45,14 @@ def _theorem1_by_hand(g, d2) -> np.ndarray:
     return ok
 
 
+def _tight(x, thr) -> np.ndarray:
+    """Per joint: at the largest sample of ``x`` (N, n) below ``thr`` by more than its
+    rounding margin (1e-5 relative; thresholds_for_rate's is 8 ulps), more than RATE of the
+    samples would count as alarms (no threshold lower than that meets the rate)."""
+    below = np.where(x <= thr * (1 - 1e-5), x, -np.inf).max(axis=0)
+    return (x >= below).mean(axis=0) > RATE
+
+
 def _write_config(tmp_path, log_table: str, extra: str = "") -> str:
     cfg = tmp_path / "tune_log.toml"
     cfg.write_text(f"[log]\n{log_table}\n{extra}")
@@ -73,7 +81,7 @@ def test_momobs_tune_on_a_log_writes_gains_and_thresholds(sim, tmp_path):  # noq
         f"false_alarm_rate = {RATE}\n"
     )
     extra = (
-        '[observer]\nkind = "SOSML"\nsafety = [1.3]\ncompare_fo = false\n'
+        '[observer]\nkind = "SOSML"\nsafety = [1.3]\ncompare_fo = true\n'
         "[optimizer]\nsteps = 6\npatience = 6\nlearning_rate = 0.1\n"
     )
     cfg = _write_config(tmp_path, table, extra)
@@ -103,7 +111,8 @@ def test_momobs_tune_on_a_log_writes_gains_and_thresholds(sim, tmp_path):  # noq
     assert after < min(data["start_losses"])
 
     # the thresholds: at most RATE false alarms on the quiet stretch after settling (counted
-    # here, on an observer run made here), and tight: 0.1 % lower, each joint would pass RATE
+    # here, on an observer run made here), and tight: at the quiet sample just below it
+    # (beyond rounding), each joint would pass more than RATE
     est = mo.observe(gains, logs.observer_inputs(logs.compensate(log, friction), sim.arm),
                      prob.dt)  # fmt: skip
     tau_hat = np.asarray(est.tau_ext, np.float64)
@@ -113,8 +122,14 @@ def test_momobs_tune_on_a_log_writes_gains_and_thresholds(sim, tmp_path):  # noq
     assert thr.shape == (7,) and np.all(thr > 0)
     rate = (np.abs(tau_hat[calib]) > thr).mean(axis=0)
     assert np.all(rate <= RATE), rate
-    lower = (np.abs(tau_hat[calib]) > 0.999 * thr).mean(axis=0)
-    assert np.all(lower > RATE), lower
+    assert np.all(_tight(np.abs(tau_hat[calib]), thr))
+    # the tuned first-order gain has thresholds of its own, for the same rate
+    fo, _ = mo.load_gains(out / "gains.json", sim.arm, observer="FO")
+    inputs = logs.observer_inputs(logs.compensate(log, friction), sim.arm)
+    fo_hat = np.abs(np.asarray(mo.observe(fo, inputs, prob.dt).tau_ext, np.float64))
+    fo_thr = np.asarray(data["first_order"]["thresholds"])
+    assert np.all((fo_hat[calib] > fo_thr).mean(axis=0) <= RATE)
+    assert np.all(_tight(fo_hat[calib], fo_thr))
     push = (t >= CONTACT[0]) & (t < CONTACT[1])
     assert np.any(np.abs(tau_hat[push]) > thr)  # the real push is detected at them
     # momobs export reads them from the gains file
@@ -157,6 +172,15 @@ def test_log_config_errors_name_the_key(tmp_path, capsys):
     cfg = load_config(_write_config(tmp_path, good))
     assert cfg.log.format == "franka" and cfg.log.path == str((tmp_path / "rest.csv").resolve())
     assert "problem" not in cfg.as_dict() and cfg.as_dict()["log"]["false_alarm_rate"] == 1e-3
+    # --out resumes the same run on the same log, and refuses it once the log has changed
+    from momobs_jax.tuning.cli import prepare_out
+
+    prepare_out(tmp_path / "run", cfg)
+    prepare_out(tmp_path / "run", cfg)
+    csv = tmp_path / "rest.csv"
+    csv.write_bytes(csv.read_bytes() + b"\n")  # any byte of the log
+    with pytest.raises(ConfigError, match="holds another tuning run"):
+        prepare_out(tmp_path / "run", cfg)
     # a quiet range beyond the log's 1 s: refused by the command before any compute, and
     # nothing written to --out
     bad = _write_config(tmp_path, good + "quiet = [[0.2, 0.5], [0.6, 4.0]]\n")

@@ -30,7 +30,22 @@ FORMAT = "momobs-tune/1"
 
 
 def _config_hash(cfg) -> str:
-    return hashlib.sha256(json.dumps(cfg.as_dict(), sort_keys=True).encode()).hexdigest()[:16]
+    h = hashlib.sha256(json.dumps(cfg.as_dict(), sort_keys=True).encode())
+    if cfg.log is not None:  # a run on a log is that log's: an edited log is another run
+        for name in (cfg.log.path, cfg.log.mapping, cfg.log.friction):
+            if name is not None and name != "identify":
+                _digest_into(h, Path(name))
+    return h.hexdigest()[:16]
+
+
+def _digest_into(h, path: Path) -> None:
+    """Feed a file's bytes (a folder's files, by relative name) into ``h``."""
+    files = sorted(p for p in path.rglob("*") if p.is_file()) if path.is_dir() else [path]
+    for f in files:
+        h.update(str(f.relative_to(path) if path.is_dir() else f.name).encode())
+        with f.open("rb") as stream:
+            for block in iter(lambda s=stream: s.read(1 << 20), b""):
+                h.update(block)
 
 
 def prepare_out(out: Path, cfg) -> None:
@@ -339,6 +354,12 @@ def tune_from_config(cfg, out: Path, progress: bool = True, log: ConfigLog | Non
             "loss_after": fo.metrics_after["loss"],
             "metrics_after": fo.metrics_after,
         }
+        if log is not None:  # the first-order gain's own thresholds (export reads the top's)
+            fo_thr = log_thresholds(cfg, log, fo.gains, "explicit")
+            summary["first_order"]["thresholds"] = fo_thr["thresholds"]
+            summary["first_order"]["false_alarm_rate_measured"] = fo_thr[
+                "false_alarm_rate_measured"
+            ]
         curves["FO"] = fo.loss_history
     _write_json(out / "gains.json", _finite_or_none(summary))
     plot_loss_history(curves, out / "loss.png")
