@@ -95,7 +95,11 @@ def read_gains_file(path, n: int | None, observer: str | None, error, what: str 
     if form not in DISCRETIZATIONS:
         raise error(f"{path}: discretization must be one of {list(DISCRETIZATIONS)}")
     gains = gains_from_values(f"{path}: {observer}", kind, values, size, error)
-    meta = {k: v for k, v in data.items() if k not in kind._fields}
+    meta = {k: v for k, v in data.items() if k not in GAIN_KINDS[data["observer"]]._fields}
+    if values is not data:  # the tuned FO beside the file's own observer: its own records
+        for k in ("thresholds", "wrench_thresholds", "false_alarm_rate_measured"):
+            meta.pop(k, None)  # the other observer's, never the FO's
+        meta.update({k: v for k, v in data["first_order"].items() if k not in kind._fields})
     meta.update(observer=observer, discretization=form, joints=size, path=str(path))
     return gains, meta
 

@@ -135,6 +135,8 @@ def test_momobs_tune_on_a_log_writes_gains_and_thresholds(sim, tmp_path):  # noq
     # momobs export reads them from the gains file
     dep = load_deployment(out / "gains.json", robot=sim.arm)
     np.testing.assert_array_equal(dep.thresholds, thr)
+    dep_fo = load_deployment(out / "gains.json", robot=sim.arm, observer="FO")
+    np.testing.assert_array_equal(dep_fo.thresholds, fo_thr)  # the FO's own, not SOSML's
     assert dep.dt == pytest.approx(sim.arm.dt)
 
 
