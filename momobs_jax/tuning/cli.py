@@ -4,6 +4,7 @@ through the ``momobs.commands`` entry point, so the library never imports this p
 from __future__ import annotations
 
 import argparse
+import functools
 import hashlib
 import json
 import math
@@ -44,7 +45,7 @@ def _digest_into(h, path: Path) -> None:
     for f in files:
         h.update(str(f.relative_to(path) if path.is_dir() else f.name).encode())
         with f.open("rb") as stream:
-            for block in iter(lambda s=stream: s.read(1 << 20), b""):
+            for block in iter(functools.partial(stream.read, 1 << 20), b""):
                 h.update(block)
 
 
@@ -221,8 +222,8 @@ def build_problem(cfg, log: ConfigLog | None = None):
         return log_problem(cfg, log if log is not None else read_config_log(cfg))
     p = cfg.problem
     if p.robot == "point_mass":
-        keys = ("mass", "duration", "lipschitz", "noise_power", "seeds", "scenarios", "settle",
-                "bumps", "seed")  # fmt: skip
+        keys: tuple[str, ...] = ("mass", "duration", "lipschitz", "noise_power", "seeds",
+                                 "scenarios", "settle", "bumps", "seed")  # fmt: skip
         kwargs = {k: p[k] for k in keys if p[k] is not None}
         return point_mass_problem(**kwargs)
     keys = ("duration", "noise_power", "seeds", "settle", "inertia_error", "seed")
@@ -300,6 +301,7 @@ def tune_from_config(cfg, out: Path, progress: bool = True, log: ConfigLog | Non
     checkpoint = out / f"checkpoint_{kind}.npz"
     result = tune(starts, problem.batch, problem.dt, delta, checkpoint=checkpoint,
                   discretization=form, **kw)  # fmt: skip
+    assert result is not None  # tune() returns None only when stopped early (stop_after)
     _check_result(kind, result, out)
     if form == "explicit":
         warn_unstable(result.gains, problem.dt)
@@ -346,6 +348,7 @@ def tune_from_config(cfg, out: Path, progress: bool = True, log: ConfigLog | Non
     if cfg["observer"]["compare_fo"] and kind != "FO":
         fo = tune([mo.PAPER_GAINS[1]["FO"]], problem.batch, problem.dt, delta,
                   checkpoint=out / "checkpoint_FO.npz", **kw)  # fmt: skip
+        assert fo is not None  # None only when stopped early (stop_after)
         _check_result("FO", fo, out)
         summary["first_order"] = {
             "K_before": 25.0,

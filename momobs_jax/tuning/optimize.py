@@ -50,7 +50,7 @@ class TuneResult(NamedTuple):
     """
 
     gains: object
-    margins: object
+    margins: mo.Theorem1Margins | None
     delta: mo.Delta
     loss_history: np.ndarray
     best_start: int
@@ -99,7 +99,7 @@ def _save_checkpoint(path: Path, identity: str, loop: _Loop) -> None:
         np.savez(f, identity=identity, history=np.asarray(loop.history).reshape(loop.taken, -1),
                  best=loop.best, since=loop.since, taken=loop.taken, best_exact=loop.best_exact,
                  finished=loop.finished, **{f"leaf{i}": np.asarray(x) for i, x in
-                                           enumerate(leaves)})  # fmt: skip
+                                           enumerate(leaves)})  # type: ignore[arg-type]  # fmt: skip
     os.replace(tmp, path)
 
 
@@ -232,7 +232,8 @@ def tune(
 
     t0 = time.perf_counter()
     params, state = params0, opt.init(params0)
-    history, best, since, taken = [], np.inf, 0, 0
+    history: list = []
+    best, since, taken = np.inf, 0, 0
     # each start's best iterate judged on the *exact* observer, checked every `eval_every`
     # steps: the surrogate ranks gains well only where its smoothing is small against the
     # chattering, so the exact loss decides what is kept
@@ -281,16 +282,16 @@ def tune(
     improved = current_exact < best_exact
     best_exact = np.where(improved, current_exact, best_exact)
     best_params = _select(jnp.asarray(improved), params, best_params)
-    history = np.stack(history)
+    losses = np.stack(history)
     k = int(np.argmin(best_exact))
     gains = to_gains(jax.tree.map(lambda x: x[k], best_params), delta)
     return TuneResult(
         gains=gains,
         margins=None if observer_spec(gains).appendix is None else mo.theorem1(gains, delta),
         delta=delta,
-        loss_history=history,
+        loss_history=losses,
         best_start=k,
-        loss_before=float(history[0, k]),
+        loss_before=float(losses[0, k]),
         loss_after=float(loss(gains, batch, dt, weights, smoothing, discretization)),
         metrics_before=evaluate(starts[0], batch, dt, weights, discretization),
         metrics_after=evaluate(gains, batch, dt, weights, discretization),

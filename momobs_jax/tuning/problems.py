@@ -74,7 +74,7 @@ def point_mass_problem(
         taus.append(tau)
         onsets.append(onset)
         busy.append(active)
-    tau = np.repeat(np.stack(taus)[:, None], seeds, axis=1).reshape(-1, n_samples, 1)
+    tau = np.repeat(np.stack(taus)[:, None], seeds, axis=1).reshape(-1, n_samples, 1)  # type: ignore[assignment]
     dists = mo.Disturbance(jnp.asarray(tau), jnp.zeros(tau.shape[:2] + (6,)))
     keys = jax.random.split(jax.random.PRNGKey(seed), tau.shape[0])
     ref = mo.hold_reference(jnp.zeros(1), n_samples)
