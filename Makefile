@@ -40,9 +40,10 @@ test: lint typecheck
 	$(BIN)/python -m pytest -q -n $(PYTEST_WORKERS) --dist loadgroup --no-loadscope-reorder --durations=20 $(DOCTESTS)
 
 # The edit loop: every test not marked slow (the notebooks, the demo and CLI runs, the long
-# MJX rollouts and studies), in one process.
+# MJX rollouts and studies), on the same workers as `make test` (1 min 44 s here against
+# 2 min 34 s in one process, 2026-12-14).
 test-fast: $(BIN)/.installed
-	$(BIN)/python -m pytest -q -m "not slow" $(DOCTESTS)
+	$(BIN)/python -m pytest -q -m "not slow" -n $(PYTEST_WORKERS) --dist loadgroup $(DOCTESTS)
 
 # Rewrites constraints.txt from what the venv has installed (after an upgrade that passes).
 constraints: $(BIN)/.installed
