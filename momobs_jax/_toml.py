@@ -176,5 +176,12 @@ def read_table(
     return out
 
 
+def config_path(value, base) -> Path:
+    """A path given in a config: as it is if absolute, else relative to ``base`` (the
+    config's folder; ``None``: the working directory)."""
+    path = Path(value)
+    return path if path.is_absolute() or base is None else Path(base) / path
+
+
 def finite(x) -> bool:
     return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)

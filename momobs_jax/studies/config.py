@@ -21,7 +21,15 @@ from typing import Any
 
 import numpy as np
 
-from momobs_jax._toml import ConfigError, Key, Keyed, check_value, read_table, read_toml
+from momobs_jax._toml import (
+    ConfigError,
+    Key,
+    Keyed,
+    check_value,
+    config_path,
+    read_table,
+    read_toml,
+)
 from momobs_jax.gains_file import GAIN_KINDS, gains_from_values, read_gains_file
 from momobs_jax.observers.gains import FirstOrderGains
 from momobs_jax.observers.implicit import DISCRETIZATIONS
@@ -208,8 +216,7 @@ def robot_name(value: str, where: str, label: str, base, error) -> str:
     are relative to ``base``); the file must exist."""
     if value in ("arm7", "point_mass"):
         return value
-    path = Path(value)
-    path = path if path.is_absolute() or base is None else Path(base) / path
+    path = config_path(value, base)
     if not path.is_file():
         raise error(
             f"{where}: {label} = {value!r}: no such model file ({path}); give 'arm7', "
@@ -302,8 +309,7 @@ def _gain_from_file(table: dict, n: int, label: str, base):
     observer = table.get("observer")
     if observer is not None and observer not in GAIN_KINDS:
         raise StudyConfigError(f"{label} observer must be FO, SOSM or SOSML, got {observer!r}")
-    path = Path(table["file"])
-    path = path if path.is_absolute() or base is None else Path(base) / path
+    path = config_path(table["file"], base)
     gains, meta = read_gains_file(path, n, observer, StudyConfigError, what="the study's robot")
     return gains, str(path), meta["discretization"]
 

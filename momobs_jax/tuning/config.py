@@ -17,7 +17,15 @@ import inspect
 from pathlib import Path
 from typing import Any
 
-from momobs_jax._toml import ConfigError, Key, Keyed, check_value, read_table, read_toml
+from momobs_jax._toml import (
+    ConfigError,
+    Key,
+    Keyed,
+    check_value,
+    config_path,
+    read_table,
+    read_toml,
+)
 from momobs_jax.observers.implicit import DISCRETIZATIONS
 
 _POS: dict[str, Any] = {"low": 0, "low_open": True}
@@ -330,8 +338,7 @@ def _quiet_ranges(value, where: str) -> tuple | None:
 
 def _file(value, key: str, where: str, base) -> str:
     """A ``[log]`` file key, relative to the config's folder, that must exist."""
-    path = Path(value)
-    path = path if path.is_absolute() or base is None else Path(base) / path
+    path = config_path(value, base)
     if not path.exists():
         raise ConfigError(
             f"{where}: [log] {key} = {value!r}: no such file ({path}); paths are relative to "
