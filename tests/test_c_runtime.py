@@ -274,6 +274,112 @@ def test_online_observer_c_equals_numpy(runtime, synthetic):
                 np.testing.assert_array_equal(got, ea)
 
 
+def test_checked_step_refuses_non_finite_samples(runtime, synthetic):
+    """momobs_step_checked_d: a NaN/inf input (qd only with friction) is refused with
+    MOMOBS_ERR_INPUT before the state moves; on finite samples it equals momobs_step_dt_d bit
+    for bit (and momobs_inputs_finite_d says which samples are which)."""
+    tau, beta, p, qd, _ = synthetic
+    fr = ObserverFriction(viscous=0.2, coulomb=0.3, v_c=0.02, offset=0.1)
+    lib, d = runtime.lib, ctypes.addressof
+    for kw in ({}, {"friction": fr}):
+        _, checked = _init(runtime)
+        _, plain = _init(runtime)
+        cfg = c_config(dep(SOSML, **kw), "float64", runtime)
+        assert lib.momobs_init_d(d(checked), d(cfg)) == lib.momobs_init_d(d(plain), d(cfg)) == 0
+        out_c, out_p = np.zeros(7), np.zeros(7)
+        for k in range(60):
+            x = [np.array(a[k]) for a in (tau, beta, p, qd)]
+            if k in (20, 21, 22, 23):  # one bad value in tau, beta, p, then qd
+                x[k - 20][k % 7] = (math.nan, math.inf, -math.inf, math.nan)[k - 20]
+            ptrs = [a.ctypes.data for a in x]
+            state = (np.array(checked.x), np.array(checked.y), checked.started)
+            st = lib.momobs_step_checked_d(d(checked), DT, *ptrs, out_c.ctypes.data, None)
+            qd_read = "friction" in kw
+            bad = k in (20, 21, 22) or (k == 23 and qd_read)
+            assert lib.momobs_inputs_finite_d(d(checked), *ptrs) == (not bad)
+            if bad:
+                assert st == rt.STATUS_INPUT == -9
+                np.testing.assert_array_equal(checked.x, state[0])
+                np.testing.assert_array_equal(checked.y, state[1])
+                continue
+            assert st == lib.momobs_step_dt_d(d(plain), DT, *ptrs, out_p.ctypes.data, None)
+            np.testing.assert_array_equal(out_c, out_p)
+        assert checked.started and np.max(np.abs(out_c)) > 0.1
+    assert rt.status_string(runtime, -9) == "an input (tau, beta, p or qd) is NaN or infinite"
+
+
+@pytest.mark.parametrize("backend", ["c", "numpy"])
+def test_online_observer_refuses_bad_samples_and_keeps_its_state(synthetic, backend):
+    """Wrong sizes, NaN/inf and bad dt raise a one-line error naming the argument, on both
+    backends and both C paths (the fast one and the converting one), and leave the state
+    as it was: the run goes on exactly as the C rollout that never saw the bad samples."""
+    tau, beta, p, qd, _ = synthetic
+    th = np.full(7, 4.0)
+    fr = ObserverFriction(viscous=0.2, coulomb=0.3, v_c=0.02, offset=0.1)
+    obs = OnlineObserver(SOSML, DT, backend=backend, thresholds=th, friction=fr, force=True)
+    assert obs.backend == backend
+    nan_beta = np.array(beta[5])
+    nan_beta[3] = math.nan
+    inf_qd = list(qd[5])
+    inf_qd[6] = -math.inf
+    bad = [
+        ((tau[5][:6], beta[5], p[5]), {}, r"tau must hold 7 values .*shape \(6,\)"),
+        ((tau[5], beta[5][:1], p[5]), {}, r"beta must hold 7 values .*shape \(1,\)"),
+        ((tau[5], beta[5], 0.5), {}, r"p must hold 7 values .*shape \(\)"),
+        ((tau[5], beta[5], np.ones((7, 7))), {}, r"p must hold 7 values .*shape \(7, 7\)"),
+        ((tau[5], ["a"] * 7, p[5]), {}, "beta must be 7 numbers"),
+        ((tau[5], nan_beta, p[5]), {}, "beta must be finite: joint 3 is nan"),
+        ((tau[5].tolist(), nan_beta, p[5]), {"dt": DT}, "beta must be finite: joint 3 is nan"),
+        ((tau[5], beta[5], p[5]), {"qd": inf_qd}, "qd must be finite: joint 6 is -inf"),
+        ((tau[5], beta[5], p[5]), {}, "friction compensation needs qd"),
+    ]
+    bad += [((tau[5], beta[5], p[5]), {"dt": dt}, "dt must be finite and > 0")
+            for dt in (0.0, -DT, math.nan, math.inf, "1e-3", True, np.array([DT]))]  # fmt: skip
+    got = []
+    for k in range(40):
+        if k == 5:
+            for args, kw, match in bad:
+                kw = {"qd": qd[5], **kw}
+                if match.startswith("friction"):
+                    kw.pop("qd")
+                with pytest.raises(ExportError, match=match):
+                    obs.step_terms(*args, **kw)
+            for buf, v in zip(obs.inputs, (tau[5], nan_beta, p[5], qd[5]), strict=True):
+                buf[:] = v
+            with pytest.raises(ExportError, match="beta must be finite: joint 3 is nan"):
+                obs.step_inputs()
+        got.append(obs.step_terms(tau[k], beta[k], p[k], qd=qd[k]).tau_ext)
+    ref, _ = c_rollout(obs.deployment, tau[:40], beta[:40], p[:40], qd[:40])
+    np.testing.assert_array_equal(got, ref)
+
+
+def test_online_observer_outputs_and_accepted_inputs(synthetic):
+    """step_terms returns arrays of its own (the next step leaves them alone); step_inputs
+    returns the reused buffers, as documented. Lists, (1, n) and (n, 1) inputs and a dt of
+    its own give the numbers of (n,) float64 arrays and the C rollout's."""
+    tau, beta, p, _, _ = synthetic
+    th = np.full(7, 4.0)
+    a = OnlineObserver(SOSML, DT, backend="c", thresholds=th, force=True)
+    b = OnlineObserver(SOSML, DT, backend="c", thresholds=th, force=True)
+    kept, ra, rb = [], [], []
+    for k in range(300):
+        est = a.step_terms(tau[k], beta[k], p[k])
+        kept.append((est, est.tau_ext.copy(), est.flags.copy()))
+        shaped = (tau[k].tolist(), beta[k][None, :], p[k][:, None])
+        rb.append(b.step_terms(*shaped, dt=DT if k % 2 else None))
+        ra.append(est)
+    for est, x, f in kept:  # not overwritten by the 299 steps that followed
+        np.testing.assert_array_equal(est.tau_ext, x)
+        np.testing.assert_array_equal(est.flags, f)
+    roll, roll_flags = c_rollout(a.deployment, tau[:300], beta[:300], p[:300])
+    for r in (ra, rb):
+        np.testing.assert_array_equal([e.tau_ext for e in r], roll)
+        np.testing.assert_array_equal([e.flags for e in r], roll_flags)
+    assert roll_flags.any() and not roll_flags.all()
+    first, second = a.step_inputs(), a.step_inputs()
+    assert first.tau_ext is second.tau_ext and first.flags is second.flags  # reused
+
+
 def test_cache_is_reused_and_rebuilt_when_tampered(tmp_path):
     lib = rt.build_library(directory=tmp_path)
     meta = json.loads(lib.with_suffix(".json").read_text())

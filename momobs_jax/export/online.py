@@ -114,6 +114,8 @@ class OnlineObserver:
         self.n = dep.n
         self.dtype = np.dtype(dtype)
         self._robot = None
+        self._friction = dep.friction is not None
+        self._fast: tuple | None = None  # the C backend's buffers and call (see _pick)
         if robot is not None:
             from momobs_jax.robots.load import load_robot
             from momobs_jax.robots.robot import Robot
@@ -157,31 +159,42 @@ class OnlineObserver:
             *(self._ptr[k] for k in ("obs", "tau", "beta", "p", "qd", "out", "flags")),
         )
         self._bound_ref = ctypes.c_void_p(ctypes.addressof(self._bound))
-        self._c_bound_step = getattr(runtime.lib, f"momobs_step_bound_{sfx}")
+        self._c_bound_step = getattr(runtime.lib, f"momobs_step_bound_{sfx}")  # (bound, dt)
+        self._c_step_cfg = getattr(runtime.lib, f"momobs_step_bound_cfg_{sfx}")  # (bound)
         self._views = tuple(self._buf[k] for k in ("tau", "beta", "p", "qd", "out"))
+        # step_terms' fast path, one attribute to read per call
+        # (a reused byref(): ctypes passes it on without a conversion, the cheapest argument)
+        self._fast = (*self._views, self._flags, dep.n, self._c_step_cfg, ctypes.byref(self._bound))
         return "c"
 
     @property
     def inputs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The ``(n,)`` input buffers ``(tau, beta, p, qd)`` that :meth:`step_inputs` reads:
-        write a sample into them in place (``obs.inputs[0][:] = tau``), then step."""
+        write a sample into them in place (``obs.inputs[0][:] = tau``), then step. On the C
+        backend :meth:`step_terms` copies its arguments into these same buffers."""
         if self.backend == "c":
             return self._views[0], self._views[1], self._views[2], self._views[3]
         return self._np_in
 
     def step_inputs(self, dt=None) -> OnlineEstimate:
         """One sample from :attr:`inputs`, without copying anything: the fastest call from
-        Python. The estimate's arrays are the observer's own output buffers, overwritten by
-        the next step (copy them to keep them)."""
-        if dt is None:
-            dt = self.deployment.dt
+        Python. The estimate's arrays are the observer's own output buffers, **reused**:
+        overwritten by the next step (copy them to keep them). A sample with a NaN or
+        infinite input raises :class:`ExportError` and leaves the state unchanged."""
         if self.backend == "c":
-            status = self._c_bound_step(self._bound_ref, dt)
+            if dt is None:
+                status = self._c_step_cfg(self._bound_ref)
+            else:
+                _check_dt(dt)
+                status = self._c_bound_step(self._bound_ref, dt)
             if status < 0:
-                raise ExportError(f"C runtime step: {_rt.status_string(self._runtime, status)}")
-            return OnlineEstimate(self._views[4], self._flags)
+                self._raise_c(status)
+            return _new(OnlineEstimate, (self._views[4], self._flags))
+        if dt is not None:
+            _check_dt(dt)
         tau, beta, p, qd = self._np_in
-        return self._numpy_step(tau, beta, p, qd if self.deployment.friction else None, dt)
+        friction = self.deployment.friction is not None
+        return self._numpy_step(tau, beta, p, qd if friction else None, dt)
 
     def reset(self) -> None:
         """Forget the state: the next sample is sample 0 again."""
@@ -208,36 +221,100 @@ class OnlineObserver:
 
     def step_terms(self, tau, beta, p, qd=None, dt=None) -> OnlineEstimate:
         """One sample from the known torque, ``beta = C^T qd - g`` and ``p = M qd`` (each
-        ``(n,)``); ``qd`` is needed with friction compensation; ``dt`` (s) is the period the
-        update after this sample covers (default the configured one)."""
+        ``(n,)``: n numbers, one per joint); ``qd`` is needed with friction compensation (and
+        ignored without it); ``dt`` (s) is the period the update after this sample covers
+        (default the configured one).
+
+        The estimate's arrays are fresh copies, the caller's to keep (:meth:`step_inputs`
+        returns the reused buffers instead). Input of the wrong size, NaN or infinite values,
+        or a ``dt`` that is not finite and > 0 raise :class:`ExportError` naming the argument,
+        and the state is left as it was. On the C backend, ``(n,)`` arrays take the fast
+        path: three n-element copies into :attr:`inputs` and one ctypes call of one argument
+        (two with a ``dt`` of its own), the finite check done in C (``benchmarks/c_runtime.py``:
+        under 5 us per 7-joint step); other shapes holding n values are converted first.
+        """
+        fast = self._fast
+        if fast is not None:
+            b_tau, b_beta, b_p, b_qd, out, flags, n, call, ref = fast
+            try:
+                # len() is the cheap half of the shape check: an (n, k) array fails the
+                # assignment into an (n,) buffer below, and a (1,) or () one fails len()
+                ready = len(tau) == n and len(beta) == n and len(p) == n
+                if ready:
+                    ready = len(qd) == n if qd is not None else not self._friction
+                if ready:
+                    b_tau[...] = tau
+                    b_beta[...] = beta
+                    b_p[...] = p
+                    if qd is not None:
+                        b_qd[...] = qd
+            except (AttributeError, TypeError, ValueError):
+                ready = False  # not (n,) arrays of numbers: the general path says what is wrong
+            if ready:
+                if dt is None:
+                    status = call(ref)
+                else:
+                    _check_dt(dt)
+                    status = self._c_bound_step(self._bound_ref, dt)
+                if status < 0:
+                    self._raise_c(status)
+                return _new(OnlineEstimate, (out.copy(), flags.copy()))
+        return self._step_general(tau, beta, p, qd, dt)
+
+    def _step_general(self, tau, beta, p, qd, dt) -> OnlineEstimate:
+        # any input step_terms accepts: validated and converted here, then either backend
         if dt is None:
             dt = self.deployment.dt
+        else:
+            _check_dt(dt)
+        tau, beta, p = self._sample("tau", tau), self._sample("beta", beta), self._sample("p", p)
+        if qd is not None:
+            qd = self._sample("qd", qd)
+        elif self._friction:
+            raise ExportError("friction compensation needs qd (step_terms(..., qd=...))")
         if self.backend == "c":
-            b_tau, b_beta, b_p, b_qd, b_out = self._views
-            b_tau[:] = tau
-            b_beta[:] = beta
-            b_p[:] = p
+            b_tau, b_beta, b_p, b_qd, out = self._views
+            b_tau[...] = tau
+            b_beta[...] = beta
+            b_p[...] = p
             if qd is not None:
-                b_qd[:] = qd
-            elif self.deployment.friction is not None:
-                raise ExportError("friction compensation needs qd (step_terms(..., qd=...))")
+                b_qd[...] = qd
             status = self._c_bound_step(self._bound_ref, dt)
             if status < 0:
-                raise ExportError(f"C runtime step: {_rt.status_string(self._runtime, status)}")
-            return OnlineEstimate(b_out.copy(), self._flags.copy())
+                self._raise_c(status)
+            return _new(OnlineEstimate, (out.copy(), self._flags.copy()))
         return self._numpy_step(tau, beta, p, qd, dt)
+
+    def _sample(self, name: str, x) -> np.ndarray:
+        try:
+            a = np.asarray(x, self.dtype)
+        except (TypeError, ValueError) as err:
+            raise ExportError(f"{name} must be {self.n} numbers (one per joint): {err}") from None
+        if a.size != self.n:
+            raise ExportError(
+                f"{name} must hold {self.n} values (one per joint, shape ({self.n},)), got "
+                f"shape {a.shape}"
+            )
+        return a.reshape(self.n)
+
+    def _raise_c(self, status: int):
+        if status == _rt.STATUS_INPUT:  # the C step refused a non-finite sample: which one
+            names = ("tau", "beta", "p", "qd") if self._friction else ("tau", "beta", "p")
+            for name, buf in zip(names, self._views, strict=False):
+                _check_finite(name, buf)
+        raise ExportError(f"C runtime step: {_rt.status_string(self._runtime, status)}")
 
     def _numpy_step(self, tau, beta, p, qd, dt) -> OnlineEstimate:
         # the C runtime's arithmetic, element for element and in its order
         dep, f = self.deployment, self.dtype.type
-        if not (isinstance(dt, (int, float, np.floating)) and math.isfinite(dt) and dt > 0):
-            raise ExportError(f"dt must be finite and > 0, got {dt!r}")
-        dt = f(dt)
-        tau, beta, p = (np.asarray(x, self.dtype).reshape(self.n) for x in (tau, beta, p))
+        dt = f(dep.dt if dt is None else dt)
+        _check_finite("tau", tau)
+        _check_finite("beta", beta)
+        _check_finite("p", p)
         if dep.friction is not None:
             if qd is None:
                 raise ExportError("friction compensation needs qd (step_terms(..., qd=...))")
-            qd = np.asarray(qd, self.dtype).reshape(self.n)
+            _check_finite("qd", qd)
             fr = dep.friction
             v, c, vc, o = (np.asarray(a, self.dtype) for a in fr)
             # libm's tanh, as the C runtime calls it (numpy's SIMD tanh may round otherwise)
@@ -270,6 +347,24 @@ class OnlineObserver:
         else:
             flags = np.abs(out) > dep.thresholds.astype(self.dtype)
         return OnlineEstimate(np.array(out, self.dtype), flags)
+
+
+_new = tuple.__new__  # OnlineEstimate(a, b) without NamedTuple's Python-level __new__
+
+
+def _check_dt(dt) -> None:
+    real = isinstance(dt, (int, float, np.integer, np.floating)) and not isinstance(dt, bool)
+    if not (real and math.isfinite(dt) and dt > 0):
+        raise ExportError(f"dt must be finite and > 0 (s), got {dt!r}")
+
+
+def _check_finite(name: str, x: np.ndarray) -> None:
+    bad = np.flatnonzero(~np.isfinite(x))
+    if bad.size:
+        raise ExportError(
+            f"{name} must be finite: joint {bad[0]} is {x[bad[0]]} (sample refused, the "
+            "observer's state is unchanged)"
+        )
 
 
 def _terms_fn(robot):

@@ -36,6 +36,8 @@ CFLAGS = ("-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", "-pedantic", "-ffp-c
 
 ABI_VERSION = 1
 KINDS = {"FO": 0, "SOSM": 1, "SOSML": 2}
+#: ``MOMOBS_ERR_INPUT``: the checked step refused a sample with a NaN or infinite input.
+STATUS_INPUT = -9
 
 
 class CompilerError(RuntimeError):
@@ -195,6 +197,13 @@ def _load(path: str) -> Runtime:
         bind.argtypes, bind.restype = [ptr] * 8, None
         bound = getattr(lib, f"momobs_step_bound_{sfx}")
         bound.argtypes, bound.restype = [ptr, real], ctypes.c_int
+        # argtypes left unset on purpose: OnlineObserver passes a ready c_void_p, and ctypes'
+        # per-call argument conversion would cost more than the whole C step
+        getattr(lib, f"momobs_step_bound_cfg_{sfx}").restype = ctypes.c_int
+        checked = getattr(lib, f"momobs_step_checked_{sfx}")
+        checked.argtypes, checked.restype = [ptr, real, ptr, ptr, ptr, ptr, ptr, ptr], ctypes.c_int
+        finite = getattr(lib, f"momobs_inputs_finite_{sfx}")
+        finite.argtypes, finite.restype = [ptr, ptr, ptr, ptr, ptr], ctypes.c_int
         getattr(lib, f"momobs_sizeof_bound_{sfx}").restype = ctypes.c_size_t
         roll = getattr(lib, f"momobs_rollout_{sfx}")
         roll.argtypes = [ptr, ctypes.c_long, ptr, ptr, ptr, ptr, ptr, ptr]

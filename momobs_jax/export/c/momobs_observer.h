@@ -21,6 +21,9 @@
  *   ... cfg.S1[j], cfg.T1[j], cfg.S2[j], cfg.T2[j] for j < 7 ...
  *   if (momobs_init_d(&obs, &cfg) != MOMOBS_OK) { ... momobs_status_string(code) ... }
  *   each sample:  momobs_step_d(&obs, tau, beta, p, qd, tau_ext, flags);
+ *   or, where a sample may be corrupt (NaN/inf from a driver or a filter), the checked step
+ *   that refuses it and leaves the state as it was:
+ *                 momobs_step_checked_d(&obs, cfg.dt, tau, beta, p, qd, tau_ext, flags);
  *
  * Inputs per sample, each of n joints, evaluated on the MEASURED state (docs/dynamics.md):
  *   tau   known joint torque: motor torque + modelled passive torque        [N m or N]
@@ -69,7 +72,8 @@ enum momobs_status {
     MOMOBS_ERR_GAIN = -5,      /* a gain not finite and > 0 (joint in error_joint) */
     MOMOBS_ERR_THRESHOLD = -6, /* a threshold not finite and > 0 */
     MOMOBS_ERR_FRICTION = -7,  /* viscous/coulomb < 0, v_c <= 0 or a non-finite value */
-    MOMOBS_ERR_STATE = -8      /* step on an observer whose init failed or never ran */
+    MOMOBS_ERR_STATE = -8,     /* step on an observer whose init failed or never ran */
+    MOMOBS_ERR_INPUT = -9      /* a sample's input is NaN or infinite (checked step only) */
 };
 
 /* Configuration (per joint j < n). FO reads K; SOSM reads S1 (= S) and T1 (= T); SOSML reads
@@ -144,7 +148,16 @@ const char *momobs_status_string(int status);
                          const real *qd, real *tau_ext, int *flags);                          \
     /* One sample with its own dt (> 0), e.g. a measured period. */                          \
     int momobs_step_dt##sfx(momobs##sfx *obs, real dt, const real *tau, const real *beta,    \
-                            const real *p, const real *qd, real *tau_ext, int *flags);
+                            const real *p, const real *qd, real *tau_ext, int *flags);       \
+    /* 1 if every input a step reads is finite (tau, beta, p; qd with friction on), else 0  \
+     * (also 0 for a NULL pointer the step needs). */                                        \
+    int momobs_inputs_finite##sfx(const momobs##sfx *obs, const real *tau, const real *beta, \
+                                  const real *p, const real *qd);                             \
+    /* momobs_step_dt, but a sample with a NaN or infinite input is refused                  \
+     * (MOMOBS_ERR_INPUT) before the state is touched: a non-finite sample would otherwise   \
+     * poison the state for good. Same numbers as momobs_step_dt on finite samples. */       \
+    int momobs_step_checked##sfx(momobs##sfx *obs, real dt, const real *tau, const real *beta, \
+                                 const real *p, const real *qd, real *tau_ext, int *flags);
 
 MOMOBS__DECLARE(double, _d)
 MOMOBS__DECLARE(float, _f)
@@ -176,6 +189,7 @@ const char *momobs_status_string(int status)
     case MOMOBS_ERR_FRICTION:
         return "friction needs viscous >= 0, coulomb >= 0, v_c > 0, all finite";
     case MOMOBS_ERR_STATE: return "the observer was not initialised (or its init failed)";
+    case MOMOBS_ERR_INPUT: return "an input (tau, beta, p or qd) is NaN or infinite";
     default: return "unknown status";
     }
 }
@@ -294,6 +308,30 @@ const char *momobs_status_string(int status)
     {                                                                                         \
         if (!obs) return MOMOBS_ERR_NULL;                                                     \
         return momobs_step_dt##sfx(obs, obs->cfg.dt, tau, beta, p, qd, tau_ext, flags);       \
+    }                                                                                         \
+                                                                                              \
+    int momobs_inputs_finite##sfx(const momobs##sfx *obs, const real *tau, const real *beta, \
+                                  const real *p, const real *qd)                              \
+    {                                                                                         \
+        int j, friction;                                                                      \
+        if (!obs || !tau || !beta || !p) return 0;                                            \
+        friction = obs->cfg.use_friction;                                                     \
+        if (friction && !qd) return 0;                                                        \
+        for (j = 0; j < obs->cfg.n; ++j) {                                                    \
+            if (!isfinite(tau[j]) || !isfinite(beta[j]) || !isfinite(p[j])) return 0;         \
+            if (friction && !isfinite(qd[j])) return 0;                                       \
+        }                                                                                     \
+        return 1;                                                                             \
+    }                                                                                         \
+                                                                                              \
+    int momobs_step_checked##sfx(momobs##sfx *obs, real dt, const real *tau, const real *beta, \
+                                 const real *p, const real *qd, real *tau_ext, int *flags)    \
+    {                                                                                         \
+        if (!obs || !tau || !beta || !p || !tau_ext) return MOMOBS_ERR_NULL;                  \
+        if (!obs->ready) return MOMOBS_ERR_STATE;                                             \
+        if (obs->cfg.use_friction && !qd) return MOMOBS_ERR_NULL;                             \
+        if (!momobs_inputs_finite##sfx(obs, tau, beta, p, qd)) return MOMOBS_ERR_INPUT;       \
+        return momobs_step_dt##sfx(obs, dt, tau, beta, p, qd, tau_ext, flags);                \
     }
 
 MOMOBS__DEFINE(double, _d, sqrt, fabs, tanh)

@@ -43,8 +43,10 @@ MOMOBS__ROLLOUT(double, _d)
 MOMOBS__ROLLOUT(float, _f)
 
 /* Python's per-sample path: the buffers are bound once, so that one step is a ctypes call
- * of two arguments (argument conversion dominates a call from Python), and the flags come
- * out as bytes (0/1) that numpy reads as booleans without a conversion. */
+ * of one argument (the configured dt) or two (a dt of its own) -- argument conversion
+ * dominates a call from Python --, and the flags come out as bytes (0/1) that numpy reads as
+ * booleans without a conversion. The step is the checked one: a sample with a NaN or infinite
+ * input is refused (MOMOBS_ERR_INPUT) and leaves the state as it was. */
 #define MOMOBS__BOUND(real, sfx)                                                              \
     typedef struct {                                                                          \
         momobs##sfx *obs;                                                                     \
@@ -68,12 +70,16 @@ MOMOBS__ROLLOUT(float, _f)
     }                                                                                         \
     int momobs_step_bound##sfx(momobs_bound##sfx *b, real dt)                                \
     {                                                                                         \
-        int j, status = momobs_step_dt##sfx(b->obs, dt, b->tau, b->beta, b->p,               \
-                                            b->obs->cfg.use_friction ? b->qd : NULL,          \
-                                            b->tau_ext, b->scratch);                          \
+        int j, status = momobs_step_checked##sfx(b->obs, dt, b->tau, b->beta, b->p,          \
+                                                 b->obs->cfg.use_friction ? b->qd : NULL,     \
+                                                 b->tau_ext, b->scratch);                     \
         if (status >= 0)                                                                      \
             for (j = 0; j < b->obs->cfg.n; ++j) b->flags[j] = (unsigned char)b->scratch[j];  \
         return status;                                                                        \
+    }                                                                                         \
+    int momobs_step_bound_cfg##sfx(momobs_bound##sfx *b)                                     \
+    {                                                                                         \
+        return momobs_step_bound##sfx(b, b->obs->cfg.dt);                                     \
     }
 
 MOMOBS__BOUND(double, _d)
