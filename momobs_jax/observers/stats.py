@@ -29,6 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from momobs_jax import _memory
 from momobs_jax._checks import (
     as_numbers,
     check_finite,
@@ -307,7 +308,7 @@ def stats_fused(observer: Observer, gains, inputs: ObserverInput, truth, track, 
 def observe_stats(gains, inputs: Validated[ObserverInput], truth, track, quiet, dt, *, onset=None,
                   threshold=3.0, statistics=None, smoothing=None, derivative="forward",
                   fused=None, block=128, num_warps=4, interpret=False,
-                  discretization="explicit") -> Stats:  # fmt: skip
+                  discretization="explicit", chunk_lanes=None) -> Stats:  # fmt: skip
     """Tracking, noise and detection statistics of ``B`` gain sets on one trajectory, or on
     each of ``S`` trajectories (noise seeds), without storing any estimate.
 
@@ -347,6 +348,15 @@ def observe_stats(gains, inputs: Validated[ObserverInput], truth, track, quiet, 
       interpret: run the kernel in Pallas interpret mode (any backend, slow; for tests).
       discretization: ``"explicit"`` or ``"implicit"`` for the SOSM/SOSML, as in
         :func:`momobs_jax.observe` (both paths run the same step functions).
+      chunk_lanes: gain sets per chunk. ``None`` (default): the whole call at once if it fits
+        the device's free memory, else the gain sets in the fewest chunks that fit, one after
+        the other (:mod:`momobs_jax._memory` estimates the bytes per gain set, measuring
+        what XLA keeps on the scan path); an int forces chunks of that many. Chunked results
+        are bit-identical to the whole call's, derivatives included.
+
+    Raises:
+      MemoryError: with ``chunk_lanes=None``, when even chunks of one gain set would not fit
+        (the results alone too large): split the call.
 
     Returns:
       :class:`Stats` with ``(B, n)`` leaves, ``(S, B, n)`` with a seed axis (``None`` for
@@ -355,6 +365,14 @@ def observe_stats(gains, inputs: Validated[ObserverInput], truth, track, quiet, 
     """
     keep = stats_fields(statistics)
     check_eps(smoothing)
+    if chunk_lanes is not None and (
+        isinstance(chunk_lanes, bool) or not isinstance(chunk_lanes, (int, np.integer))
+        or chunk_lanes < 1
+    ):  # fmt: skip
+        raise ValueError(
+            f"chunk_lanes must be None (automatic) or a positive integer (gain sets per chunk), "
+            f"got {chunk_lanes!r}"
+        )
     if derivative not in DERIVATIVES:
         raise ValueError(
             f"derivative must be 'forward' (tangents carried in the loop) or 'autodiff' (JAX "
@@ -425,7 +443,7 @@ def observe_stats(gains, inputs: Validated[ObserverInput], truth, track, quiet, 
             cast(threshold))  # fmt: skip
     kw = dict(keep=keep, eps=smoothing)
 
-    def scan(*a, directions=()):  # vmap over gain sets, then seeds, of one scan
+    def scan(*a, directions=(), dt=dt):  # vmap over gain sets, then seeds, of one scan
         one = lambda g, *r: _scan(observer, g, *r, cast(dt), directions=directions, **kw)  # noqa: E731
         per_gain = jax.vmap(one, in_axes=(0,) + (None,) * 6)
         per_seed = jax.vmap(per_gain, in_axes=(None, 0, 0, 0, 0, 0, None))
@@ -435,9 +453,33 @@ def observe_stats(gains, inputs: Validated[ObserverInput], truth, track, quiet, 
         return _fused(observer, *a, dt, directions=directions, block=block,
                       num_warps=num_warps, interpret=interpret, **kw)  # fmt: skip
 
-    run = kernel if fused else scan
+    def lanes(path_fused, directions, a):  # gain sets per chunk: static (shapes are)
+        free = fp = None
+        if chunk_lanes is not None:
+            c = min(int(chunk_lanes), B)
+        elif (free := _memory.free_bytes()) is None:
+            c = B
+        else:
+            fp = _footprint(observer, path_fused, keep, directions, a, smoothing, scan, free)
+            if not isinstance(fp, int):  # the plan so far, should no chunk fit (MemoryError)
+                _memory.last_plan = _memory.Plan(B, 0, 0, fp, free)
+            c = fp if isinstance(fp, int) else _memory.lanes_per_chunk(fp, B, free)
+            c = c // block * block if path_fused and block < c < B else c  # whole programs
+        _memory.last_plan = _memory.Plan(B, c, -(-B // c), None if isinstance(fp, int) else fp,
+                                         free)  # fmt: skip
+        return c
+
+    def chunked(path, path_fused):
+        def call(*a, directions=()):
+            c = lanes(path_fused, directions, a)
+            return _in_chunks(path, c, *a, directions=directions)
+
+        return call
+
+    run = chunked(kernel, True) if fused else chunked(scan, False)
+    scan_c = chunked(scan, False)
     primal = lambda *a: tuple(run(*a)[0])  # noqa: E731
-    plain_scan = lambda *a: tuple(scan(*a)[0])  # noqa: E731
+    plain_scan = lambda *a: tuple(scan_c(*a)[0])  # noqa: E731
     if derivative == "autodiff" and not fused:
         out = plain_scan(*args)
     else:
@@ -449,6 +491,69 @@ def observe_stats(gains, inputs: Validated[ObserverInput], truth, track, quiet, 
         out = f(*args)
     stats = _as_stats(keep, out)
     return stats if seeded else Stats(*(None if x is None else x[0] for x in stats))
+
+
+def _in_chunks(path, chunk, g, *rest, directions=()):
+    """``path(g, *rest)`` on the gain sets in chunks of ``chunk``, one after the other.
+
+    A ``fori_loop`` over the chunks inside the traced call (not a Python loop at the edge):
+    one compiled chunk whatever their number, run in order by construction (XLA cannot
+    overlap two chunks' temporaries), each chunk's results written in place into the
+    ``(S, B, n)`` results (no concatenated copy). The last chunk starts at ``B - chunk``, so
+    every chunk has the same shape: it recomputes a few lanes of the one before and writes
+    the same numbers (every lane is independent), so no padding and no slicing copy."""
+    B = g[0].shape[0]
+    if chunk >= B:
+        return path(g, *rest, directions=directions)
+    part = lambda gi: path(gi, *rest, directions=directions)  # noqa: E731
+    shapes = jax.eval_shape(part, jax.tree.map(lambda x: x[:chunk], g))
+    zeros = jax.tree.map(lambda s: jnp.zeros((s.shape[0], B, *s.shape[2:]), s.dtype), shapes)
+
+    def body(i, results):
+        start = jnp.minimum(i * chunk, B - chunk)
+        res = part(jax.tree.map(lambda x: jax.lax.dynamic_slice_in_dim(x, start, chunk), g))
+        return jax.tree.map(lambda r, x: jax.lax.dynamic_update_slice_in_dim(r, x, start, 1),
+                            results, res)  # fmt: skip
+
+    return jax.lax.fori_loop(0, -(-B // chunk), body, zeros)
+
+
+def _footprint(observer, fused, keep, directions, args, eps, scan, free):
+    """The :class:`momobs_jax._memory.Footprint` of one call (``args`` as the paths take
+    them), or the lane count itself where a bound on it fits without measuring."""
+    g, inputs = args[0], args[1]
+    B = g[0].shape[0]
+    S, T, n = inputs.p.shape
+    dtype = jnp.dtype(inputs.p.dtype)
+    smooth = [f for f in keep if f in SMOOTH]
+    n_out = len(keep) + len(directions) * len(smooth)
+    kept_out = n_out + (len(keep) if directions else 0)  # and the JVP's tangents
+    common = dict(seeds=S, joints=n, itemsize=dtype.itemsize, gain_fields=len(g))
+    kept = _memory.kept_bytes(outputs=kept_out, **common)
+    if fused:
+        fp = _memory.kernel_footprint(samples=T, rows=3 + len(_needs(keep)), outputs=n_out,
+                                      **common)  # fmt: skip
+        return fp._replace(kept=kept)
+    one = jax.ShapeDtypeStruct((n,), dtype)
+    state = jax.eval_shape(observer.init, type(g)(*(one for _ in g)), ObserverInput(one, one, one))
+    leaves = -(-sum(x.size for x in jax.tree.leaves(state)) // n)
+    carry = _memory.carry_bytes(state_leaves=leaves, sums=len(keep), directions=len(directions),
+                                smooth=len(smooth), **common)  # fmt: skip
+    signals = S * T * dtype.itemsize * (4 * n + 3)
+    bound = _memory.Footprint(signals, _memory.BOUND * carry, kept)
+    if bound.total(B) <= _memory.SAFETY * free:
+        return B
+    sds = lambda x: jax.ShapeDtypeStruct(jnp.shape(x), jnp.result_type(x))  # noqa: E731
+    rest = jax.tree.map(sds, tuple(args[1:]))
+
+    def at(b):  # dt, then the arguments with b gain sets
+        lanes = type(g)(*(jax.ShapeDtypeStruct((b, n), x.dtype) for x in g))
+        return (jax.ShapeDtypeStruct((), dtype), lanes, *rest)
+
+    key = (observer, keep, tuple(directions), eps, S, T, n, dtype.name, jax.default_backend())
+    fn = lambda d, *a: scan(*a, directions=tuple(directions), dt=d)  # noqa: E731
+    fixed, per_lane = _memory.measured(key, fn, at)
+    return _memory.Footprint(fixed, per_lane, kept)
 
 
 def _forward_jvp(run, plain_scan, keep, primals, tangents):
