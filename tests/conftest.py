@@ -105,6 +105,33 @@ def step_signal(n_samples, dt, amplitude, t_step, n_joints=1):
     return np.repeat(np.where(t >= t_step - dt / 2, amplitude, 0.0)[:, None], n_joints, axis=1)
 
 
+def assert_same_run(native, mjx, rtol=1e-9, inputs=None, mjx_inputs=None):
+    """The MuJoCo C simulator's run (``sim.native.simulate_batch``, one seed) equals the MJX
+    scan's field by field, to ``rtol`` of each field's largest magnitude (float64); and the
+    observer inputs, if given. Returns the fields that are not identically zero."""
+
+    def fields(traj):
+        out = {f: getattr(traj, f) for f in traj._fields if f != "truth"}
+        out.update({f"truth.{f}": getattr(traj.truth, f) for f in traj.truth._fields})
+        return out
+
+    live = []
+    pairs = list(zip(fields(native).items(), fields(mjx).values(), strict=True))
+    if inputs is not None:
+        pairs += [
+            ((f"inputs.{f}", a), b)
+            for f, a, b in zip(inputs._fields, inputs, mjx_inputs, strict=True)
+        ]
+    for (name, a), b in pairs:
+        a, b = np.asarray(a)[0], np.asarray(b)
+        assert a.shape == b.shape, (name, a.shape, b.shape)
+        scale = np.max(np.abs(b)) if b.size else 0.0
+        np.testing.assert_allclose(a, b, rtol=0, atol=rtol * max(scale, 1e-12), err_msg=name)
+        if scale > 0:
+            live.append(name)
+    return live
+
+
 # Module-scoped fixtures that are cheap to build twice: a test that needs only these may run
 # on any xdist worker.
 CHEAP_SHARED = {"float64", "arm7", "robot"}

@@ -7,8 +7,10 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
+from conftest import assert_same_run
 
 import momobs_jax as mo
+from momobs_jax.sim.native import simulate_batch
 
 SET1 = mo.SOSMLGains(80.0, 17.9, 1600.0, 80.0)
 BAND = 2.5 * 80.0 * 1e-3  # SOSML set 1 chattering band at 1 kHz (test_observers measures it)
@@ -47,7 +49,7 @@ def wrench_run(arm7):
     dist = mo.Disturbance(jnp.asarray(tau_j), jnp.asarray(w))
     traj = mo.simulate(arm7, ref, dist, jax.random.PRNGKey(0), wrench_body="link7")
     est = mo.estimate(arm7, SET1, traj.q_mes, traj.qd_mes, traj.tau_mes, dt)
-    return traj, est, w
+    return traj, est, w, ref, dist
 
 
 @pytest.fixture(scope="module")
@@ -60,7 +62,7 @@ def wrench_run_M(arm7, wrench_run):
 def test_momentum_balance_closes(arm7, wrench_run, wrench_run_M):
     """Eq. (4) over one sample: p_{k+1} - p_k - dt (tau + tau_e + C^T qd - g) = O(dt^2); and
     the Euler step itself: M_k (qd_{k+1} - qd_k) / dt = the applied forces, to 1e-9."""
-    traj, _, _ = wrench_run
+    traj, *_ = wrench_run
     dt = arm7.dt
     inp = arm7.observer_input(traj.q, traj.qd, traj.tau)
     p = np.asarray(inp.p)
@@ -78,7 +80,7 @@ def test_momentum_balance_closes(arm7, wrench_run, wrench_run_M):
 
 @pytest.mark.slow
 def test_ground_truth_includes_the_wrench(arm7, wrench_run):
-    traj, _, w = wrench_run
+    traj, _, w, *_ = wrench_run
     jac = jax.jit(jax.vmap(lambda q: arm7.jacobian(q, arm7.body_id("link7"))))(traj.q)
     expected = np.einsum("kji,kj->ki", np.asarray(jac), w) + np.asarray(traj.tau_joint)
     np.testing.assert_allclose(traj.tau_ext, expected, atol=1e-9)
@@ -86,8 +88,22 @@ def test_ground_truth_includes_the_wrench(arm7, wrench_run):
 
 
 @pytest.mark.slow
+def test_mujoco_c_simulator_equals_the_mjx_scan(arm7, wrench_run):
+    """The MuJoCo C closed loop (sim/native.py) on the wrench run: every recorded field, the
+    ground truth by origin and the observer's inputs (C^T qd from the com Jacobians and their
+    derivatives, not autodiff) equal the MJX scan's and the autodiff terms to 1e-9."""
+    traj, _, _, ref, dist = wrench_run
+    c, inputs = simulate_batch(
+        arm7, ref, dist, jax.random.PRNGKey(0)[None], wrench_body="link7", observer=arm7
+    )
+    mjx_inputs = arm7.observer_input(traj.q_mes, traj.qd_mes, traj.tau_mes)
+    live = assert_same_run(c, traj, inputs=inputs, mjx_inputs=mjx_inputs)
+    assert {"tau_wrench", "tau_joint", "inputs.beta", "qacc"} <= set(live)
+
+
+@pytest.mark.slow
 def test_sosml_recovers_wrench_torques(wrench_run):
-    traj, est, _ = wrench_run
+    traj, est, *_ = wrench_run
     t = np.asarray(traj.t)
     err = np.abs(np.asarray(est.tau_ext - traj.tau_ext))[t > 0.3]
     assert np.max(err) < BAND, np.max(err, axis=0)
@@ -98,7 +114,7 @@ def test_acceleration_estimate_matches_qacc(wrench_run, wrench_run_M):
     """Eq. (9) after convergence. Its error is the observer's chattering seen through
     M^-1, so it is bounded in torque units: |M (qdd^ - qdd)| within a few chattering bands
     (up to 1 rad/s^2 on the light wrist joints, a few % on the moving shoulder joints)."""
-    traj, est, _ = wrench_run
+    traj, est, *_ = wrench_run
     t = np.asarray(traj.t)
     after = t > 0.3
     M = wrench_run_M
@@ -114,7 +130,7 @@ def test_acceleration_estimate_matches_qacc(wrench_run, wrench_run_M):
 
 @pytest.mark.slow
 def test_wrench_estimate_at_link7(arm7, wrench_run):
-    traj, est, w = wrench_run
+    traj, est, w, *_ = wrench_run
     t = np.asarray(traj.t)
     window = (t > 0.3) & ((t < 0.45) | (t > 0.75))  # outside the joint-4 bump
     f_hat = np.asarray(mo.wrench(arm7, traj.q, est.tau_ext, body="link7"))[window]
@@ -132,6 +148,8 @@ def test_sosml_recovers_a_real_contact(arm7):
     plant = mo.with_obstacle(arm7, ee_position(arm7, q0) + np.array([0.03, 0, -0.09]), 0.04)
     ref = mo.smooth_move_reference(q0, q1, 0.5, n, dt)
     traj = mo.simulate(plant, ref, mo.no_disturbance(n, 7), jax.random.PRNGKey(0))
+    c, _ = simulate_batch(plant, ref, mo.no_disturbance(n, 7), jax.random.PRNGKey(0)[None])
+    assert "truth.contact" in assert_same_run(c, traj)  # MuJoCo C's contacts are MJX's
     t = np.asarray(traj.t)
     contact = np.max(np.abs(np.asarray(traj.tau_contact)), axis=1) > 1e-9
     assert 0.2 < t[np.argmax(contact)] < 0.35  # first touch (it bounces a few times)
@@ -182,6 +200,10 @@ def test_measurement_models():
     a = mo.simulate(robot, ref, mo.no_disturbance(n, 1), jax.random.PRNGKey(1), noise=noise)
     b = mo.simulate(robot, ref, mo.no_disturbance(n, 1), jax.random.PRNGKey(1), noise=noise)
     c = mo.simulate(robot, ref, mo.no_disturbance(n, 1), jax.random.PRNGKey(2), noise=noise)
+    keys = jnp.stack([jax.random.PRNGKey(1), jax.random.PRNGKey(2)])
+    native, _ = simulate_batch(robot, ref, mo.no_disturbance(n, 1), keys, noise=noise)
+    assert_same_run(native, a)  # the same noise, key for key, on MuJoCo C
+    assert_same_run(jax.tree.map(lambda x: x[1:], native), c)
     np.testing.assert_array_equal(a.qd_mes, b.qd_mes)  # keyed: reproducible
     assert not np.array_equal(a.qd_mes, c.qd_mes)
     assert np.std(a.qd_mes - a.qd) == pytest.approx(1e-3, rel=0.05)
@@ -201,6 +223,9 @@ def test_unmodelled_friction_shows_up_in_tau_ext():
     traj = mo.simulate(robot, ref, mo.no_disturbance(n, 1), jax.random.PRNGKey(0), friction=fr)
     qd = np.asarray(traj.qd)
     np.testing.assert_allclose(traj.tau_ext, -(0.5 * qd + 0.2 * np.tanh(qd / 1e-2)), atol=1e-12)
+    key = jax.random.PRNGKey(0)[None]
+    native, _ = simulate_batch(robot, ref, mo.no_disturbance(n, 1), key, friction=fr)
+    assert "truth.friction" in assert_same_run(native, traj)
 
 
 def test_perturbed_inertia(arm7):

@@ -270,6 +270,51 @@ def _is_traced(x) -> bool:
     return isinstance(x, jax.core.Tracer)
 
 
+def check_run(
+    plant: Robot,
+    reference: Reference,
+    disturbance: Disturbance,
+    friction_loss: str = "apart",
+    batched: bool = False,
+) -> int:
+    """``ValueError``/``TypeError`` for a run :func:`simulate` cannot do, before any compute
+    (shapes, dtypes, NaN/inf, the integrator, the actuators); returns ``T``. With
+    ``batched``, arrays may carry a leading world axis (``(B, T, n)``)."""
+    nv = plant.nv
+    for name, x in (("reference.q", reference.q), ("reference.qd", reference.qd),
+                    ("disturbance.joint_torque", disturbance.joint_torque),
+                    ("disturbance.wrench", disturbance.wrench)):  # fmt: skip
+        check_float_dtype(name, x)
+    lead = reference.q.shape[:-2] if batched and reference.q.ndim == 3 else ()
+    n_samples = reference.q.shape[len(lead)] if reference.q.ndim > len(lead) else 0
+    if n_samples < 1:
+        raise ValueError(
+            f"reference.q must be (T, {nv}) with T >= 1 samples, got {reference.q.shape}"
+        )
+    for name, x, shape in (
+        ("reference.q", reference.q, (*lead, n_samples, nv)),
+        ("reference.qd", reference.qd, (*lead, n_samples, nv)),
+        ("disturbance.joint_torque", disturbance.joint_torque, (*lead, n_samples, nv)),
+        ("disturbance.wrench", disturbance.wrench, (*lead, n_samples, 6)),
+    ):
+        if jnp.shape(x) != shape:
+            raise ValueError(f"{name} must have shape {shape} (T, ...), got {jnp.shape(x)}")
+        check_finite(name, x)
+    if friction_loss not in FRICTION_LOSS:
+        raise ValueError(f"friction_loss must be one of {FRICTION_LOSS}, got {friction_loss!r}")
+    if plant.mj_model.opt.integrator not in (
+        mujoco.mjtIntegrator.mjINT_EULER,
+        mujoco.mjtIntegrator.mjINT_IMPLICITFAST,
+    ):
+        raise ValueError(
+            f"{plant.name}: integrator {mujoco.mjtIntegrator(plant.mj_model.opt.integrator).name} "
+            "is not supported by this simulator; use Euler or implicitfast "
+            "(momobs_jax.robots.edit.with_options(robot, integrator=...))"
+        )
+    _servos(plant)  # ValueError naming an unsupported actuator, before any compute
+    return n_samples
+
+
 def simulate(
     plant: Robot,
     reference: Reference,
@@ -314,37 +359,7 @@ def simulate(
         called outside ``jit``/``vmap``, a state that became non-finite (naming the first
         bad sample and the likely cause).
     """
-    nv = plant.nv
-    for name, x in (("reference.q", reference.q), ("reference.qd", reference.qd),
-                    ("disturbance.joint_torque", disturbance.joint_torque),
-                    ("disturbance.wrench", disturbance.wrench)):  # fmt: skip
-        check_float_dtype(name, x)
-    n_samples = reference.q.shape[0] if reference.q.ndim else 0
-    if n_samples < 1:
-        raise ValueError(
-            f"reference.q must be (T, {nv}) with T >= 1 samples, got {reference.q.shape}"
-        )
-    for name, x, shape in (
-        ("reference.q", reference.q, (n_samples, nv)),
-        ("reference.qd", reference.qd, (n_samples, nv)),
-        ("disturbance.joint_torque", disturbance.joint_torque, (n_samples, nv)),
-        ("disturbance.wrench", disturbance.wrench, (n_samples, 6)),
-    ):
-        if jnp.shape(x) != shape:
-            raise ValueError(f"{name} must have shape {shape} (T, ...), got {jnp.shape(x)}")
-        check_finite(name, x)
-    if friction_loss not in FRICTION_LOSS:
-        raise ValueError(f"friction_loss must be one of {FRICTION_LOSS}, got {friction_loss!r}")
-    if plant.mj_model.opt.integrator not in (
-        mujoco.mjtIntegrator.mjINT_EULER,
-        mujoco.mjtIntegrator.mjINT_IMPLICITFAST,
-    ):
-        raise ValueError(
-            f"{plant.name}: integrator {mujoco.mjtIntegrator(plant.mj_model.opt.integrator).name} "
-            "is not supported by this simulator; use Euler or implicitfast "
-            "(momobs_jax.robots.edit.with_options(robot, integrator=...))"
-        )
-    _servos(plant)  # ValueError naming an unsupported actuator, before any compute
+    check_run(plant, reference, disturbance, friction_loss)
     body = plant.end_body_id if wrench_body is None else plant.body_id(wrench_body)
     controller = default_controller(plant) if controller is None else controller
     traj = _simulate(
@@ -503,6 +518,11 @@ _simulate_scan = jax.jit(_simulate_impl, static_argnames=("body",))
 def _simulate(plant, reference, disturbance, key, controller, noise, friction, body, friction_loss):
     """The scan (compiled once whatever ``friction_loss``), then the friction loss placed."""
     traj = _simulate_scan(plant, reference, disturbance, key, controller, noise, friction, body)
+    return place_friction_loss(traj, friction_loss)
+
+
+def place_friction_loss(traj: Trajectory, friction_loss: str) -> Trajectory:
+    """MuJoCo's joint friction loss where ``friction_loss`` says (see :func:`simulate`)."""
     fl = traj.truth.friction_loss
     if friction_loss == "known":  # the observer is told it, as a perfect friction model would
         traj = traj._replace(tau=traj.tau + fl, tau_mes=traj.tau_mes + fl)

@@ -1,0 +1,330 @@
+/* The closed-loop simulation of momobs_jax.sim.simulate on MuJoCo's C library.
+ *
+ * The same loop as the MJX scan in simulate.py (docs/dynamics.md), one world per noise
+ * seed, the worlds spread over POSIX threads (each world on one thread, in order, so the
+ * results do not depend on the thread count). Per sample k:
+ *   measure   q_mes = q quantised, qd_mes = qd + eps_v[k] (the noise drawn by JAX);
+ *   control   g(q_mes) on the controller's model, the PD on the measurements, the servos'
+ *             set-points (robots/actuators.py);
+ *   apply     qfrc_applied = tau_c + tau_joint + tau_friction, xfrc_applied on one body;
+ *   mj_forward, record (the constraint force split by row type, J^T w, the actuators'
+ *             torque), then the model's integrator (mj_Euler or mj_implicit; never mj_step,
+ *             whose checks would reset a diverging state instead of reporting it);
+ *   optionally the observer's inputs at the measured state on the observer's model:
+ *             p = M qd, beta = C^T qd - g, tau + qfrc_passive, with
+ *             C^T qd = Mdot qd - C qd and Mdot qd summed over bodies from the com Jacobians
+ *             and their time derivatives (mj_jac, mj_jacDot).
+ * Built by momobs_jax/sim/native.py against the mujoco wheel's own headers and library.
+ */
+#include <math.h>
+#include <pthread.h>
+#include <stdlib.h>
+#include <string.h>
+
+#include <mujoco/mujoco.h>
+
+#define MOMOBS_SIM_ABI 1
+
+typedef struct {
+  /* sizes */
+  int nworld, T, nv, nu, nthread;
+  int body;          /* body the wrench acts on */
+  int integrator;    /* 0: mj_Euler, 1: mj_implicit */
+  int correct;       /* record tau_implicit = M qacc - (qfrc_smooth + qfrc_constraint) */
+  int shared_inputs; /* 1: reference and disturbance shared by every world; 0: per world */
+  /* inputs: (T, nv) or (nworld, T, nv); wrench (T, 6) or (nworld, T, 6) */
+  const double *q_ref, *qd_ref, *tau_joint, *wrench;
+  const double *eps_v, *eps_t; /* (nworld, T, nv): sigma_v N(0,1), torque_std N(0,1) */
+  const double *kp, *kd, *viscous, *coulomb, *v_c; /* (nv,) */
+  double encoder_resolution;
+  /* servos (nu > 0) */
+  const int *driven, *pos_fb, *vel_fb;   /* (nv,) */
+  const int *dof, *integ, *act_adr;      /* (nu,) */
+  const double *gear, *gain, *bias;      /* (nu,), (nu,), (nu, 3) */
+  /* outputs (nworld, T, nv) unless stated; any may be NULL except q and qd */
+  double *q, *qd, *q_mes, *qd_mes, *tau, *tau_mes, *qacc, *qfrc_constraint;
+  double *contact, *limit, *friction_loss, *equality, *tau_wrench, *tau_friction;
+  double *tau_implicit, *ctrl; /* ctrl: (nworld, T, nu) */
+  /* observer inputs (NULL: not computed) */
+  double *in_tau, *in_beta, *in_p;
+} momobs_sim_args;
+
+int momobs_sim_abi(void) { return MOMOBS_SIM_ABI; }
+size_t momobs_sim_sizeof_args(void) { return sizeof(momobs_sim_args); }
+
+typedef struct {
+  const mjModel *plant, *ctl, *obs;
+  const momobs_sim_args *a;
+  int first, stride; /* worlds first, first + stride, ... */
+  int failed;        /* 1: out of memory */
+} job;
+
+/* g(q) on a model without constraints: rne at zero velocity. */
+static void gravity(const mjModel *m, mjData *d, const double *q, double *g) {
+  mju_copy(d->qpos, q, m->nq);
+  mju_zero(d->qvel, m->nv);
+  mj_kinematics(m, d);
+  mj_comPos(m, d);
+  mj_comVel(m, d);
+  mj_rne(m, d, 0, g);
+}
+
+/* The observer's inputs at (q, qd) with measured torque tau_m. work: 14 nv doubles. */
+static void observer_input(const mjModel *m, mjData *d, const double *q, const double *qd,
+                           const double *tau_m, double *o_tau, double *o_beta, double *o_p,
+                           double *work) {
+  int nv = m->nv;
+  double *jp = work, *jr = jp + 3 * nv, *jdp = jr + 3 * nv, *jdr = jdp + 3 * nv;
+  double *mdot = jdr + 3 * nv, *tmp = mdot + nv;
+  mju_copy(d->qpos, q, m->nq);
+  mju_copy(d->qvel, qd, nv);
+  mj_fwdPosition(m, d);
+  mj_fwdVelocity(m, d);
+  mj_mulM(m, d, o_p, qd);
+  for (int i = 0; i < nv; i++) o_tau[i] = tau_m[i] + d->qfrc_passive[i];
+  /* Mdot qd = sum_b m (Jp'^T v + Jp^T Jp' qd) + Jr'^T I w + Jr^T (w x I w) + Jr^T I Jr' qd */
+  mju_zero(mdot, nv);
+  for (int b = 1; b < m->nbody; b++) {
+    double mass = m->body_mass[b], v[3], a[3], w[3], wd[3], Iw[3], h[3], Iwd[3], R[9], Il[3];
+    mj_jac(m, d, jp, jr, d->xipos + 3 * b, b);
+    mj_jacDot(m, d, jdp, jdr, d->xipos + 3 * b, b);
+    mju_mulMatVec(v, jp, qd, 3, nv);
+    mju_mulMatVec(a, jdp, qd, 3, nv);
+    mju_mulMatVec(w, jr, qd, 3, nv);
+    mju_mulMatVec(wd, jdr, qd, 3, nv);
+    mju_copy(R, d->ximat + 9 * b, 9);
+    /* I w = R diag(inertia) R^T w */
+    mju_mulMatTVec3(Il, R, w);
+    for (int i = 0; i < 3; i++) Il[i] *= m->body_inertia[3 * b + i];
+    mju_mulMatVec3(Iw, R, Il);
+    mju_mulMatTVec3(Il, R, wd);
+    for (int i = 0; i < 3; i++) Il[i] *= m->body_inertia[3 * b + i];
+    mju_mulMatVec3(Iwd, R, Il);
+    mju_cross(h, w, Iw);
+    for (int i = 0; i < 3; i++) {
+      v[i] *= mass;
+      a[i] *= mass;
+      h[i] += Iwd[i];
+    }
+    mju_mulMatTVec(tmp, jdp, v, 3, nv);
+    mju_addTo(mdot, tmp, nv);
+    mju_mulMatTVec(tmp, jp, a, 3, nv);
+    mju_addTo(mdot, tmp, nv);
+    mju_mulMatTVec(tmp, jdr, Iw, 3, nv);
+    mju_addTo(mdot, tmp, nv);
+    mju_mulMatTVec(tmp, jr, h, 3, nv);
+    mju_addTo(mdot, tmp, nv);
+  }
+  /* beta = C^T qd - g = Mdot qd - (qfrc_bias - g) - g = Mdot qd - qfrc_bias */
+  for (int i = 0; i < nv; i++) o_beta[i] = mdot[i] - d->qfrc_bias[i];
+}
+
+#define ROW(ptr, w, k, n) ((ptr) ? (ptr) + ((size_t)(w) * a->T + (k)) * (n) : NULL)
+
+/* A growable scratch vector (one value per constraint row). */
+typedef struct {
+  double *x;
+  size_t cap;
+} scratch;
+
+static int grow(scratch *s, size_t n) {
+  if (n <= s->cap) return 1;
+  double *x = (double *)realloc(s->x, sizeof(double) * (n + 64));
+  if (!x) return 0;
+  s->x = x;
+  s->cap = n + 64;
+  return 1;
+}
+
+/* out = J^T f over the constraint rows of one origin (0 contact, 1 limit, 2 friction loss,
+ * 3 equality). */
+static void split(const mjModel *m, mjData *d, int origin, double *vec, double *out) {
+  if (!out) return;
+  int any = 0;
+  for (int r = 0; r < d->nefc; r++) {
+    int t = d->efc_type[r];
+    int in = 0;
+    if (origin == 0) in = t == mjCNSTR_CONTACT_FRICTIONLESS || t == mjCNSTR_CONTACT_PYRAMIDAL ||
+                      t == mjCNSTR_CONTACT_ELLIPTIC;
+    if (origin == 1) in = t == mjCNSTR_LIMIT_JOINT || t == mjCNSTR_LIMIT_TENDON;
+    if (origin == 2) in = t == mjCNSTR_FRICTION_DOF || t == mjCNSTR_FRICTION_TENDON;
+    if (origin == 3) in = t == mjCNSTR_EQUALITY;
+    vec[r] = in ? d->efc_force[r] : 0.0;
+    any |= in;
+  }
+  if (any)
+    mj_mulJacTVec(m, d, out, vec);
+  else
+    mju_zero(out, m->nv);
+}
+
+static void run_world(job *jb, int w, mjData *d, mjData *dc, mjData *dob, double *work,
+                      scratch *buf) {
+  const momobs_sim_args *a = jb->a;
+  const mjModel *m = jb->plant;
+  int nv = a->nv, nu = a->nu, T = a->T;
+  double h = m->opt.timestep;
+  double *g = work, *e_p = g + nv, *e_d = e_p + nv, *tau_c = e_d + nv, *tdes = tau_c + nv;
+  double *fric = tdes + nv, *qm = fric + nv, *qdm = qm + nv, *q0 = qdm + nv, *qd0 = q0 + nv;
+  double *acc = qd0 + nv, *ma = acc + nv, *tm = ma + nv, *owork = tm + nv;
+  size_t in_w = a->shared_inputs ? 0 : (size_t)w;
+  const double *qr0 = a->q_ref + in_w * T * nv, *qdr0 = a->qd_ref + in_w * T * nv;
+  const double *tj0 = a->tau_joint + in_w * T * nv, *wr0 = a->wrench + in_w * T * 6;
+
+  mj_resetData(m, d);
+  mju_copy(d->qpos, qr0, nv);
+  mju_copy(d->qvel, qdr0, nv);
+  if (nu) { /* integrator actuators start at the set-point of g(q_ref[0]) */
+    gravity(jb->ctl, dc, qr0, g);
+    for (int i = 0; i < nu; i++) {
+      if (!a->integ[i]) continue;
+      int j = a->dof[i];
+      double gr = a->gear[i];
+      d->act[a->act_adr[i]] = (g[j] / gr - a->bias[3 * i] - a->bias[3 * i + 1] * gr * qr0[j] -
+                               a->bias[3 * i + 2] * gr * qdr0[j]) / a->gain[i];
+    }
+  }
+  for (int k = 0; k < T; k++) {
+    const double *qr = qr0 + (size_t)k * nv, *qdr = qdr0 + (size_t)k * nv;
+    const double *tj = tj0 + (size_t)k * nv, *wr = wr0 + (size_t)k * 6;
+    const double *ev = a->eps_v + ((size_t)w * T + k) * nv;
+    const double *et = a->eps_t + ((size_t)w * T + k) * nv;
+    double res = a->encoder_resolution;
+    mju_copy(q0, d->qpos, nv);
+    mju_copy(qd0, d->qvel, nv);
+    for (int i = 0; i < nv; i++) {
+      qm[i] = res > 0 ? nearbyint(q0[i] / res) * res : q0[i];
+      qdm[i] = qd0[i] + ev[i];
+    }
+    gravity(jb->ctl, dc, qm, g);
+    for (int i = 0; i < nv; i++) {
+      e_p[i] = a->kp[i] * (qr[i] - qm[i]);
+      e_d[i] = a->kd[i] * (qdr[i] - qdm[i]);
+      tau_c[i] = e_p[i] + e_d[i] + g[i];
+      fric[i] = -(a->viscous[i] * qd0[i] + a->coulomb[i] * tanh(qd0[i] / a->v_c[i]));
+    }
+    if (nu) {
+      for (int i = 0; i < nv; i++)
+        tdes[i] = g[i] + (a->pos_fb[i] ? 0.0 : e_p[i]) + (a->vel_fb[i] ? 0.0 : e_d[i]);
+      for (int i = 0; i < nu; i++) {
+        int j = a->dof[i];
+        double gr = a->gear[i];
+        double c = (tdes[j] / gr - a->bias[3 * i] - a->bias[3 * i + 1] * gr * qr[j] -
+                    a->bias[3 * i + 2] * gr * qdr[j]) / a->gain[i];
+        if (a->integ[i]) c = (c - d->act[a->act_adr[i]]) / h;
+        d->ctrl[i] = c;
+      }
+      for (int i = 0; i < nv; i++)
+        if (a->driven[i]) tau_c[i] = 0.0;
+    }
+    for (int i = 0; i < nv; i++) d->qfrc_applied[i] = tau_c[i] + tj[i] + fric[i];
+    mju_zero(d->xfrc_applied, 6 * m->nbody);
+    mju_copy(d->xfrc_applied + 6 * a->body, wr, 6);
+    mj_forward(m, d);
+
+    if (!grow(buf, (size_t)d->nefc)) {
+      jb->failed = 1;
+      return;
+    }
+    double *out;
+    if ((out = ROW(a->q, w, k, nv))) mju_copy(out, q0, nv);
+    if ((out = ROW(a->qd, w, k, nv))) mju_copy(out, qd0, nv);
+    if ((out = ROW(a->q_mes, w, k, nv))) mju_copy(out, qm, nv);
+    if ((out = ROW(a->qd_mes, w, k, nv))) mju_copy(out, qdm, nv);
+    if ((out = ROW(a->qfrc_constraint, w, k, nv))) mju_copy(out, d->qfrc_constraint, nv);
+    if ((out = ROW(a->tau_friction, w, k, nv))) mju_copy(out, fric, nv);
+    if ((out = ROW(a->ctrl, w, k, nu)) && nu) mju_copy(out, d->ctrl, nu);
+    split(m, d, 0, buf->x, ROW(a->contact, w, k, nv));
+    split(m, d, 1, buf->x, ROW(a->limit, w, k, nv));
+    split(m, d, 2, buf->x, ROW(a->friction_loss, w, k, nv));
+    split(m, d, 3, buf->x, ROW(a->equality, w, k, nv));
+    if ((out = ROW(a->tau_wrench, w, k, nv))) {
+      mju_zero(out, nv);
+      mj_applyFT(m, d, wr, wr + 3, d->xipos + 3 * a->body, a->body, out);
+    }
+    /* the forward's values the integrator does not change, kept before it runs */
+    for (int i = 0; i < nv; i++) ma[i] = d->qfrc_smooth[i] + d->qfrc_constraint[i];
+    for (int i = 0; i < nv; i++) tm[i] = d->qfrc_actuator[i] + tau_c[i];
+    mju_copy(acc, d->qacc, nv);
+    if (a->integrator == 1)
+      mj_implicit(m, d);
+    else
+      mj_Euler(m, d);
+    double *timp = ROW(a->tau_implicit, w, k, nv);
+    double *tau = ROW(a->tau, w, k, nv), *taum = ROW(a->tau_mes, w, k, nv);
+    if (a->correct) {
+      for (int i = 0; i < nv; i++) acc[i] = (d->qvel[i] - qd0[i]) / h;
+      mj_mulM(m, d, fric, acc); /* fric reused: M qacc_used */
+      for (int i = 0; i < nv; i++) {
+        double ti = fric[i] - ma[i];
+        tm[i] += ti;
+        if (timp) timp[i] = ti;
+      }
+    } else if (timp) {
+      mju_zero(timp, nv);
+    }
+    if ((out = ROW(a->qacc, w, k, nv))) mju_copy(out, acc, nv);
+    for (int i = 0; i < nv; i++) {
+      if (tau) tau[i] = tm[i];
+      tm[i] += et[i];
+      if (taum) taum[i] = tm[i];
+    }
+    if (a->in_tau) {
+      observer_input(jb->obs, dob, qm, qdm, tm, ROW(a->in_tau, w, k, nv),
+                     ROW(a->in_beta, w, k, nv), ROW(a->in_p, w, k, nv), owork);
+    }
+  }
+}
+
+static void *worker(void *arg) {
+  job *jb = (job *)arg;
+  const momobs_sim_args *a = jb->a;
+  mjData *d = mj_makeData(jb->plant), *dc = mj_makeData(jb->ctl), *dob = mj_makeData(jb->obs);
+  double *work = (double *)malloc(sizeof(double) * (size_t)(30 * a->nv + 16));
+  scratch buf = {NULL, 0};
+  if (!d || !dc || !dob || !work) {
+    jb->failed = 1;
+  } else {
+    for (int w = jb->first; w < a->nworld && !jb->failed; w += jb->stride)
+      run_world(jb, w, d, dc, dob, work, &buf);
+  }
+  free(work);
+  free(buf.x);
+  if (d) mj_deleteData(d);
+  if (dc) mj_deleteData(dc);
+  if (dob) mj_deleteData(dob);
+  return NULL;
+}
+
+/* Returns 0, or 1 if memory ran out. A thread that cannot start leaves its worlds to the
+ * calling thread. */
+int momobs_sim_run(const mjModel *plant, const mjModel *ctl, const mjModel *obs,
+                   const momobs_sim_args *a) {
+  int nthread = a->nthread < 1 ? 1 : a->nthread;
+  if (nthread > a->nworld) nthread = a->nworld;
+  job *jobs = (job *)calloc((size_t)nthread, sizeof(job));
+  pthread_t *th = (pthread_t *)calloc((size_t)nthread, sizeof(pthread_t));
+  char *started = (char *)calloc((size_t)nthread, 1);
+  int status = 0;
+  if (!jobs || !th || !started) {
+    free(jobs);
+    free(th);
+    free(started);
+    return 1;
+  }
+  for (int i = 0; i < nthread; i++) jobs[i] = (job){plant, ctl, obs ? obs : ctl, a, i, nthread, 0};
+  for (int i = 1; i < nthread; i++) started[i] = pthread_create(&th[i], NULL, worker, &jobs[i]) == 0;
+  worker(&jobs[0]);
+  for (int i = 1; i < nthread; i++) {
+    if (started[i])
+      pthread_join(th[i], NULL);
+    else
+      worker(&jobs[i]);
+  }
+  for (int i = 0; i < nthread; i++)
+    if (jobs[i].failed) status = 1;
+  free(started);
+  free(jobs);
+  free(th);
+  return status;
+}
