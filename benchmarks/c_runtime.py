@@ -1,21 +1,31 @@
 """One 7-joint observer step: the C99 runtime against the Python step, in one run.
 
-Paths, each timed here (best of 3 repeats, after a warm-up), float64, SOSML unless --kind:
+Paths, each timed here, float64, SOSML with per-joint thresholds unless --kind; the paths
+are timed in turn, round after round (--repeat rounds, best of each), so that a load spike
+on a shared machine hits them alike; the per-sample inputs are ``(n,)`` arrays made before
+the clock starts:
 
 - C, in C: ``momobs_rollout_d`` over T samples in one ctypes call, divided by T (what a
   C/C++ 1 kHz loop pays per step);
-- C through ctypes: ``OnlineObserver(..., backend="c").step_terms`` per sample from Python
-  (the goal: < 5 us per 7-joint step);
+- the C path: ``OnlineObserver(..., backend="c").step_terms(tau, beta, p)`` per sample from
+  Python, fresh output arrays each step (the goal: < 5 us per 7-joint step), and the same
+  with a measured ``dt`` of its own;
+- in place: the samples written into ``obs.inputs``, ``obs.step_inputs()`` (reused outputs);
+- the bare C step through ctypes: the one-argument bound call alone (the floor of any
+  Python path), and the two output copies ``step_terms`` makes (what returning reused
+  buffers would save);
 - numpy: ``OnlineObserver(..., backend="numpy").step_terms``;
 - JAX: the library's step, jitted, called per sample from Python (the baseline "Python
   step": ``benchmarks/observer_throughput.py``'s latency).
 
-    python benchmarks/c_runtime.py [--kind SOSML] [--T 100000] [--calls 20000] [--out FILE]
+    python benchmarks/c_runtime.py [--kind SOSML] [--T 100000] [--calls 20000] [--repeat 5]
+                                   [--out FILE]
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 
@@ -46,14 +56,8 @@ def inputs(T, seed=0):
     return tau, beta, p
 
 
-def best(fn, repeat=3):
-    fn()
-    times = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return min(times)
+GOAL = 5e-6  # s per 7-joint step through the C path (issue 15)
+THRESHOLD = 3.0  # N m, every joint: the flags are computed (the estimate reaches 5 N m)
 
 
 def samples(tau, beta, p, calls):
@@ -62,20 +66,26 @@ def samples(tau, beta, p, calls):
     return [(np.array(tau[k]), np.array(beta[k]), np.array(p[k])) for k in range(calls)]
 
 
-def per_call(obs, tau, beta, p, calls):
-    rows = samples(tau, beta, p, calls)
-
+def per_call(obs, rows):
     def run():
         obs.reset()
         for t, b, m in rows:
             obs.step_terms(t, b, m)
 
-    return best(run) / calls
+    return run
 
 
-def in_place(obs, tau, beta, p, calls):
+def per_call_dt(obs, rows, dts):
+    def run():
+        obs.reset()
+        for (t, b, m), dt in zip(rows, dts, strict=True):
+            obs.step_terms(t, b, m, dt=dt)
+
+    return run
+
+
+def in_place(obs, rows):
     b_tau, b_beta, b_p, _ = obs.inputs
-    rows = samples(tau, beta, p, calls)
 
     def run():
         obs.reset()
@@ -85,18 +95,43 @@ def in_place(obs, tau, beta, p, calls):
             b_p[:] = m
             obs.step_inputs()
 
-    return best(run) / calls
+    return run
 
 
 def bare_call(obs, calls):
-    step, ref, dt = obs._c_bound_step, obs._bound_ref, DT
+    # the call step_terms' fast path makes, alone (its arguments read as step_terms does)
+    *_, call, ref = obs._fast
 
     def run():
         obs.reset()
         for _ in range(calls):
-            step(ref, dt)
+            call(ref)
 
-    return best(run) / calls
+    return run
+
+
+def output_copies(obs, calls):
+    out, flags = obs._fast[4], obs._fast[5]
+
+    def run():
+        for _ in range(calls):
+            out.copy()
+            flags.copy()
+
+    return run
+
+
+def rounds(fns, repeat):
+    """Best time of each function over ``repeat`` rounds, one call of each per round."""
+    for fn in fns.values():
+        fn()  # warm-up
+    best = dict.fromkeys(fns, float("inf"))
+    for _ in range(repeat):
+        for name, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            best[name] = min(best[name], time.perf_counter() - t0)
+    return best
 
 
 def jax_step(gains, tau, beta, p, calls):
@@ -115,7 +150,7 @@ def jax_step(gains, tau, beta, p, calls):
             state, out = step(state, x)
         jax.block_until_ready(out)
 
-    return best(run) / calls
+    return run
 
 
 def main():
@@ -123,45 +158,66 @@ def main():
     ap.add_argument("--kind", default="SOSML", choices=sorted(GAINS))
     ap.add_argument("--T", type=int, default=100_000, help="samples of the in-C rollout")
     ap.add_argument("--calls", type=int, default=20_000, help="per-sample calls from Python")
+    ap.add_argument("--repeat", type=int, default=5, help="rounds (best of them is kept)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     jax.config.update("jax_enable_x64", True)  # this process only: the float64 comparison
     gains = GAINS[args.kind]
-    dep = load_deployment(gains, dt=DT, force=True)
+    dep = load_deployment(gains, dt=DT, force=True, thresholds=THRESHOLD)
     runtime = rt.load_runtime()
     tau, beta, p = inputs(max(args.T, args.calls))
-    in_c = best(lambda: c_rollout(dep, tau[: args.T], beta[: args.T], p[: args.T],
-                                  runtime=runtime)) / args.T  # fmt: skip
+    rows = samples(tau, beta, p, args.calls)
+    dts = (DT * (1 + 0.01 * np.random.default_rng(1).uniform(-1, 1, args.calls))).tolist()
     c_obs = OnlineObserver(dep, backend="c")
-    ctypes_step = per_call(c_obs, tau, beta, p, args.calls)
-    inplace_step = in_place(c_obs, tau, beta, p, args.calls)
-    bare = bare_call(c_obs, args.calls)
-    numpy_step = per_call(OnlineObserver(dep, backend="numpy"), tau, beta, p, args.calls)
-    jax_s = jax_step(gains, tau, beta, p, args.calls)
+    np_obs = OnlineObserver(dep, backend="numpy")
+    load = os.getloadavg()[0]
+    best = rounds(
+        {
+            "in_c": lambda: c_rollout(
+                dep, tau[: args.T], beta[: args.T], p[: args.T], runtime=runtime
+            ),  # fmt: skip
+            "c": per_call(c_obs, rows),
+            "c_dt": per_call_dt(c_obs, rows, dts),
+            "in_place": in_place(c_obs, rows),
+            "bare": bare_call(c_obs, args.calls),
+            "copies": output_copies(c_obs, args.calls),
+            "numpy": per_call(np_obs, rows),
+            "jax": jax_step(gains, tau, beta, p, args.calls),
+        },
+        args.repeat,
+    )
+    load = max(load, os.getloadavg()[0])
+    t = {k: v / (args.T if k == "in_c" else args.calls) for k, v in best.items()}
     cmd = "python benchmarks/c_runtime.py " + " ".join(sys.argv[1:])
     lines = [
         header("float64", cmd.strip()),
         f"compiler: {rt._compiler_id(rt.find_compiler() or 'cc').splitlines()[1]}; flags "
-        f"{' '.join(rt.CFLAGS)}",
+        f"{' '.join(rt.CFLAGS)}; 1-min load average {load:.2f} (highest seen, "
+        f"{os.cpu_count()} cores); best of {args.repeat} interleaved rounds",
         "",
-        f"| path ({args.kind}, 7 joints, float64) | per step | vs the jitted JAX step |",
-        "|---|---|---|",
+        f"| path ({args.kind} with thresholds, 7 joints, float64) | per step | of the 5 us "
+        "goal | vs the jitted JAX step |",
+        "|---|---|---|---|",
     ]
-    for name, t in (
-        ("C, in C (rollout of T samples / T)", in_c),
-        ("C through ctypes: OnlineObserver(backend='c').step_terms", ctypes_step),
-        ("C through ctypes, in place: write obs.inputs, obs.step_inputs()", inplace_step),
-        ("C through ctypes, the bare call (the floor of any Python path)", bare),
-        ("numpy: OnlineObserver(backend='numpy').step_terms", numpy_step),
-        ("JAX: jitted library step per call (baseline)", jax_s),
+    for key, name in (
+        ("c", "**the C path**: `OnlineObserver(backend='c').step_terms(tau, beta, p)`"),
+        ("c_dt", "the C path with a dt of its own: `step_terms(tau, beta, p, dt=dt)`"),
+        ("in_place", "in place: write `obs.inputs`, `obs.step_inputs()` (reused outputs)"),
+        ("bare", "the bare C step through ctypes (the one-argument call alone)"),
+        ("copies", "(inside the C path) its two output copies, `tau_ext` and `flags`"),
+        ("in_c", "C, in C (`momobs_rollout_d` over T samples / T)"),
+        ("numpy", "numpy: `OnlineObserver(backend='numpy').step_terms`"),
+        ("jax", "JAX: jitted library step per call (baseline)"),
     ):
-        lines.append(f"| {name} | {1e6 * t:.3g} us | {jax_s / t:.3g}x faster |")
-    goal = "met" if bare < 5e-6 else "NOT met"
-    full = "met" if min(ctypes_step, inplace_step) < 5e-6 else "NOT met"
+        lines.append(
+            f"| {name} | {1e6 * t[key]:.3g} us | {t[key] / GOAL:.2f} | "
+            f"{t['jax'] / t[key]:.3g}x faster |"
+        )
+    verdict = "met" if t["c"] < GOAL else "NOT met"
     lines.append(
-        f"\nGoal < 5 us per 7-joint step: the observer part through the C path from Python (the "
-        f"ctypes call and the C step) {1e6 * bare:.2f} us: {goal}; with numpy's input copies "
-        f"(step_terms {1e6 * ctypes_step:.2f} us, in place {1e6 * inplace_step:.2f} us): {full}."
+        f"\nGoal < 5 us per 7-joint step through the C path: step_terms {1e6 * t['c']:.2f} us "
+        f"= {t['c'] / GOAL:.2f} of the goal: {verdict} ({t['numpy'] / t['c']:.3g}x faster than "
+        f"the numpy path, {t['c'] / t['bare']:.3g}x the bare C step through ctypes)."
     )
     emit("\n".join(lines) + "\n", args.out)
 

@@ -295,7 +295,7 @@ class OnlineObserver:
                 f"{name} must hold {self.n} values (one per joint, shape ({self.n},)), got "
                 f"shape {a.shape}"
             )
-        return a.reshape(self.n)
+        return a if a.shape == (self.n,) else a.reshape(self.n)
 
     def _raise_c(self, status: int):
         if status == _rt.STATUS_INPUT:  # the C step refused a non-finite sample: which one
@@ -359,6 +359,8 @@ def _check_dt(dt) -> None:
 
 
 def _check_finite(name: str, x: np.ndarray) -> None:
+    if all(map(math.isfinite, x.tolist())):  # a fifth of np.isfinite's cost on 7 values
+        return
     bad = np.flatnonzero(~np.isfinite(x))
     if bad.size:
         raise ExportError(
