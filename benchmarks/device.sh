@@ -11,7 +11,7 @@ python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upg
   --target /tmp/site .whl/*.whl || exit 1
 export PYTHONPATH=/tmp/site:$PWD
 export XLA_FLAGS=""  # the CPU-only MJX flag of jax 0.10 is unknown to newer jaxlibs
-only=" ${*:-kernel_check throughput subset monte_carlo monte_carlo_scan tuning_step configs profile mc_impact mc_cache_fill mc_cache_warm mc_noautotune tuning_large} "
+only=" ${*:-kernel_check throughput subset monte_carlo monte_carlo_scan tuning_step configs profile mc_impact mc_cache_fill mc_cache_warm mc_noautotune tuning_large memory} "
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$OUT/gpu.txt" 2>&1
 run() {  # run NAME SECONDS CMD...: log to $OUT/NAME.log, never stop the others
   local name=$1 limit=$2; shift 2
@@ -47,3 +47,5 @@ run mc_impact 150 python3 benchmarks/monte_carlo.py --gains 10000 --seeds 1000 -
   --scenario impact --out "$OUT/mc_impact.md"
 run tuning_large 150 python3 benchmarks/tuning_step.py --seeds 64 --starts 64 \
   --out "$OUT/tuning_large.md"
+run memory 240 python3 benchmarks/memory.py --kinds FO,SOSML --T 1000,10000 --over 1.5 \
+  --out "$OUT/memory.md"
