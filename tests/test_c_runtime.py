@@ -333,8 +333,10 @@ def test_online_observer_refuses_bad_samples_and_keeps_its_state(synthetic, back
         ((tau[5], beta[5], p[5]), {"qd": inf_qd}, "qd must be finite: joint 6 is -inf"),
         ((tau[5], beta[5], p[5]), {}, "friction compensation needs qd"),
     ]
-    bad += [((tau[5], beta[5], p[5]), {"dt": dt}, "dt must be finite and > 0")
-            for dt in (0.0, -DT, math.nan, math.inf, "1e-3", True, np.array([DT]))]  # fmt: skip
+    dts = ((0.0, "0.0"), (-DT, "-0.001"), (math.nan, "nan"), (math.inf, "inf"),
+           ("1e-3", "'1e-3'"), (True, "True"), (np.array([DT]), "array"))  # fmt: skip
+    bad += [((tau[5], beta[5], p[5]), {"dt": dt}, rf"dt must be finite and > 0 \(s\), got {v}")
+            for dt, v in dts]  # fmt: skip
     got = []
     for k in range(40):
         if k == 5:
@@ -378,6 +380,16 @@ def test_online_observer_outputs_and_accepted_inputs(synthetic):
     assert roll_flags.any() and not roll_flags.all()
     first, second = a.step_inputs(), a.step_inputs()
     assert first.tau_ext is second.tau_ext and first.flags is second.flags  # reused
+    # a dt of each sample's own (a measured period; numpy float64 or Python float) is the
+    # one used: the C path equals the numpy backend fed the same periods, not the fixed-dt run
+    dts = DT * (1 + 0.3 * np.sin(np.arange(300)))
+    c = OnlineObserver(SOSML, DT, backend="c", thresholds=th, force=True)
+    m = OnlineObserver(SOSML, DT, backend="numpy", thresholds=th, force=True)
+    period = [dts[k] if k % 2 else float(dts[k]) for k in range(300)]
+    rc = [c.step_terms(tau[k], beta[k], p[k], dt=period[k]).tau_ext for k in range(300)]
+    rm = [m.step_terms(tau[k], beta[k], p[k], dt=period[k]).tau_ext for k in range(300)]
+    np.testing.assert_array_equal(rc, rm)
+    assert np.max(np.abs(np.array(rc) - roll)) > 1e-3
 
 
 def test_cache_is_reused_and_rebuilt_when_tampered(tmp_path):

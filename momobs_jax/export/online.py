@@ -161,6 +161,11 @@ class OnlineObserver:
         self._bound_ref = ctypes.c_void_p(ctypes.addressof(self._bound))
         self._c_bound_step = getattr(runtime.lib, f"momobs_step_bound_{sfx}")  # (bound, dt)
         self._c_step_cfg = getattr(runtime.lib, f"momobs_step_bound_cfg_{sfx}")  # (bound)
+        self._c_step_at = getattr(runtime.lib, f"momobs_step_bound_at_{sfx}")  # (bound)
+        self._dt_cell = np.zeros(1, self.dtype)  # the dt momobs_step_bound_at reads
+        getattr(runtime.lib, f"momobs_bind_dt_{sfx}")(
+            ctypes.addressof(self._bound), self._dt_cell.ctypes.data
+        )
         self._views = tuple(self._buf[k] for k in ("tau", "beta", "p", "qd", "out"))
         # step_terms' fast path, one attribute to read per call
         # (a reused byref(): ctypes passes it on without a conversion, the cheapest argument)
@@ -254,10 +259,12 @@ class OnlineObserver:
                 if dt is None:
                     status = call(ref)
                 else:
-                    _check_dt(dt)
-                    status = self._c_bound_step(self._bound_ref, dt)
+                    if type(dt) is not float:  # a float's finite and > 0 checks are in C
+                        _check_dt(dt)
+                    self._dt_cell[0] = dt
+                    status = self._c_step_at(ref)
                 if status < 0:
-                    self._raise_c(status)
+                    self._raise_c(status, dt)
                 return _new(OnlineEstimate, (out.copy(), flags.copy()))
         return self._step_general(tau, beta, p, qd, dt)
 
@@ -297,7 +304,9 @@ class OnlineObserver:
             )
         return a if a.shape == (self.n,) else a.reshape(self.n)
 
-    def _raise_c(self, status: int):
+    def _raise_c(self, status: int, dt=None):
+        if status == _rt.STATUS_DT and dt is not None:
+            _check_dt(dt)  # names the value
         if status == _rt.STATUS_INPUT:  # the C step refused a non-finite sample: which one
             names = ("tau", "beta", "p", "qd") if self._friction else ("tau", "beta", "p")
             for name, buf in zip(names, self._views, strict=False):

@@ -38,6 +38,8 @@ ABI_VERSION = 1
 KINDS = {"FO": 0, "SOSM": 1, "SOSML": 2}
 #: ``MOMOBS_ERR_INPUT``: the checked step refused a sample with a NaN or infinite input.
 STATUS_INPUT = -9
+#: ``MOMOBS_ERR_DT``: a dt that is not finite and > 0.
+STATUS_DT = -4
 
 
 class CompilerError(RuntimeError):
@@ -200,6 +202,9 @@ def _load(path: str) -> Runtime:
         # argtypes left unset on purpose: OnlineObserver passes a ready c_void_p, and ctypes'
         # per-call argument conversion would cost more than the whole C step
         getattr(lib, f"momobs_step_bound_cfg_{sfx}").restype = ctypes.c_int
+        getattr(lib, f"momobs_step_bound_at_{sfx}").restype = ctypes.c_int
+        bind_dt = getattr(lib, f"momobs_bind_dt_{sfx}")
+        bind_dt.argtypes, bind_dt.restype = [ptr, ptr], None
         checked = getattr(lib, f"momobs_step_checked_{sfx}")
         checked.argtypes, checked.restype = [ptr, real, ptr, ptr, ptr, ptr, ptr, ptr], ctypes.c_int
         finite = getattr(lib, f"momobs_inputs_finite_{sfx}")

@@ -43,9 +43,10 @@ MOMOBS__ROLLOUT(double, _d)
 MOMOBS__ROLLOUT(float, _f)
 
 /* Python's per-sample path: the buffers are bound once, so that one step is a ctypes call
- * of one argument (the configured dt) or two (a dt of its own) -- argument conversion
- * dominates a call from Python --, and the flags come out as bytes (0/1) that numpy reads as
- * booleans without a conversion. The step is the checked one: a sample with a NaN or infinite
+ * of one argument -- argument conversion dominates a call from Python --, at the configured
+ * dt (momobs_step_bound_cfg) or at the dt Python wrote into a bound one-element buffer
+ * (momobs_step_bound_at, after momobs_bind_dt), and the flags come out as bytes (0/1) that
+ * numpy reads as booleans without a conversion. The step is the checked one: a sample with a NaN or infinite
  * input is refused (MOMOBS_ERR_INPUT) and leaves the state as it was. */
 #define MOMOBS__BOUND(real, sfx)                                                              \
     typedef struct {                                                                          \
@@ -53,6 +54,7 @@ MOMOBS__ROLLOUT(float, _f)
         const real *tau, *beta, *p, *qd;                                                      \
         real *tau_ext;                                                                        \
         unsigned char *flags;                                                                 \
+        const real *dt;                                                                       \
         int scratch[MOMOBS_MAX_JOINTS];                                                       \
     } momobs_bound##sfx;                                                                      \
     size_t momobs_sizeof_bound##sfx(void) { return sizeof(momobs_bound##sfx); }              \
@@ -67,7 +69,9 @@ MOMOBS__ROLLOUT(float, _f)
         b->qd = qd;                                                                           \
         b->tau_ext = tau_ext;                                                                 \
         b->flags = flags;                                                                     \
+        b->dt = NULL;                                                                         \
     }                                                                                         \
+    void momobs_bind_dt##sfx(momobs_bound##sfx *b, const real *dt) { b->dt = dt; }           \
     int momobs_step_bound##sfx(momobs_bound##sfx *b, real dt)                                \
     {                                                                                         \
         int j, status = momobs_step_checked##sfx(b->obs, dt, b->tau, b->beta, b->p,          \
@@ -80,6 +84,11 @@ MOMOBS__ROLLOUT(float, _f)
     int momobs_step_bound_cfg##sfx(momobs_bound##sfx *b)                                     \
     {                                                                                         \
         return momobs_step_bound##sfx(b, b->obs->cfg.dt);                                     \
+    }                                                                                         \
+    int momobs_step_bound_at##sfx(momobs_bound##sfx *b)                                      \
+    {                                                                                         \
+        if (!b->dt) return MOMOBS_ERR_NULL;                                                   \
+        return momobs_step_bound##sfx(b, *b->dt);                                             \
     }
 
 MOMOBS__BOUND(double, _d)
