@@ -26,6 +26,7 @@ import time
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from _common import emit, header
 from observer_throughput import DT, THRESHOLD, gain_arrays, problem, to_gains
 
@@ -33,10 +34,15 @@ import momobs_jax as mo
 from momobs_jax import _memory
 
 
-def signals(T):
-    tau, beta, p, tau_e, track, quiet, onset = (jnp.asarray(x, jnp.float32) for x in problem(T))
-    return dict(inputs=mo.ObserverInput(tau, beta, p), truth=tau_e, track=track, quiet=quiet,
-                onset=onset)  # fmt: skip
+def signals(T, S=1):
+    """One trajectory (``S = 1``, ``(T, n)``) or ``S`` noise seeds' (``(S, T, n)``)."""
+    runs = [problem(T, seed=s) for s in range(S)]
+    stack = lambda i: jnp.asarray(  # noqa: E731
+        runs[0][i] if S == 1 else np.stack([r[i] for r in runs]), jnp.float32
+    )
+    track, quiet, onset = (jnp.asarray(x, jnp.float32) for x in runs[0][4:])
+    return dict(inputs=mo.ObserverInput(stack(0), stack(1), stack(2)), truth=stack(3),
+                track=track, quiet=quiet, onset=onset)  # fmt: skip
 
 
 def call(g, sig, **kw):
@@ -59,9 +65,9 @@ def device_gains(kind, B, seed=0):
     return make(jax.random.PRNGKey(seed))
 
 
-def estimate(kind, T, fused, free=None):
+def estimate(kind, T, fused, S=1):
     """``momobs_jax._memory``'s footprint of the call (traced only, for a 1-byte device)."""
-    sig, g = signals(T), to_gains(kind, gain_arrays(kind, 8), jnp.float32)
+    sig, g = signals(T, S), to_gains(kind, gain_arrays(kind, 8), jnp.float32)
     old, _memory.free_bytes = _memory.free_bytes, lambda device=None: 1
     try:
         jax.eval_shape(lambda g: call(g, sig, fused=fused), g)
@@ -108,31 +114,33 @@ def rate(fn, g, lanes, T):
     return first, min(runs), lanes * T / min(runs)
 
 
-def sweep(kind, T, fused, over, free_override, gpu):
-    """The sweep larger than the device: rows of the second table."""
+def sweep(kind, T, S, fused, over, free_override, gpu):
+    """The sweep larger than the device: rows of the second table. With ``S`` seeds a lane's
+    gains are a small part of its bytes (its results, ``S`` of them, dominate): the gains,
+    allocated before the call, are in use and counted again in the call's ``kept`` bytes."""
     if free_override:
         _memory.free_bytes = lambda device=None: int(free_override)
     free = _memory.free_bytes()
-    fp = estimate(kind, T, fused)
+    fp = estimate(kind, T, fused, S)
     # chunks keep every lane's results and gains (fp.kept): past SAFETY work/kept times the
     # memory no chunking fits, so the sweep is at most 95% of that
     over = min(over, 0.95 * _memory.SAFETY * fp.work / fp.kept)
     big = math.ceil((over * free - fp.fixed) / fp.work)
     fit = max(1, int(0.4 * _memory.SAFETY * free - fp.fixed) // fp.work)
-    sig = signals(T)
+    sig = signals(T, S)
     f = jax.jit(lambda g: call(g, sig, fused=fused))
     g_fit = device_gains(kind, fit)
-    c_fit, r_fit, rate_fit = rate(f, g_fit, fit, T)
+    c_fit, r_fit, rate_fit = rate(f, g_fit, fit * S, T)
     plan_fit = _memory.last_plan
     del g_fit
     g_big = device_gains(kind, big, seed=1)
-    c_big, r_big, rate_big = rate(f, g_big, big, T)
+    c_big, r_big, rate_big = rate(f, g_big, big * S, T)
     plan_big = _memory.last_plan
     path = "fused" if fused else "scan"
     rows = [
-        f"| {kind} | {path} | {T} | {fit} | {fp.total(fit) / free:.2f} | {plan_fit.chunks} | "
+        f"| {kind} | {path} | {T} | {S} | {fit} | {fp.total(fit) / free:.2f} | {plan_fit.chunks} | "
         f"{rate_fit:.3g} ({c_fit:.1f}) | 1 |",
-        f"| {kind} | {path} | {T} | {big} | {fp.total(big) / free:.2f} | {plan_big.chunks} "
+        f"| {kind} | {path} | {T} | {S} | {big} | {fp.total(big) / free:.2f} | {plan_big.chunks} "
         f"(of {plan_big.chunk}) | {rate_big:.3g} ({c_big:.1f}) | {rate_big / rate_fit:.2f} |",
     ]
     forced = "-"
@@ -152,6 +160,7 @@ def main():
     ap.add_argument("--T", default="1000,10000")
     ap.add_argument("--B", type=int, default=1 << 20, help="lanes for the peak per lane")
     ap.add_argument("--sweep-T", type=int, default=1000)
+    ap.add_argument("--seeds", type=int, default=64, help="noise seeds of the large sweep")
     ap.add_argument("--over", type=float, default=1.5, help="the sweep's footprint / free")
     ap.add_argument("--free-bytes", type=float, default=0, help="pretend free bytes (CPU)")
     ap.add_argument("--out", default=None)
@@ -184,7 +193,8 @@ def main():
                              f"{fp.kept} |")  # fmt: skip
                 print(lines[-1], flush=True)
     kind = args.kinds.split(",")[-1]
-    rows, free, over, forced = sweep(kind, args.sweep_T, gpu, args.over, args.free_bytes, gpu)
+    rows, free, over, forced = sweep(kind, args.sweep_T, args.seeds, gpu, args.over,
+                                     args.free_bytes, gpu)  # fmt: skip
     lines += [
         "",
         f"A sweep larger than the device: {free / 2**30:.3g} GiB free"
@@ -192,9 +202,9 @@ def main():
         + f", the sweep's unchunked footprint {over:.2f}x that; lane-steps/s against a sweep "
         "that fits, same run (automatic chunking, chunk_lanes=None):",
         "",
-        "| observer | path | T | B lanes | unchunked footprint / free | chunks | lane-steps/s "
-        "(compile + first run s) | rate / fitting rate |",
-        "|---|---|---|---|---|---|---|---|",
+        "| observer | path | T | seeds S | B gain sets | unchunked footprint / free | chunks | "
+        "lane-steps/s (lane = gain set x seed; compile + first run s) | rate / fitting rate |",
+        "|---|---|---|---|---|---|---|---|---|",
         *rows,
         "",
         f"The large sweep forced unchunked (chunk_lanes=B): {forced}",
