@@ -390,6 +390,11 @@ def test_online_observer_outputs_and_accepted_inputs(synthetic):
     rm = [m.step_terms(tau[k], beta[k], p[k], dt=period[k]).tau_ext for k in range(300)]
     np.testing.assert_array_equal(rc, rm)
     assert np.max(np.abs(np.array(rc) - roll)) > 1e-3
+    c.reset()
+    for k in range(300):  # the in-place path with the same periods
+        for buf, v in zip(c.inputs[:3], (tau, beta, p), strict=True):
+            buf[:] = v[k]
+        np.testing.assert_array_equal(c.step_inputs(dt=period[k]).tau_ext, rc[k])
 
 
 def test_cache_is_reused_and_rebuilt_when_tampered(tmp_path):

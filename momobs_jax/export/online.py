@@ -191,9 +191,10 @@ class OnlineObserver:
                 status = self._c_step_cfg(self._bound_ref)
             else:
                 _check_dt(dt)
-                status = self._c_bound_step(self._bound_ref, dt)
+                self._dt_cell[0] = dt
+                status = self._c_step_at(self._bound_ref)
             if status < 0:
-                self._raise_c(status)
+                self._raise_c(status, dt)
             return _new(OnlineEstimate, (self._views[4], self._flags))
         if dt is not None:
             _check_dt(dt)
@@ -235,8 +236,9 @@ class OnlineObserver:
         or a ``dt`` that is not finite and > 0 raise :class:`ExportError` naming the argument,
         and the state is left as it was. On the C backend, ``(n,)`` arrays take the fast
         path: three n-element copies into :attr:`inputs` and one ctypes call of one argument
-        (two with a ``dt`` of its own), the finite check done in C (``benchmarks/c_runtime.py``:
-        under 5 us per 7-joint step); other shapes holding n values are converted first.
+        (a ``dt`` of its own is written into a cell the runtime reads), the finite checks done
+        in C (``benchmarks/c_runtime.py``: under 5 us per 7-joint step); other shapes holding
+        n values are converted first.
         """
         fast = self._fast
         if fast is not None:
