@@ -58,9 +58,9 @@ def test_kill_and_resume_is_bit_identical(tmp_path):
 
 @pytest.mark.slow
 def test_sharded_over_4_cpu_devices_equals_single_device(tmp_path):
-    """The same study in a process with 4 fake CPU devices (seed axis sharded) gives the
-    single-device results."""
-    cfg = point_mass_config(seeds=8, chunk=4)
+    """The same study in a process with 4 fake CPU devices (seed axis sharded: the MJX
+    path, which shards the simulation too) gives the single-device results."""
+    cfg = point_mass_config(seeds=8, chunk=4, simulator="mjx")
     single = run_study(cfg, tmp_path / "single", progress=False, devices=None)
     script = textwrap.dedent(f"""
         import jax
@@ -68,7 +68,7 @@ def test_sharded_over_4_cpu_devices_equals_single_device(tmp_path):
         from momobs_jax.studies.runner import run_study
         assert len(jax.devices()) == 4, jax.devices()
         out = {str(tmp_path / "sharded")!r}
-        run_study(point_mass_config(seeds=8, chunk=4), out, progress=False)
+        run_study(point_mass_config(seeds=8, chunk=4, simulator="mjx"), out, progress=False)
     """)
     env = dict(os.environ)
     env["XLA_FLAGS"] = env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4"
@@ -135,6 +135,27 @@ def test_contact_scenario_checks_the_robot_and_file_errors(tmp_path):
 
 
 @pytest.mark.slow
+def test_the_two_simulators_agree_and_their_chunks_never_mix(tmp_path):
+    """One study on MuJoCo C (float64 plant) and on MJX (float32 plant): the same metrics to
+    float32 round-off for the linear FO (the SOSML's chattering is only statistically the
+    same); the manifest says which ran; a folder of one is refused to the other, naming
+    the simulator to set."""
+    runs = {}
+    for sim in ("mujoco", "mjx"):
+        runs[sim] = run_study(point_mass_config(seeds=4, simulator=sim), tmp_path / sim,
+                              progress=False)  # fmt: skip
+        assert json.loads((tmp_path / sim / "manifest.json").read_text())["simulator"] == sim
+    metric = runs["mjx"].coords["metric"]
+    for name in ("rmse", "noise_std", "peak_error"):
+        i = metric.index(name)
+        c, x = runs["mujoco"].values[..., i], runs["mjx"].values[..., i]
+        np.testing.assert_allclose(c[0], x[0], rtol=2e-3, err_msg=name)  # FO25
+        np.testing.assert_allclose(c[1].mean(), x[1].mean(), rtol=0.1, err_msg=name)  # set1
+    with pytest.raises(StudyConfigError, match='simulated with mujoco.*simulator = "mujoco"'):
+        run_study(point_mass_config(seeds=4, simulator="mjx"), tmp_path / "mujoco",
+                  progress=False)  # fmt: skip
+
+
 def test_output_folder_of_another_study_is_refused_and_kept(tmp_path):
     out = tmp_path / "out"
     run_study(point_mass_config(seeds=2, chunk=2), out, progress=False)

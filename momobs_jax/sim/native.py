@@ -63,28 +63,29 @@ _OUTPUTS = ("q", "qd", "q_mes", "qd_mes", "tau", "tau_mes", "qacc", "qfrc_constr
             "ctrl", "in_tau", "in_beta", "in_p")  # fmt: skip
 
 
+_SIZES = ("nworld", "T", "nv", "nu", "nthread", "body", "integrator", "correct", "shared_ref",
+          "shared_dist")  # fmt: skip
+#: fields whose offsets the library reports (momobs_sim_offset), to check the mirror
+_CHECKED = ("shared_dist", "q_ref", "encoder_resolution", "driven", "gear", "q", "in_p")
+
+
 class _Args(ctypes.Structure):
     _fields_ = [
-        *[
-            (n, ctypes.c_int)
-            for n in (
-                "nworld",
-                "T",
-                "nv",
-                "nu",
-                "nthread",
-                "body",
-                "integrator",
-                "correct",
-                "shared_inputs",
-            )
-        ],  # fmt: skip
+        *[(n, ctypes.c_int) for n in _SIZES],
         *[(n, _P) for n in _INPUTS],
         ("encoder_resolution", ctypes.c_double),
         *[(n, _I) for n in ("driven", "pos_fb", "vel_fb", "dof", "integ", "act_adr")],
         *[(n, _P) for n in ("gear", "gain", "bias")],
         *[(n, _P) for n in _OUTPUTS],
     ]
+
+
+def _make_args(**values) -> _Args:
+    """The struct from keywords, each a field (ctypes would take a misspelt one silently)."""
+    unknown = set(values) - {name for name, _ in _Args._fields_}
+    if unknown:
+        raise TypeError(f"momobs_sim_args has no field(s) {sorted(unknown)}")
+    return _Args(**values)
 
 
 class NativeUnavailable(RuntimeError):
@@ -119,7 +120,11 @@ def _library(cc: str | None = None) -> ctypes.CDLL:
     if so.momobs_sim_abi() != ABI:
         raise NativeUnavailable(f"{path}: ABI {so.momobs_sim_abi()}, expected {ABI}")
     so.momobs_sim_sizeof_args.restype = ctypes.c_size_t
-    if so.momobs_sim_sizeof_args() != ctypes.sizeof(_Args):
+    so.momobs_sim_offset.restype, so.momobs_sim_offset.argtypes = ctypes.c_size_t, [ctypes.c_int]
+    offsets = [so.momobs_sim_offset(i) for i in range(len(_CHECKED))]
+    if so.momobs_sim_sizeof_args() != ctypes.sizeof(_Args) or offsets != [
+        getattr(_Args, f).offset for f in _CHECKED
+    ]:
         raise NativeUnavailable(f"{path}: momobs_sim_args layout differs from Python's mirror")
     so.momobs_sim_run.argtypes = [ctypes.c_void_p] * 3 + [ctypes.POINTER(_Args)]
     so.momobs_sim_run.restype = ctypes.c_int
@@ -273,11 +278,11 @@ def simulate_batch(
             "single keys with jnp.stack or build them with jax.vmap(jax.random.fold_in)"
         )
     n_world, nv = int(keys.shape[0]), plant.nv
-    per_world = np.ndim(reference.q) == 3
-    if per_world and np.shape(reference.q)[0] != n_world:
-        raise ValueError(
-            f"reference has {np.shape(reference.q)[0]} worlds but keys has {n_world} seeds"
-        )
+    per_ref, per_dist = np.ndim(reference.q) == 3, np.ndim(disturbance.joint_torque) == 3
+    for name, x, per in (("reference", reference.q, per_ref),
+                         ("disturbance", disturbance.joint_torque, per_dist)):  # fmt: skip
+        if per and np.shape(x)[0] != n_world:
+            raise ValueError(f"{name} has {np.shape(x)[0]} worlds but keys has {n_world} seeds")
     threads = default_threads() if threads is None else threads
     if not isinstance(threads, int) or isinstance(threads, bool) or threads < 1:
         raise ValueError(f"threads must be a whole number >= 1, got {threads!r}")
@@ -297,12 +302,12 @@ def simulate_batch(
     res = _scalar("encoder_resolution", noise.encoder_resolution)
     eps_v, eps_t = _draws(keys, vpow, tstd, n_samples=n_samples, nv=nv, dtype=dtype)
 
-    lead = (n_world,) if per_world else ()
+    lr, ld = ((n_world,) if per_ref else ()), ((n_world,) if per_dist else ())
     arrays = {
-        "q_ref": _f64(reference.q, (*lead, n_samples, nv)),
-        "qd_ref": _f64(reference.qd, (*lead, n_samples, nv)),
-        "tau_joint": _f64(disturbance.joint_torque, (*lead, n_samples, nv)),
-        "wrench": _f64(disturbance.wrench, (*lead, n_samples, 6)),
+        "q_ref": _f64(reference.q, (*lr, n_samples, nv)),
+        "qd_ref": _f64(reference.qd, (*lr, n_samples, nv)),
+        "tau_joint": _f64(disturbance.joint_torque, (*ld, n_samples, nv)),
+        "wrench": _f64(disturbance.wrench, (*ld, n_samples, 6)),
         "eps_v": _f64(eps_v),
         "eps_t": _f64(eps_t),
         "kp": _f64(controller.kp, (nv,)),
@@ -332,14 +337,16 @@ def simulate_batch(
         for name in ("in_tau", "in_beta", "in_p"):
             del outs[name]
 
-    args = _Args(
+    args = _make_args(
         nworld=n_world, T=n_samples, nv=nv, nu=nu, nthread=threads, body=body,
         integrator=int(m.opt.integrator == mujoco.mjtIntegrator.mjINT_IMPLICITFAST),
-        correct=int(_needs_implicit_correction(m)), shared_inputs=int(not per_world),
+        correct=int(_needs_implicit_correction(m)), shared_ref=int(not per_ref),
+        shared_dist=int(not per_dist),
         encoder_resolution=res,
     )  # fmt: skip
     for name, a in {**arrays, **servo, **outs}.items():
         if a.size:
+            assert hasattr(_Args, name), name
             setattr(args, name, a.ctypes.data_as(_I if a.dtype == np.int32 else _P))
     ctl = m  # the controller's g(q_mes): kinematics and RNE only, on its own data
     obs_model = None

@@ -285,20 +285,25 @@ def check_run(
                     ("disturbance.joint_torque", disturbance.joint_torque),
                     ("disturbance.wrench", disturbance.wrench)):  # fmt: skip
         check_float_dtype(name, x)
-    lead = reference.q.shape[:-2] if batched and reference.q.ndim == 3 else ()
-    n_samples = reference.q.shape[len(lead)] if reference.q.ndim > len(lead) else 0
+
+    def lead(x):  # batched: a leading world axis is allowed
+        return jnp.shape(x)[:1] if batched and jnp.ndim(x) == 3 else ()
+
+    lr, ld = lead(reference.q), lead(disturbance.joint_torque)
+    n_samples = reference.q.shape[len(lr)] if reference.q.ndim > len(lr) else 0
     if n_samples < 1:
         raise ValueError(
             f"reference.q must be (T, {nv}) with T >= 1 samples, got {reference.q.shape}"
         )
     for name, x, shape in (
-        ("reference.q", reference.q, (*lead, n_samples, nv)),
-        ("reference.qd", reference.qd, (*lead, n_samples, nv)),
-        ("disturbance.joint_torque", disturbance.joint_torque, (*lead, n_samples, nv)),
-        ("disturbance.wrench", disturbance.wrench, (*lead, n_samples, 6)),
+        ("reference.q", reference.q, (*lr, n_samples, nv)),
+        ("reference.qd", reference.qd, (*lr, n_samples, nv)),
+        ("disturbance.joint_torque", disturbance.joint_torque, (*ld, n_samples, nv)),
+        ("disturbance.wrench", disturbance.wrench, (*ld, n_samples, 6)),
     ):
         if jnp.shape(x) != shape:
-            raise ValueError(f"{name} must have shape {shape} (T, ...), got {jnp.shape(x)}")
+            where = "(B, T, ...) or (T, ...)" if batched else "(T, ...)"
+            raise ValueError(f"{name} must have shape {shape} {where}, got {jnp.shape(x)}")
         check_finite(name, x)
     if friction_loss not in FRICTION_LOSS:
         raise ValueError(f"friction_loss must be one of {FRICTION_LOSS}, got {friction_loss!r}")

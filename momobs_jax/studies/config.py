@@ -57,6 +57,9 @@ STUDY_KEYS = {
     "track_after": Key("number", 0.3, low=0),
     "onset_level": Key("number", 0.1, **_POSITIVE),
     "perturbations": Key("axis", [0.0], low=0, high=0.5, high_open=True),
+    # the plant's simulator: MuJoCo's C library on CPU threads, MJX, or "auto" (C without an
+    # accelerator, MJX with one; sim/native.py)
+    "simulator": Key("choice", "auto", choices=("auto", "mujoco", "mjx")),
 }
 
 
@@ -80,6 +83,7 @@ class StudySettings(Keyed):
     track_after: float
     onset_level: float
     perturbations: tuple[float, ...]
+    simulator: str = "auto"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -353,8 +357,11 @@ def _random_gains(spec, where: str) -> list[GainSetConfig]:
 def jsonable_config(cfg: StudyConfig) -> dict:
     """The config as JSON (the manifest's record of it)."""
     forms = cfg.discretization
+    study = cfg.study.as_dict()
+    if study["simulator"] == "auto":  # studies from before the key keep their identity
+        del study["simulator"]
     return {
-        "study": cfg.study.as_dict(),
+        "study": study,
         "scenarios": [sc.as_json() for sc in cfg.scenarios],
         "gains": {
             g.name: {
@@ -370,7 +377,12 @@ def jsonable_config(cfg: StudyConfig) -> dict:
     }
 
 
-def config_hash(cfg: StudyConfig) -> str:
-    """The study's identity: every setting and gain value, and the gain sets' order."""
-    text = json.dumps(jsonable_config(cfg), sort_keys=True)
+def config_hash(cfg: StudyConfig, simulator: str = "mjx") -> str:
+    """The study's identity: every setting and gain value, the gain sets' order, and the
+    simulator that ran it (``"mjx"`` or ``"mujoco"``, as resolved: MJX's float32 and MuJoCo
+    C's float64 runs differ in round-off, so their chunks never mix)."""
+    record = jsonable_config(cfg)
+    if simulator != "mjx":  # the MJX identity is the one studies had before the C path
+        record["simulator"] = simulator
+    text = json.dumps(record, sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:16]

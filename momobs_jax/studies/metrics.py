@@ -76,12 +76,11 @@ def run_metrics(est, truth, t, settings: MetricSettings, event_t0: float):
     """``(n, M)`` metrics of one run (``est``, ``truth``: ``(T, n)``), in
     :func:`metric_keys` order."""
     settled = t > settings.settle
-    if event_t0 < float("inf"):
-        quiet = settled & (t < event_t0)
-        event = t >= event_t0
-        track = t >= event_t0 + settings.track_after
-    else:
-        quiet = event = track = settled
+    # event_t0 may be traced (one compile for every scenario); inf: no event (free)
+    finite = jnp.isfinite(event_t0)
+    quiet = settled & (t < event_t0)
+    event = jnp.where(finite, t >= event_t0, settled)
+    track = jnp.where(finite, t >= event_t0 + settings.track_after, settled)
     # the true onset: when any joint's |tau_e| first exceeds onset_level
     onset = metrics.crossing_time(
         jnp.max(jnp.abs(truth), axis=1), t, settings.onset_level, settings.settle

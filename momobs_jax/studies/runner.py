@@ -32,6 +32,7 @@ from momobs_jax.observers.gains import check_gains
 from momobs_jax.observers.rollout import observe
 from momobs_jax.robots.perturb import perturb_inertia
 from momobs_jax.robots.robot import Robot
+from momobs_jax.sim import native
 from momobs_jax.sim import scenarios as _scenarios
 from momobs_jax.sim.simulate import Noise, Trajectory, default_controller, simulate
 from momobs_jax.studies import distributed
@@ -113,7 +114,8 @@ def plan(cfg: StudyConfig) -> Plan:
 
 
 def simulate_seed(scenario, observer, controller, key):
-    """One noise seed of a scenario: the simulated run and the observer's float32 inputs."""
+    """One noise seed of a scenario on MJX: the simulated run and the observer's float32
+    inputs."""
     traj = simulate(
         scenario.plant, scenario.reference, scenario.disturbance, key,
         controller=controller, noise=Noise(velocity_power=scenario.noise_power),
@@ -123,26 +125,56 @@ def simulate_seed(scenario, observer, controller, key):
     return traj, jax.tree.map(lambda x: x.astype(jnp.float32), inputs)
 
 
-def _chunk_function(plan: Plan, settings: MetricSettings, scenario, observer):
-    """``f(keys (C, 2)) -> (G, C, n, M)`` for one scenario and one observer model."""
-    controller = default_controller(scenario.plant)
+def simulate_seeds(scenario, observer, controller, keys, simulator: str):
+    """Seeds ``keys`` (``(C, 2)``) of a scenario on ``simulator`` (``"mujoco"``: MuJoCo C
+    threads, float64; ``"mjx"``: vmapped MJX): the runs (leading seed axis) and the
+    observer's float32 inputs."""
+    if simulator == "mujoco":
+        traj, inputs = native.simulate_batch(
+            scenario.plant, scenario.reference, scenario.disturbance, keys,
+            controller=controller, noise=Noise(velocity_power=scenario.noise_power),
+            wrench_body=scenario.wrench_body, observer=observer,
+        )  # fmt: skip
+        return traj, jax.tree.map(lambda x: np.asarray(x, np.float32), inputs)
+    return jax.vmap(lambda k: simulate_seed(scenario, observer, controller, k))(keys)
+
+
+def _measure(plan: Plan, settings: MetricSettings):
+    """``f(inputs, truth, event_t0) -> (G, n, M)`` for one seed: every gain set's estimate
+    and its metrics, in the config's gain order (``event_t0`` an argument: one compile for
+    every scenario)."""
     dt = plan.robot.dt
     t = jnp.asarray(plan.t)
     order = np.argsort(np.concatenate([idx for idx, _, _ in plan.groups]))
 
-    def one_seed(key):
-        traj, inputs = simulate_seed(scenario, observer, controller, key)
-        truth = traj.tau_ext.astype(jnp.float32)
+    def one_seed(inputs, truth, event_t0):
         rows = []
         for _, stacked, form in plan.groups:
             run = lambda g, f=form: observe(g, inputs, dt, discretization=f).tau_ext  # noqa: E731
             est = jax.vmap(run)(stacked)
-            rows.append(
-                jax.vmap(lambda e: run_metrics(e, truth, t, settings, scenario.event_t0))(est)
-            )
+            rows.append(jax.vmap(lambda e: run_metrics(e, truth, t, settings, event_t0))(est))
         return jnp.concatenate(rows)[order]  # (G, n, M) in the config's gain order
 
-    return jax.jit(jax.vmap(one_seed, out_axes=1))
+    return one_seed
+
+
+def _mjx_chunk_function(plan: Plan, settings: MetricSettings, scenario, observer):
+    """``f(keys (C, 2), reference, disturbance, noise_power, event_t0) -> (G, C, n, M)``:
+    simulation, inputs and metrics in one MJX program, for every scenario on this plant."""
+    controller = default_controller(scenario.plant)
+    measure = _measure(plan, settings)
+    plant, body = scenario.plant, scenario.wrench_body
+
+    def one_seed(key, reference, disturbance, noise_power, event_t0):
+        traj = simulate(
+            plant, reference, disturbance, key, controller=controller,
+            noise=Noise(velocity_power=noise_power), wrench_body=body,
+        )  # fmt: skip
+        inputs = observer.observer_input(traj.q_mes, traj.qd_mes, traj.tau_mes)
+        inputs = jax.tree.map(lambda x: x.astype(jnp.float32), inputs)
+        return measure(inputs, traj.tau_ext.astype(jnp.float32), event_t0)
+
+    return jax.jit(jax.vmap(one_seed, in_axes=(0, None, None, None, None), out_axes=1))
 
 
 def seed_keys(study, start: int, stop: int):
@@ -162,7 +194,9 @@ class Run(NamedTuple):
 
 def simulate_run(cfg: StudyConfig, scenario: str, seed: int = 0, perturbation: float = 0.0) -> Run:
     """Seed ``seed`` of ``scenario`` of a study, every gain set's estimate on it: the very
-    run the study measured (same keys, plant, observer model and float32 inputs)."""
+    run the study measured (same keys, plant, simulator, observer model and float32
+    inputs) when run on the same kind of machine (``[study] simulator = "auto"`` resolves
+    per machine)."""
     cfg = check_study_config(cfg)
     names = [sc.name for sc in cfg.scenarios]
     if scenario not in names:
@@ -175,8 +209,10 @@ def simulate_run(cfg: StudyConfig, scenario: str, seed: int = 0, perturbation: f
     p = plan(cfg)
     built = p.scenarios[names.index(scenario)]
     observer = p.observers[perts.index(perturbation)]
-    key = seed_keys(cfg.study, seed, seed + 1)[0]
-    traj, inputs = simulate_seed(built, observer, default_controller(built.plant), key)
+    keys = seed_keys(cfg.study, seed, seed + 1)
+    simulator = native.resolve_backend(cfg.study.simulator, [built.plant, observer])
+    traj, inputs = simulate_seeds(built, observer, default_controller(built.plant), keys, simulator)
+    traj, inputs = jax.tree.map(lambda x: x[0], (traj, inputs))
     estimates = {
         g.name: np.asarray(
             observe(g.gains, inputs, p.robot.dt, discretization=g.discretization).tau_ext
@@ -268,10 +304,14 @@ def run_study(
         "joint": list(made.robot.joint_names),
         "metric": metric_names(study),
     }
-    study_hash = config_hash(cfg)
+    simulator = native.resolve_backend(
+        study.simulator, [sc.plant for sc in made.scenarios] + list(made.observers)
+    )
+    study_hash = config_hash(cfg, simulator)
     manifest = {
         "format": FORMAT,
         "config_hash": study_hash,
+        "simulator": simulator,
         "config": jsonable_config(cfg),
         "gain_files": cfg.gain_files,
         "dims": list(DIMS),
@@ -317,7 +357,9 @@ def run_study(
                 try:
                     values = finished(c)  # it may have finished it while we looked
                     if values is None:
-                        values = _compute_chunk(made, study, study_hash, devices, *expected(c))
+                        values = _compute_chunk(
+                            made, study, study_hash, devices, simulator, *expected(c)
+                        )
                         path = out / "chunks" / f"chunk_{c:05d}.npz"
                         write_chunk(path, values, expected(c)[2], c, study_hash)
                         done += 1
@@ -342,24 +384,57 @@ def run_study(
     return assemble(out, manifest, [parts[c] for c in range(n_chunks)])
 
 
-#: compiled chunk functions by (study hash, scenario, perturbation, devices): a study run
-#: again in one process (a resume, a test) does not compile again
+#: compiled functions by (study hash, simulator, plant, perturbation, devices): a study
+#: run again in one process (a resume, a test) does not compile again
 _COMPILED: dict = {}
 
 
-def _compute_chunk(made: Plan, study, study_hash, devices, lo, hi, seeds, shape):
+def _compiled(key, make):
+    if key not in _COMPILED:
+        while len(_COMPILED) >= 16:  # bounded: the oldest goes
+            _COMPILED.pop(next(iter(_COMPILED)))
+        _COMPILED[key] = make()
+    return _COMPILED[key]
+
+
+def _plant_index(made: Plan, s: int) -> int:
+    """The first scenario simulating the same plant and wrench body as scenario ``s``: the
+    scenarios of one plant share one compiled program."""
+    sc = made.scenarios[s]
+    return next(
+        i
+        for i, o in enumerate(made.scenarios)
+        if o.plant is sc.plant and o.wrench_body == sc.wrench_body
+    )
+
+
+def _compute_chunk(made: Plan, study, study_hash, devices, simulator, lo, hi, seeds, shape):
     del seeds, shape
     keys = seed_keys(study, lo, lo + study.chunk)  # full chunks: one compile; extra dropped
-    keys = _shard(keys, devices)
+    settings = settings_of(study)
     per_scenario = []
     for s, scenario in enumerate(made.scenarios):
         per_pert = []
+        event_t0 = float(scenario.event_t0)  # an argument (weakly typed): one compile
         for p, observer in enumerate(made.observers):
-            key = (study_hash, s, p, tuple(devices))
-            if key not in _COMPILED:
-                while len(_COMPILED) >= 16:  # bounded: the oldest goes
-                    _COMPILED.pop(next(iter(_COMPILED)))
-                _COMPILED[key] = _chunk_function(made, settings_of(study), scenario, observer)
-            per_pert.append(np.asarray(_COMPILED[key](keys))[:, : hi - lo])
+            if simulator == "mujoco":  # C threads for the plant, one XLA program for the rest
+                controller = default_controller(scenario.plant)
+                traj, inputs = simulate_seeds(scenario, observer, controller, keys, simulator)
+                measure = _compiled(
+                    (study_hash, simulator, tuple(devices)),
+                    lambda: jax.jit(jax.vmap(_measure(made, settings), (0, 0, None), 1)),
+                )
+                truth = np.asarray(traj.tau_ext, np.float32)
+                values = measure(inputs, truth, event_t0)
+            else:
+                fn = _compiled(
+                    (study_hash, simulator, _plant_index(made, s), p, tuple(devices)),
+                    lambda sc=scenario, ob=observer: _mjx_chunk_function(made, settings, sc, ob),
+                )
+                values = fn(
+                    _shard(keys, devices), scenario.reference, scenario.disturbance,
+                    float(scenario.noise_power), event_t0,
+                )  # fmt: skip
+            per_pert.append(np.asarray(values)[:, : hi - lo])
         per_scenario.append(np.stack(per_pert, axis=2))  # (G, C, P, n, M)
     return np.stack(per_scenario, axis=2)  # (G, C, S, P, n, M)

@@ -91,6 +91,12 @@ def prepare_out(out: Path, manifest: dict) -> None:
                 f" (the gain sets are in another order: {there} there, {here} here; the order "
                 "is the gain_set axis)"
             )
+        was, now = old.get("simulator"), manifest.get("simulator")
+        if was and now and was != now and not hint:
+            hint = (
+                f" (it was simulated with {was}, this run would use {now}: set [study] "
+                f'simulator = "{was}" to resume it)'
+            )
         raise StudyConfigError(
             f"{out} holds another study's results (config {old.get('config_hash')}, this one "
             f"{manifest['config_hash']}){hint}; choose another --out folder (nothing was touched)"

@@ -31,7 +31,14 @@ FORMAT = "momobs-tune/1"
 
 
 def _config_hash(cfg) -> str:
-    h = hashlib.sha256(json.dumps(cfg.as_dict(), sort_keys=True).encode())
+    from momobs_jax.sim.native import resolve_backend
+
+    record = cfg.as_dict()
+    problem = record.get("problem") or {}
+    asked = problem.pop("simulator", "auto")  # runs from before the key keep their identity
+    if cfg.log is None and resolve_backend(asked) == "mujoco":  # C and MJX round differently
+        record["simulator"] = "mujoco"
+    h = hashlib.sha256(json.dumps(record, sort_keys=True).encode())
     if cfg.log is not None:  # a run on a log is that log's: an edited log is another run
         for name in (cfg.log.path, cfg.log.mapping, cfg.log.friction):
             if name is not None and name != "identify":
@@ -223,10 +230,10 @@ def build_problem(cfg, log: ConfigLog | None = None):
     p = cfg.problem
     if p.robot == "point_mass":
         keys: tuple[str, ...] = ("mass", "duration", "lipschitz", "noise_power", "seeds",
-                                 "scenarios", "settle", "bumps", "seed")  # fmt: skip
+                                 "scenarios", "settle", "bumps", "seed", "simulator")  # fmt: skip
         kwargs = {k: p[k] for k in keys if p[k] is not None}
         return point_mass_problem(**kwargs)
-    keys = ("duration", "noise_power", "seeds", "settle", "inertia_error", "seed")
+    keys = ("duration", "noise_power", "seeds", "settle", "inertia_error", "seed", "simulator")
     kwargs = {k: p[k] for k in keys if p[k] is not None}
     return robot_problem(p.robot, list(cfg.scenarios), lipschitz=p.lipschitz, **kwargs)
 

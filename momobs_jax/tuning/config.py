@@ -48,6 +48,9 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "contact_move_start": Key("number", 0.7, time=True),
         "inertia_error": Key("number", 0.0, low=0, high=0.5, high_open=True),
         "seed": Key("integer", 0, low=0),
+        # the batch's simulator, as in studies: MuJoCo C, MJX, or "auto" (C without an
+        # accelerator)
+        "simulator": Key("choice", "auto", choices=("auto", "mujoco", "mjx")),
     },
     "observer": {
         "kind": Key("choice", "SOSML", choices=("SOSML", "SOSM", "FO")),
@@ -101,11 +104,11 @@ LOG_SCHEMA: dict[str, Key] = {
 
 _ARM_KEYS = {"duration", "lipschitz", "noise_power", "seeds", "settle", "impact_time",
              "impact_peak", "impact_duration", "contact_move_start", "inertia_error",
-             "seed"}  # fmt: skip
+             "seed", "simulator"}  # fmt: skip
 #: the [problem] keys each kind of robot takes ("arm7": also any model file)
 ROBOT_KEYS = {
     "point_mass": {"mass", "duration", "lipschitz", "noise_power", "seeds", "scenarios",
-                   "settle", "bumps", "seed"},
+                   "settle", "bumps", "seed", "simulator"},
     "arm7": _ARM_KEYS,
 }  # fmt: skip
 
@@ -132,6 +135,7 @@ class ProblemConfig(Keyed):
     contact_move_start: float
     inertia_error: float
     seed: int
+    simulator: str = "auto"
 
 
 @dataclasses.dataclass(frozen=True)

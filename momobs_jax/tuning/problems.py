@@ -21,9 +21,21 @@ class Problem(NamedTuple):
     description: str
 
 
-def _simulate_batch(plant, observer_robot, ref, dists, keys, noise, wrench_body=None):
-    """Simulate every (disturbance, key) pair and turn it into observer inputs (vmapped)."""
+def _simulate_batch(plant, observer_robot, ref, dists, keys, noise, wrench_body=None,
+                    simulator="auto"):  # fmt: skip
+    """Simulate every (disturbance, key) pair and turn it into observer inputs: on MuJoCo's
+    C library (threads) or vmapped MJX (``simulator``, as studies resolve it); the MJX
+    model's float dtype either way."""
+    from momobs_jax.sim import native
+
     controller = mo.default_controller(plant)
+    if native.resolve_backend(simulator, [plant, observer_robot]) == "mujoco":
+        traj, inputs = native.simulate_batch(
+            plant, ref, dists, keys, controller=controller, noise=noise,
+            wrench_body=wrench_body, observer=observer_robot,
+        )  # fmt: skip
+        dtype = jnp.result_type(plant.model.body_mass)
+        return jax.tree.map(lambda x: jnp.asarray(x, dtype), (inputs, traj.tau_ext))
 
     def one(dist, key):
         traj = mo.simulate(
@@ -46,11 +58,13 @@ def point_mass_problem(
     settle=0.2,
     bumps=3,
     seed=0,
+    simulator="auto",
 ) -> Problem:
     """The paper's single joint under smooth bumps of external force whose slope is at most
     ``lipschitz`` (N/s): each bump ``A sin^2(pi (t - t0)/w)`` with ``pi |A| / w <= L``, bumps
     one after another (so the sum keeps the bound), velocity noise of power
-    ``noise_power``. ``delta = (0, L, 0, 0)``."""
+    ``noise_power``. ``delta = (0, L, 0, 0)``. ``simulator``: ``"auto"``, ``"mujoco"``
+    or ``"mjx"`` (as in studies)."""
     rng = np.random.default_rng(seed)
     robot = mo.point_mass(mass, dt)
     n_samples = int(round(duration / dt))
@@ -79,8 +93,9 @@ def point_mass_problem(
     keys = jax.random.split(jax.random.PRNGKey(seed), tau.shape[0])
     ref = mo.hold_reference(jnp.zeros(1), n_samples)
     inputs, tau_ext = _simulate_batch(
-        robot, robot, ref, dists, keys, mo.Noise(velocity_power=noise_power)
-    )
+        robot, robot, ref, dists, keys, mo.Noise(velocity_power=noise_power),
+        simulator=simulator,
+    )  # fmt: skip
     rep = lambda x: np.repeat(np.stack(x)[:, None], seeds, axis=1).reshape(-1, n_samples)  # noqa: E731
     settled = np.broadcast_to(t > settle, (tau.shape[0], n_samples))
     batch = Batch(
@@ -136,6 +151,7 @@ def robot_problem(
     lipschitz=50.0,
     inertia_error=0.0,
     seed=0,
+    simulator="auto",
 ) -> Problem:
     """A robot (``"arm7"``, a model file or a :class:`momobs_jax.Robot`) under the named
     scenarios of :mod:`momobs_jax.sim.scenarios` (the ones studies run; default: one
@@ -143,7 +159,7 @@ def robot_problem(
     ``inertia_error`` relative inertial mismatch if > 0). ``delta2 = lipschitz`` (N·m/s):
     the slope the observer is designed to track (a contact's build-up); an impact is
     steeper on purpose (``pi * peak / duration``, about 4700 N/s), which is what detection
-    is about."""
+    is about. ``simulator``: ``"auto"``, ``"mujoco"`` or ``"mjx"`` (as in studies)."""
     from momobs_jax.sim import scenarios as named
 
     arm = robot if isinstance(robot, mo.Robot) else mo.load_robot(robot)
@@ -169,7 +185,7 @@ def robot_problem(
         dists = jax.tree.map(lambda x: jnp.broadcast_to(x, (seeds,) + x.shape), b.disturbance)
         inputs, tau_ext = _simulate_batch(
             b.plant, observer, b.reference, dists, keys, mo.Noise(velocity_power=b.noise_power),
-            b.wrench_body,
+            b.wrench_body, simulator,
         )  # fmt: skip
         masks = [np.broadcast_to(m, (seeds, n_samples)) for m in _masks(b, t, settle)]
         parts.append((inputs, tau_ext, *masks))

@@ -18,6 +18,7 @@
  */
 #include <math.h>
 #include <pthread.h>
+#include <stddef.h>
 #include <stdlib.h>
 #include <string.h>
 
@@ -31,7 +32,8 @@ typedef struct {
   int body;          /* body the wrench acts on */
   int integrator;    /* 0: mj_Euler, 1: mj_implicit */
   int correct;       /* record tau_implicit = M qacc - (qfrc_smooth + qfrc_constraint) */
-  int shared_inputs; /* 1: reference and disturbance shared by every world; 0: per world */
+  int shared_ref;    /* 1: the reference is shared by every world; 0: one per world */
+  int shared_dist;   /* the same for the disturbance */
   /* inputs: (T, nv) or (nworld, T, nv); wrench (T, 6) or (nworld, T, 6) */
   const double *q_ref, *qd_ref, *tau_joint, *wrench;
   const double *eps_v, *eps_t; /* (nworld, T, nv): sigma_v N(0,1), torque_std N(0,1) */
@@ -51,6 +53,20 @@ typedef struct {
 
 int momobs_sim_abi(void) { return MOMOBS_SIM_ABI; }
 size_t momobs_sim_sizeof_args(void) { return sizeof(momobs_sim_args); }
+
+/* Offsets of a few fields, in the order of native.py's _CHECKED: its mirror is checked. */
+size_t momobs_sim_offset(int i) {
+  switch (i) {
+    case 0: return offsetof(momobs_sim_args, shared_dist);
+    case 1: return offsetof(momobs_sim_args, q_ref);
+    case 2: return offsetof(momobs_sim_args, encoder_resolution);
+    case 3: return offsetof(momobs_sim_args, driven);
+    case 4: return offsetof(momobs_sim_args, gear);
+    case 5: return offsetof(momobs_sim_args, q);
+    case 6: return offsetof(momobs_sim_args, in_p);
+    default: return (size_t)-1;
+  }
+}
 
 typedef struct {
   const mjModel *plant, *ctl, *obs;
@@ -167,9 +183,9 @@ static void run_world(job *jb, int w, mjData *d, mjData *dc, mjData *dob, double
   double *g = work, *e_p = g + nv, *e_d = e_p + nv, *tau_c = e_d + nv, *tdes = tau_c + nv;
   double *fric = tdes + nv, *qm = fric + nv, *qdm = qm + nv, *q0 = qdm + nv, *qd0 = q0 + nv;
   double *acc = qd0 + nv, *ma = acc + nv, *tm = ma + nv, *owork = tm + nv;
-  size_t in_w = a->shared_inputs ? 0 : (size_t)w;
-  const double *qr0 = a->q_ref + in_w * T * nv, *qdr0 = a->qd_ref + in_w * T * nv;
-  const double *tj0 = a->tau_joint + in_w * T * nv, *wr0 = a->wrench + in_w * T * 6;
+  size_t rw = a->shared_ref ? 0 : (size_t)w, dw = a->shared_dist ? 0 : (size_t)w;
+  const double *qr0 = a->q_ref + rw * T * nv, *qdr0 = a->qd_ref + rw * T * nv;
+  const double *tj0 = a->tau_joint + dw * T * nv, *wr0 = a->wrench + dw * T * 6;
 
   mj_resetData(m, d);
   mju_copy(d->qpos, qr0, nv);
