@@ -82,7 +82,7 @@ class _Args(ctypes.Structure):
 
 def _make_args(**values) -> _Args:
     """The struct from keywords, each a field (ctypes would take a misspelt one silently)."""
-    unknown = set(values) - {name for name, _ in _Args._fields_}
+    unknown = set(values) - {field[0] for field in _Args._fields_}
     if unknown:
         raise TypeError(f"momobs_sim_args has no field(s) {sorted(unknown)}")
     return _Args(**values)
