@@ -188,10 +188,19 @@ def test_automatic_split_when_the_device_has_little_memory(pb):
     plan = _plan(pb, pb["SOSML"], free)
     assert (plan.chunks, plan.chunk) == (3, 5) and plan.free == free
     assert fp.total(B, plan.chunk) <= _memory.SAFETY * free < fp.total(B)
-    old, _memory.free_bytes = _memory.free_bytes, lambda device=None: free
+    # an eager call's arguments are already in use: given back to the free bytes (the
+    # footprint counts them), at least the gains and signals, at most those and the weights
+    held = sum(x.nbytes for x in jax.tree.leaves((pb["SOSML"], pb["inputs"], pb["truth"])))
+    weights = 3 * S * T * 4 + N * 4  # the (S, T) weights and the threshold, as cast
+    old = _memory.free_bytes
     try:
+        _memory.free_bytes = lambda device=None: free
+        _stats(pb, pb["SOSML"], fused=False)
+        credit = _memory.last_plan.free - free
+        assert held <= credit <= held + weights, (credit, held)
+        _memory.free_bytes = lambda device=None: free - credit  # the same plan as traced
         got = _stats(pb, pb["SOSML"], fused=False)
-        assert _memory.last_plan.chunks == 3
+        assert (_memory.last_plan.chunks, _memory.last_plan.chunk) == (3, 5)
     finally:
         _memory.free_bytes = old
     _same(got, _stats(pb, pb["SOSML"], fused=False))

@@ -459,7 +459,8 @@ def observe_stats(gains, inputs: Validated[ObserverInput], truth, track, quiet, 
             c = min(int(chunk_lanes), B)
         elif (free := _memory.free_bytes()) is None:
             c = B
-        else:
+        else:  # the arguments already allocated (an eager call) are in use and counted in fp
+            free += sum(x.nbytes for x in jax.tree.leaves(a) if is_concrete(x))
             fp = _footprint(observer, path_fused, keep, directions, a, smoothing, scan, free)
             if not isinstance(fp, int):  # the plan so far, should no chunk fit (MemoryError)
                 _memory.last_plan = _memory.Plan(B, 0, 0, fp, free)
@@ -552,7 +553,10 @@ def _footprint(observer, fused, keep, directions, args, eps, scan, free):
 
     key = (observer, keep, tuple(directions), eps, S, T, n, dtype.name, jax.default_backend())
     fn = lambda d, *a: scan(*a, directions=tuple(directions), dt=d)  # noqa: E731
-    fixed, per_lane = _memory.measured(key, fn, at)
+    try:
+        fixed, per_lane = _memory.measured(key, fn, at)
+    except NotImplementedError:  # a backend without memory_analysis(): the bound
+        return bound
     return _memory.Footprint(fixed, per_lane, kept)
 
 
