@@ -351,8 +351,11 @@ def observe_stats(gains, inputs: Validated[ObserverInput], truth, track, quiet, 
       chunk_lanes: gain sets per chunk. ``None`` (default): the whole call at once if it fits
         the device's free memory, else the gain sets in the fewest chunks that fit, one after
         the other (:mod:`momobs_jax._memory` estimates the bytes per gain set, measuring
-        what XLA keeps on the scan path); an int forces chunks of that many. Chunked results
-        are bit-identical to the whole call's, derivatives included.
+        what XLA keeps on the scan path); an int forces chunks of that many. The choice
+        depends on shapes only (static under ``jit``). Chunked results are the calls on each
+        chunk alone, bit for bit, and so the whole call's wherever XLA compiles a gain set's
+        arithmetic alike at both sizes (on the CPU most sizes: docs/observers.md);
+        derivatives equal to round-off.
 
     Raises:
       MemoryError: with ``chunk_lanes=None``, when even chunks of one gain set would not fit
