@@ -16,9 +16,11 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
+from conftest import assert_same_run
 
 import momobs_jax as mo
 from momobs_jax.robots import edit
+from momobs_jax.sim.native import simulate_batch
 from momobs_jax.sim.simulate import loop_radius
 
 DATA = Path(__file__).parent / "data" / "menagerie"
@@ -216,6 +218,11 @@ def test_every_actuator_type_closes_the_balance(integrator):
     traj = mo.simulate(robot, ref, mo.Disturbance(jnp.zeros((n, 5)), w), jax.random.PRNGKey(0))
     assert np.abs(np.asarray(traj.tau_implicit)).max() > 1e-4  # the correction is exercised
     assert_balance(robot, traj)
+    # the MuJoCo C simulator drives every servo type as the MJX scan does, to round-off
+    c, _ = simulate_batch(
+        robot, ref, mo.Disturbance(jnp.zeros((n, 5)), w), jax.random.PRNGKey(0)[None]
+    )
+    assert {"ctrl", "tau_implicit", "tau_wrench"} <= set(assert_same_run(c, traj))
     # the measured torque is what the actuators apply (MuJoCo C, same state and ctrl; the
     # intvelocity joint's activation is not recorded, so joints 1-4)
     m, d = robot.mj_model, mujoco.MjData(robot.mj_model)
@@ -323,6 +330,8 @@ def test_friction_loss_is_split_from_the_external_torque(mode, sticky_mass):
     tau_j = jnp.asarray(np.sin(2 * np.pi * 2.0 * t)[:, None] * 2.0)
     dist = mo.Disturbance(tau_j, jnp.zeros((n, 6)))
     traj = mo.simulate(robot, ref, dist, jax.random.PRNGKey(0), friction_loss=mode)
+    c, _ = simulate_batch(robot, ref, dist, jax.random.PRNGKey(0)[None], friction_loss=mode)
+    assert "truth.friction_loss" in assert_same_run(c, traj)  # MuJoCo C: the same split
     fl = np.asarray(traj.truth.friction_loss)[:, 0]
     qd = np.asarray(traj.qd)[:, 0]
     sliding = np.abs(qd) > 0.05

@@ -1,0 +1,129 @@
+"""The MuJoCo C simulator (sim/native.py) beyond its equality with MJX (tests/test_simulation.py,
+tests/test_own_robot.py): thread counts, shared and per-seed inputs, bad input, a machine
+without a compiler, and its cached build."""
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+import momobs_jax as mo
+from momobs_jax import _cbuild
+from momobs_jax.sim import native
+
+
+@pytest.fixture(scope="module")
+def arm_run():
+    robot = mo.load_robot("arm7")
+    n = 300
+    ref = mo.sinusoid_reference(robot.mj_model.key_qpos[0], 0.2, 1.0, n, robot.dt)
+    w = np.zeros((n, 6))
+    w[100:, 2] = -5.0
+    dist = mo.Disturbance(jnp.zeros((n, 7)), jnp.asarray(w))
+    keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(3), i))(jnp.arange(5))
+    return robot, ref, dist, keys
+
+
+def test_results_do_not_depend_on_threads_or_on_sharing_the_inputs(arm_run):
+    robot, ref, dist, keys = arm_run
+    noise = mo.Noise(velocity_power=50e-9, torque_std=0.01)
+    one, inputs1 = native.simulate_batch(robot, ref, dist, keys, noise=noise, observer=robot,
+                                         threads=1)  # fmt: skip
+    three, inputs3 = native.simulate_batch(robot, ref, dist, keys, noise=noise, observer=robot,
+                                           threads=3)  # fmt: skip
+    pairs = zip(jax.tree.leaves((one, inputs1)), jax.tree.leaves((three, inputs3)), strict=True)
+    for a, b in pairs:
+        np.testing.assert_array_equal(a, b)
+    assert one.q.shape == (5, 300, 7) and one.t.shape == (5, 300)
+    # the seeds differ (their noise), and each seed is the run a batch of one gives
+    assert not np.array_equal(one.qd_mes[0], one.qd_mes[1])
+    solo, _ = native.simulate_batch(robot, ref, dist, keys[2:3], noise=noise)
+    np.testing.assert_array_equal(solo.qd[0], one.qd[2])
+    # per-seed copies of the reference and disturbance: the same runs as shared ones
+    per = jax.tree.map(lambda x: jnp.broadcast_to(x, (5, *x.shape)), (ref, dist))
+    each, _ = native.simulate_batch(robot, *per, keys, noise=noise, threads=2)
+    np.testing.assert_array_equal(each.tau_ext, one.tau_ext)
+    # and a different load on one seed changes that seed only
+    loads = per[1]._replace(wrench=per[1].wrench.at[4, 100:, 2].set(-8.0))
+    moved, _ = native.simulate_batch(robot, per[0], loads, keys, noise=noise)
+    np.testing.assert_array_equal(moved.q[:4], one.q[:4])
+    assert np.abs(moved.q[4] - one.q[4]).max() > 1e-4
+
+
+def test_bad_input_is_refused_before_compute(arm_run):
+    robot, ref, dist, keys = arm_run
+    cases = [
+        (dict(keys=keys[0]), ValueError, r"keys must be \(B, 2\)"),
+        (dict(threads=0), ValueError, "threads must be a whole number"),
+        (dict(noise=mo.Noise(velocity_power=jnp.ones(2))), ValueError,
+         "noise.velocity_power must be one number"),
+        (dict(observer=mo.point_mass(1.0)), ValueError, "observer point_mass.* 1 joints"),
+        (dict(reference=ref._replace(q=ref.q.at[3, 2].set(jnp.nan))), ValueError, "reference.q"),
+        (dict(disturbance=jax.tree.map(lambda x: jnp.broadcast_to(x, (2, *x.shape)), dist)),
+         ValueError, "disturbance has 2 worlds but keys has 5 seeds"),
+    ]  # fmt: skip
+    for change, err, match in cases:
+        kw = {"reference": ref, "disturbance": dist, "keys": keys, **change}
+        with pytest.raises(err, match=match):
+            native.simulate_batch(robot, kw.pop("reference"), kw.pop("disturbance"),
+                                  kw.pop("keys"), **kw)  # fmt: skip
+    with pytest.raises(ValueError, match="MOMOBS_SIM_THREADS must be"):
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setenv("MOMOBS_SIM_THREADS", "many")
+            native.default_threads()
+
+
+def test_unsupported_models_are_named_and_auto_falls_back_to_mjx():
+    spec = mujoco.MjSpec.from_string(
+        """<mujoco><worldbody><body name="a"><joint name="j1" axis="0 1 0"/>
+        <geom fromto="0 0 0 0.3 0 0" size="0.02" type="capsule"/>
+        <body name="b" pos="0.3 0 0"><joint name="j2" axis="0 1 0"/>
+        <geom fromto="0 0 0 0.3 0 0" size="0.02" type="capsule"/></body></body></worldbody>
+        <tendon><fixed name="t" armature="0.1"><joint joint="j1" coef="1"/>
+        <joint joint="j2" coef="-1"/></fixed></tendon></mujoco>"""
+    )
+    geared = mo.Robot.from_spec(spec, name="geared")
+    with pytest.raises(native.NativeUnavailable, match="geared.*tendon armature.*mjx"):
+        native.check_native(geared)
+    assert native.resolve_backend("auto", [geared]) == "mjx"
+    with pytest.raises(native.NativeUnavailable, match="tendon armature"):
+        native.resolve_backend("mujoco", [geared])
+    assert native.resolve_backend("auto", [mo.point_mass(1.0)]) == "mujoco"  # CPU-only JAX
+    assert native.resolve_backend("mjx") == "mjx"
+    with pytest.raises(ValueError, match="backend must be one of"):
+        native.resolve_backend("c")
+
+
+def test_no_compiler_means_mjx(tmp_path, monkeypatch):
+    monkeypatch.setenv("MOMOBS_CACHE_DIR", str(tmp_path))
+    monkeypatch.setenv("CC", str(tmp_path / "no-such-cc"))
+    native._library.cache_clear()
+    try:
+        assert not native.available()
+        assert native.resolve_backend("auto") == "mjx"
+        with pytest.raises(native.NativeUnavailable, match="no C compiler.*backend='mjx'"):
+            native.resolve_backend("mujoco")
+    finally:
+        native._library.cache_clear()
+
+
+def test_a_cached_library_is_checked_before_use(tmp_path):
+    src = tmp_path / "f.c"
+    src.write_text("int forty_two(void) { return 42; }\n")
+    flags = ["-O1"]
+    first = _cbuild.build_cached("f", [src], flags, directory=tmp_path)
+    stamp = first.stat().st_mtime_ns
+    assert _cbuild.build_cached("f", [src], flags, directory=tmp_path) == first
+    assert first.stat().st_mtime_ns == stamp  # reused
+    first.write_bytes(b"not a library")  # corrupted: rebuilt, not loaded
+    again = _cbuild.build_cached("f", [src], flags, directory=tmp_path)
+    assert again == first and again.read_bytes() != b"not a library"
+    import ctypes
+
+    assert ctypes.CDLL(str(again)).forty_two() == 42
+    src.write_text("int forty_two(void) { return 43; }\n")  # edited source: another key
+    assert _cbuild.build_cached("f", [src], flags, directory=tmp_path) != first
+    src.write_text("int forty_two(void) { return }\n")
+    with pytest.raises(_cbuild.CompilerError, match="compiling f.c failed"):
+        _cbuild.build_cached("f", [src], flags, directory=tmp_path)
