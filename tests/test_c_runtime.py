@@ -12,6 +12,7 @@ window means and the chattering band). Inputs: a 7-joint explicit-Euler momentum
 """
 
 import ctypes
+import hashlib
 import json
 import math
 import subprocess
@@ -400,12 +401,12 @@ def test_online_observer_outputs_and_accepted_inputs(synthetic):
 def test_cache_is_reused_and_rebuilt_when_tampered(tmp_path):
     lib = rt.build_library(directory=tmp_path)
     meta = json.loads(lib.with_suffix(".json").read_text())
-    assert meta["flags"] == list(rt.CFLAGS)
+    assert meta["flags"][: len(rt.CFLAGS)] == list(rt.CFLAGS)
     mtime = lib.stat().st_mtime_ns
     assert rt.build_library(directory=tmp_path) == lib and lib.stat().st_mtime_ns == mtime
     lib.write_bytes(lib.read_bytes() + b"tampered")  # not the library that was built
     assert rt.build_library(directory=tmp_path) == lib
-    assert rt._sha256(lib.read_bytes()) == meta["library_sha256"]
+    assert hashlib.sha256(lib.read_bytes()).hexdigest() == meta["library_sha256"]
 
 
 def test_generated_header_and_driver_program(runtime, synthetic, tmp_path):

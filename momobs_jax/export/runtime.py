@@ -7,21 +7,18 @@ source, the compiler's ``--version`` and the flags. The cache is never trusted b
 sidecar JSON records that key and the SHA-256 of the built file; a library whose key or hash
 does not match (edited sources, another compiler, a corrupted or replaced file) is rebuilt.
 Builds go to a temporary file renamed into place, so concurrent processes never load half
-a library.
+a library (:mod:`momobs_jax._cbuild`, shared with the MuJoCo C simulator).
 """
 
 from __future__ import annotations
 
 import ctypes
-import hashlib
-import json
-import os
-import shutil
-import subprocess
-import tempfile
 from functools import cache
 from pathlib import Path
 from typing import NamedTuple
+
+from momobs_jax import _cbuild
+from momobs_jax._cbuild import CompilerError, cache_dir, find_compiler  # noqa: F401  (API)
 
 #: The folder holding ``momobs_observer.h`` and its drivers (shipped in the wheel).
 C_DIR = Path(__file__).with_name("c")
@@ -42,69 +39,18 @@ STATUS_INPUT = -9
 STATUS_DT = -4
 
 
-class CompilerError(RuntimeError):
-    """No C compiler, or the runtime failed to compile."""
-
-
-def find_compiler() -> str | None:
-    """The C compiler to use: ``$CC`` if set, else the first of ``cc``, ``gcc``, ``clang``
-    on the PATH; ``None`` if there is none."""
-    cc = os.environ.get("CC")
-    if cc:
-        return shutil.which(cc) or None
-    for name in ("cc", "gcc", "clang"):
-        found = shutil.which(name)
-        if found:
-            return found
-    return None
-
-
-def cache_dir() -> Path:
-    """The folder the compiled library is cached in."""
-    if os.environ.get("MOMOBS_CACHE_DIR"):
-        return Path(os.environ["MOMOBS_CACHE_DIR"])
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache")
-    return Path(base) / "momobs-jax" / "c"
-
-
-def _sha256(data: bytes) -> str:
-    return hashlib.sha256(data).hexdigest()
-
-
-def _compiler_id(cc: str) -> str:
-    try:
-        out = subprocess.run([cc, "--version"], capture_output=True, text=True, timeout=30)
-    except (OSError, subprocess.TimeoutExpired) as err:
-        raise CompilerError(
-            f"C compiler {cc} does not run ({err}); set CC to one that does"
-        ) from None
-    return f"{cc}\n{out.stdout.strip()}"
-
-
-def build_key(cc: str) -> str:
-    """SHA-256 over the sources, the compiler's identity and the flags."""
-    parts = [HEADER.read_bytes(), LIBRARY_SOURCE.read_bytes(), _compiler_id(cc).encode()]
-    parts.append(" ".join(CFLAGS).encode())
-    return _sha256(b"\0".join(parts))
-
-
 def compile_c(cc: str, sources, out: Path, *, shared: bool, extra=()) -> None:
-    """Compile ``sources`` with :data:`CFLAGS` into ``out`` (a shared library or a program);
-    :class:`CompilerError` with the compiler's message on failure."""
-    cmd = [cc, *CFLAGS, "-I", str(C_DIR), *map(str, extra)]
-    if shared:
-        cmd += ["-fPIC", "-shared"]
-    cmd += [*map(str, sources), "-o", str(out), "-lm"]
-    res = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
-    if res.returncode != 0:
-        raise CompilerError(
-            f"compiling {', '.join(Path(s).name for s in sources)} failed ({' '.join(cmd)}):\n"
-            f"{res.stderr.strip()}"
-        )
+    """Compile ``sources`` with :data:`CFLAGS` (and ``-I`` the runtime's folder) into
+    ``out`` (a shared library or a program); :class:`CompilerError` with the compiler's
+    message on failure."""
+    _cbuild.compile_c(cc, sources, out, [*CFLAGS, "-I", str(C_DIR), *map(str, extra)],
+                      shared=shared)  # fmt: skip
 
 
 def build_library(cc: str | None = None, directory: Path | None = None) -> Path:
-    """The path of the compiled runtime, building it if the cache holds no valid one.
+    """The path of the compiled runtime, building it if the cache holds no valid one
+    (:func:`momobs_jax._cbuild.build_cached`: keyed on the header, the library source, the
+    compiler and the flags; checked by its SHA-256 before use).
 
     Args:
       cc: the compiler (default :func:`find_compiler`).
@@ -113,45 +59,10 @@ def build_library(cc: str | None = None, directory: Path | None = None) -> Path:
     Raises:
       CompilerError: no compiler, or the build failed.
     """
-    cc = cc or find_compiler()
-    if cc is None:
-        raise CompilerError(
-            "no C compiler found (tried $CC, cc, gcc, clang); install one or use backend='numpy'"
-        )
-    directory = Path(directory) if directory is not None else cache_dir()
-    key = build_key(cc)
-    lib = directory / f"momobs_observer_{key[:16]}.so"
-    meta = lib.with_suffix(".json")
-    if lib.is_file() and meta.is_file():
-        try:
-            recorded = json.loads(meta.read_text())
-        except (json.JSONDecodeError, UnicodeDecodeError, OSError):
-            recorded = {}
-        if (
-            isinstance(recorded, dict)
-            and recorded.get("key") == key
-            and recorded.get("library_sha256") == _sha256(lib.read_bytes())
-        ):
-            return lib
-    directory.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=".build-", suffix=".so", dir=directory)
-    os.close(fd)
-    tmp = Path(tmp_name)
-    try:
-        compile_c(cc, [LIBRARY_SOURCE], tmp, shared=True)
-        record = {
-            "key": key,
-            "library_sha256": _sha256(tmp.read_bytes()),
-            "compiler": _compiler_id(cc),
-            "flags": list(CFLAGS),
-        }
-        tmp.replace(lib)
-        meta_tmp = meta.with_name(f".{meta.name}.{os.getpid()}.tmp")
-        meta_tmp.write_text(json.dumps(record, indent=2) + "\n")
-        meta_tmp.replace(meta)
-    finally:
-        tmp.unlink(missing_ok=True)
-    return lib
+    return _cbuild.build_cached(
+        "momobs_observer", [LIBRARY_SOURCE], [*CFLAGS, "-I", str(C_DIR)], depends=[HEADER],
+        cc=cc, directory=directory, missing="install one or use backend='numpy'",
+    )  # fmt: skip
 
 
 def _config_type(real, joints: int):
