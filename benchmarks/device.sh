@@ -13,6 +13,7 @@ export PYTHONPATH=/tmp/site:$PWD
 export XLA_FLAGS=""  # the CPU-only MJX flag of jax 0.10 is unknown to newer jaxlibs
 only=" ${*:-kernel_check throughput subset monte_carlo monte_carlo_scan tuning_step configs profile mc_impact mc_cache_fill mc_cache_warm mc_noautotune tuning_large memory} "
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$OUT/gpu.txt" 2>&1
+{ nproc; command -v cc gcc clang; python3 -c "import momobs_jax.sim.native as n; print('MuJoCo C simulator available:', n.available())"; } >> "$OUT/gpu.txt" 2>&1
 run() {  # run NAME SECONDS CMD...: log to $OUT/NAME.log, never stop the others
   local name=$1 limit=$2; shift 2
   [[ $only == *" $name "* ]] || return 0
@@ -49,3 +50,14 @@ run tuning_large 150 python3 benchmarks/tuning_step.py --seeds 64 --starts 64 \
   --out "$OUT/tuning_large.md"
 run memory 240 python3 benchmarks/memory.py --kinds FO,SOSML --T 1000,10000 --over 1.5 \
   --out "$OUT/memory.md"
+# the Monte Carlo with the plant on MuJoCo C threads (sim/native.py), from a new process:
+# no compilation cache, then a cache filled by one process and read by the next
+run mc_c_cold 150 python3 benchmarks/monte_carlo.py --gains 10000 --seeds 1000 \
+  --duration 2.0 --simulator mujoco --out "$OUT/mc_c_cold.md"
+run mc_c_fill 150 python3 benchmarks/monte_carlo.py --gains 10000 --seeds 1000 \
+  --duration 2.0 --simulator mujoco --cache /tmp/jaxcache_c --out "$OUT/mc_c_fill.md"
+run mc_c_warm 150 python3 benchmarks/monte_carlo.py --gains 10000 --seeds 1000 \
+  --duration 2.0 --simulator mujoco --cache /tmp/jaxcache_c --out "$OUT/mc_c_warm.md"
+# momobs tune end to end on the GPU with the kernel's forward sensitivities (delay weight 0)
+run tune_forward 240 python3 benchmarks/tune_end_to_end.py tuning/configs/arm7_contact_impact.toml \
+  --delay-weight 0 --out "$OUT/tune_forward"

@@ -32,6 +32,7 @@ import numpy as np  # noqa: E402
 from _common import emit, header  # noqa: E402
 
 import momobs_jax as mo  # noqa: E402
+from momobs_jax.sim import native  # noqa: E402
 from momobs_jax.sim import scenarios as _scenarios  # noqa: E402
 from momobs_jax.studies.runner import simulate_seed  # noqa: E402
 
@@ -55,20 +56,32 @@ def windows(t):
     return [jnp.asarray(w, jnp.float32) for w in (track, quiet, onset)]
 
 
-def pipeline(robot, scenario, B, S, fused):
-    """Build the two jitted stages; return ``run() -> (summary, timings)``."""
+def pipeline(robot, scenario, B, S, fused, simulator="mjx"):
+    """Build the two stages (the simulation on MJX, jitted, or on MuJoCo C threads); return
+    ``run() -> (summary, timings)``."""
     controller = mo.default_controller(scenario.plant)
     t = np.arange(scenario.reference.q.shape[0]) * robot.dt
     track, quiet, onset = windows(t)
     k0 = int(round(IMPACT_T0 / robot.dt))
 
     @jax.jit
-    def simulate(keys):
+    def simulate_mjx(keys):
         def one(key):
             traj, inputs = simulate_seed(scenario, robot, controller, key)
             return inputs, traj.tau_ext.astype(jnp.float32)
 
         return jax.vmap(one)(keys)
+
+    def simulate_c(keys):  # float64 in C, then float32 on the device, as studies do
+        traj, inputs = native.simulate_batch(
+            scenario.plant, scenario.reference, scenario.disturbance, keys,
+            controller=controller, noise=mo.Noise(velocity_power=scenario.noise_power),
+            wrench_body=scenario.wrench_body, observer=robot,
+        )  # fmt: skip
+        as32 = lambda x: jnp.asarray(np.asarray(x, np.float32))  # noqa: E731
+        return jax.tree.map(as32, inputs), as32(traj.tau_ext)
+
+    simulate = simulate_c if simulator == "mujoco" else simulate_mjx
 
     @jax.jit
     def observe(gains, inputs, truth):
@@ -127,6 +140,12 @@ def main():
         help="impact_contact: impact, then pressing on a sphere (MJX contacts)",
     )
     ap.add_argument("--cache", default=None, help="persistent compilation cache folder")
+    ap.add_argument(
+        "--simulator",
+        choices=["mjx", "mujoco"],
+        default="mjx",
+        help="the plant on MJX (jitted) or on MuJoCo C threads (sim/native.py)",
+    )
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     if args.duration <= CONTACT_T0 + 0.8:
@@ -141,7 +160,7 @@ def main():
     spec = {"name": args.scenario, "type": args.scenario, "peak": 30.0,
             "duration": 0.02, "t0": IMPACT_T0, "contact_t0": CONTACT_T0}  # fmt: skip
     scenario = _scenarios.build(robot, spec, args.duration, 50e-9)
-    run = pipeline(robot, scenario, args.gains, args.seeds, fused)
+    run = pipeline(robot, scenario, args.gains, args.seeds, fused, args.simulator)
     summary, cold = run()
     cold["total"] = time.perf_counter() - t_start  # model loading and compilation included
     summary, warm = run()
@@ -150,12 +169,16 @@ def main():
     lane_steps = args.gains * args.seeds * T
     sim_s = args.seeds * args.duration
     used = fused if fused is not None else jax.default_backend() == "gpu"
+    sim_name = (
+        f"MuJoCo C ({native.default_threads()} threads)" if args.simulator == "mujoco" else "MJX"
+    )
     best = int(jnp.argmin(jnp.mean(summary["rmse"], axis=1) + jnp.mean(summary["noise_std"], 1)))
     lines = [
         header(
             f"mujoco {mujoco.__version__}, float32",
             f"python benchmarks/monte_carlo.py --gains {args.gains} --seeds {args.seeds} "
-            f"--duration {args.duration} --fused {args.fused} --scenario {args.scenario}"
+            f"--duration {args.duration} --fused {args.fused} --scenario {args.scenario} "
+            f"--simulator {args.simulator}"
             + (
                 f" --cache {args.cache} ({'warm' if cached else 'empty'} cache)"
                 if args.cache
@@ -171,7 +194,8 @@ def main():
         "",
         "| stage | first call (compile incl.) s | warm s | rate (warm) |",
         "|---|---|---|---|",
-        f"| MJX simulation + noise + observer inputs ({args.seeds} worlds) | {cold['sim']:.2f} "
+        f"| {sim_name} simulation + noise + observer inputs ({args.seeds} worlds) "
+        f"| {cold['sim']:.2f} "
         f"| {warm['sim']:.2f} | {sim_s / warm['sim']:.3g} simulated s / wall s |",
         f"| observers + metrics ({args.gains} x {args.seeds} lanes) | {cold['observe']:.2f} "
         f"| {warm['observe']:.2f} | {lane_steps / warm['observe']:.3g} lane-steps/s |",
@@ -181,7 +205,7 @@ def main():
         f"| {c_world * args.seeds:.2f} | {args.duration / c_world:.3g} simulated s / wall s "
         f"(x{os.cpu_count()} cores ideal: {os.cpu_count() * args.duration / c_world:.3g}) |",
         "",
-        f"MJX simulation vs MuJoCo C (1 thread, simulation only): "
+        f"{sim_name} simulation vs MuJoCo C (1 thread, simulation only): "
         f"{c_world * args.seeds / warm['sim']:.2g}x; the C baseline steps the bare plant (no "
         f"controller, noise, observers or metrics).",
         f"Best gain set by mean RMSE + noise std: #{best}: rmse "
