@@ -61,3 +61,5 @@ run mc_c_warm 150 python3 benchmarks/monte_carlo.py --gains 10000 --seeds 1000 \
 # momobs tune end to end on the GPU with the kernel's forward sensitivities (delay weight 0)
 run tune_forward 240 python3 benchmarks/tune_end_to_end.py tuning/configs/arm7_contact_impact.toml \
   --delay-weight 0 --out "$OUT/tune_forward"
+# the kernel with and without the next sample's rows loaded ahead (the tuning step's latency)
+run prefetch 150 python3 benchmarks/kernel_prefetch.py --out "$OUT/prefetch.md"

@@ -1,0 +1,91 @@
+"""The fused kernel with and without loading the next sample's rows ahead (``prefetch``).
+
+A tuning step runs few lanes (starts x seeds) over a long sequential loop: latency, not
+throughput, bounds it. The kernel loads each sample's rows (tau, beta, p, the weights) from
+memory; with ``prefetch`` the rows of sample k + 1 are loaded before sample k is computed.
+Both variants compute the same values (checked bit for bit here). SOSML, 7 joints, float32,
+with and without the 4 forward-sensitivity directions (what ``jax.grad`` of the tuner's
+``stats_loss`` runs), at the tuning step's sizes and at a throughput size. GPU, or
+``--interpret`` on the CPU (tiny sizes: a correctness run, no timing worth reading).
+
+    python benchmarks/kernel_prefetch.py --out prefetch.md
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from _common import emit, header, timed
+
+import momobs_jax as mo
+from momobs_jax.observers.registry import SLIDING_MODE
+from momobs_jax.observers.stats import FIELDS, _fused
+
+
+def case(B, S, T, seed=0):
+    rng = np.random.default_rng(seed)
+    n = 7
+    f32 = jnp.float32
+    sig = lambda: jnp.asarray(rng.normal(size=(S, T, n)), f32)  # noqa: E731
+    inputs = mo.ObserverInput(sig(), sig(), jnp.cumsum(sig(), axis=1) * 1e-3)
+    truth = sig()
+    w = jnp.asarray(rng.uniform(size=(S, T)) > 0.5, f32)
+    S1 = jnp.asarray(rng.uniform(40, 120, (B, n)), f32)
+    gains = mo.SOSMLGains(S1, 2.0 * jnp.sqrt(S1), jnp.full((B, n), 1600.0, f32),
+                          jnp.full((B, n), 80.0, f32))  # fmt: skip
+    return gains, inputs, truth, w
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sizes", default="64x64x1600,1024x64x1600,8x64x1600,1048576x1x1000",
+                    help="BxSxT: gain sets x seeds x samples")  # fmt: skip
+    ap.add_argument("--interpret", action="store_true")
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args()
+    if jax.default_backend() != "gpu" and not args.interpret:
+        raise SystemExit("kernel_prefetch.py needs a GPU (or --interpret for a correctness run)")
+    observer = SLIDING_MODE
+    lines = [
+        header("float32", "python benchmarks/kernel_prefetch.py --sizes " + args.sizes),
+        "",
+        "| B gain sets | S seeds | T | directions | no prefetch ms | prefetch ms | speed-up | "
+        "same results |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for size in args.sizes.split(","):
+        B, S, T = (int(x) for x in size.split("x"))
+        gains, inputs, truth, w = case(B, S, T)
+        thr = jnp.full((7,), 3.0, jnp.float32)
+        for dirs in ((), (0, 1, 2, 3)):
+            keep = FIELDS if not dirs else ("sse", "quiet_s", "quiet_ss")
+            eps = 1e-3 if dirs else None
+            opts = dict(keep=keep, eps=eps, directions=dirs, interpret=args.interpret)
+
+            def make(pf, opts=opts, thr=thr):
+                def call(g, inp, tr, wt):
+                    return _fused(observer, g, inp, tr, wt, wt, wt, thr, 1e-3, prefetch=pf,
+                                  **opts)  # fmt: skip
+
+                return jax.jit(call)
+
+            run = {pf: make(pf) for pf in (False, True)}
+            times, outs = {}, {}
+            for pf, fn in run.items():
+                _, times[pf] = timed(fn, gains, inputs, truth, w)
+                outs[pf] = jax.tree.leaves(fn(gains, inputs, truth, w))
+            same = all(np.array_equal(a, b) for a, b in zip(outs[False], outs[True], strict=True))
+            lines.append(
+                f"| {B} | {S} | {T} | {len(dirs)} | {1e3 * times[False]:.3f} | "
+                f"{1e3 * times[True]:.3f} | {times[False] / times[True]:.2f}x | "
+                f"{'bit-identical' if same else 'DIFFER'} |"
+            )
+            print(lines[-1], flush=True)
+    emit("\n".join(lines) + "\n", args.out)
+
+
+if __name__ == "__main__":
+    main()
