@@ -214,7 +214,7 @@ def _as_stats(keep, values) -> Stats:
 
 def _fused(observer, gains, inputs, truth, track, quiet, onset, threshold, dt, *, keep=FIELDS,
            eps=None, directions=(), block=128, num_warps=4, interpret=False,
-           prefetch=True):  # fmt: skip
+           prefetch=False):  # fmt: skip
     from jax.experimental import pallas as pl
     from jax.experimental.pallas import triton as pltriton
 
