@@ -39,6 +39,18 @@ assert abs(float(est.tau_ext[500, 0]) - 20.0) < 0.2, float(est.tau_ext[500, 0])
 
 arm = mo.load_robot("arm7")
 assert arm.nv == 7
+
+# the MuJoCo C simulator's source ships in the wheel and builds against the installed mujoco
+import jax  # noqa: E402
+
+from momobs_jax.sim import native  # noqa: E402
+
+assert native.SOURCE.is_file(), native.SOURCE
+assert native.available(), "the MuJoCo C simulator does not build from the wheel"
+ref = mo.hold_reference(jnp.zeros(1), 200)
+traj, _ = native.simulate_batch(robot, ref, mo.no_disturbance(200, 1), jax.random.PRNGKey(0)[None])
+mjx = mo.simulate(robot, ref, mo.no_disturbance(200, 1), jax.random.PRNGKey(0))
+assert float(abs(traj.q[0] - mjx.q).max()) < 1e-6
 print(
     f"wheel OK: momobs-jax {importlib.metadata.version('momobs-jax')} from {where.parent}, "
     f"jax {importlib.metadata.version('jax')}, mujoco {importlib.metadata.version('mujoco')}, "
