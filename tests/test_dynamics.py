@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 import momobs_jax as mo
+from momobs_jax.sim import native
 
 DATA = Path(__file__).parent / "data"
 RTOL = 1e-9
@@ -110,9 +111,14 @@ def test_coriolis_transpose_against_pinocchio():
         jitted(robot, "mass_matrix"),
         jitted(robot, "gravity"),
     )
-    for q, qd in states(robot, n=6, seed=3):
+    pairs = states(robot, n=6, seed=3)
+    qs, qds = (np.stack(x) for x in zip(*pairs, strict=True))
+    # the MuJoCo C path's C^T qd (Jacobian derivatives, no autodiff): beta + g
+    native_ct = native.observer_inputs(robot, qs, qds, np.zeros_like(qs)).beta
+    for k, (q, qd) in enumerate(pairs):
         C = pin.computeCoriolisMatrix(model, data, q, qd)
         assert rel(ct(q, qd), C.T @ qd) < RTOL
+        assert rel(native_ct[k] + gravity(q), C.T @ qd) < RTOL
         M = pin.crba(model, data, q)
         M = np.triu(M) + np.triu(M, 1).T
         assert rel(mass_matrix(q), M) < RTOL
@@ -131,6 +137,9 @@ def test_observer_input_over_trajectory(robot):
     q, qd = np.stack(qs), np.stack(qds)
     tau = np.ones_like(q)
     inp = robot.observer_input(q, qd, tau)
+    c_inp = native.observer_inputs(robot, q, qd, tau)  # the MuJoCo C path, no autodiff
+    for a, b in zip(c_inp, inp, strict=True):
+        assert rel(a, np.asarray(b)) < RTOL
     coriolis_transpose = jitted(robot, "coriolis_transpose")
     for k in range(5):
         M, b, g, pas = c_reference(robot, q[k], qd[k])

@@ -32,6 +32,10 @@ def test_results_do_not_depend_on_threads_or_on_sharing_the_inputs(arm_run):
                                          threads=1)  # fmt: skip
     three, inputs3 = native.simulate_batch(robot, ref, dist, keys, noise=noise, observer=robot,
                                            threads=3)  # fmt: skip
+    # inputs for the runs afterwards, on (B, T, n) arrays: those computed in the loop
+    after = native.observer_inputs(robot, one.q_mes, one.qd_mes, one.tau_mes, threads=2)
+    for a, b in zip(after, inputs1, strict=True):
+        np.testing.assert_array_equal(a, b)
     pairs = zip(jax.tree.leaves((one, inputs1)), jax.tree.leaves((three, inputs3)), strict=True)
     for a, b in pairs:
         np.testing.assert_array_equal(a, b)
@@ -68,6 +72,11 @@ def test_bad_input_is_refused_before_compute(arm_run):
         with pytest.raises(err, match=match):
             native.simulate_batch(robot, kw.pop("reference"), kw.pop("disturbance"),
                                   kw.pop("keys"), **kw)  # fmt: skip
+    q = np.zeros((10, 7))
+    with pytest.raises(ValueError, match=r"qd must be \(T, 7\) or \(B, T, 7\)"):
+        native.observer_inputs(robot, q, q[:, :6], q)
+    with pytest.raises(ValueError, match="tau holds NaN"):
+        native.observer_inputs(robot, q, q, q + np.nan)
     with pytest.raises(ValueError, match="MOMOBS_SIM_THREADS must be"):
         with pytest.MonkeyPatch.context() as mp:
             mp.setenv("MOMOBS_SIM_THREADS", "many")

@@ -142,8 +142,8 @@ def test_the_two_simulators_agree_and_their_chunks_never_mix(tmp_path):
     the simulator to set."""
     runs = {}
     for sim in ("mujoco", "mjx"):
-        runs[sim] = run_study(point_mass_config(seeds=4, simulator=sim), tmp_path / sim,
-                              progress=False)  # fmt: skip
+        cfg = point_mass_config(seeds=4, simulator=sim, perturbations=[0.0, 0.3])
+        runs[sim] = run_study(cfg, tmp_path / sim, progress=False)
         assert json.loads((tmp_path / sim / "manifest.json").read_text())["simulator"] == sim
     metric = runs["mjx"].coords["metric"]
     for name in ("rmse", "noise_std", "peak_error"):
@@ -151,9 +151,12 @@ def test_the_two_simulators_agree_and_their_chunks_never_mix(tmp_path):
         c, x = runs["mujoco"].values[..., i], runs["mjx"].values[..., i]
         np.testing.assert_allclose(c[0], x[0], rtol=2e-3, err_msg=name)  # FO25
         np.testing.assert_allclose(c[1].mean(), x[1].mean(), rtol=0.1, err_msg=name)  # set1
+    # the inertia error is seen by the observer (the second perturbation's own inputs)
+    rmse = runs["mujoco"].values[0, :, 1, :, 0, metric.index("rmse")]  # FO25, bump
+    assert np.all(rmse[:, 1] > 1.5 * rmse[:, 0]), rmse
     with pytest.raises(StudyConfigError, match='simulated with mujoco.*simulator = "mujoco"'):
-        run_study(point_mass_config(seeds=4, simulator="mjx"), tmp_path / "mujoco",
-                  progress=False)  # fmt: skip
+        run_study(point_mass_config(seeds=4, simulator="mjx", perturbations=[0.0, 0.3]),
+                  tmp_path / "mujoco", progress=False)  # fmt: skip
 
 
 def test_output_folder_of_another_study_is_refused_and_kept(tmp_path):

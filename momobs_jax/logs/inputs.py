@@ -1,6 +1,7 @@
-"""A log's observer inputs: ``robot.observer_input`` on the log's signals, compiled once per
-robot (``jax.jit``: a 7-joint arm's 3,000 samples take milliseconds instead of the seconds an
-eager ``vmap`` of MJX calls spends dispatching)."""
+"""A log's observer inputs: ``robot.observer_input`` on the log's signals. Without an
+accelerator on MuJoCo's C library (``sim.native.observer_inputs``: the same terms to
+round-off, no XLA compilation: a minute-long log at 1 kHz takes a fraction of a second instead
+of the ~25 s of compiling MJX's autodiff terms); else compiled once per robot (``jax.jit``)."""
 
 from __future__ import annotations
 
@@ -29,6 +30,11 @@ def observer_inputs(log: JointLog, robot, tau=None) -> ObserverInput:
         )
     dtype = robot.model.body_mass.dtype
     tau = log.tau if tau is None else tau
+    from momobs_jax.sim import native
+
+    if native.resolve_backend("auto", [robot]) == "mujoco":
+        c = native.observer_inputs(robot, log.q, log.qd, tau)
+        return ObserverInput(*(jnp.asarray(x, dtype) for x in c))
     return _inputs(
         robot, jnp.asarray(log.q, dtype), jnp.asarray(log.qd, dtype), jnp.asarray(tau, dtype)
     )

@@ -5,6 +5,7 @@ from __future__ import annotations
 import copy
 
 import jax
+import mujoco
 import numpy as np
 
 from momobs_jax.robots.robot import Robot
@@ -30,4 +31,8 @@ def perturb_inertia(robot: Robot, key: jax.Array, relative: float = 0.05) -> Rob
     factors[0] = 1.0  # the world
     m.body_mass[:] = m.body_mass * factors
     m.body_inertia[:] = m.body_inertia * factors[:, None]
+    # the quantities MuJoCo derives from the inertias at compile time (the constant inertia
+    # of "simple" dofs, dof_M0, which MuJoCo C's mass matrix reads for them; subtree masses,
+    # inverse weights): recomputed, or the C library would keep the nominal inertia
+    mujoco.mj_setConst(m, mujoco.MjData(m))
     return robot.with_model(m, name=f"{robot.name} (inertia +-{100 * relative:g} %)")

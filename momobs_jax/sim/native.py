@@ -128,6 +128,9 @@ def _library(cc: str | None = None) -> ctypes.CDLL:
         raise NativeUnavailable(f"{path}: momobs_sim_args layout differs from Python's mirror")
     so.momobs_sim_run.argtypes = [ctypes.c_void_p] * 3 + [ctypes.POINTER(_Args)]
     so.momobs_sim_run.restype = ctypes.c_int
+    args: list[Any] = [ctypes.c_void_p, ctypes.c_int, ctypes.c_int, *[_P] * 6, ctypes.c_int]
+    so.momobs_inputs_run.argtypes = args
+    so.momobs_inputs_run.restype = ctypes.c_int
     return so
 
 
@@ -213,6 +216,52 @@ def _draws(keys, velocity_power, torque_std, *, n_samples: int, nv: int, dtype):
         return jax.lax.scan(step, key, None, length=n_samples)[1]
 
     return jax.vmap(one)(keys)
+
+
+def _unconstrained(m: mujoco.MjModel) -> mujoco.MjModel:
+    """A copy of ``m`` whose forward position/velocity stages skip collisions and
+    constraints (the observer's terms need neither)."""
+    out = copy.copy(m)
+    off = mujoco.mjtDisableBit.mjDSBL_CONSTRAINT | mujoco.mjtDisableBit.mjDSBL_CONTACT
+    out.opt.disableflags |= int(off)
+    return out
+
+
+def observer_inputs(robot: Robot, q, qd, tau, *, threads: int | None = None) -> ObserverInput:
+    """``robot.observer_input(q, qd, tau)`` on MuJoCo's C library (float64 numpy; the same
+    terms to round-off, ``C^T qd`` from the com Jacobians' derivatives): ``(T, n)`` arrays,
+    or ``(B, T, n)`` (the runs spread over threads). No XLA compilation: what a log or a
+    run simulated for another model needs on a CPU.
+
+    Raises:
+      ValueError: shapes that are not the robot's, or NaN/inf; NativeUnavailable: see
+        :func:`check_native`.
+    """
+    arrays = [np.asarray(x, dtype=np.float64) for x in (q, qd, tau)]
+    lead = arrays[0].shape[:-2] if arrays[0].ndim == 3 else ()
+    for name, a in zip(("q", "qd", "tau"), arrays, strict=True):
+        if a.ndim not in (2, 3) or a.shape[-1] != robot.nv or a.shape != arrays[0].shape:
+            raise ValueError(
+                f"{name} must be (T, {robot.nv}) or (B, T, {robot.nv}) for {robot.name}, like q; "
+                f"got {a.shape}"
+            )
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"{name} holds NaN or inf; clean the signal first")
+    check_native(robot, "observer")
+    so = _library()
+    threads = default_threads() if threads is None else threads
+    q3, qd3, tau3 = (np.ascontiguousarray(a.reshape(-1, *a.shape[-2:])) for a in arrays)
+    n_world, n_samples = q3.shape[0], q3.shape[1]
+    outs = [np.empty_like(q3) for _ in range(3)]
+    model = _unconstrained(robot.mj_model)
+    ptr = lambda a: a.ctypes.data_as(_P)  # noqa: E731
+    status = so.momobs_inputs_run(model._address, n_world, n_samples, ptr(q3), ptr(qd3),
+                                  ptr(tau3), *map(ptr, outs), threads)  # fmt: skip
+    if status != 0:
+        raise MemoryError("the MuJoCo C observer inputs ran out of memory")
+    shape = (*lead, n_samples, robot.nv)
+    tau_in, beta, p = (o.reshape(shape) for o in outs)
+    return ObserverInput(tau_in, beta, p)  # type: ignore[arg-type]  # numpy fields
 
 
 def _f64(x, shape=None) -> np.ndarray:
@@ -349,11 +398,7 @@ def simulate_batch(
             assert hasattr(_Args, name), name
             setattr(args, name, a.ctypes.data_as(_I if a.dtype == np.int32 else _P))
     ctl = m  # the controller's g(q_mes): kinematics and RNE only, on its own data
-    obs_model = None
-    if observer is not None:  # fwdPosition/fwdVelocity without collisions or constraints
-        obs_model = copy.copy(observer.mj_model)
-        off = mujoco.mjtDisableBit.mjDSBL_CONSTRAINT | mujoco.mjtDisableBit.mjDSBL_CONTACT
-        obs_model.opt.disableflags |= int(off)
+    obs_model = _unconstrained(observer.mj_model) if observer is not None else None
     status = so.momobs_sim_run(
         m._address, ctl._address, obs_model._address if obs_model is not None else None,
         ctypes.byref(args),

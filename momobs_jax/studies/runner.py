@@ -416,10 +416,15 @@ def _compute_chunk(made: Plan, study, study_hash, devices, simulator, lo, hi, se
     for s, scenario in enumerate(made.scenarios):
         per_pert = []
         event_t0 = float(scenario.event_t0)  # an argument (weakly typed): one compile
+        if simulator == "mujoco":  # C threads for the plant (once), one XLA program for the rest
+            controller = default_controller(scenario.plant)
+            traj, inputs0 = simulate_seeds(scenario, made.observers[0], controller, keys, simulator)
         for p, observer in enumerate(made.observers):
-            if simulator == "mujoco":  # C threads for the plant, one XLA program for the rest
-                controller = default_controller(scenario.plant)
-                traj, inputs = simulate_seeds(scenario, observer, controller, keys, simulator)
+            if simulator == "mujoco":
+                inputs = inputs0
+                if p:  # another observer model on the same runs
+                    inputs = native.observer_inputs(observer, traj.q_mes, traj.qd_mes, traj.tau_mes)
+                    inputs = jax.tree.map(lambda x: np.asarray(x, np.float32), inputs)
                 measure = _compiled(
                     (study_hash, simulator, tuple(devices)),
                     lambda: jax.jit(jax.vmap(_measure(made, settings), (0, 0, None), 1)),

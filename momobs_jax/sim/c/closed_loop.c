@@ -344,3 +344,68 @@ int momobs_sim_run(const mjModel *plant, const mjModel *ctl, const mjModel *obs,
   free(th);
   return status;
 }
+
+/* --- the observer's inputs along given trajectories (a log, or a run for another model) --- */
+typedef struct {
+  const mjModel *m;
+  int nworld, T, first, stride, failed;
+  const double *q, *qd, *tau;
+  double *o_tau, *o_beta, *o_p;
+} inputs_job;
+
+static void *inputs_worker(void *arg) {
+  inputs_job *jb = (inputs_job *)arg;
+  const mjModel *m = jb->m;
+  int nv = m->nv;
+  mjData *d = mj_makeData(m);
+  double *work = (double *)malloc(sizeof(double) * (size_t)(16 * nv + 16));
+  if (!d || !work) {
+    jb->failed = 1;
+  } else {
+    for (int w = jb->first; w < jb->nworld; w += jb->stride)
+      for (int k = 0; k < jb->T; k++) {
+        size_t at = ((size_t)w * jb->T + k) * nv;
+        observer_input(m, d, jb->q + at, jb->qd + at, jb->tau + at, jb->o_tau + at,
+                       jb->o_beta + at, jb->o_p + at, work);
+      }
+  }
+  free(work);
+  if (d) mj_deleteData(d);
+  return NULL;
+}
+
+/* inputs (tau + qfrc_passive, C^T qd - g, M qd) of (nworld, T, nv) arrays on model m (whose
+ * constraints and contacts the caller disabled). Returns 0, or 1 if memory ran out. */
+int momobs_inputs_run(const mjModel *m, int nworld, int T, const double *q, const double *qd,
+                      const double *tau, double *o_tau, double *o_beta, double *o_p,
+                      int nthread) {
+  if (nthread < 1) nthread = 1;
+  if (nthread > nworld) nthread = nworld;
+  inputs_job *jobs = (inputs_job *)calloc((size_t)nthread, sizeof(inputs_job));
+  pthread_t *th = (pthread_t *)calloc((size_t)nthread, sizeof(pthread_t));
+  char *started = (char *)calloc((size_t)nthread, 1);
+  int status = 0;
+  if (!jobs || !th || !started) {
+    free(jobs);
+    free(th);
+    free(started);
+    return 1;
+  }
+  for (int i = 0; i < nthread; i++)
+    jobs[i] = (inputs_job){m, nworld, T, i, nthread, 0, q, qd, tau, o_tau, o_beta, o_p};
+  for (int i = 1; i < nthread; i++)
+    started[i] = pthread_create(&th[i], NULL, inputs_worker, &jobs[i]) == 0;
+  inputs_worker(&jobs[0]);
+  for (int i = 1; i < nthread; i++) {
+    if (started[i])
+      pthread_join(th[i], NULL);
+    else
+      inputs_worker(&jobs[i]);
+  }
+  for (int i = 0; i < nthread; i++)
+    if (jobs[i].failed) status = 1;
+  free(jobs);
+  free(th);
+  free(started);
+  return status;
+}
