@@ -2,6 +2,8 @@
 tests/test_own_robot.py): thread counts, shared and per-seed inputs, bad input, a machine
 without a compiler, and its cached build."""
 
+import json
+
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -136,3 +138,31 @@ def test_a_cached_library_is_checked_before_use(tmp_path):
     src.write_text("int forty_two(void) { return }\n")
     with pytest.raises(_cbuild.CompilerError, match="compiling f.c failed"):
         _cbuild.build_cached("f", [src], flags, directory=tmp_path)
+
+
+def test_the_cli_chooses_the_simulator_and_says_why_it_cannot(tmp_path, monkeypatch, capsys):
+    from momobs_jax.apps import cli
+
+    config = tmp_path / "tiny.toml"
+    config.write_text(
+        '[study]\nrobot = "point_mass"\nduration = 0.3\nseeds = 2\nchunk = 2\nsettle = 0.1\n'
+        'track_after = 0.05\n[[scenarios]]\nname = "bump"\ntype = "joint_bump"\n'
+        "amplitude = 2.0\nwidth = 0.05\nt0 = 0.15\n[gains.FO]\nK = 25.0\n"
+    )
+    for sim in ("mujoco", "mjx"):
+        out = tmp_path / sim
+        assert cli.main(["study", str(config), "--out", str(out), "--simulator", sim,
+                         "--quiet"]) == 0  # fmt: skip
+        assert json.loads((out / "manifest.json").read_text())["simulator"] == sim
+    monkeypatch.setenv("MOMOBS_CACHE_DIR", str(tmp_path / "cache"))
+    monkeypatch.setenv("CC", str(tmp_path / "no-such-cc"))
+    native._library.cache_clear()
+    try:
+        rc = cli.main(["study", str(config), "--out", str(tmp_path / "c"), "--simulator",
+                       "mujoco", "--quiet"])  # fmt: skip
+        err = capsys.readouterr().err.strip().splitlines()
+        assert rc == 2 and len(err) == 1, err
+        assert "no C compiler" in err[0] and "simulator = 'mjx'" in err[0]
+        assert not (tmp_path / "c").exists()  # refused before any compute or output
+    finally:
+        native._library.cache_clear()

@@ -28,6 +28,13 @@ def _jaxlib_older_than(major: int, minor: int) -> bool:
     return (int(version[0]), int(version[1])) < (major, minor)
 
 
+SIMULATORS = ("auto", "mujoco", "mjx")
+SIMULATOR_HELP = (
+    "the plant's simulator, overriding [study] simulator: MuJoCo's C library on CPU threads, "
+    "MJX, or auto (C without an accelerator)"
+)
+
+
 def _set_xla_flags() -> None:
     flags = os.environ.get("XLA_FLAGS", "")
     if _jaxlib_older_than(0, 11) and "xla_cpu_use_fusion_emitters" not in flags:
@@ -90,13 +97,18 @@ def step_response_figure(out: Path) -> None:
     print(f"wrote {png} and {js}")
 
 
-def study(config, out: Path, seeds: int | None = None, progress: bool = True):
+def study(config, out: Path, seeds: int | None = None, progress: bool = True,
+          simulator: str | None = None):  # fmt: skip
     """Run (or resume) a study (a config file, or a checked config); returns its checked
-    config and result."""
+    config and result. ``simulator`` overrides ``[study] simulator``."""
+    import dataclasses
+
     from momobs_jax.studies.config import StudyConfig
     from momobs_jax.studies.runner import load_study_config, run_study
 
     cfg = config if isinstance(config, StudyConfig) else load_study_config(config)
+    if simulator is not None:
+        cfg = dataclasses.replace(cfg, study=dataclasses.replace(cfg.study, simulator=simulator))
     if seeds is not None:
         if seeds < 1:
             raise ValueError(f"--seeds must be >= 1, got {seeds}")
@@ -142,7 +154,11 @@ def demo_config(robot: str | None = None):
 
 
 def demo(
-    out: Path, seeds: int | None = None, progress: bool = True, robot: str | None = None
+    out: Path,
+    seeds: int | None = None,
+    progress: bool = True,
+    robot: str | None = None,
+    simulator: str | None = None,
 ) -> int:
     """The main job: Fig. 5, then the demo study (arm7, or ``robot``: FO vs SOSML vs tuned
     SOSML over noise seeds, impact and sustained contact) and its report, all in ``out``."""
@@ -153,7 +169,8 @@ def demo(
     out.mkdir(parents=True, exist_ok=True)
     step_response_figure(out)
     suffix = "" if seeds is None else f"_{seeds}seeds"
-    cfg, result = study(cfg, out / f"study{suffix}", seeds=seeds, progress=progress)
+    cfg, result = study(cfg, out / f"study{suffix}", seeds=seeds, progress=progress,
+                        simulator=simulator)  # fmt: skip
     report = build_report(cfg, result, out)
     for name, o in report["observers"].items():
         delay = o["impact_detection_delay_ms_median"]
@@ -182,7 +199,7 @@ def _study_command(args) -> int:
     cluster = distributed.cluster_from(args.coordinator, args.processes, args.process_id)
     if cluster is not None:  # before anything runs on a JAX device
         distributed.initialize(cluster, timeout=args.timeout)
-    _, result = study(args.config, args.out, args.seeds, not args.quiet)
+    _, result = study(args.config, args.out, args.seeds, not args.quiet, args.simulator)
     if args.netcdf and jax_process_index() == 0:  # process 0 writes, as results.npz
         path = args.out / "results.nc"
         tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
@@ -214,12 +231,14 @@ def main(argv: list[str] | None = None) -> int:
     p_demo.add_argument(
         "--robot", default=None, help="the study on another robot: an MJCF or URDF file"
     )
-    p_demo.set_defaults(handler=lambda a: demo(a.out, a.seeds, not a.quiet, a.robot))
+    p_demo.add_argument("--simulator", choices=SIMULATORS, default=None, help=SIMULATOR_HELP)
+    p_demo.set_defaults(handler=lambda a: demo(a.out, a.seeds, not a.quiet, a.robot, a.simulator))
     p_study = sub.add_parser("study", help="run or resume a Monte Carlo study (TOML config)")
     p_study.add_argument("config", type=Path, help="a study config (see momobs_jax/studies/)")
     p_study.add_argument("--out", type=Path, required=True, help="output folder")
     p_study.add_argument("--seeds", type=int, default=None, help="override the number of seeds")
     p_study.add_argument("--quiet", action="store_true", help="no progress bar")
+    p_study.add_argument("--simulator", choices=SIMULATORS, default=None, help=SIMULATOR_HELP)
     p_study.add_argument(
         "--coordinator",
         default=None,

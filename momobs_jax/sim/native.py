@@ -88,8 +88,10 @@ def _make_args(**values) -> _Args:
     return _Args(**values)
 
 
-class NativeUnavailable(RuntimeError):
-    """The MuJoCo C path cannot run here (no compiler, a build failure) or on this model."""
+class NativeUnavailable(RuntimeError, ValueError):
+    """The MuJoCo C path cannot run here (no compiler, a build failure) or on this model: a
+    ``ValueError`` too (the choice ``"mujoco"`` is a bad value here; CLIs print it as one
+    line)."""
 
 
 def _mujoco_paths() -> tuple[Path, Path]:
@@ -97,7 +99,8 @@ def _mujoco_paths() -> tuple[Path, Path]:
     libs = sorted(root.glob("libmujoco.so*")) + sorted(root.glob("libmujoco*.dylib"))
     if not libs or not (root / "include" / "mujoco" / "mujoco.h").is_file():
         raise NativeUnavailable(
-            f"the mujoco package at {root} ships no libmujoco or headers; use backend='mjx'"
+            f"the mujoco package at {root} ships no libmujoco or headers; use simulator = "
+            "'mjx' (backend='mjx')"
         )
     return root, libs[0]
 
@@ -112,7 +115,7 @@ def _library(cc: str | None = None) -> ctypes.CDLL:
     try:
         path = _cbuild.build_cached(
             "momobs_closed_loop", [SOURCE], flags, depends=[root / "include/mujoco/mujoco.h"],
-            libs=libs, cc=cc, missing="use backend='mjx'",
+            libs=libs, cc=cc, missing="use simulator = 'mjx' (backend='mjx')",
         )  # fmt: skip
     except _cbuild.CompilerError as err:
         raise NativeUnavailable(str(err)) from None
@@ -156,7 +159,7 @@ def check_native(robot: Robot, what: str = "plant") -> None:
     if why is not None:
         raise NativeUnavailable(
             f"{robot.name} ({what}): the MuJoCo C simulator does not support {why}; use "
-            "backend='mjx'"
+            "simulator = 'mjx' (backend='mjx')"
         )
 
 
