@@ -44,6 +44,9 @@ def main():
     ap.add_argument("--sizes", default="64x64x1600,1024x64x1600,8x64x1600,1048576x1x1000",
                     help="BxSxT: gain sets x seeds x samples")  # fmt: skip
     ap.add_argument("--interpret", action="store_true")
+    ap.add_argument(
+        "--blocks", default="", help="also time these gain sets per program x warps, e.g. 64x4,16x1"
+    )
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     if jax.default_backend() != "gpu" and not args.interpret:
@@ -84,6 +87,29 @@ def main():
                 f"{'bit-identical' if same else 'DIFFER'} |"
             )
             print(lines[-1], flush=True)
+    if args.blocks:
+        lines += ["", "| B | S | T | directions | block x warps | ms | vs 128x4 |",
+                  "|---|---|---|---|---|---|---|"]  # fmt: skip
+        for size in args.sizes.split(","):
+            B, S, T = (int(x) for x in size.split("x"))
+            gains, inputs, truth, w = case(B, S, T)
+            thr = jnp.full((7,), 3.0, jnp.float32)
+            for dirs in ((), (0, 1, 2, 3)):
+                keep = FIELDS if not dirs else ("sse", "quiet_s", "quiet_ss")
+                base = None
+                for bw in ["128x4", *args.blocks.split(",")]:
+                    blk, nw = (int(x) for x in bw.split("x"))
+
+                    def call(g, inp, tr, wt, blk=blk, nw=nw, keep=keep, dirs=dirs, thr=thr):
+                        return _fused(observer, g, inp, tr, wt, wt, wt, thr, 1e-3, keep=keep,
+                                      eps=1e-3 if dirs else None, directions=dirs, block=blk,
+                                      num_warps=nw, interpret=args.interpret)  # fmt: skip
+
+                    _, t = timed(jax.jit(call), gains, inputs, truth, w)
+                    base = t if base is None else base
+                    lines.append(f"| {B} | {S} | {T} | {len(dirs)} | {bw} | {1e3 * t:.3f} | "
+                                 f"{base / t:.2f}x |")  # fmt: skip
+                    print(lines[-1], flush=True)
     emit("\n".join(lines) + "\n", args.out)
 
 

@@ -102,6 +102,13 @@ def test_unsupported_models_are_named_and_auto_falls_back_to_mjx():
         native.resolve_backend("mujoco", [geared])
     assert native.resolve_backend("auto", [mo.point_mass(1.0)]) == "mujoco"  # CPU-only JAX
     assert native.resolve_backend("mjx") == "mjx"
+    # beside an accelerator: C threads from AUTO_THREADS_WITH_ACCELERATOR cores on
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(native.jax, "default_backend", lambda: "gpu")
+        mp.setenv("MOMOBS_SIM_THREADS", "4")
+        assert native.resolve_backend("auto", [mo.point_mass(1.0)]) == "mjx"
+        mp.setenv("MOMOBS_SIM_THREADS", str(native.AUTO_THREADS_WITH_ACCELERATOR))
+        assert native.resolve_backend("auto", [mo.point_mass(1.0)]) == "mujoco"
     with pytest.raises(ValueError, match="backend must be one of"):
         native.resolve_backend("c")
 

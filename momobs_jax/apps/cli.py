@@ -31,7 +31,7 @@ def _jaxlib_older_than(major: int, minor: int) -> bool:
 SIMULATORS = ("auto", "mujoco", "mjx")
 SIMULATOR_HELP = (
     "the plant's simulator, overriding [study] simulator: MuJoCo's C library on CPU threads, "
-    "MJX, or auto (C without an accelerator)"
+    "MJX, or auto (C without an accelerator or with >= 8 CPU threads, else MJX)"
 )
 
 

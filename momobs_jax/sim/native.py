@@ -8,8 +8,9 @@ runtime, :mod:`momobs_jax._cbuild`), one world per seed spread over threads, and
 optionally the observer's inputs at every sample. The noise is drawn by JAX with the very
 keys and splits of the MJX path, so both paths simulate the same run: equal to round-off
 in float64 (``tests/test_native_sim.py``). It needs no compilation by XLA, which is what
-makes it the faster path where there is no accelerator (``backend="auto"`` in studies and
-the tuner); MJX stays the path for accelerators and for gradients through the dynamics.
+makes it the faster path without an accelerator, and with one on a host of many cores
+(``backend="auto"`` in studies and the tuner, :func:`resolve_backend`); MJX stays the path for
+gradients through the dynamics and for hosts of few cores beside a GPU.
 
 Always float64 (MuJoCo's ``mjtNum``); results are the same whatever the thread count.
 Models it cannot run (ball or free joints, tendon armature, flexes) are refused by
@@ -163,16 +164,23 @@ def check_native(robot: Robot, what: str = "plant") -> None:
         )
 
 
+#: with an accelerator, ``"auto"`` simulates on MuJoCo C from this many CPU threads on: on an
+#: H100 host's 16 cores the Monte Carlo of benchmarks/RESULTS.md simulated faster on C threads
+#: than on the GPU warm (3.2 s against 4.4 s) and without MJX's 40 s of compiling
+AUTO_THREADS_WITH_ACCELERATOR = 8
+
+
 def resolve_backend(backend: str, robots=()) -> str:
-    """``"mujoco"`` or ``"mjx"``: ``"auto"`` takes MuJoCo C when JAX has no accelerator, the
-    C path is available and supports every robot of ``robots``; an explicit choice is
+    """``"mujoco"`` or ``"mjx"``: ``"auto"`` takes MuJoCo C when the C path is available,
+    supports every robot of ``robots``, and either JAX has no accelerator or this process
+    has at least :data:`AUTO_THREADS_WITH_ACCELERATOR` CPU threads; an explicit choice is
     checked (``NativeUnavailable`` with the reason)."""
     if backend not in BACKENDS:
         raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
     if backend == "mjx":
         return "mjx"
     if backend == "auto":
-        if jax.default_backend() != "cpu":
+        if jax.default_backend() != "cpu" and default_threads() < AUTO_THREADS_WITH_ACCELERATOR:
             return "mjx"
         try:
             _library()

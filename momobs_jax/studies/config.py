@@ -58,7 +58,7 @@ STUDY_KEYS = {
     "onset_level": Key("number", 0.1, **_POSITIVE),
     "perturbations": Key("axis", [0.0], low=0, high=0.5, high_open=True),
     # the plant's simulator: MuJoCo's C library on CPU threads, MJX, or "auto" (C without an
-    # accelerator, MJX with one; sim/native.py)
+    # accelerator or with >= 8 CPU threads, else MJX; sim/native.py resolve_backend)
     "simulator": Key("choice", "auto", choices=("auto", "mujoco", "mjx")),
 }
 

@@ -49,7 +49,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "inertia_error": Key("number", 0.0, low=0, high=0.5, high_open=True),
         "seed": Key("integer", 0, low=0),
         # the batch's simulator, as in studies: MuJoCo C, MJX, or "auto" (C without an
-        # accelerator)
+        # accelerator or with >= 8 CPU threads)
         "simulator": Key("choice", "auto", choices=("auto", "mujoco", "mjx")),
     },
     "observer": {
