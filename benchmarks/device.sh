@@ -63,3 +63,12 @@ run tune_forward 240 python3 benchmarks/tune_end_to_end.py tuning/configs/arm7_c
   --delay-weight 0 --out "$OUT/tune_forward"
 # the kernel with and without the next sample's rows loaded ahead (the tuning step's latency)
 run prefetch 150 python3 benchmarks/kernel_prefetch.py --out "$OUT/prefetch.md"
+# block shapes of the kernel at the tuning step's sizes (kernel_shape's choice against others)
+run blocks 120 python3 benchmarks/kernel_prefetch.py --sizes 64x64x1600,8x64x1600,1024x64x1600 \
+  --blocks 64x4,32x4,16x2,8x1 --out "$OUT/blocks.md"
+run tuning_small 200 python3 benchmarks/tuning_step.py --seeds 64 --starts 8,64 \
+  --reverse-max-starts 64 --out "$OUT/tuning_small.md"
+run tune_short 150 python3 benchmarks/tune_end_to_end.py tuning/configs/arm7_contact_impact.toml \
+  --delay-weight 0 --steps 40 --out "$OUT/tune_short"
+run memory_small 120 python3 benchmarks/memory.py --kinds FO,SOSML --T 1000 --over 1.5 \
+  --out "$OUT/memory_small.md"

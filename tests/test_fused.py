@@ -114,13 +114,25 @@ def test_fused_kernel_lowers_to_triton_for_cuda(which, f32):
     assert "__gpu$xla.gpu.triton" in text
 
     # the forward sensitivities (tangent states in the kernel) and a statistics subset lower too
-    def total(g):
+    def total(g):  # and the small latency-bound program shape (8 gain sets, 1 warp)
         st = observe_stats(g, inputs, truth, f32["track"], f32["quiet"], DT, fused=True,
-                           smoothing=1e-3, statistics=("rmse",), discretization=disc)  # fmt: skip
+                           smoothing=1e-3, statistics=("rmse",), discretization=disc,
+                           block=8, num_warps=1)  # fmt: skip
         return jnp.sum(st.sse)
 
     grad = jax.export.export(jax.jit(jax.grad(total)), platforms=["cuda"], disabled_checks=check)
     assert "__gpu$xla.gpu.triton" in grad(gains).mlir_module()
+
+
+def test_kernel_shape_fills_the_gpu_with_few_lanes():
+    from momobs_jax.observers.stats import kernel_shape
+
+    assert kernel_shape(1 << 20, 1, 7, cores=132) == (128, 4)  # throughput: the measured best
+    assert kernel_shape(1024, 64, 7, cores=132) == (128, 4)  # 512 programs already
+    # a tuning step's 64 starts x 64 seeds: 64 programs of 128 would leave most SMs idle
+    assert kernel_shape(64, 64, 7, cores=132) == (8, 1)
+    assert kernel_shape(64, 64, 7, cores=64) == (32, 4)
+    assert kernel_shape(3, 1, 2, cores=132) == (8, 1)  # never below 8 gain sets
 
 
 def test_one_trajectory_sosm_and_bad_inputs(f32):

@@ -320,9 +320,24 @@ def stats_fused(observer: Observer, gains, inputs: ObserverInput, truth, track, 
     return _as_stats(keep, acc)
 
 
+def kernel_shape(lanes: int, seeds: int, joints: int, cores: int | None = None) -> tuple[int, int]:
+    """The kernel's ``(block, num_warps)``: 128 gain sets x 4 warps per program (throughput
+    does not depend on it at 10^6 lanes: benchmarks/RESULTS.md), unless that gives fewer
+    than two programs per GPU core (``cores``: the device's ``core_count``, e.g. 132 SMs):
+    a sequential loop over few lanes is latency bound, so the block halves (down to 8 gain
+    sets) until there are, with the warps cut so that each thread keeps >= 2 elements."""
+    if cores is None:
+        cores = int(getattr(jax.devices()[0], "core_count", 0) or 132)
+    npad = max(8, 1 << (joints - 1).bit_length())
+    block = 128
+    while block > 8 and seeds * -(-lanes // block) < 2 * cores:
+        block //= 2
+    return block, max(1, min(4, block * npad // 64))
+
+
 def observe_stats(gains, inputs: Validated[ObserverInput], truth, track, quiet, dt, *, onset=None,
                   threshold=3.0, statistics=None, smoothing=None, derivative="forward",
-                  fused=None, block=128, num_warps=4, interpret=False,
+                  fused=None, block=None, num_warps=None, interpret=False,
                   discretization="explicit", chunk_lanes=None) -> Stats:  # fmt: skip
     """Tracking, noise and detection statistics of ``B`` gain sets on one trajectory, or on
     each of ``S`` trajectories (noise seeds), without storing any estimate.
@@ -359,7 +374,9 @@ def observe_stats(gains, inputs: Validated[ObserverInput], truth, track, quiet, 
         the scan.
       fused: ``True`` for the Pallas kernel, ``False`` for ``vmap(lax.scan)``; ``None``
         (default) picks the kernel on a GPU in float32 and the scan elsewhere.
-      block, num_warps: the kernel's gain sets per program and warps per program.
+      block, num_warps: the kernel's gain sets per program and warps per program; ``None``
+        (default): :func:`kernel_shape` (128 x 4, smaller blocks when few lanes would
+        leave the GPU's cores idle). The results do not depend on them.
       interpret: run the kernel in Pallas interpret mode (any backend, slow; for tests).
       discretization: ``"explicit"`` or ``"implicit"`` for the SOSM/SOSML, as in
         :func:`momobs_jax.observe` (both paths run the same step functions).
@@ -466,6 +483,11 @@ def observe_stats(gains, inputs: Validated[ObserverInput], truth, track, quiet, 
         per_gain = jax.vmap(one, in_axes=(0,) + (None,) * 6)
         per_seed = jax.vmap(per_gain, in_axes=(None, 0, 0, 0, 0, 0, None))
         return per_seed(*a)
+
+    seeds = inputs.p.shape[0] if inputs.p.ndim == 3 else 1
+    auto_block, auto_warps = kernel_shape(B, seeds, n)
+    block = auto_block if block is None else int(block)
+    num_warps = auto_warps if num_warps is None else int(num_warps)
 
     def kernel(*a, directions=()):
         return _fused(observer, *a, dt, directions=directions, block=block,
