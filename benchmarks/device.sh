@@ -61,10 +61,10 @@ run mc_c_warm 150 python3 benchmarks/monte_carlo.py --gains 10000 --seeds 1000 \
 # momobs tune end to end on the GPU with the kernel's forward sensitivities (delay weight 0)
 run tune_forward 240 python3 benchmarks/tune_end_to_end.py tuning/configs/arm7_contact_impact.toml \
   --delay-weight 0 --out "$OUT/tune_forward"
-# the kernel with and without the next sample's rows loaded ahead (the tuning step's latency)
-run prefetch 150 python3 benchmarks/kernel_prefetch.py --out "$OUT/prefetch.md"
+
+# (kernel_prefetch.py, the next rows loaded ahead: tried 2026-12-14, 0.86-1.46x, dropped)
 # block shapes of the kernel at the tuning step's sizes (kernel_shape's choice against others)
-run blocks 120 python3 benchmarks/kernel_prefetch.py --sizes 64x64x1600,8x64x1600,1024x64x1600 \
+run blocks 120 python3 benchmarks/kernel_shape.py --sizes 64x64x1600,8x64x1600,1024x64x1600 \
   --blocks 64x4,32x4,16x2,8x1 --out "$OUT/blocks.md"
 run tuning_small 200 python3 benchmarks/tuning_step.py --seeds 64 --starts 8,64 \
   --reverse-max-starts 64 --out "$OUT/tuning_small.md"

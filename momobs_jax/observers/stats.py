@@ -213,8 +213,7 @@ def _as_stats(keep, values) -> Stats:
 
 
 def _fused(observer, gains, inputs, truth, track, quiet, onset, threshold, dt, *, keep=FIELDS,
-           eps=None, directions=(), block=128, num_warps=4, interpret=False,
-           prefetch=False):  # fmt: skip
+           eps=None, directions=(), block=128, num_warps=4, interpret=False):  # fmt: skip
     from jax.experimental import pallas as pl
     from jax.experimental.pallas import triton as pltriton
 
@@ -256,27 +255,13 @@ def _fused(observer, gains, inputs, truth, track, quiet, onset, threshold, dt, *
         )  # fmt: skip
         z = jnp.zeros((block, npad), f32)
 
-        def load(k):  # (1, npad) rows of sample k
-            return {name: ref[pl.ds(k, 1), :] for name, ref in row_refs.items()}
-
         def body(k, carry):
-            return _loop(observer, eps, keep, dirs, gk, load(k), k.astype(f32), thr_k,
+            rows = {name: ref[pl.ds(k, 1), :] for name, ref in row_refs.items()}  # (1, npad)
+            return _loop(observer, eps, keep, dirs, gk, rows, k.astype(f32), thr_k,
                          never, dt32, carry)  # fmt: skip
 
-        def body_prefetch(k, carry):
-            # the rows of sample k + 1 are loaded before sample k is computed: the load's
-            # latency hides behind the step (a sequential loop over few lanes is latency
-            # bound); the same values, hence the same results
-            state_acc, rows = carry
-            ahead = load(jnp.minimum(k + 1, tpad - 1))
-            return _loop(observer, eps, keep, dirs, gk, rows, k.astype(f32), thr_k, never,
-                         dt32, state_acc), ahead  # fmt: skip
-
         init = _start(observer, keep, dirs, gk, first, z, never)
-        if prefetch:
-            (_, acc, _, daccs), _ = jax.lax.fori_loop(0, T, body_prefetch, (init, load(0)))
-        else:
-            _, acc, _, daccs = jax.lax.fori_loop(0, T, body, init)
+        _, acc, _, daccs = jax.lax.fori_loop(0, T, body, init)
         values = list(acc) + [x for da in daccs for x in da]
         for ref, value in zip(outs, values, strict=True):
             ref[...] = value
