@@ -46,6 +46,9 @@ def test_results_do_not_depend_on_threads_or_on_sharing_the_inputs(arm_run):
     assert not np.array_equal(one.qd_mes[0], one.qd_mes[1])
     solo, _ = native.simulate_batch(robot, ref, dist, keys[2:3], noise=noise)
     np.testing.assert_array_equal(solo.qd[0], one.qd[2])
+    typed = jax.random.wrap_key_data(keys[2:3])  # new-style typed keys: the same runs
+    np.testing.assert_array_equal(native.simulate_batch(robot, ref, dist, typed, noise=noise)[0].qd,
+                                  solo.qd)  # fmt: skip
     # per-seed copies of the reference and disturbance: the same runs as shared ones
     per = jax.tree.map(lambda x: jnp.broadcast_to(x, (5, *x.shape)), (ref, dist))
     each, _ = native.simulate_batch(robot, *per, keys, noise=noise, threads=2)
@@ -79,6 +82,8 @@ def test_bad_input_is_refused_before_compute(arm_run):
         native.observer_inputs(robot, q, q[:, :6], q)
     with pytest.raises(ValueError, match="tau holds NaN"):
         native.observer_inputs(robot, q, q, q + np.nan)
+    with pytest.raises(ValueError, match="threads must be a whole number"):
+        native.observer_inputs(robot, q, q, q, threads=0)
     with pytest.raises(ValueError, match="MOMOBS_SIM_THREADS must be"):
         with pytest.MonkeyPatch.context() as mp:
             mp.setenv("MOMOBS_SIM_THREADS", "many")

@@ -258,9 +258,11 @@ def observer_inputs(robot: Robot, q, qd, tau, *, threads: int | None = None) -> 
             )
         if not np.all(np.isfinite(a)):
             raise ValueError(f"{name} holds NaN or inf; clean the signal first")
+    threads = default_threads() if threads is None else threads
+    if not isinstance(threads, int) or isinstance(threads, bool) or threads < 1:
+        raise ValueError(f"threads must be a whole number >= 1, got {threads!r}")
     check_native(robot, "observer")
     so = _library()
-    threads = default_threads() if threads is None else threads
     q3, qd3, tau3 = (np.ascontiguousarray(a.reshape(-1, *a.shape[-2:])) for a in arrays)
     n_world, n_samples = q3.shape[0], q3.shape[1]
     outs = [np.empty_like(q3) for _ in range(3)]
@@ -332,6 +334,8 @@ def simulate_batch(
     """
     n_samples = check_run(plant, reference, disturbance, friction_loss, batched=True)
     keys = jnp.asarray(keys)
+    if jnp.issubdtype(keys.dtype, jax.dtypes.prng_key):  # typed keys (jax.random.key)
+        keys = jax.random.key_data(keys)
     if keys.ndim != 2 or keys.shape[0] < 1:
         raise ValueError(
             f"keys must be (B, 2) PRNG keys, one per seed, got shape {keys.shape}; stack "
