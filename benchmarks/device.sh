@@ -63,7 +63,8 @@ run tune_forward 240 python3 benchmarks/tune_end_to_end.py tuning/configs/arm7_c
   --delay-weight 0 --out "$OUT/tune_forward"
 
 # (kernel_prefetch.py, the next rows loaded ahead: tried 2026-12-14, 0.86-1.46x, dropped)
-# block shapes of the kernel at the tuning step's sizes (kernel_shape's choice against others)
+# block shapes of the kernel at the tuning step's sizes (kernel_shape's choice, block="auto",
+# against others; not yet run: no machine was lent when it was written, 2026-12-14)
 run blocks 120 python3 benchmarks/kernel_shape.py --sizes 64x64x1600,8x64x1600,1024x64x1600 \
   --blocks 64x4,32x4,16x2,8x1 --out "$OUT/blocks.md"
 run tuning_small 200 python3 benchmarks/tuning_step.py --seeds 64 --starts 8,64 \

@@ -133,6 +133,20 @@ def test_kernel_shape_fills_the_gpu_with_few_lanes():
     assert kernel_shape(64, 64, 7, cores=132) == (8, 1)
     assert kernel_shape(64, 64, 7, cores=64) == (32, 4)
     assert kernel_shape(3, 1, 2, cores=132) == (8, 1)  # never below 8 gain sets
+    f32 = {"p": jnp.zeros((2, 20, 3))}
+    inputs = mo.ObserverInput(f32["p"], f32["p"], f32["p"])
+    w = jnp.ones((20,))
+    rng = np.random.default_rng(0)
+    sig = jnp.asarray(rng.normal(size=(2, 20, 3)), jnp.float32)
+    x = mo.ObserverInput(sig, sig * 0.5, jnp.cumsum(sig, axis=1) * DT)
+    g = mo.SOSMLGains(*(jnp.full((5, 3), v, jnp.float32) for v in (80.0, 17.9, 1600.0, 80.0)))
+    runs = [observe_stats(g, x, sig, w, w, DT, fused=True, interpret=True, block=b)
+            for b in ("auto", 128)]  # fmt: skip
+    for a, b in zip(*runs, strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    for bad in (0, 12, "big", True):
+        with pytest.raises(ValueError, match="block must be a power of two"):
+            observe_stats(mo.FirstOrderGains(jnp.ones(4)), inputs, f32["p"], w, w, DT, block=bad)
 
 
 def test_one_trajectory_sosm_and_bad_inputs(f32):

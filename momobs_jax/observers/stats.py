@@ -322,7 +322,7 @@ def kernel_shape(lanes: int, seeds: int, joints: int, cores: int | None = None) 
 
 def observe_stats(gains, inputs: Validated[ObserverInput], truth, track, quiet, dt, *, onset=None,
                   threshold=3.0, statistics=None, smoothing=None, derivative="forward",
-                  fused=None, block=None, num_warps=None, interpret=False,
+                  fused=None, block=128, num_warps=4, interpret=False,
                   discretization="explicit", chunk_lanes=None) -> Stats:  # fmt: skip
     """Tracking, noise and detection statistics of ``B`` gain sets on one trajectory, or on
     each of ``S`` trajectories (noise seeds), without storing any estimate.
@@ -359,9 +359,10 @@ def observe_stats(gains, inputs: Validated[ObserverInput], truth, track, quiet, 
         the scan.
       fused: ``True`` for the Pallas kernel, ``False`` for ``vmap(lax.scan)``; ``None``
         (default) picks the kernel on a GPU in float32 and the scan elsewhere.
-      block, num_warps: the kernel's gain sets per program and warps per program; ``None``
-        (default): :func:`kernel_shape` (128 x 4, smaller blocks when few lanes would
-        leave the GPU's cores idle). The results do not depend on them.
+      block, num_warps: the kernel's gain sets per program and warps per program (128 x 4,
+        measured best at 10^6 lanes on an H100); ``block="auto"``: :func:`kernel_shape`'s
+        choice (smaller programs when few lanes would leave the GPU's cores idle; not yet
+        timed on a GPU: ``benchmarks/kernel_shape.py``). The results do not depend on them.
       interpret: run the kernel in Pallas interpret mode (any backend, slow; for tests).
       discretization: ``"explicit"`` or ``"implicit"`` for the SOSM/SOSML, as in
         :func:`momobs_jax.observe` (both paths run the same step functions).
@@ -469,10 +470,10 @@ def observe_stats(gains, inputs: Validated[ObserverInput], truth, track, quiet, 
         per_seed = jax.vmap(per_gain, in_axes=(None, 0, 0, 0, 0, 0, None))
         return per_seed(*a)
 
-    seeds = inputs.p.shape[0] if inputs.p.ndim == 3 else 1
-    auto_block, auto_warps = kernel_shape(B, seeds, n)
-    block = auto_block if block is None else int(block)
-    num_warps = auto_warps if num_warps is None else int(num_warps)
+    if block == "auto":
+        block, num_warps = kernel_shape(B, inputs.p.shape[0] if inputs.p.ndim == 3 else 1, n)
+    if not isinstance(block, int) or isinstance(block, bool) or block < 1 or block & (block - 1):
+        raise ValueError(f"block must be a power of two >= 1 or 'auto', got {block!r}")
 
     def kernel(*a, directions=()):
         return _fused(observer, *a, dt, directions=directions, block=block,
