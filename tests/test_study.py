@@ -14,6 +14,7 @@ import pytest
 from momobs_jax.studies.runner import (
     StudyConfigError,
     check_study_config,
+    config_hash,
     load_study,
     load_study_config,
     run_study,
@@ -154,6 +155,14 @@ def test_the_two_simulators_agree_and_their_chunks_never_mix(tmp_path):
     # the inertia error is seen by the observer (the second perturbation's own inputs)
     rmse = runs["mujoco"].values[0, :, 1, :, 0, metric.index("rmse")]  # FO25, bump
     assert np.all(rmse[:, 1] > 1.5 * rmse[:, 0]), rmse
+    # the identity is the simulator that ran, not the key: "auto" resolving to MJX and an
+    # explicit "mjx" are one study (and that of a config from before the key)
+    assert config_hash(point_mass_config(seeds=4), "mjx") == config_hash(
+        point_mass_config(seeds=4, simulator="mjx"), "mjx"
+    )
+    assert config_hash(point_mass_config(seeds=4), "mjx") != config_hash(
+        point_mass_config(seeds=4), "mujoco"
+    )
     with pytest.raises(StudyConfigError, match='simulated with mujoco.*simulator = "mujoco"'):
         run_study(point_mass_config(seeds=4, simulator="mjx", perturbations=[0.0, 0.3]),
                   tmp_path / "mujoco", progress=False)  # fmt: skip

@@ -358,8 +358,10 @@ def jsonable_config(cfg: StudyConfig) -> dict:
     """The config as JSON (the manifest's record of it)."""
     forms = cfg.discretization
     study = cfg.study.as_dict()
-    if study["simulator"] == "auto":  # studies from before the key keep their identity
-        del study["simulator"]
+    # the simulator a study ran on is resolved per machine and joins its identity in
+    # config_hash (and the manifest's "simulator"): the key itself is left out, so that a
+    # study from before the key keeps its identity under "mjx" (and "auto" resolving to it)
+    del study["simulator"]
     return {
         "study": study,
         "scenarios": [sc.as_json() for sc in cfg.scenarios],
