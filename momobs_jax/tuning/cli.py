@@ -36,7 +36,7 @@ def _config_hash(cfg) -> str:
     record = cfg.as_dict()
     problem = record.get("problem") or {}
     asked = problem.pop("simulator", "auto")  # runs from before the key keep their identity
-    if cfg.log is None and resolve_backend(asked) == "mujoco":  # C and MJX round differently
+    if resolve_backend(asked) == "mujoco":  # C and MJX (JAX) round differently, logs too
         record["simulator"] = "mujoco"
     h = hashlib.sha256(json.dumps(record, sort_keys=True).encode())
     if cfg.log is not None:  # a run on a log is that log's: an edited log is another run
