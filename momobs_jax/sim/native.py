@@ -13,7 +13,7 @@ makes it the faster path without an accelerator, and with one on a host of many 
 gradients through the dynamics and for hosts of few cores beside a GPU.
 
 Always float64 (MuJoCo's ``mjtNum``); results are the same whatever the thread count.
-Models it cannot run (ball or free joints, tendon armature, flexes) are refused by
+Models it cannot run (tendon armature, flexes) are refused by
 :func:`check_native` with the reason, before any compute.
 """
 
@@ -150,10 +150,8 @@ def available() -> bool:
 def check_native(robot: Robot, what: str = "plant") -> None:
     """``NativeUnavailable`` naming why the C path cannot run ``robot``, if it cannot."""
     m = robot.mj_model
-    why = None
-    if m.nq != m.nv:
-        why = "ball or free joints (nq != nv)"
-    elif m.ntendon and np.any(m.tendon_armature != 0):
+    why = None  # (ball and free joints: Robot refuses them already)
+    if m.ntendon and np.any(m.tendon_armature != 0):
         why = "tendon armature (a configuration-dependent inertia the C path does not derive)"
     elif getattr(m, "nflex", 0):
         why = "flexible bodies"

@@ -68,11 +68,46 @@ size_t momobs_sim_offset(int i) {
   }
 }
 
+/* What every thread's job starts with: its worlds, and whether it ran out of memory. */
 typedef struct {
-  const mjModel *plant, *ctl, *obs;
-  const momobs_sim_args *a;
   int first, stride; /* worlds first, first + stride, ... */
   int failed;        /* 1: out of memory */
+} job_head;
+
+/* Runs `worker` on `n` jobs of `size` bytes each (each starting with a job_head), one thread
+ * per job, the first on the calling thread; a thread that cannot start leaves its job to the
+ * calling thread. Returns 0, or 1 if memory ran out. */
+static int run_jobs(void *(*worker)(void *), void *jobs, size_t size, int n) {
+  char *base = (char *)jobs;
+  pthread_t *th = (pthread_t *)calloc((size_t)n, sizeof(pthread_t));
+  char *started = (char *)calloc((size_t)n, 1);
+  int status = 0;
+  if (!th || !started) {
+    free(th);
+    free(started);
+    return 1;
+  }
+  for (int i = 0; i < n; i++) *(job_head *)(base + i * size) = (job_head){i, n, 0};
+  for (int i = 1; i < n; i++)
+    started[i] = pthread_create(&th[i], NULL, worker, base + i * size) == 0;
+  worker(base);
+  for (int i = 1; i < n; i++) {
+    if (started[i])
+      pthread_join(th[i], NULL);
+    else
+      worker(base + i * size);
+  }
+  for (int i = 0; i < n; i++)
+    if (((job_head *)(base + i * size))->failed) status = 1;
+  free(th);
+  free(started);
+  return status;
+}
+
+typedef struct {
+  job_head h;
+  const mjModel *plant, *ctl, *obs;
+  const momobs_sim_args *a;
 } job;
 
 /* g(q) on a model without constraints: rne at zero velocity. */
@@ -239,7 +274,7 @@ static void run_world(job *jb, int w, mjData *d, mjData *dc, mjData *dob, double
     mj_forward(m, d);
 
     if (!grow(buf, (size_t)d->nefc)) {
-      jb->failed = 1;
+      jb->h.failed = 1;
       return;
     }
     double *out;
@@ -299,9 +334,9 @@ static void *worker(void *arg) {
   double *work = (double *)malloc(sizeof(double) * (size_t)(30 * a->nv + 16));
   scratch buf = {NULL, 0};
   if (!d || !dc || !dob || !work) {
-    jb->failed = 1;
+    jb->h.failed = 1;
   } else {
-    for (int w = jb->first; w < a->nworld && !jb->failed; w += jb->stride)
+    for (int w = jb->h.first; w < a->nworld && !jb->h.failed; w += jb->h.stride)
       run_world(jb, w, d, dc, dob, work, &buf);
   }
   free(work);
@@ -312,43 +347,24 @@ static void *worker(void *arg) {
   return NULL;
 }
 
-/* Returns 0, or 1 if memory ran out. A thread that cannot start leaves its worlds to the
- * calling thread. */
+/* Returns 0, or 1 if memory ran out. */
 int momobs_sim_run(const mjModel *plant, const mjModel *ctl, const mjModel *obs,
                    const momobs_sim_args *a) {
   int nthread = a->nthread < 1 ? 1 : a->nthread;
   if (nthread > a->nworld) nthread = a->nworld;
   job *jobs = (job *)calloc((size_t)nthread, sizeof(job));
-  pthread_t *th = (pthread_t *)calloc((size_t)nthread, sizeof(pthread_t));
-  char *started = (char *)calloc((size_t)nthread, 1);
-  int status = 0;
-  if (!jobs || !th || !started) {
-    free(jobs);
-    free(th);
-    free(started);
-    return 1;
-  }
-  for (int i = 0; i < nthread; i++) jobs[i] = (job){plant, ctl, obs ? obs : ctl, a, i, nthread, 0};
-  for (int i = 1; i < nthread; i++) started[i] = pthread_create(&th[i], NULL, worker, &jobs[i]) == 0;
-  worker(&jobs[0]);
-  for (int i = 1; i < nthread; i++) {
-    if (started[i])
-      pthread_join(th[i], NULL);
-    else
-      worker(&jobs[i]);
-  }
-  for (int i = 0; i < nthread; i++)
-    if (jobs[i].failed) status = 1;
-  free(started);
+  if (!jobs) return 1;
+  for (int i = 0; i < nthread; i++) jobs[i] = (job){{0, 0, 0}, plant, ctl, obs ? obs : ctl, a};
+  int status = run_jobs(worker, jobs, sizeof(job), nthread);
   free(jobs);
-  free(th);
   return status;
 }
 
 /* --- the observer's inputs along given trajectories (a log, or a run for another model) --- */
 typedef struct {
+  job_head h;
   const mjModel *m;
-  int nworld, T, first, stride, failed;
+  int nworld, T;
   const double *q, *qd, *tau;
   double *o_tau, *o_beta, *o_p;
 } inputs_job;
@@ -360,9 +376,9 @@ static void *inputs_worker(void *arg) {
   mjData *d = mj_makeData(m);
   double *work = (double *)malloc(sizeof(double) * (size_t)(16 * nv + 16));
   if (!d || !work) {
-    jb->failed = 1;
+    jb->h.failed = 1;
   } else {
-    for (int w = jb->first; w < jb->nworld; w += jb->stride)
+    for (int w = jb->h.first; w < jb->nworld; w += jb->h.stride)
       for (int k = 0; k < jb->T; k++) {
         size_t at = ((size_t)w * jb->T + k) * nv;
         observer_input(m, d, jb->q + at, jb->qd + at, jb->tau + at, jb->o_tau + at,
@@ -382,30 +398,10 @@ int momobs_inputs_run(const mjModel *m, int nworld, int T, const double *q, cons
   if (nthread < 1) nthread = 1;
   if (nthread > nworld) nthread = nworld;
   inputs_job *jobs = (inputs_job *)calloc((size_t)nthread, sizeof(inputs_job));
-  pthread_t *th = (pthread_t *)calloc((size_t)nthread, sizeof(pthread_t));
-  char *started = (char *)calloc((size_t)nthread, 1);
-  int status = 0;
-  if (!jobs || !th || !started) {
-    free(jobs);
-    free(th);
-    free(started);
-    return 1;
-  }
+  if (!jobs) return 1;
   for (int i = 0; i < nthread; i++)
-    jobs[i] = (inputs_job){m, nworld, T, i, nthread, 0, q, qd, tau, o_tau, o_beta, o_p};
-  for (int i = 1; i < nthread; i++)
-    started[i] = pthread_create(&th[i], NULL, inputs_worker, &jobs[i]) == 0;
-  inputs_worker(&jobs[0]);
-  for (int i = 1; i < nthread; i++) {
-    if (started[i])
-      pthread_join(th[i], NULL);
-    else
-      inputs_worker(&jobs[i]);
-  }
-  for (int i = 0; i < nthread; i++)
-    if (jobs[i].failed) status = 1;
+    jobs[i] = (inputs_job){{0, 0, 0}, m, nworld, T, q, qd, tau, o_tau, o_beta, o_p};
+  int status = run_jobs(inputs_worker, jobs, sizeof(inputs_job), nthread);
   free(jobs);
-  free(th);
-  free(started);
   return status;
 }
