@@ -34,7 +34,7 @@ from _common import emit, header  # noqa: E402
 import momobs_jax as mo  # noqa: E402
 from momobs_jax.sim import native  # noqa: E402
 from momobs_jax.sim import scenarios as _scenarios  # noqa: E402
-from momobs_jax.studies.runner import simulate_seed  # noqa: E402
+from momobs_jax.studies.runner import simulate_seed, simulate_seeds  # noqa: E402
 
 THRESHOLD = 3.0  # N·m, the paper's collision threshold
 IMPACT_T0, CONTACT_T0 = 0.45, 0.7
@@ -73,13 +73,8 @@ def pipeline(robot, scenario, B, S, fused, simulator="mjx"):
         return jax.vmap(one)(keys)
 
     def simulate_c(keys):  # float64 in C, then float32 on the device, as studies do
-        traj, inputs = native.simulate_batch(
-            scenario.plant, scenario.reference, scenario.disturbance, keys,
-            controller=controller, noise=mo.Noise(velocity_power=scenario.noise_power),
-            wrench_body=scenario.wrench_body, observer=robot,
-        )  # fmt: skip
-        as32 = lambda x: jnp.asarray(np.asarray(x, np.float32))  # noqa: E731
-        return jax.tree.map(as32, inputs), as32(traj.tau_ext)
+        traj, inputs = simulate_seeds(scenario, robot, controller, keys, "mujoco")
+        return inputs, jnp.asarray(traj.tau_ext, jnp.float32)
 
     simulate = simulate_c if simulator == "mujoco" else simulate_mjx
 

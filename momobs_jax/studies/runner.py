@@ -113,6 +113,11 @@ def plan(cfg: StudyConfig) -> Plan:
     return Plan(robot, observers, built, names, groups, t)
 
 
+def _float32(inputs):
+    """The observer's inputs as the studies run them (float32), from MJX or MuJoCo C."""
+    return jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), inputs)
+
+
 def simulate_seed(scenario, observer, controller, key):
     """One noise seed of a scenario on MJX: the simulated run and the observer's float32
     inputs."""
@@ -122,7 +127,7 @@ def simulate_seed(scenario, observer, controller, key):
         wrench_body=scenario.wrench_body,
     )  # fmt: skip
     inputs = observer.observer_input(traj.q_mes, traj.qd_mes, traj.tau_mes)
-    return traj, jax.tree.map(lambda x: x.astype(jnp.float32), inputs)
+    return traj, _float32(inputs)
 
 
 def simulate_seeds(scenario, observer, controller, keys, simulator: str):
@@ -135,7 +140,7 @@ def simulate_seeds(scenario, observer, controller, keys, simulator: str):
             controller=controller, noise=Noise(velocity_power=scenario.noise_power),
             wrench_body=scenario.wrench_body, observer=observer,
         )  # fmt: skip
-        return traj, jax.tree.map(lambda x: np.asarray(x, np.float32), inputs)
+        return traj, _float32(inputs)
     return jax.vmap(lambda k: simulate_seed(scenario, observer, controller, k))(keys)
 
 
@@ -171,7 +176,7 @@ def _mjx_chunk_function(plan: Plan, settings: MetricSettings, scenario, observer
             noise=Noise(velocity_power=noise_power), wrench_body=body,
         )  # fmt: skip
         inputs = observer.observer_input(traj.q_mes, traj.qd_mes, traj.tau_mes)
-        inputs = jax.tree.map(lambda x: x.astype(jnp.float32), inputs)
+        inputs = _float32(inputs)
         return measure(inputs, traj.tau_ext.astype(jnp.float32), event_t0)
 
     return jax.jit(jax.vmap(one_seed, in_axes=(0, None, None, None, None), out_axes=1))
@@ -424,7 +429,7 @@ def _compute_chunk(made: Plan, study, study_hash, devices, simulator, lo, hi, se
                 inputs = inputs0
                 if p:  # another observer model on the same runs
                     inputs = native.observer_inputs(observer, traj.q_mes, traj.qd_mes, traj.tau_mes)
-                    inputs = jax.tree.map(lambda x: np.asarray(x, np.float32), inputs)
+                    inputs = _float32(inputs)
                 measure = _compiled(
                     (study_hash, simulator, tuple(devices)),
                     lambda: jax.jit(jax.vmap(_measure(made, settings), (0, 0, None), 1)),
