@@ -44,12 +44,14 @@ def main():
                     help="BxSxT: gain sets x seeds x samples")  # fmt: skip
     ap.add_argument("--interpret", action="store_true")
     ap.add_argument(
-        "--blocks", default="", help="also time these gain sets per program x warps, e.g. 64x4,16x1"
+        "--blocks", default="",
+        help="also time these gain sets per program x warps, e.g. 64x4,16x1; a trailing s: one "
+             "program per tangent direction (split), e.g. 8x1s",
     )
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     if jax.default_backend() != "gpu" and not args.interpret:
-        raise SystemExit("kernel_prefetch.py needs a GPU (or --interpret for a correctness run)")
+        raise SystemExit("kernel_shape.py needs a GPU (or --interpret for a correctness run)")
     observer = SLIDING_MODE
     lines = [header("float32", f"python benchmarks/kernel_shape.py --sizes {args.sizes} "
                             f"--blocks {args.blocks}")]  # fmt: skip
@@ -63,25 +65,33 @@ def main():
             for dirs in ((), (0, 1, 2, 3)):
                 keep = FIELDS if not dirs else ("sse", "quiet_s", "quiet_ss")
                 base = ref = None
-                chosen = "{}x{}".format(*kernel_shape(B, S, 7))
+                ks = kernel_shape(B, S, 7, directions=len(dirs))
+                chosen = f"{ks.block}x{ks.num_warps}" + ("s" if ks.split else "")
                 for bw in ["128x4", *args.blocks.split(",")]:
-                    blk, nw = (int(x) for x in bw.split("x"))
+                    if bw.endswith("s") and not dirs:
+                        continue  # nothing to split
+                    blk, nw = (int(x) for x in bw.rstrip("s").split("x"))
+                    sp = bw.endswith("s")
 
-                    def call(g, inp, tr, wt, blk=blk, nw=nw, keep=keep, dirs=dirs, thr=thr):
+                    def call(g, inp, tr, wt, blk=blk, nw=nw, keep=keep, dirs=dirs, thr=thr,
+                             split=sp):  # fmt: skip
                         return _fused(observer, g, inp, tr, wt, wt, wt, thr, 1e-3, keep=keep,
                                       eps=1e-3 if dirs else None, directions=dirs, block=blk,
-                                      num_warps=nw, interpret=args.interpret)  # fmt: skip
+                                      num_warps=nw, split=split,
+                                      interpret=args.interpret)  # fmt: skip
 
                     fn = jax.jit(call)
                     _, t = timed(fn, gains, inputs, truth, w)
                     out = jax.tree.leaves(fn(gains, inputs, truth, w))
                     base = t if base is None else base
                     ref = out if ref is None else ref
-                    same = all(np.array_equal(a, b) for a, b in zip(out, ref, strict=True))
+                    err = max(float(jnp.max(jnp.abs(a - b)) / (jnp.max(jnp.abs(b)) + 1e-30))
+                              for a, b in zip(out, ref, strict=True))  # fmt: skip
+                    same = "bit-identical" if err == 0 else f"{err:.1e} (max diff / max)"
                     mark = " (kernel_shape)" if bw == chosen else ""
                     lines.append(f"| {B} | {S} | {T} | {len(dirs)} | {bw}{mark} | "
                                  f"{1e3 * t:.3f} | {base / t:.2f}x | "
-                                 f"{'bit-identical' if same else 'DIFFER'} |")  # fmt: skip
+                                 f"{same} |")  # fmt: skip
                     print(lines[-1], flush=True)
     emit("\n".join(lines) + "\n", args.out)
 

@@ -27,6 +27,7 @@ Prints a markdown table (and writes it to --out if given).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import sys
 import time
@@ -43,6 +44,7 @@ import optax  # noqa: E402
 from _common import emit, header, timed  # noqa: E402
 
 import momobs_jax as mo  # noqa: E402
+from momobs_jax.observers import stats  # noqa: E402
 from momobs_jax.tuning.loss import DEFAULT_WEIGHTS, stats_loss  # noqa: E402
 from momobs_jax.tuning.optimize import make_step  # noqa: E402
 from momobs_jax.tuning.parametrize import from_gains, to_gains  # noqa: E402
@@ -72,6 +74,24 @@ def fd_gradients(evaluate, unravel, P):
     return fd
 
 
+@contextlib.contextmanager
+def kernel_shape_forced(spec):
+    """``observe_stats(block="auto")`` with ``kernel_shape`` replaced by one fixed shape,
+    ``"BxW"`` (gain sets x warps per program) or ``"BxWs"`` (one program per direction);
+    ``"auto"``: kernel_shape's own choice (what ``momobs tune`` runs)."""
+    if spec == "auto":
+        yield
+        return
+    split = spec.endswith("s")
+    blk, nw = (int(x) for x in spec.rstrip("s").split("x"))
+    saved = stats.kernel_shape
+    stats.kernel_shape = lambda *a, **k: stats.KernelShape(blk, nw, split)
+    try:
+        yield
+    finally:
+        stats.kernel_shape = saved
+
+
 def flat_grads(grads):
     return jax.vmap(lambda p: jax.flatten_util.ravel_pytree(p)[0])(grads)
 
@@ -82,8 +102,13 @@ def main():
     ap.add_argument("--starts", default="4", help="comma-separated start counts")
     ap.add_argument("--reverse-max-starts", type=int, default=256)
     ap.add_argument("--duration", type=float, default=1.6)
+    ap.add_argument("--shapes", default="auto",
+                    help="the forward step's kernel shapes: auto (kernel_shape's choice) and/or "
+                         "BxW or BxWs (gain sets x warps per program, s: one program per "
+                         "direction), e.g. auto,128x4,8x1")  # fmt: skip
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
+    shapes = args.shapes.split(",")
     t0 = time.perf_counter()
     prob = arm7_problem(duration=args.duration, seeds=args.seeds)
     jax.block_until_ready(prob.batch)
@@ -103,8 +128,10 @@ def main():
         flats = flat_grads(params)
         runs = count * R
         res = {}
-        objective, update_fwd = make_step(batch, dt, delta, opt, gradient="forward")
-        res["forward"] = timed(update_fwd, params, state)
+        for spec in shapes:
+            with kernel_shape_forced(spec):
+                objective, update_fwd = make_step(batch, dt, delta, opt, gradient="forward")
+                res[f"forward {spec}"] = timed(update_fwd, params, state)
         many = lambda ps: stats_loss(  # noqa: E731
             jax.vmap(lambda p: to_gains(p, delta))(ps), batch, dt, DEFAULT_WEIGHTS, 1e-3
         )
@@ -133,7 +160,9 @@ def main():
         agree_lines.append(line + " (max diff / max).")
         for key, label, evals in (
             ("reverse", "(a) reverse-mode autodiff step (loss + grad + Adam)", 1),
-            ("forward", "(c) forward sensitivities step (loss + grad + Adam)", 1),
+            *((f"forward {spec}", "(c) forward sensitivities step (loss + grad + Adam)"
+               + ("" if spec == "auto" and len(shapes) == 1 else f", kernel {spec}"), 1)
+              for spec in shapes),
             ("fd_loss", f"(b1) central differences, rollout loss ({2 * P + 1} evals/start)",
              2 * P + 1),
             ("fd_stats", f"(b2) central differences, stats_loss ({2 * P + 1} evals/start)",
@@ -150,7 +179,8 @@ def main():
         header(
             "float32",
             f"python benchmarks/tuning_step.py --seeds {args.seeds} --starts {args.starts} "
-            f"--duration {args.duration} --reverse-max-starts {args.reverse_max_starts}",
+            f"--duration {args.duration} --reverse-max-starts {args.reverse_max_starts} "
+            f"--shapes {args.shapes}",
         ),
         "",
         f"{prob.description}; {R} runs x {T} samples; SOSML, 28 parameters per start; batch "

@@ -123,16 +123,28 @@ def test_fused_kernel_lowers_to_triton_for_cuda(which, f32):
     grad = jax.export.export(jax.jit(jax.grad(total)), platforms=["cuda"], disabled_checks=check)
     assert "__gpu$xla.gpu.triton" in grad(gains).mlir_module()
 
+    def split(g):  # kernel_shape's choice for few lanes: one program per tangent direction
+        st = observe_stats(g, inputs, truth, f32["track"], f32["quiet"], DT, fused=True,
+                           smoothing=1e-3, statistics=("rmse", "noise_std"),
+                           discretization=disc)  # fmt: skip
+        return jnp.sum(st.sse) + jnp.sum(st.quiet_ss)
+
+    grad = jax.export.export(jax.jit(jax.grad(split)), platforms=["cuda"], disabled_checks=check)
+    assert "__gpu$xla.gpu.triton" in grad(gains).mlir_module()
+
 
 def test_kernel_shape_fills_the_gpu_with_few_lanes():
     from momobs_jax.observers.stats import kernel_shape
 
-    assert kernel_shape(1 << 20, 1, 7, cores=132) == (128, 4)  # throughput: the measured best
-    assert kernel_shape(1024, 64, 7, cores=132) == (128, 4)  # 512 programs already
+    assert kernel_shape(1 << 20, 1, 7, cores=132) == (128, 4, False)  # throughput: measured best
+    assert kernel_shape(1 << 20, 1, 7, cores=132, directions=4) == (128, 4, False)
+    assert kernel_shape(1024, 64, 7, cores=132) == (128, 4, False)  # 512 programs already
     # a tuning step's 64 starts x 64 seeds: 64 programs of 128 would leave most SMs idle
-    assert kernel_shape(64, 64, 7, cores=132) == (8, 1)
-    assert kernel_shape(64, 64, 7, cores=64) == (32, 4)
-    assert kernel_shape(3, 1, 2, cores=132) == (8, 1)  # never below 8 gain sets
+    assert kernel_shape(64, 64, 7, cores=132) == (8, 1, False)
+    assert kernel_shape(64, 64, 7, cores=132, directions=4) == (8, 1, True)
+    assert kernel_shape(64, 64, 7, cores=132, directions=1) == (8, 1, False)  # nothing to split
+    assert kernel_shape(64, 64, 7, cores=64) == (32, 4, False)
+    assert kernel_shape(3, 1, 2, cores=132) == (8, 1, False)  # never below 8 gain sets
     f32 = {"p": jnp.zeros((2, 20, 3))}
     inputs = mo.ObserverInput(f32["p"], f32["p"], f32["p"])
     w = jnp.ones((20,))
@@ -230,25 +242,26 @@ def test_forward_sensitivities_equal_the_scans_autodiff(which, dtype, request):
     pb = _small(getattr(jnp, dtype))
     gains, disc = _case(pb, which)
 
-    def total(g, derivative, fused=False):
+    def total(g, derivative, fused=False, block=8):
         st = observe_stats(g, pb["inputs"], pb["truth"], pb["track"], pb["quiet"], DT,
                            onset=pb["onset"], smoothing=1e-3, derivative=derivative, fused=fused,
-                           block=8, interpret=True, discretization=disc)  # fmt: skip
+                           block=block, interpret=True, discretization=disc)  # fmt: skip
         return jnp.sum(st.sse) + 0.1 * jnp.sum(st.quiet_ss) + jnp.sum(st.quiet_s)
 
     ref = jax.grad(total)(gains, "autodiff")
-    paths = [False, True] if dtype == "float32" else [False]  # the kernel computes in float32
+    # the kernel computes in float32; its block "auto" gives each direction its own programs
+    paths = [(False, 8), (True, 8), (True, "auto")] if dtype == "float32" else [(False, 8)]
     rng = np.random.default_rng(1)
     dg = type(gains)(*(jnp.asarray(rng.normal(size=x.shape), x.dtype) for x in gains))
     _, jvp_ref = jax.jvp(lambda g: total(g, "autodiff"), (gains,), (dg,))
-    for fused in paths:
-        got = jax.grad(total)(gains, "forward", fused)
+    for fused, block in paths:
+        got = jax.grad(total)(gains, "forward", fused, block)
         for a, b in zip(got, ref, strict=True):
             assert a.dtype == b.dtype
             scale = float(jnp.max(jnp.abs(b)))
             assert scale > 0
             np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4 * scale)
-        _, jvp = jax.jvp(lambda g: total(g, "forward", fused), (gains,), (dg,))  # noqa: B023
+        _, jvp = jax.jvp(lambda g: total(g, "forward", fused, block), (gains,), (dg,))  # noqa: B023
         np.testing.assert_allclose(jvp, jvp_ref, rtol=1e-4)
     if which == "sosml":  # the whole (lane-diagonal) Jacobian of one sum, by jacfwd
 

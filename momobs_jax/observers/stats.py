@@ -141,8 +141,8 @@ def _along(gains, i):
 def _loop(observer, eps, keep, directions, gains, rows, k, thr, never, dt, state_acc):
     """One sample of the recursion, shared by the scan and the kernel: the observer's
     ``step``, the kept sums, and for each direction (a gain field's index: a unit tangent of
-    that gain on every lane) the state's tangent (``jax.jvp`` of the same ``step``) and the
-    smooth sums' tangents."""
+    that gain on every lane; or a gain pytree of tangents) the state's tangent (``jax.jvp``
+    of the same ``step``) and the smooth sums' tangents."""
     smooth = tuple(f for f in keep if f in SMOOTH)
     state, acc, dstates, daccs = state_acc
     x = ObserverInput(rows["tau"], rows["beta"], rows["p"])
@@ -154,9 +154,12 @@ def _loop(observer, eps, keep, directions, gains, rows, k, thr, never, dt, state
     acc = _accumulate(keep, acc, est.tau_ext, k, rows, thr, never)
     out_s, out_a = [], []
     for i, ds, da in zip(directions, dstates, daccs, strict=True):
-        moved = _along(gains, i)
-        unit = jnp.ones_like(gains[i])
-        _, (ds, dest) = jax.jvp(lambda g, s: step(moved(g), s), (gains[i], state), (unit, ds))  # noqa: B023
+        if isinstance(i, int):
+            moved = _along(gains, i)
+            unit = jnp.ones_like(gains[i])
+            _, (ds, dest) = jax.jvp(lambda g, s: step(moved(g), s), (gains[i], state), (unit, ds))  # noqa: B023
+        else:  # a tangent of every gain field (the kernel's one direction per program)
+            _, (ds, dest) = jax.jvp(step, (gains, state), (i, ds))
         out_s.append(ds)
         out_a.append(_accumulate_tangent(smooth, da, est.tau_ext, dest.tau_ext, rows))
     return new, acc, tuple(out_s), tuple(out_a)
@@ -170,6 +173,7 @@ def _start(observer, keep, directions, gains, first, z, never):
     state = init(gains)
     unit = lambda i: jnp.ones_like(gains[i])  # noqa: E731
     dstates = tuple(jax.jvp(lambda g, i=i: init(_along(gains, i)(g)), (gains[i],), (unit(i),))[1]
+                    if isinstance(i, int) else jax.jvp(init, (gains,), (i,))[1]
                     for i in directions)  # fmt: skip
     daccs = tuple(tuple(z for _ in smooth) for _ in directions)
     return state, tuple(zero[f] for f in keep), dstates, daccs
@@ -213,7 +217,13 @@ def _as_stats(keep, values) -> Stats:
 
 
 def _fused(observer, gains, inputs, truth, track, quiet, onset, threshold, dt, *, keep=FIELDS,
-           eps=None, directions=(), block=128, num_warps=4, interpret=False):  # fmt: skip
+           eps=None, directions=(), block=128, num_warps=4, split=False,
+           interpret=False):  # fmt: skip
+    """The kernel (see :func:`stats_fused`). ``split``: one program per direction (a third
+    grid axis), each carrying the primal and that one tangent (a selector per program picks
+    the gain field it moves), instead of every direction in one program: more, smaller
+    programs, fewer registers per thread; the same values up to the order of one sum's
+    terms (the tangent of the fields not moved is an exact 0)."""
     from jax.experimental import pallas as pl
     from jax.experimental.pallas import triton as pltriton
 
@@ -239,12 +249,21 @@ def _fused(observer, gains, inputs, truth, track, quiet, onset, threshold, dt, *
            for k in names]  # fmt: skip
     thr = jnp.pad(jnp.asarray(threshold, f32)[None, :], ((0, 0), (0, npad - n)))
     dt32, never = float(dt), float(T)  # Python numbers: literals in the kernel
-    n_out = len(keep) + len(directions) * len(smooth)
+    split = bool(split) and len(directions) > 1
+    D = len(directions) if split else 1
+    n_out = len(keep) + (1 if split else len(directions)) * len(smooth)
 
     def kernel(*refs):
         ng, ns = len(lanes_g), len(names)
         gk = type(gains)(*(r[...] for r in refs[:ng]))
         dirs = tuple(directions)
+        if split:  # this program's direction: a unit tangent of one field, 0 for the others
+            d = pl.program_id(2)
+            # 1 where this program's direction moves field f, else 0 (integer arithmetic:
+            # Triton's lowering rejects a boolean scalar broadcast against the lanes)
+            unit = lambda f: (1 - jnp.minimum(jnp.abs(d - dirs.index(f)), 1)).astype(f32)  # noqa: E731
+            dirs = (type(gains)(*(unit(f) * jnp.ones_like(x) if f in dirs else jnp.zeros_like(x)
+                                  for f, x in enumerate(gk))),)  # fmt: skip
         row_refs = dict(zip(names, refs[ng : ng + ns], strict=True))
         thr_k = refs[ng + ns][...]
         outs = refs[ng + ns + 1 :]
@@ -266,24 +285,28 @@ def _fused(observer, gains, inputs, truth, track, quiet, onset, threshold, dt, *
         for ref, value in zip(outs, values, strict=True):
             ref[...] = value
 
-    lanes = pl.BlockSpec((block, npad), lambda s, i: (i, 0))
-    whole = pl.BlockSpec((None, tpad, npad), lambda s, i: (s, 0, 0))
-    one = pl.BlockSpec((1, npad), lambda s, i: (0, 0))
-    out_spec = pl.BlockSpec((None, block, npad), lambda s, i: (s, i, 0))
-    out = jax.ShapeDtypeStruct((S, bpad, npad), f32)
+    # a third grid axis: the direction (split), each program writing its own slice
+    lanes = pl.BlockSpec((block, npad), lambda s, i, d: (i, 0))
+    whole = pl.BlockSpec((None, tpad, npad), lambda s, i, d: (s, 0, 0))
+    one = pl.BlockSpec((1, npad), lambda s, i, d: (0, 0))
+    out_spec = pl.BlockSpec((None, None, block, npad), lambda s, i, d: (d, s, i, 0))
+    out = jax.ShapeDtypeStruct((D, S, bpad, npad), f32)
     res = pl.pallas_call(
         kernel,
-        grid=(S, bpad // block),
+        grid=(S, bpad // block, D),
         in_specs=[lanes] * len(lanes_g) + [whole] * len(sig) + [one],
         out_specs=[out_spec] * n_out,
         out_shape=[out] * n_out,
         interpret=interpret,
         compiler_params=None if interpret else pltriton.CompilerParams(num_warps=num_warps),
     )(*lanes_g, *sig, thr)
-    res = [x[:, :B, :n] for x in res]
     m = len(smooth)
-    return res[: len(keep)], [res[len(keep) + i * m : len(keep) + (i + 1) * m]
-                              for i in range(len(directions))]  # fmt: skip
+    primal = [x[0, :, :B, :n] for x in res[: len(keep)]]  # every direction's copy is the same
+    if split:
+        return primal, [[x[j, :, :B, :n] for x in res[len(keep) :]] for j in range(D)]
+    res = [x[0, :, :B, :n] for x in res]
+    return primal, [res[len(keep) + i * m : len(keep) + (i + 1) * m]
+                    for i in range(len(directions))]  # fmt: skip
 
 
 def stats_fused(observer: Observer, gains, inputs: ObserverInput, truth, track, quiet,
@@ -305,24 +328,40 @@ def stats_fused(observer: Observer, gains, inputs: ObserverInput, truth, track, 
     return _as_stats(keep, acc)
 
 
-def kernel_shape(lanes: int, seeds: int, joints: int, cores: int | None = None) -> tuple[int, int]:
-    """The kernel's ``(block, num_warps)``: 128 gain sets x 4 warps per program (throughput
+class KernelShape(NamedTuple):
+    """The kernel's program shape: gain sets per program, warps per program, and whether
+    each forward-sensitivity direction gets its own programs (``split``)."""
+
+    block: int
+    num_warps: int
+    split: bool
+
+
+def kernel_shape(lanes: int, seeds: int, joints: int, cores: int | None = None,
+                 directions: int = 0) -> KernelShape:  # fmt: skip
+    """The kernel's :class:`KernelShape` for ``lanes`` gain sets x ``seeds`` and
+    ``directions`` tangent directions: 128 gain sets x 4 warps per program (throughput
     does not depend on it at 10^6 lanes: benchmarks/RESULTS.md), unless that gives fewer
     than two programs per GPU core (``cores``: the device's ``core_count``, e.g. 132 SMs):
     a sequential loop over few lanes is latency bound, so the block halves (down to 8 gain
-    sets) until there are, with the warps cut so that each thread keeps >= 2 elements."""
+    sets) until there are, with the warps cut so that each thread keeps >= 2 elements.
+    With 2 or more directions and fewer than 8 programs per core, each direction gets its
+    own programs (``split``: the primal is recomputed by each, a thread carries one tangent
+    instead of all)."""
     if cores is None:
         cores = int(getattr(jax.devices()[0], "core_count", 0) or 132)
     npad = max(8, 1 << (joints - 1).bit_length())
     block = 128
     while block > 8 and seeds * -(-lanes // block) < 2 * cores:
         block //= 2
-    return block, max(1, min(4, block * npad // 64))
+    programs = seeds * -(-lanes // block)
+    split = directions > 1 and programs < 8 * cores
+    return KernelShape(block, max(1, min(4, block * npad // 64)), split)
 
 
 def observe_stats(gains, inputs: Validated[ObserverInput], truth, track, quiet, dt, *, onset=None,
                   threshold=3.0, statistics=None, smoothing=None, derivative="forward",
-                  fused=None, block=128, num_warps=4, interpret=False,
+                  fused=None, block="auto", num_warps=4, interpret=False,
                   discretization="explicit", chunk_lanes=None) -> Stats:  # fmt: skip
     """Tracking, noise and detection statistics of ``B`` gain sets on one trajectory, or on
     each of ``S`` trajectories (noise seeds), without storing any estimate.
@@ -359,10 +398,11 @@ def observe_stats(gains, inputs: Validated[ObserverInput], truth, track, quiet, 
         the scan.
       fused: ``True`` for the Pallas kernel, ``False`` for ``vmap(lax.scan)``; ``None``
         (default) picks the kernel on a GPU in float32 and the scan elsewhere.
-      block, num_warps: the kernel's gain sets per program and warps per program (128 x 4,
-        measured best at 10^6 lanes on an H100); ``block="auto"``: :func:`kernel_shape`'s
-        choice (smaller programs when few lanes would leave the GPU's cores idle; not yet
-        timed on a GPU: ``benchmarks/kernel_shape.py``). The results do not depend on them.
+      block, num_warps: the kernel's gain sets per program and warps per program;
+        ``block="auto"`` (default): :func:`kernel_shape`'s choice (128 x 4, measured best at
+        10^6 lanes on an H100; smaller programs, and one program per tangent direction, when
+        few lanes would leave the GPU's cores idle: ``benchmarks/kernel_shape.py``). The
+        results do not depend on the shape beyond float round-off.
       interpret: run the kernel in Pallas interpret mode (any backend, slow; for tests).
       discretization: ``"explicit"`` or ``"implicit"`` for the SOSM/SOSML, as in
         :func:`momobs_jax.observe` (both paths run the same step functions).
@@ -470,14 +510,19 @@ def observe_stats(gains, inputs: Validated[ObserverInput], truth, track, quiet, 
         per_seed = jax.vmap(per_gain, in_axes=(None, 0, 0, 0, 0, 0, None))
         return per_seed(*a)
 
-    if block == "auto":
-        block, num_warps = kernel_shape(B, inputs.p.shape[0] if inputs.p.ndim == 3 else 1, n)
+    auto = block == "auto"
+    if auto:
+        block, num_warps, _ = kernel_shape(B, S, n)
     if not isinstance(block, int) or isinstance(block, bool) or block < 1 or block & (block - 1):
         raise ValueError(f"block must be a power of two >= 1 or 'auto', got {block!r}")
 
     def kernel(*a, directions=()):
-        return _fused(observer, *a, dt, directions=directions, block=block,
-                      num_warps=num_warps, interpret=interpret, **kw)  # fmt: skip
+        shape = KernelShape(block, num_warps, False)
+        if auto:
+            shape = kernel_shape(a[0][0].shape[0], S, n, directions=len(directions))
+        return _fused(observer, *a, dt, directions=directions, block=shape.block,
+                      num_warps=shape.num_warps, split=shape.split, interpret=interpret,
+                      **kw)  # fmt: skip
 
     def lanes(path_fused, directions, a):  # gain sets per chunk: static (shapes are)
         free = fp = None
@@ -557,7 +602,8 @@ def _footprint(observer, fused, keep, directions, args, eps, scan, free):
     kept_out = n_out + (len(keep) if directions else 0)  # and the JVP's tangents
     common = dict(seeds=S, joints=n, itemsize=dtype.itemsize, gain_fields=len(g))
     kept = _memory.kept_bytes(outputs=kept_out, **common)
-    if fused:
+    if fused:  # split programs (kernel_shape) write the primal sums once per direction
+        n_out += len(keep) * max(0, len(directions) - 1)
         fp = _memory.kernel_footprint(samples=T, rows=3 + len(_needs(keep)), outputs=n_out,
                                       **common)  # fmt: skip
         return fp._replace(kept=kept)
