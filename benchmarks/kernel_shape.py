@@ -44,9 +44,10 @@ def main():
                     help="BxSxT: gain sets x seeds x samples")  # fmt: skip
     ap.add_argument("--interpret", action="store_true")
     ap.add_argument(
-        "--blocks", default="",
+        "--blocks",
+        default="",
         help="also time these gain sets per program x warps, e.g. 64x4,16x1; a trailing s: one "
-             "program per tangent direction (split), e.g. 8x1s",
+        "program per tangent direction (split), e.g. 8x1s",
     )
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
