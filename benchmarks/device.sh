@@ -66,9 +66,9 @@ run tune_forward 240 python3 benchmarks/tune_end_to_end.py tuning/configs/arm7_c
 # block shapes of the kernel at the tuning step's sizes (kernel_shape's choice, block="auto",
 # against others; not yet run: no machine was lent when it was written, 2026-12-14)
 run blocks 150 python3 benchmarks/kernel_shape.py --sizes 64x64x1600,8x64x1600,1024x64x1600,131072x1x1000 \
-  --blocks 128x4s,64x4,16x2,16x2s,8x1,8x1s --out "$OUT/blocks.md"
+  --blocks 128x4s,64x4,16x2,16x2s,8x1,8x1s,8x1p,8x1sp --out "$OUT/blocks.md"
 run tuning_small 200 python3 benchmarks/tuning_step.py --seeds 64 --starts 8,64 \
-  --reverse-max-starts 64 --shapes auto,128x4,8x1,16x2s --out "$OUT/tuning_small.md"
+  --reverse-max-starts 64 --shapes auto,128x4,8x1,8x1sp,16x2s --out "$OUT/tuning_small.md"
 run tune_short 150 python3 benchmarks/tune_end_to_end.py tuning/configs/arm7_contact_impact.toml \
   --delay-weight 0 --steps 40 --out "$OUT/tune_short"
 run memory_small 120 python3 benchmarks/memory.py --kinds FO,SOSML --T 1000 --over 1.5 \

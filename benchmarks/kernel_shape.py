@@ -47,7 +47,7 @@ def main():
         "--blocks",
         default="",
         help="also time these gain sets per program x warps, e.g. 64x4,16x1; a trailing s: one "
-        "program per tangent direction (split), e.g. 8x1s",
+        "program per tangent direction (split), p: the next rows loaded ahead, e.g. 8x1sp",
     )
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
@@ -67,18 +67,20 @@ def main():
                 keep = FIELDS if not dirs else ("sse", "quiet_s", "quiet_ss")
                 base = ref = None
                 ks = kernel_shape(B, S, 7, directions=len(dirs))
-                chosen = f"{ks.block}x{ks.num_warps}" + ("s" if ks.split else "")
+                chosen = (f"{ks.block}x{ks.num_warps}" + ("s" if ks.split else "")
+                          + ("p" if ks.prefetch else ""))  # fmt: skip
                 for bw in ["128x4", *args.blocks.split(",")]:
-                    if bw.endswith("s") and not dirs:
+                    flags = bw.lstrip("0123456789x")
+                    if "s" in flags and not dirs:
                         continue  # nothing to split
-                    blk, nw = (int(x) for x in bw.rstrip("s").split("x"))
-                    sp = bw.endswith("s")
+                    blk, nw = (int(x) for x in bw[: len(bw) - len(flags)].split("x"))
+                    sp, pf = "s" in flags, "p" in flags
 
                     def call(g, inp, tr, wt, blk=blk, nw=nw, keep=keep, dirs=dirs, thr=thr,
-                             split=sp):  # fmt: skip
+                             split=sp, prefetch=pf):  # fmt: skip
                         return _fused(observer, g, inp, tr, wt, wt, wt, thr, 1e-3, keep=keep,
                                       eps=1e-3 if dirs else None, directions=dirs, block=blk,
-                                      num_warps=nw, split=split,
+                                      num_warps=nw, split=split, prefetch=prefetch,
                                       interpret=args.interpret)  # fmt: skip
 
                     fn = jax.jit(call)

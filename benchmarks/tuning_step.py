@@ -77,15 +77,17 @@ def fd_gradients(evaluate, unravel, P):
 @contextlib.contextmanager
 def kernel_shape_forced(spec):
     """``observe_stats(block="auto")`` with ``kernel_shape`` replaced by one fixed shape,
-    ``"BxW"`` (gain sets x warps per program) or ``"BxWs"`` (one program per direction);
+    ``"BxW"`` (gain sets x warps per program), then ``s`` (one program per direction)
+    and/or ``p`` (the next rows loaded ahead), e.g. ``"8x1sp"``;
     ``"auto"``: kernel_shape's own choice (what ``momobs tune`` runs)."""
     if spec == "auto":
         yield
         return
-    split = spec.endswith("s")
-    blk, nw = (int(x) for x in spec.rstrip("s").split("x"))
+    flags = spec.lstrip("0123456789x")
+    blk, nw = (int(x) for x in spec[: len(spec) - len(flags)].split("x"))
     saved = stats.kernel_shape
-    stats.kernel_shape = lambda *a, **k: stats.KernelShape(blk, nw, split)
+    shape = stats.KernelShape(blk, nw, "s" in flags, "p" in flags)
+    stats.kernel_shape = lambda *a, **k: shape
     try:
         yield
     finally:
@@ -105,7 +107,7 @@ def main():
     ap.add_argument("--shapes", default="auto",
                     help="the forward step's kernel shapes: auto (kernel_shape's choice) and/or "
                          "BxW or BxWs (gain sets x warps per program, s: one program per "
-                         "direction), e.g. auto,128x4,8x1")  # fmt: skip
+                         "direction, p: next rows loaded ahead), e.g. auto,128x4,8x1sp")  # fmt: skip
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     shapes = args.shapes.split(",")

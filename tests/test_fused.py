@@ -10,7 +10,7 @@ import pytest
 import momobs_jax as mo
 from momobs_jax import metrics
 from momobs_jax.observers.registry import observer_spec
-from momobs_jax.observers.stats import observe_stats, stats_fused, stats_metrics
+from momobs_jax.observers.stats import _fused, observe_stats, stats_fused, stats_metrics
 
 DT = 1e-3
 T, N, B, S = 400, 7, 100, 3  # B not a multiple of the kernel block: padding is exercised
@@ -99,6 +99,11 @@ def test_fused_kernel_equals_scan_bit_for_bit_in_interpret_mode(which, f32):
             scale = max(1.0, float(np.abs(np.asarray(b)).max()))
             np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-6 * scale)
     assert np.any(np.asarray(ref.first) < T)  # detections happen: the check is not vacuous
+    # the next rows loaded ahead (prefetch) change no value
+    ahead, _ = _fused(observer, g, inputs, truth, *w, jnp.full(N, 3.0), DT, block=32,
+                      prefetch=True, interpret=True)  # fmt: skip
+    for a, b in zip(ahead, got, strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
 @pytest.mark.parametrize("which", CASES)
@@ -131,20 +136,34 @@ def test_fused_kernel_lowers_to_triton_for_cuda(which, f32):
 
     grad = jax.export.export(jax.jit(jax.grad(split)), platforms=["cuda"], disabled_checks=check)
     assert "__gpu$xla.gpu.triton" in grad(gains).mlir_module()
+    spec = observer_spec(gains)
+    w = [jnp.broadcast_to(f32[k], (S, T)) for k in ("track", "quiet", "onset")]
+
+    def ahead(g):  # split directions with the next rows loaded ahead
+        c = spec.canonical(g)
+        return _fused(spec.observer(disc), c, inputs, truth, *w, jnp.full(N, 3.0), DT,
+                      keep=("sse",), eps=1e-3, directions=tuple(range(len(c))), block=8,
+                      num_warps=1, split=True, prefetch=True)  # fmt: skip
+
+    text = jax.export.export(jax.jit(ahead), platforms=["cuda"], disabled_checks=check)(gains)
+    assert "__gpu$xla.gpu.triton" in text.mlir_module()
 
 
 def test_kernel_shape_fills_the_gpu_with_few_lanes():
     from momobs_jax.observers.stats import kernel_shape
 
-    assert kernel_shape(1 << 20, 1, 7, cores=132) == (128, 4, False)  # throughput: measured best
-    assert kernel_shape(1 << 20, 1, 7, cores=132, directions=4) == (128, 4, False)
-    assert kernel_shape(1024, 64, 7, cores=132) == (128, 4, False)  # 512 programs already
+    def shape(*a, **k):  # (block, warps, split)
+        return tuple(kernel_shape(*a, **k))[:3]
+
+    assert shape(1 << 20, 1, 7, cores=132) == (128, 4, False)  # throughput: measured best
+    assert shape(1 << 20, 1, 7, cores=132, directions=4) == (128, 4, False)
+    assert shape(1024, 64, 7, cores=132) == (128, 4, False)  # 512 programs already
     # a tuning step's 64 starts x 64 seeds: 64 programs of 128 would leave most SMs idle
-    assert kernel_shape(64, 64, 7, cores=132) == (8, 1, False)
-    assert kernel_shape(64, 64, 7, cores=132, directions=4) == (8, 1, True)
-    assert kernel_shape(64, 64, 7, cores=132, directions=1) == (8, 1, False)  # nothing to split
-    assert kernel_shape(64, 64, 7, cores=64) == (32, 4, False)
-    assert kernel_shape(3, 1, 2, cores=132) == (8, 1, False)  # never below 8 gain sets
+    assert shape(64, 64, 7, cores=132) == (8, 1, False)
+    assert shape(64, 64, 7, cores=132, directions=4) == (8, 1, True)
+    assert shape(64, 64, 7, cores=132, directions=1) == (8, 1, False)  # nothing to split
+    assert shape(64, 64, 7, cores=64) == (32, 4, False)
+    assert shape(3, 1, 2, cores=132) == (8, 1, False)  # never below 8 gain sets
     f32 = {"p": jnp.zeros((2, 20, 3))}
     inputs = mo.ObserverInput(f32["p"], f32["p"], f32["p"])
     w = jnp.ones((20,))

@@ -217,13 +217,15 @@ def _as_stats(keep, values) -> Stats:
 
 
 def _fused(observer, gains, inputs, truth, track, quiet, onset, threshold, dt, *, keep=FIELDS,
-           eps=None, directions=(), block=128, num_warps=4, split=False,
+           eps=None, directions=(), block=128, num_warps=4, split=False, prefetch=False,
            interpret=False):  # fmt: skip
     """The kernel (see :func:`stats_fused`). ``split``: one program per direction (a third
     grid axis), each carrying the primal and that one tangent (a selector per program picks
     the gain field it moves), instead of every direction in one program: more, smaller
     programs, fewer registers per thread; the same values up to the order of one sum's
-    terms (the tangent of the fields not moved is an exact 0)."""
+    terms (the tangent of the fields not moved is an exact 0). ``prefetch``: the rows of
+    sample k + 1 are loaded before sample k is computed, so that the load's latency hides
+    behind the step (the same values, hence the same results)."""
     from jax.experimental import pallas as pl
     from jax.experimental.pallas import triton as pltriton
 
@@ -274,13 +276,18 @@ def _fused(observer, gains, inputs, truth, track, quiet, onset, threshold, dt, *
         )  # fmt: skip
         z = jnp.zeros((block, npad), f32)
 
+        def load(k):  # (1, npad) rows of sample k
+            return {name: ref[pl.ds(k, 1), :] for name, ref in row_refs.items()}
+
         def body(k, carry):
-            rows = {name: ref[pl.ds(k, 1), :] for name, ref in row_refs.items()}  # (1, npad)
-            return _loop(observer, eps, keep, dirs, gk, rows, k.astype(f32), thr_k,
-                         never, dt32, carry)  # fmt: skip
+            state_acc, rows = carry if prefetch else (carry, load(k))
+            new = _loop(observer, eps, keep, dirs, gk, rows, k.astype(f32), thr_k, never, dt32,
+                        state_acc)  # fmt: skip
+            return (new, load(jnp.minimum(k + 1, tpad - 1))) if prefetch else new
 
         init = _start(observer, keep, dirs, gk, first, z, never)
-        _, acc, _, daccs = jax.lax.fori_loop(0, T, body, init)
+        carry = jax.lax.fori_loop(0, T, body, (init, load(0)) if prefetch else init)
+        _, acc, _, daccs = carry[0] if prefetch else carry
         values = list(acc) + [x for da in daccs for x in da]
         for ref, value in zip(outs, values, strict=True):
             ref[...] = value
@@ -329,12 +336,14 @@ def stats_fused(observer: Observer, gains, inputs: ObserverInput, truth, track, 
 
 
 class KernelShape(NamedTuple):
-    """The kernel's program shape: gain sets per program, warps per program, and whether
-    each forward-sensitivity direction gets its own programs (``split``)."""
+    """The kernel's program shape: gain sets per program, warps per program, whether each
+    forward-sensitivity direction gets its own programs (``split``), and whether the next
+    sample's rows are loaded ahead (``prefetch``)."""
 
     block: int
     num_warps: int
     split: bool
+    prefetch: bool = False
 
 
 def kernel_shape(lanes: int, seeds: int, joints: int, cores: int | None = None,
@@ -512,7 +521,7 @@ def observe_stats(gains, inputs: Validated[ObserverInput], truth, track, quiet, 
 
     auto = block == "auto"
     if auto:
-        block, num_warps, _ = kernel_shape(B, S, n)
+        block, num_warps = kernel_shape(B, S, n)[:2]
     if not isinstance(block, int) or isinstance(block, bool) or block < 1 or block & (block - 1):
         raise ValueError(f"block must be a power of two >= 1 or 'auto', got {block!r}")
 
@@ -521,8 +530,8 @@ def observe_stats(gains, inputs: Validated[ObserverInput], truth, track, quiet, 
         if auto:
             shape = kernel_shape(a[0][0].shape[0], S, n, directions=len(directions))
         return _fused(observer, *a, dt, directions=directions, block=shape.block,
-                      num_warps=shape.num_warps, split=shape.split, interpret=interpret,
-                      **kw)  # fmt: skip
+                      num_warps=shape.num_warps, split=shape.split, prefetch=shape.prefetch,
+                      interpret=interpret, **kw)  # fmt: skip
 
     def lanes(path_fused, directions, a):  # gain sets per chunk: static (shapes are)
         free = fp = None
