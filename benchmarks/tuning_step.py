@@ -79,7 +79,7 @@ def kernel_shape_forced(spec):
     """``observe_stats(block="auto")`` with ``kernel_shape`` replaced by one fixed shape,
     ``"BxW"`` (gain sets x warps per program), then ``s`` (one program per direction)
     and/or ``p`` (the next rows loaded ahead), e.g. ``"8x1sp"``;
-    ``"auto"``: kernel_shape's own choice (what ``momobs tune`` runs)."""
+    ``"auto"``: kernel_shape's own choice (``make_step(..., block="auto")``)."""
     if spec == "auto":
         yield
         return
@@ -105,7 +105,8 @@ def main():
     ap.add_argument("--reverse-max-starts", type=int, default=256)
     ap.add_argument("--duration", type=float, default=1.6)
     ap.add_argument("--shapes", default="auto",
-                    help="the forward step's kernel shapes: auto (kernel_shape's choice) and/or "
+                    help="the forward step's kernel shapes: auto (kernel_shape's choice; momobs tune "
+                         "runs 128x4) and/or "
                          "BxW or BxWs (gain sets x warps per program, s: one program per "
                          "direction, p: next rows loaded ahead), e.g. auto,128x4,8x1sp")  # fmt: skip
     ap.add_argument("--out", default=None)
@@ -132,7 +133,8 @@ def main():
         res = {}
         for spec in shapes:
             with kernel_shape_forced(spec):
-                objective, update_fwd = make_step(batch, dt, delta, opt, gradient="forward")
+                objective, update_fwd = make_step(batch, dt, delta, opt, gradient="forward",
+                                                  block="auto")  # fmt: skip
                 res[f"forward {spec}"] = timed(update_fwd, params, state)
         many = lambda ps: stats_loss(  # noqa: E731
             jax.vmap(lambda p: to_gains(p, delta))(ps), batch, dt, DEFAULT_WEIGHTS, 1e-3

@@ -131,7 +131,7 @@ def test_fused_kernel_lowers_to_triton_for_cuda(which, f32):
     def split(g):  # kernel_shape's choice for few lanes: one program per tangent direction
         st = observe_stats(g, inputs, truth, f32["track"], f32["quiet"], DT, fused=True,
                            smoothing=1e-3, statistics=("rmse", "noise_std"),
-                           discretization=disc)  # fmt: skip
+                           discretization=disc, block="auto")  # fmt: skip
         return jnp.sum(st.sse) + jnp.sum(st.quiet_ss)
 
     grad = jax.export.export(jax.jit(jax.grad(split)), platforms=["cuda"], disabled_checks=check)

@@ -370,7 +370,7 @@ def kernel_shape(lanes: int, seeds: int, joints: int, cores: int | None = None,
 
 def observe_stats(gains, inputs: Validated[ObserverInput], truth, track, quiet, dt, *, onset=None,
                   threshold=3.0, statistics=None, smoothing=None, derivative="forward",
-                  fused=None, block="auto", num_warps=4, interpret=False,
+                  fused=None, block=128, num_warps=4, interpret=False,
                   discretization="explicit", chunk_lanes=None) -> Stats:  # fmt: skip
     """Tracking, noise and detection statistics of ``B`` gain sets on one trajectory, or on
     each of ``S`` trajectories (noise seeds), without storing any estimate.
@@ -407,11 +407,12 @@ def observe_stats(gains, inputs: Validated[ObserverInput], truth, track, quiet, 
         the scan.
       fused: ``True`` for the Pallas kernel, ``False`` for ``vmap(lax.scan)``; ``None``
         (default) picks the kernel on a GPU in float32 and the scan elsewhere.
-      block, num_warps: the kernel's gain sets per program and warps per program;
-        ``block="auto"`` (default): :func:`kernel_shape`'s choice (128 x 4, measured best at
-        10^6 lanes on an H100; smaller programs, and one program per tangent direction, when
-        few lanes would leave the GPU's cores idle: ``benchmarks/kernel_shape.py``). The
-        results do not depend on the shape beyond float round-off.
+      block, num_warps: the kernel's gain sets per program and warps per program (128 x 4,
+        measured best at 10^6 lanes on an H100); ``block="auto"``: :func:`kernel_shape`'s
+        choice (smaller programs, and one program per tangent direction, when few lanes
+        would leave the GPU's cores idle; not yet timed on a GPU:
+        ``benchmarks/kernel_shape.py``, ``benchmarks/tuning_step.py --shapes``). The results
+        do not depend on the shape beyond float round-off.
       interpret: run the kernel in Pallas interpret mode (any backend, slow; for tests).
       discretization: ``"explicit"`` or ``"implicit"`` for the SOSM/SOSML, as in
         :func:`momobs_jax.observe` (both paths run the same step functions).

@@ -107,12 +107,14 @@ def loss(
 
 
 def stats_loss(gains, batch: Batch, dt, weights: LossWeights = DEFAULT_WEIGHTS, smoothing=1e-3,
-               discretization: str = "explicit", fused=None):  # fmt: skip
+               discretization: str = "explicit", fused=None, block=128):  # fmt: skip
     """:func:`loss` of ``B`` gain sets at once (gain leaves ``(B, n)``; returns ``(B,)``),
     through :func:`momobs_jax.observe_stats`: the estimates are never stored, the kernel
     runs on a GPU (``fused``), and ``jax.grad`` takes the observer's forward sensitivities
     (tangents carried in the loop, memory O(gain sets), no reverse-mode tape). The same
-    value as :func:`loss` per gain set (to rounding); no detection-delay term.
+    value as :func:`loss` per gain set (to rounding); no detection-delay term. ``block``:
+    the kernel's shape, as :func:`momobs_jax.observe_stats` takes it (``"auto"``: smaller
+    programs and one per tangent direction at a tuning step's few lanes).
 
     Raises:
       ValueError: ``weights.delay`` is not 0 (that term needs per-joint onset masks; use
@@ -125,7 +127,7 @@ def stats_loss(gains, batch: Batch, dt, weights: LossWeights = DEFAULT_WEIGHTS, 
         )
     st = mo.observe_stats(gains, batch.inputs, batch.tau_ext, batch.track, batch.quiet, dt,
                           statistics=("sse", "quiet_ss"), smoothing=smoothing, fused=fused,
-                          discretization=discretization)  # fmt: skip
+                          discretization=discretization, block=block)  # fmt: skip
     assert st.sse is not None and st.quiet_ss is not None  # the two asked for
     track = mo.metrics.mean_of(jnp.sum(st.sse, 0), jnp.sum(batch.track), None)  # (B, n)
     noise = mo.metrics.mean_of(jnp.sum(st.quiet_ss, 0), jnp.sum(batch.quiet), None)

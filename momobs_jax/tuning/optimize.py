@@ -130,14 +130,15 @@ def _load_checkpoint(path: Path, identity: str, fresh: _Loop) -> _Loop:
 
 
 def make_step(batch: Batch, dt, delta, opt, weights=DEFAULT_WEIGHTS, smoothing=1e-3,
-              discretization="explicit", gradient="reverse"):  # fmt: skip
+              discretization="explicit", gradient="reverse", block=128):  # fmt: skip
     """The surrogate objective of one start's parameters, and the jitted optimiser step
     ``update(params, state) -> (params, state, losses)`` over a leading axis of starts
     (loss and gradient over the whole batch of scenarios x seeds, vmapped over starts).
 
     ``gradient="reverse"`` (default): reverse-mode autodiff through the observer's scan;
     ``"forward"``: every start at once through :func:`momobs_jax.tuning.loss.stats_loss`
-    (``observe_stats``' forward sensitivities; the Pallas kernel on a GPU; no delay term)."""
+    (``observe_stats``' forward sensitivities; the Pallas kernel on a GPU, of shape
+    ``block`` as ``observe_stats`` takes it; no delay term)."""
     if gradient not in ("reverse", "forward"):
         raise ValueError(f"gradient must be 'reverse' or 'forward', got {gradient!r}")
 
@@ -146,7 +147,7 @@ def make_step(batch: Batch, dt, delta, opt, weights=DEFAULT_WEIGHTS, smoothing=1
 
     def objectives(params):  # (starts,): the starts are independent, so grad(sum) is theirs
         gains = jax.vmap(lambda p: to_gains(p, delta))(params)
-        values = stats_loss(gains, batch, dt, weights, smoothing, discretization)
+        values = stats_loss(gains, batch, dt, weights, smoothing, discretization, block=block)
         return jnp.sum(values), values
 
     @jax.jit
