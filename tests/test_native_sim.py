@@ -3,6 +3,7 @@ tests/test_own_robot.py): thread counts, shared and per-seed inputs, bad input, 
 without a compiler, and its cached build."""
 
 import json
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -178,3 +179,27 @@ def test_the_cli_chooses_the_simulator_and_says_why_it_cannot(tmp_path, monkeypa
         assert not (tmp_path / "c").exists()  # refused before any compute or output
     finally:
         native._library.cache_clear()
+
+
+def test_a_mujoco_error_on_the_threads_is_one_python_exception(tmp_path, arm_run):
+    """MuJoCo's errors (mju_error) on the C threads once went to MuJoCo's default handler,
+    which prints and exits the process; now they are a MujocoError naming the seed and
+    MuJoCo's reason, the process goes on, and the Python bindings' errors are unchanged."""
+    from momobs_jax.sim.simulate import default_controller
+
+    robot, ref, dist, keys = arm_run
+    text = (Path(mo.__file__).parent / "robots/models/arm7.xml").read_text()
+    small = tmp_path / "arm7_small_arena.xml"
+    small.write_text(text.replace("<compiler", '<size memory="3K"/>\n  <compiler', 1))
+    tight = mo.load_robot(small)  # enough for the arm alone (load_robot runs mj_forward)
+    assert tight.mj_model.narena == 3072
+    scene = mo.with_obstacle(tight, [0.0, 0.0, 0.5], radius=0.5)  # every link in contact
+    ctl = default_controller(robot)  # the plant's own set-up would fail in Python first
+    with pytest.raises(native.MujocoError, match=r"stopped at seed 0: MuJoCo error: "
+                       r"mj_stackAlloc: out of memory.*increase <size memory") as err:  # fmt: skip
+        native.simulate_batch(scene, ref, dist, keys, controller=ctl, threads=2)
+    assert "\n" not in str(err.value) and isinstance(err.value, ValueError)
+    with pytest.raises(mujoco.FatalError, match="mj_stackAlloc"):  # the bindings' own errors
+        mujoco.mj_forward(scene.mj_model, mujoco.MjData(scene.mj_model))
+    again, _ = native.simulate_batch(robot, ref, dist, keys[:2], threads=2)  # and runs go on
+    assert np.all(np.isfinite(again.q))

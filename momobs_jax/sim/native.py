@@ -53,7 +53,7 @@ from momobs_jax.sim.simulate import (
 )
 
 SOURCE = Path(__file__).with_name("c") / "closed_loop.c"
-ABI = 1
+ABI = 2
 BACKENDS = ("auto", "mujoco", "mjx")
 
 _P, _I = ctypes.POINTER(ctypes.c_double), ctypes.POINTER(ctypes.c_int)
@@ -93,6 +93,26 @@ class NativeUnavailable(RuntimeError, ValueError):
     """The MuJoCo C path cannot run here (no compiler, a build failure) or on this model: a
     ``ValueError`` too (the choice ``"mujoco"`` is a bad value here; CLIs print it as one
     line)."""
+
+
+class MujocoError(RuntimeError, ValueError):
+    """MuJoCo stopped a run on the C threads (``mju_error``: e.g. the model's arena is too
+    small for its contacts, where a Python call would raise ``mujoco.FatalError``); the
+    message names the seed and says MuJoCo's reason on one line. A ``ValueError`` too (the
+    model is the bad input; CLIs print it as one line). No result of that call is kept."""
+
+
+def _raise_for(so: ctypes.CDLL, status: int, what: str) -> None:
+    """A C call's status: 0 fine, 1 out of memory, 2 a MuJoCo error in one of its worlds."""
+    if status == 1:
+        raise MemoryError(f"the MuJoCo C {what} ran out of memory")
+    if status == 2:
+        world, _, msg = so.momobs_last_error().decode(errors="replace").partition(": ")
+        reason = "; ".join(line.strip() for line in msg.splitlines() if line.strip())
+        raise MujocoError(f"the MuJoCo C {what} stopped at seed {world.removeprefix('world ')}: "
+                          f"MuJoCo error: {reason}")  # fmt: skip
+    if status != 0:
+        raise RuntimeError(f"the MuJoCo C {what} returned status {status}")
 
 
 def _mujoco_paths() -> tuple[Path, Path]:
@@ -135,6 +155,7 @@ def _library(cc: str | None = None) -> ctypes.CDLL:
     args: list[Any] = [ctypes.c_void_p, ctypes.c_int, ctypes.c_int, *[_P] * 6, ctypes.c_int]
     so.momobs_inputs_run.argtypes = args
     so.momobs_inputs_run.restype = ctypes.c_int
+    so.momobs_last_error.restype = ctypes.c_char_p
     return so
 
 
@@ -268,8 +289,7 @@ def observer_inputs(robot: Robot, q, qd, tau, *, threads: int | None = None) -> 
     ptr = lambda a: a.ctypes.data_as(_P)  # noqa: E731
     status = so.momobs_inputs_run(model._address, n_world, n_samples, ptr(q3), ptr(qd3),
                                   ptr(tau3), *map(ptr, outs), threads)  # fmt: skip
-    if status != 0:
-        raise MemoryError("the MuJoCo C observer inputs ran out of memory")
+    _raise_for(so, status, "observer inputs")
     shape = (*lead, n_samples, robot.nv)
     tau_in, beta, p = (o.reshape(shape) for o in outs)
     return ObserverInput(tau_in, beta, p)  # type: ignore[arg-type]  # numpy fields
@@ -416,8 +436,7 @@ def simulate_batch(
         m._address, ctl._address, obs_model._address if obs_model is not None else None,
         ctypes.byref(args),
     )  # fmt: skip
-    if status != 0:
-        raise MemoryError("the MuJoCo C simulator ran out of memory")
+    _raise_for(so, status, "simulator")
 
     tau_joint: Any = np.broadcast_to(arrays["tau_joint"], shape)
     truth = GroundTruth(

@@ -18,13 +18,15 @@
  */
 #include <math.h>
 #include <pthread.h>
+#include <setjmp.h>
 #include <stddef.h>
+#include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
 
 #include <mujoco/mujoco.h>
 
-#define MOMOBS_SIM_ABI 1
+#define MOMOBS_SIM_ABI 2
 
 typedef struct {
   /* sizes */
@@ -68,15 +70,63 @@ size_t momobs_sim_offset(int i) {
   }
 }
 
-/* What every thread's job starts with: its worlds, and whether it ran out of memory. */
+/* What every thread's job starts with: its worlds, and whether it failed. */
 typedef struct {
   int first, stride; /* worlds first, first + stride, ... */
-  int failed;        /* 1: out of memory */
+  int failed;        /* 1: out of memory, 2: a MuJoCo error (message in `error`) */
+  int world;         /* the world a MuJoCo error stopped */
+  char error[400];
 } job_head;
+
+/* MuJoCo errors (mju_error: e.g. its arena full) in these threads. MuJoCo calls the global
+ * mju_user_error, or else prints and exits the process; the Python bindings set their own
+ * handler per thread for their calls only, so the threads here reach the global one. While
+ * jobs run it is on_error: it copies the message and jumps back to the job's start (the
+ * world's mjData is then deleted, never reused); on any other thread it does what MuJoCo
+ * would have done (the previous handler, or print and exit). */
+static _Thread_local jmp_buf *tl_escape;
+static _Thread_local job_head *tl_job;
+static void (*previous_handler)(const char *);
+static int handler_users;
+static pthread_mutex_t handler_lock = PTHREAD_MUTEX_INITIALIZER;
+static char last_error[480];
+
+static void on_error(const char *msg) {
+  if (tl_escape && tl_job) {
+    snprintf(tl_job->error, sizeof(tl_job->error), "%s", msg);
+    tl_job->failed = 2;
+    longjmp(*tl_escape, 1);
+  }
+  if (previous_handler) {
+    previous_handler(msg);
+    return;
+  }
+  fprintf(stderr, "ERROR: %s\n", msg);
+  exit(EXIT_FAILURE);
+}
+
+static void handler_enter(void) {
+  pthread_mutex_lock(&handler_lock);
+  if (handler_users++ == 0) {
+    previous_handler = mju_user_error == on_error ? NULL : mju_user_error;
+    mju_user_error = on_error;
+  }
+  pthread_mutex_unlock(&handler_lock);
+}
+
+static void handler_leave(void) {
+  pthread_mutex_lock(&handler_lock);
+  if (--handler_users == 0) mju_user_error = previous_handler;
+  pthread_mutex_unlock(&handler_lock);
+}
+
+/* The message of the last run that returned 2: "world W: MuJoCo's message". */
+const char *momobs_last_error(void) { return last_error; }
 
 /* Runs `worker` on `n` jobs of `size` bytes each (each starting with a job_head), one thread
  * per job, the first on the calling thread; a thread that cannot start leaves its job to the
- * calling thread. Returns 0, or 1 if memory ran out. */
+ * calling thread. Returns 0, 1 if memory ran out, or 2 on a MuJoCo error (then
+ * momobs_last_error says which world and what). */
 static int run_jobs(void *(*worker)(void *), void *jobs, size_t size, int n) {
   char *base = (char *)jobs;
   pthread_t *th = (pthread_t *)calloc((size_t)n, sizeof(pthread_t));
@@ -87,7 +137,8 @@ static int run_jobs(void *(*worker)(void *), void *jobs, size_t size, int n) {
     free(started);
     return 1;
   }
-  for (int i = 0; i < n; i++) *(job_head *)(base + i * size) = (job_head){i, n, 0};
+  handler_enter();
+  for (int i = 0; i < n; i++) *(job_head *)(base + i * size) = (job_head){i, n, 0, -1, {0}};
   for (int i = 1; i < n; i++)
     started[i] = pthread_create(&th[i], NULL, worker, base + i * size) == 0;
   worker(base);
@@ -97,8 +148,16 @@ static int run_jobs(void *(*worker)(void *), void *jobs, size_t size, int n) {
     else
       worker(base + i * size);
   }
-  for (int i = 0; i < n; i++)
-    if (((job_head *)(base + i * size))->failed) status = 1;
+  handler_leave();
+  for (int i = 0; i < n; i++) {
+    job_head *h = (job_head *)(base + i * size);
+    if (h->failed == 2 && status != 2) {
+      snprintf(last_error, sizeof(last_error), "world %d: %s", h->world, h->error);
+      status = 2;
+    } else if (h->failed && !status) {
+      status = 1;
+    }
+  }
   free(th);
   free(started);
   return status;
@@ -330,24 +389,34 @@ static void run_world(job *jb, int w, mjData *d, mjData *dc, mjData *dob, double
 static void *worker(void *arg) {
   job *jb = (job *)arg;
   const momobs_sim_args *a = jb->a;
-  mjData *d = mj_makeData(jb->plant), *dc = mj_makeData(jb->ctl), *dob = mj_makeData(jb->obs);
-  double *work = (double *)malloc(sizeof(double) * (size_t)(30 * a->nv + 16));
-  scratch buf = {NULL, 0};
-  if (!d || !dc || !dob || !work) {
+  /* set before setjmp and never changed after it: valid once a MuJoCo error jumps back */
+  mjData *const d = mj_makeData(jb->plant), *const dc = mj_makeData(jb->ctl),
+                *const dob = mj_makeData(jb->obs);
+  double *const work = (double *)malloc(sizeof(double) * (size_t)(30 * a->nv + 16));
+  scratch *const buf = (scratch *)calloc(1, sizeof(scratch));
+  jmp_buf escape;
+  if (!d || !dc || !dob || !work || !buf) {
     jb->h.failed = 1;
-  } else {
-    for (int w = jb->h.first; w < a->nworld && !jb->h.failed; w += jb->h.stride)
-      run_world(jb, w, d, dc, dob, work, &buf);
+  } else if (setjmp(escape) == 0) {
+    tl_escape = &escape;
+    tl_job = &jb->h;
+    for (int w = jb->h.first; w < a->nworld && !jb->h.failed; w += jb->h.stride) {
+      jb->h.world = w;
+      run_world(jb, w, d, dc, dob, work, buf);
+    }
   }
+  tl_escape = NULL;
+  tl_job = NULL;
   free(work);
-  free(buf.x);
+  if (buf) free(buf->x);
+  free(buf);
   if (d) mj_deleteData(d);
   if (dc) mj_deleteData(dc);
   if (dob) mj_deleteData(dob);
   return NULL;
 }
 
-/* Returns 0, or 1 if memory ran out. */
+/* Returns 0, 1 if memory ran out, or 2 on a MuJoCo error (momobs_last_error). */
 int momobs_sim_run(const mjModel *plant, const mjModel *ctl, const mjModel *obs,
                    const momobs_sim_args *a) {
   int nthread = a->nthread < 1 ? 1 : a->nthread;
@@ -373,25 +442,32 @@ static void *inputs_worker(void *arg) {
   inputs_job *jb = (inputs_job *)arg;
   const mjModel *m = jb->m;
   int nv = m->nv;
-  mjData *d = mj_makeData(m);
-  double *work = (double *)malloc(sizeof(double) * (size_t)(16 * nv + 16));
+  mjData *const d = mj_makeData(m);
+  double *const work = (double *)malloc(sizeof(double) * (size_t)(16 * nv + 16));
+  jmp_buf escape;
   if (!d || !work) {
     jb->h.failed = 1;
-  } else {
-    for (int w = jb->h.first; w < jb->nworld; w += jb->h.stride)
+  } else if (setjmp(escape) == 0) {
+    tl_escape = &escape;
+    tl_job = &jb->h;
+    for (int w = jb->h.first; w < jb->nworld; w += jb->h.stride) {
+      jb->h.world = w;
       for (int k = 0; k < jb->T; k++) {
         size_t at = ((size_t)w * jb->T + k) * nv;
         observer_input(m, d, jb->q + at, jb->qd + at, jb->tau + at, jb->o_tau + at,
                        jb->o_beta + at, jb->o_p + at, work);
       }
+    }
   }
+  tl_escape = NULL;
+  tl_job = NULL;
   free(work);
   if (d) mj_deleteData(d);
   return NULL;
 }
 
 /* inputs (tau + qfrc_passive, C^T qd - g, M qd) of (nworld, T, nv) arrays on model m (whose
- * constraints and contacts the caller disabled). Returns 0, or 1 if memory ran out. */
+ * constraints and contacts the caller disabled). Returns as momobs_sim_run. */
 int momobs_inputs_run(const mjModel *m, int nworld, int T, const double *q, const double *qd,
                       const double *tau, double *o_tau, double *o_beta, double *o_p,
                       int nthread) {
