@@ -1,4 +1,5 @@
-"""What every benchmark shares: timing with compile and run apart, and the header line."""
+"""What every benchmark shares: timing with compile and run apart, the header line, and the
+kernel shapes' names."""
 
 from __future__ import annotations
 
@@ -40,3 +41,20 @@ def emit(table: str, out: str | None) -> None:
     if out:
         with open(out, "w") as f:
             f.write(table)
+
+
+def kernel_shape_spec(spec: str):
+    """``"BxW"`` (gain sets x warps per program), then ``s`` (one program per tangent
+    direction) and/or ``p`` (the next rows loaded ahead), e.g. ``"8x1sp"``, as a
+    ``KernelShape``."""
+    from momobs_jax.observers.stats import KernelShape
+
+    flags = spec.lstrip("0123456789x")
+    blk, nw = (int(x) for x in spec[: len(spec) - len(flags)].split("x"))
+    return KernelShape(blk, nw, "s" in flags, "p" in flags)
+
+
+def kernel_shape_name(shape) -> str:
+    """The :func:`kernel_shape_spec` name of a ``KernelShape``."""
+    return (f"{shape.block}x{shape.num_warps}" + ("s" if shape.split else "")
+            + ("p" if shape.prefetch else ""))  # fmt: skip

@@ -17,7 +17,7 @@ import argparse
 import jax
 import jax.numpy as jnp
 import numpy as np
-from _common import emit, header, timed
+from _common import emit, header, kernel_shape_name, kernel_shape_spec, timed
 
 import momobs_jax as mo
 from momobs_jax.observers.registry import SLIDING_MODE
@@ -66,15 +66,11 @@ def main():
             for dirs in ((), (0, 1, 2, 3)):
                 keep = FIELDS if not dirs else ("sse", "quiet_s", "quiet_ss")
                 base = ref = None
-                ks = kernel_shape(B, S, 7, directions=len(dirs))
-                chosen = (f"{ks.block}x{ks.num_warps}" + ("s" if ks.split else "")
-                          + ("p" if ks.prefetch else ""))  # fmt: skip
+                chosen = kernel_shape_name(kernel_shape(B, S, 7, directions=len(dirs)))
                 for bw in ["128x4", *args.blocks.split(",")]:
-                    flags = bw.lstrip("0123456789x")
-                    if "s" in flags and not dirs:
+                    blk, nw, sp, pf = kernel_shape_spec(bw)
+                    if sp and not dirs:
                         continue  # nothing to split
-                    blk, nw = (int(x) for x in bw[: len(bw) - len(flags)].split("x"))
-                    sp, pf = "s" in flags, "p" in flags
 
                     def call(g, inp, tr, wt, blk=blk, nw=nw, keep=keep, dirs=dirs, thr=thr,
                              split=sp, prefetch=pf):  # fmt: skip

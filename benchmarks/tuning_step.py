@@ -41,7 +41,7 @@ import jax.flatten_util  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import optax  # noqa: E402
-from _common import emit, header, timed  # noqa: E402
+from _common import emit, header, kernel_shape_spec, timed  # noqa: E402
 
 import momobs_jax as mo  # noqa: E402
 from momobs_jax.observers import stats  # noqa: E402
@@ -76,17 +76,14 @@ def fd_gradients(evaluate, unravel, P):
 
 @contextlib.contextmanager
 def kernel_shape_forced(spec):
-    """``observe_stats(block="auto")`` with ``kernel_shape`` replaced by one fixed shape,
-    ``"BxW"`` (gain sets x warps per program), then ``s`` (one program per direction)
-    and/or ``p`` (the next rows loaded ahead), e.g. ``"8x1sp"``;
-    ``"auto"``: kernel_shape's own choice (``make_step(..., block="auto")``)."""
+    """``observe_stats(block="auto")`` with ``kernel_shape`` replaced by one fixed shape
+    (``_common.kernel_shape_spec``, e.g. ``"8x1sp"``); ``"auto"``: kernel_shape's own
+    choice (``make_step(..., block="auto")``)."""
     if spec == "auto":
         yield
         return
-    flags = spec.lstrip("0123456789x")
-    blk, nw = (int(x) for x in spec[: len(spec) - len(flags)].split("x"))
     saved = stats.kernel_shape
-    shape = stats.KernelShape(blk, nw, "s" in flags, "p" in flags)
+    shape = kernel_shape_spec(spec)
     stats.kernel_shape = lambda *a, **k: shape
     try:
         yield
