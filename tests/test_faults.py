@@ -669,3 +669,75 @@ def test_study_warns_on_unstable_gains_before_any_compute(tmp_path):
         assert run_study(check_study_config(raw), tmp_path / "s", progress=False,
                          stop_after=0) is None  # fmt: skip
     assert not list((tmp_path / "s" / "chunks").glob("*.npz"))
+
+
+# 4. a robot file: its content is the study, not its path
+PM_MAIN = """<mujoco model="pm">
+  <option gravity="0 0 0" timestep="0.001" integrator="Euler"/>
+  <worldbody><body name="mass"><joint name="x" type="slide" axis="1 0 0"/>
+    <include file="geom.xml"/></body></worldbody>
+</mujoco>
+"""
+PM_GEOM = '<mujoco><geom type="sphere" size="0.05" mass="{mass}"/></mujoco>\n'
+
+
+def robot_folder(where: Path, mass: float = 1.0) -> Path:
+    where.mkdir(parents=True)
+    (where / "pm.xml").write_text(PM_MAIN)
+    (where / "geom.xml").write_text(PM_GEOM.format(mass=mass))
+    return where / "pm.xml"
+
+
+@pytest.mark.slow
+def test_robot_file_identity_is_its_content(tmp_path, monkeypatch):
+    """A study of a model file resumes after the file (and its include) moved, and equals
+    the uninterrupted run; an edited file, or an edited include (which only the compiled
+    model shows), is refused naming the robot and nothing in the folder changes; a study
+    begun before the content joined the identity (path-based hash, no robot_model in its
+    manifest) still resumes, its chunks keeping their hash."""
+    from momobs_jax.studies import runner
+
+    robot = robot_folder(tmp_path / "a")
+    reference = run_study(check_study_config(tiny(robot=str(robot))), tmp_path / "ref",
+                          progress=False)  # fmt: skip
+    out = tmp_path / "s"
+    assert run_study(check_study_config(tiny(robot=str(robot))), out, progress=False,
+                     stop_after=1) is None  # fmt: skip
+    shutil.move(tmp_path / "a", tmp_path / "b")
+    moved = tmp_path / "b" / "pm.xml"
+    (tmp_path / "b" / "geom.xml").write_text(PM_GEOM.format(mass=2.0))  # an edited include
+    before = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    with pytest.raises(StudyConfigError, match=rf"the robot {re.escape(str(moved))} compiles "
+                       r"to another model than the study began with") as err:  # fmt: skip
+        run_study(check_study_config(tiny(robot=str(moved))), out, progress=False)
+    one_line(err)
+    (tmp_path / "b" / "geom.xml").write_text(PM_GEOM.format(mass=1.0))
+    moved.write_text(PM_MAIN.replace('name="mass"', 'name="mass" pos="0 0 0.1"'))  # edited
+    with pytest.raises(StudyConfigError, match=r"holds another study's results .* \(the robot "
+                       r"file .*pm\.xml is not the one the study began with") as err:  # fmt: skip
+        run_study(check_study_config(tiny(robot=str(moved))), out, progress=False)
+    one_line(err)
+    assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == before
+    moved.write_text(PM_MAIN)  # the same content again, at another path: the same study
+    result = run_study(check_study_config(tiny(robot=str(moved))), out, progress=False)
+    np.testing.assert_array_equal(result.values, reference.values)
+
+    # a study from before: its hash by path, no robot_model in the manifest
+    def by_path(cfg, simulator="mjx", **_):
+        return config_hash(cfg, simulator, robot_by_path=True)
+
+    old = tmp_path / "old"
+    cfg = check_study_config(tiny(robot=str(moved)))
+    with monkeypatch.context() as m:
+        m.setattr(runner, "config_hash", by_path)
+        assert run_study(cfg, old, progress=False, stop_after=1) is None
+    manifest = json.loads((old / "manifest.json").read_text())
+    del manifest["robot_model"]
+    (old / "manifest.json").write_text(json.dumps(manifest))
+    legacy = by_path(cfg, manifest["simulator"])
+    assert legacy == manifest["config_hash"] != config_hash(cfg, manifest["simulator"])
+    result = run_study(cfg, old, progress=False)
+    np.testing.assert_array_equal(result.values, reference.values)
+    for chunk in sorted((old / "chunks").glob("chunk_*.npz")):
+        assert str(np.load(chunk)["study"]) == legacy
+    assert str(np.load(old / "results.npz")["study"]) == legacy

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import os
 import sys
 import tempfile
@@ -12,6 +13,7 @@ from importlib import resources
 from pathlib import Path
 
 import mujoco
+import numpy as np
 
 from momobs_jax.robots.edit import with_torque_control
 from momobs_jax.robots.robot import Robot
@@ -53,6 +55,15 @@ def load_robot(name_or_path: str | os.PathLike, *, actuation: str = "servo") -> 
         raise ValueError(f"actuation must be one of {ACTUATION}, got {actuation!r}")
     robot = _load(name_or_path)
     return with_torque_control(robot) if actuation == "torque" and robot.mj_model.nu else robot
+
+
+def model_digest(mj_model: mujoco.MjModel) -> str:
+    """The sha256 of a compiled model (``mj_saveModel``'s bytes): everything the compiler
+    read (includes, meshes, defaults) as it compiled it. Equal models give equal digests
+    under one MuJoCo version; another version may write other bytes for the same model."""
+    buffer = np.zeros(mujoco.mj_sizeModel(mj_model), np.uint8)
+    mujoco.mj_saveModel(mj_model, None, buffer)
+    return hashlib.sha256(buffer.tobytes()).hexdigest()
 
 
 def _load(name_or_path: str | os.PathLike) -> Robot:

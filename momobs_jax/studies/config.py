@@ -11,10 +11,12 @@ end with defined metrics.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import hashlib
 import json
+import os
 from pathlib import Path
 from types import MappingProxyType
 from typing import Any
@@ -231,19 +233,45 @@ def robot_name(value: str, where: str, label: str, base, error) -> str:
 
 
 @functools.lru_cache(maxsize=8)
-def _load_once(robot: str, mass: float, x64: bool):
+def _load_once(robot: str, mass: float, x64: bool, files: tuple):
     from momobs_jax.robots.bundled import point_mass
     from momobs_jax.robots.load import load_robot
 
     return point_mass(mass) if robot == "point_mass" else load_robot(robot)
 
 
+#: at most this many files of a model's folder are looked at for changes (a model file in
+#: a large folder: the model file itself, and the first files the walk meets)
+_WATCHED = 2000
+
+
+def _files_state(robot: str) -> tuple:
+    """What would make a loaded model file stale: its content's digest, and the size and
+    modification time of the files in its folder (includes, meshes, assets)."""
+    if robot in ("arm7", "point_mass"):
+        return ()
+    folder = Path(robot).parent
+    seen = []
+    for root, _dirs, names in os.walk(folder):
+        for name in names:
+            path = os.path.join(root, name)
+            with contextlib.suppress(OSError):
+                st = os.stat(path)
+                seen.append((path, st.st_size, st.st_mtime_ns))
+            if len(seen) >= _WATCHED:
+                break
+        if len(seen) >= _WATCHED:
+            break
+    return (robot_file_digest(robot), *sorted(seen))
+
+
 def _load(robot: str, mass: float):
-    """A robot by name or path, loaded once per process, robot and precision (a robot
-    loaded while float64 was on has float64 dynamics: not reused in float32)."""
+    """A robot by name or path, loaded once per process, robot, precision (a robot loaded
+    while float64 was on has float64 dynamics: not reused in float32) and state of its
+    files (an edited model file, include or mesh is loaded anew)."""
     import jax
 
-    return _load_once(robot, mass, bool(jax.config.read("jax_enable_x64")))
+    return _load_once(robot, mass, bool(jax.config.read("jax_enable_x64")), _files_state(robot))
 
 
 def study_robot(study: StudySettings):
@@ -379,11 +407,29 @@ def jsonable_config(cfg: StudyConfig) -> dict:
     }
 
 
-def config_hash(cfg: StudyConfig, simulator: str = "mjx") -> str:
-    """The study's identity: every setting and gain value, the gain sets' order, and the
-    simulator that ran it (``"mjx"`` or ``"mujoco"``, as resolved: MJX's float32 and MuJoCo
-    C's float64 runs differ in round-off, so their chunks never mix)."""
+def robot_file_digest(robot: str) -> str | None:
+    """The sha256 of a robot model file's bytes (None for a bundled robot, named)."""
+    if robot in ("arm7", "point_mass"):
+        return None
+    try:
+        return hashlib.sha256(Path(robot).read_bytes()).hexdigest()
+    except OSError as err:
+        raise StudyConfigError(
+            f"[study] robot = {robot!r}: cannot read the model file ({err.strerror or err})"
+        ) from None
+
+
+def config_hash(cfg: StudyConfig, simulator: str = "mjx", *, robot_by_path: bool = False) -> str:
+    """The study's identity: every setting and gain value, the gain sets' order, the robot
+    (a bundled one by name, a model file by its content: the study folder and the file may
+    move, an edited file is another study), and the simulator that ran it (``"mjx"`` or
+    ``"mujoco"``, as resolved: MJX's float32 and MuJoCo C's float64 runs differ in
+    round-off, so their chunks never mix). ``robot_by_path``: the identity studies had
+    before the content joined it (the file's absolute path), to resume those."""
     record = jsonable_config(cfg)
+    digest = robot_file_digest(cfg.study.robot)
+    if digest is not None and not robot_by_path:
+        record["study"]["robot"] = f"sha256:{digest}"
     if simulator != "mjx":  # the MJX identity is the one studies had before the C path
         record["simulator"] = simulator
     text = json.dumps(record, sort_keys=True)

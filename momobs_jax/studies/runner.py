@@ -30,6 +30,7 @@ import numpy as np
 
 from momobs_jax.observers.gains import check_gains
 from momobs_jax.observers.rollout import observe
+from momobs_jax.robots.load import model_digest
 from momobs_jax.robots.perturb import perturb_inertia
 from momobs_jax.robots.robot import Robot
 from momobs_jax.sim import native
@@ -44,6 +45,7 @@ from momobs_jax.studies.config import (  # noqa: F401  (the former single module
     discretization_of,
     jsonable_config,
     load_study_config,
+    robot_file_digest,
     study_robot,
 )
 from momobs_jax.studies.metrics import (
@@ -318,13 +320,20 @@ def run_study(
         "config_hash": study_hash,
         "simulator": simulator,
         "config": jsonable_config(cfg),
+        "robot_model": {  # what the robot compiled to (checked on resume: storage.py)
+            "file_sha256": robot_file_digest(study.robot),
+            "sha256": model_digest(made.robot.mj_model),
+            "mujoco": mujoco.__version__,
+        },
         "gain_files": cfg.gain_files,
         "dims": list(DIMS),
         "coords": coords,
         "chunks": n_chunks,
         "versions": _versions(),
     }
-    prepare_out(out, manifest)
+    legacy = config_hash(cfg, simulator, robot_by_path=True)
+    study_hash = prepare_out(out, manifest, legacy if legacy != study_hash else None)
+    manifest["config_hash"] = study_hash  # a study begun before: its chunks' hash
     (out / "chunks").mkdir(exist_ok=True)
     G, S, P = len(made.gain_names), len(made.scenarios), len(made.observers)
     n, M = made.robot.nv, len(coords["metric"])

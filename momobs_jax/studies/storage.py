@@ -57,10 +57,16 @@ def writable(out: Path, err: OSError) -> StudyConfigError:
     )
 
 
-def prepare_out(out: Path, manifest: dict) -> None:
+def prepare_out(out: Path, manifest: dict, legacy_hash: str | None = None) -> str:
     """Check that ``out`` is empty, or holds this very study (resume); never deletes.
     Several processes may start on one new folder: the manifest is created atomically
-    (a hard link, which fails if it exists), and the losers compare with it."""
+    (a hard link, which fails if it exists), and the losers compare with it.
+
+    Returns the study's hash in the folder: ``manifest["config_hash"]``, or
+    ``legacy_hash`` for a study begun before the robot file's content joined the identity
+    (its manifest has no ``robot_model``; its chunks carry that hash). A study whose robot
+    compiles to another model under the same MuJoCo version (an edited include or mesh
+    file, which the identity's file digest does not see) is refused."""
     if out.exists() and not out.is_dir():
         raise StudyConfigError(f"--out {out} is a file, not a folder; choose a folder path")
     path = out / "manifest.json"
@@ -83,10 +89,14 @@ def prepare_out(out: Path, manifest: dict) -> None:
         except OSError as err:
             raise writable(out, err) from None
     old = read_manifest(path)
+    if legacy_hash is not None and "robot_model" not in old:
+        if old.get("config_hash") == legacy_hash:
+            _check_writable(out)
+            return legacy_hash
     if old.get("config_hash") != manifest["config_hash"]:
-        hint = ""
+        hint = _robot_hint(old, manifest)
         there, here = old.get("coords", {}).get("gain_set", []), manifest["coords"]["gain_set"]
-        if sorted(there) == sorted(here) and there != here:
+        if not hint and sorted(there) == sorted(here) and there != here:
             hint = (
                 f" (the gain sets are in another order: {there} there, {here} here; the order "
                 "is the gain_set axis)"
@@ -101,6 +111,38 @@ def prepare_out(out: Path, manifest: dict) -> None:
             f"{out} holds another study's results (config {old.get('config_hash')}, this one "
             f"{manifest['config_hash']}){hint}; choose another --out folder (nothing was touched)"
         )
+    was, now = old.get("robot_model"), manifest.get("robot_model")
+    if (isinstance(was, dict) and now and was.get("mujoco") == now["mujoco"]
+            and was.get("sha256") != now["sha256"]):  # fmt: skip
+        raise StudyConfigError(
+            f"{out}: the robot {manifest['config']['study']['robot']} compiles to another model "
+            "than the study began with (an edited include, mesh or asset file?); restore it, "
+            "or choose another --out folder (nothing was touched)"
+        )
+    _check_writable(out)
+    return manifest["config_hash"]
+
+
+def _robot_hint(old: dict, manifest: dict) -> str:
+    """Why the identities differ, where it is the robot file's content."""
+    was, now = old.get("robot_model"), manifest.get("robot_model")
+    if not (isinstance(was, dict) and now and was.get("file_sha256") != now["file_sha256"]):
+        return ""
+
+    def without_robot(config) -> str:
+        config = json.loads(json.dumps(config))
+        config.get("study", {}).pop("robot", None)
+        return json.dumps(config, sort_keys=True)
+
+    if without_robot(old.get("config", {})) != without_robot(manifest["config"]):
+        return ""  # other settings differ too: the robot is not the whole story
+    return (
+        f" (the robot file {manifest['config']['study']['robot']} is not the one the study "
+        "began with: its content changed)"
+    )
+
+
+def _check_writable(out: Path) -> None:
     if not os.access(out, os.W_OK):
         raise writable(out, PermissionError(13, "Permission denied"))
 
