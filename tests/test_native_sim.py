@@ -203,3 +203,36 @@ def test_a_mujoco_error_on_the_threads_is_one_python_exception(tmp_path, arm_run
         mujoco.mj_forward(scene.mj_model, mujoco.MjData(scene.mj_model))
     again, _ = native.simulate_batch(robot, ref, dist, keys[:2], threads=2)  # and runs go on
     assert np.all(np.isfinite(again.q))
+
+
+def test_a_failed_allocation_on_the_threads_is_one_python_exception(arm_run):
+    """mj_makeData reports a failed allocation through mju_error: on a C thread it once
+    reached MuJoCo's default handler (print and exit) because the data were made before
+    the thread's escape was set. Injected with MuJoCo's own allocator hook
+    (``mju_user_malloc``), failing every allocation off the calling thread: one
+    MujocoError, and the next run goes on."""
+    import ctypes
+    import threading
+
+    robot, ref, dist, keys = arm_run
+    _, lib = native._mujoco_paths()
+    hook = ctypes.c_void_p.in_dll(ctypes.CDLL(str(lib)), "mju_user_malloc")
+    libc = ctypes.CDLL(None)
+    libc.malloc.restype, libc.malloc.argtypes = ctypes.c_void_p, [ctypes.c_size_t]
+    caller = threading.get_ident()
+
+    @ctypes.CFUNCTYPE(ctypes.c_void_p, ctypes.c_size_t)
+    def fail_off_the_caller(size):
+        return libc.malloc(size) if threading.get_ident() == caller else None
+
+    assert hook.value is None
+    hook.value = ctypes.cast(fail_off_the_caller, ctypes.c_void_p).value
+    try:
+        with pytest.raises(native.MujocoError, match=r"could not start a thread's MuJoCo data: "
+                           r"MuJoCo error: Could not allocate memory") as err:  # fmt: skip
+            native.simulate_batch(robot, ref, dist, keys[:2], threads=2)
+    finally:
+        hook.value = None
+    assert "\n" not in str(err.value)
+    again, _ = native.simulate_batch(robot, ref, dist, keys[:2], threads=2)
+    assert np.all(np.isfinite(again.q))

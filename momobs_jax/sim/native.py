@@ -109,8 +109,11 @@ def _raise_for(so: ctypes.CDLL, status: int, what: str) -> None:
     if status == 2:
         world, _, msg = so.momobs_last_error().decode(errors="replace").partition(": ")
         reason = "; ".join(line.strip() for line in msg.splitlines() if line.strip())
-        raise MujocoError(f"the MuJoCo C {what} stopped at seed {world.removeprefix('world ')}: "
-                          f"MuJoCo error: {reason}")  # fmt: skip
+        seed = world.removeprefix("world ")
+        where = (
+            "could not start a thread's MuJoCo data" if seed == "-1" else f"stopped at seed {seed}"
+        )
+        raise MujocoError(f"the MuJoCo C {what} {where}: MuJoCo error: {reason}")
     if status != 0:
         raise RuntimeError(f"the MuJoCo C {what} returned status {status}")
 

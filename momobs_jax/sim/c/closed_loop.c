@@ -89,7 +89,7 @@ static _Thread_local job_head *tl_job;
 static void (*previous_handler)(const char *);
 static int handler_users;
 static pthread_mutex_t handler_lock = PTHREAD_MUTEX_INITIALIZER;
-static char last_error[480];
+static _Thread_local char last_error[480]; /* per calling thread: concurrent calls */
 
 static void on_error(const char *msg) {
   if (tl_escape && tl_job) {
@@ -120,7 +120,8 @@ static void handler_leave(void) {
   pthread_mutex_unlock(&handler_lock);
 }
 
-/* The message of the last run that returned 2: "world W: MuJoCo's message". */
+/* The message of this thread's last run that returned 2: "world W: MuJoCo's message"
+ * (W = -1: before the first world, making the thread's mjData). */
 const char *momobs_last_error(void) { return last_error; }
 
 /* Runs `worker` on `n` jobs of `size` bytes each (each starting with a job_head), one thread
@@ -389,17 +390,21 @@ static void run_world(job *jb, int w, mjData *d, mjData *dc, mjData *dob, double
 static void *worker(void *arg) {
   job *jb = (job *)arg;
   const momobs_sim_args *a = jb->a;
-  /* set before setjmp and never changed after it: valid once a MuJoCo error jumps back */
-  mjData *const d = mj_makeData(jb->plant), *const dc = mj_makeData(jb->ctl),
-                *const dob = mj_makeData(jb->obs);
+  /* the mjData are made after setjmp (mj_makeData reports a failed allocation through
+   * mju_error, which must jump back here too): volatile, so that they are valid after it */
+  mjData *volatile d = NULL, *volatile dc = NULL, *volatile dob = NULL;
   double *const work = (double *)malloc(sizeof(double) * (size_t)(30 * a->nv + 16));
   scratch *const buf = (scratch *)calloc(1, sizeof(scratch));
   jmp_buf escape;
-  if (!d || !dc || !dob || !work || !buf) {
+  if (!work || !buf) {
     jb->h.failed = 1;
   } else if (setjmp(escape) == 0) {
     tl_escape = &escape;
     tl_job = &jb->h;
+    d = mj_makeData(jb->plant);
+    dc = mj_makeData(jb->ctl);
+    dob = mj_makeData(jb->obs);
+    if (!d || !dc || !dob) jb->h.failed = 1;
     for (int w = jb->h.first; w < a->nworld && !jb->h.failed; w += jb->h.stride) {
       jb->h.world = w;
       run_world(jb, w, d, dc, dob, work, buf);
@@ -442,15 +447,17 @@ static void *inputs_worker(void *arg) {
   inputs_job *jb = (inputs_job *)arg;
   const mjModel *m = jb->m;
   int nv = m->nv;
-  mjData *const d = mj_makeData(m);
+  mjData *volatile d = NULL; /* made after setjmp: see worker */
   double *const work = (double *)malloc(sizeof(double) * (size_t)(16 * nv + 16));
   jmp_buf escape;
-  if (!d || !work) {
+  if (!work) {
     jb->h.failed = 1;
   } else if (setjmp(escape) == 0) {
     tl_escape = &escape;
     tl_job = &jb->h;
-    for (int w = jb->h.first; w < jb->nworld; w += jb->h.stride) {
+    d = mj_makeData(m);
+    if (!d) jb->h.failed = 1;
+    for (int w = jb->h.first; w < jb->nworld && !jb->h.failed; w += jb->h.stride) {
       jb->h.world = w;
       for (int k = 0; k < jb->T; k++) {
         size_t at = ((size_t)w * jb->T + k) * nv;
