@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from momobs_jax.sim import native
 from momobs_jax.studies.runner import (
     StudyConfigError,
     check_study_config,
@@ -166,6 +167,20 @@ def test_the_two_simulators_agree_and_their_chunks_never_mix(tmp_path):
     with pytest.raises(StudyConfigError, match='simulated with mujoco.*simulator = "mujoco"'):
         run_study(point_mass_config(seeds=4, simulator="mjx", perturbations=[0.0, 0.3]),
                   tmp_path / "mujoco", progress=False)  # fmt: skip
+    # "auto" resumes a folder on the simulator it began with, whatever this machine's
+    # auto would take (here: MuJoCo C), also a folder from before the key (MJX)
+    assert native.resolve_backend("auto") == "mujoco"
+    manifest = json.loads((tmp_path / "mjx" / "manifest.json").read_text())
+    del manifest["simulator"]
+    (tmp_path / "mjx" / "manifest.json").write_text(json.dumps(manifest))
+    os.remove(tmp_path / "mjx" / "results.npz")
+    os.remove(tmp_path / "mjx" / "chunks" / "chunk_00000.npz")  # one chunk to compute again
+    auto = run_study(point_mass_config(seeds=4, perturbations=[0.0, 0.3]), tmp_path / "mjx",
+                     progress=False)  # fmt: skip
+    np.testing.assert_array_equal(auto.values, runs["mjx"].values)
+    with pytest.raises(StudyConfigError, match='simulated with mjx.*simulator = "mjx"'):
+        run_study(point_mass_config(seeds=4, simulator="mujoco", perturbations=[0.0, 0.3]),
+                  tmp_path / "mjx", progress=False)  # fmt: skip
 
 
 def test_output_folder_of_another_study_is_refused_and_kept(tmp_path):

@@ -61,6 +61,7 @@ from momobs_jax.studies.storage import (  # noqa: F401
     claim,
     prepare_out,
     read_chunk,
+    read_manifest,
     release,
     set_aside,
     write_chunk,
@@ -312,7 +313,8 @@ def run_study(
         "metric": metric_names(study),
     }
     simulator = native.resolve_backend(
-        study.simulator, [sc.plant for sc in made.scenarios] + list(made.observers)
+        _folder_simulator(out) if study.simulator == "auto" else study.simulator,
+        [sc.plant for sc in made.scenarios] + list(made.observers),
     )
     study_hash = config_hash(cfg, simulator)
     manifest = {
@@ -396,6 +398,22 @@ def run_study(
             return StudyResult(np.concatenate(full, axis=1), coords, manifest)
         return assemble(out, manifest, full)
     return assemble(out, manifest, [parts[c] for c in range(n_chunks)])
+
+
+def _folder_simulator(out: Path) -> str:
+    """What ``simulator = "auto"`` means for ``out``: the simulator its study was begun
+    with (``"mjx"`` for one from before the key), so that a study resumes on another
+    kind of machine as it began; ``"auto"`` for a new folder (or an unreadable manifest,
+    which :func:`prepare_out` then refuses)."""
+    path = out / "manifest.json"
+    if not path.is_file():
+        return "auto"
+    try:
+        old = read_manifest(path)
+    except StudyConfigError:
+        return "auto"
+    was = old.get("simulator", "mjx")
+    return was if was in ("mjx", "mujoco") else "auto"
 
 
 #: compiled functions by (study hash, simulator, plant, perturbation, devices): a study

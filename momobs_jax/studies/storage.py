@@ -101,7 +101,7 @@ def prepare_out(out: Path, manifest: dict, legacy_hash: str | None = None) -> st
                 f" (the gain sets are in another order: {there} there, {here} here; the order "
                 "is the gain_set axis)"
             )
-        was, now = old.get("simulator"), manifest.get("simulator")
+        was, now = old.get("simulator", "mjx"), manifest.get("simulator")  # none: before C
         if was and now and was != now and not hint:
             hint = (
                 f" (it was simulated with {was}, this run would use {now}: set [study] "
