@@ -662,6 +662,26 @@ def test_tune_out_folder_resumes_only_its_own_run(tmp_path):
         prepare_out(out, cfg)
 
 
+def test_tune_under_auto_resumes_on_the_simulator_it_began_with(tmp_path):
+    """A run begun on MJX (as auto takes it on an accelerator host) and resumed where auto
+    takes MuJoCo C (here): it resumes on MJX; a new folder keeps auto."""
+    from momobs_jax.sim import native
+    from momobs_jax.tuning.cli import _resume_simulator, prepare_out
+    from momobs_jax.tuning.config import ConfigError, validate
+
+    assert native.resolve_backend("auto") == "mujoco"
+    out = tmp_path / "t"
+    prepare_out(out, validate({"problem": {"seeds": 1, "simulator": "mjx"}}))
+    auto = validate({"problem": {"seeds": 1}})
+    with pytest.raises(ConfigError, match="holds another tuning run"):
+        prepare_out(out, auto)  # auto alone would be MuJoCo C: another run
+    resumed = _resume_simulator(auto, out)
+    assert resumed.problem.simulator == "mjx"
+    prepare_out(out, resumed)
+    assert _resume_simulator(auto, tmp_path / "new").problem.simulator == "auto"
+    assert _resume_simulator(validate({"problem": {"seeds": 2}}), out).problem.simulator == "auto"
+
+
 def test_study_warns_on_unstable_gains_before_any_compute(tmp_path):
     raw = tiny()
     raw["gains"]["FO2500"] = {"K": 2500.0}

@@ -101,10 +101,36 @@ def _write_json(path: Path, data) -> None:
 def run(args: argparse.Namespace) -> int:
     from momobs_jax.tuning.config import load_config
 
-    cfg = load_config(args.config)  # fails before any compute
+    cfg = _resume_simulator(load_config(args.config), args.out)  # fails before any compute
     log = read_config_log(cfg) if cfg.log is not None else None  # the log's errors, too
     prepare_out(args.out, cfg)  # so does a bad --out; nothing is created before
     return tune_from_config(cfg, args.out, progress=not args.quiet, log=log)
+
+
+def _resume_simulator(cfg, out: Path):
+    """Under ``[problem] simulator = "auto"``, a run in ``out`` resumes on the simulator it
+    began with (its ``tune.json`` hash says which), whatever this machine's ``auto`` would
+    take for a new run; ``cfg`` as it is otherwise (a new or another run's folder)."""
+    import dataclasses
+
+    from momobs_jax.sim.native import NativeUnavailable
+
+    if cfg.log is not None or cfg.problem.simulator != "auto":
+        return cfg
+    try:
+        old = json.loads((out / "tune.json").read_text())["config_hash"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return cfg
+    for simulator in ("mjx", "mujoco"):
+        pinned = dataclasses.replace(
+            cfg, problem=dataclasses.replace(cfg.problem, simulator=simulator)
+        )
+        try:
+            if _config_hash(pinned) == old:
+                return pinned
+        except NativeUnavailable:
+            pass  # not on this machine: prepare_out refuses the folder
+    return cfg
 
 
 class ConfigLog:
