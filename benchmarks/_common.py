@@ -44,17 +44,18 @@ def emit(table: str, out: str | None) -> None:
 
 
 def kernel_shape_spec(spec: str):
-    """``"BxW"`` (gain sets x warps per program), then ``s`` (one program per tangent
-    direction) and/or ``p`` (the next rows loaded ahead), e.g. ``"8x1sp"``, as a
-    ``KernelShape``."""
+    """``"BxW"`` (gain sets x warps per program), then ``p`` (the next rows loaded ahead),
+    e.g. ``"8x1p"``, as a ``KernelShape``. (The ``s`` flag, one program per tangent
+    direction, was measured and dropped on 2026-12-21: benchmarks/RESULTS.md.)"""
     from momobs_jax.observers.stats import KernelShape
 
     flags = spec.lstrip("0123456789x")
+    if flags not in ("", "p"):
+        raise SystemExit(f"kernel shape {spec!r}: give BxW or BxWp (e.g. 8x1p)")
     blk, nw = (int(x) for x in spec[: len(spec) - len(flags)].split("x"))
-    return KernelShape(blk, nw, "s" in flags, "p" in flags)
+    return KernelShape(blk, nw, flags == "p")
 
 
 def kernel_shape_name(shape) -> str:
     """The :func:`kernel_shape_spec` name of a ``KernelShape``."""
-    return (f"{shape.block}x{shape.num_warps}" + ("s" if shape.split else "")
-            + ("p" if shape.prefetch else ""))  # fmt: skip
+    return f"{shape.block}x{shape.num_warps}" + ("p" if shape.prefetch else "")

@@ -64,11 +64,14 @@ run tune_forward 240 python3 benchmarks/tune_end_to_end.py tuning/configs/arm7_c
 
 # (kernel_prefetch.py, the next rows loaded ahead: tried 2026-12-14, 0.86-1.46x, dropped)
 # block shapes of the kernel at the tuning step's sizes (kernel_shape's choice, block="auto",
-# against others; not yet run: no machine was lent when it was written, 2026-12-14)
+# against others; run on an H200 2026-12-21, then the split shapes ("s") were dropped)
 run blocks 150 python3 benchmarks/kernel_shape.py --sizes 64x64x1600,8x64x1600,1024x64x1600,131072x1x1000 \
-  --blocks 128x4s,64x4,16x2,16x2s,8x1,8x1s,8x1p,8x1sp --out "$OUT/blocks.md"
+  --blocks 64x4,64x4p,16x2,16x2p,8x1,8x1p --out "$OUT/blocks.md"
 run tuning_small 200 python3 benchmarks/tuning_step.py --seeds 64 --starts 8,64 \
-  --reverse-max-starts 64 --shapes auto,128x4,8x1,8x1sp,16x2s --out "$OUT/tuning_small.md"
+  --reverse-max-starts 64 --shapes auto,128x4,8x1 --out "$OUT/tuning_small.md"
+# the forward step's scaling with kernel_shape's choice, against 128 x 4 (the old default)
+run tuning_scaling 260 python3 benchmarks/tuning_step.py --seeds 64 --starts 8,64,256,1024 \
+  --reverse-max-starts 64 --shapes auto,128x4 --out "$OUT/tuning_scaling.md"
 run tune_short 150 python3 benchmarks/tune_end_to_end.py tuning/configs/arm7_contact_impact.toml \
   --delay-weight 0 --steps 40 --out "$OUT/tune_short"
 run memory_small 120 python3 benchmarks/memory.py --kinds FO,SOSML --T 1000 --over 1.5 \

@@ -46,8 +46,8 @@ def main():
     ap.add_argument(
         "--blocks",
         default="",
-        help="also time these gain sets per program x warps, e.g. 64x4,16x1; a trailing s: one "
-        "program per tangent direction (split), p: the next rows loaded ahead, e.g. 8x1sp",
+        help="also time these gain sets per program x warps, e.g. 64x4,16x1; a trailing p: "
+        "the next rows loaded ahead, e.g. 8x1p",
     )
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
@@ -68,15 +68,13 @@ def main():
                 base = ref = None
                 chosen = kernel_shape_name(kernel_shape(B, S, 7, directions=len(dirs)))
                 for bw in ["128x4", *args.blocks.split(",")]:
-                    blk, nw, sp, pf = kernel_shape_spec(bw)
-                    if sp and not dirs:
-                        continue  # nothing to split
+                    blk, nw, pf = kernel_shape_spec(bw)
 
                     def call(g, inp, tr, wt, blk=blk, nw=nw, keep=keep, dirs=dirs, thr=thr,
-                             split=sp, prefetch=pf):  # fmt: skip
+                             prefetch=pf):  # fmt: skip
                         return _fused(observer, g, inp, tr, wt, wt, wt, thr, 1e-3, keep=keep,
                                       eps=1e-3 if dirs else None, directions=dirs, block=blk,
-                                      num_warps=nw, split=split, prefetch=prefetch,
+                                      num_warps=nw, prefetch=prefetch,
                                       interpret=args.interpret)  # fmt: skip
 
                     fn = jax.jit(call)

@@ -77,7 +77,7 @@ def fd_gradients(evaluate, unravel, P):
 @contextlib.contextmanager
 def kernel_shape_forced(spec):
     """``observe_stats(block="auto")`` with ``kernel_shape`` replaced by one fixed shape
-    (``_common.kernel_shape_spec``, e.g. ``"8x1sp"``); ``"auto"``: kernel_shape's own
+    (``_common.kernel_shape_spec``, e.g. ``"8x1p"``); ``"auto"``: kernel_shape's own
     choice (``make_step(..., block="auto")``)."""
     if spec == "auto":
         yield
@@ -102,10 +102,9 @@ def main():
     ap.add_argument("--reverse-max-starts", type=int, default=256)
     ap.add_argument("--duration", type=float, default=1.6)
     ap.add_argument("--shapes", default="auto",
-                    help="the forward step's kernel shapes: auto (kernel_shape's choice; momobs tune "
-                         "runs 128x4) and/or "
-                         "BxW or BxWs (gain sets x warps per program, s: one program per "
-                         "direction, p: next rows loaded ahead), e.g. auto,128x4,8x1sp")  # fmt: skip
+                    help="the forward step's kernel shapes: auto (kernel_shape's choice, which "
+                         "momobs tune runs) and/or BxW or BxWp (gain sets x warps per program, "
+                         "p: next rows loaded ahead), e.g. auto,128x4,8x1")  # fmt: skip
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     shapes = args.shapes.split(",")

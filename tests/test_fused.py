@@ -128,40 +128,30 @@ def test_fused_kernel_lowers_to_triton_for_cuda(which, f32):
     grad = jax.export.export(jax.jit(jax.grad(total)), platforms=["cuda"], disabled_checks=check)
     assert "__gpu$xla.gpu.triton" in grad(gains).mlir_module()
 
-    def split(g):  # kernel_shape's choice for few lanes: one program per tangent direction
+    def auto(g):  # kernel_shape's choice with tangents: 8 x 1, the next rows loaded ahead
         st = observe_stats(g, inputs, truth, f32["track"], f32["quiet"], DT, fused=True,
                            smoothing=1e-3, statistics=("rmse", "noise_std"),
                            discretization=disc, block="auto")  # fmt: skip
         return jnp.sum(st.sse) + jnp.sum(st.quiet_ss)
 
-    grad = jax.export.export(jax.jit(jax.grad(split)), platforms=["cuda"], disabled_checks=check)
+    grad = jax.export.export(jax.jit(jax.grad(auto)), platforms=["cuda"], disabled_checks=check)
     assert "__gpu$xla.gpu.triton" in grad(gains).mlir_module()
-    spec = observer_spec(gains)
-    w = [jnp.broadcast_to(f32[k], (S, T)) for k in ("track", "quiet", "onset")]
-
-    def ahead(g):  # split directions with the next rows loaded ahead
-        c = spec.canonical(g)
-        return _fused(spec.observer(disc), c, inputs, truth, *w, jnp.full(N, 3.0), DT,
-                      keep=("sse",), eps=1e-3, directions=tuple(range(len(c))), block=8,
-                      num_warps=1, split=True, prefetch=True)  # fmt: skip
-
-    text = jax.export.export(jax.jit(ahead), platforms=["cuda"], disabled_checks=check)(gains)
-    assert "__gpu$xla.gpu.triton" in text.mlir_module()
 
 
 def test_kernel_shape_fills_the_gpu_with_few_lanes():
     from momobs_jax.observers.stats import kernel_shape
 
-    def shape(*a, **k):  # (block, warps, split)
-        return tuple(kernel_shape(*a, **k))[:3]
+    def shape(*a, **k):  # (block, warps, prefetch)
+        return tuple(kernel_shape(*a, **k))
 
     assert shape(1 << 20, 1, 7, cores=132) == (128, 4, False)  # throughput: measured best
-    assert shape(1 << 20, 1, 7, cores=132, directions=4) == (128, 4, False)
     assert shape(1024, 64, 7, cores=132) == (128, 4, False)  # 512 programs already
     # a tuning step's 64 starts x 64 seeds: 64 programs of 128 would leave most SMs idle
     assert shape(64, 64, 7, cores=132) == (8, 1, False)
-    assert shape(64, 64, 7, cores=132, directions=4) == (8, 1, True)
-    assert shape(64, 64, 7, cores=132, directions=1) == (8, 1, False)  # nothing to split
+    # with tangents: 8 x 1 with the rows loaded ahead, at every size measured
+    for lanes, seeds in ((1 << 20, 1), (1024, 64), (64, 64)):
+        for d in (1, 4):
+            assert shape(lanes, seeds, 7, cores=132, directions=d) == (8, 1, True)
     assert shape(64, 64, 7, cores=64) == (32, 4, False)
     assert shape(3, 1, 2, cores=132) == (8, 1, False)  # never below 8 gain sets
     f32 = {"p": jnp.zeros((2, 20, 3))}
@@ -268,7 +258,7 @@ def test_forward_sensitivities_equal_the_scans_autodiff(which, dtype, request):
         return jnp.sum(st.sse) + 0.1 * jnp.sum(st.quiet_ss) + jnp.sum(st.quiet_s)
 
     ref = jax.grad(total)(gains, "autodiff")
-    # the kernel computes in float32; its block "auto" gives each direction its own programs
+    # the kernel computes in float32; its block "auto" (8 x 1, rows ahead) and 8 x 1 plain
     paths = [(False, 8), (True, 8), (True, "auto")] if dtype == "float32" else [(False, 8)]
     rng = np.random.default_rng(1)
     dg = type(gains)(*(jnp.asarray(rng.normal(size=x.shape), x.dtype) for x in gains))

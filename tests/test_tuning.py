@@ -150,7 +150,7 @@ def test_example_configs_are_valid(tmp_path):
 
 
 @pytest.mark.slow
-def test_momobs_tune_writes_gains_json(tmp_path):
+def test_momobs_tune_writes_gains_json(tmp_path, capsys):
     from importlib.metadata import entry_points
 
     from momobs_jax.apps.cli import main
@@ -162,7 +162,13 @@ def test_momobs_tune_writes_gains_json(tmp_path):
         "lipschitz = 10.0\n[observer]\nsafety = [1.3]\n[optimizer]\nsteps = 20\n"
     )
     assert main(["tune", str(cfg), "--out", str(tmp_path / "out"), "--quiet"]) == 0
+    assert (
+        "(paper set 1, outside Theorem 1's set for this problem's delta)" in capsys.readouterr().out
+    )
     summary = json.loads((tmp_path / "out" / "gains.json").read_text())
+    # the paper's set 1 misses the corrected Theorem 1 at delta2 = 10
+    assert summary["paper_set1_theorem1_ok"] is False
+    assert not bool(np.all(mo.theorem1(mo.PAPER_GAINS[1]["SOSML"], (0.0, 10.0, 0.0, 0.0)).ok))
     for key in ("S1", "T1", "S2", "T2"):
         assert len(summary[key]) == 1 and summary[key][0] > 0
     assert summary["delta"]["d2"] == [10.0]

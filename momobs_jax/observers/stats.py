@@ -217,15 +217,11 @@ def _as_stats(keep, values) -> Stats:
 
 
 def _fused(observer, gains, inputs, truth, track, quiet, onset, threshold, dt, *, keep=FIELDS,
-           eps=None, directions=(), block=128, num_warps=4, split=False, prefetch=False,
+           eps=None, directions=(), block=128, num_warps=4, prefetch=False,
            interpret=False):  # fmt: skip
-    """The kernel (see :func:`stats_fused`). ``split``: one program per direction (a third
-    grid axis), each carrying the primal and that one tangent (a selector per program picks
-    the gain field it moves), instead of every direction in one program: more, smaller
-    programs, fewer registers per thread; the same values up to the order of one sum's
-    terms (the tangent of the fields not moved is an exact 0). ``prefetch``: the rows of
-    sample k + 1 are loaded before sample k is computed, so that the load's latency hides
-    behind the step (the same values, hence the same results)."""
+    """The kernel (see :func:`stats_fused`). ``prefetch``: the rows of sample k + 1 are
+    loaded before sample k is computed, so that the load's latency hides behind the step
+    (the same values, hence the same results)."""
     from jax.experimental import pallas as pl
     from jax.experimental.pallas import triton as pltriton
 
@@ -251,21 +247,12 @@ def _fused(observer, gains, inputs, truth, track, quiet, onset, threshold, dt, *
            for k in names]  # fmt: skip
     thr = jnp.pad(jnp.asarray(threshold, f32)[None, :], ((0, 0), (0, npad - n)))
     dt32, never = float(dt), float(T)  # Python numbers: literals in the kernel
-    split = bool(split) and len(directions) > 1
-    D = len(directions) if split else 1
-    n_out = len(keep) + (1 if split else len(directions)) * len(smooth)
+    n_out = len(keep) + len(directions) * len(smooth)
 
     def kernel(*refs):
         ng, ns = len(lanes_g), len(names)
         gk = type(gains)(*(r[...] for r in refs[:ng]))
         dirs = tuple(directions)
-        if split:  # this program's direction: a unit tangent of one field, 0 for the others
-            d = pl.program_id(2)
-            # 1 where this program's direction moves field f, else 0 (integer arithmetic:
-            # Triton's lowering rejects a boolean scalar broadcast against the lanes)
-            unit = lambda f: (1 - jnp.minimum(jnp.abs(d - dirs.index(f)), 1)).astype(f32)  # noqa: E731
-            dirs = (type(gains)(*(unit(f) * jnp.ones_like(x) if f in dirs else jnp.zeros_like(x)
-                                  for f, x in enumerate(gk))),)  # fmt: skip
         row_refs = dict(zip(names, refs[ng : ng + ns], strict=True))
         thr_k = refs[ng + ns][...]
         outs = refs[ng + ns + 1 :]
@@ -292,15 +279,14 @@ def _fused(observer, gains, inputs, truth, track, quiet, onset, threshold, dt, *
         for ref, value in zip(outs, values, strict=True):
             ref[...] = value
 
-    # a third grid axis: the direction (split), each program writing its own slice
-    lanes = pl.BlockSpec((block, npad), lambda s, i, d: (i, 0))
-    whole = pl.BlockSpec((None, tpad, npad), lambda s, i, d: (s, 0, 0))
-    one = pl.BlockSpec((1, npad), lambda s, i, d: (0, 0))
-    out_spec = pl.BlockSpec((None, None, block, npad), lambda s, i, d: (d, s, i, 0))
-    out = jax.ShapeDtypeStruct((D, S, bpad, npad), f32)
+    lanes = pl.BlockSpec((block, npad), lambda s, i: (i, 0))
+    whole = pl.BlockSpec((None, tpad, npad), lambda s, i: (s, 0, 0))
+    one = pl.BlockSpec((1, npad), lambda s, i: (0, 0))
+    out_spec = pl.BlockSpec((None, block, npad), lambda s, i: (s, i, 0))
+    out = jax.ShapeDtypeStruct((S, bpad, npad), f32)
     res = pl.pallas_call(
         kernel,
-        grid=(S, bpad // block, D),
+        grid=(S, bpad // block),
         in_specs=[lanes] * len(lanes_g) + [whole] * len(sig) + [one],
         out_specs=[out_spec] * n_out,
         out_shape=[out] * n_out,
@@ -308,12 +294,9 @@ def _fused(observer, gains, inputs, truth, track, quiet, onset, threshold, dt, *
         compiler_params=None if interpret else pltriton.CompilerParams(num_warps=num_warps),
     )(*lanes_g, *sig, thr)
     m = len(smooth)
-    primal = [x[0, :, :B, :n] for x in res[: len(keep)]]  # every direction's copy is the same
-    if split:
-        return primal, [[x[j, :, :B, :n] for x in res[len(keep) :]] for j in range(D)]
-    res = [x[0, :, :B, :n] for x in res]
-    return primal, [res[len(keep) + i * m : len(keep) + (i + 1) * m]
-                    for i in range(len(directions))]  # fmt: skip
+    res = [x[:, :B, :n] for x in res]
+    return res[: len(keep)], [res[len(keep) + i * m : len(keep) + (i + 1) * m]
+                              for i in range(len(directions))]  # fmt: skip
 
 
 def stats_fused(observer: Observer, gains, inputs: ObserverInput, truth, track, quiet,
@@ -336,41 +319,44 @@ def stats_fused(observer: Observer, gains, inputs: ObserverInput, truth, track, 
 
 
 class KernelShape(NamedTuple):
-    """The kernel's program shape: gain sets per program, warps per program, whether each
-    forward-sensitivity direction gets its own programs (``split``), and whether the next
-    sample's rows are loaded ahead (``prefetch``)."""
+    """The kernel's program shape: gain sets per program, warps per program, and whether
+    the next sample's rows are loaded ahead (``prefetch``)."""
 
     block: int
     num_warps: int
-    split: bool
     prefetch: bool = False
 
 
 def kernel_shape(lanes: int, seeds: int, joints: int, cores: int | None = None,
                  directions: int = 0) -> KernelShape:  # fmt: skip
     """The kernel's :class:`KernelShape` for ``lanes`` gain sets x ``seeds`` and
-    ``directions`` tangent directions: 128 gain sets x 4 warps per program (throughput
-    does not depend on it at 10^6 lanes: benchmarks/RESULTS.md), unless that gives fewer
-    than two programs per GPU core (``cores``: the device's ``core_count``, e.g. 132 SMs):
-    a sequential loop over few lanes is latency bound, so the block halves (down to 8 gain
-    sets) until there are, with the warps cut so that each thread keeps >= 2 elements.
-    With 2 or more directions and fewer than 8 programs per core, each direction gets its
-    own programs (``split``: the primal is recomputed by each, a thread carries one tangent
-    instead of all)."""
+    ``directions`` tangent directions, as measured (benchmarks/RESULTS.md, "The kernel's
+    program shape"; H200, 2026-12-21):
+
+    - with tangents (forward sensitivities, a tuning step): 8 gain sets x 1 warp per
+      program, the next sample's rows loaded ahead (``prefetch``), the directions in one
+      program: 3.7-3.9x the 128 x 4 program at 8-64 gain sets x 64 seeds, 1.5-1.6x at
+      65,536-131,072 lanes. Splitting the directions over programs lost (0.7x at many
+      lanes, and behind the unsplit small program at few);
+    - without: 128 gain sets x 4 warps (throughput does not depend on it at 10^6 lanes),
+      unless that gives fewer than two programs per GPU core (``cores``: the device's
+      ``core_count``, e.g. 132 SMs): a sequential loop over few lanes is latency bound, so
+      the block halves (down to 8 gain sets, 1.6-1.8x at 8-64 gain sets x 64 seeds) until
+      there are, with the warps cut so that each thread keeps >= 2 elements."""
+    if directions > 0:
+        return KernelShape(8, 1, True)
     if cores is None:
         cores = int(getattr(jax.devices()[0], "core_count", 0) or 132)
     npad = max(8, 1 << (joints - 1).bit_length())
     block = 128
     while block > 8 and seeds * -(-lanes // block) < 2 * cores:
         block //= 2
-    programs = seeds * -(-lanes // block)
-    split = directions > 1 and programs < 8 * cores
-    return KernelShape(block, max(1, min(4, block * npad // 64)), split)
+    return KernelShape(block, max(1, min(4, block * npad // 64)))
 
 
 def observe_stats(gains, inputs: Validated[ObserverInput], truth, track, quiet, dt, *, onset=None,
                   threshold=3.0, statistics=None, smoothing=None, derivative="forward",
-                  fused=None, block=128, num_warps=4, interpret=False,
+                  fused=None, block="auto", num_warps=4, interpret=False,
                   discretization="explicit", chunk_lanes=None) -> Stats:  # fmt: skip
     """Tracking, noise and detection statistics of ``B`` gain sets on one trajectory, or on
     each of ``S`` trajectories (noise seeds), without storing any estimate.
@@ -407,12 +393,13 @@ def observe_stats(gains, inputs: Validated[ObserverInput], truth, track, quiet, 
         the scan.
       fused: ``True`` for the Pallas kernel, ``False`` for ``vmap(lax.scan)``; ``None``
         (default) picks the kernel on a GPU in float32 and the scan elsewhere.
-      block, num_warps: the kernel's gain sets per program and warps per program (128 x 4,
-        measured best at 10^6 lanes on an H100); ``block="auto"``: :func:`kernel_shape`'s
-        choice (smaller programs, and one program per tangent direction, when few lanes
-        would leave the GPU's cores idle; not yet timed on a GPU:
-        ``benchmarks/kernel_shape.py``, ``benchmarks/tuning_step.py --shapes``). The results
-        do not depend on the shape beyond float round-off.
+      block, num_warps: the kernel's gain sets per program and warps per program;
+        ``block="auto"`` (default): :func:`kernel_shape`'s choice per call (and per chunk),
+        as measured: 128 x 4 for a large sweep, smaller programs when few lanes would leave
+        the GPU's cores idle, 8 x 1 with the next rows loaded ahead when the call carries
+        forward sensitivities (``benchmarks/kernel_shape.py``). An integer block (a power
+        of two) with ``num_warps`` forces a shape. The results do not depend on the shape
+        (bit-identical in every measured case).
       interpret: run the kernel in Pallas interpret mode (any backend, slow; for tests).
       discretization: ``"explicit"`` or ``"implicit"`` for the SOSM/SOSML, as in
         :func:`momobs_jax.observe` (both paths run the same step functions).
@@ -527,11 +514,11 @@ def observe_stats(gains, inputs: Validated[ObserverInput], truth, track, quiet, 
         raise ValueError(f"block must be a power of two >= 1 or 'auto', got {block!r}")
 
     def kernel(*a, directions=()):
-        shape = KernelShape(block, num_warps, False)
+        shape = KernelShape(block, num_warps)
         if auto:
             shape = kernel_shape(a[0][0].shape[0], S, n, directions=len(directions))
         return _fused(observer, *a, dt, directions=directions, block=shape.block,
-                      num_warps=shape.num_warps, split=shape.split, prefetch=shape.prefetch,
+                      num_warps=shape.num_warps, prefetch=shape.prefetch,
                       interpret=interpret, **kw)  # fmt: skip
 
     def lanes(path_fused, directions, a):  # gain sets per chunk: static (shapes are)
@@ -612,8 +599,7 @@ def _footprint(observer, fused, keep, directions, args, eps, scan, free):
     kept_out = n_out + (len(keep) if directions else 0)  # and the JVP's tangents
     common = dict(seeds=S, joints=n, itemsize=dtype.itemsize, gain_fields=len(g))
     kept = _memory.kept_bytes(outputs=kept_out, **common)
-    if fused:  # split programs (kernel_shape) write the primal sums once per direction
-        n_out += len(keep) * max(0, len(directions) - 1)
+    if fused:
         fp = _memory.kernel_footprint(samples=T, rows=3 + len(_needs(keep)), outputs=n_out,
                                       **common)  # fmt: skip
         return fp._replace(kept=kept)

@@ -358,6 +358,12 @@ def tune_from_config(cfg, out: Path, progress: bool = True, log: ConfigLog | Non
         "surrogate_loss_after": result.loss_after,
         "margins": None if result.margins is None else _lists(result.margins),
         "theorem1_ok": None if result.margins is None else bool(jnp.all(result.margins.ok)),
+        # whether the 'before' gains (the paper's set 1 as published) are in Theorem 1's set
+        # for this problem's delta: when not, a tuned loss above theirs is the price of the
+        # guarantee, not a failed tuning
+        "paper_set1_theorem1_ok": None
+        if result.margins is None
+        else bool(jnp.all(mo.theorem1(paper, result.delta).ok)),
         "metrics_before": result.metrics_before,
         "metrics_after": result.metrics_after,
         "steps": result.steps,
@@ -400,9 +406,12 @@ def tune_from_config(cfg, out: Path, progress: bool = True, log: ConfigLog | Non
     _write_json(out / "gains.json", _finite_or_none(summary))
     plot_loss_history(curves, out / "loss.png")
     before, after = summary["loss_before"], summary["loss_after"]
+    outside = summary["paper_set1_theorem1_ok"] is False
     print(
-        f"{kind}: loss (exact) {before:.4g} (paper set 1) -> {after:.4g} (tuned) in "
-        f"{result.steps} steps, {result.wall_time:.1f} s; Theorem 1 ok: {summary['theorem1_ok']}"
+        f"{kind}: loss (exact) {before:.4g} (paper set 1"
+        + (", outside Theorem 1's set for this problem's delta" if outside else "")
+        + f") -> {after:.4g} (tuned) in {result.steps} steps, {result.wall_time:.1f} s; "
+        f"Theorem 1 ok: {summary['theorem1_ok']}"
     )
     starts_text = ", ".join(f"{x:.4g}" for x in result.start_losses)
     print(f"{kind}: exact loss of the feasible (projected) starts: {starts_text}")

@@ -107,14 +107,15 @@ def loss(
 
 
 def stats_loss(gains, batch: Batch, dt, weights: LossWeights = DEFAULT_WEIGHTS, smoothing=1e-3,
-               discretization: str = "explicit", fused=None, block=128):  # fmt: skip
+               discretization: str = "explicit", fused=None, block="auto"):  # fmt: skip
     """:func:`loss` of ``B`` gain sets at once (gain leaves ``(B, n)``; returns ``(B,)``),
     through :func:`momobs_jax.observe_stats`: the estimates are never stored, the kernel
     runs on a GPU (``fused``), and ``jax.grad`` takes the observer's forward sensitivities
     (tangents carried in the loop, memory O(gain sets), no reverse-mode tape). The same
     value as :func:`loss` per gain set (to rounding); no detection-delay term. ``block``:
-    the kernel's shape, as :func:`momobs_jax.observe_stats` takes it (``"auto"``: smaller
-    programs and one per tangent direction at a tuning step's few lanes).
+    the kernel's shape, as :func:`momobs_jax.observe_stats` takes it (``"auto"``, default:
+    8 gain sets x 1 warp per program with the rows loaded ahead when differentiated, which
+    made the tuning step 2x faster than 128 x 4 on an H200).
 
     Raises:
       ValueError: ``weights.delay`` is not 0 (that term needs per-joint onset masks; use

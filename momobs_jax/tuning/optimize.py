@@ -130,7 +130,7 @@ def _load_checkpoint(path: Path, identity: str, fresh: _Loop) -> _Loop:
 
 
 def make_step(batch: Batch, dt, delta, opt, weights=DEFAULT_WEIGHTS, smoothing=1e-3,
-              discretization="explicit", gradient="reverse", block=128):  # fmt: skip
+              discretization="explicit", gradient="reverse", block="auto"):  # fmt: skip
     """The surrogate objective of one start's parameters, and the jitted optimiser step
     ``update(params, state) -> (params, state, losses)`` over a leading axis of starts
     (loss and gradient over the whole batch of scenarios x seeds, vmapped over starts).
