@@ -338,6 +338,10 @@ def tune_from_config(cfg, out: Path, progress: bool = True, log: ConfigLog | Non
     _check_result(kind, result, out)
     if form == "explicit":
         warn_unstable(result.gains, problem.dt)
+    paper_ok = None
+    if result.margins is not None:
+        assert isinstance(paper, (mo.SOSMGains, mo.SOSMLGains))
+        paper_ok = bool(jnp.all(mo.theorem1(paper, result.delta).ok))
     summary = {
         "observer": kind,
         "discretization": form,
@@ -361,9 +365,7 @@ def tune_from_config(cfg, out: Path, progress: bool = True, log: ConfigLog | Non
         # whether the 'before' gains (the paper's set 1 as published) are in Theorem 1's set
         # for this problem's delta: when not, a tuned loss above theirs is the price of the
         # guarantee, not a failed tuning
-        "paper_set1_theorem1_ok": None
-        if result.margins is None
-        else bool(jnp.all(mo.theorem1(paper, result.delta).ok)),
+        "paper_set1_theorem1_ok": paper_ok,
         "metrics_before": result.metrics_before,
         "metrics_after": result.metrics_after,
         "steps": result.steps,
