@@ -331,11 +331,11 @@ def kernel_shape(lanes: int, seeds: int, joints: int, cores: int | None = None,
                  directions: int = 0) -> KernelShape:  # fmt: skip
     """The kernel's :class:`KernelShape` for ``lanes`` gain sets x ``seeds`` and
     ``directions`` tangent directions, as measured (benchmarks/RESULTS.md, "The kernel's
-    program shape"; H200, 2026-12-21):
+    program shape"; H200 and H100, 2026-12-21):
 
     - with tangents (forward sensitivities, a tuning step): 8 gain sets x 1 warp per
       program, the next sample's rows loaded ahead (``prefetch``), the directions in one
-      program: 3.7-3.9x the 128 x 4 program at 8-64 gain sets x 64 seeds, 1.5-1.6x at
+      program: 3.6-3.9x the 128 x 4 program at 8-64 gain sets x 64 seeds, 1.5-1.6x at
       65,536-131,072 lanes. Splitting the directions over programs lost (0.7x at many
       lanes, and behind the unsplit small program at few);
     - without: 128 gain sets x 4 warps (throughput does not depend on it at 10^6 lanes),
