@@ -761,3 +761,35 @@ def test_robot_file_identity_is_its_content(tmp_path, monkeypatch):
     for chunk in sorted((old / "chunks").glob("chunk_*.npz")):
         assert str(np.load(chunk)["study"]) == legacy
     assert str(np.load(old / "results.npz")["study"]) == legacy
+
+
+def test_tune_folder_follows_its_robot_file_by_content(tmp_path, monkeypatch):
+    """tune.json identifies a robot model file by its content: the run resumes after the
+    model's folder (with the config) moved, an edited model is another run, and a run begun
+    with the path-based identity still resumes."""
+    from momobs_jax.tuning import cli as tune_cli
+    from momobs_jax.tuning.config import ConfigError, load_config
+
+    robot_folder(tmp_path / "a")
+    (tmp_path / "a" / "t.toml").write_text(
+        '[problem]\nrobot = "pm.xml"\nseeds = 1\n[[scenarios]]\ntype = "joint_bump"\n'
+    )
+    out = tmp_path / "run"
+    tune_cli.prepare_out(out, load_config(tmp_path / "a" / "t.toml"))
+    shutil.move(tmp_path / "a", tmp_path / "b")
+    moved = load_config(tmp_path / "b" / "t.toml")
+    tune_cli.prepare_out(out, moved)  # the same run: accepted
+    (tmp_path / "b" / "pm.xml").write_text(
+        PM_MAIN.replace('name="mass"', 'name="mass" pos="0 0 1"')
+    )
+    with pytest.raises(ConfigError, match="holds another tuning run"):
+        tune_cli.prepare_out(out, load_config(tmp_path / "b" / "t.toml"))
+    (tmp_path / "b" / "pm.xml").write_text(PM_MAIN)
+    old = tmp_path / "old"  # a run from before: its tune.json hash by path
+    identity = tune_cli._config_hash
+    with monkeypatch.context() as m:
+        m.setattr(tune_cli, "_config_hash", lambda cfg, **_: identity(cfg, by_path=True))
+        tune_cli.prepare_out(old, moved)
+    legacy = json.loads((old / "tune.json").read_text())["config_hash"]
+    assert legacy == identity(moved, by_path=True) != identity(moved)
+    tune_cli.prepare_out(old, moved)  # resumes

@@ -407,15 +407,15 @@ def jsonable_config(cfg: StudyConfig) -> dict:
     }
 
 
-def robot_file_digest(robot: str) -> str | None:
+def robot_file_digest(robot: str, label: str = "[study] robot", error=StudyConfigError):
     """The sha256 of a robot model file's bytes (None for a bundled robot, named)."""
     if robot in ("arm7", "point_mass"):
         return None
     try:
         return hashlib.sha256(Path(robot).read_bytes()).hexdigest()
     except OSError as err:
-        raise StudyConfigError(
-            f"[study] robot = {robot!r}: cannot read the model file ({err.strerror or err})"
+        raise error(
+            f"{label} = {robot!r}: cannot read the model file ({err.strerror or err})"
         ) from None
 
 

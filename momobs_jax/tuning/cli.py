@@ -30,14 +30,33 @@ def _lists(tree) -> dict:
 FORMAT = "momobs-tune/1"
 
 
-def _config_hash(cfg) -> str:
+def _config_hash(cfg, *, by_path: bool = False) -> str:
+    """The run's identity in ``tune.json``: the config, the simulator auto resolves to, and
+    the files it reads by their content (a robot model file, the log, its mapping and
+    friction files), not where they are: the folders may move, an edited file is another
+    run. ``by_path``: the identity runs had before (the files' absolute paths in it), to
+    resume those."""
     from momobs_jax.sim.native import resolve_backend
+    from momobs_jax.studies.config import robot_file_digest
+    from momobs_jax.tuning.config import ConfigError
 
     record = cfg.as_dict()
     problem = record.get("problem") or {}
     asked = problem.pop("simulator", "auto")  # runs from before the key keep their identity
     if resolve_backend(asked) == "mujoco":  # C and MJX (JAX) round differently, logs too
         record["simulator"] = "mujoco"
+    if not by_path:
+        for name, table in (("problem", problem), ("log", record.get("log") or {})):
+            digest = (
+                robot_file_digest(table["robot"], f"[{name}] robot", ConfigError)
+                if "robot" in table
+                else None
+            )
+            if digest is not None:
+                table["robot"] = f"sha256:{digest}"
+        for key in ("path", "mapping", "friction"):  # their bytes are digested below
+            if (record.get("log") or {}).get(key) not in (None, "identify"):
+                record["log"][key] = "file"
     h = hashlib.sha256(json.dumps(record, sort_keys=True).encode())
     if cfg.log is not None:  # a run on a log is that log's: an edited log is another run
         for name in (cfg.log.path, cfg.log.mapping, cfg.log.friction):
@@ -71,7 +90,10 @@ def prepare_out(out: Path, cfg) -> None:
             old = json.loads(manifest.read_text())
         except (json.JSONDecodeError, UnicodeDecodeError) as err:
             raise ConfigError(f"{manifest} is corrupt ({err}); choose another --out") from None
-        if not isinstance(old, dict) or old.get("config_hash") != this["config_hash"]:
+        if not isinstance(old, dict) or old.get("config_hash") not in (
+            this["config_hash"],
+            _config_hash(cfg, by_path=True),  # a run begun before the files' content joined
+        ):
             raise ConfigError(
                 f"{out} holds another tuning run (config {old.get('config_hash')}, this one "
                 f"{this['config_hash']}); choose another --out folder (nothing was touched)"
@@ -126,7 +148,7 @@ def _resume_simulator(cfg, out: Path):
             cfg, problem=dataclasses.replace(cfg.problem, simulator=simulator)
         )
         try:
-            if _config_hash(pinned) == old:
+            if old in (_config_hash(pinned), _config_hash(pinned, by_path=True)):
                 return pinned
         except NativeUnavailable:
             pass  # not on this machine: prepare_out refuses the folder
