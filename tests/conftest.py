@@ -105,6 +105,25 @@ def step_signal(n_samples, dt, amplitude, t_step, n_joints=1):
     return np.repeat(np.where(t >= t_step - dt / 2, amplitude, 0.0)[:, None], n_joints, axis=1)
 
 
+def load_and_bump(robot, n: int = 800):
+    """arm7's test motion: a sinusoid from the first keyframe, a mass-spring load (1 kg,
+    1.8 Hz) hanging from link 7 from t = 0.1 s (a wrench on ``link7``), and a smooth 2 N·m
+    bump on joint 4 at 0.5 s. Returns ``(reference, disturbance)``."""
+    import jax.numpy as jnp
+
+    import momobs_jax as mo
+
+    dt = robot.dt
+    t = np.arange(n) * dt
+    q0 = robot.mj_model.key_qpos[0]
+    ref = mo.sinusoid_reference(q0, np.array([0.3, 0.2, 0, 0.2, 0, 0, 0]), 0.5, n, dt)
+    w = np.zeros((n, 6))
+    w[:, 2] = np.where(t >= 0.1, mo.profiles.mass_spring(t - 0.1, 1.0, 1.8, 0.01), 0.0)
+    tau_j = np.zeros((n, 7))
+    tau_j[:, 3] = mo.profiles.smooth_bump(t, 0.5, 0.2, 2.0)
+    return ref, mo.Disturbance(jnp.asarray(tau_j), jnp.asarray(w))
+
+
 def assert_same_run(native, mjx, rtol=1e-9, inputs=None, mjx_inputs=None):
     """The MuJoCo C simulator's run (``sim.native.simulate_batch``, one seed) equals the MJX
     scan's field by field, to ``rtol`` of each field's largest magnitude (float64); and the

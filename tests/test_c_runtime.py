@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import load_and_bump
 
 import momobs_jax as mo
 from momobs_jax.export import (
@@ -444,15 +445,8 @@ def arm7_run():
     float64): the observers' inputs on the measured state."""
     with jax.enable_x64(True):
         arm7 = mo.load_robot("arm7")
-        n, dt = 800, arm7.dt
-        t = np.arange(n) * dt
-        q0 = arm7.mj_model.key_qpos[0]
-        ref = mo.sinusoid_reference(q0, np.array([0.3, 0.2, 0, 0.2, 0, 0, 0]), 0.5, n, dt)
-        w = np.zeros((n, 6))
-        w[:, 2] = np.where(t >= 0.1, mo.profiles.mass_spring(t - 0.1, 1.0, 1.8, 0.01), 0.0)
-        tau_j = np.zeros((n, 7))
-        tau_j[:, 3] = mo.profiles.smooth_bump(t, 0.5, 0.2, 2.0)
-        dist = mo.Disturbance(jnp.asarray(tau_j), jnp.asarray(w))
+        dt = arm7.dt
+        ref, dist = load_and_bump(arm7)
         traj = mo.simulate(arm7, ref, dist, jax.random.PRNGKey(0), wrench_body="link7")
         x = arm7.observer_input(traj.q_mes, traj.qd_mes, traj.tau_mes)
         assert x.p.dtype == jnp.float64

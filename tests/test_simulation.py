@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
-from conftest import assert_same_run
+from conftest import assert_same_run, load_and_bump
 
 import momobs_jax as mo
 from momobs_jax.sim.native import simulate_batch
@@ -38,15 +38,9 @@ def ee_position(robot, q):
 def wrench_run(arm7):
     """arm7 moving along a sinusoid while a mass-spring load (1 kg, 1.8 Hz) hangs from link 7
     from t = 0.1 s, and a smooth 2 N·m bump pushes joint 4 at 0.5 s."""
-    n, dt = 800, arm7.dt
-    t = np.arange(n) * dt
-    q0 = arm7.mj_model.key_qpos[0]
-    ref = mo.sinusoid_reference(q0, np.array([0.3, 0.2, 0, 0.2, 0, 0, 0]), 0.5, n, dt)
-    w = np.zeros((n, 6))
-    w[:, 2] = np.where(t >= 0.1, mo.profiles.mass_spring(t - 0.1, 1.0, 1.8, 0.01), 0.0)
-    tau_j = np.zeros((n, 7))
-    tau_j[:, 3] = mo.profiles.smooth_bump(t, 0.5, 0.2, 2.0)
-    dist = mo.Disturbance(jnp.asarray(tau_j), jnp.asarray(w))
+    dt = arm7.dt
+    ref, dist = load_and_bump(arm7)
+    w = np.asarray(dist.wrench)
     traj = mo.simulate(arm7, ref, dist, jax.random.PRNGKey(0), wrench_body="link7")
     est = mo.estimate(arm7, SET1, traj.q_mes, traj.qd_mes, traj.tau_mes, dt)
     return traj, est, w, ref, dist
