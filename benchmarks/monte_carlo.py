@@ -49,10 +49,14 @@ def random_gains(B, seed=0):
     return jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), g)
 
 
-def windows(t):
-    quiet = (t > 0.2) & (t < IMPACT_T0)  # settled, before the impact
-    onset = (t >= IMPACT_T0) & (t < IMPACT_T0 + 0.05)  # the impact's detection window
-    track = t > CONTACT_T0 + 0.8  # the sustained contact
+def windows(t, scenario):
+    """The weights from the built scenario's own event times: quiet once settled and before
+    the first event, the impact's 50 ms detection window, and tracking from 0.5 s after the
+    press's ramp has ended (after the impact, for the impact alone)."""
+    t0, t1 = scenario.impact
+    quiet = (t > 0.2) & (t < scenario.event_t0)  # settled, before the impact
+    onset = (t >= t0) & (t < t0 + 0.05)  # the impact's detection window
+    track = t >= (scenario.press[1] if scenario.press else t1) + 0.5  # the sustained contact
     return [jnp.asarray(w, jnp.float32) for w in (track, quiet, onset)]
 
 
@@ -61,8 +65,8 @@ def pipeline(robot, scenario, B, S, fused, simulator="mjx"):
     ``run() -> (summary, timings)``."""
     controller = mo.default_controller(scenario.plant)
     t = np.arange(scenario.reference.q.shape[0]) * robot.dt
-    track, quiet, onset = windows(t)
-    k0 = int(round(IMPACT_T0 / robot.dt))
+    track, quiet, onset = windows(t, scenario)
+    k0 = int(round(scenario.impact[0] / robot.dt))
 
     @jax.jit
     def simulate_mjx(keys):
@@ -143,8 +147,6 @@ def main():
     )
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
-    if args.duration <= CONTACT_T0 + 0.8:
-        print(f"note: tracking counts after {CONTACT_T0 + 0.8} s; at {args.duration} s it is empty")
     fused = {"auto": None, "yes": True, "no": False}[args.fused]
     cached = args.cache and os.path.isdir(args.cache) and bool(os.listdir(args.cache))
     if args.cache:
@@ -152,9 +154,15 @@ def main():
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     t_start = time.perf_counter()
     robot = mo.load_robot("arm7")
-    spec = {"name": args.scenario, "type": args.scenario, "peak": 30.0,
-            "duration": 0.02, "t0": IMPACT_T0, "contact_t0": CONTACT_T0}  # fmt: skip
+    spec = {"name": args.scenario, "type": args.scenario, "peak": 30.0, "duration": 0.02,
+            "t0": IMPACT_T0}  # fmt: skip
+    if args.scenario == "impact_contact":
+        spec["contact_t0"] = CONTACT_T0
     scenario = _scenarios.build(robot, spec, args.duration, 50e-9)
+    t = np.arange(scenario.reference.q.shape[0]) * robot.dt
+    if not np.any(np.asarray(windows(t, scenario)[0])):
+        raise SystemExit(f"--duration {args.duration}: the tracking window (0.5 s after the last "
+                         "event) is empty; give a longer duration")  # fmt: skip
     run = pipeline(robot, scenario, args.gains, args.seeds, fused, args.simulator)
     summary, cold = run()
     cold["total"] = time.perf_counter() - t_start  # model loading and compilation included
