@@ -162,13 +162,21 @@ def test_momobs_tune_writes_gains_json(tmp_path, capsys):
         "lipschitz = 10.0\n[observer]\nsafety = [1.3]\n[optimizer]\nsteps = 20\n"
     )
     assert main(["tune", str(cfg), "--out", str(tmp_path / "out"), "--quiet"]) == 0
-    assert (
-        "(paper set 1, outside Theorem 1's set for this problem's delta)" in capsys.readouterr().out
-    )
+    printed = capsys.readouterr().out
+    assert "(paper set 1, outside Theorem 1's set for this problem's delta)" in printed
     summary = json.loads((tmp_path / "out" / "gains.json").read_text())
     # the paper's set 1 misses the corrected Theorem 1 at delta2 = 10
     assert summary["paper_set1_theorem1_ok"] is False
     assert not bool(np.all(mo.theorem1(mo.PAPER_GAINS[1]["SOSML"], (0.0, 10.0, 0.0, 0.0)).ok))
+    # projected onto the set, set 1 gets an S2 that explicit Euler cannot run at 1 kHz: that
+    # start's exact loss is the divergence cap, and the line says so
+    from momobs_jax.tuning.parametrize import from_gains, to_gains
+
+    d = mo.Delta(*(jnp.full(1, x) for x in (0.0, 10.0, 0.0, 0.0)))
+    projected = to_gains(from_gains(mo.PAPER_GAINS[1]["SOSML"], d, 1), d)
+    assert not bool(np.any(mo.discrete_stability(projected, 1e-3).ok))
+    assert summary["start_losses"][0] == pytest.approx(1e30, rel=1e-6)  # float32 1e30
+    assert "1e+30 (diverged: the estimate is not finite)" in printed
     for key in ("S1", "T1", "S2", "T2"):
         assert len(summary[key]) == 1 and summary[key][0] > 0
     assert summary["delta"]["d2"] == [10.0]

@@ -317,7 +317,7 @@ def tune_from_config(cfg, out: Path, progress: bool = True, log: ConfigLog | Non
     import momobs_jax as mo
     from momobs_jax.apps.plots import plot_loss_history
     from momobs_jax.theory.stability import warn_unstable
-    from momobs_jax.tuning.loss import LossWeights
+    from momobs_jax.tuning.loss import UNSTABLE_LOSS, LossWeights
     from momobs_jax.tuning.optimize import tune
 
     if cfg.log is not None and log is None:
@@ -437,7 +437,10 @@ def tune_from_config(cfg, out: Path, progress: bool = True, log: ConfigLog | Non
         + f") -> {after:.4g} (tuned) in {result.steps} steps, {result.wall_time:.1f} s; "
         f"Theorem 1 ok: {summary['theorem1_ok']}"
     )
-    starts_text = ", ".join(f"{x:.4g}" for x in result.start_losses)
+    starts_text = ", ".join(
+        f"{x:.4g}" + (" (diverged: the estimate is not finite)" if x >= UNSTABLE_LOSS else "")
+        for x in result.start_losses
+    )
     print(f"{kind}: exact loss of the feasible (projected) starts: {starts_text}")
     if "first_order" in summary:
         f = summary["first_order"]

@@ -222,7 +222,7 @@ def tune(
     )
     opt = optax.adam(schedule)
     # on a GPU, gradients by the kernel's forward sensitivities (every start in one kernel;
-    # benchmarks/RESULTS.md: 13x the reverse-mode step at 64 starts x 64 seeds on an H100);
+    # benchmarks/RESULTS.md: 32x the reverse-mode step at 64 starts x 64 seeds on an H100);
     # they need no delay term, and the CPU keeps reverse mode (faster there)
     gpu = jax.default_backend() == "gpu" and weights.delay == 0
     _, update = make_step(batch, dt, delta, opt, weights, smoothing, discretization,
