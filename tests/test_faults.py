@@ -701,10 +701,10 @@ PM_MAIN = """<mujoco model="pm">
 PM_GEOM = '<mujoco><geom type="sphere" size="0.05" mass="{mass}"/></mujoco>\n'
 
 
-def robot_folder(where: Path, mass: float = 1.0) -> Path:
+def robot_folder(where: Path) -> Path:
     where.mkdir(parents=True)
     (where / "pm.xml").write_text(PM_MAIN)
-    (where / "geom.xml").write_text(PM_GEOM.format(mass=mass))
+    (where / "geom.xml").write_text(PM_GEOM.format(mass=1.0))
     return where / "pm.xml"
 
 

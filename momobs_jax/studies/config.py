@@ -427,8 +427,8 @@ def config_hash(cfg: StudyConfig, simulator: str = "mjx", *, robot_by_path: bool
     round-off, so their chunks never mix). ``robot_by_path``: the identity studies had
     before the content joined it (the file's absolute path), to resume those."""
     record = jsonable_config(cfg)
-    digest = robot_file_digest(cfg.study.robot)
-    if digest is not None and not robot_by_path:
+    digest = None if robot_by_path else robot_file_digest(cfg.study.robot)
+    if digest is not None:
         record["study"]["robot"] = f"sha256:{digest}"
     if simulator != "mjx":  # the MJX identity is the one studies had before the C path
         record["simulator"] = simulator

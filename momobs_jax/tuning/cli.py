@@ -90,12 +90,12 @@ def prepare_out(out: Path, cfg) -> None:
             old = json.loads(manifest.read_text())
         except (json.JSONDecodeError, UnicodeDecodeError) as err:
             raise ConfigError(f"{manifest} is corrupt ({err}); choose another --out") from None
-        if not isinstance(old, dict) or old.get("config_hash") not in (
-            this["config_hash"],
-            _config_hash(cfg, by_path=True),  # a run begun before the files' content joined
-        ):
+        was = old.get("config_hash") if isinstance(old, dict) else None
+        # a run begun before the files' content joined the identity: its hash by path (only
+        # computed when needed: it digests the log's files again)
+        if was != this["config_hash"] and (was is None or was != _config_hash(cfg, by_path=True)):
             raise ConfigError(
-                f"{out} holds another tuning run (config {old.get('config_hash')}, this one "
+                f"{out} holds another tuning run (config {was}, this one "
                 f"{this['config_hash']}); choose another --out folder (nothing was touched)"
             )
         return

@@ -114,8 +114,8 @@ def stats_loss(gains, batch: Batch, dt, weights: LossWeights = DEFAULT_WEIGHTS, 
     (tangents carried in the loop, memory O(gain sets), no reverse-mode tape). The same
     value as :func:`loss` per gain set (to rounding); no detection-delay term. ``block``:
     the kernel's shape, as :func:`momobs_jax.observe_stats` takes it (``"auto"``, default:
-    8 gain sets x 1 warp per program with the rows loaded ahead when differentiated, which
-    made the tuning step 2x faster than 128 x 4 on an H200).
+    8 gain sets x 1 warp per program with the rows loaded ahead when differentiated: the
+    tuning step in 1.4 ms against 3.6 ms with 128 x 4 on an H100, benchmarks/RESULTS.md).
 
     Raises:
       ValueError: ``weights.delay`` is not 0 (that term needs per-joint onset masks; use
