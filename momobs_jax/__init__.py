@@ -72,7 +72,7 @@ from momobs_jax.studies.runner import (
     run_study,
 )
 from momobs_jax.studies.step_response import StepResponse, step_response
-from momobs_jax.theory.certify import Certificate, certify
+from momobs_jax.theory.certify import Certificate, certify, verify_certificate
 from momobs_jax.theory.design import (
     delta_from_lipschitz,
     linear_gains_for_cutoff,
@@ -95,6 +95,7 @@ __version__ = "0.1.0"
 __all__ = [
     "Certificate",
     "certify",
+    "verify_certificate",
     "Stats",
     "observe_stats",
     "stats_metrics",

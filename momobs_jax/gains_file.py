@@ -95,6 +95,8 @@ def read_gains_file(path, n: int | None, observer: str | None, error, what: str 
     if form not in DISCRETIZATIONS:
         raise error(f"{path}: discretization must be one of {list(DISCRETIZATIONS)}")
     gains = gains_from_values(f"{path}: {observer}", kind, values, size, error)
+    if values is data and data.get("certificate") is not None:
+        recheck_certificate(path, gains, data, error)
     meta = {k: v for k, v in data.items() if k not in GAIN_KINDS[data["observer"]]._fields}
     if values is not data:  # the tuned FO beside the file's own observer: its own records
         for k in ("thresholds", "wrench_thresholds", "false_alarm_rate_measured"):
@@ -104,11 +106,40 @@ def read_gains_file(path, n: int | None, observer: str | None, error, what: str 
     return gains, meta
 
 
+def recheck_certificate(path, gains, data: dict, error) -> None:
+    """Re-check the certificate a gains.json stores (``"certificate"``: ``P`` and ``tau`` per
+    joint, for the file's gains and ``"delta"``) with :func:`momobs_jax.verify_certificate`:
+    an edited gain, bound or matrix is refused, naming the joints."""
+    from momobs_jax.theory.certify import verify_certificate
+
+    cert, delta = data["certificate"], data.get("delta")
+    try:
+        if not isinstance(delta, dict) or not isinstance(cert, dict):
+            raise TypeError("not objects")
+        d = tuple(np.asarray(delta[k], dtype=np.float64) for k in ("d1", "d2", "d3", "d4"))
+        P = np.asarray(cert["P"], dtype=float)
+        tau = np.asarray(cert["tau"], dtype=float)
+        ok = np.asarray(verify_certificate(gains, d, P, tau).ok)
+    except (TypeError, KeyError, ValueError) as err:
+        raise error(
+            f"{path}: 'certificate' or 'delta' is malformed ({err}); re-run momobs tune, or "
+            "remove 'certificate' to use the gains without a guarantee"
+        ) from None
+    if not ok.all():
+        raise error(
+            f"{path}: the stored certificate does not prove these gains for the stored delta on "
+            f"joint(s) {np.nonzero(~ok)[0].tolist()} (was the file edited?); re-run momobs "
+            "tune, or remove 'certificate' to use the gains without a guarantee"
+        )
+
+
 def load_gains(path, robot=None, *, observer: str | None = None):
     """Read a ``gains.json`` written by ``momobs tune``: the gain set and its metadata.
 
     Checked before use: the file exists and is the tuner's JSON, the gains are numbers,
-    finite and > 0, one per joint (or one for all), and fit ``robot`` if given.
+    finite and > 0, one per joint (or one for all), and fit ``robot`` if given; a stored
+    certificate (``momobs tune`` under ``constraint = "certificate"``) still proves the
+    gains for the stored ``delta`` (:func:`momobs_jax.verify_certificate`).
 
     Args:
       path: the file.

@@ -8,8 +8,11 @@ Times that are never reached are ``inf``; statistics of an empty mask are ``nan`
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from momobs_jax._types import (
     GainLeaf,
@@ -240,3 +243,70 @@ def calibrate_thresholds(estimates: Runs, mask: Mask | RunMask, margin: float = 
     """
     m = jnp.broadcast_to(jnp.asarray(mask, bool), estimates.shape[:2])[..., None]
     return margin * jnp.max(jnp.where(m, jnp.abs(estimates), 0.0), axis=(0, 1))
+
+
+class OperatingPoint(NamedTuple):
+    """A detector's operating characteristic at per-joint thresholds calibrated on
+    contact-free runs (:func:`operating_characteristic`); every field ``(Q,)`` over the
+    calibration levels unless stated.
+
+    Attributes:
+      level: per-joint fraction of contact-free runs allowed above the threshold (0: none).
+      thresholds: ``(Q, n)`` the thresholds (N·m), from the grid.
+      false_alarm_rate: measured fraction of contact-free runs with an alarm on any joint.
+      detection_rate: fraction of event runs detected on any joint.
+      delay_median, delay_p90: detection delay (s) over the detected event runs (NaN where
+        none is detected); the first joint to cross its threshold counts.
+    """
+
+    level: np.ndarray
+    thresholds: np.ndarray
+    false_alarm_rate: np.ndarray
+    detection_rate: np.ndarray
+    delay_median: np.ndarray
+    delay_p90: np.ndarray
+
+
+def operating_characteristic(quiet_max, delays, grid, levels=None) -> OperatingPoint:
+    """Detection delay against false-alarm rate, at thresholds calibrated per joint.
+
+    For each level ``q``, joint ``j``'s threshold is the smallest ``grid`` value that at most a
+    fraction ``q`` of the contact-free runs exceed (``q = 0``: above every run's largest
+    ``|estimate|``); an event run's delay is the first crossing over the joints, each at its
+    own threshold. Numpy, over a study's stored metrics (``quiet_max`` of contact-free runs,
+    ``delay@threshold`` of event runs at the grid's thresholds).
+
+    Args:
+      quiet_max: ``(R0, n)`` largest ``|estimate|`` of each contact-free run and joint.
+      delays: ``(R1, n, K)`` detection delay (s, inf: not detected) of each event run and
+        joint at each grid threshold.
+      grid: ``(K,)`` thresholds (N·m), increasing.
+      levels: ``(Q,)`` calibration levels in [0, 1) (default: 0, then 1/R0 to 1/2
+        geometrically).
+
+    Returns:
+      :class:`OperatingPoint`.
+    """
+    quiet_max, delays, grid = (np.asarray(a, float) for a in (quiet_max, delays, grid))
+    if grid.ndim != 1 or np.any(np.diff(grid) <= 0):
+        raise ValueError("grid must be a 1-D array of increasing thresholds")
+    R0, n = quiet_max.shape
+    if delays.shape[1:] != (n, grid.size):
+        raise ValueError(
+            f"delays must be (runs, {n}, {grid.size}) for {n} joints and {grid.size} grid "
+            f"thresholds, got {delays.shape}"
+        )
+    if levels is None:
+        levels = np.concatenate([[0.0], np.geomspace(1.0 / R0, 0.5, 10)])
+    levels = np.asarray(levels, float)
+    above = (quiet_max[:, :, None] > grid).mean(axis=0)  # (n, K): runs over each threshold
+    ok = above[None] <= levels[:, None, None] + 1e-12  # (Q, n, K)
+    k = np.where(ok.any(-1), ok.argmax(-1), grid.size - 1)  # (Q, n): the first grid value
+    thresholds = grid[k]
+    alarm = (quiet_max[None] > thresholds[:, None, :]).any(-1).mean(-1)
+    first = np.take_along_axis(delays[None], k[:, None, :, None], axis=-1)[..., 0].min(-1)
+    detected = np.isfinite(first)
+    median, p90 = np.full(levels.size, np.nan), np.full(levels.size, np.nan)
+    for i in np.nonzero(detected.any(-1))[0]:  # levels (a dozen), not runs
+        median[i], p90[i] = np.percentile(first[i][detected[i]], [50, 90])
+    return OperatingPoint(levels, thresholds, alarm, detected.mean(-1), median, p90)

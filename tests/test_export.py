@@ -157,7 +157,8 @@ def test_franka_cpp_snippet_compiles_and_passes_the_arrays(tmp_path):
 def test_json_export_round_trip(tuned):
     d = json.loads(to_json(TUNED, dt=1e-3, thresholds=3.0))
     assert d["gains"] == {k: tuned[k] for k in ("S1", "T1", "S2", "T2")}
-    assert d["theorem1"]["ok"] is True and d["theorem1"]["delta"][1] == [50.0] * 7
+    # tuned under the certificate: proven on every joint, though outside Theorem 1
+    assert d["certified"] is True and d["theorem1"]["delta"][1] == [50.0] * 7
     assert d["thresholds"] == [3.0] * 7 and d["source_sha256"]
     fo = to_dict(TUNED, observer="FO", dt=1e-3)
     assert fo["gains"]["K"] == tuned["first_order"]["K_after"]
@@ -171,13 +172,19 @@ def test_c_header_numbers_round_trip(tuned):
     assert "#define MOMOBS_GAINS_HAS_THRESHOLDS 0" in text
 
 
-def test_infeasible_gains_refused_unless_forced():
-    set1 = mo.PAPER_GAINS[1]["SOSML"]  # outside Theorem 1 for every L (T1 > 2 sqrt S1)
-    with pytest.raises(ExportError, match=r"fail Theorem 1 at joint\(s\) \[0\].*--force"):
-        to_json(set1, dt=1e-3)
-    forced = to_dict(set1, dt=1e-3, force=True)
-    assert forced["theorem1"]["ok"] is False
-    assert any(n.startswith("FORCED: the SOSML gains fail Theorem 1") for n in forced["notes"])
+def test_unproven_gains_refused_unless_forced():
+    """Set 1 is outside Theorem 1 for every L (T1 > 2 sqrt S1) but certified up to about 50
+    N/s: exported at 10 N/s, refused at 100 N/s (neither proof holds) unless forced."""
+    set1 = mo.PAPER_GAINS[1]["SOSML"]
+    ok = to_dict(set1, dt=1e-3, delta=(0, 10.0, 0, 0))
+    assert ok["certified"] is True and ok["theorem1"]["ok"] is False
+    with pytest.raises(ExportError, match=r"neither certified .* nor within Theorem 1 at "
+                       r"joint\(s\) \[0\].*--force"):  # fmt: skip
+        to_json(set1, dt=1e-3, delta=(0, 100.0, 0, 0))
+    forced = to_dict(set1, dt=1e-3, delta=(0, 100.0, 0, 0), force=True)
+    assert forced["theorem1"]["ok"] is False and forced["certified"] is False
+    assert any(n.startswith("FORCED: the SOSML gains are neither certified") for n in
+               forced["notes"])  # fmt: skip
     with pytest.raises(ExportError, match="explicit Euler at dt = 0.001 s is unstable"):
         to_json(mo.FirstOrderGains(2500.0), dt=1e-3)
 

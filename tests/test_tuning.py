@@ -190,26 +190,44 @@ def test_momobs_tune_writes_gains_json(tmp_path, capsys):
     assert not (tmp_path / "o2").exists()
 
 
-SHIPPED = sorted(
-    (mo.__path__[0] + "/studies/tuned/" + n)
-    for n in ("point_mass.json", "arm7_contact_impact.json")
-)
+TUNED_DIR = Path(mo.__path__[0]) / "studies" / "tuned"
+SHIPPED = sorted(str(p) for p in TUNED_DIR.glob("*.json"))
 
 
 @pytest.mark.parametrize("path", SHIPPED, ids=lambda p: p.rsplit("/", 1)[-1])
-def test_shipped_tuned_gains_hold_the_corrected_theorem_and_are_euler_stable(path, x64):
-    """The gain sets the project ships (the tuner's own gains.json, as written) satisfy the
-    unit-consistent Theorem 1 for the delta they were tuned for, are certified, and keep
-    explicit Euler's linear part stable at the 1 kHz they run at (det of the error map < 1)."""
+def test_shipped_tuned_gains_are_certified_euler_stable_and_beat_set1(path, x64):
+    """The gain sets the project ships (the tuner's own gains.json, as written) are certified
+    on every joint for the delta they were tuned for (a fresh search, and the stored
+    certificate re-checked), explicit ones keep Euler stable at the 1 kHz they run at, and
+    the tuned exact loss is at most 0.8 x the paper's set 1 on the same problem and no worse
+    than any start."""
     data = json.loads(open(path).read())
-    assert data["observer"] == "SOSML" and data["theorem1_ok"] is True
+    assert data["observer"] == "SOSML" and data["constraint"] == "certificate"
     g = mo.SOSMLGains(*(np.asarray(data[k], dtype=float) for k in ("S1", "T1", "S2", "T2")))
     delta = tuple(np.asarray(data["delta"][k], dtype=float) for k in ("d1", "d2", "d3", "d4"))
-    assert bool(np.all(mo.theorem1(g, delta).ok))
     assert bool(np.all(mo.certify(g, delta).ok))
-    dt = 1e-3
-    assert np.all(1 - dt * g.T2 + dt**2 * g.S2 < 1)
-    assert data["loss_after"] < min(data["start_losses"])  # the tuner improved on its starts
+    stored = data["certificate"]
+    again = mo.verify_certificate(g, delta, np.asarray(stored["P"]), np.asarray(stored["tau"]))
+    assert bool(np.all(again.ok)) and np.allclose(again.rate, stored["rate"])
+    mo.load_gains(path)  # re-checks the same certificate
+    if data["discretization"] == "explicit":
+        assert bool(np.all(mo.discrete_stability(g, 1e-3).ok))
+        assert all(data["euler_stable"])
+    assert data["loss_after"] <= 0.8 * data["loss_before"]  # the paper's set 1, as published
+    assert data["loss_after"] <= min(data["start_losses"]) * (1 + 1e-6)  # float32 sums
+    price = data["price_of_guarantee"]["loss"]
+    assert all(a >= b for a, b in zip(price, price[1:], strict=False))  # non-increasing
+
+
+@pytest.mark.parametrize("name", ["point_mass", "arm7_contact_impact"])
+def test_shipped_implicit_sosml_is_no_worse_than_the_explicit(name):
+    """Both shipped configs tuned twice: the implicit SOSML's exact loss is at most the
+    explicit one's (each on its own observer, the same problem)."""
+    explicit = json.loads((TUNED_DIR / f"{name}.json").read_text())
+    implicit = json.loads((TUNED_DIR / f"{name}_implicit.json").read_text())
+    assert explicit["discretization"] == "explicit" and implicit["discretization"] == "implicit"
+    assert explicit["problem"] == implicit["problem"]
+    assert implicit["loss_after"] <= explicit["loss_after"]
 
 
 def test_demo_study_reads_the_shipped_arm7_gains():

@@ -162,6 +162,8 @@ def demo(
 ) -> int:
     """The main job: Fig. 5, then the demo study (arm7, or ``robot``: FO vs SOSML vs tuned
     SOSML over noise seeds, impact and sustained contact) and its report, all in ``out``."""
+    import numpy as np
+
     from momobs_jax.apps.report import build_report
 
     t0 = time.perf_counter()
@@ -172,13 +174,18 @@ def demo(
     cfg, result = study(cfg, out / f"study{suffix}", seeds=seeds, progress=progress,
                         simulator=simulator)  # fmt: skip
     report = build_report(cfg, result, out)
+    width = max(len(name) for name in report["observers"])
     for name, o in report["observers"].items():
-        delay = o["impact_detection_delay_ms_median"]
-        print(
-            f"{name:<12} false positives {o['false_positive_runs_at_threshold']:.3f}, impacts "
-            f"detected {o['impact_detected_at_threshold']:.3f}, median delay "
-            f"{'-' if delay is None else f'{delay:.1f} ms'} at {report['threshold_Nm']:g} N·m"
-        )
+        parts = []
+        for event, e in o["events"].items():
+            cal = e["calibrated"]
+            delay = cal["delay_ms_median"]
+            parts.append(f"{event} detected {cal['detection_rate']:.3f}, median delay "
+                         f"{'-' if delay is None else f'{delay:.1f} ms'}")  # fmt: skip
+        noise = np.mean([x for x in o["noise_std_Nm_mean_per_joint"] if x is not None])
+        print(f"{name:<{width}}  at calibrated thresholds: {'; '.join(parts)}; noise std "
+              f"{noise:.4f} N·m")  # fmt: skip
+    print(f"conclusion: {report['conclusion']['text']}")
     print(
         f"report: {out / 'report.md'} (and report.json, PNGs) in {time.perf_counter() - t0:.0f} s"
     )

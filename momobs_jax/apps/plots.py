@@ -8,6 +8,7 @@ import numpy as np
 from matplotlib.figure import Figure
 
 _COLORS = {"FO": "tab:blue", "SOSM": "tab:green", "SOSML": "tab:red"}
+_CYCLE = ("tab:blue", "tab:cyan", "tab:green", "tab:red", "tab:purple", "tab:orange", "tab:brown")
 
 
 def plot_step_response(result, path: str | Path) -> Path:
@@ -100,22 +101,66 @@ def plot_distributions(data: dict, path, xlabel: str, title: str) -> Path:
     return _save(fig, path)
 
 
-def plot_roc(curves: dict, path, title: str) -> Path:
-    """ROC curves ``{name: (fpr, tpr)}``."""
-    fig = Figure(figsize=(4.8, 4.4), layout="constrained")
-    ax = fig.subplots()
-    for name, (fpr, tpr) in curves.items():
-        ax.plot(fpr, tpr, marker=".", ms=3, lw=1.2, label=name)
-    ax.plot([0, 1], [0, 1], "k:", lw=0.8)
-    ax.set_xlabel("false-positive rate (runs with an alarm, no contact)")
-    ax.set_ylabel("true-positive rate (impacts detected)")
-    ax.set_title(title)
-    ax.legend(fontsize=8, loc="lower right")
-    ax.grid(alpha=0.3)
+def plot_operating_characteristic(curves: dict, runs: int, path, events: dict) -> Path:
+    """Per event (``{event: {observer: momobs_jax.metrics.OperatingPoint}}``): detection
+    delay against the false-alarm rate (top) and the detection rate (bottom), one line per
+    observer; a rate of 0 (no alarm in any of the ``runs`` contact-free runs) is drawn at
+    ``1 / (2 runs)``. ``events``: ``{event: {"peak_N", "duration_s"}}`` for the titles."""
+    fig = Figure(figsize=(5.2 * max(len(curves), 1), 7.0), layout="constrained")
+    axes = fig.subplots(2, max(len(curves), 1), squeeze=False)
+    floor = 0.5 / runs
+    for col, (event, by_observer) in enumerate(curves.items()):
+        ax_d, ax_r = axes[0, col], axes[1, col]
+        for (name, op), color in zip(by_observer.items(), _CYCLE, strict=False):
+            x = np.maximum(np.asarray(op.false_alarm_rate, float), floor)
+            med, p90 = 1e3 * np.asarray(op.delay_median), 1e3 * np.asarray(op.delay_p90)
+            ax_d.plot(x, med, marker="o", ms=3, color=color, label=name)
+            ax_d.fill_between(x, med, p90, color=color, alpha=0.12, lw=0)
+            ax_r.plot(x, op.detection_rate, marker="o", ms=3, color=color, label=name)
+        e = events[event]
+        ax_d.set_title(f"{event}: {e['peak_N']:g} N over {1e3 * e['duration_s']:g} ms")
+        ax_d.set_ylabel("detection delay [ms]: median, band to the 90th percentile")
+        ax_r.set_ylabel("runs detected")
+        ax_r.set_ylim(-0.02, 1.02)
+        for ax in (ax_d, ax_r):
+            ax.set_xscale("log")
+            ax.grid(alpha=0.3, which="both")
+            ax.axvline(floor, color="0.6", lw=0.8, ls=":")
+        ax_r.set_xlabel(f"false-alarm rate: contact-free runs with an alarm (left edge: none of "
+                        f"{runs})")  # fmt: skip
+    axes[0, 0].legend(fontsize=8)
     return _save(fig, path)
 
 
 def _save(fig, path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    return path
+
+
+def plot_price_of_guarantee(price: dict, kind: str, path: str | Path, refs=None) -> Path:
+    """The best certified exact loss against the bound ``d2`` it is certified for, beside the
+    best unconstrained loss (``momobs tune``'s ``price_of_guarantee`` record) and the
+    reference losses ``refs`` (``{label: loss}``, dotted lines)."""
+    fig = Figure(figsize=(5.6, 3.8), layout="constrained")
+    ax = fig.subplots()
+    d2max = max(price["d2"][0])
+    certified = [(f * d2max, loss) for f, loss in
+                 zip(price["d2_fraction"][:-1], price["loss"][:-1], strict=True)]  # fmt: skip
+    certified.sort()
+    x, y = zip(*certified, strict=True)
+    ax.plot(x, y, "o-", color=_COLORS.get(kind, "tab:red"), label=f"{kind}, certified")
+    ax.axhline(price["loss"][-1], color="0.4", ls="--", label=f"{kind}, unconstrained")
+    for (label, loss), color in zip((refs or {}).items(), ("tab:orange", "tab:blue", "tab:green"),
+                                    strict=False):  # fmt: skip
+        ax.axhline(loss, color=color, ls=":", label=label)
+    ax.set_yscale("log")
+    ax.set_xlabel(r"Lipschitz bound $\delta_2$ the gains are certified for [N·m/s]")
+    ax.set_ylabel("best exact loss (lower is better)")
+    ax.set_title("the price of the guarantee")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)

@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import jax.numpy as jnp
 import numpy as np
 
 from momobs_jax import metrics
@@ -27,56 +26,96 @@ def _sel(result: StudyResult, gain_set: str, scenario: str, metric) -> np.ndarra
     return result.sel(gain_set=gain_set, scenario=scenario, perturbation=0.0, metric=metric)
 
 
-def build_report(cfg: StudyConfig, result: StudyResult, out: Path, margin: float = 1.5) -> dict:
-    """Figures and numbers of the demo study (scenarios ``free``, ``impact``,
-    ``impact_contact``); writes ``report.md``, ``report.json`` and PNGs to ``out``."""
+def _events(cfg: StudyConfig) -> list[str]:
+    """The scenarios detection is measured on: the study's impacts (``type = "impact"``), in
+    config order (the demo lists the hard one, a light touch, last)."""
+    return [sc.name for sc in cfg.scenarios if sc.type == "impact"]
+
+
+def build_report(cfg: StudyConfig, result: StudyResult, out: Path) -> dict:
+    """Figures and numbers of the demo study (scenarios ``free``, the impacts, and
+    ``impact_contact``); writes ``report.md``, ``report.json`` and PNGs to ``out``.
+
+    The observers are compared at *equal false-alarm rates*: per observer and joint, the
+    threshold is calibrated on the contact-free runs (:func:`momobs_jax.metrics.
+    operating_characteristic`, from the study's grid of thresholds), and each impact's
+    detection delay and rate are read at those thresholds; the paper's fixed threshold
+    (the first of ``[study] thresholds``) is reported beside."""
     c = result.coords
     th = cfg.study.thresholds[0]
+    grid = np.asarray(sorted(cfg.study.thresholds), float)
     gains = c["gain_set"]
     joints = c["joint"]
-    thr = np.linspace(0.05, 6.0, 120)
+    events = _events(cfg)
+    runs = len(c["seed"])
+    levels = np.concatenate([[0.0], np.geomspace(1.0 / runs, 0.1, 8)])
     report: dict = {
         "robot": Path(cfg.study.robot).stem,
-        "seeds": len(c["seed"]),
+        "seeds": runs,
         "threshold_Nm": th,
+        "threshold_grid_Nm": grid.tolist(),
         "noise_power": cfg.study.noise_power,
+        "events": {
+            sc.name: {"peak_N": sc.peak, "duration_s": sc.duration}
+            for sc in cfg.scenarios
+            if sc.name in events
+        },  # fmt: skip
         "observers": {},
     }
-    noise, delays, roc_curves = {}, {}, {}
+    noise: dict = {}
+    curves: dict = {e: {} for e in events}
+    ms = lambda x: [finite_or_none(1e3 * v) for v in x]  # noqa: E731
     for g in gains:
-
-        def imp(m, g=g):
-            return _sel(result, g, "impact", m)
 
         def contact(m, g=g):
             return _sel(result, g, "impact_contact", m)
 
         free_qmax = _sel(result, g, "free", "quiet_max")  # (runs, joints)
-        calibrated = margin * free_qmax.max(axis=0)  # per joint: noise floor x margin
-        delay = imp(MetricKey("delay", th)).min(axis=1)  # first joint to detect
-        detected_cal = (imp("event_max") > calibrated).any(axis=1)
-        alarms = (free_qmax > th).any(axis=1)
-        fpr, tpr = metrics.roc(
-            jnp.asarray(free_qmax.max(axis=1)), jnp.asarray(imp("event_max").max(axis=1)), thr
-        )
-        roc_curves[g] = (np.asarray(fpr), np.asarray(tpr))
         noise_std = _sel(result, g, "free", "noise_std")
         noise[g] = noise_std.max(axis=1)
-        delays[g] = 1e3 * delay
-        first = imp(MetricKey("first", th))
-        isolated = first.argmax(axis=1)[first.max(axis=1) > 0]
+        per_event = {}
+        for e in events:
+            delays = np.stack([_sel(result, g, e, MetricKey("delay", float(x))) for x in grid],
+                              axis=-1)  # fmt: skip
+            op = metrics.operating_characteristic(free_qmax, delays, grid, levels)
+            curves[e][g] = op
+            delay = _sel(result, g, e, MetricKey("delay", th)).min(axis=1)  # first joint
+            first = _sel(result, g, e, MetricKey("first", th))
+            isolated = first.argmax(axis=1)[first.max(axis=1) > 0]
+            per_event[e] = {
+                "calibrated": {
+                    "threshold_Nm_per_joint": op.thresholds[0].tolist(),
+                    "false_alarm_rate": float(op.false_alarm_rate[0]),
+                    "detection_rate": float(op.detection_rate[0]),
+                    "delay_ms_median": finite_or_none(1e3 * op.delay_median[0]),
+                    "delay_ms_p90": finite_or_none(1e3 * op.delay_p90[0]),
+                },
+                "operating_characteristic": {
+                    "level": op.level.tolist(),
+                    "false_alarm_rate": op.false_alarm_rate.tolist(),
+                    "detection_rate": op.detection_rate.tolist(),
+                    "delay_ms_median": ms(op.delay_median),
+                    "delay_ms_p90": ms(op.delay_p90),
+                },
+                "at_threshold": {
+                    "detected": finite_or_none(np.isfinite(delay).mean()),
+                    "delay_ms_median": finite_or_none(np.median(1e3 * delay))
+                    if np.isfinite(delay).any()
+                    else None,
+                    "first_joint_to_detect_counts": {
+                        joints[j]: int((isolated == j).sum()) for j in set(isolated.tolist())
+                    },
+                },
+            }
         report["observers"][g] = {
             "noise_std_Nm_mean_per_joint": [finite_or_none(x) for x in noise_std.mean(axis=0)],
-            "calibrated_threshold_Nm_per_joint": [finite_or_none(x) for x in calibrated],
-            "false_positive_runs_at_threshold": finite_or_none(alarms.mean()),
-            "impact_detected_at_threshold": finite_or_none(np.isfinite(delay).mean()),
-            "impact_detection_delay_ms_median": finite_or_none(np.median(1e3 * delay))
-            if np.isfinite(delay).any()
-            else None,
-            "impact_detected_at_calibrated_thresholds": finite_or_none(detected_cal.mean()),
-            "first_joint_to_detect_counts": {
-                joints[j]: int((isolated == j).sum()) for j in set(isolated.tolist())
-            },
+            "calibrated_threshold_Nm_per_joint": per_event[events[0]]["calibrated"][
+                "threshold_Nm_per_joint"
+            ]
+            if events
+            else None,  # fmt: skip
+            "false_positive_runs_at_threshold": finite_or_none((free_qmax > th).any(1).mean()),
+            "events": per_event,
             "contact_rmse_Nm_mean_per_joint": [
                 finite_or_none(x) for x in contact("rmse").mean(axis=0)
             ],
@@ -89,10 +128,9 @@ def build_report(cfg: StudyConfig, result: StudyResult, out: Path, margin: float
         "noise": plots.plot_distributions(
             noise, out / "noise.png", "estimate-noise std, worst joint [N·m]", "contact-free runs"
         ),
-        "delay": plots.plot_distributions(
-            delays, out / "delay.png", f"impact detection delay at {th:g} N·m [ms]", "impact runs"
+        "operating": plots.plot_operating_characteristic(
+            curves, runs, out / "operating.png", report["events"]
         ),
-        "roc": plots.plot_roc(roc_curves, out / "roc.png", "impact detection, any joint"),
     }
     png, report["contact"] = _plot_one_seed(cfg, out / "estimates.png")
     figs["estimates"] = png
@@ -155,63 +193,119 @@ def _plot_one_seed(cfg: StudyConfig, path: Path):
     return png, timeline
 
 
-def _row(o: dict) -> dict:
-    """The numbers of one observer's table row (the conclusion quotes the same ones)."""
+def _row(o: dict, event: str | None) -> dict:
+    """The numbers of one observer's table row for ``event`` (the conclusion quotes the same
+    ones)."""
     noise = [x for x in o["noise_std_Nm_mean_per_joint"] if x is not None]
     rmse = [x for x in o["contact_rmse_Nm_mean_per_joint"] if x is not None]
-    return {
-        "noise": float(np.mean(noise)) if noise else None,
-        "rmse": float(np.mean(rmse)) if rmse else None,
-        "delay": o["impact_detection_delay_ms_median"],
-        "detected": o["impact_detected_at_threshold"],
-        "detected_cal": o["impact_detected_at_calibrated_thresholds"],
-    }
+    row = {"noise": float(np.mean(noise)) if noise else None,
+           "rmse": float(np.mean(rmse)) if rmse else None}  # fmt: skip
+    if event is not None:
+        e = o["events"][event]
+        cal, fixed = e["calibrated"], e["at_threshold"]
+        row.update(delay=cal["delay_ms_median"], delay_p90=cal["delay_ms_p90"],
+                   detected=cal["detection_rate"], false_alarms=cal["false_alarm_rate"],
+                   delay_fixed=fixed["delay_ms_median"], detected_fixed=fixed["detected"],
+                   false_alarms_fixed=o["false_positive_runs_at_threshold"])  # fmt: skip
+    return row
 
 
 def _f(x, spec: str) -> str:
     return "-" if x is None else format(x, spec)
 
 
-def conclusion(report: dict) -> dict:
-    """What the run found about the first-order observer against the sliding-mode ones:
-    who detects the impact first at the threshold and by how many ms, at what noise cost,
-    and who tracks the sustained contact closest; sentences and the numbers they quote."""
-    th = report["threshold_Nm"]
-    rows = {name: _row(o) for name, o in report["observers"].items()}
+def _and(names) -> str:
+    return names[0] if len(names) == 1 else ", ".join(names[:-1]) + f" and {names[-1]}"
+
+
+def _label(report: dict, event: str) -> str:
+    e = report["events"][event]
+    return f"{event} ({e['peak_N']:g} N over {1e3 * e['duration_s']:g} ms)"
+
+
+def _fastest_over_rates(report: dict, event: str) -> list[tuple[float, list[str]]]:
+    """Along ``event``'s operating characteristic: at each calibration level, the observers
+    that detect the most impacts with the shortest median delay (delays are whole samples,
+    so ties are real), as ``(the largest false-alarm rate measured among them, names)``."""
+    obs = {n: o["events"][event]["operating_characteristic"] for n, o in
+           report["observers"].items()}  # fmt: skip
+    out = []
+    for i in range(len(next(iter(obs.values()))["level"])):
+
+        def key(name, i=i):
+            d = obs[name]["delay_ms_median"][i]
+            return (-obs[name]["detection_rate"][i], d if d is not None else np.inf)
+
+        best = min(key(n) for n in obs)
+        names = [n for n in obs if key(n) == best]
+        out.append((max(obs[n]["false_alarm_rate"][i] for n in names), names))
+    return out
+
+
+def _detection(report: dict, event: str) -> tuple[str, list[str], dict]:
+    """One sentence on ``event`` at the calibrated thresholds and along its characteristic,
+    the observers first to detect it, and its rows."""
+    rows = {name: _row(o, event) for name, o in report["observers"].items()}
 
     def speed(name):  # detected in more runs first, then the shorter median delay
         r = rows[name]
         return (-(r["detected"] or 0.0), r["delay"] if r["delay"] is not None else np.inf)
 
-    order = sorted(rows, key=speed)
-    first, rest = order[0], order[1:]
-    sentences = []
-    r1 = rows[first]
+    fastest = _fastest_over_rates(report, event)
+    # among the observers tied at the calibrated point, the one fastest at most rates leads
+    lead = sorted(rows, key=lambda n: (speed(n), -sum(n in f for _, f in fastest)))
+    r1 = rows[lead[0]]
+    tied = [n for n in lead if speed(n) == speed(lead[0])]
+    label = _label(report, event)
     if r1["delay"] is None:
-        sentences.append(
-            f"No observer crosses {th:g} N·m after the impact; at the calibrated thresholds "
-            + ", ".join(f"{n} detects {_f(r['detected_cal'], '.0%')}" for n, r in rows.items())
-            + " of the impacts."
+        return f"No observer detects the {label}.", [], rows
+    text = (
+        f"The {label}: {_and(tied)} detect{'s' if len(tied) == 1 else ''} it first, median "
+        f"delay {_f(r1['delay'], '.1f')} ms, {_f(r1['detected'], '.0%')} of the runs"
+    )
+    for name in lead[len(tied) :]:
+        r = rows[name]
+        text += (
+            f"; {name} detects none" if r["delay"] is None else
+            f"; {name} {r['delay'] - r1['delay']:+.1f} ms ({_f(r['detected'], '.0%')} detected)"
+        )  # fmt: skip
+    always = [n for n in rows if all(n in f for _, f in fastest)]
+    top = max(r for r, _ in fastest)
+    if always:
+        text += (
+            f". {_and(always)} {'is' if len(always) == 1 else 'are'} among the fastest at every "
+            f"false-alarm rate of its characteristic (up to {top:.0%} of the runs with an alarm)"
         )
     else:
-        text = (
-            f"{first} detects the impact first at {th:g} N·m: median delay "
-            f"{_f(r1['delay'], '.1f')} ms, in {_f(r1['detected'], '.0%')} of the runs"
-        )
-        for name in rest:
-            r = rows[name]
-            if r["delay"] is None or not r["detected"]:
-                text += f"; {name} never reaches {th:g} N·m"
-            else:
-                text += (
-                    f"; {name} {r['delay'] - r1['delay']:.1f} ms later (median "
-                    f"{_f(r['delay'], '.1f')} ms, {_f(r['detected'], '.0%')} of the runs)"
-                )
-        sentences.append(text + ".")
+        changes = [f"{_and(f)} up to {r:.1%}" for i, (r, f) in enumerate(fastest)
+                   if i + 1 == len(fastest) or f != fastest[i + 1][1]]  # fmt: skip
+        text += ". Along its characteristic the fastest change: " + "; ".join(changes)
+    return text + ".", tied, rows
+
+
+def conclusion(report: dict) -> dict:
+    """Which observer to pick for what, with the numbers: who detects each impact first at
+    equal false-alarm rates (thresholds calibrated on the contact-free runs), at what noise,
+    who tracks the sustained contact closest, and what the paper's fixed threshold gives.
+    The pick for detection is the first on the hardest impact (the longest best delay)."""
+    th = report["threshold_Nm"]
+    runs = report["seeds"]
+    events = list(report["events"])
+    rows = {name: _row(o, None) for name, o in report["observers"].items()}
+    sentences = [
+        f"At equal false-alarm rates (per joint, the smallest threshold that none of the {runs} "
+        "contact-free runs exceeds):"
+    ]
+    firsts, delays = {}, {}
+    for e in events:
+        text, tied, erows = _detection(report, e)
+        sentences.append(text)
+        firsts[e] = tied
+        delays[e] = erows[tied[0]]["delay"] if tied else -1.0
     quietest = min(rows, key=lambda n: rows[n]["noise"] if rows[n]["noise"] is not None else np.inf)
     q = rows[quietest]["noise"]
     noise_text = (
-        f"Noise cost (estimate-noise std, mean of joints, contact-free runs): {quietest} is the "
+        f"Noise (estimate-noise std, mean of joints, contact-free runs): {quietest} is the "
         f"quietest ({_f(q, '.4f')} N·m)"
     )
     for name in rows:
@@ -227,11 +321,42 @@ def conclusion(report: dict) -> dict:
         + "".join(f", {n} {_f(r['rmse'], '.3f')} N·m" for n, r in rows.items() if n != closest)
         + "."
     )
+    if events:
+        e0 = events[0]
+        fixed = {n: _row(o, e0) for n, o in report["observers"].items()}
+        seen = [n for n, r in fixed.items() if r["delay_fixed"] is not None]
+        sentences.append(
+            f"At the paper's fixed {th:g} N·m threshold, the {_label(report, e0)}: "
+            + (
+                ", ".join(
+                    f"{n} detects {_f(fixed[n]['detected_fixed'], '.0%')} (median "
+                    f"{_f(fixed[n]['delay_fixed'], '.1f')} ms)"
+                    for n in seen
+                )
+                if seen
+                else "no observer detects it"
+            )  # fmt: skip
+            + "".join(f"; {n} never reaches it" for n in fixed if n not in seen and seen)
+            + " (a fixed threshold mixes noise and speed; the calibrated comparison does not)."
+        )
+    hardest = max(events, key=lambda e: delays[e]) if events else None
+    first = firsts[hardest][0] if hardest is not None and firsts[hardest] else None
+    if first is not None:
+        sentences.append(
+            f"Pick {first} to detect collisions (first on the {hardest})"
+            + (
+                "; it also tracks the contact closest."
+                if closest == first
+                else f"; {closest} to estimate a sustained contact torque."
+            )  # fmt: skip
+        )
     return {
-        "first_to_detect": first if r1["delay"] is not None else None,
+        "first_to_detect": first,
+        "first_per_event": firsts,
+        "hardest_event": hardest,
         "quietest": quietest,
         "closest_contact_tracking": closest,
-        "numbers": rows,
+        "numbers": {e: {n: _row(o, e) for n, o in report["observers"].items()} for e in events},
         "text": " ".join(sentences),
     }
 
@@ -251,10 +376,12 @@ def _contact_text(c: dict) -> str:
 
 def _markdown(report: dict, joints) -> str:
     th = report["threshold_Nm"]
+    runs = report["seeds"]
+    events = list(report["events"])
     lines = [
-        f"# momobs demo: {report['robot']}, impact and sustained contact",
+        f"# momobs demo: {report['robot']}, impacts and sustained contact",
         "",
-        f"{report['seeds']} noise seeds per scenario, velocity-noise power "
+        f"{runs} noise seeds per scenario, velocity-noise power "
         f"{report['noise_power']:g} per sample. Figures: "
         + ", ".join(f"[{k}]({v})" for k, v in report["figures"].items())
         + ".",
@@ -263,32 +390,46 @@ def _markdown(report: dict, joints) -> str:
         "",
         _contact_text(report["contact"]),
         "",
-        f"| observer | noise std (mean of joints) [N·m] | false-positive runs at {th:g} N·m "
-        f"| impacts detected at {th:g} N·m | median delay [ms] "
-        "| detected at calibrated thresholds | contact RMSE (mean of joints) [N·m] |",
-        "|---|---|---|---|---|---|---|",
+        f"At equal false-alarm rates: per observer and joint, the smallest threshold of the grid "
+        f"that none of the {runs} contact-free runs exceeds (`operating.png`: the whole "
+        "characteristic, delay against false-alarm rate).",
+        "",
+        "| observer | false alarms (runs) | "
+        + " | ".join(
+            f"{e}: detected | {e}: median delay [ms] | {e}: 90 % delay [ms]" for e in events
+        )  # fmt: skip
+        + " | noise std (mean of joints) [N·m] | contact RMSE (mean of joints) [N·m] |",
+        "|---|---|" + "---|---|---|" * len(events) + "---|---|",
     ]
     for name, o in report["observers"].items():
-        r = _row(o)
-        lines.append(
-            f"| {name} | {_f(r['noise'], '.4f')} | {o['false_positive_runs_at_threshold']:.3f} | "
-            f"{o['impact_detected_at_threshold']:.3f} | {_f(r['delay'], '.1f')} | "
-            f"{o['impact_detected_at_calibrated_thresholds']:.3f} | {_f(r['rmse'], '.3f')} |"
-        )
+        r0 = _row(o, events[0]) if events else _row(o, None)
+        cells = [f"{_f(r0.get('false_alarms'), '.3f')}"]
+        for e in events:
+            r = _row(o, e)
+            cells += [f"{r['detected']:.3f}", _f(r["delay"], ".1f"), _f(r["delay_p90"], ".1f")]
+        cells += [_f(r0["noise"], ".4f"), _f(r0["rmse"], ".3f")]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
     lines += [
         "",
-        "Calibrated thresholds (1.5 x the largest |estimate| of any contact-free run), "
-        "per joint [N·m]:",
+        f"At the paper's fixed threshold of {th:g} N·m on every joint:",
         "",
+        "| observer | false-positive runs | "
+        + " | ".join(f"{e}: detected | {e}: median delay [ms]" for e in events)
+        + " |",
+        "|---|---|" + "---|---|" * len(events),
     ]
+    for name, o in report["observers"].items():
+        cells = [_f(o["false_positive_runs_at_threshold"], ".3f")]
+        for e in events:
+            r = _row(o, e)
+            cells += [_f(r["detected_fixed"], ".3f"), _f(r["delay_fixed"], ".1f")]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    lines += ["", "Calibrated thresholds, per joint [N·m]:", ""]
     lines.append("| observer | " + " | ".join(joints) + " |")
     lines.append("|---|" + "---|" * len(joints))
     for name, o in report["observers"].items():
-        lines.append(
-            f"| {name} | "
-            + " | ".join(f"{x:.3f}" for x in o["calibrated_threshold_Nm_per_joint"])
-            + " |"
-        )
+        thr = o["calibrated_threshold_Nm_per_joint"] or []
+        lines.append(f"| {name} | " + " | ".join(f"{x:.3g}" for x in thr) + " |")
     lines += [
         "",
         "Full numbers: `report.json`; every run's metrics: `study/results.npz` "

@@ -5,9 +5,11 @@ Every exporter (ROS 2, libfranka, C header, JSON) and :class:`OnlineObserver` st
 (or takes a gain pytree) and checks everything before anything is written:
 
 - gains finite and > 0 (always; a NaN gain cannot be forced through);
-- Theorem 1 (``momobs_jax.theorem1``, the consistent form) at the file's ``delta`` (or the
-  one given; ``delta = 0`` otherwise, said so in ``notes``) for SOSM/SOSML, and explicit
-  Euler's stability at ``dt`` (``discrete_stability``): refused unless ``force=True``;
+- a convergence guarantee for SOSM/SOSML at the file's ``delta`` (or the one given; ``delta
+  = 0`` otherwise, said so in ``notes``): on every joint, Theorem 1 (``momobs_jax.theorem1``,
+  the consistent form) or the SDP certificate (``momobs_jax.certify``; a file's stored
+  certificate is re-checked when it is read), and explicit Euler's stability at ``dt``
+  (``discrete_stability``): refused unless ``force=True``;
 - the robot: a file tuned for another joint count is always refused; for another robot
   (the file's robot name or joint names against ``robot=``) unless ``force=True``;
 - thresholds: never invented. They come from ``thresholds=`` (scalar or per joint, N·m or
@@ -64,6 +66,7 @@ class Deployment(NamedTuple):
     friction: ObserverFriction | None  # leaves (n,)
     delta: tuple | None  # (d1, d2, d3, d4), each (n,), as checked
     theorem1_ok: bool | None  # None for the FO (no such theorem)
+    certified: bool | None  # every joint proven: Theorem 1 or momobs_jax.certify (None: FO)
     source: str  # the file, or "python"
     source_sha256: str | None
     notes: tuple[str, ...]
@@ -127,29 +130,34 @@ def _file_robot(data: dict) -> str | None:
 
 
 def _theorem_and_euler(dep: dict, gains: Gains, kind: str, delta, dt, force: bool, notes: list):
+    """``(delta, theorem1_ok, certified)``: the guarantee and Euler's stability checked."""
+    from momobs_jax.theory.certify import certify
     from momobs_jax.theory.stability import discrete_stability
     from momobs_jax.theory.theorem1 import theorem1
 
     n = dep["n"]
-    ok = None
+    ok = certified = None
     if kind != "FO":
         if delta is None:
             delta = tuple(np.zeros(n) for _ in range(4))
-            notes.append("Theorem 1 checked at delta = 0 (no delta in the file or given)")
+            notes.append("the guarantee checked at delta = 0 (no delta in the file or given)")
         assert isinstance(gains, (SOSMGains, SOSMLGains))
         margins = theorem1(gains, delta)
-        ok_joint = np.asarray(margins.ok)
+        ok_joint = np.broadcast_to(np.asarray(margins.ok), (n,))
         ok = bool(np.all(ok_joint))
-        if not ok:
-            bad = np.flatnonzero(~np.broadcast_to(ok_joint, (n,))).tolist()
+        proven = ok_joint | np.broadcast_to(np.asarray(certify(gains, delta).ok), (n,))
+        certified = bool(np.all(proven))
+        if not certified:
+            bad = np.flatnonzero(~proven).tolist()
             fails = [
                 f
                 for f in margins._fields[:-1]
                 if np.any(np.broadcast_to(np.asarray(getattr(margins, f)), (n,))[bad] <= 0)
             ]
             message = (
-                f"the {kind} gains fail Theorem 1 at joint(s) {bad} ({', '.join(fails)} <= 0; "
-                f"delta = {[np.asarray(d).tolist() for d in delta]})"
+                f"the {kind} gains are neither certified (momobs_jax.certify) nor within Theorem "
+                f"1 at joint(s) {bad} (Theorem 1: {', '.join(fails)} <= 0; delta = "
+                f"{[np.asarray(d).tolist() for d in delta]})"
             )
             if not force:
                 raise ExportError(f"{message}; retune, or pass --force (force=True) to export")
@@ -165,7 +173,7 @@ def _theorem_and_euler(dep: dict, gains: Gains, kind: str, delta, dt, force: boo
             if not force:
                 raise ExportError(f"{message}; sample faster or pass --force (force=True)")
             notes.append(f"FORCED: {message}")
-    return delta, ok
+    return delta, ok, certified
 
 
 def _thresholds_from(thresholds, calibration, data, n, notes):
@@ -364,7 +372,8 @@ def load_deployment(
             for i, x in enumerate(delta)
         )
     record = {"n": n, "discretization": discretization}
-    delta, theorem_ok = _theorem_and_euler(record, gains_np, kind, delta, dt, force, notes)
+    delta, theorem_ok, certified = _theorem_and_euler(record, gains_np, kind, delta, dt, force,
+                                                      notes)  # fmt: skip
 
     t, t_source, wrench = _thresholds_from(thresholds, calibration, data, n, notes)
     if wrench_thresholds is not None:
@@ -398,6 +407,7 @@ def load_deployment(
         friction=fr,
         delta=delta,
         theorem1_ok=theorem_ok,
+        certified=certified,
         source=source,
         source_sha256=digest,
         notes=tuple(notes),

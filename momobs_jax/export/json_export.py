@@ -44,6 +44,7 @@ def to_dict(gains, **kwargs) -> dict:
         else {k: v.tolist() for k, v in dep.friction._asdict().items()},
         "friction_model": "tau_f = viscous qd + coulomb tanh(qd / v_c) + offset, "
         "subtracted from the known torque",
+        "certified": dep.certified,
         "theorem1": {
             "ok": dep.theorem1_ok,
             "form": "consistent",

@@ -33,24 +33,27 @@ the trajectories cross ``x1 = 0`` (Moreno & Osorio's argument, via Zubov's theor
 origin is reached within ``2 V(0)^1/2 / kappa``. For the SOSM (``k2 = k4 = 0``) the basis is
 ``(zeta1, x2)`` and ``d3 = d4 = 0`` is required, as in Theorem 1.
 
-**How it is computed.** Gains and bounds are first made dimensionless with the two scalings
-under which the inclusion keeps its form (time by ``c``, ``p~`` by ``a``: the verdict of the
-unit-consistent Theorem 1 is invariant under both), so that ``k1 = k2 = 1`` (``k1 = 1`` for the
-SOSM) and the SDP is well conditioned; it maximises ``eps`` with ``trace P = 1``. The solver's
-answer is then *checked* in float64 with numpy (eigenvalues of every vertex matrix): ``ok`` is
-true only if that check passes with a margin, so a solver's tolerance never certifies. The
-returned ``P`` and ``rate`` are in the caller's units.
+**How it is computed** (:mod:`momobs_jax.theory.lmi`). Gains and bounds are made
+dimensionless with the two scalings under which the inclusion keeps its form (time by ``c``,
+``p~`` by ``a``: the verdict of the unit-consistent Theorem 1 is invariant under both), the
+coordinates are balanced by a positive diagonal chosen from the gains (so that any gain ratio
+is well conditioned), and ``eps`` is maximised with ``trace P = 1``: by a batched log-barrier
+method in JAX (``solver="barrier"``, the default: every joint and gain set at once, no extra
+dependency) or by cvxpy (``solver="cvxpy"``, Clarabel or SCS: ``pip install
+momobs-jax[certify]``). The answer is then *checked* in float64 with numpy (eigenvalues of
+every vertex matrix, against a bound on the rounding of that very computation): ``ok`` is true
+only if that check passes, so no solver's tolerance ever certifies. The returned ``P``,
+``tau`` (the S-procedure multipliers) and ``rate`` are in the caller's units, and
+:func:`verify_certificate` re-checks them against gains and bounds (a stored certificate).
 
 It is a continuous-time statement: gains it certifies can still chatter widely or go unstable
-under explicit Euler at a coarse sample period (see notebook 5).
-
-Needs ``cvxpy`` and an SDP solver (Clarabel, else SCS): ``pip install momobs-jax[certify]``.
+under explicit Euler at a coarse sample period (see notebook 5 and
+:func:`momobs_jax.discrete_stability`).
 """
 
 from __future__ import annotations
 
 import functools
-import itertools
 import warnings
 from typing import NamedTuple
 
@@ -59,21 +62,24 @@ import numpy as np
 from momobs_jax._types import Validated
 from momobs_jax.observers.gains import SOSMGains, SOSMLGains
 from momobs_jax.observers.registry import appendix_names
+from momobs_jax.theory import lmi
 from momobs_jax.theory.theorem1 import as_delta
 
-_M = np.zeros((3, 3))
-_M[0, 1] = _M[1, 0] = 1.0  # zeta^T M zeta = 2 zeta1 zeta2 >= 0 on the trajectories
-_TOL = 1e-7  # verified eps (in units of trace P = 1) must exceed this
+SOLVERS = ("barrier", "cvxpy")
 
 
 class Certificate(NamedTuple):
     """Per joint: ``ok`` (bool), ``P`` ``(..., 3, 3)`` (``V = zeta^T P zeta`` in the caller's
     units, ``zeta = (|p~|^1/2 sgn p~, p~, sigma - tau_e)``; NaN where not certified), ``rate``
-    (``kappa`` in ``V' <= -kappa V^1/2``, in V^1/2/s; 0 where not certified)."""
+    (``kappa`` in ``V' <= -kappa V^1/2``, in V^1/2/s; 0 where not certified) and ``tau``
+    ``(..., 16)`` (the S-procedure multipliers of the 16 vertices, in the caller's units:
+    with ``P`` they are the whole certificate, which :func:`verify_certificate` re-checks;
+    None for a certificate built by hand)."""
 
     ok: np.ndarray
     P: np.ndarray
     rate: np.ndarray
+    tau: np.ndarray | None = None
 
     def settling_time(self, x1, x2) -> np.ndarray:
         """Upper bound ``2 V(x)^1/2 / rate`` on the time to reach the origin from ``(x1 = p~,
@@ -85,149 +91,178 @@ class Certificate(NamedTuple):
             return np.where(self.ok, 2 * np.sqrt(np.maximum(V, 0.0)) / self.rate, np.inf)
 
 
-def _rows(k1, k2, k3, k4):
-    """``A1``, ``A2`` (module docstring) as nested lists, for ``np.array`` or ``cp.bmat``."""
-    A1 = [[-k1 / 2, 0, 0.5], [0, -k1, 0], [-k3, 0, 0]]
-    A2 = [[-k2 / 2, 0, 0], [0, -k2, 1], [0, -k4, 0]]
-    return A1, A2
+def _scalings(s, a):
+    """``Dn`` with ``zeta = Dn zeta^`` (caller -> normalised coordinates), ``(N, 3)``."""
+    return np.stack([np.sqrt(a), a, a / s], -1)
 
 
-def _matrices(k, v):
-    """``A1``, ``A2`` at gains ``k = (k1, k2, k3, k4)`` perturbed by the vertex ``v = (a1, a3,
-    b2, b4)``."""
-    return tuple(np.array(m) for m in _rows(*(ki - vi for ki, vi in zip(k, v, strict=True))))
-
-
-def _moved(Q2):
-    """The part of ``|zeta1| zeta^T Q2 zeta`` that is a quadratic form on the trajectories."""
-    return [
-        [0, Q2[0, 0] / 2, 0],
-        [Q2[0, 0] / 2, 2 * Q2[0, 1], Q2[0, 2]],
-        [0, Q2[0, 2], 0],
-    ]
+def _checked(kn, dn, s, a, P_hat, tau_hat, sosm):
+    """``(ok, P, rate, tau)`` in the caller's units from a normalised candidate, after
+    :func:`momobs_jax.theory.lmi.verify`."""
+    eps, lam_P, lam_max = lmi.verify(kn, dn, P_hat, tau_hat, sosm)
+    ok = (eps > 0) & (lam_P > 0)
+    b1 = lmi.balance(kn, sosm)[:, 0]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        rate = np.where(ok, eps / (b1 * np.sqrt(lam_max)) / s, 0.0)
+    D = _scalings(s, a)
+    P = P_hat / (D[:, :, None] * D[:, None, :])
+    P = np.where(ok[:, None, None], (P + np.swapaxes(P, -1, -2)) / 2, np.nan)
+    tau = np.where(ok[:, None], tau_hat / (s * a)[:, None], np.nan)
+    return ok, P, rate, tau
 
 
 @functools.lru_cache(maxsize=2)
 def _problem(sosm: bool):
-    """The parametrised SDP (DPP: compiled once, re-solved with new parameter values)."""
+    """The parametrised SDP of ``solver="cvxpy"`` in normalised, balanced coordinates (DPP:
+    compiled once, re-solved with new parameter values). With ``zeta^ = B zeta~``, every
+    ``Ai^T P^ + P^ Ai`` in balanced coordinates is ``Ai~^T P~ + P~ Ai~`` with ``Ai~ = B^-1 Ai
+    B``, and the moved terms scale by ``b2 / b1``: the parameters are those matrices."""
     import cvxpy as cp
 
-    k = cp.Parameter(4)
-    d = cp.Parameter(4, nonneg=True)
+    A1 = [cp.Parameter((3, 3)) for _ in range(16)]
+    A2 = [cp.Parameter((3, 3)) for _ in range(16)]
+    A2r = [cp.Parameter((3, 3)) for _ in range(16)]  # (b2 / b1) A2~, for the moved part
     P = cp.Variable((3, 3), symmetric=True)
     eps = cp.Variable()
     E = np.diag([1.0, 0.0, 1.0]) if sosm else np.eye(3)
     cons = [cp.trace(P) == 1, P >> eps * E]
-    signs = list(itertools.product((-1.0, 1.0), repeat=4))
-    taus = cp.Variable(len(signs), nonneg=True)
+    taus = cp.Variable(16, nonneg=True)
     if sosm:  # basis (zeta1, x2): the zeta2 row of P is zero, no S-procedure term
         cons += [P[0, 1] == 0, P[1, 1] == 0, P[1, 2] == 0, taus == 0]
-
-    def mats(s):
-        return tuple(cp.bmat(m) for m in _rows(*(k[i] - s[i] * d[i] for i in range(4))))
-
-    for j, s in enumerate(signs):
-        A1, A2 = mats(s)
-        Q1 = A1.T @ P + P @ A1
-        Q2 = A2.T @ P + P @ A2
-        Q1m = Q1 + cp.bmat(_moved(Q2)) + taus[j] * _M
+    for j in range(16):
+        Q1 = A1[j].T @ P + P @ A1[j]
+        R = A2r[j].T @ P + P @ A2r[j]
+        moved = cp.bmat([[0, R[0, 0] / 2, 0], [R[0, 0] / 2, 2 * R[0, 1], R[0, 2]],
+                         [0, R[0, 2], 0]])  # fmt: skip
+        Q1m = Q1 + moved + taus[j] * lmi._M
         cons.append((Q1m + Q1m.T) / 2 << -eps * E)
-        if s[0] < 0 and s[2] < 0:  # Q2' depends on (a3, b4) only: 4 of the 16 vertices
-            # strictly negative (SOSML), so that the float64 check below needs no tolerance;
-            # for the SOSM, Q2' vanishes identically
+        if j in lmi.Q2_VERTICES and not sosm:
+            Q2 = A2[j].T @ P + P @ A2[j]
             Q2r = Q2[1:, 1:]
-            cons.append((Q2r + Q2r.T) / 2 << (0 if sosm else -eps / 100 * np.eye(2)))
+            cons.append((Q2r + Q2r.T) / 2 << -eps / 100 * np.eye(2))
     prob = cp.Problem(cp.Maximize(eps), cons)
-    return prob, k, d, P, taus
+    return prob, A1, A2, A2r, P, taus
 
 
-def _normalise(k, d, sosm):
-    """Dimensionless gains and bounds (module docstring), and the scalings ``(s, a)``: time
-    ``t = s tau``, ``p~ = a y1``, ``sigma - tau_e = (a / s) y2``."""
-    k1, k2, k3, k4 = k
-    s = 1.0 / k1 if sosm else 1.0 / k2
-    a = (s * k1) ** 2
-    kn = (s * k1 / np.sqrt(a), s * k2, s * s * k3 / a, s * s * k4)
-    dn = (s * d[0] / np.sqrt(a), s * s * d[1] / a, s * d[2], s * s * d[3])
-    return kn, dn, s, a
+def _search_cvxpy(kn, dn, sosm):
+    """``(P, tau)`` in the normalised basis from cvxpy, one SDP per row (NaN where the solver
+    fails)."""
+    import cvxpy as cp
+
+    prob, A1p, A2p, A2rp, P, taus = _problem(sosm)
+    solver = "CLARABEL" if "CLARABEL" in cp.installed_solvers() else "SCS"
+    b = lmi.balance(kn, sosm)
+    A1, A2 = lmi.vertex_matrices(kn, dn)  # (N, 16, 3, 3) each
+    sim = lambda A, i: A / b[i][:, None] * b[i][None, :]  # noqa: E731  (B^-1 A B)
+    out_P, out_t = np.full((len(kn), 3, 3), np.nan), np.full((len(kn), 16), np.nan)
+    for i in range(len(kn)):
+        for j in range(16):
+            A1p[j].value, A2p[j].value = sim(A1[i, j], i), sim(A2[i, j], i)
+            A2rp[j].value = b[i, 1] / b[i, 0] * A2p[j].value
+        try:
+            with warnings.catch_warnings():  # "inaccurate" answers are checked anyway
+                warnings.simplefilter("ignore", UserWarning)
+                prob.solve(solver=solver)
+        except cp.error.SolverError:
+            continue
+        if P.value is None or prob.status not in ("optimal", "optimal_inaccurate"):
+            continue
+        out_P[i] = np.asarray(P.value) / np.outer(b[i], b[i])
+        out_t[i] = np.maximum(np.asarray(taus.value), 0.0) / (b[i, 0] * b[i, 1])
+    return out_P, out_t
 
 
-def _verify(kn, dn, P, taus, sosm):
-    """``(eps, P)``: the ``eps`` that the solution provably achieves, from eigenvalues in
-    float64 (<= 0: none), and the symmetrised ``P`` it holds for. ``eps`` is the smallest of
-    ``P``'s eigenvalues and of the vertex matrices' margins (the smaller of the two gives a
-    smaller, still valid rate)."""
-    P = (P + P.T) / 2
+def _appendix_leaves(gains, caller: str):
+    """``(k1, k2, k3, k4)`` leaves of ``gains`` as float arrays (the SOSM's ``k2 = k4 = 0``)
+    and whether they are the SOSM's; ``ValueError`` naming a gain that is not finite and
+    > 0."""
+    names = appendix_names(gains, caller)  # (k1, k2, k3, k4); None: the SOSM's 0
+    leaves = []
+    for name in names:
+        if name is None:
+            leaves.append(np.asarray(0.0))
+            continue
+        x = np.asarray(getattr(gains, name), dtype=float)
+        if not np.all(np.isfinite(x)) or np.any(x <= 0):
+            raise ValueError(f"gains.{name} must be finite and > 0 everywhere, got {x!r}")
+        leaves.append(x)
+    return leaves, names[1] is None
+
+
+def _rows_of(gains, delta, caller: str):
+    """The gains and bounds as ``(N, 4)`` rows ``(k1..k4)``, ``(d1..d4)``, their broadcast
+    shape, and whether they are the SOSM's."""
+    leaves, sosm = _appendix_leaves(gains, caller)
+    d = as_delta(delta)
+    arrays = np.broadcast_arrays(*leaves, *(np.asarray(x, dtype=float) for x in d))
+    shape = arrays[0].shape
+    flat = np.stack([a.ravel() for a in arrays], axis=1)
+    return flat[:, :4], flat[:, 4:], shape, sosm
+
+
+def _uncertifiable(k, d, sosm):
+    """Rows no certificate of this form can cover: the STA cannot reject ``d3``, ``d4``
+    (as in Theorem 1)."""
     if sosm:
-        P[0, 1] = P[1, 0] = P[1, 1] = P[1, 2] = P[2, 1] = 0.0
-    idx = [0, 2] if sosm else [0, 1, 2]
-    eps = np.linalg.eigvalsh(P[np.ix_(idx, idx)]).min()
-    taus = np.zeros_like(taus) if sosm else np.maximum(taus, 0.0)
-    # vertex order as in _problem: (a1, a3, b2, b4) signs
-    signs = list(itertools.product((-1.0, 1.0), repeat=4))
-    for j, sg in enumerate(signs):
-        v = [si * di for si, di in zip(sg, (dn[0], dn[2], dn[1], dn[3]), strict=True)]
-        # the SDP's parameter order is (k1, k2, k3, k4) with bounds (d1, d3, d2, d4)
-        A1, A2 = _matrices(kn, v)
-        Q1 = A1.T @ P + P @ A1
-        Q2 = A2.T @ P + P @ A2
-        Q1m = Q1 + np.array(_moved(Q2)) + taus[j] * _M
-        worst = np.linalg.eigvalsh(Q1m[np.ix_(idx, idx)]).max()
-        if sosm and np.any(np.abs(Q1m[1]) > 1e-12 * np.abs(Q1m).max()):
-            return -np.inf, P  # the zeta2 row must vanish identically
-        eps = min(eps, -worst)
-        if np.linalg.eigvalsh(Q2[1:, 1:]).max() > 0.0:
-            return -np.inf, P
-    return eps, P
+        return (d[:, 2] > 0) | (d[:, 3] > 0)
+    return np.zeros(len(k), bool)
 
 
-def _certify_one(k, d, sosm):
-    import cvxpy as cp
-
-    if sosm and (d[2] > 0 or d[3] > 0):
-        return False, np.full((3, 3), np.nan), 0.0  # the STA cannot reject d3, d4 (as Theorem 1)
-    kn, dn, s, a = _normalise(k, d, sosm)
-    prob, kp, dp, P, taus = _problem(sosm)
-    kp.value = np.asarray(kn, float)
-    # the SDP perturbs (k1, k2, k3, k4) by (a1, a3, b2, b4): bounds (d1, d3, d2, d4)
-    dp.value = np.asarray((dn[0], dn[2], dn[1], dn[3]), float)
+def _certificate_rows(P, tau, shape, where: str):
+    """``(P, tau)`` of a certificate broadcast to ``shape`` and flattened, ``(N, 3, 3)`` and
+    ``(N, 16)``; ``ValueError`` naming ``where`` otherwise."""
+    P, tau = np.asarray(P, dtype=float), np.asarray(tau, dtype=float)
     try:
-        with warnings.catch_warnings():  # "inaccurate" answers are checked below anyway
-            warnings.simplefilter("ignore", UserWarning)
-            prob.solve(solver=_solver())
-    except cp.error.SolverError:
-        return False, np.full((3, 3), np.nan), 0.0
-    if P.value is None or prob.status not in ("optimal", "optimal_inaccurate"):
-        return False, np.full((3, 3), np.nan), 0.0
-    eps, Pn = _verify(kn, dn, np.array(P.value), np.array(taus.value), sosm)
-    if not eps > _TOL:
-        return False, np.full((3, 3), np.nan), 0.0
-    Dinv = np.diag([1 / np.sqrt(a), 1 / a, s / a])
-    lam = np.linalg.eigvalsh(Pn).max()
-    rate = eps / np.sqrt(lam) / s
-    return True, Dinv @ Pn @ Dinv, rate
+        return (np.broadcast_to(P, (*shape, 3, 3)).reshape(-1, 3, 3),
+                np.broadcast_to(tau, (*shape, 16)).reshape(-1, 16))  # fmt: skip
+    except ValueError:
+        raise ValueError(
+            f"{where}: P must be (..., 3, 3) and tau (..., 16) for gains of shape {shape}, "
+            f"got {P.shape} and {tau.shape}"
+        ) from None
 
 
-def _solver():
-    import cvxpy as cp
+def _to_normalised(P, tau, s, a):
+    """A caller-unit ``(P, tau)`` in the normalised basis of gains with scalings ``(s, a)``."""
+    D = _scalings(s, a)
+    return P * (D[:, :, None] * D[:, None, :]), tau * (s * a)[:, None]
 
-    return "CLARABEL" if "CLARABEL" in cp.installed_solvers() else "SCS"
+
+def _result(k, d, sosm, shape, kn, dn, s, a, P_hat, tau_hat, inverse=None) -> Certificate:
+    """The checked :class:`Certificate` of normalised candidates, reshaped to ``shape``
+    (``inverse``: from unique rows back to all rows)."""
+    ok, P, rate, tau = _checked(kn, dn, s, a, P_hat, tau_hat, sosm)
+    never = _uncertifiable(k, d, sosm)
+    ok, rate = ok & ~never, np.where(never, 0.0, rate)
+    P[never], tau[never] = np.nan, np.nan
+    if inverse is not None:
+        ok, P, rate, tau = ok[inverse], P[inverse], rate[inverse], tau[inverse]
+    return Certificate(ok=ok.reshape(shape), P=P.reshape(*shape, 3, 3),
+                       rate=rate.reshape(shape), tau=tau.reshape(*shape, 16))  # fmt: skip
 
 
-def certify(gains: Validated[SOSMLGains | SOSMGains], delta) -> Certificate:
+def certify(gains: Validated[SOSMLGains | SOSMGains], delta, *, solver: str = "barrier",
+            start: Certificate | None = None) -> Certificate:  # fmt: skip
     """A numerical proof of robust finite-time convergence of the SOSML/SOSM error dynamics
     (13)-(14) for the perturbation bounds ``delta``, per joint (module docstring: the theorem
     it rests on, the SDP, and how its answer is checked).
 
     Less conservative than :func:`momobs_jax.theorem1` (it searches the Lyapunov matrix that
-    Theorem 1 fixes); like it, a continuous-time statement. An offline design tool: one small
-    SDP (cvxpy + Clarabel) per distinct gain set, about 10 ms each, not ``jit``-able.
+    Theorem 1 fixes, and certifies every set Theorem 1 does); like it, a continuous-time
+    statement. Not ``jit``-able (its answer is checked in numpy); a few ms per batch of gain
+    sets with the barrier method (one compile per batch size, about a second).
 
     Args:
       gains: ``SOSMLGains`` or ``SOSMGains``, leaves scalars or arrays of one shape (joints, or
         any batch), finite and > 0.
       delta: ``(d1, d2, d3, d4)`` (units as in :func:`momobs_jax.theorem1`), each a scalar or
         broadcastable to the gains, finite and >= 0.
+      solver: ``"barrier"`` (default: the batched interior-point search of
+        :mod:`momobs_jax.theory.lmi`) or ``"cvxpy"`` (an SDP per gain set through cvxpy,
+        ``pip install momobs-jax[certify]``); either answer is checked the same way.
+      start: a certificate of nearby gains (broadcastable to these): with the barrier
+        solver, each gain set whose ``start`` holds a matrix is re-centred from it by a few
+        Newton steps (what the tuner does after each step) instead of a full search.
 
     Returns:
       :class:`Certificate` with ``.ok`` of the gains' broadcast shape.
@@ -238,31 +273,62 @@ def certify(gains: Validated[SOSMLGains | SOSMGains], delta) -> Certificate:
       >>> bool(mo.theorem1(g, (0, 10.0, 0, 0)).ok), bool(mo.certify(g, (0, 10.0, 0, 0)).ok)
       (False, True)
     """
-    try:
-        import cvxpy  # noqa: F401
-    except ImportError as e:
-        raise ImportError(
-            "certify needs cvxpy and an SDP solver: pip install 'momobs-jax[certify]'"
-        ) from e
-    d = as_delta(delta)
-    names = appendix_names(gains, "certify")  # (k1, k2, k3, k4); None: the SOSM's 0
-    sosm = names[1] is None
-    leaves = []
-    for name in names:
-        if name is None:
-            leaves.append(np.asarray(0.0))
-            continue
-        x = np.asarray(getattr(gains, name), dtype=float)
-        if not np.all(np.isfinite(x)) or np.any(x <= 0):
-            raise ValueError(f"gains.{name} must be finite and > 0 everywhere, got {x!r}")
-        leaves.append(x)
-    arrays = np.broadcast_arrays(*leaves, *(np.asarray(x, dtype=float) for x in d))
-    shape = arrays[0].shape
-    flat = np.stack([a.ravel() for a in arrays], axis=1)
-    unique, inverse = np.unique(flat, axis=0, return_inverse=True)
-    results = [_certify_one(tuple(row[:4]), tuple(row[4:]), sosm) for row in unique]
-    inverse = inverse.ravel()
-    ok = np.array([r[0] for r in results], dtype=bool)[inverse].reshape(shape)
-    P = np.stack([r[1] for r in results])[inverse].reshape(*shape, 3, 3)
-    rate = np.array([r[2] for r in results])[inverse].reshape(shape)
-    return Certificate(ok=ok, P=P, rate=rate)
+    if solver not in SOLVERS:
+        raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
+    if solver == "cvxpy":
+        try:
+            import cvxpy  # noqa: F401
+        except ImportError as e:
+            raise ImportError(
+                "certify(solver='cvxpy') needs cvxpy and an SDP solver: pip install "
+                "'momobs-jax[certify]' (or use the default solver='barrier')"
+            ) from e
+    k, d, shape, sosm = _rows_of(gains, delta, "certify")
+    if start is not None:
+        if solver != "barrier":
+            raise ValueError("certify(start=...) re-centres with the barrier solver only")
+        P0, tau0 = _certificate_rows(start.P, start.tau, shape, "certify(start=...)")
+        kn, dn, s, a = lmi.normalise(k, d, sosm)
+        P_hat, tau_hat = lmi.search(kn, dn, sosm, start=_to_normalised(P0, tau0, s, a))
+        fresh = ~(np.all(np.isfinite(P0), axis=(1, 2)) & np.all(np.isfinite(tau0), axis=1))
+        if np.any(fresh):  # no matrix to start from: the full search
+            P_hat[fresh], tau_hat[fresh] = lmi.search(kn[fresh], dn[fresh], sosm)
+        return _result(k, d, sosm, shape, kn, dn, s, a, P_hat, tau_hat)
+    unique, inverse = np.unique(np.concatenate([k, d], 1), axis=0, return_inverse=True)
+    ku, du = unique[:, :4], unique[:, 4:]
+    kn, dn, s, a = lmi.normalise(ku, du, sosm)
+    if solver == "cvxpy":
+        P_hat, tau_hat = _search_cvxpy(kn, dn, sosm)
+    else:
+        P_hat, tau_hat = lmi.search(kn, dn, sosm)
+    return _result(ku, du, sosm, shape, kn, dn, s, a, P_hat, tau_hat, inverse.ravel())
+
+
+def verify_certificate(gains: Validated[SOSMLGains | SOSMGains], delta, P, tau) -> Certificate:
+    """Re-check a certificate ``(P, tau)`` (e.g. one stored in a ``gains.json``) for ``gains``
+    and ``delta``, with the float64 check that :func:`certify` applies to its own answers.
+
+    Args:
+      gains, delta: as in :func:`certify`.
+      P: ``(..., 3, 3)`` Lyapunov matrices in the caller's units (:attr:`Certificate.P`).
+      tau: ``(..., 16)`` S-procedure multipliers (:attr:`Certificate.tau`).
+
+    Returns:
+      :class:`Certificate`: ``ok`` where ``(P, tau)`` proves convergence for these gains and
+      bounds, with its rate (the given ``P`` and ``tau`` where ok).
+
+    Raises:
+      ValueError: ``P`` or ``tau`` of the wrong shape for the gains.
+
+    Example:
+      >>> import momobs_jax as mo
+      >>> g = mo.SOSMLGains(S1=80.0, T1=17.9, S2=1600.0, T2=80.0)
+      >>> c = mo.certify(g, (0, 50.0, 0, 0))
+      >>> [bool(mo.verify_certificate(g, (0, d2, 0, 0), c.P, c.tau).ok) for d2 in (50, 80)]
+      [True, False]
+    """
+    k, d, shape, sosm = _rows_of(gains, delta, "verify_certificate")
+    P, tau = _certificate_rows(P, tau, shape, "verify_certificate")
+    kn, dn, s, a = lmi.normalise(k, d, sosm)
+    P_hat, tau_hat = _to_normalised(P, tau, s, a)
+    return _result(k, d, sosm, shape, kn, dn, s, a, P_hat, tau_hat)

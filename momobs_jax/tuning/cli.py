@@ -18,6 +18,9 @@ def register(subparsers) -> None:
     p.add_argument("config", type=Path, help="a TOML config (see tuning/configs/)")
     p.add_argument("--out", type=Path, required=True, help="output folder for gains.json")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--discretization", choices=("explicit", "implicit"), default=None,
+                   help="override [observer] discretization (e.g. tune the implicit SOSML on a "
+                   "config written for the explicit one)")  # fmt: skip
     p.set_defaults(handler=run)
 
 
@@ -123,10 +126,25 @@ def _write_json(path: Path, data) -> None:
 def run(args: argparse.Namespace) -> int:
     from momobs_jax.tuning.config import load_config
 
-    cfg = _resume_simulator(load_config(args.config), args.out)  # fails before any compute
+    cfg = load_config(args.config)
+    if getattr(args, "discretization", None) is not None:
+        cfg = with_discretization(cfg, args.discretization, str(args.config))
+    cfg = _resume_simulator(cfg, args.out)  # fails before any compute
     log = read_config_log(cfg) if cfg.log is not None else None  # the log's errors, too
     prepare_out(args.out, cfg)  # so does a bad --out; nothing is created before
     return tune_from_config(cfg, args.out, progress=not args.quiet, log=log)
+
+
+def with_discretization(cfg, form: str, where: str):
+    """``cfg`` with ``[observer] discretization = form`` (``momobs tune --discretization``),
+    checked as the config's own key is."""
+    import dataclasses
+
+    from momobs_jax.tuning.config import ConfigError
+
+    if form != "explicit" and cfg.observer.kind == "FO":
+        raise ConfigError(f"{where}: --discretization {form} applies to SOSM and SOSML only")
+    return dataclasses.replace(cfg, observer=dataclasses.replace(cfg.observer, discretization=form))
 
 
 def _resume_simulator(cfg, out: Path):
@@ -311,14 +329,63 @@ def _check_result(kind: str, result, out: Path) -> None:
         )
 
 
+def _certificate_record(result, problem) -> dict | None:
+    """gains.json's ``"certificate"``: per joint the Lyapunov matrix, the S-procedure
+    multipliers, the rate and the settling-time bound from the observer's worst start in
+    the problem (``p~ = 0``, ``sigma - tau_e`` = the largest ``|tau_e|`` of the batch)."""
+    cert = result.certificate
+    if cert is None:
+        return None
+    worst = np.max(np.abs(np.asarray(problem.batch.tau_ext, float)), axis=(0, 1))
+    settle = cert.settling_time(np.zeros_like(worst), worst)
+    return {
+        "ok": np.asarray(cert.ok).tolist(),
+        "P": np.asarray(cert.P).tolist(),
+        "tau": np.asarray(cert.tau).tolist(),
+        "rate": np.asarray(cert.rate).tolist(),
+        "settling_time_s": np.asarray(settle).tolist(),
+        "settling_from_Nm": worst.tolist(),
+        "definition": "V = z^T P z with z = (|p~|^1/2 sgn p~, p~, sigma - tau_e) in the "
+        "joint's units; V' <= -rate V^1/2 for every perturbation within delta (momobs_jax."
+        "certify, re-checked by momobs_jax.verify_certificate with tau); settling_time_s "
+        "bounds the time to converge from p~ = 0, sigma - tau_e = settling_from_Nm (the "
+        "largest |tau_e| of the tuning problem)",
+    }
+
+
+def _stability_record(gains, dt, form) -> dict:
+    from momobs_jax.theory.stability import discrete_stability
+
+    if form != "explicit":
+        return {"euler_stable": None}
+    s = discrete_stability(gains, dt)
+    ok = np.broadcast_to(np.asarray(s.ok), np.shape(gains[0])).tolist()
+    return {"euler_stable": ok, "euler_spectral_radius": _finite_or_none(
+        np.atleast_1d(np.asarray(s.radius, float)).tolist())}  # fmt: skip
+
+
+def _price_record(points) -> dict:
+    return {
+        "d2_fraction": [p.fraction for p in points],
+        "d2": [None if p.d2 is None else p.d2.tolist() for p in points],
+        "loss": [p.loss for p in points],
+        "gains": [_lists(p.gains) for p in points],
+        "definition": "the best exact loss certified (momobs_jax.certify) at each fraction of "
+        "the problem's d2 (1: this run), then (fraction null) the best unconstrained loss "
+        "(explicit Euler's stability only); each level warm-started from the one above",
+    }
+
+
 def tune_from_config(cfg, out: Path, progress: bool = True, log: ConfigLog | None = None) -> int:
     import jax.numpy as jnp
 
     import momobs_jax as mo
-    from momobs_jax.apps.plots import plot_loss_history
-    from momobs_jax.theory.stability import warn_unstable
-    from momobs_jax.tuning.loss import UNSTABLE_LOSS, LossWeights
+    from momobs_jax.apps.plots import plot_loss_history, plot_price_of_guarantee
+    from momobs_jax.tuning.config import ConfigError
+    from momobs_jax.tuning.loss import UNSTABLE_LOSS, LossWeights, evaluate
     from momobs_jax.tuning.optimize import tune
+    from momobs_jax.tuning.price import price_of_guarantee
+    from momobs_jax.tuning.starts import choose_starts
 
     if cfg.log is not None and log is None:
         log = read_config_log(cfg)
@@ -329,17 +396,15 @@ def tune_from_config(cfg, out: Path, progress: bool = True, log: ConfigLog | Non
         for note in log.notes:
             print(f"  note: {note}")
     d = cfg["delta"]
-    delta = mo.Delta(d["d1"], problem.delta.d2, d["d3"], d["d4"])
+    n = problem.n
+    joint = lambda x: jnp.broadcast_to(jnp.asarray(x, float), (n,))  # noqa: E731
+    delta = mo.Delta(joint(d["d1"]), joint(problem.delta.d2), joint(d["d3"]), joint(d["d4"]))
     weights = LossWeights(
         cfg["loss"]["noise_weight"], cfg["loss"]["delay_weight"], cfg["loss"]["threshold"]
     )
-    kind = cfg["observer"]["kind"]
+    o = cfg["observer"]
+    kind, form, constraint = o["kind"], o["discretization"], o["constraint"]
     paper = mo.PAPER_GAINS[1][kind]
-    starts = [paper]
-    if kind != "FO":
-        starts += [
-            mo.min_feasible_gains(delta, s, sosm=kind == "SOSM") for s in cfg["observer"]["safety"]
-        ]
     opt = cfg["optimizer"]
     kw = dict(
         weights=weights,
@@ -349,52 +414,106 @@ def tune_from_config(cfg, out: Path, progress: bool = True, log: ConfigLog | Non
         smoothing=opt["smoothing"],
         progress=progress,
     )
-    form = cfg["observer"]["discretization"]
-    if form == "explicit":  # eager checks before anything is traced (backward Euler is stable)
-        for g in starts:
-            warn_unstable(g, problem.dt)
+    try:
+        starts = choose_starts(kind, delta, problem.dt, n, constraint, form, o["safety"],
+                               problem.batch, weights)  # fmt: skip
+    except ValueError as err:
+        raise ConfigError(f"[observer] constraint = {constraint!r}: {err}") from None
+    for name, why in starts.skipped:
+        print(f"{kind}: start '{name}' left out: {why}")
+    gains0, names = list(starts.gains), list(starts.names)
+    explicit_result = None
+    if form == "implicit" and kind != "FO":
+        # the implicit observer slides on p~ = 0 most of the time, where its estimate does
+        # not depend on the gains: its gradient is weak, so the explicit observer's tuned
+        # gains (smoothed surrogate, informative gradient) join its starts
+        own = choose_starts(kind, delta, problem.dt, n, constraint, "explicit", o["safety"],
+                            problem.batch, weights)  # fmt: skip
+        explicit_result = tune(own.gains, problem.batch, problem.dt, delta,
+                               constraint=constraint, start_names=own.names,
+                               discretization="explicit",
+                               checkpoint=out / f"checkpoint_{kind}_explicit.npz",
+                               **kw)  # fmt: skip
+        assert explicit_result is not None  # None only when stopped early (stop_after)
+        from momobs_jax.tuning.feasible import check
+
+        import jax
+
+        one = jax.tree.map(lambda x: jnp.asarray(x)[None], explicit_result.gains)
+        ok, _ = check(one, delta, problem.dt, constraint, form)
+        if ok.all():
+            gains0.append(explicit_result.gains)
+            names.append("explicit observer's tuned gains")
     checkpoint = out / f"checkpoint_{kind}.npz"
-    result = tune(starts, problem.batch, problem.dt, delta, checkpoint=checkpoint,
-                  discretization=form, **kw)  # fmt: skip
+    result = tune(gains0, problem.batch, problem.dt, delta, constraint=constraint,
+                  checkpoint=checkpoint, discretization=form, start_names=names, **kw)  # fmt: skip
     assert result is not None  # tune() returns None only when stopped early (stop_after)
     _check_result(kind, result, out)
-    if form == "explicit":
-        warn_unstable(result.gains, problem.dt)
-    paper_ok = None
+    paper_metrics = evaluate(paper, problem.batch, problem.dt, weights, form)
+    paper_ok, paper_certified = None, None
     if result.margins is not None:
         assert isinstance(paper, (mo.SOSMGains, mo.SOSMLGains))
-        paper_ok = bool(jnp.all(mo.theorem1(paper, result.delta).ok))
+        paper_ok = bool(jnp.all(mo.theorem1(paper, delta).ok))
+        paper_certified = bool(np.all(mo.certify(paper, delta).ok))
+    price = None
+    if kind != "FO" and constraint == "certificate" and o["price_levels"]:
+        steps = o["price_steps"] or max(opt["steps"] // 3, 10)
+        points = price_of_guarantee(
+            kind, problem.batch, problem.dt, delta, result, o["price_levels"], steps=steps,
+            safety=o["safety"], checkpoint=lambda name: out / f"checkpoint_{kind}_{name}.npz",
+            discretization=form, **{k: v for k, v in kw.items() if k != "steps"},
+        )  # fmt: skip
+        price = _price_record(points)
     summary = {
+        "format": "momobs-gains/2",
         "observer": kind,
         "discretization": form,
+        "constraint": constraint,
         "theorem1_form": "consistent",
         "problem": problem.description,
-        "joints": problem.n,
+        "joints": n,
         **_lists(result.gains),
         "delta": _lists(result.delta),
-        "loss_before": result.metrics_before["loss"],
+        "loss_before": paper_metrics["loss"],
         "loss_after": result.metrics_after["loss"],
         "loss_definition": "exact observer (no smoothing): tracking MSE after settling + "
         "noise_weight * mean square in contact-free windows + delay_weight * detection term, "
         "summed over joints; 'before' = the paper's set 1 as published",
+        "start_names": names,
         "start_losses": result.start_losses,
-        "start_losses_definition": "exact loss of each start projected onto Theorem 1's "
-        "set: [paper set 1 projected, smallest feasible gains x each safety factor]",
+        "start_losses_definition": "exact loss of each start (start_names) the tuner began "
+        "from, each inside the constraint"
+        + (" (projected onto Theorem 1's set)" if constraint == "theorem1" else ""),
+        "skipped_starts": [{"name": m, "reason": w} for m, w in starts.skipped],
         "surrogate_loss_before": result.loss_before,
         "surrogate_loss_after": result.loss_after,
         "margins": None if result.margins is None else _lists(result.margins),
         "theorem1_ok": None if result.margins is None else bool(jnp.all(result.margins.ok)),
         # whether the 'before' gains (the paper's set 1 as published) are in Theorem 1's set
-        # for this problem's delta: when not, a tuned loss above theirs is the price of the
-        # guarantee, not a failed tuning
+        # and certified for this problem's delta
         "paper_set1_theorem1_ok": paper_ok,
-        "metrics_before": result.metrics_before,
+        "paper_set1_certified": paper_certified,
+        "certificate": _certificate_record(result, problem),
+        **_stability_record(result.gains, problem.dt, form),
+        "price_of_guarantee": price,
+        "metrics_before": paper_metrics,
         "metrics_after": result.metrics_after,
         "steps": result.steps,
         "best_start": result.best_start,
+        "best_start_name": names[result.best_start],
         "wall_time_s": result.wall_time,
         "config": cfg.as_dict(),
     }
+    if explicit_result is not None:
+        summary["explicit_counterpart"] = {
+            **_lists(explicit_result.gains),
+            "loss_explicit": explicit_result.metrics_after["loss"],
+            "loss_implicit": evaluate(
+                explicit_result.gains, problem.batch, problem.dt, weights, "implicit"
+            )["loss"],  # fmt: skip
+            "definition": "the explicit observer tuned from the same starts (a start of this "
+            "run): its loss as explicit and as implicit observer",
+        }
     if log is not None:
         summary.update(robot=log.robot.name, joint_names=list(log.robot.joint_names),
                        dt=problem.dt, log=cfg.log.path)  # fmt: skip
@@ -408,9 +527,10 @@ def tune_from_config(cfg, out: Path, progress: bool = True, log: ConfigLog | Non
         elif log.friction is not None:
             summary["friction"] = cfg.log.friction
     curves = {kind: result.loss_history}
-    if cfg["observer"]["compare_fo"] and kind != "FO":
+    if o["compare_fo"] and kind != "FO":
         fo = tune([mo.PAPER_GAINS[1]["FO"]], problem.batch, problem.dt, delta,
-                  checkpoint=out / "checkpoint_FO.npz", **kw)  # fmt: skip
+                  constraint=constraint, checkpoint=out / "checkpoint_FO.npz",
+                  start_names=["K_O = 25"], **kw)  # fmt: skip
         assert fo is not None  # None only when stopped early (stop_after)
         _check_result("FO", fo, out)
         summary["first_order"] = {
@@ -429,19 +549,65 @@ def tune_from_config(cfg, out: Path, progress: bool = True, log: ConfigLog | Non
         curves["FO"] = fo.loss_history
     _write_json(out / "gains.json", _finite_or_none(summary))
     plot_loss_history(curves, out / "loss.png")
+    written = [out / "gains.json", out / "loss.png"]
+    if price is not None:
+        refs = {"paper set 1": summary["loss_before"]}
+        if "first_order" in summary:
+            refs["FO, tuned"] = summary["first_order"]["loss_after"]
+        written.append(plot_price_of_guarantee(price, kind, out / "price_of_guarantee.png", refs))
+    _print_summary(summary, result, kind, UNSTABLE_LOSS, cfg)
+    print("wrote " + ", ".join(str(p) for p in written))
+    return 0
+
+
+def _print_summary(summary, result, kind, unstable, cfg) -> None:
     before, after = summary["loss_before"], summary["loss_after"]
-    outside = summary["paper_set1_theorem1_ok"] is False
+    constraint = summary["constraint"]
+    if summary["paper_set1_certified"] is False and constraint == "certificate":
+        where = ", not certified for this problem's delta"
+    elif summary["paper_set1_theorem1_ok"] is False and constraint == "theorem1":
+        where = ", outside Theorem 1's set for this problem's delta"
+    else:
+        where = ""
+    improved = after < min(result.start_losses)
+    label = "tuned" if improved else "no step improved on the best start"
+    guarantee = {
+        "certificate": "certified on every joint",
+        "theorem1": f"Theorem 1 ok: {summary['theorem1_ok']}",
+        "none": "no convergence guarantee",
+    }[constraint]
+    if summary["euler_stable"] is not None:
+        guarantee += ", Euler-stable" if all(summary["euler_stable"]) else ", NOT Euler-stable"
     print(
-        f"{kind}: loss (exact) {before:.4g} (paper set 1"
-        + (", outside Theorem 1's set for this problem's delta" if outside else "")
-        + f") -> {after:.4g} (tuned) in {result.steps} steps, {result.wall_time:.1f} s; "
-        f"Theorem 1 ok: {summary['theorem1_ok']}"
+        f"{kind}: loss (exact) {before:.4g} (paper set 1{where}) -> {after:.4g} ({label}, "
+        f"{guarantee}) in {result.steps} steps, {result.wall_time:.1f} s"
     )
     starts_text = ", ".join(
-        f"{x:.4g}" + (" (diverged: the estimate is not finite)" if x >= UNSTABLE_LOSS else "")
-        for x in result.start_losses
+        f"{name} {x:.4g}" + (" (diverged: the estimate is not finite)" if x >= unstable else "")
+        for name, x in zip(summary["start_names"], result.start_losses, strict=True)
     )
-    print(f"{kind}: exact loss of the feasible (projected) starts: {starts_text}")
+    print(f"{kind}: exact loss of the starts: {starts_text}")
+    if "explicit_counterpart" in summary:
+        e = summary["explicit_counterpart"]
+        print(f"{kind}: the explicit observer tuned from the same starts: {e['loss_explicit']:.4g}"
+              f" (as implicit observer: {e['loss_implicit']:.4g})")  # fmt: skip
+    price = summary["price_of_guarantee"]
+    if price is not None:
+        d2max = max(price["d2"][0])
+        parts = [f"d2 = {f * d2max:.3g}: {loss:.4g}" for f, loss in
+                 zip(price["d2_fraction"][:-1], price["loss"][:-1], strict=True)]  # fmt: skip
+        free = price["loss"][-1]
+        print(f"{kind}: price of the guarantee (best certified loss at each bound on "
+              f"|tau_e'|, N·m/s): {', '.join(parts)}; unconstrained: {free:.4g}")  # fmt: skip
+        if after > 2 * free:
+            levels = zip(price["d2_fraction"][:-1], price["loss"][:-1], strict=True)
+            cheap = [f * d2max for f, loss in levels if loss <= 2 * free and f > 0]
+            print(
+                f"{kind}: note: the certified result is {after / free:.3g}x the unconstrained "
+                f"loss: the guarantee for d2 = {d2max:.3g} costs that much"
+                + (f"; a bound of {max(cheap):.3g} costs at most 2x" if cheap else "")
+                + " (price_of_guarantee.png)"
+            )
     if "first_order" in summary:
         f = summary["first_order"]
         k = ", ".join(f"{x:.3g}" for x in f["K_after"])
@@ -449,5 +615,3 @@ def tune_from_config(cfg, out: Path, progress: bool = True, log: ConfigLog | Non
     if "thresholds" in summary:
         thr = ", ".join(f"{x:.3g}" for x in summary["thresholds"])
         print(f"{kind}: thresholds for a false-alarm rate {cfg.log.false_alarm_rate:g}: {thr} N·m")
-    print(f"wrote {out / 'gains.json'} and {out / 'loss.png'}")
-    return 0

@@ -27,6 +27,7 @@ from momobs_jax._toml import (
     read_toml,
 )
 from momobs_jax.observers.implicit import DISCRETIZATIONS
+from momobs_jax.tuning.parametrize import CONSTRAINTS
 
 _POS: dict[str, Any] = {"low": 0, "low_open": True}
 
@@ -57,6 +58,15 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "safety": Key("numbers", [1.05, 1.3, 2.0], low=1, low_open=True),
         "compare_fo": Key("bool", True),
         "discretization": Key("choice", "explicit", choices=tuple(DISCRETIZATIONS)),
+        # what every tuned gain set must satisfy (momobs_jax.tuning.feasible): the SDP
+        # certificate at the problem's delta (and Euler stability), the corrected Theorem 1
+        # (by parametrisation), or nothing but Euler stability
+        "constraint": Key("choice", "certificate", choices=CONSTRAINTS),
+        # the price of the guarantee: the best certified loss at these fractions of the
+        # problem's d2 (1 is the run itself), and the best unconstrained loss; [] skips it
+        "price_levels": Key("numbers", [0.5, 0.2, 0.0], low=0, high=1, high_open=True),
+        # optimiser steps of each price level (default: a third of [optimizer] steps)
+        "price_steps": Key("integer", None, low=1),
     },
     "loss": {
         "noise_weight": Key("number", 1.0, low=0),
@@ -144,6 +154,9 @@ class ObserverConfig(Keyed):
     safety: tuple
     compare_fo: bool
     discretization: str
+    constraint: str = "certificate"
+    price_levels: tuple = (0.5, 0.2, 0.0)
+    price_steps: int | None = None
 
 
 @dataclasses.dataclass(frozen=True)

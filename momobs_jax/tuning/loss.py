@@ -138,6 +138,22 @@ def stats_loss(gains, batch: Batch, dt, weights: LossWeights = DEFAULT_WEIGHTS, 
     return jnp.where(jnp.isfinite(total), total, UNSTABLE_LOSS)
 
 
+def joint_losses(
+    gains,
+    batch: Batch,
+    dt,
+    weights: LossWeights = DEFAULT_WEIGHTS,
+    discretization: str = "explicit",
+):
+    """The exact observer's loss of each joint, ``(n,)`` (the loss is a sum over joints: each
+    joint's observer sees its own inputs only), without the Euler penalty; non-finite (an
+    unstable observer) as :data:`UNSTABLE_LOSS`. ``jax.vmap`` it over gain sets."""
+    est = _estimates(gains, batch, dt, None, discretization)
+    track, noise, delay = _terms(est, batch, weights)
+    total = track + weights.noise * noise + weights.delay * delay
+    return jnp.where(jnp.isfinite(total), total, UNSTABLE_LOSS)
+
+
 def evaluate(
     gains, batch: Batch, dt, weights: LossWeights = DEFAULT_WEIGHTS, discretization="explicit"
 ) -> dict:

@@ -19,6 +19,7 @@ from tqdm.auto import tqdm
 import momobs_jax as mo
 from momobs_jax.observers.registry import observer_spec
 from momobs_jax.studies.storage import set_aside
+from momobs_jax.tuning.feasible import Carried, accept, start_certificates, uses_certificate
 from momobs_jax.tuning.loss import (
     DEFAULT_WEIGHTS,
     Batch,
@@ -27,14 +28,14 @@ from momobs_jax.tuning.loss import (
     loss,
     stats_loss,
 )
-from momobs_jax.tuning.parametrize import from_gains, to_gains
+from momobs_jax.tuning.parametrize import check_constraint, from_gains, to_gains
 
 
 class TuneResult(NamedTuple):
     """What a tuning run found.
 
     Attributes:
-      gains: the best start's gains (per joint), feasible for ``delta`` by construction.
+      gains: the best start's gains (per joint), inside the constraint for ``delta``.
       margins: their :class:`momobs_jax.Theorem1Margins` (FO: None).
       delta: the perturbation bounds used.
       loss_history: ``(steps, starts)`` smoothed-surrogate loss of every start.
@@ -47,6 +48,12 @@ class TuneResult(NamedTuple):
       start_losses: exact loss of every start after projection onto the feasible set.
       steps: optimiser steps taken (early stopping may end before the budget).
       wall_time: seconds.
+      constraint: ``"certificate"``, ``"theorem1"`` or ``"none"``
+        (:mod:`momobs_jax.tuning.feasible`).
+      certificate: the gains' :class:`momobs_jax.Certificate` at ``delta`` (a full search,
+        checked), where the constraint is the certificate; else None.
+      accepted: ``(steps, starts)`` mean fraction of the optimiser's step the constraint let
+        through (1: the whole step on every joint; 0: no joint moved).
     """
 
     gains: object
@@ -61,6 +68,9 @@ class TuneResult(NamedTuple):
     start_losses: list
     steps: int
     wall_time: float
+    constraint: str = "theorem1"
+    certificate: mo.Certificate | None = None
+    accepted: np.ndarray | None = None
 
 
 def _select(mask, new, old):
@@ -82,6 +92,9 @@ class _Loop(NamedTuple):
     best_exact: np.ndarray
     best_params: object
     finished: bool
+    carried: Carried
+    best_carried: Carried
+    accepted: list
 
 
 def _identity(params0, batch, *settings) -> str:
@@ -93,12 +106,15 @@ def _identity(params0, batch, *settings) -> str:
 
 
 def _save_checkpoint(path: Path, identity: str, loop: _Loop) -> None:
-    leaves = jax.tree.leaves((loop.params, loop.state, loop.best_params))
+    leaves = jax.tree.leaves((loop.params, loop.state, loop.best_params, loop.carried,
+                              loop.best_carried))  # fmt: skip
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     with open(tmp, "wb") as f:
         np.savez(f, identity=identity, history=np.asarray(loop.history).reshape(loop.taken, -1),
                  best=loop.best, since=loop.since, taken=loop.taken, best_exact=loop.best_exact,
-                 finished=loop.finished, **{f"leaf{i}": np.asarray(x) for i, x in
+                 finished=loop.finished,
+                 accepted=np.asarray(loop.accepted).reshape(loop.taken, -1),
+                 **{f"leaf{i}": np.asarray(x) for i, x in
                                            enumerate(leaves)})  # type: ignore[arg-type]  # fmt: skip
     os.replace(tmp, path)
 
@@ -107,7 +123,7 @@ def _load_checkpoint(path: Path, identity: str, fresh: _Loop) -> _Loop:
     """The loop state saved in ``path``, or ``fresh`` (the file set aside if it is bad)."""
     if not path.is_file():
         return fresh
-    template = (fresh.params, fresh.state, fresh.best_params)
+    template = (fresh.params, fresh.state, fresh.best_params, fresh.carried, fresh.best_carried)
     leaves, treedef = jax.tree.flatten(template)
     try:
         with np.load(path, allow_pickle=False) as z:
@@ -115,12 +131,19 @@ def _load_checkpoint(path: Path, identity: str, fresh: _Loop) -> _Loop:
                 why = "belongs to another tuning run (other config, starts or settings)"
             else:
                 why = None
-                saved = [jnp.asarray(z[f"leaf{i}"], x.dtype) for i, x in enumerate(leaves)]
-                params, state, best_params = jax.tree.unflatten(treedef, saved)
+                saved = [
+                    np.asarray(z[f"leaf{i}"], x.dtype)
+                    if isinstance(x, np.ndarray)
+                    else jnp.asarray(z[f"leaf{i}"], x.dtype)
+                    for i, x in enumerate(leaves)
+                ]
+                params, state, best_params, carried, best_carried = jax.tree.unflatten(
+                    treedef, saved)  # fmt: skip
                 taken = int(z["taken"])
                 loop = _Loop(params, state, list(z["history"]), float(z["best"]),
                              int(z["since"]), taken, z["best_exact"], best_params,
-                             bool(z["finished"]))  # fmt: skip
+                             bool(z["finished"]), carried, best_carried,
+                             list(z["accepted"]))  # fmt: skip
     except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as err:
         why = f"unreadable ({type(err).__name__}: {err})"
     if why is None:
@@ -130,7 +153,8 @@ def _load_checkpoint(path: Path, identity: str, fresh: _Loop) -> _Loop:
 
 
 def make_step(batch: Batch, dt, delta, opt, weights=DEFAULT_WEIGHTS, smoothing=1e-3,
-              discretization="explicit", gradient="reverse", block="auto"):  # fmt: skip
+              discretization="explicit", gradient="reverse", block="auto",
+              constraint="theorem1"):  # fmt: skip
     """The surrogate objective of one start's parameters, and the jitted optimiser step
     ``update(params, state) -> (params, state, losses)`` over a leading axis of starts
     (loss and gradient over the whole batch of scenarios x seeds, vmapped over starts).
@@ -138,15 +162,17 @@ def make_step(batch: Batch, dt, delta, opt, weights=DEFAULT_WEIGHTS, smoothing=1
     ``gradient="reverse"`` (default): reverse-mode autodiff through the observer's scan;
     ``"forward"``: every start at once through :func:`momobs_jax.tuning.loss.stats_loss`
     (``observe_stats``' forward sensitivities; the Pallas kernel on a GPU, of shape
-    ``block`` as ``observe_stats`` takes it; no delay term)."""
+    ``block`` as ``observe_stats`` takes it; no delay term). ``constraint``: how parameters
+    map to gains (:func:`momobs_jax.tuning.parametrize.to_gains`); the step never checks
+    feasibility (:func:`momobs_jax.tuning.feasible.accept` does, after it)."""
     if gradient not in ("reverse", "forward"):
         raise ValueError(f"gradient must be 'reverse' or 'forward', got {gradient!r}")
 
     def objective(p):
-        return loss(to_gains(p, delta), batch, dt, weights, smoothing, discretization)
+        return loss(to_gains(p, delta, constraint), batch, dt, weights, smoothing, discretization)
 
     def objectives(params):  # (starts,): the starts are independent, so grad(sum) is theirs
-        gains = jax.vmap(lambda p: to_gains(p, delta))(params)
+        gains = jax.vmap(lambda p: to_gains(p, delta, constraint))(params)
         values = stats_loss(gains, batch, dt, weights, smoothing, discretization, block=block)
         return jnp.sum(values), values
 
@@ -169,6 +195,7 @@ def tune(
     dt: float,
     delta,
     *,
+    constraint: str = "certificate",
     weights: LossWeights = DEFAULT_WEIGHTS,
     steps: int = 300,
     learning_rate: float = 0.05,
@@ -180,15 +207,23 @@ def tune(
     progress: bool = True,
     checkpoint: str | Path | None = None,
     stop_after: int | None = None,
+    start_names: list[str] | None = None,
 ) -> TuneResult | None:
     """Tune gains by gradient descent on the smoothed surrogate, from several starts at once.
 
     Args:
-      starts: initial gain sets, all of one type (FO, SOSM or SOSML); infeasible ones are
-        projected onto Theorem 1's set for ``delta``.
+      starts: initial gain sets, all of one type (FO, SOSM or SOSML). Under
+        ``constraint="certificate"`` (and ``"none"``) each must be feasible
+        (:mod:`momobs_jax.tuning.feasible`: certified for ``delta`` and, for the explicit
+        observer, Euler-stable; ``ValueError`` naming the start and joint otherwise); under
+        ``"theorem1"`` infeasible ones are projected onto Theorem 1's set for ``delta``.
       batch: the scenarios x seeds (:class:`momobs_jax.tuning.loss.Batch`).
       dt: sample period (s).
       delta: Theorem 1's ``(d1, d2, d3, d4)``.
+      constraint: ``"certificate"`` (default: every iterate certified by
+        :func:`momobs_jax.certify` at ``delta`` and Euler-stable, steps shortened until they
+        are), ``"theorem1"`` (the corrected Theorem 1, by parametrisation) or ``"none"``
+        (Euler stability only).
       weights: loss weights.
       steps: the step budget; ``patience``: stop when the best loss has not improved by a
         relative ``tol`` for that many steps.
@@ -198,14 +233,16 @@ def tune(
         the implicit one is continuous, so its surrogate is the exact observer).
       eval_every: every this many steps, the exact observer's loss of every start is
         computed and each start's best iterate on it is kept (the result is the best of
-        those, never worse on the exact loss than the projected starts).
+        those, never worse on the exact loss than the starts).
       progress: show a progress bar (on a terminal).
       checkpoint: a ``.npz`` file: the whole loop state is written there (atomically) at
         every exact evaluation, and a run that finds it (same starts, batch and settings)
         resumes from it, ending bit-identical to an uninterrupted run. A checkpoint that
         is unreadable or another run's is renamed ``*.bad`` (with a warning) and ignored.
       stop_after: return None after this many steps of this call (tests of resumption).
+      start_names: the starts' names, for error messages.
     """
+    check_constraint(constraint)
     if not starts:
         raise ValueError("give at least one starting gain set")
     kinds = {type(g) for g in starts}
@@ -213,9 +250,12 @@ def tune(
         raise ValueError(
             f"all starts must be one gain type, got {sorted(k.__name__ for k in kinds)}"
         )
+    names = start_names or [f"start {i}" for i in range(len(starts))]
     n = batch.inputs.tau.shape[-1]
     delta = mo.Delta(*(jnp.broadcast_to(jnp.asarray(x, float), (n,)) for x in mo.Delta(*delta)))
-    params0 = jax.tree.map(lambda *xs: jnp.stack(xs), *[from_gains(g, delta, n) for g in starts])
+    params0 = jax.tree.map(lambda *xs: jnp.stack(xs),
+                           *[from_gains(g, delta, n, constraint) for g in starts])  # fmt: skip
+    carried0 = start_certificates(params0, delta, dt, constraint, discretization, names)
 
     schedule = optax.exponential_decay(
         learning_rate, transition_steps=max(steps, 1), decay_rate=0.1
@@ -226,27 +266,27 @@ def tune(
     # they need no delay term, and the CPU keeps reverse mode (faster there)
     gpu = jax.default_backend() == "gpu" and weights.delay == 0
     _, update = make_step(batch, dt, delta, opt, weights, smoothing, discretization,
-                          gradient="forward" if gpu else "reverse")  # fmt: skip
-    exact = jax.jit(
-        jax.vmap(lambda p: loss(to_gains(p, delta), batch, dt, weights, None, discretization))
-    )
+                          gradient="forward" if gpu else "reverse",
+                          constraint=constraint)  # fmt: skip
+    as_gains = lambda p: to_gains(p, delta, constraint)  # noqa: E731
+    exact = jax.jit(jax.vmap(lambda p: loss(as_gains(p), batch, dt, weights, None, discretization)))
 
     t0 = time.perf_counter()
     params, state = params0, opt.init(params0)
-    history: list = []
-    best, since, taken = np.inf, 0, 0
     # each start's best iterate judged on the *exact* observer, checked every `eval_every`
     # steps: the surrogate ranks gains well only where its smoothing is small against the
     # chattering, so the exact loss decides what is kept
-    best_exact, best_params = np.asarray(exact(params0)), params0
+    best_exact = np.asarray(exact(params0))
     start_losses = best_exact.copy()
-    loop = _Loop(params, state, history, best, since, taken, best_exact, best_params, False)
+    loop = _Loop(params, state, [], np.inf, 0, 0, best_exact, params0, False, carried0, carried0,
+                 [])  # fmt: skip
     identity = _identity(params0, batch, dt, delta, weights, steps, learning_rate, patience, tol,
-                         smoothing, eval_every, discretization)  # fmt: skip
+                         smoothing, eval_every, discretization, constraint)  # fmt: skip
     if checkpoint is not None:
         loop = _load_checkpoint(Path(checkpoint), identity, loop)
-    params, state, history, best, since, taken, best_exact, best_params, finished = loop
-    history = list(history)
+    (params, state, history, best, since, taken, best_exact, best_params, finished, carried,
+     best_carried, accepted) = loop  # fmt: skip
+    history, accepted = list(history), list(accepted)
     bar = tqdm(range(taken, steps), desc="tuning", disable=None if progress else True,
                leave=False)  # fmt: skip
     this_call = 0
@@ -254,16 +294,19 @@ def tune(
         if stop_after is not None and this_call >= stop_after:
             bar.close()
             return None
-        params, state, values = update(params, state)
+        candidate, state, values = update(params, state)
+        params, carried, alpha = accept(params, candidate, carried, delta, dt, constraint,
+                                        discretization)  # fmt: skip
+        params = jax.tree.map(jnp.asarray, params)
         values = np.asarray(values)
         history.append(values)
+        accepted.append(alpha.mean(axis=-1))
         taken += 1
         this_call += 1
         if (step + 1) % eval_every == 0 or step + 1 == steps:
-            current_exact = np.asarray(exact(params))
-            improved = current_exact < best_exact
-            best_exact = np.where(improved, current_exact, best_exact)
-            best_params = _select(jnp.asarray(improved), params, best_params)
+            best_exact, best_params, best_carried = _keep_best(
+                np.asarray(exact(params)), best_exact, params, best_params, carried, best_carried
+            )
         current = float(np.min(values))
         bar.set_postfix(loss=f"{current:.4g}", exact=f"{np.min(best_exact):.4g}", refresh=False)
         if current < best * (1 - tol):
@@ -275,28 +318,48 @@ def tune(
         if checkpoint is not None and (finished or taken % eval_every == 0 or taken == steps):
             _save_checkpoint(Path(checkpoint), identity, _Loop(
                 params, state, history, best, since, taken, best_exact, best_params,
-                finished or taken == steps))  # fmt: skip
+                finished or taken == steps, carried, best_carried, accepted))  # fmt: skip
         if finished:
             break
     bar.close()
-    current_exact = np.asarray(exact(params))  # the last iterate too
-    improved = current_exact < best_exact
-    best_exact = np.where(improved, current_exact, best_exact)
-    best_params = _select(jnp.asarray(improved), params, best_params)
-    losses = np.stack(history)
+    best_exact, best_params, best_carried = _keep_best(  # the last iterate too
+        np.asarray(exact(params)), best_exact, params, best_params, carried, best_carried
+    )
+    losses = np.stack(history) if history else np.zeros((0, len(starts)))
     k = int(np.argmin(best_exact))
-    gains = to_gains(jax.tree.map(lambda x: x[k], best_params), delta)
+    gains = as_gains(jax.tree.map(lambda x: x[k], best_params))
+    certificate = None
+    if uses_certificate(gains, constraint):
+        # the kept iterate's certificate was found along the way; a full search gives the
+        # best rate, and the carried one stands where the full search misses (it never
+        # should: it finds the largest margin)
+        certificate = mo.certify(gains, delta)
+        if not np.all(certificate.ok):
+            certificate = mo.verify_certificate(gains, delta, best_carried.P[k],
+                                                best_carried.tau[k])  # fmt: skip
     return TuneResult(
         gains=gains,
         margins=None if observer_spec(gains).appendix is None else mo.theorem1(gains, delta),
         delta=delta,
         loss_history=losses,
         best_start=k,
-        loss_before=float(losses[0, k]),
+        loss_before=float(losses[0, k]) if len(losses) else float("nan"),
         loss_after=float(loss(gains, batch, dt, weights, smoothing, discretization)),
         metrics_before=evaluate(starts[0], batch, dt, weights, discretization),
         metrics_after=evaluate(gains, batch, dt, weights, discretization),
         start_losses=[float(x) for x in start_losses],
         steps=taken,
         wall_time=time.perf_counter() - t0,
+        constraint=constraint,
+        certificate=certificate,
+        accepted=np.asarray(accepted).reshape(len(accepted), -1),
     )
+
+
+def _keep_best(current, best_exact, params, best_params, carried, best_carried):
+    """Each start's iterate with the lowest exact loss so far, with its certificate."""
+    improved = current < best_exact
+    kept = Carried(np.where(improved[:, None, None, None], carried.P, best_carried.P),
+                   np.where(improved[:, None, None], carried.tau, best_carried.tau))  # fmt: skip
+    return (np.where(improved, current, best_exact), _select(jnp.asarray(improved), params,
+            best_params), kept)  # fmt: skip

@@ -1,7 +1,13 @@
-"""Unconstrained parameters -> gains that satisfy Theorem 1 by construction.
+"""The tuner's parameters: log-gains, or parameters that satisfy Theorem 1 by construction.
 
-Every inequality of the Appendix is a lower bound on one gain given the earlier ones
-(``momobs_jax.bound_T1`` ... ``bound_S2``), so the gains are built in the order
+Under ``constraint="certificate"`` (the default of ``momobs tune``) and ``"none"`` the
+parameters are the log-gains, ``gain = exp(theta)`` (steps are multiplicative: gains span 1
+to 1e4); what a step may reach is decided by :mod:`momobs_jax.tuning.feasible` (certified,
+Euler-stable), not by the parametrisation.
+
+Under ``constraint="theorem1"`` every inequality of the Appendix is a lower bound on one
+gain given the earlier ones (``momobs_jax.bound_T1`` ... ``bound_S2``), so the gains are
+built in the order
 ``T1 -> T2 -> S1 -> S2``:
 
     gain = floor(bound) + exp(theta),   floor(b) = max(b, 0) (1 + 1e-3) + 1e-3 * unit
@@ -21,6 +27,10 @@ import momobs_jax as mo
 from momobs_jax.observers.registry import observer_spec
 
 _REL, _ABS = 1e-3, 1e-3
+#: what constrains the tuner's gains: the SDP certificate of :func:`momobs_jax.certify`
+#: (checked after every step), Theorem 1 (by this parametrisation), or nothing but explicit
+#: Euler's stability (the price-of-guarantee curve's reference)
+CONSTRAINTS = ("certificate", "theorem1", "none")
 
 
 class FOParams(NamedTuple):
@@ -55,10 +65,23 @@ def _raw(gain, floor):
     return jnp.log(jnp.where(gain > floor, gain - floor, 0.25 * floor))
 
 
-def to_gains(params, delta):
-    """The gains of ``params`` (any of the three parameter types) for ``delta``."""
-    if isinstance(params, FOParams):
-        return mo.FirstOrderGains(K=jnp.exp(params.K))
+#: parameter type -> gain type (fields in the same order)
+GAINS = {FOParams: mo.FirstOrderGains, SOSMParams: mo.SOSMGains, SOSMLParams: mo.SOSMLGains}
+
+
+def check_constraint(constraint) -> None:
+    if constraint not in CONSTRAINTS:
+        raise ValueError(f"constraint must be one of {CONSTRAINTS}, got {constraint!r}")
+
+
+def to_gains(params, delta, constraint: str = "theorem1"):
+    """The gains of ``params`` (any of the three parameter types) for ``delta``: the log-gains'
+    exponentials (``constraint`` ``"certificate"``, ``"none"``, and always the first-order
+    gain), or Theorem 1's construction (``"theorem1"``)."""
+    if type(params) not in GAINS:
+        raise TypeError(f"unknown parameter type {type(params).__name__}")
+    if constraint != "theorem1" or isinstance(params, FOParams):
+        return GAINS[type(params)](*(jnp.exp(x) for x in params))
     if isinstance(params, SOSMParams):
         T = _floor(mo.bound_T1(delta)) + jnp.exp(params.T)
         S = _floor(mo.bound_S1(T, jnp.zeros_like(T), delta, sosm=True)) + jnp.exp(params.S)
@@ -69,16 +92,18 @@ def to_gains(params, delta):
         S1 = _floor(mo.bound_S1(T1, T2, delta)) + jnp.exp(params.S1)
         S2 = _floor(mo.bound_S2(T1, T2, S1, delta)) + jnp.exp(params.S2)
         return mo.SOSMLGains(S1=S1, T1=T1, S2=S2, T2=T2)
-    raise TypeError(f"unknown parameter type {type(params).__name__}")
+    raise TypeError(f"unknown parameter type {type(params).__name__}")  # pragma: no cover
 
 
-def from_gains(gains, delta, n: int):
-    """Parameters whose gains are ``gains`` (each broadcast to ``(n,)``), or, where a gain
-    violates its bound, the nearest feasible gain above it (projection onto the set)."""
+def from_gains(gains, delta, n: int, constraint: str = "theorem1"):
+    """Parameters whose gains are ``gains`` (each broadcast to ``(n,)``); under
+    ``"theorem1"``, where a gain violates its bound, the nearest feasible gain above it
+    (projection onto the set)."""
     b = lambda x: jnp.broadcast_to(jnp.asarray(x, jnp.result_type(float)), (n,))  # noqa: E731
     kind = observer_spec(gains).name  # TypeError naming the known gain types
-    if kind == "FO":
-        return FOParams(K=jnp.log(b(gains.K)))
+    params_type = {v: k for k, v in GAINS.items()}[observer_spec(gains).gains]
+    if kind == "FO" or constraint != "theorem1":
+        return params_type(*(jnp.log(b(x)) for x in gains))
     if kind == "SOSM":
         fT = _floor(mo.bound_T1(delta))
         rT = _raw(b(gains.T), fT)

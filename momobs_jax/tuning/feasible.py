@@ -1,0 +1,126 @@
+"""What a tuning step may reach: certified, Euler-stable gains, by backtracking.
+
+Under ``constraint="certificate"`` every iterate of every start is, on every joint,
+
+- certified by :func:`momobs_jax.certify` at the problem's ``delta`` (a Lyapunov matrix and
+  S-procedure multipliers that the float64 check accepts), and
+- stable under explicit Euler at the sample period (:func:`momobs_jax.discrete_stability`),
+  for the explicit observer (backward Euler is stable for any gains).
+
+After each optimiser step, :func:`accept` tries the step and, per start and joint, halves it
+until the gains are feasible (``halvings`` times; then the joint does not move). The
+certificate is carried along: each trial re-centres the previous one by a few Newton steps
+(``certify(..., start=...)``), which costs a fraction of a full search, so a step costs one
+to ``halvings + 1`` batched certifications. The certified set of a gain is not convex, but
+the feasible iterates are connected to the start: the tuner moves within the component of
+the certified set it starts in, and keeps the best iterate on the exact loss (never worse than
+its start). ``constraint="none"`` keeps only the Euler check (the reference of the price of the
+guarantee); ``"theorem1"`` needs no check (its parametrisation satisfies Theorem 1).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import numpy as np
+
+from momobs_jax.observers.registry import observer_spec
+from momobs_jax.theory.certify import Certificate, certify
+from momobs_jax.theory.stability import discrete_stability
+from momobs_jax.tuning.parametrize import check_constraint, to_gains
+
+
+class Carried(NamedTuple):
+    """The certificate every start carries, per joint: ``P`` ``(S, n, 3, 3)``, ``tau`` ``(S, n,
+    16)`` in the caller's units (NaN where the constraint has none: the first-order observer,
+    ``constraint`` other than ``"certificate"``)."""
+
+    P: np.ndarray
+    tau: np.ndarray
+
+
+def _flat(gains, shape):
+    """Gains broadcast to ``shape`` and flattened (one row per start and joint)."""
+    return type(gains)(*(np.broadcast_to(np.asarray(x, float), shape).ravel() for x in gains))
+
+
+def _flat_delta(delta, shape):
+    return tuple(np.broadcast_to(np.asarray(x, float), shape).ravel() for x in delta)
+
+
+def uses_certificate(gains, constraint: str) -> bool:
+    """True where the tuner carries a certificate: ``"certificate"`` and gains Theorem 1
+    covers (SOSM, SOSML)."""
+    return constraint == "certificate" and observer_spec(gains).appendix is not None
+
+
+def check(gains, delta, dt, constraint: str, discretization: str, start: Carried | None = None):
+    """``(ok, carried)`` of gains ``(S, n)``: feasible per start and joint, and the certificate
+    found (re-centred from ``start`` where given)."""
+    check_constraint(constraint)
+    shape = np.broadcast_shapes(*(np.shape(x) for x in gains))
+    ok = np.ones(shape, bool)
+    if constraint != "theorem1" and discretization == "explicit":
+        ok &= np.broadcast_to(np.asarray(discrete_stability(gains, dt).ok), shape)
+    none = np.full((*shape, 3, 3), np.nan), np.full((*shape, 16), np.nan)
+    if not uses_certificate(gains, constraint):
+        return ok, Carried(*none)
+    flat = _flat(gains, shape)
+    d = _flat_delta(delta, shape)
+    begin = None
+    if start is not None:
+        begin = Certificate(ok=None, P=start.P.reshape(-1, 3, 3), rate=None,  # type: ignore[arg-type]
+                            tau=start.tau.reshape(-1, 16))  # fmt: skip
+    cert = certify(flat, d, start=begin)
+    assert cert.tau is not None  # certify always returns the multipliers
+    ok &= cert.ok.reshape(shape)
+    return ok, Carried(cert.P.reshape(*shape, 3, 3), cert.tau.reshape(*shape, 16))
+
+
+def start_certificates(params, delta, dt, constraint, discretization, names) -> Carried:
+    """The starts' certificates (a full search); ``ValueError`` naming each start and joint
+    that is not feasible (a start must be: the tuner never leaves the feasible set)."""
+    gains = to_gains(jax.tree.map(np.asarray, params), delta, constraint)
+    ok, carried = check(gains, delta, dt, constraint, discretization)
+    if not np.all(ok):
+        stable, _ = check(gains, delta, dt, "none", discretization)
+        bad = [f"{names[s]} (joint {j}: "
+               + ("not certified for this delta" if stable[s, j] else
+                  f"unstable under explicit Euler at dt = {dt:g} s") + ")"
+               for s, j in np.argwhere(~ok)[:6]]  # fmt: skip
+        raise ValueError(
+            f"start(s) outside constraint = {constraint!r}: {', '.join(bad)}; give starts "
+            "inside it (momobs_jax.tuning.starts) or lower the Lipschitz bound"
+        )
+    return carried
+
+
+def accept(old, candidate, carried: Carried, delta, dt, constraint: str, discretization: str,
+           halvings: int = 3):  # fmt: skip
+    """The step from parameters ``old`` to ``candidate`` (leaves ``(S, n)``), shortened per
+    start and joint to the largest of ``1, 1/2, ..., 2**-halvings`` whose gains are feasible
+    (0 where none is). Returns ``(params, carried, alpha)``; ``carried`` the certificates of
+    the new parameters."""
+    if constraint == "theorem1":
+        return candidate, carried, np.ones(np.shape(jax.tree.leaves(old)[0]))
+    old = jax.tree.map(lambda x: np.asarray(x, float), old)
+    step = jax.tree.map(lambda c, o: np.asarray(c, float) - o, candidate, old)
+    shape = np.shape(jax.tree.leaves(old)[0])
+    alpha = np.zeros(shape)
+    P, tau = carried.P.copy(), carried.tau.copy()
+    pending = np.ones(shape, bool)
+    for h in range(halvings + 1):
+        a = 0.5**h
+        trial = jax.tree.map(lambda o, s: o + a * s, old, step)  # noqa: B023
+        ok, found = check(to_gains(trial, delta, constraint), delta, dt, constraint,
+                          discretization, start=carried)  # fmt: skip
+        take = pending & ok
+        alpha[take] = a
+        P[take], tau[take] = found.P[take], found.tau[take]
+        pending &= ~ok
+        if not pending.any():
+            break
+    params = jax.tree.map(lambda o, s, c: (o + alpha * s).astype(np.asarray(c).dtype),
+                          old, step, candidate)  # fmt: skip
+    return params, Carried(P, tau), alpha
