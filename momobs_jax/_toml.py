@@ -78,7 +78,8 @@ class Key:
     ``choices``), ``"axis"`` (a non-empty list of distinct numbers, read as a tuple),
     ``"numbers"`` (a non-empty list of numbers), ``"vector3"`` (3 numbers, not all 0) or
     ``"name"`` (a string or a non-negative integer index). ``time``: a number within
-    ``[0, duration)``. ``None`` as the default means "not given".
+    ``[0, duration)``. ``empty``: ``"numbers"`` may be ``[]``. ``None`` as the default means
+    "not given".
     """
 
     kind: str
@@ -89,6 +90,7 @@ class Key:
     high_open: bool = False
     choices: tuple = ()
     time: bool = False
+    empty: bool = False
 
 
 def _type_name(value) -> str:
@@ -129,8 +131,9 @@ def check_value(where: str, value, key: Key, error: type[Exception], duration=No
         if kind == "vector3":
             if not (isinstance(value, list) and len(value) == 3):
                 raise error(f"{where} must be a list of 3 numbers, got {value!r}")
-        elif not isinstance(value, list) or not value:
-            what = "a non-empty list of numbers" + (" (an axis)" if kind == "axis" else "")
+        elif not isinstance(value, list) or not (value or key.empty):
+            what = ("a list of numbers" if key.empty else "a non-empty list of numbers") + (
+                " (an axis)" if kind == "axis" else "")  # fmt: skip
             raise error(f"{where} must be {what}, got {value!r}")
         xs = tuple(
             float(check_number(f"{where}[{i}]", x, error=error, **limits))

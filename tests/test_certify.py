@@ -35,17 +35,18 @@ def sample():
     return g, d, rng, cert, thm
 
 
-def _practical_sets(n, seed):
+def _practical_sets(n, seed, stiff=0.25):
     """``n`` random (gains, delta) of the kind people use: T1 in [2, 50], S1 / T1^2 in
-    [1/4, 4], T2 in [1, 200], S2 / T2^2 in [1/10, 10]; each delta zero with probability 0.3,
-    else up to d1 <= T1/2, d2 <= S1, d3 <= T2/2, d4 <= S2 (log-uniform over 3 decades)."""
+    [stiff, 4], T2 in [1, 200], S2 / T2^2 in [1/10, 10]; each delta zero with probability
+    0.3, else up to d1 <= T1/2, d2 <= S1, d3 <= T2/2, d4 <= S2 (log-uniform over 3
+    decades)."""
     rng = np.random.default_rng(seed)
 
     def lu(lo, hi):
         return np.exp(rng.uniform(np.log(lo), np.log(hi), n))
 
     T1, T2 = lu(2, 50), lu(1, 200)
-    S1, S2 = T1**2 * lu(0.25, 4), T2**2 * lu(0.1, 10)
+    S1, S2 = T1**2 * lu(stiff, 4), T2**2 * lu(0.1, 10)
     on = rng.uniform(size=(4, n)) > 0.3
     d = on * np.stack([lu(1e-3, 0.5) * T1, lu(1e-3, 1) * S1, lu(1e-3, 0.5) * T2, lu(1e-3, 1) * S2])
     return mo.SOSMLGains(S1, T1, S2, T2), d, rng
@@ -72,6 +73,9 @@ def _simulate(g, d, x0, dt, n_steps, strategy, key):
     2: ``rho1`` along ``x2``, ``rho2`` against ``x1`` reversed; 3: random signs held 1 ms."""
     k1, k2, k3, k4 = (jnp.asarray(x)[:, None] for x in (g.T1, g.T2, g.S1, g.S2))
     d1, d2, d3, d4 = (jnp.asarray(x)[:, None] for x in d)
+    # explicit Euler's band: |x1| of order kb dt^2, |x2| of order kb dt, with kb the larger of
+    # the switching gain k3 and k1^2 (a stiff set, k3 < k1^2 / 4, chatters with k1^2)
+    kb = jnp.maximum(k3, k1**2)
     hold = int(round(1e-3 / dt))
     signs = jax.random.rademacher(key, (n_steps // hold + 1, 2) + k1.shape, dtype=jnp.float64)
 
@@ -86,10 +90,10 @@ def _simulate(g, d, x0, dt, n_steps, strategy, key):
         dx1 = -k1 * jnp.sqrt(jnp.abs(x1)) * s1 - k2 * x1 + x2 + sig1 * b1
         dx2 = -k3 * s1 - k4 * x1 + sig2 * b2
         x = (x1 + dt * dx1, x2 + dt * dx2)
-        return x, jnp.maximum(jnp.abs(x[0]) / (k3 * dt**2), jnp.abs(x[1]) / (k3 * dt))[..., 0]
+        return x, jnp.maximum(jnp.abs(x[0]) / (kb * dt**2), jnp.abs(x[1]) / (kb * dt))[..., 0]
 
     _, band = jax.lax.scan(step, (x0[0][:, None], x0[1][:, None]), jnp.arange(n_steps))
-    return band  # (n_steps, lanes): the state in units of the discrete band (k3 dt^2, k3 dt)
+    return band  # (n_steps, lanes): the state in units of the discrete band (kb dt^2, kb dt)
 
 
 def _start_on_level(cert_P, rate, T_b, rng):
@@ -116,14 +120,15 @@ def _start_on_level(cert_P, rate, T_b, rng):
 
 @pytest.mark.slow
 def test_certified_gain_sets_converge_within_the_certified_time():
-    """A proof, tested as one: 500 certified random gain sets, each started on the level set
-    of its own V whose certified settling time is 0.2 s, simulated at dt = 1e-5 s under four
-    perturbation strategies at the bounds (three worst-case switching laws, one random).
-    Every run must be inside the discrete band (|x1| <= 50 S1 dt^2, |x2| <= 50 S1 dt: explicit
-    Euler's chattering, whose constant depends on the gains; 32 is the largest seen) from the
-    certified time on. Theorem 1 certifies few of these sets (printed in the log)."""
+    """A proof, tested as one: 500 certified random gain sets, stiff ones included (S1 / T1^2
+    down to 1/400), each started on the level set of its own V whose certified settling time
+    is 0.2 s, simulated at dt = 1e-5 s under four perturbation strategies at the bounds
+    (three worst-case switching laws, one random). Every run must be inside explicit
+    Euler's band (|x1| <= 50 kb dt^2, |x2| <= 50 kb dt with kb = max(S1, T1^2): the
+    chattering follows the larger of the switching gain and the square of the root gain)
+    from the certified time on. Theorem 1 certifies few of these sets (printed in the log)."""
     with jax.enable_x64(True):
-        g, d, rng = _practical_sets(620, 1)
+        g, d, rng = _practical_sets(620, 1, stiff=1 / 400)
         cert = mo.certify(g, tuple(d))
         thm = np.asarray(mo.theorem1(g, tuple(d)).ok)
     print(f"certified {cert.ok.sum()} of 620 practical sets; Theorem 1: {thm.sum()}")
@@ -181,3 +186,133 @@ def test_certificate_is_invariant_under_units_and_checks_its_input():
         mo.certify(g, (-0.1, 0, 0, 0))
     with pytest.raises(TypeError, match="SOSMLGains or SOSMGains"):
         mo.certify(mo.FirstOrderGains(25.0), d)
+
+
+def _exact_proof(g, d, P, tau) -> bool:
+    """The certificate ``(P, tau)`` of one SOSML gain set checked in exact rational arithmetic
+    from its float64 inputs, in the caller's units (module docstring of momobs_jax.theory.
+    certify): ``P > 0``, every vertex block ``Q1 + moved(Q2) + tau M < 0`` and ``Q2'[1:, 1:]
+    < 0``, by Sylvester's criterion (leading principal minors)."""
+    from fractions import Fraction as F
+    from itertools import product
+
+    def minors_positive(A):  # A symmetric, exact: leading minors > 0
+        n = len(A)
+        for m in range(1, n + 1):
+            B = [row[:m] for row in A[:m]]
+            det = F(0)
+            if m == 1:
+                det = B[0][0]
+            elif m == 2:
+                det = B[0][0] * B[1][1] - B[0][1] * B[1][0]
+            else:
+                det = (B[0][0] * (B[1][1] * B[2][2] - B[1][2] * B[2][1])
+                       - B[0][1] * (B[1][0] * B[2][2] - B[1][2] * B[2][0])
+                       + B[0][2] * (B[1][0] * B[2][1] - B[1][1] * B[2][0]))  # fmt: skip
+            if det <= 0:
+                return False
+        return True
+
+    k = [F(float(x)) for x in (g.T1, g.T2, g.S1, g.S2)]
+    dd = [F(float(x)) for x in (d[0], d[2], d[1], d[3])]  # k1..k4 perturbed by d1, d3, d2, d4
+    Pm = [[F(float(P[i][j])) for j in range(3)] for i in range(3)]
+    Pm = [[(Pm[i][j] + Pm[j][i]) / 2 for j in range(3)] for i in range(3)]
+    if not minors_positive(Pm):
+        return False
+    mul = lambda A, B: [[sum(A[i][m] * B[m][j] for m in range(3)) for j in range(3)]  # noqa: E731
+                        for i in range(3)]  # fmt: skip
+    tr = lambda A: [[A[j][i] for j in range(3)] for i in range(3)]  # noqa: E731
+    for v, signs in enumerate(product((-1, 1), repeat=4)):
+        k1, k2, k3, k4 = (ki - si * di for ki, si, di in zip(k, signs, dd, strict=True))
+        A1 = [[-k1 / 2, F(0), F(1, 2)], [F(0), -k1, F(0)], [-k3, F(0), F(0)]]
+        A2 = [[-k2 / 2, F(0), F(0)], [F(0), -k2, F(1)], [F(0), -k4, F(0)]]
+        Q1 = [[a + b for a, b in zip(r1, r2, strict=True)] for r1, r2 in
+              zip(mul(tr(A1), Pm), mul(Pm, A1), strict=True)]  # fmt: skip
+        Q2 = [[a + b for a, b in zip(r1, r2, strict=True)] for r1, r2 in
+              zip(mul(tr(A2), Pm), mul(Pm, A2), strict=True)]  # fmt: skip
+        t = F(float(tau[v]))
+        moved = [[F(0), Q2[0][0] / 2, F(0)], [Q2[0][0] / 2, 2 * Q2[0][1], Q2[0][2]],
+                 [F(0), Q2[0][2], F(0)]]  # fmt: skip
+        Q = [[Q1[i][j] + moved[i][j] + (t if {i, j} == {0, 1} else 0) for j in range(3)]
+             for i in range(3)]  # fmt: skip
+        if t < 0 or not minors_positive([[-x for x in row] for row in Q]):
+            return False
+        if signs[0] < 0 and signs[2] < 0:
+            if not minors_positive([[-Q2[i][j] for j in (1, 2)] for i in (1, 2)]):
+                return False
+    return True
+
+
+def test_acceptance_is_sound_at_the_boundary_in_exact_arithmetic(x64):
+    """The float64 check accepts a certificate only where it holds in exact arithmetic, up
+    to the last float before it fails: for 12 certified sets, S1 is lowered by bisection
+    with the certificate fixed until ``verify_certificate`` refuses it, and at the last
+    accepted S1 exact rational arithmetic confirms every inequality (the rounding bound is
+    what keeps the float check on the safe side of the edge)."""
+    g, d, _ = _practical_sets(40, 7)
+    g = mo.SOSMLGains(*(np.asarray(x, float) for x in g))
+    cert = mo.certify(g, tuple(d))
+    idx = np.nonzero(cert.ok)[0][:12]
+    assert idx.size == 12
+    for i in idx:
+        gi = mo.SOSMLGains(*(float(np.asarray(x)[i]) for x in g))
+        di = tuple(float(x) for x in d[:, i])
+        P, tau = cert.P[i], cert.tau[i]
+        assert _exact_proof(gi, di, P, tau)
+        lo, hi = 0.0, gi.S1  # S1 = hi is certified by (P, tau); find the last such float
+        for _ in range(80):
+            mid = (lo + hi) / 2
+            if mid in (lo, hi):
+                break
+            ok = bool(mo.verify_certificate(gi._replace(S1=mid), di, P, tau).ok)
+            lo, hi = (lo, mid) if ok else (mid, hi)
+        assert bool(mo.verify_certificate(gi._replace(S1=hi), di, P, tau).ok)
+        assert _exact_proof(gi._replace(S1=hi), di, P, tau), (i, hi)
+
+
+def test_certifies_theorem1_sets_at_any_gain_ratio(x64):
+    """Every set the corrected Theorem 1 accepts is certified, whatever the gain ratios: the
+    issue's two that a fixed tolerance missed (S2 / T2^2 = 2.5e7, S2 / T2^2 = 2.5e8 with d2 =
+    1), and 300 random Theorem-1 sets scaled by up to 1e6 per gain; both solvers agree on
+    the two."""
+    issue = (((80.0, 10.0, 1e10, 20.0), (0, 0, 0, 0)), ((80.0, 10.0, 1e5, 0.02), (0, 1, 0, 0)))
+    for gg, d in issue:
+        g = mo.SOSMLGains(*gg)
+        assert bool(mo.theorem1(g, d).ok)
+        assert bool(mo.certify(g, d).ok) and bool(mo.certify(g, d, solver="cvxpy").ok)
+    rng = np.random.default_rng(0)
+    n = 300
+    d = np.exp(rng.uniform(np.log(1e-2), np.log(30), (4, n))) * (rng.uniform(size=(4, n)) > 0.3)
+    base = mo.min_feasible_gains(tuple(d), safety=1.01)
+    f = np.exp(rng.uniform(0, np.log(1e6), (4, n)))
+    g = mo.SOSMLGains(*(np.asarray(x) * fi for x, fi in zip(base, f, strict=True)))
+    thm = np.asarray(mo.theorem1(g, tuple(d)).ok)
+    assert thm.sum() > 30
+    cert = mo.certify(g, tuple(d))
+    assert np.all(cert.ok[thm]), np.nonzero(thm & ~cert.ok)[0]
+
+
+def test_barrier_and_cvxpy_agree_and_certificates_recheck(sample):
+    """The batched barrier search and cvxpy certify the same sets with the same rates (to
+    0.5 %); every certificate re-checks with ``verify_certificate``, fails for a doubled d2
+    where it should, and ``certify(start=...)`` re-centres it after a 2 % change of the
+    gains."""
+    g, d, _, cert, _ = sample
+    idx = np.arange(60)
+    gs = jax.tree.map(lambda x: np.asarray(x)[idx], g)
+    ds = tuple(d[:, idx])
+    cvx = mo.certify(gs, ds, solver="cvxpy")
+    np.testing.assert_array_equal(cvx.ok, cert.ok[idx])
+    both = cvx.ok & cert.ok[idx]
+    np.testing.assert_allclose(cvx.rate[both], cert.rate[idx][both], rtol=5e-3)
+    again = mo.verify_certificate(gs, ds, cert.P[idx], cert.tau[idx])
+    np.testing.assert_array_equal(again.ok, cert.ok[idx])
+    np.testing.assert_allclose(again.rate, cert.rate[idx])
+    moved = jax.tree.map(lambda x: x * 1.02, gs)
+    near = mo.certify(moved, ds, start=mo.Certificate(cert.ok[idx], cert.P[idx], cert.rate[idx],
+                                                      cert.tau[idx]))  # fmt: skip
+    full = mo.certify(moved, ds)
+    assert np.all(near.ok <= full.ok) and near.ok.sum() >= 0.9 * full.ok.sum()
+    assert np.all(mo.verify_certificate(moved, ds, near.P, near.tau).ok == near.ok)
+    with pytest.raises(ValueError, match=r"P must be \(\.\.\., 3, 3\)"):
+        mo.verify_certificate(gs, ds, cert.P[idx, :2], cert.tau[idx])

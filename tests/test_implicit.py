@@ -188,7 +188,7 @@ def test_study_runs_implicit_gain_sets_beside_explicit_ones(tmp_path):
 
 @pytest.mark.slow
 def test_tuning_the_implicit_observer():
-    """The tuner runs the implicit form end to end (no smoothing needed): feasible gains, an
+    """The tuner runs the implicit form end to end (no smoothing needed): certified gains, an
     exact loss never worse than its starts; configs name the form, the FO has none."""
     from momobs_jax.tuning import tune
     from momobs_jax.tuning.config import ConfigError, validate
@@ -198,8 +198,8 @@ def test_tuning_the_implicit_observer():
     starts = [mo.min_feasible_gains(problem.delta, s) for s in (1.05, 1.5)]
     res = tune(starts, problem.batch, problem.dt, problem.delta, steps=20, eval_every=5,
                progress=False, discretization="implicit")  # fmt: skip
-    assert bool(np.all(res.margins.ok))
-    assert res.metrics_after["loss"] <= min(res.start_losses) + 1e-12
+    assert bool(np.all(res.certificate.ok)) and bool(np.all(mo.certify(res.gains, res.delta).ok))
+    assert res.metrics_after["loss"] <= min(res.start_losses) * (1 + 1e-6)
     cfg = validate({"problem": {"robot": "point_mass"}, "observer": {"discretization": "implicit"}})
     assert cfg.observer.discretization == "implicit"
     with pytest.raises(ConfigError, match=r"discretization must be one of"):

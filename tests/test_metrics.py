@@ -132,3 +132,37 @@ def test_shape_annotations_are_checked_at_run_time_in_the_tests():
     assert float(M.rmse(e, 0 * e, e > 0)) == 1.0  # right shapes pass
     with pytest.raises(TypeError, match="^gains must be FirstOrderGains, SOSMGains or SOSMLGains"):
         mo.observe({"K": 25.0}, mo.ObserverInput(e[:, None], e[:, None], e[:, None]), DT)
+
+
+def test_operating_characteristic_against_a_brute_force_count():
+    """Per-joint thresholds calibrated on contact-free runs, then the first crossing over the
+    joints of each event run: equal to loops over levels, joints and runs (random data),
+    and, for estimates rising at a known slope, to the closed-form delay threshold / slope."""
+    rng = np.random.default_rng(3)
+    R0, R1, n = 40, 25, 3
+    grid = np.geomspace(0.01, 10, 30)
+    qmax = np.abs(rng.normal(size=(R0, n))) * np.array([0.1, 1.0, 0.3])
+    delays = np.where(rng.uniform(size=(R1, n, 30)) < 0.8, rng.uniform(0, 0.1, (R1, n, 30)),
+                      np.inf)  # fmt: skip
+    levels = [0.0, 0.05, 0.2]
+    op = M.operating_characteristic(qmax, delays, grid, levels)
+    for i, q in enumerate(levels):
+        for j in range(n):
+            k = next(k for k in range(30) if sum(m > grid[k] for m in qmax[:, j]) <= q * R0)
+            assert op.thresholds[i, j] == grid[k]
+        alarms = sum(any(qmax[r, j] > op.thresholds[i, j] for j in range(n)) for r in range(R0))
+        assert op.false_alarm_rate[i] == alarms / R0
+        idx = [int(np.searchsorted(grid, op.thresholds[i, j])) for j in range(n)]
+        first = [min(delays[r, j, idx[j]] for j in range(n)) for r in range(R1)]
+        seen = [d for d in first if np.isfinite(d)]
+        assert op.detection_rate[i] == len(seen) / R1
+        assert op.delay_median[i] == pytest.approx(np.median(seen))
+    assert op.false_alarm_rate[0] == 0.0  # level 0: above every contact-free run
+    slope = np.array([10.0, 20.0, 5.0])  # N·m/s: crossing theta after theta / slope
+    ramp = np.broadcast_to(grid[None, None, :] / slope[None, :, None], (R1, n, 30))
+    op = M.operating_characteristic(qmax, ramp, grid, [0.0])
+    np.testing.assert_allclose(op.delay_median[0], np.min(op.thresholds[0] / slope))
+    with pytest.raises(ValueError, match="delays must be"):
+        M.operating_characteristic(qmax, delays[:, :2], grid)
+    with pytest.raises(ValueError, match="increasing"):
+        M.operating_characteristic(qmax, delays, grid[::-1])

@@ -51,19 +51,31 @@ def test_demo_writes_png_json_and_report(tmp_path):
     check_demo_outputs(tmp_path)
 
 
+DEMO_SETS = {"FO25", "FO_tuned", "SOSML_set1", "SOSML_tuned", "SOSML_implicit_tuned"}
+
+
 def check_demo_outputs(tmp_path):
     """What `momobs demo --seeds 4` must have written to ``tmp_path``."""
+    import momobs_jax as mo
+
     report = json.loads((tmp_path / "report.json").read_text())
-    assert set(report["observers"]) == {"FO25", "SOSML_set1", "SOSML_tuned"}
-    assert report["seeds"] == 4
-    for name in ("noise", "delay", "roc", "estimates"):
+    assert set(report["observers"]) == DEMO_SETS
+    assert report["seeds"] == 4 and list(report["events"]) == ["impact", "light_touch"]
+    for name in ("noise", "operating", "estimates"):
         assert (tmp_path / f"{name}.png").read_bytes()[:4] == b"\x89PNG"
     md = (tmp_path / "report.md").read_text()
     assert "| FO25 |" in md and "Calibrated thresholds" in md
-    for o in report["observers"].values():
-        # rates are fractions of runs; thresholds are positive noise floors
+    # the calibrated thresholds, recomputed from the study's stored metrics: per joint the
+    # smallest grid value that no contact-free run's largest |estimate| exceeds
+    study = mo.load_study(tmp_path / "study_4seeds")
+    grid = np.asarray(report["threshold_grid_Nm"])
+    for name, o in report["observers"].items():
+        qmax = study.sel(gain_set=name, scenario="free", perturbation=0.0, metric="quiet_max")
+        expect = [grid[np.argmax(grid >= m)] for m in qmax.max(axis=0)]
+        np.testing.assert_allclose(o["calibrated_threshold_Nm_per_joint"], expect)
         assert 0.0 <= o["false_positive_runs_at_threshold"] <= 1.0
-        assert all(x > 0 for x in o["calibrated_threshold_Nm_per_joint"])
+        for e in o["events"].values():
+            assert e["calibrated"]["false_alarm_rate"] == 0.0  # none of the runs, by definition
     fo, sosml = report["observers"]["FO25"], report["observers"]["SOSML_set1"]
     assert max(fo["noise_std_Nm_mean_per_joint"]) < max(sosml["noise_std_Nm_mean_per_joint"])
     # the sustained contact is one contact: from its first sample on, no sample out of
@@ -76,22 +88,28 @@ def check_demo_outputs(tmp_path):
     assert md.split("\n\n")[2].startswith("**Conclusion.** ")
     conclusion = report["conclusion"]
     rows: dict = {}
-    for line in md.splitlines():  # the first table's rows (the calibrated one follows)
+    for line in md.splitlines():  # the first table's rows (the others follow)
         if line.startswith("| ") and "---" not in line:
             rows.setdefault(line.split("|")[1].strip(), [x.strip() for x in line.split("|")[2:-1]])
-    noise = {name: float(r[0]) for name, r in rows.items() if name in report["observers"]}
-    rmse = {name: float(r[5]) for name, r in rows.items() if name in report["observers"]}
+    # columns: false alarms, then (detected, median, p90) per event, noise, RMSE
+    noise = {name: float(r[7]) for name, r in rows.items() if name in report["observers"]}
+    rmse = {name: float(r[8]) for name, r in rows.items() if name in report["observers"]}
     assert conclusion["quietest"] == min(noise, key=noise.get)
     assert conclusion["closest_contact_tracking"] == min(rmse, key=rmse.get)
     text = conclusion["text"]
     for name in report["observers"]:
-        assert f"{name} {rows[name][5]} N·m" in text or f"RMSE {rows[name][5]} N·m" in text
-        assert f"({rows[name][0]} N·m)" in text or f"{name} {rows[name][0]} N·m" in text
-    first = conclusion["first_to_detect"]
-    if first is not None:  # detected in the most runs, then the shortest median delay
-        names = [n for n in report["observers"] if rows[n][3] != "-"]
-        best = min(names, key=lambda n: (-float(rows[n][2]), float(rows[n][3])))
-        assert first == best and f"median delay {rows[first][3]} ms" in text
+        assert f"{name} {rows[name][8]} N·m" in text or f"RMSE {rows[name][8]} N·m" in text
+        assert f"({rows[name][7]} N·m)" in text or f"{name} {rows[name][7]} N·m" in text
+    for col, event in ((1, "impact"), (4, "light_touch")):
+        tied = conclusion["first_per_event"][event]
+        detected = [n for n in report["observers"] if rows[n][col + 1] != "-"]
+        key = lambda n, col=col: (-float(rows[n][col]), float(rows[n][col + 1]))  # noqa: E731
+        best = min(key(n) for n in detected)
+        assert set(tied) == {n for n in detected if key(n) == best}
+        assert f"median delay {rows[tied[0]][col + 1]} ms" in text
+    hardest = conclusion["hardest_event"]
+    assert f"Pick {conclusion['first_to_detect']} to detect collisions (first on the {hardest})" \
+        in text  # fmt: skip
     png = tmp_path / "step_response.png"
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     summary = json.loads((tmp_path / "step_response.json").read_text())
@@ -123,7 +141,13 @@ def test_demo_on_another_robot_is_configured_for_it(capsys):
     assert "SOSML_tuned was tuned for another robot" in capsys.readouterr().out
     by_name = {sc.name: sc for sc in cfg.scenarios}
     assert by_name["impact"].body == "l3" and by_name["impact_contact"].body == "l2"
-    assert demo_config().gain_names == ["FO25", "SOSML_set1", "SOSML_tuned"]
+    assert demo_config().gain_names == [
+        "FO25",
+        "FO_tuned",
+        "SOSML_set1",
+        "SOSML_tuned",
+        "SOSML_implicit_tuned",
+    ]
     assert main(["demo", "--robot", "nowhere.xml", "--out", "/tmp/momobs_never"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "robot = " in err[0] and "no such model file" in err[0], err

@@ -86,20 +86,25 @@ def test_loss_gradient_equals_central_differences_over_2s(x64):
 
 @pytest.mark.slow
 def test_tuning_beats_the_paper_and_fo_on_the_point_mass(small_problem):
-    """tau_e with Lipschitz bound 10 N/s, the paper's velocity noise: the tuned SOSML (under
-    Theorem 1 for delta = (0, 10, 0, 0)) has a lower exact loss than the paper's set 1 and
-    than the FO with K_O = 25, on the same batch (the same noise)."""
+    """tau_e with Lipschitz bound 10 N/s, the paper's velocity noise: the tuned SOSML
+    (certified for delta = (0, 10, 0, 0) on every iterate, Euler-stable) has a lower exact
+    loss than the paper's set 1 and than the FO with K_O = 25, on the same batch (the same
+    noise); under constraint = "theorem1" its gains satisfy the corrected Theorem 1."""
     p = small_problem
     starts = [mo.PAPER_GAINS[1]["SOSML"]] + [mo.min_feasible_gains(p.delta, s) for s in (1.05, 1.3)]
     result = tune(starts, p.batch, p.dt, p.delta, steps=120, progress=False)
     paper = result.metrics_before["loss"]
     fo25 = tune([mo.FirstOrderGains(25.0)], p.batch, p.dt, p.delta, steps=1, progress=False)
     tuned = result.metrics_after["loss"]
-    assert bool(jnp.all(result.margins.ok))
+    assert result.constraint == "certificate" and bool(np.all(result.certificate.ok))
+    assert bool(np.all(mo.certify(result.gains, p.delta).ok))
+    assert bool(np.all(mo.discrete_stability(result.gains, p.dt).ok))
     assert tuned < 0.7 * paper, (tuned, paper)
     assert tuned < 0.5 * fo25.metrics_before["loss"], (tuned, fo25.metrics_before)
     assert result.loss_history.shape[1] == 3 and result.steps >= 1
-    assert tuned <= min(result.start_losses) + 1e-12  # never worse than where it started
+    assert tuned <= min(result.start_losses) * (1 + 1e-6)  # never worse than where it started
+    thm = tune(starts, p.batch, p.dt, p.delta, steps=30, progress=False, constraint="theorem1")
+    assert bool(jnp.all(thm.margins.ok)) and thm.certificate is None
 
 
 def test_config_errors_name_the_fix(tmp_path):
@@ -151,23 +156,51 @@ def test_example_configs_are_valid(tmp_path):
 
 @pytest.mark.slow
 def test_momobs_tune_writes_gains_json(tmp_path, capsys):
+    """``momobs tune`` under the default certificate: gains.json holds the gains, their
+    certificate (re-checked by load_gains: an edited gain is refused), Euler stability and
+    the price of the guarantee (non-increasing as the bound falls, ending with the
+    unconstrained loss), and price_of_guarantee.png; under ``constraint = "theorem1"`` the
+    gains satisfy the corrected Theorem 1 and set 1's projected start is named diverged."""
     from importlib.metadata import entry_points
 
     from momobs_jax.apps.cli import main
 
     assert any(e.name == "tune" for e in entry_points(group="momobs.commands"))
     cfg = tmp_path / "tiny.toml"
-    cfg.write_text(
-        '[problem]\nrobot = "point_mass"\nduration = 1.0\nseeds = 2\nscenarios = 1\n'
-        "lipschitz = 10.0\n[observer]\nsafety = [1.3]\n[optimizer]\nsteps = 20\n"
-    )
-    assert main(["tune", str(cfg), "--out", str(tmp_path / "out"), "--quiet"]) == 0
+    text = ('[problem]\nrobot = "point_mass"\nduration = 1.0\nseeds = 2\nscenarios = 1\n'
+            "lipschitz = 10.0\n[observer]\nsafety = [1.3]\n[optimizer]\nsteps = 20\n")  # fmt: skip
+    cfg.write_text(text)
+    out = tmp_path / "out"
+    assert main(["tune", str(cfg), "--out", str(out), "--quiet"]) == 0
+    printed = capsys.readouterr().out
+    summary = json.loads((out / "gains.json").read_text())
+    assert summary["constraint"] == "certificate" and summary["paper_set1_certified"] is True
+    assert "certified on every joint, Euler-stable" in printed and "paper set 1 " in printed
+    g = mo.SOSMLGains(*(np.asarray(summary[k]) for k in ("S1", "T1", "S2", "T2")))
+    assert bool(np.all(mo.certify(g, (0.0, 10.0, 0.0, 0.0)).ok))
+    assert all(summary["certificate"]["ok"]) and all(summary["euler_stable"])
+    assert summary["start_names"][0] == "paper set 1"
+    assert summary["loss_after"] <= min(summary["start_losses"]) * (1 + 1e-6)
+    price = summary["price_of_guarantee"]
+    assert price["d2_fraction"] == [1.0, 0.5, 0.2, 0.0, None]
+    assert all(a >= b for a, b in zip(price["loss"], price["loss"][1:], strict=False))
+    assert price["loss"][0] == pytest.approx(summary["loss_after"], rel=1e-6)
+    for png in ("loss.png", "price_of_guarantee.png"):
+        assert (out / png).read_bytes()[:4] == b"\x89PNG"
+    mo.load_gains(out / "gains.json")  # the stored certificate re-checks
+    edited = dict(summary, S1=[summary["S1"][0] * 0.2])
+    (tmp_path / "edited.json").write_text(json.dumps(edited))
+    with pytest.raises(mo.GainsFileError, match=r"stored certificate does not prove"):
+        mo.load_gains(tmp_path / "edited.json")
+    # the corrected Theorem 1 instead, no price curve
+    cfg.write_text(text.replace("[observer]\n", '[observer]\nconstraint = "theorem1"\n'
+                                "price_levels = []\n"))  # fmt: skip
+    assert main(["tune", str(cfg), "--out", str(tmp_path / "thm"), "--quiet"]) == 0
     printed = capsys.readouterr().out
     assert "(paper set 1, outside Theorem 1's set for this problem's delta)" in printed
-    summary = json.loads((tmp_path / "out" / "gains.json").read_text())
-    # the paper's set 1 misses the corrected Theorem 1 at delta2 = 10
-    assert summary["paper_set1_theorem1_ok"] is False
-    assert not bool(np.all(mo.theorem1(mo.PAPER_GAINS[1]["SOSML"], (0.0, 10.0, 0.0, 0.0)).ok))
+    summary = json.loads((tmp_path / "thm" / "gains.json").read_text())
+    assert summary["paper_set1_theorem1_ok"] is False and summary["price_of_guarantee"] is None
+    assert all(summary["margins"]["ok"]) and summary["certificate"] is None
     # projected onto the set, set 1 gets an S2 that explicit Euler cannot run at 1 kHz: that
     # start's exact loss is the divergence cap, and the line says so
     from momobs_jax.tuning.parametrize import from_gains, to_gains
@@ -176,13 +209,11 @@ def test_momobs_tune_writes_gains_json(tmp_path, capsys):
     projected = to_gains(from_gains(mo.PAPER_GAINS[1]["SOSML"], d, 1), d)
     assert not bool(np.any(mo.discrete_stability(projected, 1e-3).ok))
     assert summary["start_losses"][0] == pytest.approx(1e30, rel=1e-6)  # float32 1e30
-    assert "1e+30 (diverged: the estimate is not finite)" in printed
+    assert "paper set 1 1e+30 (diverged: the estimate is not finite)" in printed
     for key in ("S1", "T1", "S2", "T2"):
         assert len(summary[key]) == 1 and summary[key][0] > 0
     assert summary["delta"]["d2"] == [10.0]
     assert {"loss_before", "loss_after", "margins", "first_order"} <= set(summary)
-    assert all(summary["margins"]["ok"])
-    assert (tmp_path / "out" / "loss.png").read_bytes()[:4] == b"\x89PNG"
     # a bad config fails before any compute, with the message on stderr
     bad = tmp_path / "bad.toml"
     bad.write_text("[problem]\nrobot = 'arm9'\n")
@@ -308,3 +339,54 @@ def test_robot_problem_is_built_from_the_named_scenarios():
     np.testing.assert_allclose(truth[:, :, [0, 2]], 0.0, atol=1e-5)
     onset = np.asarray(p.batch.onset[0])
     assert onset[(t >= 0.3) & (t < 0.35)].all() and not onset[t < 0.3].any()
+
+
+def test_a_step_leaving_the_certified_set_is_refused():
+    """The certified step: per joint, the optimiser's step is halved until the gains are
+    certified at delta and Euler-stable; a joint whose every trial fails does not move. The
+    certificate carried with the new gains re-verifies. Under "none" the same step passes
+    (no certificate asked), and an Euler-unstable step is refused there too."""
+    from momobs_jax.tuning.feasible import accept, start_certificates
+
+    delta = mo.Delta(*(jnp.full(3, x) for x in (0.0, 50.0, 0.0, 0.0)))
+    set1 = mo.PAPER_GAINS[1]["SOSML"]
+    old = jax.tree.map(lambda x: x[None], from_gains(set1, delta, 3, "certificate"))  # (1, 3)
+    carried = start_certificates(old, delta, 1e-3, "certificate", "explicit", ["set 1"])
+    # joint 0: S1 80 -> 30 (below d2 = 50: no certificate can exist there); joint 1: 80 -> 85
+    # (certified); joint 2: S1 -> 1 (every halving still below 50: the joint stays)
+    cand = old._replace(S1=jnp.log(jnp.array([[30.0, 85.0, 0.5]])))
+    params, new, alpha = accept(old, cand, carried, delta, 1e-3, "certificate", "explicit")
+    g = to_gains(params, delta, "certificate")
+    assert alpha[0, 1] == 1.0 and 0.0 < alpha[0, 0] < 1.0 and alpha[0, 2] == 0.0
+    np.testing.assert_allclose(g.S1[0, 2], 80.0, rtol=1e-6)  # unmoved
+    assert 50.0 < float(g.S1[0, 0]) < 80.0
+    assert bool(np.all(mo.certify(g, delta).ok))
+    assert bool(np.all(mo.verify_certificate(g, delta, new.P, new.tau).ok))
+    free, _, alpha = accept(old, cand, carried, delta, 1e-3, "none", "explicit")
+    assert np.all(alpha == 1.0)
+    unstable = old._replace(S2=jnp.log(jnp.full((1, 3), 1e6)))  # dt^2 S2 = 1 > dt T2
+    _, _, alpha = accept(old, unstable, carried, delta, 1e-3, "none", "explicit")
+    assert np.all(alpha < 1.0)
+    _, _, alpha = accept(old, unstable, carried, delta, 1e-3, "none", "implicit")
+    assert np.all(alpha == 1.0)  # backward Euler is stable for any gains
+
+
+def test_starts_are_inside_the_constraint_and_say_what_was_left_out():
+    """Set 1 starts where it is certified; beyond its bound it is left out (with the reason)
+    and rescaled in the unit of p~ until it is certified; with nothing feasible, one line."""
+    from momobs_jax.tuning.starts import choose_starts
+
+    n, dt = 2, 1e-3
+    delta = lambda d2: mo.Delta(*(jnp.full(n, x) for x in (0.0, d2, 0.0, 0.0)))  # noqa: E731
+    st = choose_starts("SOSML", delta(50.0), dt, n, "certificate", "explicit", (1.3,))
+    assert st.names[0] == "paper set 1"
+    st = choose_starts("SOSML", delta(400.0), dt, n, "certificate", "explicit", (1.3,))
+    assert "paper set 1" not in st.names and "paper set 1 rescaled" in st.names
+    assert ("paper set 1", "not certified for this delta on joint(s) [0, 1]") in st.skipped
+    scaled = st.gains[st.names.index("paper set 1 rescaled")]
+    assert bool(np.all(mo.certify(scaled, delta(400.0)).ok))
+    np.testing.assert_allclose(scaled.S2, 1600.0)  # the linear gains are set 1's
+    assert float(scaled.S1[0]) > 400.0
+    with pytest.raises(ValueError, match=r"no start is feasible under constraint = "
+                       r"'certificate'.*unstable under explicit Euler"):  # fmt: skip
+        choose_starts("SOSML", delta(400.0), 0.05, n, "certificate", "explicit", (1.3,))

@@ -435,9 +435,9 @@ def tune_from_config(cfg, out: Path, progress: bool = True, log: ConfigLog | Non
                                checkpoint=out / f"checkpoint_{kind}_explicit.npz",
                                **kw)  # fmt: skip
         assert explicit_result is not None  # None only when stopped early (stop_after)
-        from momobs_jax.tuning.feasible import check
-
         import jax
+
+        from momobs_jax.tuning.feasible import check
 
         one = jax.tree.map(lambda x: jnp.asarray(x)[None], explicit_result.gains)
         ok, _ = check(one, delta, problem.dt, constraint, form)

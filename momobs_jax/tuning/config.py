@@ -64,7 +64,8 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "constraint": Key("choice", "certificate", choices=CONSTRAINTS),
         # the price of the guarantee: the best certified loss at these fractions of the
         # problem's d2 (1 is the run itself), and the best unconstrained loss; [] skips it
-        "price_levels": Key("numbers", [0.5, 0.2, 0.0], low=0, high=1, high_open=True),
+        "price_levels": Key("numbers", [0.5, 0.2, 0.0], low=0, high=1, high_open=True,
+                            empty=True),
         # optimiser steps of each price level (default: a third of [optimizer] steps)
         "price_steps": Key("integer", None, low=1),
     },
