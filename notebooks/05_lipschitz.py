@@ -158,9 +158,14 @@ plt.show()
 # ## What this notebook found
 
 # %%
-def converges_fine(g, dt_fine=1e-5):
-    """The same starts and tau_e, the error dynamics (8) integrated at dt = 1e-5 s: is a
-    point that fails at 1 kHz a discretisation effect (converges here) or not?"""
+def converges_fine(g):
+    """The same starts and tau_e, the error dynamics (8) integrated at dt = 1e-5 s, or finer
+    where explicit Euler's band would pass the tolerance: it grows like max(S1, T1^2) dt for
+    stiff gains and like 2 S1^1.5 dt / T1 for lightly damped ones (S1 >> T1^2; measured 8 S1
+    dt at S1 / T1^2 = 15, 19 S1 dt at 77). Is a point that fails at 1 kHz a discretisation
+    effect (it converges here) or not?"""
+    S1, T1 = float(g.S1), float(g.T1)
+    dt_fine = min(1e-5, 5e-3 / max(S1, T1**2), 1e-2 * T1 / S1**1.5)
     n = int(round(t[-1] / dt_fine)) + 1
     keep = int(round(0.3 / dt_fine))
 
@@ -196,9 +201,9 @@ for name, (make, r) in maps.items():
                 rows.append((round(x, 1), round(y, 1), converges_fine(gxy), round(t_bound, 2)))
             n_fine = sum(1 for r in rows if r[2])
             n_slow = sum(1 for r in rows if not r[2] and r[3] > t[-1] - 0.3)
-            print(f"      certified but not converged at 1 kHz: {len(missed)}: {n_fine} converge at dt = 1e-5 s"
+            print(f"      certified but not converged at 1 kHz: {len(missed)}: {n_fine} converge at dt <= 1e-5 s"
                   f" (discretisation), {n_slow} more have a certified settling time beyond the 2.2 s window")
-            print(f"      (gain pair, converged at dt = 1e-5 s?, certified settling-time bound over the starts [s]): {rows}")
+            print(f"      (gain pair, converged at dt <= 1e-5 s?, certified settling-time bound over the starts [s]): {rows}")
             # a failure at 1e-5 s is explained only if the proof allows more time than the 2.2 s window
             shares[name, key + " unexplained"] = sum(1 for r in rows if not r[2] and r[3] <= t[-1] - 0.3)
     lost = r["corrected"] & ~r["certificate"]
@@ -210,7 +215,7 @@ ratio = min(shares[n, "certificate"] / max(shares[n, "corrected"], 1e-9) for n i
 print(f"The certificate covers {ratio:.1f}x (at least) the corrected theorem's share of the empirical region"
       f" (at most {min(1 / max(shares[n, 'corrected'], 1e-9) for n in maps):.1f}x is possible: a share cannot pass 100 %).")
 unexplained = {k: v for k, v in shares.items() if "unexplained" in k[1] and v}
-print("Certified points that miss at 1 kHz converge at dt = 1e-5 s (explicit Euler at 1 kHz: instability or chatter"
+print("Certified points that miss at 1 kHz converge at dt <= 1e-5 s (explicit Euler at 1 kHz: instability or chatter"
       " past the tolerance), or their certified settling time exceeds the 2.2 s the check allows (lightly damped"
       " S1 >> T1^2: finite but slow); unexplained:", unexplained or "none")
 assert not unexplained

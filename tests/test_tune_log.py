@@ -2,9 +2,10 @@
 
 The log is the simulated arm7 log of ``tests/test_logs.py`` (its fixture and writers imported,
 not copied): friction, offsets, noise and a 25 N push from 2.2 to 2.6 s, written as
-libfranka's ``logToCSV`` writes it. The checks are independent of the command: Theorem 1's
-inequalities written out here, the loss re-evaluated through the library on the same
-problem, the false alarms counted on an observer run made here.
+libfranka's ``logToCSV`` writes it. The checks are independent of the command: the stored
+certificate checked in exact rational arithmetic (``test_certify``), the loss re-evaluated
+through the library on the same problem, the false alarms counted on an observer run made
+here.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ import json
 
 import numpy as np
 import pytest
+from test_certify import _exact_proof
 from test_logs import (  # noqa: F401 (sim: a fixture)
     CONTACT,
     TRUE_FRICTION,
@@ -28,21 +30,6 @@ from momobs_jax.tuning.config import ConfigError, load_config
 
 QUIET = (0.0, 2.1)  # s: contact-free (the push starts at 2.2 s)
 RATE = 0.01
-
-
-def _theorem1_by_hand(g, d2) -> np.ndarray:
-    """The Appendix's inequalities (1)-(7) with d1 = d3 = d4 = 0, as printed in
-    ``momobs_jax.theory.theorem1``'s docstring, evaluated here on numpy arrays."""
-    k1, k2, k3, k4 = (np.asarray(x, np.float64) for x in (g.T1, g.T2, g.S1, g.S2))
-    p1 = k1 * (k1**2 / 4 - d2) + (k1 / 4) * (2 * k3 + k1**2 / 2)
-    p2 = 0.5 * k1 * k1**2
-    p3 = k2
-    ok = (k1 > 2 * np.sqrt(d2)) & (k2 > 0) & (p1 - p2 > 0) & (p3 > 0)
-    ok &= k3 > k1 * d2 / (2 * (k1 / 2))  # (3)
-    ok &= k4 > k1 * (p2 * 2 * k2**2 + 2.5 * k2**2 * p1) / (2 * (p1 - p2) * (k1 / 2)) - k2**2 / 2
-    ok &= k4 > k2 * k2 * k2 / p3  # (6)
-    ok &= k3 > (d2 * k2 - 2 * k1**2 * k2) / p3  # (7)
-    return ok
 
 
 def _tight(x, thr) -> np.ndarray:
@@ -92,11 +79,17 @@ def test_momobs_tune_on_a_log_writes_gains_and_thresholds(sim, tmp_path):  # noq
     assert meta["observer"] == "SOSML" and data["dt"] == pytest.approx(sim.arm.dt)
     assert data["joint_names"] == list(sim.names) and data["robot"] == "arm7"
 
-    # Theorem 1 for the tuned gains and the file's delta, the inequalities written out here
+    # the certificate of the tuned gains at the file's delta, checked joint by joint in exact
+    # rational arithmetic from the stored matrices (independent of the float64 check)
     d = data["delta"]
     assert all(x == 0 for k in ("d1", "d3", "d4") for x in d[k])
     d2 = np.asarray(d["d2"])
-    assert np.all(d2 > 0) and np.all(_theorem1_by_hand(gains, d2))
+    cert = data["certificate"]
+    assert np.all(d2 > 0) and all(cert["ok"])
+    for j in range(7):
+        gj = mo.SOSMLGains(*(float(np.asarray(x)[j]) for x in gains))
+        dj = tuple(float(d[k][j]) for k in ("d1", "d2", "d3", "d4"))
+        assert _exact_proof(gj, dj, np.asarray(cert["P"][j]), np.asarray(cert["tau"][j])), j
 
     # the loss went down from the feasible starts (the paper's set 1, outside Theorem 1's
     # set, is not one): the tuned gains re-evaluated on the same log problem
