@@ -76,3 +76,6 @@ run tune_short 150 python3 benchmarks/tune_end_to_end.py tuning/configs/arm7_con
   --delay-weight 0 --steps 40 --out "$OUT/tune_short"
 run memory_small 120 python3 benchmarks/memory.py --kinds FO,SOSML --T 1000 --over 1.5 \
   --out "$OUT/memory_small.md"
+# issue 36's tuning targets: momobs tune's work on both shipped configs, explicit and implicit,
+# each from a new process (the first one with an empty compilation cache)
+run tune_targets 590 python3 benchmarks/tuning_targets.py --skip-log --out "$OUT/tune_targets.md"

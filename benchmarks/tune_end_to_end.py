@@ -21,7 +21,7 @@ os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
 import jax  # noqa: E402
 from _common import emit, header  # noqa: E402
 
-from momobs_jax.tuning.cli import tune_from_config  # noqa: E402
+from momobs_jax.tuning.cli import tune_from_config, with_discretization  # noqa: E402
 from momobs_jax.tuning.config import load_config  # noqa: E402
 
 
@@ -31,8 +31,11 @@ def main() -> None:
     ap.add_argument("--out", required=True)
     ap.add_argument("--delay-weight", type=float, default=None)
     ap.add_argument("--steps", type=int, default=None)
+    ap.add_argument("--discretization", choices=("explicit", "implicit"), default=None)
     args = ap.parse_args()
     cfg = load_config(args.config)
+    if args.discretization is not None:
+        cfg = with_discretization(cfg, args.discretization, args.config)
     if args.delay_weight is not None:
         cfg = dataclasses.replace(
             cfg, loss=dataclasses.replace(cfg.loss, delay_weight=args.delay_weight)
@@ -48,6 +51,7 @@ def main() -> None:
     t0 = time.perf_counter()
     rc = tune_from_config(cfg, out, progress=False)
     wall = time.perf_counter() - t0
+    print(f"tune_from_config: {wall:.1f} s in this process", flush=True)
     found = sorted(p.name for p in out.iterdir())
     summary = {}
     for name in found:

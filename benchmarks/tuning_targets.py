@@ -4,7 +4,7 @@ simulated 500 Hz robot log.
 
 Per run: the paper's set 1 and the tuned exact loss (the same problem, the same observer
 form), their ratio (target <= 0.8), every joint certified and Euler-stable, the wall time
-(target: arm7 within 5 min on this 2-core CPU, 30 s on a GPU), the price of the guarantee
+from the new process's start (target: arm7 within 5 min on this 2-core CPU, 30 s on a GPU), the price of the guarantee
 (the best certified loss at each fraction of the Lipschitz bound, then unconstrained) and the
 tuned first-order observer's loss. The log: arm7 swinging every joint with unmodelled friction
 (viscous + Coulomb with a smooth sign of width 0.2 rad/s), the paper's velocity noise,
@@ -35,14 +35,17 @@ ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ("point_mass", "arm7_contact_impact")
 
 
-def momobs(args, cwd) -> tuple[float, str]:
-    """``momobs ARGS`` in a new process: (wall s, its output)."""
-    exe = Path(sys.executable).with_name("momobs")
+def momobs_tune(config, out, cwd, *extra) -> tuple[float, str]:
+    """``momobs tune CONFIG --out OUT`` in a new process, through ``tune_end_to_end.py`` (the
+    command's own ``tune_from_config``; it runs where the package is not installed, as on
+    the GPU machine): (wall s from the process's start, its output)."""
+    script = Path(__file__).with_name("tune_end_to_end.py")
     t0 = time.perf_counter()
-    done = subprocess.run([str(exe), *args], cwd=cwd, capture_output=True, text=True)
+    done = subprocess.run([sys.executable, str(script), str(config), "--out", str(out), *extra],
+                          cwd=cwd, capture_output=True, text=True)  # fmt: skip
     wall = time.perf_counter() - t0
     if done.returncode != 0:
-        raise SystemExit(f"momobs {' '.join(args)} failed:\n{done.stdout}\n{done.stderr}")
+        raise SystemExit(f"tuning {config} failed:\n{done.stdout}\n{done.stderr}")
     return wall, done.stdout
 
 
@@ -133,8 +136,7 @@ def main() -> None:
             for form in ("explicit", "implicit"):
                 out = Path(tmp) / f"{name}_{form}"
                 cfg = ROOT / "tuning" / "configs" / f"{name}.toml"
-                wall, _ = momobs(["tune", str(cfg), "--out", str(out), "--quiet",
-                                  "--discretization", form], ROOT)  # fmt: skip
+                wall, _ = momobs_tune(cfg, out, ROOT, "--discretization", form)
                 rows.append(row(name, form, wall, json.loads((out / "gains.json").read_text())))
                 r = rows[-1]
                 print(f"{name} {form}: {r['set1']:.4g} -> {r['tuned']:.4g} in {wall:.0f} s",
@@ -143,8 +145,7 @@ def main() -> None:
             folder = Path(tmp) / "log"
             folder.mkdir()
             cfg = simulated_log(folder)
-            wall, printed = momobs(["tune", str(cfg), "--out", str(folder / "out"), "--quiet"],
-                                   folder)  # fmt: skip
+            wall, printed = momobs_tune(cfg, folder / "out", folder)
             rows.append(row("500 Hz log", "explicit", wall,
                             json.loads((folder / "out" / "gains.json").read_text())))  # fmt: skip
             print(printed)

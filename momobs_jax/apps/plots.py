@@ -106,8 +106,8 @@ def plot_operating_characteristic(curves: dict, runs: int, path, events: dict) -
     delay against the false-alarm rate (top) and the detection rate (bottom), one line per
     observer; a rate of 0 (no alarm in any of the ``runs`` contact-free runs) is drawn at
     ``1 / (2 runs)``. ``events``: ``{event: {"peak_N", "duration_s"}}`` for the titles."""
-    fig = Figure(figsize=(5.2 * max(len(curves), 1), 7.0), layout="constrained")
-    axes = fig.subplots(2, max(len(curves), 1), squeeze=False)
+    fig = Figure(figsize=(5.4 * max(len(curves), 1), 6.0), layout="constrained")
+    axes = fig.subplots(2, max(len(curves), 1), squeeze=False, height_ratios=(3, 1), sharex="col")
     floor = 0.5 / runs
     for col, (event, by_observer) in enumerate(curves.items()):
         ax_d, ax_r = axes[0, col], axes[1, col]
@@ -119,15 +119,14 @@ def plot_operating_characteristic(curves: dict, runs: int, path, events: dict) -
             ax_r.plot(x, op.detection_rate, marker="o", ms=3, color=color, label=name)
         e = events[event]
         ax_d.set_title(f"{event}: {e['peak_N']:g} N over {1e3 * e['duration_s']:g} ms")
-        ax_d.set_ylabel("detection delay [ms]: median, band to the 90th percentile")
+        ax_d.set_ylabel("detection delay [ms] (median; band: to p90)")
         ax_r.set_ylabel("runs detected")
         ax_r.set_ylim(-0.02, 1.02)
         for ax in (ax_d, ax_r):
             ax.set_xscale("log")
             ax.grid(alpha=0.3, which="both")
             ax.axvline(floor, color="0.6", lw=0.8, ls=":")
-        ax_r.set_xlabel(f"false-alarm rate: contact-free runs with an alarm (left edge: none of "
-                        f"{runs})")  # fmt: skip
+        ax_r.set_xlabel(f"contact-free runs with a false alarm (dotted: none of {runs})")
     axes[0, 0].legend(fontsize=8)
     return _save(fig, path)
 
