@@ -153,3 +153,23 @@ class FileSet:
             except OSError as err:
                 raise WriteError(err.errno, _describe(path, err)) from None
         _fsync_dir(self.folder)
+
+
+def create(path: str | Path, content: bytes | str, mode: int = 0o644) -> bool:
+    """Write ``path`` only if nothing is there, completely or not at all (a temporary file,
+    fsynced, then hard-linked onto the name, which fails if it exists: several processes may
+    race to create one manifest). True if this call created it."""
+    path = Path(path)
+    tmp = _write_tmp(path, content, mode)
+    try:
+        os.link(tmp, path)
+        created = True
+    except FileExistsError:
+        created = False
+    except OSError as err:
+        raise WriteError(err.errno, _describe(path, err)) from None
+    finally:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+    _fsync_dir(path.parent)
+    return created

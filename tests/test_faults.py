@@ -306,7 +306,7 @@ def test_bad_chunks_are_named_set_aside_and_recomputed(whole, tmp_path):
     messages = "\n".join(str(w.message) for w in record)
     assert "chunk_00000.npz: unreadable" in messages
     assert "chunk_00001.npz: " in messages
-    assert "chunk_00002.npz: fails its checksum" in messages
+    assert "chunk_00002.npz: fails its signature" in messages
     (chunks / "chunk_00000.npz").write_bytes(b"")
     with pytest.warns(StudyWarning, match=r"chunk_00000\.npz: unreadable .*set aside as "
                       r"chunk_00000\.npz\.bad2"):  # fmt: skip

@@ -1,10 +1,16 @@
 """A study's results: the labelled array ``values[gain_set, seed, scenario, perturbation,
-joint, metric]``, read back from its folder, and its summary over seeds."""
+joint, metric]``, read back from its folder, and its summary over seeds.
+
+``results.npz`` is bound to its manifest: it carries the study's hash and a digest of the
+manifest's coordinates with the values (an edited manifest, e.g. its gain sets reordered so
+that the labels lie, or values from another study are refused), and a signature under the
+user's key (:mod:`momobs_jax._signing`; a study written by another user or host loads with a
+warning that only its integrity was checked)."""
 
 from __future__ import annotations
 
+import hashlib
 import json
-import os
 import warnings
 import zipfile
 from pathlib import Path
@@ -12,8 +18,9 @@ from typing import NamedTuple
 
 import numpy as np
 
+from momobs_jax import _atomic, _signing
 from momobs_jax.studies.config import StudyConfigError
-from momobs_jax.studies.storage import read_manifest, unique_tmp, write_json
+from momobs_jax.studies.storage import StudyWarning, read_manifest, write_json
 
 DIMS = ("gain_set", "seed", "scenario", "perturbation", "joint", "metric")
 
@@ -67,14 +74,32 @@ class StudyResult(NamedTuple):
         return xr.Dataset({"values": (DIMS, self.values)}, coords=coords, attrs=attrs)
 
 
+def _bound(manifest: dict, values: np.ndarray) -> tuple:
+    """What binds ``results.npz`` to its manifest: the study's hash, the coordinates (as
+    JSON), the values' dtype, shape and bytes."""
+    values = np.ascontiguousarray(values)
+    coords = json.dumps(manifest["coords"], sort_keys=True, allow_nan=False)
+    return ("momobs-results/1", str(manifest["config_hash"]), coords, str(values.dtype),
+            repr(values.shape), values.tobytes())  # fmt: skip
+
+
+def _digest(parts: tuple) -> str:
+    h = hashlib.sha256()
+    for p in parts:
+        b = p.encode() if isinstance(p, str) else p
+        h.update(len(b).to_bytes(8, "little"))
+        h.update(b)
+    return h.hexdigest()
+
+
 def assemble(out: Path, manifest: dict, parts: list) -> StudyResult:
     """The finished chunks as one result, written to ``out`` (``results.npz``, ``summary.json``)."""
     values = np.concatenate(parts, axis=1)
-    path = out / "results.npz"
-    tmp = unique_tmp(path)
-    with open(tmp, "wb") as f:
-        np.savez(f, values=values, dims=np.array(DIMS), study=manifest["config_hash"])
-    os.replace(tmp, path)
+    bound = _bound(manifest, values)
+    digest, signature = _digest(bound), _signing.sign(*bound)
+    _atomic.write(out / "results.npz", lambda f: np.savez(
+        f, values=values, dims=np.array(DIMS), study=manifest["config_hash"], digest=digest,
+        signature=signature))  # fmt: skip
     result = StudyResult(values, manifest["coords"], manifest)
     write_json(out / "summary.json", summarize(result))
     return result
@@ -95,16 +120,37 @@ def load_study(out) -> StudyResult:
     try:
         with np.load(results, allow_pickle=False) as z:
             values = z["values"]
+            study = str(z["study"]) if "study" in z.files else None
+            digest = str(z["digest"]) if "digest" in z.files else None
+            signature = str(z["signature"]) if "signature" in z.files else None
     except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as err:
         raise StudyConfigError(
             f"{results} is unreadable ({err}); delete it and run momobs study again (the "
             "chunks are kept)"
         ) from None
+    again = "delete it and run momobs study again (the chunks are kept and verified)"
+    if study != manifest["config_hash"]:
+        raise StudyConfigError(
+            f"{results} belongs to study {study}, the manifest to {manifest['config_hash']}: "
+            f"not this study's results; {again}"
+        )
     expected = tuple(len(manifest["coords"][d]) for d in DIMS)
     if values.shape != expected:
         raise StudyConfigError(
-            f"{results} has shape {values.shape}, the manifest says {expected}; delete it and "
-            "run momobs study again"
+            f"{results} has shape {values.shape}, the manifest says {expected}; {again}"
+        )
+    bound = _bound(manifest, values)
+    if digest is None or digest != _digest(bound):
+        raise StudyConfigError(
+            f"{results} does not match {path.name} (the coordinates or the values were edited, "
+            f"or it was written by an older momobs-jax): {again}"
+        )
+    if signature is None or not _signing.verify(signature, *bound):
+        warnings.warn(
+            f"{results}: not signed with this user's key (another user's or host's study); its "
+            "integrity against the manifest is checked, its origin is not",
+            StudyWarning,
+            stacklevel=2,
         )
     return StudyResult(values, manifest["coords"], manifest)
 

@@ -1,23 +1,28 @@
 """A study's folder on disk: the manifest, the chunk files (each with its identity and a
-checksum), the claims that let several processes share one folder, and atomic writes.
+signature), the claims that let several processes share one folder.
 
-Nothing here is ever deleted: a bad file is renamed ``NAME.bad`` (:func:`set_aside`).
+Every file is written atomically and never through a link (:mod:`momobs_jax._atomic`).
+A chunk is signed with the user's key (:mod:`momobs_jax._signing`) over its values, seeds,
+index and the study's hash: a chunk of another study, an altered one, or a forged one whose
+checksum was recomputed never verifies, and is recomputed. Nothing here is ever deleted: a
+bad file is renamed ``NAME.bad`` (:func:`set_aside`).
 """
 
 from __future__ import annotations
 
 import contextlib
 import fcntl
-import hashlib
 import json
 import os
 import platform
+import stat
 import warnings
 import zipfile
 from pathlib import Path
 
 import numpy as np
 
+from momobs_jax import _atomic, _signing
 from momobs_jax._checks import show
 from momobs_jax.studies.config import StudyConfigError
 
@@ -28,18 +33,18 @@ class StudyWarning(UserWarning):
     """Something in a study folder was set aside (a bad chunk); the message names it."""
 
 
-def unique_tmp(path: Path) -> Path:
-    """A temporary name next to ``path``, private to this process (several may write)."""
-    return path.with_name(f".{path.name}.{os.getpid()}.tmp")
-
-
 def write_json(path: Path, data) -> None:
-    tmp = unique_tmp(path)
-    tmp.write_text(json.dumps(data, indent=2, allow_nan=False) + "\n")
-    os.replace(tmp, path)
+    _atomic.write_json(path, data)
+
+
+#: what a manifest must hold, with its type (a manifest missing one is refused by name)
+_MANIFEST_KEYS = {"config_hash": str, "config": dict, "coords": dict, "dims": list}
+_DIMS = ("gain_set", "seed", "scenario", "perturbation", "joint", "metric")
 
 
 def read_manifest(path: Path) -> dict:
+    """The study manifest at ``path``, its required keys and coordinates checked (one line
+    naming the key otherwise)."""
     try:
         manifest = json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
@@ -48,6 +53,19 @@ def read_manifest(path: Path) -> dict:
         ) from None
     if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
         raise StudyConfigError(f"{path} is not a {FORMAT} study manifest; choose another --out")
+    for key, kind in _MANIFEST_KEYS.items():
+        if not isinstance(manifest.get(key), kind):
+            raise StudyConfigError(
+                f"{path} has no valid '{key}' ({kind.__name__}); it was edited or truncated: "
+                "restore it, or move the folder away and start anew"
+            )
+    coords = manifest["coords"]
+    for dim in _DIMS:
+        if not isinstance(coords.get(dim), list):
+            raise StudyConfigError(
+                f"{path}: coords has no '{dim}' list; it was edited or truncated: restore it, "
+                "or move the folder away and start anew"
+            )
     return manifest
 
 
@@ -78,14 +96,8 @@ def prepare_out(out: Path, manifest: dict, legacy_hash: str | None = None) -> st
             )
         try:
             out.mkdir(parents=True, exist_ok=True)
-            tmp = unique_tmp(path)
-            tmp.write_text(json.dumps(manifest, indent=2, allow_nan=False) + "\n")
-            try:
-                os.link(tmp, path)
-            except FileExistsError:
-                pass  # another process made it first: compared below
-            finally:
-                tmp.unlink()
+            # another process may make it first: it is compared below
+            _atomic.create(path, json.dumps(manifest, indent=2, allow_nan=False) + "\n")
         except OSError as err:
             raise writable(out, err) from None
     old = read_manifest(path)
@@ -110,6 +122,14 @@ def prepare_out(out: Path, manifest: dict, legacy_hash: str | None = None) -> st
         raise StudyConfigError(
             f"{out} holds another study's results (config {old.get('config_hash')}, this one "
             f"{manifest['config_hash']}){hint}; choose another --out folder (nothing was touched)"
+        )
+    edited = [d for d in _DIMS if old["coords"].get(d) != manifest["coords"][d]]
+    if edited:  # the same config, other coordinates: the manifest was edited
+        raise StudyConfigError(
+            f"{path}: coords {edited} differ from what this study's config gives ("
+            f"{old['coords'][edited[0]]!r:.80} there, {manifest['coords'][edited[0]]!r:.80} here): "
+            "the manifest was edited; restore it, or choose another --out folder (nothing was "
+            "touched)"
         )
     was, now = old.get("robot_model"), manifest.get("robot_model")
     if (isinstance(was, dict) and now and was.get("mujoco") == now["mujoco"]
@@ -147,26 +167,28 @@ def _check_writable(out: Path) -> None:
         raise writable(out, PermissionError(13, "Permission denied"))
 
 
-# --- chunks: each carries its identity and a checksum, and is claimed before it is computed
-def _checksum(values: np.ndarray, seeds: np.ndarray) -> str:
-    h = hashlib.sha256(np.ascontiguousarray(values).tobytes())
-    h.update(np.ascontiguousarray(seeds, dtype=np.int64).tobytes())
-    return h.hexdigest()
+# --- chunks: each carries its identity and a signature, and is claimed before it is computed
+def _signed(values: np.ndarray, seeds: np.ndarray, c: int, study_hash: str) -> tuple:
+    """What a chunk's signature covers: a format tag, the study, the index, the values (dtype,
+    shape, bytes) and the seeds."""
+    values = np.ascontiguousarray(values)
+    return ("momobs-chunk/1", study_hash, str(int(c)), str(values.dtype), repr(values.shape),
+            values.tobytes(), np.ascontiguousarray(seeds, dtype=np.int64).tobytes())  # fmt: skip
 
 
 def write_chunk(path: Path, values, seeds, c: int, study_hash: str) -> None:
-    tmp = unique_tmp(path)
-    with open(tmp, "wb") as f:  # a file object: np.savez must not append ".npz"
-        np.savez(f, values=values, seeds=seeds, chunk=c, study=study_hash,
-                 sha256=_checksum(values, seeds))  # fmt: skip
-    os.replace(tmp, path)
+    signature = _signing.sign(*_signed(values, seeds, c, study_hash))
+    _atomic.write(path, lambda f: np.savez(f, values=values, seeds=seeds, chunk=c,
+                                           study=study_hash, signature=signature))  # fmt: skip
 
 
 def read_chunk(path: Path, c: int, seeds: np.ndarray, shape: tuple, study_hash: str):
     """The chunk's values, or ``(None, why)`` if the file is not this study's chunk ``c``."""
     try:
         with np.load(path, allow_pickle=False) as z:
-            got = {k: z[k] for k in ("values", "seeds", "chunk", "study", "sha256")}
+            if "signature" not in z.files and "sha256" in z.files:
+                return None, "carries no signature (an older momobs-jax wrote it)"
+            got = {k: z[k] for k in ("values", "seeds", "chunk", "study", "signature")}
     except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as err:
         return None, f"unreadable ({type(err).__name__}: {err})"
     if str(got["study"]) != study_hash:
@@ -175,8 +197,12 @@ def read_chunk(path: Path, c: int, seeds: np.ndarray, shape: tuple, study_hash: 
         return None, f"holds chunk {int(got['chunk'])} (seeds {show(got['seeds'])}), not {c}"
     if got["values"].shape != shape:
         return None, f"has values of shape {got['values'].shape}, expected {shape}"
-    if str(got["sha256"]) != _checksum(got["values"], got["seeds"]):
-        return None, "fails its checksum (the values were altered)"
+    if not _signing.verify(str(got["signature"]), *_signed(got["values"], got["seeds"], c,
+                                                           study_hash)):  # fmt: skip
+        return None, (
+            "fails its signature (altered or forged, or signed with another key: another user's "
+            f"or host's; set {_signing.ENV} alike on hosts that share a folder)"
+        )
     return got["values"], None
 
 
@@ -203,15 +229,33 @@ def set_aside(path: Path, why: str, then: str = "recomputing it", category=None)
 
 def claim(lock: Path):
     """An exclusive claim on a chunk: an ``flock`` on its lock file, released by the
-    kernel if this process dies (so no lock is ever stale). None if another holds it."""
-    fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
+    kernel if this process dies (so no lock is ever stale). None if another holds it.
+
+    The lock file is never followed (``O_NOFOLLOW``) nor truncated: one that is not a plain
+    file of this user with a single link (a symlink or a hard link planted there, pointing
+    at a file the user can write) is refused, naming it. The holder's pid and host are
+    written over the file's first bytes, padded, for whoever looks."""
+    flags = os.O_RDWR | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0)
+    try:
+        fd = os.open(lock, flags, 0o644)
+    except OSError as err:  # ELOOP: a symbolic link stands there
+        raise StudyConfigError(
+            f"{lock}: cannot be opened as a lock ({err.strerror or err}; a symbolic link?): "
+            "something else made it; remove it and run again"
+        ) from None
+    st = os.fstat(fd)
+    if not stat.S_ISREG(st.st_mode) or st.st_nlink != 1 or st.st_uid != os.getuid():
+        os.close(fd)
+        raise StudyConfigError(
+            f"{lock}: not a lock file of this user's (a link to another file, or another "
+            "user's): something else made it; remove it and run again"
+        )
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
         os.close(fd)
         return None
-    os.ftruncate(fd, 0)
-    os.write(fd, f"{os.getpid()} {platform.node()}\n".encode())
+    os.pwrite(fd, f"{os.getpid()} {platform.node()}".ljust(79)[:79].encode() + b"\n", 0)
     return fd
 
 
