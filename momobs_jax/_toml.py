@@ -69,6 +69,13 @@ def _plain(x):
 
 _REQUIRED: Any = object()
 
+#: bounds that keep every computation finite (simulation and observers, float32 included):
+#: a force or torque of a scenario or an injected contact (N, N·m), a velocity-noise power
+#: per sample ((rad/s)^2: sigma up to 0.1 rad/s), a Lipschitz bound of tau_e (N·m/s)
+MAX_FORCE = 1e5
+MAX_NOISE_POWER = 1e-2
+MAX_LIPSCHITZ = 1e6
+
 
 @dataclasses.dataclass(frozen=True)
 class Key:

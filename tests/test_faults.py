@@ -319,7 +319,7 @@ def test_bad_chunks_are_named_set_aside_and_recomputed(whole, tmp_path):
 @pytest.mark.parametrize(
     "change,message",
     [
-        ({"noise_power": -1.0}, r"\[study\] noise_power must be >= 0, got -1\.0"),
+        ({"noise_power": -1.0}, r"\[study\] noise_power must be >= 0 and <= 0\.01, got -1\.0"),
         ({"noise_power": float("nan")}, r"\[study\] noise_power must be a finite number"),
         ({"duration": 0.05}, r"\[study\] settle = 0\.1 s must be shorter than duration"),
         ({"duration": float("inf")}, r"\[study\] duration must be a finite number, got inf"),
@@ -344,6 +344,13 @@ def test_bad_chunks_are_named_set_aside_and_recomputed(whole, tmp_path):
                                r"track_after = 0\.1 s leaves no tracking window"),
         ({"scenario": {"noise_power": -1e-9}}, r"\[\[scenarios\]\]\[0\] 'bump' \(joint_bump\) "
                                         r"noise_power must be >= 0"),
+        # finite but absurd: refused by the bounds that keep the computation finite
+        ({"scenario": {"amplitude": 1e30}}, r"\[\[scenarios\]\]\[0\] 'bump' \(joint_bump\) "
+                                            r"amplitude must be >= -100000 and <= 100000, got "
+                                            r"1e\+30"),
+        ({"scenario": {"amplitude": 1e300}}, r"'bump' \(joint_bump\) amplitude must be >= "
+                                             r"-100000 and <= 100000, got 1e\+300"),
+        ({"noise_power": 1.0}, r"\[study\] noise_power must be >= 0 and <= 0\.01, got 1\.0"),
         ({"gains": {"K": float("inf")}}, r"\[gains\.FO25\] K must be a finite number, got inf"),
         ({"gains": {"K": [25.0, 30.0]}}, r"\[gains\.FO25\] K has 2 entries but the robot has "
                                          r"1 joints"),
@@ -360,7 +367,7 @@ def test_nonsense_config_values_are_refused(change, message, tmp_path, capsys):
     with pytest.raises(StudyConfigError, match=message) as err:
         check_study_config(raw, "cfg.toml")
     assert one_line(err).startswith("cfg.toml: ")
-    if "nan" in message or "inf" in message or "ten" in message:  # through the command line
+    if any(w in message for w in ("nan", "inf", "ten", "e\\+")):  # through the command line
         path = tmp_path / "cfg.toml"
         path.write_text(toml_text(raw))
         rc, err = cli_run(["study", path, "--out", tmp_path / "out"], capsys)
@@ -546,17 +553,22 @@ TUNE = ('[problem]\nrobot = "point_mass"\nduration = 1.0\nseeds = 1\nscenarios =
 @pytest.mark.parametrize(
     "extra,message",
     [
-        ("noise_power = -1.0", r"\[problem\] noise_power must be >= 0, got -1\.0"),
+        ("noise_power = -1.0", r"\[problem\] noise_power must be >= 0 and <= 0\.01, got -1\.0"),
         ("noise_power = nan", r"\[problem\] noise_power must be a finite number, got nan"),
         ("settle = 1.5", r"\[problem\] settle must be >= 0 and < 1, got 1\.5"),
         ("mass = -1.0", r"\[problem\] mass must be > 0, got -1\.0"),
         ("duration = -1.0", r"\[problem\] duration must be > 0, got -1\.0"),
+        (
+            "lipschitz = 1e12",
+            r"\[problem\] lipschitz must be > 0 and <= 1e\+06, got "
+            r"1000000000000\.0",
+        ),
     ],
 )
 def test_tune_nonsense_is_refused_before_out_exists(extra, message, tmp_path, capsys):
-    text = TUNE.replace("[problem]\n", f"[problem]\n{extra}\n")
-    if extra.startswith("duration"):
-        text = text.replace("duration = 1.0\n", "")
+    key = extra.split(" =")[0]
+    text = re.sub(rf"\n{key} = [^\n]*\n", "\n", TUNE)  # the case gives it
+    text = text.replace("[problem]\n", f"[problem]\n{extra}\n")
     cfg = tmp_path / "t.toml"
     cfg.write_text(text)
     rc, err = cli_run(["tune", cfg, "--out", tmp_path / "out"], capsys)

@@ -236,3 +236,57 @@ def test_a_failed_allocation_on_the_threads_is_one_python_exception(arm_run):
     assert "\n" not in str(err.value)
     again, _ = native.simulate_batch(robot, ref, dist, keys[:2], threads=2)
     assert np.all(np.isfinite(again.q))
+
+
+MESH_BOX = """
+<mujoco model="meshbox">
+  <option timestep="0.001" integrator="Euler"><flag eulerdamp="disable"/></option>
+  <asset>
+    <mesh name="cube" vertex="-.05 -.05 -.05  .05 -.05 -.05  -.05 .05 -.05  .05 .05 -.05
+                             -.05 -.05 .05  .05 -.05 .05  -.05 .05 .05  .05 .05 .05"/>
+  </asset>
+  <worldbody>
+    <geom name="floor" type="plane" size="1 1 .1"/>
+    <body name="slider" pos="0 0 .06">
+      <joint name="z" type="slide" axis="0 0 1" damping="0.5"/>
+      <geom name="box" type="mesh" mesh="cube" mass="1"/>
+    </body>
+  </worldbody>
+</mujoco>
+"""
+
+
+def test_simulate_takes_the_c_path_for_mesh_contacts_on_a_cpu(tmp_path, monkeypatch):
+    """A body with a colliding mesh geom, pressed onto the floor: on a CPU ``simulate``
+    (simulator="auto") runs it on MuJoCo C, equal to simulator="mujoco" and, to the float32
+    of MJX, to the MJX run; without the C path it warns with the time to expect and names
+    with_contact_geometry; a model without meshes stays on MJX."""
+    from momobs_jax.sim import simulate as sim_module
+
+    path = tmp_path / "meshbox.xml"
+    path.write_text(MESH_BOX)
+    robot = mo.load_robot(str(path))
+    assert sim_module.colliding_meshes(robot) == 1
+    n = 80
+    ref = mo.hold_reference(jnp.asarray([-0.03]), n)  # the servo presses the box 2 cm down
+    dist = mo.Disturbance(jnp.zeros((n, 1)), jnp.zeros((n, 6)))
+    key = jax.random.PRNGKey(0)
+    calls = []
+    real = native.simulate_batch
+    monkeypatch.setattr(native, "simulate_batch", lambda *a, **k: calls.append(1) or real(*a, **k))
+    auto = mo.simulate(robot, ref, dist, key)
+    assert calls == [1]  # the C path
+    c = mo.simulate(robot, ref, dist, key, simulator="mujoco")
+    for a, b in zip(auto, c, strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert auto.q.dtype == jnp.float32
+    mjx = mo.simulate(robot, ref, dist, key, simulator="mjx")
+    assert calls == [1, 1]
+    np.testing.assert_allclose(auto.tau_ext, mjx.tau_ext, atol=2e-3 * np.abs(mjx.tau_ext).max())
+    assert np.abs(np.asarray(auto.truth.contact)).max() > 1.0  # it lands: a real contact
+    monkeypatch.setattr(native, "available", lambda: False)
+    with pytest.warns(sim_module.SimulationWarning, match=r"1 colliding mesh geoms; MJX on a CPU "
+                      r"takes about 0\.025 s per step.*with_contact_geometry"):  # fmt: skip
+        mo.simulate(robot, ref, dist, key)
+    with pytest.raises(ValueError, match=r"simulator must be one of"):
+        mo.simulate(robot, ref, dist, key, simulator="c")

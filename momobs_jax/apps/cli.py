@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import importlib.metadata
 import importlib.util
-import json
 import os
 import sys
 import time
@@ -87,8 +86,10 @@ def step_response_figure(out: Path) -> None:
             for (s, kind), m in result.metrics.items()
         },
     }
+    from momobs_jax import _atomic
+
     js = out / "step_response.json"
-    js.write_text(json.dumps(summary, indent=2) + "\n")
+    _atomic.write_json(js, summary)
     print(f"{'observer':<12} {'rise 90%':>10} {'within 1%':>10} {'chatter p-p':>12}")
     for name, m in summary["observers"].items():
         row = [m["rise_time_90_s"], m["convergence_time_1pct_s"], m["chattering_peak_to_peak_N"]]
@@ -208,10 +209,10 @@ def _study_command(args) -> int:
         distributed.initialize(cluster, timeout=args.timeout)
     _, result = study(args.config, args.out, args.seeds, not args.quiet, args.simulator)
     if args.netcdf and jax_process_index() == 0:  # process 0 writes, as results.npz
+        from momobs_jax import _atomic
+
         path = args.out / "results.nc"
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-        result.to_xarray().to_netcdf(tmp, engine="scipy")
-        os.replace(tmp, path)
+        _atomic.write(path, result.to_xarray().to_netcdf(engine="scipy"))
         print(f"study: wrote {path} (xarray.open_dataset reads it)")
     return 0
 

@@ -7,6 +7,8 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure
 
+from momobs_jax import _atomic
+
 _COLORS = {"FO": "tab:blue", "SOSM": "tab:green", "SOSML": "tab:red"}
 _CYCLE = ("tab:blue", "tab:cyan", "tab:green", "tab:red", "tab:purple", "tab:orange", "tab:brown")
 
@@ -35,10 +37,7 @@ def plot_step_response(result, path: str | Path) -> Path:
         ax.set_ylabel("external torque estimate [N]")
         ax.grid(alpha=0.3)
         ax.legend(loc="lower right")
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    return path
+    return _save(fig, path, dpi=120)
 
 
 def plot_loss_history(curves: dict, path: str | Path) -> Path:
@@ -53,10 +52,7 @@ def plot_loss_history(curves: dict, path: str | Path) -> Path:
         ax.set_xlabel("step")
         ax.grid(alpha=0.3, which="both")
         ax.legend(fontsize=8)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    return path
+    return _save(fig, path)
 
 
 def plot_estimates(t, truth, estimates: dict, joints, path, title="") -> Path:
@@ -131,11 +127,11 @@ def plot_operating_characteristic(curves: dict, runs: int, path, events: dict) -
     return _save(fig, path)
 
 
-def _save(fig, path) -> Path:
+def _save(fig, path, dpi: int = 110) -> Path:
+    """The figure as a PNG at ``path``, written atomically (:mod:`momobs_jax._atomic`)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    return path
+    return _atomic.write(path, lambda f: fig.savefig(f, format="png", dpi=dpi))
 
 
 def plot_price_of_guarantee(price: dict, kind: str, path: str | Path, refs=None) -> Path:
@@ -160,7 +156,4 @@ def plot_price_of_guarantee(price: dict, kind: str, path: str | Path, refs=None)
     ax.set_title("the price of the guarantee")
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    return path
+    return _save(fig, path)

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from momobs_jax import metrics
+from momobs_jax import _atomic, metrics
 from momobs_jax.apps import plots
 from momobs_jax.studies.config import StudyConfig
 from momobs_jax.studies.metrics import MetricKey
@@ -136,8 +136,8 @@ def build_report(cfg: StudyConfig, result: StudyResult, out: Path) -> dict:
     figs["estimates"] = png
     report["figures"] = {k: v.name for k, v in figs.items()}
     report["conclusion"] = conclusion(report)
-    (out / "report.json").write_text(json.dumps(report, indent=2) + "\n")
-    (out / "report.md").write_text(_markdown(report, joints))
+    _atomic.write(out / "report.json", json.dumps(report, indent=2) + "\n")
+    _atomic.write(out / "report.md", _markdown(report, joints))
     return report
 
 

@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from momobs_jax._toml import Key, Keyed, read_table
+from momobs_jax._toml import MAX_FORCE, MAX_NOISE_POWER, Key, Keyed, read_table
 from momobs_jax.robots.robot import Robot
 from momobs_jax.robots.scene import with_obstacle
 from momobs_jax.sim import profiles
@@ -41,19 +41,19 @@ _POS: dict[str, Any] = {"low": 0, "low_open": True}
 KEYS = {
     "name": Key("string", None),
     "type": Key("string", None),
-    "noise_power": Key("number", None, low=0),
+    "noise_power": Key("number", None, low=0, high=MAX_NOISE_POWER),
     "t0": Key("number", None, time=True),
-    "amplitude": Key("number", None),
-    "freq": Key("number", None, **_POS),
+    "amplitude": Key("number", None, low=-MAX_FORCE, high=MAX_FORCE),
+    "freq": Key("number", None, **_POS, high=1e3),
     "width": Key("number", None, **_POS),
     "joint": Key("name", None),
-    "peak": Key("number", None),
+    "peak": Key("number", None, low=-MAX_FORCE, high=MAX_FORCE),
     "duration": Key("number", None, **_POS),
     "direction": Key("vector3", None),
     "body": Key("string", None),
     "site": Key("string", None),
     "contact_t0": Key("number", None, time=True),
-    "force": Key("number", None, **_POS),
+    "force": Key("number", None, **_POS, high=MAX_FORCE),
     "ramp": Key("number", None, **_POS),
     "press_direction": Key("vector3", None),
     "radius": Key("number", None, **_POS),

@@ -331,6 +331,7 @@ def simulate(
     friction: Friction = NO_FRICTION,
     wrench_body: str | None = None,
     friction_loss: str = "apart",
+    simulator: str = "auto",
 ) -> Trajectory:
     """Simulate the plant following ``reference`` under ``disturbance``; see the module doc.
 
@@ -355,6 +356,14 @@ def simulate(
         model error the observer sees, not an external torque); ``"known"``: also added to
         the recorded ``tau`` and ``tau_mes``, as a perfectly identified friction model
         would; ``"external"``: counted in ``tau_ext``.
+      simulator: ``"mjx"``, ``"mujoco"`` (MuJoCo's C library,
+        :func:`momobs_jax.sim.native.simulate_batch` for this one seed: float64, returned in
+        the model's float type; eager calls only) or ``"auto"`` (default): MJX, except for an
+        eager call on a CPU backend with a model whose mesh geoms collide (MJX's mesh
+        collisions take about 0.025 s per mesh geom and step there: minutes for a published
+        arm), which takes the C path; where that path cannot run, a
+        :class:`SimulationWarning` gives the time to expect and names
+        :func:`momobs_jax.with_contact_geometry`.
 
     Returns:
       a :class:`Trajectory`.
@@ -365,14 +374,92 @@ def simulate(
         bad sample and the likely cause).
     """
     check_run(plant, reference, disturbance, friction_loss)
+    if simulator not in SIMULATORS:
+        raise ValueError(f"simulator must be one of {SIMULATORS}, got {simulator!r}")
     body = plant.end_body_id if wrench_body is None else plant.body_id(wrench_body)
     controller = default_controller(plant) if controller is None else controller
+    if _use_c(plant, simulator, reference, disturbance, key, noise, friction, controller):
+        return _simulate_c(plant, reference, disturbance, key, controller, noise, friction,
+                           wrench_body, friction_loss)  # fmt: skip
     traj = _simulate(
         plant, reference, disturbance, key, controller, noise, friction, body, friction_loss
     )
     if not _is_traced(traj.qd):
         _check_finite_run(plant, traj, controller)
     return traj
+
+
+SIMULATORS = ("auto", "mjx", "mujoco")
+#: MJX on a CPU, per colliding mesh geom and step (s): 0.25 s per step measured for a Panda's
+#: ten mesh geoms with contacts (docs/environment.md)
+MESH_STEP_SECONDS = 0.025
+
+
+class SimulationWarning(UserWarning):
+    """A simulation that will run far slower than it needs to; the message says what to do."""
+
+
+def colliding_meshes(plant: Robot) -> int:
+    """The number of mesh geoms that collide (contacts enabled, ``contype`` or
+    ``conaffinity`` set)."""
+    m = plant.mj_model
+    if m.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_CONTACT:
+        return 0
+    mesh = np.asarray(m.geom_type) == mujoco.mjtGeom.mjGEOM_MESH
+    collide = (np.asarray(m.geom_contype) != 0) | (np.asarray(m.geom_conaffinity) != 0)
+    return int(np.sum(mesh & collide))
+
+
+def _use_c(plant, simulator, *arrays) -> bool:
+    """Whether this call runs on MuJoCo C (module docstring of ``simulate``'s argument)."""
+    if simulator == "mjx":
+        return False
+    traced = any(_is_traced(x) for x in jax.tree.leaves(arrays))
+    if simulator == "mujoco":
+        if traced:
+            raise ValueError("simulator='mujoco' runs eagerly: call simulate outside jit/vmap, "
+                             "or use simulator='mjx'")  # fmt: skip
+        return True
+    meshes = colliding_meshes(plant)
+    if traced or meshes == 0 or jax.default_backend() != "cpu":
+        return False
+    from momobs_jax.sim import native
+
+    try:
+        native.check_native(plant)
+        if native.available():
+            return True
+        why = "no C compiler for MuJoCo's C path"
+    except native.NativeUnavailable as err:
+        why = str(err)
+    n = int(np.shape(arrays[0].q)[0])
+    per_step = MESH_STEP_SECONDS * meshes
+    warnings.warn(
+        f"simulate: {plant.name} has {meshes} colliding mesh geoms; MJX on a CPU takes about "
+        f"{per_step:.2g} s per step with them, {per_step * n:.0f} s for these {n} steps "
+        f"({why}): use momobs_jax.with_contact_geometry(robot, "
+        "'primitives') for capsules (about 1000x faster), or run on a GPU",
+        SimulationWarning,
+        stacklevel=3,
+    )
+    return False
+
+
+def _simulate_c(plant, reference, disturbance, key, controller, noise, friction, wrench_body,
+                friction_loss) -> Trajectory:  # fmt: skip
+    """One seed on MuJoCo's C library, in the model's float type."""
+    from momobs_jax.sim import native
+
+    traj, _ = native.simulate_batch(
+        plant, reference, disturbance, jnp.asarray(key)[None], controller=controller,
+        noise=noise, friction=friction, wrench_body=wrench_body, friction_loss=friction_loss,
+    )  # fmt: skip
+    dtype = jnp.result_type(plant.model.body_mass)
+    return jax.tree.map(
+        lambda x: jnp.asarray(np.asarray(x)[0], dtype if np.issubdtype(np.asarray(x).dtype,
+                                                                       np.floating) else None),
+        traj,
+    )  # fmt: skip
 
 
 def _check_finite_run(plant: Robot, traj: Trajectory, controller: Controller) -> None:

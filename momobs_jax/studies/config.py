@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from momobs_jax._toml import (
+    MAX_NOISE_POWER,
     ConfigError,
     Key,
     Keyed,
@@ -51,7 +52,7 @@ STUDY_KEYS = {
     "seeds": Key("integer", 64, low=1),
     "seed": Key("integer", 0, low=0),
     "chunk": Key("integer", 32, low=1),
-    "noise_power": Key("number", 50e-9, low=0),
+    "noise_power": Key("number", 50e-9, low=0, high=MAX_NOISE_POWER),
     "settle": Key("number", 0.2, **_POSITIVE),
     "thresholds": Key("axis", [3.0], **_POSITIVE),
     "band": Key("number", 0.5, **_POSITIVE),

@@ -118,9 +118,9 @@ def prepare_out(out: Path, cfg) -> None:
 
 
 def _write_json(path: Path, data) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(data, indent=2, allow_nan=False) + "\n")
-    tmp.replace(path)
+    from momobs_jax import _atomic
+
+    _atomic.write_json(path, data)
 
 
 def run(args: argparse.Namespace) -> int:

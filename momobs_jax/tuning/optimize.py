@@ -4,7 +4,6 @@ initial parameters), early stopping, a progress bar, and a result that keeps eve
 from __future__ import annotations
 
 import hashlib
-import os
 import time
 import zipfile
 from pathlib import Path
@@ -17,6 +16,7 @@ import optax
 from tqdm.auto import tqdm
 
 import momobs_jax as mo
+from momobs_jax import _atomic
 from momobs_jax.observers.registry import observer_spec
 from momobs_jax.studies.storage import set_aside
 from momobs_jax.tuning.feasible import Carried, accept, start_certificates, uses_certificate
@@ -108,15 +108,12 @@ def _identity(params0, batch, *settings) -> str:
 def _save_checkpoint(path: Path, identity: str, loop: _Loop) -> None:
     leaves = jax.tree.leaves((loop.params, loop.state, loop.best_params, loop.carried,
                               loop.best_carried))  # fmt: skip
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "wb") as f:
-        np.savez(f, identity=identity, history=np.asarray(loop.history).reshape(loop.taken, -1),
-                 best=loop.best, since=loop.since, taken=loop.taken, best_exact=loop.best_exact,
-                 finished=loop.finished,
-                 accepted=np.asarray(loop.accepted).reshape(loop.taken, -1),
-                 **{f"leaf{i}": np.asarray(x) for i, x in
-                                           enumerate(leaves)})  # type: ignore[arg-type]  # fmt: skip
-    os.replace(tmp, path)
+    arrays = {f"leaf{i}": np.asarray(x) for i, x in enumerate(leaves)}
+    _atomic.write(path, lambda f: np.savez(
+        f, identity=identity, history=np.asarray(loop.history).reshape(loop.taken, -1),
+        best=loop.best, since=loop.since, taken=loop.taken, best_exact=loop.best_exact,
+        finished=loop.finished, accepted=np.asarray(loop.accepted).reshape(loop.taken, -1),
+        **arrays))  # type: ignore[arg-type]  # fmt: skip
 
 
 def _load_checkpoint(path: Path, identity: str, fresh: _Loop) -> _Loop:
