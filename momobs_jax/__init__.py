@@ -21,6 +21,7 @@ from momobs_jax.observers.gains import (
     critically_damped,
 )
 from momobs_jax.observers.inputs import ObserverInput, check_inputs
+from momobs_jax.observers.registry import default_gains, observers, register_observer
 from momobs_jax.observers.rollout import (
     FIRST_ORDER,
     SLIDING_MODE,
@@ -97,6 +98,9 @@ __all__ = [
     "certify",
     "verify_certificate",
     "Stats",
+    "default_gains",
+    "observers",
+    "register_observer",
     "observe_stats",
     "stats_metrics",
     "Delta",

@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import tomllib
+from collections.abc import Collection
 from pathlib import Path
 from typing import Any
 
@@ -95,7 +96,7 @@ class Key:
     high: float | None = None
     low_open: bool = False
     high_open: bool = False
-    choices: tuple = ()
+    choices: Collection[Any] = ()
     time: bool = False
     empty: bool = False
 

@@ -12,6 +12,7 @@ reads it back, checked.
 from __future__ import annotations
 
 import json
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -20,11 +21,11 @@ import numpy as np
 from momobs_jax._checks import check_number
 from momobs_jax._toml import ConfigError
 from momobs_jax.observers.implicit import DISCRETIZATIONS
-from momobs_jax.observers.registry import OBSERVERS
+from momobs_jax.observers.registry import KINDS
 
-#: observer name -> gain type (the names ``momobs tune`` and the configs use), from the
-#: observers' registry
-GAIN_KINDS: dict[str, Any] = {spec.name: cls for cls, spec in OBSERVERS.items()}
+#: observer name -> gain type (the names ``momobs tune`` and the configs use): the observers'
+#: registry, read live (an observer registered from user code is in it)
+GAIN_KINDS: Mapping[str, Any] = KINDS
 
 
 class GainsFileError(ConfigError):
@@ -64,10 +65,12 @@ def read_gains_file(path, n: int | None, observer: str | None, error, what: str 
             f"{path}: not valid JSON ({err}); expected the gains.json of momobs tune"
         ) from None
     if not isinstance(data, dict) or data.get("observer") not in GAIN_KINDS:
-        raise error(f"{path}: not a gains.json of momobs tune (no 'observer' of FO, SOSM or SOSML)")
+        raise error(
+            f"{path}: not a gains.json of momobs tune (no 'observer' of {', '.join(GAIN_KINDS)})"
+        )
     observer = data["observer"] if observer is None else observer
     if observer not in GAIN_KINDS:
-        raise error(f"observer must be FO, SOSM or SOSML, got {observer!r}")
+        raise error(f"observer must be one of {', '.join(GAIN_KINDS)}, got {observer!r}")
     if observer == data["observer"]:
         values = data
     elif observer == "FO" and isinstance(data.get("first_order"), dict):

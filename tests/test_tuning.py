@@ -117,7 +117,7 @@ def test_config_errors_name_the_fix(tmp_path):
     ):
         validate({"optimizer": {"steps": "100"}})
     with pytest.raises(
-        ConfigError, match=r"\[observer\] kind must be one of 'SOSML', 'SOSM', 'FO', got 'PID'"
+        ConfigError, match=r"\[observer\] kind must be one of 'FO', 'SOSM', 'SOSML', got 'PID'"
     ):
         validate({"observer": {"kind": "PID"}})
     with pytest.raises(ConfigError, match=r"do not apply to robot 'arm7'"):

@@ -37,3 +37,25 @@ def step(gains: FirstOrderGains, state: FirstOrderState, x: ObserverInput, dt, e
     new = FirstOrderState(integral=state.integral + dt * p_hat_dot, p0=state.p0)
     est = Estimate(tau_ext=r, p_hat=state.p0 + state.integral, p_hat_dot=p_hat_dot)  # type: ignore[arg-type]
     return new, est
+
+
+def euler_stability(gains: FirstOrderGains, dt):
+    """Explicit Euler's error map ``r_{k+1} - tau_e = (1 - K dt)(r_k - tau_e)``: its spectral
+    radius ``|1 - K dt|`` (< 1 iff ``0 < K dt < 2``) and the chattering scale (none: 0).
+    ``gains`` leaves are numpy arrays."""
+    import numpy as np
+
+    radius = np.abs(1.0 - np.asarray(gains.K, float) * dt)
+    return radius, 0.0 * radius
+
+
+def euler_advice(dt: float) -> str:
+    return f"keep K*dt < 2 (K < {2 / dt:g} at dt = {dt:g} s) or sample faster"
+
+
+def default_gains(n: int, dt: float) -> FirstOrderGains:
+    """The paper's K_O = 25 per joint, lowered to ``1 / dt`` where the sample period is too
+    long for it (explicit Euler rings above ``K dt = 1``)."""
+    import numpy as np
+
+    return FirstOrderGains(K=np.full(n, min(25.0, 1.0 / dt)))

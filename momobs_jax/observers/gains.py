@@ -48,7 +48,9 @@ class SOSMLGains(NamedTuple):
     T2: GainLeaf
 
 
-Gains = FirstOrderGains | SOSMGains | SOSMLGains
+#: a gain pytree: one of the built-in types above or a user-registered one (any NamedTuple
+#: of gain leaves, :func:`momobs_jax.register_observer`); the registry says which observer
+Gains = FirstOrderGains | SOSMGains | SOSMLGains | tuple
 
 #: The paper's parameter sets of Fig. 5 (m = 1 kg), as ``{set: {kind: gains}}``.
 PAPER_GAINS = {

@@ -3,11 +3,13 @@
 Each gain pytree class has one :class:`ObserverSpec` in :data:`OBSERVERS`: the observer's
 name, the ``init``/``step`` pairs that run it (explicit Euler, and backward Euler where the
 observer has that form), the gain pytree those steps take (the SOSM runs as the SOSML with
-``S2 = T2 = 0``), and where Theorem 1's gains ``(k1, k2, k3, k4)`` are among its fields.
+``S2 = T2 = 0``), where Theorem 1's gains ``(k1, k2, k3, k4)`` are among its fields, a
+working default, explicit Euler's stability, and its kind in the C runtime.
 :func:`momobs_jax.observe`, :func:`momobs_jax.observe_stats` (its scan path and its Pallas
-kernel), the explicit-Euler stability check, Theorem 1, the certificate and the tuner all
-look the gains up here, so a new gain type needs one entry (and, to be tuned, a
-parametrisation in ``momobs_jax.tuning``). Anything else is one ``TypeError`` naming the
+kernel), the explicit-Euler stability check, Theorem 1, the certificate, studies, the tuner
+and the exporters all look the gains up here: nothing elsewhere branches on an observer's
+type, so a new observer is one module and one :func:`register_observer` call, from user code
+too (docs/observers.md, "Adding an observer"). Anything else is one ``TypeError`` naming the
 known types.
 
 Example:
@@ -21,8 +23,10 @@ Example:
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterator, Mapping
 from typing import Any, NamedTuple
+
+import numpy as np
 
 from momobs_jax.observers import first_order as _first_order
 from momobs_jax.observers import implicit as _implicit
@@ -70,6 +74,17 @@ class ObserverSpec(NamedTuple):
         ``None`` for a gain the type does not have (the SOSM: the limit ``k2 = k4 = 0``);
         ``None`` altogether where Theorem 1 does not apply (the first-order observer).
       example: how to build one, for error messages.
+      default: ``default(n, dt) -> gains``: a working gain set for ``n`` joints at sample
+        period ``dt`` (:func:`default_gains`).
+      stability: ``stability(canonical gains with numpy leaves, dt) -> (radius, chatter)``:
+        the spectral radius of explicit Euler's linear error map (NaN: no linear part,
+        always stable) and the chattering scale of its switching terms (0: none); None:
+        nothing is known (always reported stable).
+      advice: ``advice(dt) -> str``, what to change where explicit Euler is unstable.
+      c_kind: the C runtime's kind (``"MOMOBS_SOSML"``) and the map from the gains' fields
+        to the runtime's (``{"S": "S1", ...}``); None: no C runtime.
+      kernel: whether :func:`momobs_jax.observe_stats`' fused kernel may run its step (plain
+        elementwise arithmetic on rows of gain sets and inputs); else the scan path.
     """
 
     name: str
@@ -80,6 +95,11 @@ class ObserverSpec(NamedTuple):
     may_be_zero: tuple[str, ...]
     appendix: tuple[str, str | None, str, str | None] | None
     example: str
+    default: Callable[[int, float], Any] | None = None
+    stability: Callable[[Any, float], tuple] | None = None
+    advice: Callable[[float], str] | None = None
+    c_kind: tuple[str, dict[str, str]] | None = None
+    kernel: bool = False
 
     @property
     def linear(self) -> bool:
@@ -99,6 +119,11 @@ def _identity(gains):
     return gains
 
 
+def _full(cls, **values):
+    """``default(n, dt)`` of constant per-joint gains."""
+    return lambda n, dt: cls(**{k: np.full(n, v) for k, v in values.items()})
+
+
 #: gain class -> :class:`ObserverSpec`, in the order error messages list them
 OBSERVERS: dict[type, ObserverSpec] = {
     spec.gains: spec
@@ -112,6 +137,11 @@ OBSERVERS: dict[type, ObserverSpec] = {
             may_be_zero=(),
             appendix=None,
             example="momobs_jax.FirstOrderGains(K=25.)",
+            default=_first_order.default_gains,
+            stability=_first_order.euler_stability,
+            advice=_first_order.euler_advice,
+            c_kind=("MOMOBS_FO", {"K": "K"}),
+            kernel=True,
         ),
         ObserverSpec(
             name="SOSM",
@@ -122,6 +152,11 @@ OBSERVERS: dict[type, ObserverSpec] = {
             may_be_zero=("S2", "T2"),
             appendix=("T", None, "S", None),
             example="momobs_jax.SOSMGains(S=80., T=22.4)",
+            default=_full(SOSMGains, S=80.0, T=22.4),  # the paper's set 1
+            stability=_sliding_mode.euler_stability,
+            advice=_sliding_mode.euler_advice,
+            c_kind=("MOMOBS_SOSM", {"S": "S1", "T": "T1"}),
+            kernel=True,
         ),
         ObserverSpec(
             name="SOSML",
@@ -132,9 +167,151 @@ OBSERVERS: dict[type, ObserverSpec] = {
             may_be_zero=("S2", "T2"),
             appendix=("T1", "T2", "S1", "S2"),
             example="momobs_jax.SOSMLGains(S1=80., T1=17.9, S2=1600., T2=80.)",
+            default=_full(SOSMLGains, S1=80.0, T1=17.9, S2=1600.0, T2=80.0),  # set 1
+            stability=_sliding_mode.euler_stability,
+            advice=_sliding_mode.euler_advice,
+            c_kind=("MOMOBS_SOSML", {"S1": "S1", "T1": "T1", "S2": "S2", "T2": "T2"}),
+            kernel=True,
         ),
     )
 }
+
+
+class _Kinds(Mapping):
+    """The registered observers by name (``"FO"`` -> :class:`FirstOrderGains`), read live:
+    an observer registered later is in it."""
+
+    def __getitem__(self, name: str) -> type:
+        for spec in OBSERVERS.values():
+            if spec.name == name:
+                return spec.gains
+        raise KeyError(name)
+
+    def __iter__(self) -> Iterator[str]:
+        return iter([spec.name for spec in OBSERVERS.values()])
+
+    def __len__(self) -> int:
+        return len(OBSERVERS)
+
+    def __repr__(self) -> str:
+        return repr(tuple(self))
+
+
+#: observer name -> gain type, live (configs, gains.json, CLI choices read it)
+KINDS: Mapping[str, type] = _Kinds()
+
+
+def observers() -> tuple[str, ...]:
+    """The names of the registered observers, built-in and user-registered.
+
+    Example:
+      >>> import momobs_jax as mo
+      >>> mo.observers()[:3]
+      ('FO', 'SOSM', 'SOSML')
+    """
+    return tuple(KINDS)
+
+
+def default_gains(name: str, n: int, dt: float):
+    """A working gain set of observer ``name`` for ``n`` joints at sample period ``dt``
+    (the paper's set 1 for the built-in observers, the first-order gain lowered where
+    ``dt`` is too long for it); explicit Euler is stable for it at ``dt``.
+
+    Example:
+      >>> import momobs_jax as mo
+      >>> mo.default_gains("SOSML", 2, 1e-3).S1
+      array([80., 80.])
+    """
+    spec = spec_named(name)
+    if spec.default is None:
+        raise ValueError(f"observer {name!r} was registered without a default gain set")
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+        raise ValueError(f"n must be a positive number of joints, got {n!r}")
+    if not (isinstance(dt, (int, float)) and not isinstance(dt, bool) and dt > 0):
+        raise ValueError(f"dt must be a sample period > 0 in seconds, got {dt!r}")
+    return spec.default(int(n), float(dt))
+
+
+def register_observer(
+    name: str,
+    gains_type: type,
+    init: Callable[..., Any],
+    step: Callable[..., Any],
+    *,
+    default: Callable[[int, float], Any] | None = None,
+    implicit: Observer | None = None,
+    stability: Callable[[Any, float], tuple] | None = None,
+    advice: Callable[[float], str] | None = None,
+    example: str | None = None,
+    kernel: bool = False,
+) -> ObserverSpec:
+    """Add an observer from user code: it then runs through :func:`momobs_jax.observe`,
+    :func:`momobs_jax.observe_stats` (scan path; the kernel with ``kernel=True``),
+    :func:`momobs_jax.estimate`, studies (a ``[gains.NAME]`` table of its fields) and
+    ``momobs tune`` (``[observer] kind = NAME``, constraint ``"none"``), with no edit to the
+    library (docs/observers.md, "Adding an observer").
+
+    Args:
+      name: its label in configs, tables and plots; new (not a registered name).
+      gains_type: a ``NamedTuple`` class of gain leaves (each a scalar or ``(n,)``, > 0).
+      init: ``init(gains, first: ObserverInput) -> state``.
+      step: ``step(gains, state, x: ObserverInput, dt, eps=None) -> (state, Estimate)``, the
+        estimate at sample ``k`` being the one before consuming it (as the built-in ones).
+      default: ``default(n, dt) -> gains``, a working gain set (:func:`default_gains`).
+      implicit: a second (implicit) form, run with ``discretization="implicit"``.
+      stability: ``stability(gains, dt) -> (radius, chatter)`` of its explicit form
+        (:class:`ObserverSpec`); None: always reported stable.
+      advice: ``advice(dt) -> str`` for the instability warning.
+      example: how to build its gains, for error messages.
+      kernel: the fused kernel may run its step.
+
+    Returns:
+      its :class:`ObserverSpec`.
+
+    Raises:
+      ValueError, TypeError: a taken name or gain type, a gain type that is not a
+        ``NamedTuple`` class, or functions that are not callable.
+    """
+    if not isinstance(name, str) or not name.isidentifier():
+        raise ValueError(f"name must be an identifier (e.g. 'KF'), got {name!r}")
+    if name in KINDS:
+        raise ValueError(f"an observer named {name!r} is registered already; choose another")
+    if not (isinstance(gains_type, type) and issubclass(gains_type, tuple)
+            and hasattr(gains_type, "_fields")):  # fmt: skip
+        raise TypeError(f"gains_type must be a NamedTuple class, got {gains_type!r}")
+    if gains_type in OBSERVERS:
+        raise ValueError(f"{gains_type.__name__} is the gain type of {OBSERVERS[gains_type].name}")
+    for label, f in (("init", init), ("step", step)):
+        if not callable(f):
+            raise TypeError(f"{label} must be a function, got {f!r}")
+    spec = ObserverSpec(
+        name=name,
+        gains=gains_type,
+        explicit=Observer(init, step),
+        implicit=implicit,
+        canonical=_identity,
+        may_be_zero=(),
+        appendix=None,
+        example=example or f"{gains_type.__name__}({', '.join(gains_type._fields)})",
+        default=default,
+        stability=stability,
+        advice=advice,
+        c_kind=None,
+        kernel=kernel,
+    )
+    OBSERVERS[gains_type] = spec
+    return spec
+
+
+def unregister_observer(name: str) -> None:
+    """Remove a user-registered observer (tests); the built-in ones stay."""
+    if name in ("FO", "SOSM", "SOSML"):
+        raise ValueError(f"{name} is built in")
+    for cls, spec in list(OBSERVERS.items()):
+        if spec.name == name:
+            del OBSERVERS[cls]
+            return
+    raise ValueError(f"no observer named {name!r}")
 
 
 def _one_of(names: list[str]) -> str:
@@ -197,7 +374,12 @@ def spec_named(name: str) -> ObserverSpec:
 
 __all__ = [
     "FIRST_ORDER",
+    "KINDS",
     "OBSERVERS",
+    "default_gains",
+    "observers",
+    "register_observer",
+    "unregister_observer",
     "SLIDING_MODE",
     "SLIDING_MODE_IMPLICIT",
     "Observer",

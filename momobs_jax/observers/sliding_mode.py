@@ -42,3 +42,27 @@ def step(gains: SOSMLGains, state: SlidingModeState, x: ObserverInput, dt, eps=N
     sigma_dot = -gains.S1 * sign(e, eps) - gains.S2 * e  # type: ignore[operator]  # eq. (10b)
     new = SlidingModeState(p_hat=state.p_hat + dt * p_hat_dot, sigma=state.sigma + dt * sigma_dot)
     return new, Estimate(tau_ext=state.sigma, p_hat=state.p_hat, p_hat_dot=p_hat_dot)
+
+
+def euler_stability(gains: SOSMLGains, dt):
+    """Explicit Euler's linear error map ``x_{k+1} = (I + dt A) x_k``, ``A = [[-T2, 1], [-S2,
+    0]]`` (characteristic polynomial ``z^2 - (2 - a) z + (1 - a + b)``, ``a = dt T2``, ``b =
+    dt^2 S2``; Jury: stable iff ``0 < b < a`` and ``b > 2a - 4``): its spectral radius (NaN
+    without a linear part, the SOSM; ``|1 - a|`` with ``S2 = 0 < T2``) and the chattering
+    scale ``dt S1`` of the switching term (docs/observers.md). ``gains`` leaves are numpy
+    arrays of the canonical (SOSML) gains."""
+    import numpy as np
+
+    S1, _, S2, T2 = np.broadcast_arrays(*(np.asarray(x, float) for x in gains))
+    a, b = dt * T2, dt**2 * S2
+    disc = np.sqrt((2.0 - a) ** 2 - 4.0 * (1.0 - a + b) + 0j)
+    full = np.maximum(np.abs((2.0 - a + disc) / 2), np.abs((2.0 - a - disc) / 2))
+    radius = np.where(S2 == 0, np.where(T2 == 0, np.nan, np.abs(1.0 - a)), full)
+    return radius, dt * S1
+
+
+def euler_advice(dt: float) -> str:
+    return (
+        "keep dt*S2 < T2 and dt^2*S2 > 2*dt*T2 - 4 (critically damped S2 = T2^2/4: "
+        f"T2 < {4 / dt:g} at dt = {dt:g} s), or sample faster"
+    )

@@ -495,7 +495,12 @@ def observe_stats(gains, inputs: Validated[ObserverInput], truth, track, quiet, 
     threshold = jnp.broadcast_to(jnp.asarray(threshold), (n,))
     dtype = inputs.p.dtype
     if fused is None:
-        fused = jax.default_backend() == "gpu" and dtype == jnp.float32
+        fused = jax.default_backend() == "gpu" and dtype == jnp.float32 and spec.kernel
+    elif fused and not spec.kernel:
+        raise ValueError(
+            f"fused=True: observer {spec.name} was registered without kernel=True (its step "
+            "may not run in the fused kernel); use fused=None or False"
+        )
     cast = lambda x: jnp.asarray(x, dtype)  # noqa: E731
     args = (type(g)(*(cast(x) for x in g)), inputs, truth, cast(track), cast(quiet), cast(onset),
             cast(threshold))  # fmt: skip

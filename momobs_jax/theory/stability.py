@@ -1,7 +1,9 @@
 """Is explicit Euler at sample period ``dt`` stable for these gains? (docs/observers.md)
 
 Every observer here is its continuous-time law stepped by explicit Euler, and explicit
-Euler of a stable system is stable only for small enough ``gain * dt``:
+Euler of a stable system is stable only for small enough ``gain * dt``. Each observer states
+its own map (``ObserverSpec.stability`` in :mod:`momobs_jax.observers.registry`, defined
+beside its step); for the built-in ones:
 
 - **First order** (eqs. 5-6): ``r_{k+1} - tau_e = (1 - K dt) (r_k - tau_e)``, so the error
   decays iff ``|1 - K dt| < 1``, i.e. ``0 < K dt < 2`` (it rings for ``K dt > 1``).
@@ -36,7 +38,7 @@ import jax
 import numpy as np
 
 from momobs_jax._checks import as_numbers, is_concrete
-from momobs_jax.observers.registry import FIRST_ORDER, OBSERVERS, observer_spec
+from momobs_jax.observers.registry import OBSERVERS, observer_spec
 
 
 class DiscretizationWarning(UserWarning):
@@ -82,26 +84,21 @@ def discrete_stability(gains, dt) -> DiscreteStability:
     leaves = [as_numbers(f"{type(gains).__name__}.{f}", g).astype(float) for f, g in
               zip(gains._fields, gains, strict=True)]  # fmt: skip
     # the recursion's own gains (the SOSM: the SOSML's with S2 = T2 = 0, no linear part)
-    canonical = [np.asarray(x, float) for x in spec.canonical(type(gains)(*leaves))]
-    if spec.explicit is FIRST_ORDER:
-        radius = np.abs(1.0 - canonical[0] * dt)
-        return DiscreteStability(radius, 1.0 - radius, radius < 1.0, 0.0 * radius)
-    S1, _, S2, T2 = np.broadcast_arrays(*canonical)
-    a, b = dt * T2, dt**2 * S2
-    disc = np.sqrt((2.0 - a) ** 2 - 4.0 * (1.0 - a + b) + 0j)
-    full = np.maximum(np.abs((2.0 - a + disc) / 2), np.abs((2.0 - a - disc) / 2))
-    radius = np.where(S2 == 0, np.where(T2 == 0, np.nan, np.abs(1.0 - a)), full)
+    canonical = spec.canonical(type(gains)(*leaves))
+    canonical = type(canonical)(*(np.asarray(x, float) for x in canonical))
+    if spec.stability is None:  # nothing known: reported stable, as an observer without
+        shape = np.broadcast_shapes(*(np.shape(x) for x in canonical))  # a linear part
+        radius, chatter = np.full(shape, np.nan), np.zeros(shape)
+    else:
+        radius, chatter = spec.stability(canonical, dt)
+    radius = np.asarray(radius, float)
     ok = np.where(np.isnan(radius), True, radius < 1.0)
-    return DiscreteStability(radius, 1.0 - radius, ok, dt * S1)
+    return DiscreteStability(radius, 1.0 - radius, ok, np.asarray(chatter, float))
 
 
 def _advice(gains, dt) -> str:
-    if observer_spec(gains).explicit is FIRST_ORDER:
-        return f"keep K*dt < 2 (K < {2 / dt:g} at dt = {dt:g} s) or sample faster"
-    return (
-        "keep dt*S2 < T2 and dt^2*S2 > 2*dt*T2 - 4 (critically damped S2 = T2^2/4: "
-        f"T2 < {4 / dt:g} at dt = {dt:g} s), or sample faster"
-    )
+    advice = observer_spec(gains).advice
+    return "lower the gains or sample faster" if advice is None else advice(dt)
 
 
 def warn_unstable(gains, dt, *, stacklevel: int = 2) -> DiscreteStability | None:

@@ -404,7 +404,9 @@ def tune_from_config(cfg, out: Path, progress: bool = True, log: ConfigLog | Non
     )
     o = cfg["observer"]
     kind, form, constraint = o["kind"], o["discretization"], o["constraint"]
-    paper = mo.PAPER_GAINS[1][kind]
+    from momobs_jax.tuning.starts import reference_gains
+
+    paper_name, paper = reference_gains(kind, n, problem.dt)
     opt = cfg["optimizer"]
     kw = dict(
         weights=weights,
@@ -452,7 +454,6 @@ def tune_from_config(cfg, out: Path, progress: bool = True, log: ConfigLog | Non
     paper_metrics = evaluate(paper, problem.batch, problem.dt, weights, form)
     paper_ok, paper_certified = None, None
     if result.margins is not None:
-        assert isinstance(paper, (mo.SOSMGains, mo.SOSMLGains))
         paper_ok = bool(jnp.all(mo.theorem1(paper, delta).ok))
         paper_certified = bool(np.all(mo.certify(paper, delta).ok))
     price = None
@@ -478,7 +479,8 @@ def tune_from_config(cfg, out: Path, progress: bool = True, log: ConfigLog | Non
         "loss_after": result.metrics_after["loss"],
         "loss_definition": "exact observer (no smoothing): tracking MSE after settling + "
         "noise_weight * mean square in contact-free windows + delay_weight * detection term, "
-        "summed over joints; 'before' = the paper's set 1 as published",
+        f"summed over joints; 'before' = the {paper_name} as published",
+        "before": paper_name,
         "start_names": names,
         "start_losses": result.start_losses,
         "start_losses_definition": "exact loss of each start (start_names) the tuner began "
@@ -579,7 +581,7 @@ def _print_summary(summary, result, kind, unstable, cfg) -> None:
     if summary["euler_stable"] is not None:
         guarantee += ", Euler-stable" if all(summary["euler_stable"]) else ", NOT Euler-stable"
     print(
-        f"{kind}: loss (exact) {before:.4g} (paper set 1{where}) -> {after:.4g} ({label}, "
+        f"{kind}: loss (exact) {before:.4g} ({summary['before']}{where}) -> {after:.4g} ({label}, "
         f"{guarantee}) in {result.steps} steps, {result.wall_time:.1f} s"
     )
     starts_text = ", ".join(

@@ -30,6 +30,7 @@ from momobs_jax._toml import (
     read_toml,
 )
 from momobs_jax.observers.implicit import DISCRETIZATIONS
+from momobs_jax.observers.registry import KINDS
 from momobs_jax.tuning.parametrize import CONSTRAINTS
 
 _POS: dict[str, Any] = {"low": 0, "low_open": True}
@@ -57,7 +58,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "simulator": Key("choice", "auto", choices=("auto", "mujoco", "mjx")),
     },
     "observer": {
-        "kind": Key("choice", "SOSML", choices=("SOSML", "SOSM", "FO")),
+        "kind": Key("choice", "SOSML", choices=KINDS),  # the registry's, read live
         "safety": Key("numbers", [1.05, 1.3, 2.0], low=1, low_open=True),
         "compare_fo": Key("bool", True),
         "discretization": Key("choice", "explicit", choices=tuple(DISCRETIZATIONS)),

@@ -19,7 +19,7 @@ gain is ``K = exp(theta)`` (Theorem 1 does not constrain it).
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax.numpy as jnp
 
@@ -65,8 +65,22 @@ def _raw(gain, floor):
     return jnp.log(jnp.where(gain > floor, gain - floor, 0.25 * floor))
 
 
-#: parameter type -> gain type (fields in the same order)
-GAINS = {FOParams: mo.FirstOrderGains, SOSMParams: mo.SOSMGains, SOSMLParams: mo.SOSMLGains}
+#: parameter type -> gain type (fields in the same order); a user-registered observer's
+#: parameter type is made on first use (:func:`params_type`)
+GAINS: dict[type, type] = {FOParams: mo.FirstOrderGains, SOSMParams: mo.SOSMGains,
+                           SOSMLParams: mo.SOSMLGains}  # fmt: skip
+
+
+def params_type(gains_type: type) -> type:
+    """The parameter type of a gain type: a ``NamedTuple`` of the same fields (log-gains)."""
+    for known, g in GAINS.items():
+        if g is gains_type:
+            return known
+    made: type = NamedTuple(  # type: ignore[misc]
+        f"{gains_type.__name__}Params", [(f, Any) for f in gains_type._fields]
+    )
+    GAINS[made] = gains_type
+    return made
 
 
 def check_constraint(constraint) -> None:
@@ -100,10 +114,10 @@ def from_gains(gains, delta, n: int, constraint: str = "theorem1"):
     ``"theorem1"``, where a gain violates its bound, the nearest feasible gain above it
     (projection onto the set)."""
     b = lambda x: jnp.broadcast_to(jnp.asarray(x, jnp.result_type(float)), (n,))  # noqa: E731
-    kind = observer_spec(gains).name  # TypeError naming the known gain types
-    params_type = {v: k for k, v in GAINS.items()}[observer_spec(gains).gains]
+    spec = observer_spec(gains)  # TypeError naming the known gain types
+    kind = spec.name
     if kind == "FO" or constraint != "theorem1":
-        return params_type(*(jnp.log(b(x)) for x in gains))
+        return params_type(spec.gains)(*(jnp.log(b(x)) for x in gains))
     if kind == "SOSM":
         fT = _floor(mo.bound_T1(delta))
         rT = _raw(b(gains.T), fT)
@@ -122,4 +136,7 @@ def from_gains(gains, delta, n: int, constraint: str = "theorem1"):
         S1 = f3 + jnp.exp(r3)
         f4 = _floor(mo.bound_S2(T1, T2, S1, delta))
         return SOSMLParams(S1=r3, T1=r1, S2=_raw(b(gains.S2), f4), T2=r2)
-    raise TypeError(f"no parametrisation of {kind} gains (momobs_jax.tuning.parametrize)")
+    raise ValueError(
+        f"constraint = 'theorem1' needs gains Theorem 1 covers (SOSM, SOSML), not {kind}; use "
+        "constraint = 'certificate' or 'none'"
+    )

@@ -37,7 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from momobs_jax.observers.gains import PAPER_GAINS, SOSMGains, SOSMLGains
-from momobs_jax.observers.registry import spec_named
+from momobs_jax.observers.registry import default_gains, spec_named
 from momobs_jax.theory.design import min_feasible_gains
 from momobs_jax.tuning.feasible import check
 
@@ -98,12 +98,35 @@ def _reason(gains, delta, dt, constraint, discretization) -> str | None:
     return f"unstable under explicit Euler at dt = {dt:g} s on joint(s) {bad}"
 
 
-def family(kind: str, delta, n: int):
+def reference_gains(kind: str, n: int, dt: float):
+    """``(name, gains)`` the tuner measures itself against: the paper's set 1 for the built-in
+    observers, else the observer's registered default (:func:`momobs_jax.default_gains`)."""
+    paper = PAPER_GAINS[1].get(kind)
+    if paper is not None:
+        return "paper set 1", _per_joint(paper, n)
+    return "default gains", _per_joint(default_gains(kind, n, dt), n)
+
+
+def _scaled(base, n: int):
+    """A family around ``base`` for an observer the tuner knows nothing else of: every gain
+    times ``2^k``, ``k = -3..3``, and each gain alone times 1/4 and 4."""
+    rows = [tuple(np.asarray(x, float) * f for x in base) for f in 2.0 ** np.arange(-3, 4)]
+    for i in range(len(base)):
+        for f in (0.25, 4.0):
+            rows.append(tuple(np.asarray(x, float) * (f if j == i else 1.0)
+                              for j, x in enumerate(base)))  # fmt: skip
+    return type(base)(*(jnp.asarray(np.stack(x)) for x in zip(*rows, strict=True)))
+
+
+def family(kind: str, delta, n: int, dt: float = 1e-3):
     """The swept family: gain sets ``(B, n)`` around the Lipschitz bound ``d2`` of each
     joint. ``S1 = max(d2, 1) x (1.1, 1.5, 2.5, 4)``, ``T1 = sqrt(S1) x (0.7, 1.4, 2.5)``;
     for the SOSML also ``T2 in (0.5, 3, 15, 60)`` 1/s with ``S2 / T2^2 in (0.5, 5, 50,
     500)`` (the certificate needs ``S2`` far above ``T2^2`` where ``T2`` is small); the
-    first-order observer: ``K`` from 2 to 400 1/s."""
+    first-order observer: ``K`` from 2 to 400 1/s; another observer: its default gains
+    scaled (:func:`_scaled`)."""
+    if kind not in ("FO", "SOSM", "SOSML"):
+        return _scaled(reference_gains(kind, n, dt)[1], n)
     if kind == "FO":
         from momobs_jax.observers.gains import FirstOrderGains
 
@@ -131,7 +154,7 @@ def swept_start(kind: str, delta, dt, n: int, constraint: str, discretization: s
     the family's ``(B, n)`` losses (inf where infeasible)."""
     from momobs_jax.tuning.loss import joint_losses
 
-    fam = family(kind, delta, n)
+    fam = family(kind, delta, n, dt)
     ok, _ = check(fam, delta, dt, constraint, discretization)
     per = jax.jit(lambda g: joint_losses(g, batch, dt, weights, discretization))
     losses = np.asarray(jax.lax.map(per, fam, batch_size=8), dtype=float)
@@ -152,12 +175,12 @@ def choose_starts(kind: str, delta, dt, n: int, constraint: str, discretization:
     Raises:
       ValueError: no candidate is feasible (the message says why each was left out).
     """
-    paper = PAPER_GAINS[1][kind]
-    candidates = [("paper set 1", _per_joint(paper, n))]
+    name, paper = reference_gains(kind, n, dt)
+    candidates = [(name, paper)]
     if spec_named(kind).appendix is not None:
         if constraint == "certificate" and _reason(candidates[0][1], delta, dt, "certificate",
                                                    discretization) is not None:  # fmt: skip
-            scaled = _rescaled_to_certify(paper, delta, dt, discretization, n)
+            scaled = _rescaled_to_certify(PAPER_GAINS[1][kind], delta, dt, discretization, n)
             if scaled is not None:
                 candidates.append(("paper set 1 rescaled", scaled))
         for s in safety:
