@@ -9,7 +9,8 @@ of the momentum for ``T``/``T1``; ``S``, ``S1``, ``S2`` in Hz² (see eqs. 5, 7 a
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from collections.abc import Iterator
+from typing import NamedTuple, Protocol, runtime_checkable
 
 import jax.numpy as jnp
 import numpy as np
@@ -48,9 +49,21 @@ class SOSMLGains(NamedTuple):
     T2: GainLeaf
 
 
-#: a gain pytree: one of the built-in types above or a user-registered one (any NamedTuple
-#: of gain leaves, :func:`momobs_jax.register_observer`); the registry says which observer
-Gains = FirstOrderGains | SOSMGains | SOSMLGains | tuple
+@runtime_checkable
+class GainPytree(Protocol):
+    """What a gain pytree is: a ``NamedTuple`` of gain leaves (a user-registered observer's,
+    :func:`momobs_jax.register_observer`)."""
+
+    _fields: tuple[str, ...]
+
+    def _asdict(self) -> dict: ...
+
+    def __iter__(self) -> Iterator: ...
+
+
+#: a gain pytree: one of the built-in types above or a user-registered one; the registry
+#: (:mod:`momobs_jax.observers.registry`) says which observer runs it
+Gains = FirstOrderGains | SOSMGains | SOSMLGains | GainPytree
 
 #: The paper's parameter sets of Fig. 5 (m = 1 kg), as ``{set: {kind: gains}}``.
 PAPER_GAINS = {
