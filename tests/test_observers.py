@@ -10,6 +10,7 @@ import pytest
 from conftest import euler_momentum, step_signal
 
 import momobs_jax as mo
+from momobs_jax.observers import first_order
 from momobs_jax.observers.registry import (
     FIRST_ORDER,
     OBSERVERS,
@@ -269,7 +270,15 @@ def test_point_mass_dynamics_through_mjx():
 
 # --- the registry: one entry per gain type ----------------------------------------------
 def test_the_registry_holds_every_gain_type_once():
-    assert set(typing.get_args(mo.Gains)) == set(OBSERVERS)
+    from momobs_jax.observers.gains import GainPytree
+
+    # the built-in types, and a protocol for user-registered ones
+    assert set(typing.get_args(mo.Gains)) - {GainPytree} == set(OBSERVERS)
+    assert all(isinstance(g, GainPytree) for g in mo.PAPER_GAINS[1].values())
+    for spec in OBSERVERS.values():  # each built-in carries its facts
+        g = spec.default(3, 1e-3)
+        assert isinstance(g, spec.gains) and bool(np.all(mo.discrete_stability(g, 1e-3).ok))
+        assert spec.stability is not None and spec.c_kind is not None and spec.kernel
     assert (
         [s.name for s in OBSERVERS.values()] == list(mo.PAPER_GAINS[1]) == ["FO", "SOSM", "SOSML"]
     )
@@ -321,6 +330,7 @@ def test_a_new_gain_type_needs_one_registry_entry(monkeypatch, x64):
         name="FOtc", gains=_TimeConstantGains, explicit=FIRST_ORDER, implicit=None,
         canonical=lambda g: mo.FirstOrderGains(K=1.0 / jnp.asarray(g.tau_c)), may_be_zero=(),
         appendix=None, example="_TimeConstantGains(tau_c=0.04)",
+        stability=first_order.euler_stability, kernel=True,  # on the canonical (FO) gains
     )  # fmt: skip
     monkeypatch.setitem(OBSERVERS, _TimeConstantGains, spec)
     A, tau_c, k0 = 7.5, 0.04, 100
