@@ -181,14 +181,15 @@ def test_thresholds_and_friction(runtime, synthetic):
         c_rollout(dep(FO, friction=fr), tau, beta, p, None, runtime=runtime)
 
 
-def _observer_struct(runtime):
-    """A ctypes mirror of ``momobs_d`` (header layout), checked against the library's size."""
-    M = runtime.max_joints
-    fields = [("cfg", runtime.config["float64"]), ("x", ctypes.c_double * M),
-              ("y", ctypes.c_double * M), ("ready", ctypes.c_int), ("started", ctypes.c_int),
+def _observer_struct(runtime, dtype="float64"):
+    """A ctypes mirror of ``momobs_d``/``_f`` (header layout), checked against the library's
+    size."""
+    M, real = runtime.max_joints, ctypes.c_double if dtype == "float64" else ctypes.c_float
+    fields = [("cfg", runtime.config[dtype]), ("x", real * M), ("y", real * M),
+              ("ready", ctypes.c_int), ("started", ctypes.c_int),
               ("error_joint", ctypes.c_int)]  # fmt: skip
-    cls = type("momobs_d", (ctypes.Structure,), {"_fields_": fields})
-    assert ctypes.sizeof(cls) == runtime.observer_size["float64"]
+    cls = type("momobs_" + dtype[5], (ctypes.Structure,), {"_fields_": fields})
+    assert ctypes.sizeof(cls) == runtime.observer_size[dtype]
     return cls()
 
 
@@ -276,10 +277,11 @@ def test_online_observer_c_equals_numpy(runtime, synthetic):
                 np.testing.assert_array_equal(got, ea)
 
 
-def test_checked_step_refuses_non_finite_samples(runtime, synthetic):
-    """momobs_step_checked_d: a NaN/inf input (qd only with friction) is refused with
-    MOMOBS_ERR_INPUT before the state moves; on finite samples it equals momobs_step_dt_d bit
-    for bit (and momobs_inputs_finite_d says which samples are which)."""
+def test_step_refuses_non_finite_samples(runtime, synthetic):
+    """momobs_step_dt_d (checked, as every step is by default): a NaN/inf input (qd only
+    with friction) is refused with MOMOBS_ERR_INPUT, naming the joint, before the state
+    moves; on finite samples it equals momobs_step_unchecked_d bit for bit (and
+    momobs_inputs_finite_d says which samples are which)."""
     tau, beta, p, qd, _ = synthetic
     fr = ObserverFriction(viscous=0.2, coulomb=0.3, v_c=0.02, offset=0.1)
     lib, d = runtime.lib, ctypes.addressof
@@ -295,19 +297,161 @@ def test_checked_step_refuses_non_finite_samples(runtime, synthetic):
                 x[k - 20][k % 7] = (math.nan, math.inf, -math.inf, math.nan)[k - 20]
             ptrs = [a.ctypes.data for a in x]
             state = (np.array(checked.x), np.array(checked.y), checked.started)
-            st = lib.momobs_step_checked_d(d(checked), DT, *ptrs, out_c.ctypes.data, None)
+            st = lib.momobs_step_dt_d(d(checked), DT, *ptrs, out_c.ctypes.data, None)
             qd_read = "friction" in kw
             bad = k in (20, 21, 22) or (k == 23 and qd_read)
             assert lib.momobs_inputs_finite_d(d(checked), *ptrs) == (not bad)
             if bad:
-                assert st == rt.STATUS_INPUT == -9
+                assert st == rt.STATUS_INPUT == -9 and checked.error_joint == k % 7
                 np.testing.assert_array_equal(checked.x, state[0])
                 np.testing.assert_array_equal(checked.y, state[1])
                 continue
-            assert st == lib.momobs_step_dt_d(d(plain), DT, *ptrs, out_p.ctypes.data, None)
+            assert st == lib.momobs_step_unchecked_d(d(plain), DT, *ptrs, out_p.ctypes.data,
+                                                     None)  # fmt: skip
             np.testing.assert_array_equal(out_c, out_p)
         assert checked.started and np.max(np.abs(out_c)) > 0.1
     assert rt.status_string(runtime, -9) == "an input (tau, beta, p or qd) is NaN or infinite"
+
+
+def push_plant(T=500, n=7, push_at=300, joint=3, dtype="float64"):
+    """An explicit-Euler momentum plant with no external torque but a 20 N push on ``joint``
+    from sample ``push_at`` on: what a detector with 5 N thresholds must flag."""
+    rng = np.random.default_rng(1)
+    t = np.arange(T) * DT
+    tau_e = np.zeros((T, n))
+    tau_e[push_at:, joint] = 20.0
+    tau = np.sin(3 * t[:, None] + rng.uniform(0, 3, n))
+    beta = 0.3 * np.cos(2 * t[:, None] + rng.uniform(0, 3, n))
+    drive = tau + beta + tau_e
+    p = 0.1 + DT * np.concatenate([np.zeros((1, n)), np.cumsum(drive, 0)[:-1]])
+    return [a.astype(dtype) for a in (tau, beta, p)]
+
+
+#: what a step must refuse although every input is finite: it overflows the update
+HUGE = {"float64": 1e308, "float32": 3e38}
+BAD_AT, BAD_JOINT, PUSH_AT = 100, 3, 300
+TH = np.full(7, 5.0)
+
+
+@pytest.mark.parametrize("dtype", ["float64", "float32"])
+@pytest.mark.parametrize("kind", ["FO", "SOSML"])
+def test_step_refuses_a_sample_that_would_overflow_the_state(runtime, kind, dtype):
+    """A finite p = 1e308 (float64) or 3e38 (float32) at one sample: momobs_step_d refuses
+    it with MOMOBS_ERR_OVERFLOW naming the joint, writes nothing (state, tau_ext, flags), and
+    the run goes on as the C rollout that never saw the sample -- the 20 N push is flagged.
+    The unchecked step (the independent witness of the fault) takes the sample in: every
+    later estimate of that joint is NaN/inf, rc >= 0, and the push is never flagged."""
+    sfx = "d" if dtype == "float64" else "f"
+    lib, d = runtime.lib, ctypes.addressof
+    tau, beta, p = push_plant(dtype=dtype)
+    p[BAD_AT, BAD_JOINT] = HUGE[dtype]
+    cfg = c_config(dep(ALL[kind], thresholds=TH), dtype, runtime)
+    checked, plain = _observer_struct(runtime, dtype), _observer_struct(runtime, dtype)
+    for obs in (checked, plain):
+        assert getattr(lib, f"momobs_init_{sfx}")(d(obs), d(cfg)) == 0
+    step = getattr(lib, f"momobs_step_{sfx}")
+    unchecked = getattr(lib, f"momobs_step_unchecked_{sfx}")
+    real = ctypes.c_double if dtype == "float64" else ctypes.c_float
+    got, got_flags, raw, raw_flags = [], [], [], []
+    out, flags = np.full(7, -7.0, dtype), np.full(7, 7, np.intc)
+    for k in range(len(tau)):
+        ptrs = [a[k].ctypes.data for a in (tau, beta, p)]
+        state = (np.array(checked.x), np.array(checked.y))
+        before = (out.copy(), flags.copy())
+        st = step(d(checked), *ptrs, None, out.ctypes.data, flags.ctypes.data)
+        if k == BAD_AT:
+            assert st == rt.STATUS_OVERFLOW == -10 and checked.error_joint == BAD_JOINT
+            np.testing.assert_array_equal(checked.x, state[0])
+            np.testing.assert_array_equal(checked.y, state[1])
+            np.testing.assert_array_equal(out, before[0])
+            np.testing.assert_array_equal(flags, before[1])
+        else:
+            assert st >= 0 and checked.error_joint == -1
+            got.append(out.copy())
+            got_flags.append(flags.copy())
+        o, f = np.zeros(7, dtype), np.zeros(7, np.intc)
+        assert unchecked(d(plain), real(DT), *ptrs, None, o.ctypes.data, f.ctypes.data) >= 0
+        raw.append(o)
+        raw_flags.append(f)
+    clean = [np.delete(a, BAD_AT, 0) for a in (tau, beta, p)]
+    ref, ref_flags = c_rollout(dep(ALL[kind], thresholds=TH), *clean, dtype=dtype,
+                               runtime=runtime)  # fmt: skip
+    np.testing.assert_array_equal(got, ref)
+    np.testing.assert_array_equal(np.array(got_flags, bool), ref_flags)
+    j, push = BAD_JOINT, PUSH_AT - 1  # the push's first sample, one sample fewer before it
+    assert not ref_flags[:push, j].any() and ref_flags[push:, j].any()  # the push is seen
+    raw, raw_flags = np.array(raw), np.array(raw_flags, bool)
+    assert not np.isfinite(raw[BAD_AT + 2 :, j]).any()  # poisoned for good, silently
+    assert not raw_flags[PUSH_AT:, j].any()  # and the push is never flagged
+    assert rt.status_string(runtime, -10) == (
+        "the sample would make the observer's state or estimate NaN or infinite"
+    )
+
+
+def test_rollout_and_driver_steps_are_checked(runtime, tmp_path):
+    """momobs_rollout (Python's c_rollout) and the stand-alone driver go through the
+    checked momobs_step: the overflowing sample stops them with its reason, not with NaN."""
+    tau, beta, p = push_plant()
+    p[BAD_AT, BAD_JOINT] = 1e308
+    with pytest.raises(ExportError, match=r"state or estimate NaN or infinite \(code -10\)"):
+        c_rollout(dep(FO), tau, beta, p, runtime=runtime)
+    (tmp_path / "momobs_gains.h").write_text(to_c_header(FO, dt=DT, force=True))
+    exe = tmp_path / "driver"
+    rt.compile_c(rt.find_compiler(), [rt.DRIVER_SOURCE], exe, shared=False,
+                 extra=["-I", tmp_path])  # fmt: skip
+    np.concatenate([tau, beta, p, np.zeros_like(p)], 1).astype("<f8").tofile(tmp_path / "in")
+    res = subprocess.run([exe, tmp_path / "in", tmp_path / "out"], capture_output=True,
+                         text=True)  # fmt: skip
+    assert res.returncode == 1
+    assert f"momobs_step_d at sample {BAD_AT}: the sample would make" in res.stderr
+    assert f"(joint {BAD_JOINT})" in res.stderr
+    assert not hasattr(runtime.lib, "momobs_step_checked_d")  # ABI 2: momobs_step_dt is it
+
+
+@pytest.mark.parametrize("dtype", ["float64", "float32"])
+@pytest.mark.parametrize("backend", ["c", "numpy"])
+def test_online_observer_refuses_nan_and_overflow_alike_on_both_backends(backend, dtype):
+    """OnlineObserver, C and numpy, float64 and float32: a NaN sample and a finite one that
+    would overflow the state (p = 1e308 / 3e38) are refused by default with one line naming
+    the field or the joint and its values, the same line on both backends; the state is
+    unchanged, so the run equals the C rollout without those samples and flags the push."""
+    tau, beta, p = push_plant(dtype=dtype)
+    obs = OnlineObserver(SOSML, DT, backend=backend, thresholds=TH, force=True, dtype=dtype)
+    assert obs.backend == backend
+    huge, nan = p[BAD_AT].copy(), p[BAD_AT + 1].copy()
+    huge[BAD_JOINT], nan[5] = HUGE[dtype], math.nan
+    line = (
+        f"sample refused: it would make the observer's state or estimate NaN or infinite at "
+        f"joint {BAD_JOINT} (tau {tau[BAD_AT, BAD_JOINT]:.6g}, beta "
+        f"{beta[BAD_AT, BAD_JOINT]:.6g}, p {HUGE[dtype]:.6g}: a value too large); the "
+        "observer's state is unchanged"
+    )
+    got, flags = [], []
+    for k in range(len(tau)):
+        if k in (BAD_AT, BAD_AT + 1):
+            bad = huge if k == BAD_AT else nan
+            for call in ("step_terms", "step_terms_dt", "step_inputs"):
+                with pytest.raises(ExportError) as err:
+                    if call == "step_inputs":
+                        for buf, v in zip(obs.inputs[:3], (tau[k], beta[k], bad), strict=True):
+                            buf[:] = v
+                        obs.step_inputs()
+                    else:
+                        kw = {"dt": DT} if call == "step_terms_dt" else {}
+                        obs.step_terms(tau[k], beta[k], bad, **kw)
+                if k == BAD_AT:
+                    assert str(err.value) == line
+                else:
+                    assert str(err.value).startswith("p must be finite: joint 5 is nan")
+            continue
+        est = obs.step_terms(tau[k], beta[k], p[k])
+        got.append(est.tau_ext)
+        flags.append(est.flags)
+    clean = [np.delete(a, [BAD_AT, BAD_AT + 1], 0) for a in (tau, beta, p)]
+    ref, ref_flags = c_rollout(obs.deployment, *clean, dtype=dtype)
+    np.testing.assert_array_equal(got, ref)
+    np.testing.assert_array_equal(flags, ref_flags)
+    assert ref_flags[PUSH_AT - 2 :, BAD_JOINT].any()
 
 
 @pytest.mark.parametrize("backend", ["c", "numpy"])

@@ -146,6 +146,7 @@ class OnlineObserver:
         if status != 0:
             raise ExportError(f"C runtime init: {_rt.status_string(runtime, status)}")
         self._c_reset = getattr(runtime.lib, f"momobs_reset_{sfx}")
+        self._c_error_joint = getattr(runtime.lib, f"momobs_error_joint_{sfx}")
         self._buf = {k: np.zeros(dep.n, self.dtype) for k in ("tau", "beta", "p", "qd", "out")}
         self._flags = np.zeros(dep.n, np.bool_)  # the runtime writes bytes 0/1
         self._ptr = {k: v.ctypes.data for k, v in self._buf.items()}
@@ -185,7 +186,9 @@ class OnlineObserver:
         """One sample from :attr:`inputs`, without copying anything: the fastest call from
         Python. The estimate's arrays are the observer's own output buffers, **reused**:
         overwritten by the next step (copy them to keep them). A sample with a NaN or
-        infinite input raises :class:`ExportError` and leaves the state unchanged."""
+        infinite input, or one whose update would make the state or the estimate non-finite
+        (a value too large: p = 1e308), raises :class:`ExportError` and leaves the state
+        unchanged."""
         if self.backend == "c":
             if dt is None:
                 status = self._c_step_cfg(self._bound_ref)
@@ -233,12 +236,14 @@ class OnlineObserver:
 
         The estimate's arrays are fresh copies, the caller's to keep (:meth:`step_inputs`
         returns the reused buffers instead). Input of the wrong size, NaN or infinite values,
-        or a ``dt`` that is not finite and > 0 raise :class:`ExportError` naming the argument,
-        and the state is left as it was. On the C backend, ``(n,)`` arrays take the fast
-        path: three n-element copies into :attr:`inputs` and one ctypes call of one argument
-        (a ``dt`` of its own is written into a cell the runtime reads), the finite checks done
-        in C (``benchmarks/c_runtime.py``: under 5 us per 7-joint step); other shapes holding
-        n values are converted first.
+        or a ``dt`` that is not finite and > 0 raise :class:`ExportError` naming the argument;
+        a finite sample whose update would make the state or the estimate NaN or infinite
+        (p = 1e308, or 3e38 in float32) raises it naming the joint and the sample's values;
+        either way the state is left as it was, on both backends. On the C backend, ``(n,)``
+        arrays take the fast path: three n-element copies into :attr:`inputs` and one ctypes
+        call of one argument (a ``dt`` of its own is written into a cell the runtime reads),
+        the finite checks done in C (``benchmarks/c_runtime.py``: under 5 us per 7-joint
+        step); other shapes holding n values are converted first.
         """
         fast = self._fast
         if fast is not None:
@@ -313,15 +318,22 @@ class OnlineObserver:
             names = ("tau", "beta", "p", "qd") if self._friction else ("tau", "beta", "p")
             for name, buf in zip(names, self._views, strict=False):
                 _check_finite(name, buf)
+        if status == _rt.STATUS_OVERFLOW:  # the joint the C step refused the sample at
+            joint = self._c_error_joint(self._ptr["obs"])
+            tau, beta, p, qd = self._views[:4]
+            raise _overflow(joint, tau, beta, p, qd if self._friction else None)
         raise ExportError(f"C runtime step: {_rt.status_string(self._runtime, status)}")
 
     def _numpy_step(self, tau, beta, p, qd, dt) -> OnlineEstimate:
-        # the C runtime's arithmetic, element for element and in its order
+        # the C runtime's arithmetic, element for element and in its order, and its checks:
+        # a non-finite input, or an update that would leave the state or the estimate
+        # non-finite, is refused before the state is touched
         dep, f = self.deployment, self.dtype.type
         dt = f(dep.dt if dt is None else dt)
         _check_finite("tau", tau)
         _check_finite("beta", beta)
         _check_finite("p", p)
+        t = tau
         if dep.friction is not None:
             if qd is None:
                 raise ExportError("friction compensation needs qd (step_terms(..., qd=...))")
@@ -330,29 +342,33 @@ class OnlineObserver:
             v, c, vc, o = (np.asarray(a, self.dtype) for a in fr)
             # libm's tanh, as the C runtime calls it (numpy's SIMD tanh may round otherwise)
             th = np.array([math.tanh(float(x)) for x in qd / vc], self.dtype)
-            tau = tau - ((v * qd + c * th) + o)
-        if not self._started:
-            if dep.observer == "FO":
-                self._x, self._y = np.zeros(self.n, self.dtype), p.copy()
-            else:
-                self._x, self._y = p.copy(), np.zeros(self.n, self.dtype)
-            self._started = True
-        g = {k: np.asarray(v, self.dtype) for k, v in dep.gains._asdict().items()}
-        if dep.observer == "FO":
-            out = g["K"] * ((p - self._y) - self._x)
-            self._x = self._x + dt * ((tau + beta) + out)
-        else:
-            S1, T1 = (g["S1"], g["T1"]) if "S1" in g else (g["S"], g["T"])
+            with np.errstate(over="ignore", invalid="ignore"):
+                t = tau - ((v * qd + c * th) + o)
+        x, y = self._x, self._y
+        if not self._started:  # init(gains, first sample) of the library
             zero = np.zeros(self.n, self.dtype)
-            S2, T2 = (g["S2"], g["T2"]) if "S2" in g else (zero, zero)
-            e = self._x - p
-            s = np.sign(e)
-            root = s * np.sqrt(np.abs(e))
-            p_hat_dot = (((tau + beta) - T1 * root) - T2 * e) + self._y
-            sigma_dot = (-S1) * s - S2 * e
-            out = self._y
-            self._x = self._x + dt * p_hat_dot
-            self._y = self._y + dt * sigma_dot
+            x, y = (zero, p.copy()) if dep.observer == "FO" else (p.copy(), zero)
+        g = {k: np.asarray(v, self.dtype) for k, v in dep.gains._asdict().items()}
+        with np.errstate(over="ignore", invalid="ignore"):
+            if dep.observer == "FO":
+                out = g["K"] * ((p - y) - x)
+                nx, ny = x + dt * ((t + beta) + out), y
+            else:
+                S1, T1 = (g["S1"], g["T1"]) if "S1" in g else (g["S"], g["T"])
+                zero = np.zeros(self.n, self.dtype)
+                S2, T2 = (g["S2"], g["T2"]) if "S2" in g else (zero, zero)
+                e = x - p
+                s = np.sign(e)
+                root = s * np.sqrt(np.abs(e))
+                p_hat_dot = (((t + beta) - T1 * root) - T2 * e) + y
+                sigma_dot = (-S1) * s - S2 * e
+                out = y
+                nx, ny = x + dt * p_hat_dot, y + dt * sigma_dot
+        bad = ~(np.isfinite(nx) & np.isfinite(ny) & np.isfinite(out))
+        if bad.any():
+            raise _overflow(int(np.argmax(bad)), tau, beta, p,
+                            qd if dep.friction is not None else None)  # fmt: skip
+        self._x, self._y, self._started = nx, ny, True
         if dep.thresholds is None:
             flags = np.zeros(self.n, bool)
         else:
@@ -378,6 +394,18 @@ def _check_finite(name: str, x: np.ndarray) -> None:
             f"{name} must be finite: joint {bad[0]} is {x[bad[0]]} (sample refused, the "
             "observer's state is unchanged)"
         )
+
+
+def _overflow(joint: int, tau, beta, p, qd) -> ExportError:
+    """The refusal of a finite sample whose update would leave the state non-finite (both
+    backends: one message)."""
+    values = f"tau {tau[joint]:.6g}, beta {beta[joint]:.6g}, p {p[joint]:.6g}"
+    if qd is not None:
+        values += f", qd {qd[joint]:.6g}"
+    return ExportError(
+        f"sample refused: it would make the observer's state or estimate NaN or infinite at "
+        f"joint {joint} ({values}: a value too large); the observer's state is unchanged"
+    )
 
 
 def _terms_fn(robot):

@@ -1,13 +1,12 @@
 """Building and loading the C99 runtime (``momobs_jax/export/c/momobs_observer.h``) for Python.
 
 The shared library is compiled once per (sources, compiler, flags) and cached in the user's
-cache folder (``$MOMOBS_CACHE_DIR``, else ``$XDG_CACHE_HOME/momobs-jax/c``, else
+private cache folder (``$MOMOBS_CACHE_DIR``, else ``$XDG_CACHE_HOME/momobs-jax/c``, else
 ``~/.cache/momobs-jax/c``), under a name keyed by the SHA-256 of the header, the library
-source, the compiler's ``--version`` and the flags. The cache is never trusted blindly: a
-sidecar JSON records that key and the SHA-256 of the built file; a library whose key or hash
-does not match (edited sources, another compiler, a corrupted or replaced file) is rebuilt.
-Builds go to a temporary file renamed into place, so concurrent processes never load half
-a library (:mod:`momobs_jax._cbuild`, shared with the MuJoCo C simulator).
+source, the compiler's ``--version`` and the flags. :mod:`momobs_jax._cbuild` (shared with
+the MuJoCo C simulator) builds and loads it: the folder must be the user's, mode 0700
+(:class:`CacheError` otherwise), and a cached library is loaded only where the record beside
+it, in that folder, holds its SHA-256; anything else is rebuilt, never loaded.
 """
 
 from __future__ import annotations
@@ -18,7 +17,12 @@ from pathlib import Path
 from typing import NamedTuple
 
 from momobs_jax import _cbuild
-from momobs_jax._cbuild import CompilerError, cache_dir, find_compiler  # noqa: F401  (API)
+from momobs_jax._cbuild import (  # noqa: F401  (API)
+    CacheError,
+    CompilerError,
+    cache_dir,
+    find_compiler,
+)
 
 #: The folder holding ``momobs_observer.h`` and its drivers (shipped in the wheel).
 C_DIR = Path(__file__).with_name("c")
@@ -31,10 +35,14 @@ DRIVER_SOURCE = C_DIR / "momobs_driver.c"
 #: library's float64 arithmetic does.
 CFLAGS = ("-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", "-pedantic", "-ffp-contract=off")
 
-ABI_VERSION = 1
+#: ``MOMOBS_ABI_VERSION``: 2 since every step is checked (``momobs_step_unchecked`` the raw one)
+ABI_VERSION = 2
 KINDS = {"FO": 0, "SOSM": 1, "SOSML": 2}
-#: ``MOMOBS_ERR_INPUT``: the checked step refused a sample with a NaN or infinite input.
+#: ``MOMOBS_ERR_INPUT``: a step refused a sample with a NaN or infinite input.
 STATUS_INPUT = -9
+#: ``MOMOBS_ERR_OVERFLOW``: a step refused a sample whose update would make the state or the
+#: estimate NaN or infinite (a finite but too large input, e.g. p = 1e308).
+STATUS_OVERFLOW = -10
 #: ``MOMOBS_ERR_DT``: a dt that is not finite and > 0.
 STATUS_DT = -4
 
@@ -47,22 +55,29 @@ def compile_c(cc: str, sources, out: Path, *, shared: bool, extra=()) -> None:
                       shared=shared)  # fmt: skip
 
 
+def _build_args(cc: str | None, directory: Path | None) -> dict:
+    return dict(
+        stem="momobs_observer", sources=[LIBRARY_SOURCE], flags=[*CFLAGS, "-I", str(C_DIR)],
+        depends=[HEADER], cc=cc, directory=directory,
+        missing="install one or use backend='numpy'",
+    )  # fmt: skip
+
+
 def build_library(cc: str | None = None, directory: Path | None = None) -> Path:
-    """The path of the compiled runtime, building it if the cache holds no valid one
-    (:func:`momobs_jax._cbuild.build_cached`: keyed on the header, the library source, the
-    compiler and the flags; checked by its SHA-256 before use).
+    """The path of the compiled runtime, building it unless the private cache holds one its
+    record vouches for (:func:`momobs_jax._cbuild.build_cached`: keyed on the header, the
+    library source, the compiler and the flags; its SHA-256 checked against the record).
 
     Args:
       cc: the compiler (default :func:`find_compiler`).
-      directory: the cache folder (default :func:`cache_dir`).
+      directory: the cache folder (default :func:`cache_dir`); it must be the user's and
+        writable by nobody else.
 
     Raises:
       CompilerError: no compiler, or the build failed.
+      CacheError: a cache folder others could write to (the message says what to do).
     """
-    return _cbuild.build_cached(
-        "momobs_observer", [LIBRARY_SOURCE], [*CFLAGS, "-I", str(C_DIR)], depends=[HEADER],
-        cc=cc, directory=directory, missing="install one or use backend='numpy'",
-    )  # fmt: skip
+    return _cbuild.build_cached(**_build_args(cc, directory))
 
 
 def _config_type(real, joints: int):
@@ -85,8 +100,7 @@ class Runtime(NamedTuple):
 
 
 @cache
-def _load(path: str) -> Runtime:
-    lib = ctypes.CDLL(path)
+def _wrap(lib: ctypes.CDLL, path: str) -> Runtime:
     if lib.momobs_abi_version() != ABI_VERSION:
         raise CompilerError(f"{path}: ABI {lib.momobs_abi_version()}, expected {ABI_VERSION}")
     joints = lib.momobs_max_joints()
@@ -104,6 +118,8 @@ def _load(path: str) -> Runtime:
         init.argtypes, init.restype = [ptr, ptr], ctypes.c_int
         step = getattr(lib, f"momobs_step_dt_{sfx}")
         step.argtypes, step.restype = [ptr, real, ptr, ptr, ptr, ptr, ptr, ptr], ctypes.c_int
+        plain = getattr(lib, f"momobs_step_{sfx}")
+        plain.argtypes, plain.restype = [ptr] * 7, ctypes.c_int
         reset = getattr(lib, f"momobs_reset_{sfx}")
         reset.argtypes, reset.restype = [ptr], None
         bind = getattr(lib, f"momobs_bind_{sfx}")
@@ -116,8 +132,10 @@ def _load(path: str) -> Runtime:
         getattr(lib, f"momobs_step_bound_at_{sfx}").restype = ctypes.c_int
         bind_dt = getattr(lib, f"momobs_bind_dt_{sfx}")
         bind_dt.argtypes, bind_dt.restype = [ptr, ptr], None
-        checked = getattr(lib, f"momobs_step_checked_{sfx}")
-        checked.argtypes, checked.restype = [ptr, real, ptr, ptr, ptr, ptr, ptr, ptr], ctypes.c_int
+        raw = getattr(lib, f"momobs_step_unchecked_{sfx}")
+        raw.argtypes, raw.restype = [ptr, real, ptr, ptr, ptr, ptr, ptr, ptr], ctypes.c_int
+        joint = getattr(lib, f"momobs_error_joint_{sfx}")
+        joint.argtypes, joint.restype = [ptr], ctypes.c_int
         finite = getattr(lib, f"momobs_inputs_finite_{sfx}")
         finite.argtypes, finite.restype = [ptr, ptr, ptr, ptr, ptr], ctypes.c_int
         getattr(lib, f"momobs_sizeof_bound_{sfx}").restype = ctypes.c_size_t
@@ -132,9 +150,11 @@ def _load(path: str) -> Runtime:
 
 
 def load_runtime(cc: str | None = None, directory: Path | None = None) -> Runtime:
-    """Build (or reuse from the cache) and load the runtime; :class:`CompilerError` if that
-    is impossible."""
-    return _load(str(build_library(cc, directory)))
+    """Build (or reuse from the private cache) and load the runtime (arguments as
+    :func:`build_library`); :class:`CompilerError` if that is impossible, :class:`CacheError`
+    if the cache folder is not private."""
+    lib, path = _cbuild.load_cached(**_build_args(cc, directory))
+    return _wrap(lib, str(path))
 
 
 def status_string(runtime: Runtime, status: int) -> str:

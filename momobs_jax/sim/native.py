@@ -137,13 +137,12 @@ def _library(cc: str | None = None) -> ctypes.CDLL:
              str(root / "include")]  # fmt: skip
     libs = [str(lib), f"-Wl,-rpath,{root}", "-lm", "-pthread"]
     try:
-        path = _cbuild.build_cached(
+        so, path = _cbuild.load_cached(
             "momobs_closed_loop", [SOURCE], flags, depends=[root / "include/mujoco/mujoco.h"],
             libs=libs, cc=cc, missing="use simulator = 'mjx' (backend='mjx')",
         )  # fmt: skip
-    except _cbuild.CompilerError as err:
+    except _cbuild.CompilerError as err:  # not CacheError: an unsafe cache is no fallback
         raise NativeUnavailable(str(err)) from None
-    so = ctypes.CDLL(str(path))
     if so.momobs_sim_abi() != ABI:
         raise NativeUnavailable(f"{path}: ABI {so.momobs_sim_abi()}, expected {ABI}")
     so.momobs_sim_sizeof_args.restype = ctypes.c_size_t
@@ -196,7 +195,9 @@ def resolve_backend(backend: str, robots=()) -> str:
     """``"mujoco"`` or ``"mjx"``: ``"auto"`` takes MuJoCo C when the C path is available,
     supports every robot of ``robots``, and either JAX has no accelerator or this process
     has at least :data:`AUTO_THREADS_WITH_ACCELERATOR` CPU threads; an explicit choice is
-    checked (``NativeUnavailable`` with the reason)."""
+    checked (``NativeUnavailable`` with the reason). A cache folder others could write to
+    raises :class:`~momobs_jax._cbuild.CacheError` under ``"auto"`` too: it is no reason to
+    fall back quietly, but one to fix."""
     if backend not in BACKENDS:
         raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
     if backend == "mjx":

@@ -8,7 +8,8 @@
  *
  * INPUT: T rows of 4n doubles (native byte order): tau[n], beta[n], p[n], qd[n].
  * OUTPUT: T rows of n doubles (tau_ext), then T rows of n bytes (flags, 0 or 1).
- * Exit status 0, or 1 with a message on stderr (bad file, init rejected, step error).
+ * Exit status 0, or 1 with a message on stderr (bad file, init rejected, a sample refused:
+ * NaN/inf, or one that would make the state non-finite -- momobs_step_d is checked).
  */
 #define MOMOBS_IMPLEMENTATION
 #include "momobs_gains.h"
@@ -48,7 +49,8 @@ int main(int argc, char **argv)
     while (fread(row, sizeof(double), (size_t)(4 * n), in) == (size_t)(4 * n)) {
         status = momobs_step_d(&obs, row, row + n, row + 2 * n, row + 3 * n, est, flags);
         if (status < 0) {
-            fprintf(stderr, "momobs_step_d at sample %ld: %s\n", T, momobs_status_string(status));
+            fprintf(stderr, "momobs_step_d at sample %ld: %s (joint %d)\n", T,
+                    momobs_status_string(status), obs.error_joint);
             return 1;
         }
         if (T == cap) {

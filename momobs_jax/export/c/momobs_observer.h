@@ -20,10 +20,22 @@
  *   cfg.kind = MOMOBS_SOSML; cfg.n = 7; cfg.dt = 1e-3;
  *   ... cfg.S1[j], cfg.T1[j], cfg.S2[j], cfg.T2[j] for j < 7 ...
  *   if (momobs_init_d(&obs, &cfg) != MOMOBS_OK) { ... momobs_status_string(code) ... }
- *   each sample:  momobs_step_d(&obs, tau, beta, p, qd, tau_ext, flags);
- *   or, where a sample may be corrupt (NaN/inf from a driver or a filter), the checked step
- *   that refuses it and leaves the state as it was:
- *                 momobs_step_checked_d(&obs, cfg.dt, tau, beta, p, qd, tau_ext, flags);
+ *   each sample:  rc = momobs_step_d(&obs, tau, beta, p, qd, tau_ext, flags);
+ *                 if (rc < 0) { ... the sample was refused, the state is as it was ... }
+ *
+ * Every step is checked by default: a sample with a NaN or infinite input
+ * (MOMOBS_ERR_INPUT), or one whose update would make the state or the estimate NaN or
+ * infinite (MOMOBS_ERR_OVERFLOW: a finite but absurd input such as p = 1e308, or 3e38 in
+ * float) is refused before anything is written -- state, tau_ext and flags stay as they
+ * were, obs.error_joint names the joint -- and the next good sample goes on from there. One
+ * such sample taken in would make every later estimate NaN with rc >= 0 and flags 0: a push
+ * never detected. momobs_step_unchecked_d skips both checks; use it only where every input
+ * is checked upstream (momobs_inputs_finite_d) and bounded.
+ *
+ * ABI 2 (MOMOBS_ABI_VERSION): momobs_step and momobs_step_dt refuse what ABI 1's
+ * momobs_step_checked refused and, in addition, an update that overflows;
+ * momobs_step_checked is gone (momobs_step_dt is it), and ABI 1's unchecked step is
+ * momobs_step_unchecked.
  *
  * Inputs per sample, each of n joints, evaluated on the MEASURED state (docs/dynamics.md):
  *   tau   known joint torque: motor torque + modelled passive torque        [N m or N]
@@ -38,7 +50,8 @@
  *   SOSML:  e = p^_k - p_k
  *           p^_{k+1} = p^_k + dt ((((tau + beta) - T1 sgn(e) |e|^1/2) - T2 e) + sigma_k)
  *           sigma_{k+1} = sigma_k + dt ((-S1) sgn(e) - S2 e);                    out sigma_k
- *           p^_0 = p_0, sigma_0 = 0, I_0 = 0 (set by the first step after init/reset).
+ *           p^_0 = p_0, sigma_0 = 0, I_0 = 0 (set by the first accepted step after
+ *           init/reset).
  *   SOSM:   the SOSML with S2 = T2 = 0, gains S = S1, T = T1 (the library does the same).
  * Friction compensation (optional, per joint), subtracted from tau before the observer:
  *   tau_f = viscous qd + coulomb tanh(qd / v_c) + offset.
@@ -49,7 +62,7 @@
 #ifndef MOMOBS_OBSERVER_H
 #define MOMOBS_OBSERVER_H
 
-#define MOMOBS_ABI_VERSION 1
+#define MOMOBS_ABI_VERSION 2
 
 /* Largest joint count a config can hold (storage is inline, no allocation). */
 #ifndef MOMOBS_MAX_JOINTS
@@ -73,7 +86,9 @@ enum momobs_status {
     MOMOBS_ERR_THRESHOLD = -6, /* a threshold not finite and > 0 */
     MOMOBS_ERR_FRICTION = -7,  /* viscous/coulomb < 0, v_c <= 0 or a non-finite value */
     MOMOBS_ERR_STATE = -8,     /* step on an observer whose init failed or never ran */
-    MOMOBS_ERR_INPUT = -9      /* a sample's input is NaN or infinite (checked step only) */
+    MOMOBS_ERR_INPUT = -9,     /* a sample's input is NaN or infinite (joint in error_joint) */
+    MOMOBS_ERR_OVERFLOW = -10  /* the sample would make the state or the estimate NaN or
+                                  infinite (joint in error_joint) */
 };
 
 /* Configuration (per joint j < n). FO reads K; SOSM reads S1 (= S) and T1 (= T); SOSML reads
@@ -103,7 +118,7 @@ typedef struct {
     double y[MOMOBS_MAX_JOINTS]; /* FO: p_0;  SOSM/SOSML: sigma_k */
     int ready;                   /* 1 after a successful init */
     int started;                 /* 1 once the first sample set the initial state */
-    int error_joint;             /* joint of the last init error, -1 if none */
+    int error_joint;             /* joint of the last init or step error, -1 if none */
 } momobs_d;
 
 typedef struct {
@@ -137,27 +152,31 @@ typedef struct {
 const char *momobs_status_string(int status);
 
 #define MOMOBS__DECLARE(real, sfx)                                                            \
-    /* Every field zero (kind FO, n 0, dt 0: init rejects it until you fill it in). */       \
-    void momobs_config_default##sfx(momobs_config##sfx *cfg);                                \
-    /* Check cfg and copy it; the next step is sample 0. MOMOBS_OK or an error code. */      \
-    int momobs_init##sfx(momobs##sfx *obs, const momobs_config##sfx *cfg);                   \
-    /* Forget the state: the next step is sample 0 again (the config is kept). */            \
+    /* Every field zero (kind FO, n 0, dt 0: init rejects it until you fill it in). */        \
+    void momobs_config_default##sfx(momobs_config##sfx *cfg);                                 \
+    /* Check cfg and copy it; the next step is sample 0. MOMOBS_OK or an error code. */       \
+    int momobs_init##sfx(momobs##sfx *obs, const momobs_config##sfx *cfg);                    \
+    /* Forget the state: the next step is sample 0 again (the config is kept). */             \
     void momobs_reset##sfx(momobs##sfx *obs);                                                 \
-    /* One sample at the configured dt; flags may be NULL. Flagged joints or an error. */    \
-    int momobs_step##sfx(momobs##sfx *obs, const real *tau, const real *beta, const real *p, \
+    /* One sample at the configured dt; flags may be NULL. The number of flagged joints       \
+     * (>= 0), or an error code with nothing written: MOMOBS_ERR_INPUT for a NaN or           \
+     * infinite input (tau, beta, p; qd with friction on), MOMOBS_ERR_OVERFLOW for a sample   \
+     * whose update would make the state or the estimate NaN or infinite. */                  \
+    int momobs_step##sfx(momobs##sfx *obs, const real *tau, const real *beta, const real *p,  \
                          const real *qd, real *tau_ext, int *flags);                          \
-    /* One sample with its own dt (> 0), e.g. a measured period. */                          \
-    int momobs_step_dt##sfx(momobs##sfx *obs, real dt, const real *tau, const real *beta,    \
-                            const real *p, const real *qd, real *tau_ext, int *flags);       \
-    /* 1 if every input a step reads is finite (tau, beta, p; qd with friction on), else 0  \
-     * (also 0 for a NULL pointer the step needs). */                                        \
-    int momobs_inputs_finite##sfx(const momobs##sfx *obs, const real *tau, const real *beta, \
-                                  const real *p, const real *qd);                             \
-    /* momobs_step_dt, but a sample with a NaN or infinite input is refused                  \
-     * (MOMOBS_ERR_INPUT) before the state is touched: a non-finite sample would otherwise   \
-     * poison the state for good. Same numbers as momobs_step_dt on finite samples. */       \
-    int momobs_step_checked##sfx(momobs##sfx *obs, real dt, const real *tau, const real *beta, \
-                                 const real *p, const real *qd, real *tau_ext, int *flags);
+    /* momobs_step with a dt of its own (> 0), e.g. a measured period; the same checks. */    \
+    int momobs_step_dt##sfx(momobs##sfx *obs, real dt, const real *tau, const real *beta,     \
+                            const real *p, const real *qd, real *tau_ext, int *flags);        \
+    /* UNCHECKED: momobs_step_dt without the NaN/inf and overflow checks (the same numbers    \
+     * on samples it would accept). One bad sample poisons the state for good, silently:      \
+     * every later estimate NaN, rc >= 0, flags 0. Only for inputs checked upstream. */       \
+    int momobs_step_unchecked##sfx(momobs##sfx *obs, real dt, const real *tau,                \
+                                   const real *beta, const real *p, const real *qd,           \
+                                   real *tau_ext, int *flags);                                \
+    /* 1 if every input a step reads is finite (tau, beta, p; qd with friction on), else 0    \
+     * (also 0 for a NULL pointer the step needs). */                                         \
+    int momobs_inputs_finite##sfx(const momobs##sfx *obs, const real *tau, const real *beta,  \
+                                  const real *p, const real *qd);
 
 MOMOBS__DECLARE(double, _d)
 MOMOBS__DECLARE(float, _f)
@@ -190,6 +209,8 @@ const char *momobs_status_string(int status)
         return "friction needs viscous >= 0, coulomb >= 0, v_c > 0, all finite";
     case MOMOBS_ERR_STATE: return "the observer was not initialised (or its init failed)";
     case MOMOBS_ERR_INPUT: return "an input (tau, beta, p or qd) is NaN or infinite";
+    case MOMOBS_ERR_OVERFLOW:
+        return "the sample would make the observer's state or estimate NaN or infinite";
     default: return "unknown status";
     }
 }
@@ -198,14 +219,14 @@ const char *momobs_status_string(int status)
  * functions of that type. The arithmetic below is written in the library's operation order
  * (docs/observers.md); do not "simplify" it, or double runs stop equalling float64 ones. */
 #define MOMOBS__DEFINE(real, sfx, SQRT, FABS, TANH)                                           \
-    static int momobs__positive##sfx(real x) { return x > (real)0 && isfinite(x); }          \
+    static int momobs__positive##sfx(real x) { return x > (real)0 && isfinite(x); }           \
                                                                                               \
     static real momobs__sign##sfx(real x)                                                     \
     {                                                                                         \
-        return x > (real)0 ? (real)1 : (x < (real)0 ? (real)-1 : (real)0);                   \
+        return x > (real)0 ? (real)1 : (x < (real)0 ? (real)-1 : (real)0);                    \
     }                                                                                         \
                                                                                               \
-    void momobs_config_default##sfx(momobs_config##sfx *cfg)                                 \
+    void momobs_config_default##sfx(momobs_config##sfx *cfg)                                  \
     {                                                                                         \
         if (cfg) memset(cfg, 0, sizeof *cfg);                                                 \
     }                                                                                         \
@@ -215,7 +236,7 @@ const char *momobs_status_string(int status)
         if (obs) obs->started = 0;                                                            \
     }                                                                                         \
                                                                                               \
-    int momobs_init##sfx(momobs##sfx *obs, const momobs_config##sfx *cfg)                    \
+    int momobs_init##sfx(momobs##sfx *obs, const momobs_config##sfx *cfg)                     \
     {                                                                                         \
         int j;                                                                                \
         if (!obs) return MOMOBS_ERR_NULL;                                                     \
@@ -234,7 +255,7 @@ const char *momobs_status_string(int status)
                 ok = momobs__positive##sfx(cfg->K[j]);                                        \
             else                                                                              \
                 ok = momobs__positive##sfx(cfg->S1[j]) && momobs__positive##sfx(cfg->T1[j]) && \
-                     (cfg->kind == MOMOBS_SOSM || (momobs__positive##sfx(cfg->S2[j]) &&      \
+                     (cfg->kind == MOMOBS_SOSM || (momobs__positive##sfx(cfg->S2[j]) &&       \
                                                    momobs__positive##sfx(cfg->T2[j])));       \
             if (!ok) return MOMOBS_ERR_GAIN;                                                  \
             if (cfg->use_thresholds && !momobs__positive##sfx(cfg->threshold[j]))             \
@@ -248,90 +269,139 @@ const char *momobs_status_string(int status)
         obs->error_joint = -1;                                                                \
         obs->cfg = *cfg;                                                                      \
         if (cfg->kind == MOMOBS_SOSM) { /* eq. 7 is eq. 10 with S2 = T2 = 0 */                \
-            for (j = 0; j < cfg->n; ++j) obs->cfg.S2[j] = obs->cfg.T2[j] = (real)0;          \
+            for (j = 0; j < cfg->n; ++j) obs->cfg.S2[j] = obs->cfg.T2[j] = (real)0;           \
         }                                                                                     \
         obs->ready = 1;                                                                       \
         return MOMOBS_OK;                                                                     \
     }                                                                                         \
                                                                                               \
-    int momobs_step_dt##sfx(momobs##sfx *obs, real dt, const real *tau, const real *beta,    \
-                            const real *p, const real *qd, real *tau_ext, int *flags)         \
+    /* The joint of the first input a step reads that is NaN or infinite, -1 if none. */      \
+    static int momobs__bad_input##sfx(const momobs##sfx *obs, const real *tau,                \
+                                      const real *beta, const real *p, const real *qd)        \
     {                                                                                         \
-        const momobs_config##sfx *c;                                                          \
-        int j, flagged = 0;                                                                   \
+        int j;                                                                                \
+        for (j = 0; j < obs->cfg.n; ++j) {                                                    \
+            if (!isfinite(tau[j]) || !isfinite(beta[j]) || !isfinite(p[j])) return j;         \
+            if (obs->cfg.use_friction && !isfinite(qd[j])) return j;                          \
+        }                                                                                     \
+        return -1;                                                                            \
+    }                                                                                         \
+                                                                                              \
+    /* What every step checks before it reads a sample: MOMOBS_OK or an error code. */        \
+    static int momobs__usable##sfx(const momobs##sfx *obs, real dt, const real *tau,          \
+                                   const real *beta, const real *p, const real *qd,           \
+                                   const real *tau_ext)                                       \
+    {                                                                                         \
         if (!obs || !tau || !beta || !p || !tau_ext) return MOMOBS_ERR_NULL;                  \
         if (!obs->ready) return MOMOBS_ERR_STATE;                                             \
-        c = &obs->cfg;                                                                        \
-        if (c->use_friction && !qd) return MOMOBS_ERR_NULL;                                   \
+        if (obs->cfg.use_friction && !qd) return MOMOBS_ERR_NULL;                             \
         if (!momobs__positive##sfx(dt)) return MOMOBS_ERR_DT;                                 \
-        if (!obs->started) { /* init(gains, first sample) of the library */                   \
-            for (j = 0; j < c->n; ++j) {                                                      \
-                obs->x[j] = c->kind == MOMOBS_FO ? (real)0 : p[j];                            \
-                obs->y[j] = c->kind == MOMOBS_FO ? p[j] : (real)0;                            \
-            }                                                                                 \
-            obs->started = 1;                                                                 \
-        }                                                                                     \
+        return MOMOBS_OK;                                                                     \
+    }                                                                                         \
+                                                                                              \
+    /* One sample's update, written to nx, ny (the next state) and out (the estimate); the    \
+     * observer is only read, so that a refused sample leaves it as it was. */                \
+    static void momobs__update##sfx(const momobs##sfx *obs, real dt, const real *tau,         \
+                                    const real *beta, const real *p, const real *qd,          \
+                                    real *nx, real *ny, real *out)                            \
+    {                                                                                         \
+        const momobs_config##sfx *c = &obs->cfg;                                              \
+        int j;                                                                                \
         for (j = 0; j < c->n; ++j) {                                                          \
-            real t = tau[j], out;                                                             \
+            real x = obs->x[j], y = obs->y[j], t = tau[j];                                    \
+            if (!obs->started) { /* init(gains, first sample) of the library */               \
+                x = c->kind == MOMOBS_FO ? (real)0 : p[j];                                    \
+                y = c->kind == MOMOBS_FO ? p[j] : (real)0;                                    \
+            }                                                                                 \
             if (c->use_friction)                                                              \
                 t = t - ((c->viscous[j] * qd[j] + c->coulomb[j] * TANH(qd[j] / c->v_c[j])) +  \
                          c->offset[j]);                                                       \
             if (c->kind == MOMOBS_FO) {                                                       \
-                real r = c->K[j] * ((p[j] - obs->y[j]) - obs->x[j]); /* eq. 5 */              \
-                out = r;                                                                      \
-                obs->x[j] = obs->x[j] + dt * ((t + beta[j]) + r);                             \
+                real r = c->K[j] * ((p[j] - y) - x); /* eq. 5 */                              \
+                out[j] = r;                                                                   \
+                nx[j] = x + dt * ((t + beta[j]) + r);                                         \
+                ny[j] = y;                                                                    \
             } else {                                                                          \
-                real e = obs->x[j] - p[j];                                                    \
+                real e = x - p[j];                                                            \
                 real s = momobs__sign##sfx(e);                                                \
                 real root = s * SQRT(FABS(e));                                                \
                 real p_hat_dot = (((t + beta[j]) - c->T1[j] * root) - c->T2[j] * e) +         \
-                                 obs->y[j]; /* eq. 10a */                                     \
+                                 y; /* eq. 10a */                                             \
                 real sigma_dot = (-c->S1[j]) * s - c->S2[j] * e; /* eq. 10b */                \
-                out = obs->y[j];                                                              \
-                obs->x[j] = obs->x[j] + dt * p_hat_dot;                                       \
-                obs->y[j] = obs->y[j] + dt * sigma_dot;                                       \
+                out[j] = y;                                                                   \
+                nx[j] = x + dt * p_hat_dot;                                                   \
+                ny[j] = y + dt * sigma_dot;                                                   \
             }                                                                                 \
-            tau_ext[j] = out;                                                                 \
+        }                                                                                     \
+    }                                                                                         \
+                                                                                              \
+    /* Take an update in: the state, tau_ext and flags; the number of flagged joints. */      \
+    static int momobs__commit##sfx(momobs##sfx *obs, const real *nx, const real *ny,          \
+                                   const real *out, real *tau_ext, int *flags)                \
+    {                                                                                         \
+        const momobs_config##sfx *c = &obs->cfg;                                              \
+        int j, flagged = 0;                                                                   \
+        for (j = 0; j < c->n; ++j) {                                                          \
+            obs->x[j] = nx[j];                                                                \
+            obs->y[j] = ny[j];                                                                \
+            tau_ext[j] = out[j];                                                              \
             if (c->use_thresholds) {                                                          \
-                int hit = FABS(out) > c->threshold[j];                                        \
+                int hit = FABS(out[j]) > c->threshold[j];                                     \
                 flagged += hit;                                                               \
                 if (flags) flags[j] = hit;                                                    \
             } else if (flags) {                                                               \
                 flags[j] = 0;                                                                 \
             }                                                                                 \
         }                                                                                     \
+        obs->started = 1;                                                                     \
+        obs->error_joint = -1;                                                                \
         return flagged;                                                                       \
     }                                                                                         \
                                                                                               \
-    int momobs_step##sfx(momobs##sfx *obs, const real *tau, const real *beta, const real *p, \
+    int momobs_step_unchecked##sfx(momobs##sfx *obs, real dt, const real *tau,                \
+                                   const real *beta, const real *p, const real *qd,           \
+                                   real *tau_ext, int *flags)                                 \
+    {                                                                                         \
+        real nx[MOMOBS_MAX_JOINTS], ny[MOMOBS_MAX_JOINTS], out[MOMOBS_MAX_JOINTS];            \
+        int status = momobs__usable##sfx(obs, dt, tau, beta, p, qd, tau_ext);                 \
+        if (status != MOMOBS_OK) return status;                                               \
+        momobs__update##sfx(obs, dt, tau, beta, p, qd, nx, ny, out);                          \
+        return momobs__commit##sfx(obs, nx, ny, out, tau_ext, flags);                         \
+    }                                                                                         \
+                                                                                              \
+    int momobs_step_dt##sfx(momobs##sfx *obs, real dt, const real *tau, const real *beta,     \
+                            const real *p, const real *qd, real *tau_ext, int *flags)         \
+    {                                                                                         \
+        real nx[MOMOBS_MAX_JOINTS], ny[MOMOBS_MAX_JOINTS], out[MOMOBS_MAX_JOINTS];            \
+        int j, status = momobs__usable##sfx(obs, dt, tau, beta, p, qd, tau_ext);              \
+        if (status != MOMOBS_OK) return status;                                               \
+        j = momobs__bad_input##sfx(obs, tau, beta, p, qd);                                    \
+        if (j >= 0) {                                                                         \
+            obs->error_joint = j;                                                             \
+            return MOMOBS_ERR_INPUT;                                                          \
+        }                                                                                     \
+        momobs__update##sfx(obs, dt, tau, beta, p, qd, nx, ny, out);                          \
+        for (j = 0; j < obs->cfg.n; ++j) {                                                    \
+            if (!isfinite(nx[j]) || !isfinite(ny[j]) || !isfinite(out[j])) {                  \
+                obs->error_joint = j;                                                         \
+                return MOMOBS_ERR_OVERFLOW;                                                   \
+            }                                                                                 \
+        }                                                                                     \
+        return momobs__commit##sfx(obs, nx, ny, out, tau_ext, flags);                         \
+    }                                                                                         \
+                                                                                              \
+    int momobs_step##sfx(momobs##sfx *obs, const real *tau, const real *beta, const real *p,  \
                          const real *qd, real *tau_ext, int *flags)                           \
     {                                                                                         \
         if (!obs) return MOMOBS_ERR_NULL;                                                     \
         return momobs_step_dt##sfx(obs, obs->cfg.dt, tau, beta, p, qd, tau_ext, flags);       \
     }                                                                                         \
                                                                                               \
-    int momobs_inputs_finite##sfx(const momobs##sfx *obs, const real *tau, const real *beta, \
+    int momobs_inputs_finite##sfx(const momobs##sfx *obs, const real *tau, const real *beta,  \
                                   const real *p, const real *qd)                              \
     {                                                                                         \
-        int j, friction;                                                                      \
-        if (!obs || !tau || !beta || !p) return 0;                                            \
-        friction = obs->cfg.use_friction;                                                     \
-        if (friction && !qd) return 0;                                                        \
-        for (j = 0; j < obs->cfg.n; ++j) {                                                    \
-            if (!isfinite(tau[j]) || !isfinite(beta[j]) || !isfinite(p[j])) return 0;         \
-            if (friction && !isfinite(qd[j])) return 0;                                       \
-        }                                                                                     \
-        return 1;                                                                             \
-    }                                                                                         \
-                                                                                              \
-    int momobs_step_checked##sfx(momobs##sfx *obs, real dt, const real *tau, const real *beta, \
-                                 const real *p, const real *qd, real *tau_ext, int *flags)    \
-    {                                                                                         \
-        if (!obs || !tau || !beta || !p || !tau_ext) return MOMOBS_ERR_NULL;                  \
-        if (!obs->ready) return MOMOBS_ERR_STATE;                                             \
-        if (obs->cfg.use_friction && !qd) return MOMOBS_ERR_NULL;                             \
-        if (!momobs_inputs_finite##sfx(obs, tau, beta, p, qd)) return MOMOBS_ERR_INPUT;       \
-        return momobs_step_dt##sfx(obs, dt, tau, beta, p, qd, tau_ext, flags);                \
+        if (!obs || !tau || !beta || !p || (obs->cfg.use_friction && !qd)) return 0;          \
+        return momobs__bad_input##sfx(obs, tau, beta, p, qd) < 0;                             \
     }
 
 MOMOBS__DEFINE(double, _d, sqrt, fabs, tanh)
