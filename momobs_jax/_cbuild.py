@@ -92,11 +92,6 @@ def private_dir(folder: str | Path) -> Path:
     """
     folder = Path(os.path.abspath(folder))
     fix = "or set MOMOBS_CACHE_DIR to a folder of your own"
-    if folder.is_symlink():
-        raise CacheError(
-            f"C library cache {folder} is a symbolic link; set MOMOBS_CACHE_DIR to the real "
-            "folder (a link can be re-pointed by whoever owns it)"
-        )
     missing = []
     for d in (folder, *folder.parents):
         if os.path.lexists(d):
@@ -113,10 +108,22 @@ def private_dir(folder: str | Path) -> Path:
             ) from None
     resolved = Path(os.path.realpath(folder.parent)) / folder.name
     uid = os.geteuid()
+    for parent in resolved.parents:
+        p = os.lstat(parent)
+        if p.st_uid not in (0, uid) or (
+            _others_can_write(p.st_mode) and not p.st_mode & stat.S_ISVTX
+        ):
+            raise CacheError(
+                f"C library cache {folder} lies in {parent} (uid {p.st_uid}, mode "
+                f"{stat.S_IMODE(p.st_mode):04o}), which others can change, so they could swap "
+                f"the cache; set MOMOBS_CACHE_DIR to a folder only you can write"
+            )
     st = os.lstat(resolved)
-    if stat.S_ISLNK(st.st_mode):  # made a link since the check above
-        raise CacheError(f"C library cache {folder} is a symbolic link; set MOMOBS_CACHE_DIR "
-                         "to the real folder")  # fmt: skip
+    if stat.S_ISLNK(st.st_mode):
+        raise CacheError(
+            f"C library cache {folder} is a symbolic link (whoever owns it can re-point it); "
+            "set MOMOBS_CACHE_DIR to the real folder"
+        )
     if not stat.S_ISDIR(st.st_mode):
         raise CacheError(f"C library cache {folder} is not a folder; remove it, {fix}")
     if st.st_uid != uid:
@@ -132,16 +139,6 @@ def private_dir(folder: str | Path) -> Path:
         )
     if stat.S_IMODE(st.st_mode) & 0o077:
         os.chmod(resolved, 0o700)  # read bits only: nobody else could have written to it
-    for parent in resolved.parents:
-        p = os.lstat(parent)
-        if p.st_uid not in (0, uid) or (
-            _others_can_write(p.st_mode) and not p.st_mode & stat.S_ISVTX
-        ):
-            raise CacheError(
-                f"C library cache {folder} lies in {parent} (uid {p.st_uid}, mode "
-                f"{stat.S_IMODE(p.st_mode):04o}), which others can change, so they could swap "
-                f"the cache; set MOMOBS_CACHE_DIR to a folder only you can write"
-            )
     return resolved
 
 

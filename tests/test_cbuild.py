@@ -82,8 +82,17 @@ def test_control_the_plant_runs_where_its_record_is_trusted(tmp_path, source, pl
     assert lib.answer() == 666 and marker.read_text() == "planted code ran\n"
 
 
-FOLDER_FAULTS = ["mode 0777", "mode 0770", "owned by another uid", "seen from another uid",
-                 "a symlink", "below a folder others can write"]  # fmt: skip
+#: each fault, and what its refusal says
+FOLDER_FAULTS = {
+    "mode 0777": "has mode 0777, writable by others",
+    "mode 0770": "has mode 0770, writable by others",
+    "owned by another uid": "is owned by uid 4242, not by you",
+    "seen from another uid": "not by you (uid 4242)",
+    "a symlink": "is a symbolic link",
+    "below a folder others can write": "which others can change",
+    "below another uid's folder": "(uid 4242, mode 0755), which others can change",
+    "a file": "is not a folder",
+}
 
 
 @pytest.mark.parametrize("fault", FOLDER_FAULTS)
@@ -95,6 +104,8 @@ def test_a_cache_folder_others_can_write_is_refused_and_nothing_runs(
     seeing itself as another uid)."""
     data, marker = planted
     parent = tmp_path / "shared" if fault.startswith("below") else tmp_path
+    if "uid" in fault and not fault.startswith("seen") and not ROOT:
+        pytest.skip("chown to another uid needs root (the case seen from another uid simulates it)")
     parent.mkdir(exist_ok=True)
     real = parent / "cache"
     real.mkdir()
@@ -104,20 +115,24 @@ def test_a_cache_folder_others_can_write_is_refused_and_nothing_runs(
     if fault.startswith("mode"):
         os.chmod(real, int(fault[-4:], 8))
     elif fault == "owned by another uid":
-        if not ROOT:
-            pytest.skip("chown to another uid needs root (the next case simulates it)")
         os.chown(real, 4242, 4242)
+    elif fault == "below another uid's folder":
+        os.chmod(parent, 0o755)
+        os.chown(parent, 4242, 4242)  # its owner can rename the cache away and replace it
     elif fault == "seen from another uid":
         monkeypatch.setattr(_cbuild.os, "geteuid", lambda: 4242)
     elif fault == "a symlink":
         folder = tmp_path / "link"
         folder.symlink_to(real)
+    elif fault == "a file":
+        folder = tmp_path / "file"
+        folder.write_text("")
     else:
         os.chmod(parent, 0o777)  # not sticky: anyone can rename the cache away and replace it
     with pytest.raises(_cbuild.CacheError) as err:
         load(source, folder)
     message = str(err.value)
-    assert "\n" not in message and f"cache {folder}" in message
+    assert "\n" not in message and f"cache {folder}" in message and FOLDER_FAULTS[fault] in message
     assert "MOMOBS_CACHE_DIR" in message  # the fix
     assert not marker.exists()
 

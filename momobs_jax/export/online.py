@@ -364,7 +364,7 @@ class OnlineObserver:
                 sigma_dot = (-S1) * s - S2 * e
                 out = y
                 nx, ny = x + dt * p_hat_dot, y + dt * sigma_dot
-        bad = ~(np.isfinite(nx) & np.isfinite(ny) & np.isfinite(out))
+        bad = ~(np.isfinite(nx) & np.isfinite(ny))  # and so the estimate (the C comment)
         if bad.any():
             raise _overflow(int(np.argmax(bad)), tau, beta, p,
                             qd if dep.friction is not None else None)  # fmt: skip

@@ -381,8 +381,9 @@ const char *momobs_status_string(int status)
             return MOMOBS_ERR_INPUT;                                                          \
         }                                                                                     \
         momobs__update##sfx(obs, dt, tau, beta, p, qd, nx, ny, out);                          \
+        /* the estimate is finite where the next state is: FO's r enters nx, SOSML's is y */ \
         for (j = 0; j < obs->cfg.n; ++j) {                                                    \
-            if (!isfinite(nx[j]) || !isfinite(ny[j]) || !isfinite(out[j])) {                  \
+            if (!isfinite(nx[j]) || !isfinite(ny[j])) {                                       \
                 obs->error_joint = j;                                                         \
                 return MOMOBS_ERR_OVERFLOW;                                                   \
             }                                                                                 \
