@@ -2,7 +2,7 @@
 
 A tuning step runs few lanes (starts x seeds) over a long sequential loop: latency, not
 throughput, bounds it, and 128 gain sets per program leave most of the GPU's cores idle.
-Times ``_fused`` (SOSML, 7 joints, float32, with and without the 4 forward-sensitivity
+Times ``fused_call`` (SOSML, 7 joints, float32, with and without the 4 forward-sensitivity
 directions ``jax.grad`` of the tuner's ``stats_loss`` runs) at each shape against 128 x 4,
 checks the results are the same bit for bit, and marks ``kernel_shape``'s choice. GPU, or
 ``--interpret`` on the CPU (tiny sizes: a correctness run, no timing worth reading).
@@ -20,8 +20,9 @@ import numpy as np
 from _common import emit, header, kernel_shape_name, kernel_shape_spec, timed
 
 import momobs_jax as mo
+from momobs_jax.observers.kernel import fused_call, kernel_shape
 from momobs_jax.observers.registry import SLIDING_MODE
-from momobs_jax.observers.stats import FIELDS, _fused, kernel_shape
+from momobs_jax.observers.stats import FIELDS
 
 
 def case(B, S, T, seed=0):
@@ -72,7 +73,7 @@ def main():
 
                     def call(g, inp, tr, wt, blk=blk, nw=nw, keep=keep, dirs=dirs, thr=thr,
                              prefetch=pf):  # fmt: skip
-                        return _fused(observer, g, inp, tr, wt, wt, wt, thr, 1e-3, keep=keep,
+                        return fused_call(observer, g, inp, tr, wt, wt, wt, thr, 1e-3, keep=keep,
                                       eps=1e-3 if dirs else None, directions=dirs, block=blk,
                                       num_warps=nw, prefetch=prefetch,
                                       interpret=args.interpret)  # fmt: skip

@@ -31,7 +31,7 @@ from _common import emit, header
 from observer_throughput import DT, THRESHOLD, gain_arrays, problem, to_gains
 
 import momobs_jax as mo
-from momobs_jax import _memory
+from momobs_jax.observers import memory as _memory
 
 
 def signals(T, S=1):

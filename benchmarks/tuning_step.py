@@ -44,7 +44,7 @@ import optax  # noqa: E402
 from _common import emit, header, kernel_shape_spec, timed  # noqa: E402
 
 import momobs_jax as mo  # noqa: E402
-from momobs_jax.observers import stats  # noqa: E402
+from momobs_jax.observers import kernel  # noqa: E402
 from momobs_jax.tuning.loss import DEFAULT_WEIGHTS, stats_loss  # noqa: E402
 from momobs_jax.tuning.optimize import make_step  # noqa: E402
 from momobs_jax.tuning.parametrize import from_gains, to_gains  # noqa: E402
@@ -82,13 +82,13 @@ def kernel_shape_forced(spec):
     if spec == "auto":
         yield
         return
-    saved = stats.kernel_shape
+    saved = kernel.kernel_shape
     shape = kernel_shape_spec(spec)
-    stats.kernel_shape = lambda *a, **k: shape
+    kernel.kernel_shape = lambda *a, **k: shape
     try:
         yield
     finally:
-        stats.kernel_shape = saved
+        kernel.kernel_shape = saved
 
 
 def flat_grads(grads):

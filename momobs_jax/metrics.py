@@ -310,3 +310,27 @@ def operating_characteristic(quiet_max, delays, grid, levels=None) -> OperatingP
     for i in np.nonzero(detected.any(-1))[0]:  # levels (a dozen), not runs
         median[i], p90[i] = np.percentile(first[i][detected[i]], [50, 90])
     return OperatingPoint(levels, thresholds, alarm, detected.mean(-1), median, p90)
+
+
+def stats_metrics(stats, track, quiet, onset_start: int | None, dt) -> dict:
+    """The sums of :func:`momobs_jax.observe_stats` (its :class:`momobs_jax.Stats`) as metrics,
+    per gain set (and seed) and joint: ``rmse`` (tracking), ``noise_std`` (quiet
+    window), ``delay`` (s from ``onset_start`` to the first detection, inf if none),
+    ``false_alarm`` (fraction of quiet samples above the threshold). ``track``/``quiet``
+    are the weights given to :func:`observe_stats` (``(T,)``); a metric whose sums were left
+    out (``statistics=...``) is absent."""
+    n_track, n_quiet = jnp.sum(jnp.asarray(track)), jnp.sum(jnp.asarray(quiet))
+    T = jnp.asarray(track).shape[-1]
+    out = {}
+    if stats.sse is not None:
+        out["rmse"] = jnp.sqrt(mean_of(stats.sse, n_track, None))
+    if stats.quiet_s is not None and stats.quiet_ss is not None:
+        mean = mean_of(stats.quiet_s, n_quiet, None)  # the sums were accumulated in the loop
+        out["noise_std"] = jnp.sqrt(
+            jnp.maximum(mean_of(stats.quiet_ss, n_quiet, None) - mean**2, 0.0)
+        )
+    if stats.alarms is not None:
+        out["false_alarm"] = mean_of(stats.alarms, n_quiet, None)
+    if onset_start is not None and stats.first is not None:
+        out["delay"] = jnp.where(stats.first < T, (stats.first - onset_start) * dt, np.inf)
+    return out

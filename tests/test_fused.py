@@ -9,8 +9,9 @@ import pytest
 
 import momobs_jax as mo
 from momobs_jax import metrics
+from momobs_jax.observers.kernel import fused_call
 from momobs_jax.observers.registry import observer_spec
-from momobs_jax.observers.stats import _fused, observe_stats, stats_fused, stats_metrics
+from momobs_jax.observers.stats import observe_stats, stats_fused, stats_metrics
 
 DT = 1e-3
 T, N, B, S = 400, 7, 100, 3  # B not a multiple of the kernel block: padding is exercised
@@ -100,7 +101,7 @@ def test_fused_kernel_equals_scan_bit_for_bit_in_interpret_mode(which, f32):
             np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-6 * scale)
     assert np.any(np.asarray(ref.first) < T)  # detections happen: the check is not vacuous
     # the next rows loaded ahead (prefetch) change no value
-    ahead, _ = _fused(observer, g, inputs, truth, *w, jnp.full(N, 3.0), DT, block=32,
+    ahead, _ = fused_call(observer, g, inputs, truth, *w, jnp.full(N, 3.0), DT, block=32,
                       prefetch=True, interpret=True)  # fmt: skip
     for a, b in zip(ahead, got, strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

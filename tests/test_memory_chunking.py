@@ -1,6 +1,6 @@
 """observe_stats split over its gain sets when the whole call would not fit in memory: chunked
 results bit-identical to the whole call (scan, and the kernel in Pallas interpret mode),
-derivatives equal, the bytes estimate (momobs_jax._memory) measured from XLA's own
+derivatives equal, the bytes estimate (momobs_jax.observers.memory) measured from XLA's own
 memory_analysis and the automatic split when the device is said to have little memory."""
 
 import jax
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import momobs_jax as mo
-from momobs_jax import _memory
+from momobs_jax.observers import memory as _memory
 from momobs_jax.observers.stats import Stats
 
 DT = 1e-3

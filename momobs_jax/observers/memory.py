@@ -1,4 +1,5 @@
-"""How many lanes (gain sets) of one :func:`momobs_jax.observe_stats` call fit in memory.
+"""How many lanes (gain sets) of one :func:`momobs_jax.observe_stats` call fit in memory, and
+the call run chunk by chunk.
 
 A call's bytes are modelled as a :class:`Footprint`: ``fixed`` bytes whatever the lanes (the
 signals and their copies), ``work`` bytes per lane while that lane's chunk runs (its gains,
@@ -20,6 +21,10 @@ from collections.abc import Callable, Hashable
 from typing import NamedTuple
 
 import jax
+import jax.numpy as jnp
+
+from momobs_jax.observers.accumulate import SMOOTH, rows_needed
+from momobs_jax.observers.inputs import ObserverInput
 
 #: the fraction of the free memory one call may plan to use (allocator slack, other buffers)
 SAFETY = 0.85
@@ -154,3 +159,69 @@ def lanes_per_chunk(footprint: Footprint, lanes: int, free: int, *, what: str = 
         )
     chunks = -(-lanes // fit)
     return -(-lanes // chunks)
+
+
+def in_chunks(path, chunk, g, *rest, directions=()):
+    """``path(g, *rest)`` on the gain sets in chunks of ``chunk``, one after the other.
+
+    A ``fori_loop`` over the chunks inside the traced call (not a Python loop at the edge):
+    one compiled chunk whatever their number, run in order by construction (XLA cannot
+    overlap two chunks' temporaries), each chunk's results written in place into the
+    ``(S, B, n)`` results (no concatenated copy). The last chunk starts at ``B - chunk``, so
+    every chunk has the same shape: it recomputes a few lanes of the one before and writes
+    the same numbers (every lane is independent), so no padding and no slicing copy."""
+    B = g[0].shape[0]
+    if chunk >= B:
+        return path(g, *rest, directions=directions)
+    part = lambda gi: path(gi, *rest, directions=directions)  # noqa: E731
+    shapes = jax.eval_shape(part, jax.tree.map(lambda x: x[:chunk], g))
+    zeros = jax.tree.map(lambda s: jnp.zeros((s.shape[0], B, *s.shape[2:]), s.dtype), shapes)
+
+    def body(i, results):
+        start = jnp.minimum(i * chunk, B - chunk)
+        res = part(jax.tree.map(lambda x: jax.lax.dynamic_slice_in_dim(x, start, chunk), g))
+        return jax.tree.map(lambda r, x: jax.lax.dynamic_update_slice_in_dim(r, x, start, 1),
+                            results, res)  # fmt: skip
+
+    return jax.lax.fori_loop(0, -(-B // chunk), body, zeros)
+
+
+def footprint(observer, fused, keep, directions, args, eps, scan, free):
+    """The :class:`momobs_jax.Footprint` of one call (``args`` as the paths take
+    them), or the lane count itself where a bound on it fits without measuring."""
+    g, inputs = args[0], args[1]
+    B = g[0].shape[0]
+    S, T, n = inputs.p.shape
+    dtype = jnp.dtype(inputs.p.dtype)
+    smooth = [f for f in keep if f in SMOOTH]
+    n_out = len(keep) + len(directions) * len(smooth)
+    kept_out = n_out + (len(keep) if directions else 0)  # and the JVP's tangents
+    common = dict(seeds=S, joints=n, itemsize=dtype.itemsize, gain_fields=len(g))
+    kept = kept_bytes(outputs=kept_out, **common)
+    if fused:
+        fp = kernel_footprint(samples=T, rows=3 + len(rows_needed(keep)), outputs=n_out,
+                                      **common)  # fmt: skip
+        return fp._replace(kept=kept)
+    one = jax.ShapeDtypeStruct((n,), dtype)
+    state = jax.eval_shape(observer.init, type(g)(*(one for _ in g)), ObserverInput(one, one, one))
+    leaves = -(-sum(x.size for x in jax.tree.leaves(state)) // n)
+    carry = carry_bytes(state_leaves=leaves, sums=len(keep), directions=len(directions),
+                                smooth=len(smooth), **common)  # fmt: skip
+    signals = S * T * dtype.itemsize * (4 * n + 3)
+    bound = Footprint(signals, BOUND * carry, kept)
+    if bound.total(B) <= SAFETY * free:
+        return B
+    sds = lambda x: jax.ShapeDtypeStruct(jnp.shape(x), jnp.result_type(x))  # noqa: E731
+    rest = jax.tree.map(sds, tuple(args[1:]))
+
+    def at(b):  # dt, then the arguments with b gain sets
+        lanes = type(g)(*(jax.ShapeDtypeStruct((b, n), x.dtype) for x in g))
+        return (jax.ShapeDtypeStruct((), dtype), lanes, *rest)
+
+    key = (observer, keep, tuple(directions), eps, S, T, n, dtype.name, jax.default_backend())
+    fn = lambda d, *a: scan(*a, directions=tuple(directions), dt=d)  # noqa: E731
+    try:
+        fixed, per_lane = measured(key, fn, at)
+    except NotImplementedError:  # a backend without memory_analysis(): the bound
+        return bound
+    return Footprint(fixed, per_lane, kept)
