@@ -31,9 +31,51 @@ class GainsFileError(ConfigError):
     """A gains file that cannot be used; the message names the file and the fix."""
 
 
+#: the largest gain (K, S, T, S1, T1, S2, T2) anything reads: the tuned and published sets
+#: lie below 1e6, and a gain beyond 1e9 is a typo or a corrupted file, whatever its proofs say
+GAIN_MAX = 1e9
+#: the largest detection threshold, N·m (N for a slide joint or a Cartesian force)
+THRESHOLD_MAX = 1e6
+
+
+def _short(bound: float) -> str:
+    return f"{bound:.0e}".replace("+0", "").replace("+", "")  # 1e+09 -> 1e9
+
+
+def _exact(x: float) -> str:
+    """``1e+30``, or every digit where the short form would round (1000000000.0000001)."""
+    short = f"{float(x):g}"
+    return short if float(short) == float(x) else repr(float(x))
+
+
+def check_gain(where: str, x, error=GainsFileError) -> float:
+    """One gain: a finite number, > 0 and at most :data:`GAIN_MAX`; ``error`` names ``where``
+    (the file and the key) otherwise. Every gain read from a file or a study goes through
+    here (:func:`gains_from_values`), and so do the exporters' gain pytrees."""
+    check_number(where, x, low=0, low_open=True, error=error)
+    if x > GAIN_MAX:
+        raise error(
+            f"{where} = {_exact(x)} is beyond {_short(GAIN_MAX)}: no observer runs with such a "
+            "gain (a unit or exponent slip, or a damaged file); retune, or correct the value"
+        )
+    return float(x)
+
+
+def check_threshold(where: str, x, error=GainsFileError) -> float:
+    """One detection threshold: finite, > 0 and at most :data:`THRESHOLD_MAX` (N·m or N)."""
+    check_number(where, x, low=0, low_open=True, error=error)
+    if x > THRESHOLD_MAX:
+        raise error(
+            f"{where} = {_exact(x)} is beyond {_short(THRESHOLD_MAX)} N·m (N): such a threshold "
+            "never detects anything (a unit or exponent slip?); recalibrate, or correct it"
+        )
+    return float(x)
+
+
 def gains_from_values(label: str, kind, values: dict, n: int, error=GainsFileError):
     """A gain set of type ``kind`` from ``{field: number or per-joint list}``: every value
-    finite and > 0, scalar or one per joint of ``n``."""
+    finite, > 0 and at most :data:`GAIN_MAX` (:func:`check_gain`), scalar or one per joint
+    of ``n``."""
     out = {}
     for key in kind._fields:
         value = values[key]
@@ -46,7 +88,7 @@ def gains_from_values(label: str, kind, values: dict, n: int, error=GainsFileErr
         if not vals:
             raise error(f"{label} {key} is an empty list")
         for x in vals:
-            check_number(f"{label} {key}", x, low=0, low_open=True, error=error)
+            check_gain(f"{label} {key}", x, error)
         out[key] = np.asarray(value, dtype=float)
     return kind(**out)
 
@@ -95,6 +137,11 @@ def read_gains_file(path, n: int | None, observer: str | None, error, what: str 
     if form not in DISCRETIZATIONS:
         raise error(f"{path}: discretization must be one of {list(DISCRETIZATIONS)}")
     gains = gains_from_values(f"{path}: {observer}", kind, values, size, error)
+    for key in ("thresholds", "wrench_thresholds"):  # the file's own, if it stores any
+        stored = data.get(key)
+        if stored is not None:
+            for x in stored if isinstance(stored, list) else [stored]:
+                check_threshold(f"{path}: {key}", x, error)
     if values is data and data.get("certificate") is not None:
         recheck_certificate(path, gains, data, error)
     meta = {k: v for k, v in data.items() if k not in GAIN_KINDS[data["observer"]]._fields}
@@ -137,9 +184,11 @@ def load_gains(path, robot=None, *, observer: str | None = None):
     """Read a ``gains.json`` written by ``momobs tune``: the gain set and its metadata.
 
     Checked before use: the file exists and is the tuner's JSON, the gains are numbers,
-    finite and > 0, one per joint (or one for all), and fit ``robot`` if given; a stored
-    certificate (``momobs tune`` under ``constraint = "certificate"``) still proves the
-    gains for the stored ``delta`` (:func:`momobs_jax.verify_certificate`).
+    finite, > 0 and at most :data:`GAIN_MAX`, one per joint (or one for all), and fit
+    ``robot`` if given; stored thresholds are finite, > 0 and at most
+    :data:`THRESHOLD_MAX`; a stored certificate (``momobs tune`` under ``constraint =
+    "certificate"``) still proves the gains for the stored ``delta``
+    (:func:`momobs_jax.verify_certificate`).
 
     Args:
       path: the file.

@@ -93,6 +93,7 @@ def register(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from momobs_jax import _atomic
     from momobs_jax import export as ex
 
     common = dict(
@@ -121,15 +122,14 @@ def run(args: argparse.Namespace) -> int:
         if args.cpp:
             text = ex.franka_cpp(args.gains, **franka)
         else:
-            text = json.dumps(ex.franka_thresholds(args.gains, **franka), indent=2) + "\n"
+            record = ex.franka_thresholds(args.gains, **franka)
+            text = json.dumps(record, indent=2, allow_nan=False) + "\n"
     if args.out is None:
         print(text, end="")
         return 0
     if args.out.is_dir():
         raise ValueError(f"--out {args.out} is a folder; give a file path")
-    tmp = args.out.with_name(f".{args.out.name}.tmp")
-    tmp.write_text(text)
-    tmp.replace(args.out)
+    _atomic.write(args.out, text)  # never through a link planted at --out or beside it
     print(f"wrote {args.out} ({args.to})")
     return 0
 

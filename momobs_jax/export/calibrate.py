@@ -12,12 +12,12 @@ hand). The result is a calibration record for ``load_deployment(..., calibration
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 
 import numpy as np
 
+from momobs_jax import _atomic
 from momobs_jax.export.deploy import ExportError, load_deployment
 
 
@@ -107,9 +107,6 @@ def calibrate_from_noise(
 
 
 def write_calibration(record: dict, path) -> Path:
-    """Write :func:`calibrate_from_noise`'s record as strict JSON (atomically)."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(record, indent=2, allow_nan=False) + "\n")
-    tmp.replace(path)
-    return path
+    """Write :func:`calibrate_from_noise`'s record as strict JSON (``momobs_jax._atomic``:
+    atomically, never through a link at ``path``)."""
+    return _atomic.write_json(Path(path), record)

@@ -10,14 +10,15 @@ It defines the gains, sample period, thresholds and friction as initialiser macr
     if (momobs_init_d(&obs, &cfg) != MOMOBS_OK) ...
 
 Numbers are written in Python's shortest round-trip form, which a C compiler reads back as the
-same double.
+same double; text from the input (the file's path, notes quoting a robot's name) is escaped
+for a C comment (``momobs_jax.export._format``), so no name can end the comment.
 """
 
 from __future__ import annotations
 
 import re
 
-from momobs_jax.export._format import provenance, real, reals
+from momobs_jax.export._format import c_comment, c_string, provenance, real, reals
 from momobs_jax.export.deploy import ExportError, load_deployment, require
 
 _KIND = {"FO": "MOMOBS_FO", "SOSM": "MOMOBS_SOSM", "SOSML": "MOMOBS_SOSML"}
@@ -32,7 +33,7 @@ def to_c_header(gains, *, prefix: str = "momobs_gains", **kwargs) -> str:
     Args:
       prefix: C identifier prefix of the macros and functions (``momobs_gains``).
     """
-    if not re.match(r"^[a-z_][a-z0-9_]*$", prefix):
+    if not (isinstance(prefix, str) and re.fullmatch(r"[a-z_][a-z0-9_]*", prefix)):
         raise ExportError(f"prefix must be a lower-case C identifier, got {prefix!r}")
     dep = load_deployment(gains, **kwargs)
     require(dep, "dt", "the C header")
@@ -41,11 +42,11 @@ def to_c_header(gains, *, prefix: str = "momobs_gains", **kwargs) -> str:
     guard = f"{P}_H"
     out = [
         "/*",
-        f" * {provenance(dep)}.",
+        f" * {c_comment(provenance(dep))}.",
         " * Constants for momobs_observer.h (define MOMOBS_IMPLEMENTATION in one .c file).",
         " * Units: dt in s; thresholds in N m (hinge) or N (slide); gains as in the paper.",
     ]
-    out += [f" * note: {note}" for note in dep.notes]
+    out += [f" * note: {c_comment(note)}" for note in dep.notes]
     out += [" */", f"#ifndef {guard}", f"#define {guard}", "", '#include "momobs_observer.h"', ""]
     out += [
         f"#define {P}_KIND {_KIND[dep.observer]}",
@@ -54,7 +55,7 @@ def to_c_header(gains, *, prefix: str = "momobs_gains", **kwargs) -> str:
         f"#define {P}_HAS_THRESHOLDS {0 if dep.thresholds is None else 1}",
         f"#define {P}_HAS_FRICTION {0 if dep.friction is None else 1}",
         f"#if MOMOBS_MAX_JOINTS < {n}",
-        f'#error "{prefix}: {n} joints need MOMOBS_MAX_JOINTS >= {n}"',
+        f"#error {c_string(f'{prefix}: {n} joints need MOMOBS_MAX_JOINTS >= {n}')}",
         "#endif",
         "",
     ]

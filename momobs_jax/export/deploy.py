@@ -4,7 +4,11 @@ Every exporter (ROS 2, libfranka, C header, JSON) and :class:`OnlineObserver` st
 :class:`Deployment` built by :func:`load_deployment`, which reads the tuner's ``gains.json``
 (or takes a gain pytree) and checks everything before anything is written:
 
-- gains finite and > 0 (always; a NaN gain cannot be forced through);
+- gains finite, > 0 and at most 1e9 (always; ``momobs_jax.gains_file.check_gain``: a NaN or
+  absurd gain cannot be forced through), thresholds finite, > 0 and at most 1e6 N·m;
+- the sample period: ``dt=``, the file's ``dt`` (the period it was tuned at) or the robot's
+  timestep; the file's and the robot's disagreeing are refused (``dt=`` chooses), a ``dt=``
+  other than the file's unless ``force=True``;
 - a convergence guarantee for SOSM/SOSML at the file's ``delta`` (or the one given; ``delta
   = 0`` otherwise, said so in ``notes``): on every joint, Theorem 1 (``momobs_jax.theorem1``,
   the consistent form) or the SDP certificate (``momobs_jax.certify``; a file's stored
@@ -29,7 +33,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from momobs_jax.gains_file import GAIN_KINDS
+from momobs_jax.gains_file import GAIN_KINDS, check_gain, check_threshold
 from momobs_jax.observers.gains import FirstOrderGains, Gains, SOSMGains, SOSMLGains
 
 _KINDS = GAIN_KINDS  # observer name -> gain type (the observers' registry)
@@ -72,8 +76,11 @@ class Deployment(NamedTuple):
     notes: tuple[str, ...]
 
 
-def _finite_list(where: str, value, n: int | None, *, positive: bool, allow_zero=False):
-    """A float64 ``(n,)`` from a scalar or list; ExportError naming ``where``."""
+def _finite_list(where: str, value, n: int | None, *, positive: bool, allow_zero=False,
+                 check=None):  # fmt: skip
+    """A float64 ``(n,)`` from a scalar or list; ExportError naming ``where``. ``check``:
+    ``check_gain`` or ``check_threshold`` (the bounds, ``momobs_jax.gains_file``) on each
+    value."""
     if isinstance(value, bool) or value is None:
         raise ExportError(f"{where} must be a number or a list of numbers, got {value!r}")
     try:
@@ -92,6 +99,9 @@ def _finite_list(where: str, value, n: int | None, *, positive: bool, allow_zero
     if positive and not np.all(a > 0 if not allow_zero else a >= 0):
         bound = ">= 0" if allow_zero else "> 0"
         raise ExportError(f"{where} must be {bound}, got {a.tolist()}")
+    if check is not None:
+        for x in a.tolist():
+            check(where, x, ExportError)
     return a
 
 
@@ -176,6 +186,50 @@ def _theorem_and_euler(dep: dict, gains: Gains, kind: str, delta, dt, force: boo
     return delta, ok, certified
 
 
+def _seconds(where: str, value) -> float:
+    if (
+        isinstance(value, bool)
+        or not isinstance(value, (int, float))
+        or not (math.isfinite(value) and value > 0)
+    ):
+        raise ExportError(f"{where} must be a number of seconds > 0, got {value!r}")
+    return float(value)
+
+
+def _sample_period(dt, data, robot, source: str, force: bool, notes: list) -> float | None:
+    """The sample period, from ``dt=`` (``--dt``), the file's ``dt`` (the period the gains
+    were tuned at) and the robot's timestep: one of them alone is used; the file's and the
+    robot's disagreeing are refused (``--dt`` chooses); a ``dt=`` other than the file's is
+    refused unless ``force`` (the gains were tuned at the file's)."""
+    given = None if dt is None else _seconds("dt", dt)
+    tuned = None
+    if data is not None and data.get("dt") is not None:
+        tuned = _seconds(f"{source}: dt", data["dt"])
+    timestep = None if robot is None else float(robot.dt)
+    if given is not None:
+        if tuned is not None and not math.isclose(given, tuned, rel_tol=1e-9):
+            message = f"dt = {given!r} s, but {source} was tuned at dt = {tuned!r} s"
+            if not force:
+                raise ExportError(
+                    f"{message}; pass --dt {tuned!r} (dt=), retune at {given!r} s, or pass "
+                    f"--force (force=True) to deploy these gains at {given!r} s"
+                )
+            notes.append(f"FORCED: {message}")
+        return given
+    if tuned is not None:
+        if timestep is not None and not math.isclose(tuned, timestep, rel_tol=1e-9):
+            raise ExportError(
+                f"{source}: tuned at dt = {tuned!r} s, but robot {robot.name!r} has timestep "
+                f"{timestep!r} s; choose: --dt {tuned!r} (dt=, the tuned period) or --dt "
+                f"{timestep!r} --force (the robot's)"
+            )
+        notes.append("dt from the gains file")
+        return tuned
+    if timestep is not None:
+        notes.append(f"dt = the timestep of robot {robot.name!r}")
+    return timestep
+
+
 def _thresholds_from(thresholds, calibration, data, n, notes):
     """``(thresholds, source, wrench)``."""
     wrench = None
@@ -193,22 +247,23 @@ def _thresholds_from(thresholds, calibration, data, n, notes):
     if calibration is not None:
         if "thresholds" not in cal:
             raise ExportError(f"{path}: no 'thresholds' key (one value per joint, N·m)")
-        cal_t = _finite_list(f"{path}: thresholds", cal["thresholds"], n, positive=True)
+        cal_t = _finite_list(f"{path}: thresholds", cal["thresholds"], n, positive=True,
+                             check=check_threshold)  # fmt: skip
         if cal.get("wrench_thresholds") is not None:
-            wrench = _finite_list(
-                f"{path}: wrench_thresholds", cal["wrench_thresholds"], 6, positive=True
-            )
+            wrench = _finite_list(f"{path}: wrench_thresholds", cal["wrench_thresholds"], 6,
+                                  positive=True, check=check_threshold)  # fmt: skip
         if thresholds is None:
             return cal_t, (path if isinstance(path, str) else f"calibration file {path}"), wrench
         notes.append(f"thresholds given explicitly; {path}'s joint thresholds not used")
     if thresholds is not None:
-        return _finite_list("thresholds", thresholds, n, positive=True), "given", wrench
+        t = _finite_list("thresholds", thresholds, n, positive=True, check=check_threshold)
+        return t, "given", wrench
     if data is not None and data.get("thresholds") is not None:
-        t = _finite_list("gains file: thresholds", data["thresholds"], n, positive=True)
+        t = _finite_list("gains file: thresholds", data["thresholds"], n, positive=True,
+                         check=check_threshold)  # fmt: skip
         if data.get("wrench_thresholds") is not None:
-            wrench = _finite_list(
-                "gains file: wrench_thresholds", data["wrench_thresholds"], 6, positive=True
-            )
+            wrench = _finite_list("gains file: wrench_thresholds", data["wrench_thresholds"],
+                                  6, positive=True, check=check_threshold)  # fmt: skip
         return t, "gains file", wrench
     notes.append(
         "no thresholds: detection off (pass thresholds=/--thresholds or a calibration file)"
@@ -240,7 +295,10 @@ def load_deployment(
       robot: a ``Robot``, or a name or path for ``load_robot``: the joint count must match,
         and the file's robot (or joint names) too unless ``force``; gives joint names and,
         without ``dt``, the sample period (the robot's timestep).
-      dt: sample period (s); default: the file's ``dt``, else the robot's timestep.
+      dt: sample period (s); default: the file's ``dt`` (the period it was tuned at), else
+        the robot's timestep. A file's ``dt`` and the robot's timestep that differ are
+        refused (``dt=`` chooses), and so is a ``dt`` other than the file's unless
+        ``force``.
       thresholds: detection thresholds, a scalar or one per joint (N·m or N), > 0.
       calibration: a JSON file with ``"thresholds"`` (and optionally ``"wrench_thresholds"``:
         Fx, Fy, Fz in N, Mx, My, Mz in N·m), or the record of
@@ -306,7 +364,10 @@ def load_deployment(
         n = 1
     if file_n is not None and file_n != n:
         raise ExportError(f"{source}: 'joints' is {file_n} but the gains have {n} entries")
-    leaves = [_finite_list(f"{source}: {kind}.{f}", values[f], n, positive=True) for f in fields]
+    leaves = [
+        _finite_list(f"{source}: {kind}.{f}", values[f], n, positive=True, check=check_gain)
+        for f in fields
+    ]
     gains_np = _KINDS[kind](*leaves)
 
     file_robot = _file_robot(data) if data is not None else None
@@ -325,7 +386,7 @@ def load_deployment(
         if file_names is not None and tuple(robot_obj.joint_names) != file_names:
             mismatch = f"joints {list(file_names)} vs the robot's {list(robot_obj.joint_names)}"
         elif file_robot is not None and file_robot != robot_obj.name:
-            mismatch = f"tuned for robot '{file_robot}', not '{robot_obj.name}'"
+            mismatch = f"tuned for robot {file_robot!r}, not {robot_obj.name!r}"
         if mismatch:
             if not force:
                 raise ExportError(
@@ -340,20 +401,7 @@ def load_deployment(
         discretization = data["discretization"]
         if discretization not in ("explicit", "implicit"):
             raise ExportError(f"{source}: discretization must be 'explicit' or 'implicit'")
-    if dt is None and data is not None and data.get("dt") is not None:
-        dt = data["dt"]
-        notes.append("dt from the gains file")
-    elif dt is None and robot_obj is not None:
-        dt = robot_obj.dt
-        notes.append(f"dt = the timestep of robot {robot_obj.name}")
-    if dt is not None:
-        if (
-            isinstance(dt, bool)
-            or not isinstance(dt, (int, float))
-            or not (math.isfinite(dt) and dt > 0)
-        ):
-            raise ExportError(f"dt must be a number of seconds > 0, got {dt!r}")
-        dt = float(dt)
+    dt = _sample_period(dt, data, robot_obj, source, force, notes)
 
     if delta is None and data is not None and isinstance(data.get("delta"), dict):
         d = data["delta"]
@@ -377,7 +425,8 @@ def load_deployment(
 
     t, t_source, wrench = _thresholds_from(thresholds, calibration, data, n, notes)
     if wrench_thresholds is not None:
-        wrench = _finite_list("wrench_thresholds", wrench_thresholds, 6, positive=True)
+        wrench = _finite_list("wrench_thresholds", wrench_thresholds, 6, positive=True,
+                              check=check_threshold)  # fmt: skip
 
     fr = None
     if friction is not None:

@@ -21,12 +21,15 @@ libfranka compares them with the robot's own external torque estimate, not this 
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 
-from momobs_jax.export._format import provenance, reals
+from momobs_jax.export._format import c_comment, provenance, reals
 from momobs_jax.export.deploy import ExportError, load_deployment
 
 FORMAT = "momobs-franka/1"
+_IDENT = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")  # an ASCII C++ identifier (fullmatch)
 _MEANING = {
     "lower": "contact threshold: between lower and upper, RobotState::joint_contact / "
     "cartesian_contact report a contact and the robot keeps moving",
@@ -120,22 +123,23 @@ def franka_thresholds(
 
 
 def franka_cpp(gains, *, function: str = "momobs_set_collision_behavior", **kwargs) -> str:
-    """A C++ snippet calling ``setCollisionBehavior`` with :func:`franka_thresholds`'s arrays."""
+    """A C++ snippet calling ``setCollisionBehavior`` with :func:`franka_thresholds`'s arrays
+    (text from the input, in its comments, escaped by ``_format.c_comment``)."""
     t = franka_thresholds(gains, **kwargs)
-    if not function.isidentifier():
+    if not (isinstance(function, str) and _IDENT.fullmatch(function)):
         raise ExportError(f"function must be a C++ identifier, got {function!r}")
     lines = [
-        f"// {t['source']}",
+        f"// {c_comment(t['source'])}",
         "// franka::Robot::setCollisionBehavior, the 8-array overload.",
         f"//   lower_*: {_MEANING['lower']}.",
         f"//   upper_*: {_MEANING['upper']}.",
         f"//   *_acceleration: {_MEANING['acceleration']}; *_nominal: {_MEANING['nominal']}.",
         f"//   torque arrays: {_UNITS['torque']}; force arrays: {_UNITS['force']}.",
-        f"//   upper = {t['mapping']['upper']}; lower = {t['mapping']['lower']};",
+        f"//   upper = {c_comment(t['mapping']['upper'])}; lower = {t['mapping']['lower']};",
         f"//   acceleration = {t['mapping']['acceleration']}.",
         f"//   {t['mapping']['caveat']}.",
     ]
-    lines += [f"// note: {note}" for note in t["notes"]]
+    lines += [f"// note: {c_comment(note)}" for note in t["notes"]]
     lines += ["#include <array>", "", "#include <franka/robot.h>", ""]
     lines.append(f"inline void {function}(franka::Robot& robot) {{")
     names = [k for k in t if k.endswith(("_acceleration", "_nominal"))]
