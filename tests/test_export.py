@@ -283,6 +283,7 @@ HOSTILE = [
     "ends in a splice \\",
     "ends in a spliced space \\  ",
     "trigraph ??/",
+    "trigraph then a space ??/ ",
     "nul \x00 byte, tab \t, bell \x07, del \x7f",
     '"double" and \'single\' quotes, \\" escaped',
     "# not a comment: key: value",
@@ -293,6 +294,7 @@ HOSTILE = [
     "*",
     "??=??(??)??'??<??>??!??-",
     "unicode: é ü 字 😀 \ufeff",
+    "hex digits after an escape: \x00beef é1fa",
 ]
 INJECTED = "momobs_injected"
 
@@ -322,6 +324,10 @@ def test_escapers_hold_every_hostile_string_for_the_compilers(tmp_path):
     for h in HOSTILE:
         for text in (c_comment(h), yaml_comment(h)):
             assert text.isascii() and text.isprintable() and _decode(text) == h
+        # no comment can open or close across the caller's own '*' or '/' either side
+        for left, right in (("*", ""), ("", "*"), ("/", ""), ("", "/")):
+            assert "*/" not in left + c_comment(h) + right
+            assert "/*" not in left + c_comment(h) + right
     lines = []
     for i, h in enumerate(HOSTILE):
         lines += [f"/* {c_comment(h)} */", f"int ok_block_{i};", f"// {c_comment(h)}",
@@ -391,14 +397,16 @@ def test_c_header_of_hostile_names_compiles_without_them(tmp_path, tuned):
     assert any(f"tuned for robot {''.join(HOSTILE)!r}" in c for c in comments)
 
 
-def test_franka_cpp_of_hostile_names_compiles_without_them(tmp_path, tuned):
+@pytest.mark.parametrize("given", [[], ["--thresholds", "3"]])
+def test_franka_cpp_of_hostile_names_compiles_without_them(tmp_path, tuned, given):
+    """The calibration's path in the mapping line, or (thresholds given) in a note."""
     gains = _hostile_file(tmp_path, tuned)
     cal = _hostile_calibration(tmp_path)
     (tmp_path / "franka").mkdir()
     (tmp_path / "franka" / "robot.h").write_text(_FRANKA_STUB)
     out = tmp_path / "snippet.h"
     assert main(["export", str(gains), "--to", "franka", "--cpp", "--robot", "arm7", "--force",
-                 "--calibration", str(cal), "--out", str(out)]) == 0  # fmt: skip
+                 "--calibration", str(cal), *given, "--out", str(out)]) == 0  # fmt: skip
     text = out.read_text()
     assert not set(text) & set("\r\x00\x85\u2028\u2029")  # one line each, nothing raw
     comments = "\n".join(_decode(s[3:]) for s in text.splitlines() if s.startswith("// "))
