@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from momobs_jax._toml import (
+    MAX_FORCE,
     MAX_NOISE_POWER,
     ConfigError,
     Key,
@@ -54,7 +55,7 @@ STUDY_KEYS = {
     "chunk": Key("integer", 32, low=1),
     "noise_power": Key("number", 50e-9, low=0, high=MAX_NOISE_POWER),
     "settle": Key("number", 0.2, **_POSITIVE),
-    "thresholds": Key("axis", [3.0], **_POSITIVE),
+    "thresholds": Key("axis", [3.0], **_POSITIVE, high=MAX_FORCE),
     "band": Key("number", 0.5, **_POSITIVE),
     "max_lag": Key("integer", 100, low=1),
     "track_after": Key("number", 0.3, low=0),
