@@ -9,6 +9,7 @@ Nothing global happens at import: float64 stays opt-in (``jax.config.update(
 """
 
 from momobs_jax import logs, metrics
+from momobs_jax._version import __version__ as __version__
 from momobs_jax.gains_file import GainsFileError, load_gains
 from momobs_jax.observers.estimate import Estimate
 from momobs_jax.observers.gains import (
@@ -17,11 +18,15 @@ from momobs_jax.observers.gains import (
     Gains,
     SOSMGains,
     SOSMLGains,
-    check_gains,
     critically_damped,
 )
 from momobs_jax.observers.inputs import ObserverInput, check_inputs
-from momobs_jax.observers.registry import default_gains, observers, register_observer
+from momobs_jax.observers.registry import (
+    check_gains,
+    default_gains,
+    observers,
+    register_observer,
+)
 from momobs_jax.observers.rollout import (
     FIRST_ORDER,
     SLIDING_MODE,
@@ -29,6 +34,11 @@ from momobs_jax.observers.rollout import (
     Observer,
     observe,
     rollout,
+)
+from momobs_jax.observers.stability import (
+    DiscreteStability,
+    DiscretizationWarning,
+    discrete_stability,
 )
 from momobs_jax.observers.stats import Stats, observe_stats, stats_metrics
 from momobs_jax.robots.bundled import point_mass
@@ -80,7 +90,6 @@ from momobs_jax.theory.design import (
     min_feasible_gains,
     paper_heuristic,
 )
-from momobs_jax.theory.stability import DiscreteStability, DiscretizationWarning, discrete_stability
 from momobs_jax.theory.theorem1 import (
     Delta,
     Theorem1Margins,
@@ -90,8 +99,6 @@ from momobs_jax.theory.theorem1 import (
     bound_T2,
     theorem1,
 )
-
-__version__ = "0.1.0"
 
 __all__ = [
     "Certificate",

@@ -50,8 +50,17 @@ def calibrate_from_noise(
     import jax
     import jax.numpy as jnp
 
-    import momobs_jax as mo
+    from momobs_jax import metrics
+    from momobs_jax.observers.rollout import observe
+    from momobs_jax.robots.load import load_robot
     from momobs_jax.robots.robot import Robot
+    from momobs_jax.sim.simulate import (
+        Noise,
+        default_controller,
+        hold_reference,
+        no_disturbance,
+        simulate,
+    )
 
     for name, value, ok in (
         ("velocity_power", velocity_power, velocity_power >= 0),
@@ -66,27 +75,27 @@ def calibrate_from_noise(
         raise ExportError(f"seeds must be an integer >= 1, got {seeds!r}")
     if velocity_power == 0 and torque_std == 0:
         raise ExportError("a noise level is needed: velocity_power or torque_std > 0")
-    plant = robot if isinstance(robot, Robot) else mo.load_robot(robot)
+    plant = robot if isinstance(robot, Robot) else load_robot(robot)
     dep = load_deployment(gains, robot=plant, **kwargs)
     dt = dep.dt if dep.dt is not None else plant.dt
     n = int(round(duration / dt))
     m = plant.mj_model
     q0 = m.key_qpos[0] if m.nkey else np.zeros(plant.nv)
-    ref = mo.hold_reference(jnp.asarray(q0), n)
-    noise = mo.Noise(velocity_power=velocity_power, torque_std=torque_std)
+    ref = hold_reference(jnp.asarray(q0), n)
+    noise = Noise(velocity_power=velocity_power, torque_std=torque_std)
     keys = jax.random.split(jax.random.PRNGKey(seed), seeds)
-    dist = mo.no_disturbance(n, plant.nv)
-    controller = mo.default_controller(plant)  # outside the trace: it checks on the host
+    dist = no_disturbance(n, plant.nv)
+    controller = default_controller(plant)  # outside the trace: it checks on the host
 
     def one(key):
-        run = mo.simulate(plant, ref, dist, key, controller=controller, noise=noise)
+        run = simulate(plant, ref, dist, key, controller=controller, noise=noise)
         return run.q_mes, run.qd_mes, run.tau_mes
 
     q, qd, tau = jax.jit(jax.vmap(one))(keys)
     inputs = jax.vmap(plant.observer_input)(q, qd, tau)
-    est = jax.vmap(lambda x: mo.observe(dep.gains, x, dt).tau_ext)(inputs)
+    est = jax.vmap(lambda x: observe(dep.gains, x, dt).tau_ext)(inputs)
     mask = np.arange(n) * dt >= settle
-    t = np.asarray(mo.metrics.calibrate_thresholds(est, mask, margin), dtype=float)
+    t = np.asarray(metrics.calibrate_thresholds(est, mask, margin), dtype=float)
     return {
         "thresholds": t.tolist(),
         "how": {

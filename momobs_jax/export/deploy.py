@@ -141,8 +141,8 @@ def _file_robot(data: dict) -> str | None:
 
 def _theorem_and_euler(dep: dict, gains: Gains, kind: str, delta, dt, force: bool, notes: list):
     """``(delta, theorem1_ok, certified)``: the guarantee and Euler's stability checked."""
+    from momobs_jax.observers.stability import discrete_stability
     from momobs_jax.theory.certify import certify
-    from momobs_jax.theory.stability import discrete_stability
     from momobs_jax.theory.theorem1 import theorem1
 
     n = dep["n"]

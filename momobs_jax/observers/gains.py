@@ -13,10 +13,8 @@ from collections.abc import Iterator
 from typing import NamedTuple, Protocol, runtime_checkable
 
 import jax.numpy as jnp
-import numpy as np
 
-from momobs_jax._checks import check_positive
-from momobs_jax._types import GainLeaf, Validated
+from momobs_jax._types import GainLeaf
 
 
 class FirstOrderGains(NamedTuple):
@@ -78,47 +76,6 @@ PAPER_GAINS = {
         "SOSML": SOSMLGains(S1=20.0, T1=8.9, S2=64.0, T2=16.0),
     },
 }
-
-
-def observer_name(gains: Validated[Gains]) -> str:
-    """``"FO"``, ``"SOSM"`` or ``"SOSML"`` for a gain pytree; ``TypeError`` for anything else
-    (the names and types live in :mod:`momobs_jax.observers.registry`)."""
-    from momobs_jax.observers.registry import observer_spec  # the registry imports this module
-
-    return observer_spec(gains).name
-
-
-def check_gains(gains: Validated[Gains], n: int | None = None, *, batch_ndim: int = 0) -> None:
-    """Validate a gain pytree: its type, each leaf's shape and (if concrete) its values.
-
-    Args:
-      gains: a gain pytree.
-      n: the number of joints; each leaf must then be a scalar or ``(n,)``.
-      batch_ndim: number of leading batch axes on every leaf (0 for one gain set).
-
-    Raises:
-      TypeError: not a gain pytree, or a non-floating leaf.
-      ValueError: a leaf of the wrong shape, or a non-positive / non-finite gain.
-    """
-    kind = observer_name(gains)  # TypeError for anything but a registered gain type
-    for field, leaf in zip(gains._fields, gains, strict=True):
-        name = f"{type(gains).__name__}.{field}"
-        if leaf is None:
-            raise ValueError(f"{name} is missing (None); every gain of a {kind} must be set")
-        shape = np.shape(leaf)  # lists too (per-joint gains from a config)
-        core = shape[batch_ndim:]
-        if len(shape) < batch_ndim or len(core) > 1:
-            raise ValueError(
-                f"{name} must be a scalar or a vector of one gain per joint"
-                f"{' after ' + str(batch_ndim) + ' batch axes' if batch_ndim else ''}, "
-                f"got shape {shape}"
-            )
-        if n is not None and len(core) == 1 and core[0] != n:
-            raise ValueError(
-                f"{name} has {core[0]} entries but the inputs have n = {n} joints; "
-                f"give one gain per joint or a scalar"
-            )
-        check_positive(name, leaf)
 
 
 def as_sosml(gains: SOSMGains | SOSMLGains) -> SOSMLGains:

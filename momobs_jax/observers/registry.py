@@ -28,10 +28,12 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from momobs_jax._checks import check_positive
+from momobs_jax._types import Validated
 from momobs_jax.observers import first_order as _first_order
 from momobs_jax.observers import implicit as _implicit
 from momobs_jax.observers import sliding_mode as _sliding_mode
-from momobs_jax.observers.gains import FirstOrderGains, SOSMGains, SOSMLGains, as_sosml
+from momobs_jax.observers.gains import FirstOrderGains, Gains, SOSMGains, SOSMLGains, as_sosml
 from momobs_jax.observers.implicit import check_discretization
 
 
@@ -359,6 +361,45 @@ def appendix_names(gains, caller: str) -> tuple[str, str | None, str, str | None
     return spec.appendix
 
 
+def observer_name(gains: Validated[Gains]) -> str:
+    """The registered name of a gain pytree's observer (``"FO"``, ``"SOSM"``, ``"SOSML"``,
+    or a user-registered one); ``TypeError`` for anything else."""
+    return observer_spec(gains).name
+
+
+def check_gains(gains: Validated[Gains], n: int | None = None, *, batch_ndim: int = 0) -> None:
+    """Validate a gain pytree: its type, each leaf's shape and (if concrete) its values.
+
+    Args:
+      gains: a gain pytree.
+      n: the number of joints; each leaf must then be a scalar or ``(n,)``.
+      batch_ndim: number of leading batch axes on every leaf (0 for one gain set).
+
+    Raises:
+      TypeError: not a gain pytree, or a non-floating leaf.
+      ValueError: a leaf of the wrong shape, or a non-positive / non-finite gain.
+    """
+    kind = observer_name(gains)  # TypeError for anything but a registered gain type
+    for field, leaf in zip(gains._fields, gains, strict=True):
+        name = f"{type(gains).__name__}.{field}"
+        if leaf is None:
+            raise ValueError(f"{name} is missing (None); every gain of a {kind} must be set")
+        shape = np.shape(leaf)  # lists too (per-joint gains from a config)
+        core = shape[batch_ndim:]
+        if len(shape) < batch_ndim or len(core) > 1:
+            raise ValueError(
+                f"{name} must be a scalar or a vector of one gain per joint"
+                f"{' after ' + str(batch_ndim) + ' batch axes' if batch_ndim else ''}, "
+                f"got shape {shape}"
+            )
+        if n is not None and len(core) == 1 and core[0] != n:
+            raise ValueError(
+                f"{name} has {core[0]} entries but the inputs have n = {n} joints; "
+                f"give one gain per joint or a scalar"
+            )
+        check_positive(name, leaf)
+
+
 def spec_named(name: str) -> ObserverSpec:
     """The :class:`ObserverSpec` of an observer's name (``"FO"``, ``"SOSM"``, ``"SOSML"``).
 
@@ -374,6 +415,8 @@ def spec_named(name: str) -> ObserverSpec:
 
 __all__ = [
     "FIRST_ORDER",
+    "check_gains",
+    "observer_name",
     "KINDS",
     "OBSERVERS",
     "default_gains",

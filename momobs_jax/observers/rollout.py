@@ -11,7 +11,7 @@ import numpy as np
 from momobs_jax._checks import check_positive
 from momobs_jax._types import Validated
 from momobs_jax.observers.estimate import Estimate
-from momobs_jax.observers.gains import FirstOrderGains, Gains, check_gains
+from momobs_jax.observers.gains import FirstOrderGains, Gains
 from momobs_jax.observers.inputs import ObserverInput, check_inputs
 from momobs_jax.observers.nonlinearities import check_eps
 from momobs_jax.observers.registry import (
@@ -19,9 +19,10 @@ from momobs_jax.observers.registry import (
     SLIDING_MODE,
     SLIDING_MODE_IMPLICIT,
     Observer,
+    check_gains,
     observer_spec,
 )
-from momobs_jax.theory.stability import warn_unstable
+from momobs_jax.observers.stability import warn_unstable
 
 
 def rollout(observer: Observer, gains, inputs: ObserverInput, dt, eps=None) -> Estimate:

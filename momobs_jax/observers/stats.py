@@ -55,7 +55,7 @@ from momobs_jax.observers.inputs import ObserverInput
 from momobs_jax.observers.kernel import KernelShape, fused_call, kernel_shape, stats_fused
 from momobs_jax.observers.nonlinearities import check_eps
 from momobs_jax.observers.registry import observer_spec
-from momobs_jax.theory.stability import warn_unstable
+from momobs_jax.observers.stability import warn_unstable
 
 
 def observe_stats(gains, inputs: Validated[ObserverInput], truth, track, quiet, dt, *, onset=None,

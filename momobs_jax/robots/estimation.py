@@ -9,11 +9,12 @@ import jax
 import jax.numpy as jnp
 
 from momobs_jax._checks import check_positive
-from momobs_jax.observers.gains import Gains, check_gains
+from momobs_jax.observers.gains import Gains
 from momobs_jax.observers.nonlinearities import check_eps
+from momobs_jax.observers.registry import check_gains
 from momobs_jax.observers.rollout import observe
+from momobs_jax.observers.stability import warn_unstable
 from momobs_jax.robots.robot import Robot
-from momobs_jax.theory.stability import warn_unstable
 
 
 class RobotEstimate(NamedTuple):

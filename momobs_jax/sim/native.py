@@ -34,7 +34,7 @@ import numpy as np
 from momobs_jax import _cbuild
 from momobs_jax.observers.inputs import ObserverInput
 from momobs_jax.robots.robot import Robot
-from momobs_jax.sim.simulate import (
+from momobs_jax.sim.loop import (
     NO_FRICTION,
     NO_NOISE,
     Controller,

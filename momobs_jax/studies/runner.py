@@ -28,8 +28,9 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from momobs_jax.observers.gains import check_gains
+from momobs_jax.observers.registry import check_gains
 from momobs_jax.observers.rollout import observe
+from momobs_jax.observers.stability import warn_unstable
 from momobs_jax.robots.load import model_digest
 from momobs_jax.robots.perturb import perturb_inertia
 from momobs_jax.robots.robot import Robot
@@ -66,7 +67,6 @@ from momobs_jax.studies.storage import (  # noqa: F401
     set_aside,
     write_chunk,
 )
-from momobs_jax.theory.stability import warn_unstable
 
 _write_chunk = write_chunk  # the name the fault-injection tests use
 
@@ -240,10 +240,10 @@ def _shard(keys, devices):
 
 
 def _versions() -> dict:
-    import momobs_jax
+    from momobs_jax._version import __version__
 
     return {
-        "momobs_jax": momobs_jax.__version__,
+        "momobs_jax": __version__,
         "jax": jax.__version__,
         "mujoco": mujoco.__version__,
         "numpy": np.__version__,

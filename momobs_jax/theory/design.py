@@ -6,7 +6,7 @@ import jax.numpy as jnp
 
 from momobs_jax._checks import check_positive
 from momobs_jax.observers.gains import SOSMGains, SOSMLGains
-from momobs_jax.theory.stability import warn_unstable
+from momobs_jax.observers.stability import warn_unstable
 from momobs_jax.theory.theorem1 import Delta, as_delta, bound_S1, bound_S2, bound_T1, bound_T2
 
 

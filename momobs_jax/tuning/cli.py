@@ -354,7 +354,7 @@ def _certificate_record(result, problem) -> dict | None:
 
 
 def _stability_record(gains, dt, form) -> dict:
-    from momobs_jax.theory.stability import discrete_stability
+    from momobs_jax.observers.stability import discrete_stability
 
     if form != "explicit":
         return {"euler_stable": None}

@@ -26,8 +26,8 @@ import jax
 import numpy as np
 
 from momobs_jax.observers.registry import observer_spec
+from momobs_jax.observers.stability import discrete_stability
 from momobs_jax.theory.certify import Certificate, certify
-from momobs_jax.theory.stability import discrete_stability
 from momobs_jax.tuning.parametrize import check_constraint, to_gains
 
 

@@ -7,8 +7,11 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-import momobs_jax as mo
+from momobs_jax import metrics
+from momobs_jax.observers.inputs import ObserverInput
 from momobs_jax.observers.registry import observer_spec
+from momobs_jax.observers.rollout import observe
+from momobs_jax.observers.stats import observe_stats
 
 
 class Batch(NamedTuple):
@@ -23,7 +26,7 @@ class Batch(NamedTuple):
       onset: ``(B, T)`` 1 in detection windows just after contact onsets, else 0.
     """
 
-    inputs: mo.ObserverInput
+    inputs: ObserverInput
     tau_ext: jax.Array
     track: jax.Array
     quiet: jax.Array
@@ -48,14 +51,14 @@ UNSTABLE_LOSS = 1e30
 
 def _estimates(gains, batch: Batch, dt, smoothing, discretization="explicit"):
     def one(x):
-        return mo.observe(gains, x, dt, smoothing=smoothing, discretization=discretization)
+        return observe(gains, x, dt, smoothing=smoothing, discretization=discretization)
 
     return jax.vmap(lambda x: one(x).tau_ext)(batch.inputs)
 
 
 def _terms(est, batch: Batch, weights: LossWeights):
     def mean(x, mask):  # per joint over runs and samples; an empty window adds 0
-        return mo.metrics.masked_mean(x, mask, axis=(0, 1), empty=None)
+        return metrics.masked_mean(x, mask, axis=(0, 1), empty=None)
 
     track = mean((est - batch.tau_ext) ** 2, batch.track[..., None])  # (n,)
     noise = mean(est**2, batch.quiet[..., None])
@@ -69,7 +72,7 @@ STABILITY_WEIGHT = 10.0
 
 def euler_penalty(gains, dt):
     """``sum relu(dt S2 / T2 - 0.9)``: explicit Euler of the SOSML's linear part is stable
-    only for ``dt S2 < T2`` (``momobs_jax.theory.stability``); Theorem 1 pushes ``S2`` above a
+    only for ``dt S2 < T2`` (``momobs_jax.observers.stability``); Theorem 1 pushes ``S2`` above a
     multiple of ``T2^2``, so the tuner is kept inside with a 10 % margin. 0 for gains without
     that linear part (the SOSM, the first order)."""
     if not observer_spec(gains).linear:
@@ -126,12 +129,12 @@ def stats_loss(gains, batch: Batch, dt, weights: LossWeights = DEFAULT_WEIGHTS, 
             f"stats_loss has no detection-delay term: weights.delay must be 0, got "
             f"{weights.delay!r} (use momobs_jax.tuning.loss.loss, reverse-mode gradients)"
         )
-    st = mo.observe_stats(gains, batch.inputs, batch.tau_ext, batch.track, batch.quiet, dt,
+    st = observe_stats(gains, batch.inputs, batch.tau_ext, batch.track, batch.quiet, dt,
                           statistics=("sse", "quiet_ss"), smoothing=smoothing, fused=fused,
                           discretization=discretization, block=block)  # fmt: skip
     assert st.sse is not None and st.quiet_ss is not None  # the two asked for
-    track = mo.metrics.mean_of(jnp.sum(st.sse, 0), jnp.sum(batch.track), None)  # (B, n)
-    noise = mo.metrics.mean_of(jnp.sum(st.quiet_ss, 0), jnp.sum(batch.quiet), None)
+    track = metrics.mean_of(jnp.sum(st.sse, 0), jnp.sum(batch.track), None)  # (B, n)
+    noise = metrics.mean_of(jnp.sum(st.quiet_ss, 0), jnp.sum(batch.quiet), None)
     total = jnp.sum(track + weights.noise * noise, axis=-1)
     if discretization == "explicit":
         total = total + STABILITY_WEIGHT * jax.vmap(euler_penalty, (0, None))(gains, dt)

@@ -15,10 +15,11 @@ import numpy as np
 import optax
 from tqdm.auto import tqdm
 
-import momobs_jax as mo
 from momobs_jax import _atomic
 from momobs_jax.observers.registry import observer_spec
 from momobs_jax.studies.storage import set_aside
+from momobs_jax.theory.certify import Certificate, certify, verify_certificate
+from momobs_jax.theory.theorem1 import Delta, Theorem1Margins, theorem1
 from momobs_jax.tuning.feasible import Carried, accept, start_certificates, uses_certificate
 from momobs_jax.tuning.loss import (
     DEFAULT_WEIGHTS,
@@ -57,8 +58,8 @@ class TuneResult(NamedTuple):
     """
 
     gains: object
-    margins: mo.Theorem1Margins | None
-    delta: mo.Delta
+    margins: Theorem1Margins | None
+    delta: Delta
     loss_history: np.ndarray
     best_start: int
     loss_before: float
@@ -69,7 +70,7 @@ class TuneResult(NamedTuple):
     steps: int
     wall_time: float
     constraint: str = "theorem1"
-    certificate: mo.Certificate | None = None
+    certificate: Certificate | None = None
     accepted: np.ndarray | None = None
 
 
@@ -249,7 +250,7 @@ def tune(
         )
     names = start_names or [f"start {i}" for i in range(len(starts))]
     n = batch.inputs.tau.shape[-1]
-    delta = mo.Delta(*(jnp.broadcast_to(jnp.asarray(x, float), (n,)) for x in mo.Delta(*delta)))
+    delta = Delta(*(jnp.broadcast_to(jnp.asarray(x, float), (n,)) for x in Delta(*delta)))
     params0 = jax.tree.map(lambda *xs: jnp.stack(xs),
                            *[from_gains(g, delta, n, constraint) for g in starts])  # fmt: skip
     carried0 = start_certificates(params0, delta, dt, constraint, discretization, names)
@@ -330,13 +331,13 @@ def tune(
         # the kept iterate's certificate was found along the way; a full search gives the
         # best rate, and the carried one stands where the full search misses (it never
         # should: it finds the largest margin)
-        certificate = mo.certify(gains, delta)
+        certificate = certify(gains, delta)
         if not np.all(certificate.ok):
-            certificate = mo.verify_certificate(gains, delta, best_carried.P[k],
+            certificate = verify_certificate(gains, delta, best_carried.P[k],
                                                 best_carried.tau[k])  # fmt: skip
     return TuneResult(
         gains=gains,
-        margins=None if observer_spec(gains).appendix is None else mo.theorem1(gains, delta),
+        margins=None if observer_spec(gains).appendix is None else theorem1(gains, delta),
         delta=delta,
         loss_history=losses,
         best_start=k,

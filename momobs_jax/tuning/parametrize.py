@@ -23,8 +23,9 @@ from typing import Any, NamedTuple
 
 import jax.numpy as jnp
 
-import momobs_jax as mo
+from momobs_jax.observers.gains import FirstOrderGains, SOSMGains, SOSMLGains
 from momobs_jax.observers.registry import observer_spec
+from momobs_jax.theory.theorem1 import bound_S1, bound_S2, bound_T1, bound_T2
 
 _REL, _ABS = 1e-3, 1e-3
 #: what constrains the tuner's gains: the SDP certificate of :func:`momobs_jax.certify`
@@ -67,8 +68,8 @@ def _raw(gain, floor):
 
 #: parameter type -> gain type (fields in the same order); a user-registered observer's
 #: parameter type is made on first use (:func:`params_type`)
-GAINS: dict[type, type] = {FOParams: mo.FirstOrderGains, SOSMParams: mo.SOSMGains,
-                           SOSMLParams: mo.SOSMLGains}  # fmt: skip
+GAINS: dict[type, type] = {FOParams: FirstOrderGains, SOSMParams: SOSMGains,
+                           SOSMLParams: SOSMLGains}  # fmt: skip
 
 
 def params_type(gains_type: type) -> type:
@@ -97,15 +98,15 @@ def to_gains(params, delta, constraint: str = "theorem1"):
     if constraint != "theorem1" or isinstance(params, FOParams):
         return GAINS[type(params)](*(jnp.exp(x) for x in params))
     if isinstance(params, SOSMParams):
-        T = _floor(mo.bound_T1(delta)) + jnp.exp(params.T)
-        S = _floor(mo.bound_S1(T, jnp.zeros_like(T), delta, sosm=True)) + jnp.exp(params.S)
-        return mo.SOSMGains(S=S, T=T)
+        T = _floor(bound_T1(delta)) + jnp.exp(params.T)
+        S = _floor(bound_S1(T, jnp.zeros_like(T), delta, sosm=True)) + jnp.exp(params.S)
+        return SOSMGains(S=S, T=T)
     if isinstance(params, SOSMLParams):
-        T1 = _floor(mo.bound_T1(delta)) + jnp.exp(params.T1)
-        T2 = _floor(mo.bound_T2(delta)) + jnp.exp(params.T2)
-        S1 = _floor(mo.bound_S1(T1, T2, delta)) + jnp.exp(params.S1)
-        S2 = _floor(mo.bound_S2(T1, T2, S1, delta)) + jnp.exp(params.S2)
-        return mo.SOSMLGains(S1=S1, T1=T1, S2=S2, T2=T2)
+        T1 = _floor(bound_T1(delta)) + jnp.exp(params.T1)
+        T2 = _floor(bound_T2(delta)) + jnp.exp(params.T2)
+        S1 = _floor(bound_S1(T1, T2, delta)) + jnp.exp(params.S1)
+        S2 = _floor(bound_S2(T1, T2, S1, delta)) + jnp.exp(params.S2)
+        return SOSMLGains(S1=S1, T1=T1, S2=S2, T2=T2)
     raise TypeError(f"unknown parameter type {type(params).__name__}")  # pragma: no cover
 
 
@@ -119,22 +120,22 @@ def from_gains(gains, delta, n: int, constraint: str = "theorem1"):
     if kind == "FO" or constraint != "theorem1":
         return params_type(spec.gains)(*(jnp.log(b(x)) for x in gains))
     if kind == "SOSM":
-        fT = _floor(mo.bound_T1(delta))
+        fT = _floor(bound_T1(delta))
         rT = _raw(b(gains.T), fT)
         T = fT + jnp.exp(rT)
-        fS = _floor(mo.bound_S1(T, jnp.zeros_like(T), delta, sosm=True))
+        fS = _floor(bound_S1(T, jnp.zeros_like(T), delta, sosm=True))
         return SOSMParams(S=_raw(b(gains.S), fS), T=rT)
     if kind == "SOSML":
-        f1 = _floor(mo.bound_T1(delta))
+        f1 = _floor(bound_T1(delta))
         r1 = _raw(b(gains.T1), f1)
         T1 = f1 + jnp.exp(r1)
-        f2 = _floor(mo.bound_T2(delta))
+        f2 = _floor(bound_T2(delta))
         r2 = _raw(b(gains.T2), f2)
         T2 = f2 + jnp.exp(r2)
-        f3 = _floor(mo.bound_S1(T1, T2, delta))
+        f3 = _floor(bound_S1(T1, T2, delta))
         r3 = _raw(b(gains.S1), f3)
         S1 = f3 + jnp.exp(r3)
-        f4 = _floor(mo.bound_S2(T1, T2, S1, delta))
+        f4 = _floor(bound_S2(T1, T2, S1, delta))
         return SOSMLParams(S1=r3, T1=r1, S2=_raw(b(gains.S2), f4), T2=r2)
     raise ValueError(
         f"constraint = 'theorem1' needs gains Theorem 1 covers (SOSM, SOSML), not {kind}; use "

@@ -9,14 +9,21 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-import momobs_jax as mo
+from momobs_jax.robots.bundled import point_mass
+from momobs_jax.robots.load import load_robot
+from momobs_jax.robots.perturb import perturb_inertia
+from momobs_jax.robots.robot import Robot
+from momobs_jax.sim import profiles
+from momobs_jax.sim.simulate import Disturbance, Noise, default_controller, hold_reference, simulate
+from momobs_jax.theory.design import delta_from_lipschitz
+from momobs_jax.theory.theorem1 import Delta
 from momobs_jax.tuning.loss import Batch
 
 
 class Problem(NamedTuple):
     batch: Batch
     dt: float
-    delta: mo.Delta
+    delta: Delta
     n: int
     description: str
 
@@ -28,7 +35,7 @@ def _simulate_batch(plant, observer_robot, ref, dists, keys, noise, wrench_body=
     model's float dtype either way."""
     from momobs_jax.sim import native
 
-    controller = mo.default_controller(plant)
+    controller = default_controller(plant)
     if native.resolve_backend(simulator, [plant, observer_robot]) == "mujoco":
         traj, inputs = native.simulate_batch(
             plant, ref, dists, keys, controller=controller, noise=noise,
@@ -38,7 +45,7 @@ def _simulate_batch(plant, observer_robot, ref, dists, keys, noise, wrench_body=
         return jax.tree.map(lambda x: jnp.asarray(x, dtype), (inputs, traj.tau_ext))
 
     def one(dist, key):
-        traj = mo.simulate(
+        traj = simulate(
             plant, ref, dist, key, controller=controller, noise=noise, wrench_body=wrench_body
         )
         inputs = observer_robot.observer_input(traj.q_mes, traj.qd_mes, traj.tau_mes)
@@ -66,7 +73,7 @@ def point_mass_problem(
     ``noise_power``. ``delta = (0, L, 0, 0)``. ``simulator``: ``"auto"``, ``"mujoco"``
     or ``"mjx"`` (as in studies)."""
     rng = np.random.default_rng(seed)
-    robot = mo.point_mass(mass, dt)
+    robot = point_mass(mass, dt)
     n_samples = int(round(duration / dt))
     t = np.arange(n_samples) * dt
     taus, onsets, busy = [], [], []
@@ -81,7 +88,7 @@ def point_mass_problem(
             t0 = cursor + rng.uniform(0.1, 0.3)
             if t0 + w > duration - 0.1:
                 break
-            tau += np.asarray(mo.profiles.smooth_bump(t, t0, w, A))
+            tau += np.asarray(profiles.smooth_bump(t, t0, w, A))
             onset |= (t >= t0) & (t < t0 + 0.05)
             active |= (t >= t0) & (t < t0 + w + 0.1)  # the bump and 0.1 s to relax after it
             cursor = t0 + w
@@ -89,11 +96,11 @@ def point_mass_problem(
         onsets.append(onset)
         busy.append(active)
     tau = np.repeat(np.stack(taus)[:, None], seeds, axis=1).reshape(-1, n_samples, 1)  # type: ignore[assignment]
-    dists = mo.Disturbance(jnp.asarray(tau), jnp.zeros(tau.shape[:2] + (6,)))
+    dists = Disturbance(jnp.asarray(tau), jnp.zeros(tau.shape[:2] + (6,)))
     keys = jax.random.split(jax.random.PRNGKey(seed), tau.shape[0])
-    ref = mo.hold_reference(jnp.zeros(1), n_samples)
+    ref = hold_reference(jnp.zeros(1), n_samples)
     inputs, tau_ext = _simulate_batch(
-        robot, robot, ref, dists, keys, mo.Noise(velocity_power=noise_power),
+        robot, robot, ref, dists, keys, Noise(velocity_power=noise_power),
         simulator=simulator,
     )  # fmt: skip
     rep = lambda x: np.repeat(np.stack(x)[:, None], seeds, axis=1).reshape(-1, n_samples)  # noqa: E731
@@ -109,7 +116,7 @@ def point_mass_problem(
         f"point mass {mass:g} kg, {scenarios} scenarios x {seeds} seeds, {duration:g} s at "
         f"{1 / dt:g} Hz, bumps with slope <= {lipschitz:g} N/s, velocity noise {noise_power:g}"
     )
-    return Problem(batch, dt, mo.delta_from_lipschitz(lipschitz), 1, desc)
+    return Problem(batch, dt, delta_from_lipschitz(lipschitz), 1, desc)
 
 
 def _masks(b, t: np.ndarray, settle: float):
@@ -162,7 +169,7 @@ def robot_problem(
     is about. ``simulator``: ``"auto"``, ``"mujoco"`` or ``"mjx"`` (as in studies)."""
     from momobs_jax.sim import scenarios as named
 
-    arm = robot if isinstance(robot, mo.Robot) else mo.load_robot(robot)
+    arm = robot if isinstance(robot, Robot) else load_robot(robot)
     dt = arm.dt
     n_samples = int(round(duration / dt))
     t = np.arange(n_samples) * dt
@@ -176,7 +183,7 @@ def robot_problem(
     observer = (
         arm
         if inertia_error <= 0
-        else mo.perturb_inertia(arm, jax.random.PRNGKey(seed + 1), inertia_error)
+        else perturb_inertia(arm, jax.random.PRNGKey(seed + 1), inertia_error)
     )
     keys = jax.random.split(jax.random.PRNGKey(seed), seeds)
     parts = []
@@ -184,7 +191,7 @@ def robot_problem(
         b = named.build(arm, sc, duration, noise_power)
         dists = jax.tree.map(lambda x: jnp.broadcast_to(x, (seeds,) + x.shape), b.disturbance)
         inputs, tau_ext = _simulate_batch(
-            b.plant, observer, b.reference, dists, keys, mo.Noise(velocity_power=b.noise_power),
+            b.plant, observer, b.reference, dists, keys, Noise(velocity_power=b.noise_power),
             b.wrench_body, simulator,
         )  # fmt: skip
         masks = [np.broadcast_to(m, (seeds, n_samples)) for m in _masks(b, t, settle)]
@@ -211,7 +218,7 @@ def robot_problem(
         f"{arm.name}: scenarios {names}; {seeds} seeds each, velocity noise {noise_power:g}, "
         f"inertia error {100 * inertia_error:g} %"
     )
-    return Problem(batch, dt, mo.delta_from_lipschitz(jnp.asarray(lipschitz)), arm.nv, desc)
+    return Problem(batch, dt, delta_from_lipschitz(jnp.asarray(lipschitz)), arm.nv, desc)
 
 
 def arm7_problem(
