@@ -99,9 +99,13 @@ def write(path: str | Path, content: bytes | str | Callable[[IO[bytes]], Any],
     return path
 
 
+def _json_text(data, indent: int) -> str:
+    return json.dumps(data, indent=indent, allow_nan=False) + "\n"
+
+
 def write_json(path: str | Path, data, *, indent: int = 2) -> Path:
     """``data`` as strict JSON (no NaN or inf) to ``path``, atomically."""
-    return write(path, json.dumps(data, indent=indent, allow_nan=False) + "\n")
+    return write(path, _json_text(data, indent))
 
 
 def exclusive(path: str | Path, content: bytes | str, mode: int = 0o644) -> int | None:
@@ -137,6 +141,10 @@ class FileSet:
         path = self.folder / name
         self._pending.append((_write_tmp(path, content, 0o644), path))
         return path
+
+    def write_json(self, name: str, data, *, indent: int = 2) -> Path:
+        """``data`` as strict JSON (no NaN or inf), as :func:`write_json` writes it."""
+        return self.write(name, _json_text(data, indent))
 
     def __enter__(self) -> FileSet:
         return self

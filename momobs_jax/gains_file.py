@@ -55,6 +55,12 @@ def read_gains_file(path, n: int | None, observer: str | None, error, what: str 
     """The gains in ``path`` (``observer``: which of them; default the file's own) and its
     metadata; ``n``: the joint count they must fit (None: the file's own)."""
     path = Path(path)
+    if path.is_dir():
+        inside = path / "gains.json"
+        raise error(
+            f"'{path}' is a folder; expected the gains.json file of momobs tune"
+            + (f" (this folder holds one: {inside})" if inside.is_file() else "")
+        )
     if not path.is_file():
         raise error(f"file '{path}' does not exist; run momobs tune first")
     try:

@@ -12,12 +12,15 @@ plots into ``--out`` (docs/logs.md, "Replay").
 from __future__ import annotations
 
 import argparse
-import json
+import contextlib
 import time
 import warnings
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+
+from momobs_jax._atomic import FileSet
 
 
 def register(subparsers) -> None:
@@ -125,8 +128,46 @@ def _contacts(events: list, merge: float) -> list:
     return out
 
 
+#: how replay spells the fixes a log's errors name (:class:`momobs_jax.logs.LogError`)
+_FLAGS = {"nan": "--nan", "gaps": "--gaps", "topic": "--topic", "stamp": "--stamp",
+          "mask": "--quiet"}  # fmt: skip
+
+
+def _flag(fix) -> str:
+    flag = _FLAGS.get(fix.name)
+    if flag is None:
+        return fix.python()
+    return flag if fix.value is None else f"{flag} {fix.value}"
+
+
+def _correlation(a: np.ndarray, b: np.ndarray) -> float | None:
+    """Pearson's correlation of two signals; None where it is undefined (a constant one)."""
+    if not (np.std(a) > 0 and np.std(b) > 0):
+        return None
+    c = float(np.corrcoef(a, b)[0, 1])
+    return c if np.isfinite(c) else None
+
+
+def _nulls(x, where: str = "") -> tuple[Any, list[str]]:
+    """``x`` (a report) with every non-finite number as None (JSON's null), and where."""
+    if isinstance(x, dict):
+        pairs = [(k, _nulls(v, f"{where}.{k}" if where else str(k))) for k, v in x.items()]
+        return {k: v for k, (v, _) in pairs}, [p for _, (_, ps) in pairs for p in ps]
+    if isinstance(x, (list, tuple)):
+        items = [_nulls(v, f"{where}[{i}]") for i, v in enumerate(x)]
+        return [v for v, _ in items], [p for _, ps in items for p in ps]
+    if isinstance(x, float) and not np.isfinite(x):
+        return None, [where]
+    return x, []
+
+
 def replay(args) -> dict:
-    """The replay of ``args`` (as parsed by :func:`register`'s parser); returns the report."""
+    """The replay of ``args`` (as parsed by :func:`register`'s parser); returns the report.
+
+    Its outputs (``report.json``, ``report.md``, ``estimates.png`` and, with ``--friction
+    identify``, ``friction.png`` and ``friction.json``) are written as one set
+    (:class:`momobs_jax._atomic.FileSet`): a run that fails leaves a previous run's files in
+    ``--out`` as they were."""
     import jax.numpy as jnp
 
     import momobs_jax as mo
@@ -140,35 +181,40 @@ def replay(args) -> dict:
         raise ValueError(f"--margin must be > 1, got {args.margin}")
     robot = mo.load_robot(args.robot)
     gains, observer, form = _load_gains(args.gains, robot.nv, args.observer)
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always", logs.LogWarning)
-        log = logs.read_log(
-            args.log, topic=args.topic, mapping=args.mapping, preset=args.preset,
-            joints=robot.joint_names if args.topic is None and not _is_bag(args.log) else None,
-            nan=args.nan, stamp=args.stamp,
-        )  # fmt: skip
-        log = logs.match_joints(log, robot.joint_names)
-        hinge = np.asarray(robot.mj_model.jnt_type) == 3  # mjJNT_HINGE
-        logs.check_units(log, revolute=hinge)
-        res = logs.resample(log, args.dt, gaps=args.gaps)
-        log, dt = res.log, res.dt
-        derived = log.qd is None
-        log = logs.with_velocities(log, args.velocity)
-        t = log.t - log.t[0]
-        ranges = parse_ranges(args.quiet, float(t[-1]))
-        quiet = logs.time_mask(t, ranges) & ~res.filled
-        if quiet.sum() < 10:
-            raise ValueError(f"--quiet {ranges} selects {quiet.sum()} samples; give longer ranges")
-        fit = None
-        friction = None
-        if args.friction == "identify":
-            fit = logs.identify_friction(log, robot, mask=quiet, v_c=args.v_c)
-            friction = fit.model
-        elif args.friction is not None:
-            friction = logs.load_friction(args.friction, robot.nv)
-        raw_log = log
-        if friction is not None:
-            log = logs.compensate(log, friction)
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", logs.LogWarning)
+            log = logs.read_log(
+                args.log, topic=args.topic, mapping=args.mapping, preset=args.preset,
+                nan=args.nan, stamp=args.stamp,
+            )  # fmt: skip
+            # a mapping's (or a bag's) joint names are matched by name; only columns that
+            # carry none (a preset's) are taken as the robot's joints in order
+            log = logs.match_joints(logs.name_joints(log, robot.joint_names), robot.joint_names)
+            logs.check_units(log, robot)
+            res = logs.resample(log, args.dt, gaps=args.gaps)
+            log, dt = res.log, res.dt
+            derived = log.qd is None
+            log = logs.with_velocities(log, args.velocity)
+            t = log.t - log.t[0]
+            ranges = parse_ranges(args.quiet, float(t[-1]))
+            quiet = logs.time_mask(t, ranges) & ~res.filled
+            if quiet.sum() < 10:
+                raise ValueError(
+                    f"--quiet {ranges} selects {quiet.sum()} samples; give longer ranges"
+                )
+            fit = None
+            friction = None
+            if args.friction == "identify":
+                fit = logs.identify_friction(log, robot, mask=quiet, v_c=args.v_c)
+                friction = fit.model
+            elif args.friction is not None:
+                friction = logs.load_friction(args.friction, robot.nv)
+            raw_log = log
+            if friction is not None:
+                log = logs.compensate(log, friction)
+    except logs.LogError as err:  # its fixes in replay's flags, not the library's keywords
+        raise ValueError(err.spelled(_flag)) from None
     notes = [str(w.message) for w in caught]
     est = mo.observe(gains, logs.observer_inputs(log, robot), dt, discretization=form)
     tau_hat = np.asarray(est.tau_ext, np.float64)
@@ -192,70 +238,89 @@ def replay(args) -> dict:
         ref = log.tau_ext_ref
         m = judged
         rmse = np.sqrt(np.mean((tau_hat[m] - ref[m]) ** 2, axis=0))
-        corr = [
-            float(np.corrcoef(tau_hat[m, j], ref[m, j])[0, 1])
-            if np.std(ref[m, j]) > 0 and np.std(tau_hat[m, j]) > 0 else float("nan")
-            for j in range(robot.nv)
-        ]  # fmt: skip
+        corr = [_correlation(tau_hat[m, j], ref[m, j]) for j in range(robot.nv)]
         comparison = {"rmse_Nm": rmse.tolist(), "correlation": corr}
-        if np.nanmedian(corr) < -0.5:
+        flat = [name for name, c in zip(robot.joint_names, corr, strict=True) if c is None]
+        if flat:
+            notes.append(
+                f"correlation with the log's own estimate undefined (null in report.json) for "
+                f"joint(s) {flat}: the log's estimate or ours is constant there after settling"
+            )
+        defined = [c for c in corr if c is not None]
+        if defined and np.median(defined) < -0.5:
             notes.append(
                 "the log's own estimate is anti-correlated with ours (median correlation "
-                f"{np.nanmedian(corr):.2f}): its sign convention is likely the opposite; set "
+                f"{np.median(defined):.2f}): its sign convention is likely the opposite; set "
                 "tau_ext_ref_sign = -1 in the CSV mapping"
             )
+    created = not out.exists()
     out.mkdir(parents=True, exist_ok=True)
-    png = plot_replay(
-        t, tau_hat, thr, quiet, robot.joint_names, out / "estimates.png",
-        ref=log.tau_ext_ref, events=events, title=f"{observer} on {Path(args.log).name}",
-    )  # fmt: skip
-    figures = [png.name]
-    if fit is not None:
-        f_png = plot_friction(raw_log, fit, out / "friction.png")
-        figures.append(f_png.name)
-        logs.save_friction(fit.model, out / "friction.json", robot.joint_names,
-                           {"stderr": fit.stderr.as_dict(), "log": str(args.log)})  # fmt: skip
-    report = {
-        "log": str(args.log),
-        "source": log.source,
-        "robot": robot.name,
-        "observer": observer,
-        "discretization": form,
-        "gains": {k: np.asarray(v).tolist() for k, v in gains._asdict().items()},
-        "timing": res.report.as_dict(),
-        "resampled_dt_s": dt,
-        "velocities": f"derived ({args.velocity})" if derived else "logged",
-        "quiet_ranges_s": ranges,
-        "thresholds_Nm": thr.tolist(),
-        "thresholds_from": how,
-        "noise_std_Nm": np.std(tau_hat[calib], axis=0).tolist(),
-        "contacts": contacts,
-        "detections": events,
-        "comparison_with_log_estimate": comparison,
-        "friction": None if friction is None else friction.as_dict(),
-        "friction_fit": None
-        if fit is None
-        else {
-            "stderr": fit.stderr.as_dict(),
-            "residual_std_Nm": fit.residual_std.tolist(),
-            "r2": fit.r2.tolist(),
-            "windows": fit.windows,
-        },  # fmt: skip
-        "merge_s": args.merge,
-        "notes": notes,
-        "figures": figures,
-        "wall_time_s": time.perf_counter() - t_start,
-    }
-    (out / "report.json").write_text(
-        json.dumps(report, indent=2, allow_nan=False, default=_nan) + "\n"
-    )
-    (out / "report.md").write_text(_markdown(report, robot.joint_names, fit))
+    try:
+        with FileSet(out) as files:
+            fig = plot_replay(
+                t, tau_hat, thr, quiet, robot.joint_names, ref=log.tau_ext_ref, events=events,
+                title=f"{observer} on {Path(args.log).name}",
+            )  # fmt: skip
+            files.write("estimates.png", lambda f: fig.savefig(f, format="png", dpi=110))
+            figures = ["estimates.png"]
+            if fit is not None:
+                f_fig = plot_friction(raw_log, fit)
+                files.write("friction.png", lambda f: f_fig.savefig(f, format="png", dpi=110))
+                figures.append("friction.png")
+                files.write_json("friction.json", logs.friction_data(
+                    fit.model, robot.joint_names,
+                    {"stderr": fit.stderr.as_dict(), "log": str(args.log)},
+                ))  # fmt: skip
+            report = {
+                "log": str(args.log),
+                "source": log.source,
+                "robot": robot.name,
+                "observer": observer,
+                "discretization": form,
+                "gains": {k: np.asarray(v).tolist() for k, v in gains._asdict().items()},
+                "timing": res.report.as_dict(),
+                "resampled_dt_s": dt,
+                "velocities": f"derived ({args.velocity})" if derived else "logged",
+                "quiet_ranges_s": ranges,
+                "thresholds_Nm": thr.tolist(),
+                "thresholds_from": how,
+                "noise_std_Nm": np.std(tau_hat[calib], axis=0).tolist(),
+                "contacts": contacts,
+                "detections": events,
+                "comparison_with_log_estimate": comparison,
+                "friction": None if friction is None else friction.as_dict(),
+                "friction_fit": None
+                if fit is None
+                else {
+                    "stderr": fit.stderr.as_dict(),
+                    "residual_std_Nm": fit.residual_std.tolist(),
+                    "r2": fit.r2.tolist(),
+                    "windows": fit.windows,
+                },  # fmt: skip
+                "merge_s": args.merge,
+                "notes": notes,
+                "figures": figures,
+                "wall_time_s": time.perf_counter() - t_start,
+            }
+            report, nulls = _nulls(report)
+            if nulls:  # strict JSON has no NaN: say which values are missing, not crash
+                report["notes"].append(
+                    f"not finite, written as null: {', '.join(nulls[:8])}"
+                    + (f" (+{len(nulls) - 8} more)" if len(nulls) > 8 else "")
+                )
+            files.write_json("report.json", report)
+            files.write("report.md", _markdown(report, robot.joint_names, fit))
+    except BaseException:
+        if created:  # nothing of this run is left; a folder it made goes too
+            with contextlib.suppress(OSError):
+                out.rmdir()
+        raise
     return report
 
 
-def plot_replay(t, est, thr, quiet, joints, path, *, ref=None, events=(), title=""):
+def plot_replay(t, est, thr, quiet, joints, *, ref=None, events=(), title=""):
     """One panel per joint: the estimate, +-threshold, the log's own estimate, the quiet
-    stretch shaded, detections marked."""
+    stretch shaded, detections marked; the figure (``fig.savefig(...)`` writes it)."""
     from matplotlib.figure import Figure
 
     n = est.shape[1]
@@ -278,14 +343,12 @@ def plot_replay(t, est, thr, quiet, joints, path, *, ref=None, events=(), title=
     axes[0].set_title(title)
     axes[0].legend(loc="upper right", fontsize=7, ncol=3)
     axes[-1].set_xlabel("time from the log's start [s]")
-    path = Path(path)
-    fig.savefig(path, dpi=110)
-    return path
+    return fig
 
 
-def plot_friction(log, fit, path):
+def plot_friction(log, fit):
     """Per joint: the points the friction was fitted to (each window's unexplained torque
-    against its mean velocity) and the identified curve."""
+    against its mean velocity) and the identified curve; the figure."""
     from matplotlib.figure import Figure
 
     from momobs_jax.logs import friction_torque
@@ -310,17 +373,7 @@ def plot_friction(log, fit, path):
     axes[0].legend(fontsize=7)
     for ax in axes[n:]:
         ax.set_visible(False)
-    path = Path(path)
-    fig.savefig(path, dpi=110)
-    return path
-
-
-def _nan(x):
-    raise TypeError(f"not JSON: {x!r}")
-
-
-def _is_bag(path: Path) -> bool:
-    return path.suffix in (".db3", ".mcap") or (path / "metadata.yaml").is_file()
+    return fig
 
 
 def _markdown(r: dict, joints, fit) -> str:
@@ -350,9 +403,9 @@ def _markdown(r: dict, joints, fit) -> str:
     ]
     cmp_ = r["comparison_with_log_estimate"]
     for j, name in enumerate(joints):
-        row = f"| {name} | {r['thresholds_Nm'][j]:.3g} | {r['noise_std_Nm'][j]:.3g} |"
+        row = f"| {name} | {_g(r['thresholds_Nm'][j])} | {_g(r['noise_std_Nm'][j])} |"
         if cmp_:
-            row += f" {cmp_['rmse_Nm'][j]:.3g} | {cmp_['correlation'][j]:.3f} |"
+            row += f" {_g(cmp_['rmse_Nm'][j])} | {_g(cmp_['correlation'][j], '.3f')} |"
         lines.append(row)
     lines += ["", f"{len(r['contacts'])} contact(s) detected outside the quiet stretch "
               f"(detections less than {r['merge_s']:g} s apart joined):", ""]  # fmt: skip
@@ -376,6 +429,11 @@ def _markdown(r: dict, joints, fit) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _g(x, spec: str = ".3g") -> str:
+    """A report's number for a table; a null one (undefined, not finite) as 'undefined'."""
+    return "undefined" if x is None else format(x, spec)
+
+
 def _timing_text(d: dict) -> str:
     from momobs_jax.logs import TimingReport
 
@@ -389,7 +447,7 @@ def run(args: argparse.Namespace) -> int:
     n_det = len(r["detections"])
     print(
         f"replay: {r['observer']} on {r['log']}: {n_det} detection(s); thresholds "
-        + ", ".join(f"{x:.3g}" for x in r["thresholds_Nm"])
+        + ", ".join(_g(x) for x in r["thresholds_Nm"])
         + f" N·m -> {args.out}/report.md ({r['wall_time_s']:.1f} s)"
     )
     for note in r["notes"]:

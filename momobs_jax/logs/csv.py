@@ -12,9 +12,16 @@ header) or an explicit list of column names (docs/logs.md, "CSV")::
     tau = "state.tau_J[{i}]"
     tau_ext_ref = "state.tau_ext_hat_filtered[{i}]"
     tau_ext_ref_sign = 1.0        # -1 if the log's estimate has the opposite sign to tau_e
+    q_scale = 1.0                 # positions x q_scale are rad (m): 0.017453292519943295 for
+    qd_scale = 1.0                # degrees (deg/s); the same for velocities
     index_base = 0
-    joints = ["fr3_joint1", ...]  # names of the columns' joints; default: the robot's, in order
+    joints = ["fr3_joint1", ...]  # the columns' joints, by name: matched to a robot's by name
     delimiter = ","
+
+Without ``joints`` the columns carry no names (``#0..``); ``momobs replay`` and ``momobs
+tune`` then name them with the robot's joints in order (:func:`momobs_jax.logs.name_joints`),
+as a preset's columns are. With ``joints``, the mapping's names are what the columns hold, in
+whatever order: the robot's joints are matched to them by name, never by position.
 
 Presets (``preset="franka"`` / ``"kuka_fri"``) fill these for two vendors' layouts; see
 :data:`PRESETS` for exactly what each assumes.
@@ -28,6 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
+from momobs_jax._atomic import write
 from momobs_jax._toml import read_toml
 from momobs_jax.logs.joint_log import JointLog, make_log
 
@@ -40,7 +48,7 @@ from momobs_jax.logs.joint_log import JointLog, make_log
 #: (``Duration::toMSec``). Older libfranka releases separate with ``", "``; spaces around
 #: names are ignored. ``tau`` is ``tau_J`` (the measured link-side joint torque, gravity
 #: included); ``tau_ext_hat_filtered`` is the robot's own estimate. The columns are the
-#: joints 1..7 in order; their names are the robot's joint names (``joints`` overrides).
+#: joints 1..7 in order and carry no names: give ``joints=`` (or ``joints`` in a mapping).
 #:
 #: ``kuka_fri``: KUKA ships no CSV logger with the FRI client SDK; this preset assumes one
 #: column per value of ``LBRState``'s getters, named after them:
@@ -68,8 +76,8 @@ PRESETS: dict[str, dict] = {
 }
 
 _KEYS = {
-    "time", "time_scale", "q", "qd", "tau", "tau_ext_ref", "tau_ext_ref_sign", "index_base",
-    "joints", "delimiter", "preset",
+    "time", "time_scale", "q", "qd", "tau", "tau_ext_ref", "tau_ext_ref_sign", "q_scale",
+    "qd_scale", "index_base", "joints", "delimiter", "preset",
 }  # fmt: skip
 _OPTIONAL_SIGNALS = ("qd", "tau_ext_ref")
 
@@ -102,12 +110,27 @@ def _mapping(mapping, preset) -> tuple[dict, str]:
                 f"{where}: needs '{key}' ({what} or a list of columns), or preset = one of "
                 f"{sorted(PRESETS)}"
             )
+    names = mapping.get("joints")
+    if names is not None and not (
+        isinstance(names, list) and names and all(isinstance(j, str) for j in names)
+    ):
+        raise ValueError(f"{where}: joints must be a list of joint names, got {names!r}")
+    for key in ("q_scale", "qd_scale", "tau_ext_ref_sign"):
+        x = mapping.get(key, 1.0)
+        if isinstance(x, bool) or not isinstance(x, (int, float)) or not (np.isfinite(x) and x):
+            raise ValueError(f"{where}: {key} must be a finite number other than 0, got {x!r}")
     return mapping, where
 
 
 def _read_table(path: Path, delimiter: str) -> tuple[list[str], np.ndarray]:
-    with path.open(newline="") as f:
-        header = next(_csv.reader(f, delimiter=delimiter), None)
+    try:
+        with path.open(newline="") as f:
+            header = next(_csv.reader(f, delimiter=delimiter), None)
+    except UnicodeDecodeError as err:
+        raise ValueError(
+            f"{path}: not a text file (byte {err.object[err.start]:#04x} at offset {err.start} "
+            "is not UTF-8); expected a CSV log (a rosbag2 is read as .db3, .mcap or its folder)"
+        ) from None
     if not header:
         raise ValueError(f"{path}: empty file; expected a header row of column names")
     names = [h.strip() for h in header]
@@ -168,17 +191,24 @@ def read_csv(
       path: the CSV file (a header row of column names, then one row per sample).
       mapping: a dict or a TOML file (see the module doc), or None with ``preset``.
       preset: ``"franka"`` or ``"kuka_fri"`` (:data:`PRESETS`); keys in ``mapping`` win.
-      joints: the joints' names in column order (e.g. a robot's ``joint_names``); wins over
-        the mapping's ``joints``; default: unnamed (``#0..``, which ``match_joints`` refuses).
+      joints: names for columns that carry none (a preset's, e.g. a robot's ``joint_names``),
+        in column order; default: the mapping's ``joints``, else unnamed (``#0..``, which
+        ``match_joints`` refuses). A mapping that names its joints is authoritative:
+        ``joints=`` must then be the same list, or nothing.
       nan: ``"refuse"`` or ``"skip"`` rows with NaN/empty cells (see
         :func:`momobs_jax.logs.make_log`).
 
     Raises:
-      FileNotFoundError: no such file. ValueError: a missing column (named, with the file's
-      columns beside it), signals with different numbers of joints, NaN rows, time going
-      backwards.
+      FileNotFoundError: no such file. ValueError: a folder, a missing column (named, with
+      the file's columns beside it), signals with different numbers of joints, ``joints=``
+      other than the mapping's ``joints``, NaN rows, time going backwards.
     """
     path = Path(path)
+    if path.is_dir():
+        raise ValueError(
+            f"{path} is a folder; expected a CSV file (or a rosbag2: a folder with "
+            "metadata.yaml, a .db3 or a .mcap)"
+        )
     if not path.is_file():
         raise FileNotFoundError(f"no CSV log at '{path}'")
     mapping, where = _mapping(mapping, preset)
@@ -214,11 +244,22 @@ def read_csv(
     if len(set(counts.values())) != 1:
         raise ValueError(f"{path}: signals have different numbers of joint columns: {counts}")
     n = counts["q"]
-    names_j = joints if joints is not None else mapping.get("joints")
+    names_j = mapping.get("joints")
+    if joints is not None:
+        if names_j is not None and list(map(str, joints)) != list(names_j):
+            raise ValueError(
+                f"{path}: joints={list(joints)} conflicts with {where}'s joints = {names_j}; "
+                "the mapping names the columns (the robot's joints are matched to them by "
+                "name): leave joints= out, or drop joints from the mapping"
+            )
+        names_j = list(joints)
     if names_j is not None and len(names_j) != n:
-        raise ValueError(
-            f"{path}: {len(names_j)} joint names given but the log has {n} joint columns"
-        )
+        src = "joints=" if joints is not None else f"{where}'s joints"
+        raise ValueError(f"{path}: {src} names {len(names_j)} joints but the log has {n} columns")
+    for key, scale in (("q", "q_scale"), ("qd", "qd_scale")):
+        x = signals[key]
+        if x is not None and scale in mapping:
+            signals[key] = x * float(mapping[scale])
     if signals["tau_ext_ref"] is not None:
         signals["tau_ext_ref"] = signals["tau_ext_ref"] * float(
             mapping.get("tau_ext_ref_sign", 1.0)
@@ -260,5 +301,8 @@ def write_csv(log: JointLog, path, preset: str = "franka") -> Path:
         blocks.append(x)
     table = np.concatenate(blocks, axis=1)
     path.parent.mkdir(parents=True, exist_ok=True)
-    np.savetxt(path, table, delimiter=",", header=",".join(cols), comments="", fmt="%.17g")
-    return path
+    return write(
+        path,
+        lambda f: np.savetxt(f, table, delimiter=",", header=",".join(cols), comments="",
+                             fmt="%.17g"),
+    )  # fmt: skip

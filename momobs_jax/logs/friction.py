@@ -32,7 +32,8 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
-from momobs_jax.logs.joint_log import JointLog, LogWarning
+from momobs_jax._atomic import write_json
+from momobs_jax.logs.joint_log import Fix, JointLog, LogError, LogWarning
 
 PARAMETERS = ("viscous", "coulomb", "offset", "stribeck")
 
@@ -225,9 +226,12 @@ def identify_friction(
     starts = starts[good[starts]]
     m = R.shape[-1]
     if starts.size < 2 * m:
-        raise ValueError(
-            f"only {starts.size} contact-free windows of {window} samples; need at least "
-            f"{2 * m}: give a longer contact-free stretch (mask) or a shorter window"
+        raise LogError(
+            f"{log.source or 'log'}: only {starts.size} contact-free windows of {window} "
+            f"samples for the friction fit; need at least {2 * m}: give a longer contact-free "
+            "stretch (",
+            Fix("mask"),
+            ") or a shorter window",
         )
     y = p[starts + window] - p[starts] - dt * window_sums(drive)[starts]  # (W, n)
     X = dt * window_sums(R)[starts]  # (W, n, m)
@@ -268,19 +272,26 @@ def identify_friction(
     return FrictionFit(model, stderr, resid_std, r2, int(W), window, v_mean, y / (dt * window))
 
 
-def save_friction(model: FrictionModel, path, joints=None, extra: dict | None = None) -> Path:
-    """Write ``friction.json`` (the model, the joint names, anything in ``extra``)."""
-    path = Path(path)
+def friction_data(model: FrictionModel, joints=None, extra: dict | None = None) -> dict:
+    """The content of ``friction.json``: the model, the joint names, anything in ``extra``
+    (:func:`save_friction` writes it; a writer of several files at once, e.g. ``momobs
+    replay``'s, takes it as it is)."""
     data = {"format": "momobs-friction/1", "joints": list(joints or []), **model.as_dict()}
     data.update(extra or {})
-    path.write_text(json.dumps(data, indent=2) + "\n")
-    return path
+    return data
+
+
+def save_friction(model: FrictionModel, path, joints=None, extra: dict | None = None) -> Path:
+    """Write ``friction.json`` (:func:`friction_data`) atomically, as strict JSON."""
+    return write_json(path, friction_data(model, joints, extra))
 
 
 def load_friction(path, n: int | None = None) -> FrictionModel:
     """Read a ``friction.json`` written by :func:`save_friction` (or by hand: ``viscous``,
     ``coulomb``, ``offset`` and optionally ``stribeck``, each a number or one per joint)."""
     path = Path(path)
+    if path.is_dir():
+        raise ValueError(f"{path} is a folder; expected a friction.json file (save_friction's)")
     if not path.is_file():
         raise FileNotFoundError(f"no friction model at '{path}'")
     try:

@@ -11,6 +11,7 @@ match the positions) warned about.
 from __future__ import annotations
 
 import warnings
+from collections.abc import Callable
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -18,6 +19,39 @@ import numpy as np
 
 class LogWarning(UserWarning):
     """Something in a log looks wrong but the log can still be used (units, jitter)."""
+
+
+class Fix(NamedTuple):
+    """An argument of a reader that gets past a :class:`LogError`: ``name`` (a keyword of
+    :func:`make_log`, :func:`momobs_jax.logs.resample`, ...) and the ``value`` to give it
+    (None: a value of the user's choosing)."""
+
+    name: str
+    value: Any = None
+
+    def python(self) -> str:
+        return f"{self.name}=" if self.value is None else f"{self.name}={self.value!r}"
+
+
+class LogError(ValueError):
+    """A log that cannot be used as given: one line naming the file.
+
+    The message is built of text and :class:`Fix` parts; ``str(err)`` spells each fix as a
+    Python keyword (``nan='skip'``) and :meth:`spelled` as a front end does (``momobs
+    replay``'s ``--nan skip``, ``momobs tune``'s ``[log] nan = 'skip'``), so that nobody is
+    told to pass a flag of another command."""
+
+    def __init__(self, *parts: str | Fix):
+        self.parts = parts
+        super().__init__(self.spelled(Fix.python))
+
+    @property
+    def fixes(self) -> tuple[Fix, ...]:
+        return tuple(p for p in self.parts if isinstance(p, Fix))
+
+    def spelled(self, spell: Callable[[Fix], str]) -> str:
+        """The message with each fix written by ``spell``."""
+        return "".join(spell(p) if isinstance(p, Fix) else p for p in self.parts)
 
 
 class JointLog(NamedTuple):
@@ -127,7 +161,7 @@ def make_log(t, q, qd, tau, tau_ext_ref=None, joints=None, source="", *, nan="re
             f"{where[0]}, t = {t[where[0]]:.6g} s)"
         )
         if nan == "refuse":
-            raise ValueError(msg + "; pass nan='skip' (--nan skip) to drop them, or clean the log")
+            raise LogError(msg + "; pass ", Fix("nan", "skip"), " to drop them, or clean the log")
         warnings.warn(msg + "; skipped", LogWarning, stacklevel=2)
         keep = ~bad
         t = t[keep]
@@ -155,27 +189,93 @@ def check_time(t: np.ndarray, source: str = "") -> None:
         )
 
 
-def check_units(log: JointLog, *, revolute=None, max_turns: float = 2.0) -> list[str]:
+def joint_ranges(robot) -> tuple[np.ndarray, np.ndarray]:
+    """A robot's joints as :func:`check_units` takes them: ``(n,)`` True for hinges, and
+    ``(n, 2)`` position ranges (rad or m; NaN for a joint without limits), in
+    ``robot.joint_names`` order (MuJoCo's ``jnt_type``, ``jnt_limited``, ``jnt_range``)."""
+    m = robot.mj_model
+    hinge = np.asarray(m.jnt_type) == 3  # mjJNT_HINGE
+    ranges = np.asarray(m.jnt_range, np.float64).reshape(-1, 2).copy()
+    ranges[~np.asarray(m.jnt_limited, bool)] = np.nan
+    return hinge, ranges
+
+
+def check_units(
+    log: JointLog,
+    robot=None,
+    *,
+    revolute=None,
+    ranges=None,
+    max_turns: float = 2.0,
+    margin: float = 0.1,
+) -> list[str]:
     """Warn (:class:`LogWarning`) about units that look wrong; returns the messages.
 
-    - positions in degrees: a revolute joint with ``|q| > max_turns * 2 pi`` (no arm joint
-      turns that far; degrees of an ordinary pose do);
+    - positions outside a joint's range (``robot``'s limits, or ``ranges``) by more than
+      ``margin`` of its width: in degrees when ``q * pi / 180`` lies within the range (a
+      motion of a few degrees is enough to tell), otherwise of another unit, offset or joint;
+    - positions in degrees on a joint without limits: a hinge with ``|q| > max_turns * 2 pi``
+      (no arm joint turns that far; degrees of an ordinary pose do);
     - velocities not in the positions' units: the logged ``qd`` and the central difference
       of ``q`` disagree by a factor far from 1 (a least-squares scale outside [0.5, 2], as
       degrees/s against rad would give 57).
 
     Args:
-      revolute: ``(n,)`` booleans, True for hinge joints (default: every joint).
-      max_turns: the position bound, in turns.
+      log: the log, its columns in ``robot``'s joint order (:func:`match_joints`) when a
+        robot is given.
+      robot: the robot whose joints the log holds (:func:`joint_ranges`); or give
+      revolute: ``(n,)`` booleans, True for hinge joints (default: every joint), and
+      ranges: ``(n, 2)`` ``[low, high]`` positions (rad or m), NaN where a joint has no
+        limits (default: none).
+      max_turns: the position bound of a hinge without limits, in turns.
+      margin: how far outside its range a joint's positions must go, as a fraction of the
+        range's width, to be warned about (real joints stop at their limits).
     """
+    if robot is not None:
+        if tuple(log.joints) != tuple(robot.joint_names):
+            raise ValueError(
+                f"check_units: the log's joints {list(log.joints)} are not the robot's "
+                f"{list(robot.joint_names)} in order; match them first (match_joints)"
+            )
+        revolute, ranges = joint_ranges(robot)
     msgs = []
     rev = np.ones(log.n, bool) if revolute is None else np.asarray(revolute, bool)
-    big = np.max(np.abs(log.q), axis=0) > max_turns * 2 * np.pi
-    for i in np.flatnonzero(big & rev):
-        msgs.append(
-            f"joint '{log.joints[i]}': |q| reaches {np.max(np.abs(log.q[:, i])):.4g}, more than "
-            f"{max_turns:g} turns; are the positions in degrees? (convert to rad)"
+    lim = np.full((log.n, 2), np.nan) if ranges is None else np.asarray(ranges, np.float64)
+    if rev.shape != (log.n,) or lim.shape != (log.n, 2):
+        raise ValueError(
+            f"check_units: revolute must be ({log.n},) and ranges ({log.n}, 2) for the log's "
+            f"{log.n} joints, got {rev.shape} and {lim.shape}"
         )
+    lo, hi = np.min(log.q, axis=0), np.max(log.q, axis=0)
+    for i in range(log.n):
+        name, (a, b) = log.joints[i], lim[i]
+        unit = "rad" if rev[i] else "m"
+        if np.isfinite(a) and np.isfinite(b):
+            slack = margin * (b - a)
+            if lo[i] >= a - slack and hi[i] <= b + slack:
+                continue
+            seen = (
+                f"q spans [{lo[i]:.4g}, {hi[i]:.4g}], outside its range [{a:.4g}, {b:.4g}] {unit}"
+            )
+            d_lo, d_hi = np.radians([lo[i], hi[i]])
+            if rev[i] and d_lo >= a - slack and d_hi <= b + slack:
+                msgs.append(
+                    f"joint '{name}': {seen} but within it in degrees ({d_lo:.4g} to "
+                    f"{d_hi:.4g} rad); are the positions in degrees? convert them to rad "
+                    f"(x pi/180; in a CSV mapping: q_scale = {np.pi / 180!r})"
+                )
+            else:
+                msgs.append(
+                    f"joint '{name}': {seen} by more than {margin:.0%} of its width; are "
+                    f"the positions in another unit (degrees, mm), offset, or another "
+                    "joint's column? (a CSV mapping scales them with q_scale)"
+                )
+        elif rev[i] and max(-lo[i], hi[i]) > max_turns * 2 * np.pi:
+            msgs.append(
+                f"joint '{name}': |q| reaches {max(-lo[i], hi[i]):.4g}, more than "
+                f"{max_turns:g} turns; are the positions in degrees? convert them to rad "
+                f"(x pi/180; in a CSV mapping: q_scale = {np.pi / 180!r})"
+            )
     if log.qd is not None and log.samples >= 5:
         dt = np.diff(log.t)
         ok = dt > 0
@@ -234,6 +334,33 @@ def match_joints(log: JointLog, robot_joints, *, source: str | None = None) -> J
         log.t, take(log.q), take(log.qd), take(log.tau), take(log.tau_ext_ref), robot_joints,
         log.source,
     )  # fmt: skip
+
+
+def unnamed(log: JointLog) -> bool:
+    """True when the log's columns carry no joint names (the positional ``#0..`` labels of
+    :func:`make_log`: a preset's CSV columns, libfranka's or FRI's, name no joints)."""
+    return all(j == f"#{i}" for i, j in enumerate(log.joints))
+
+
+def name_joints(log: JointLog, names, *, source: str | None = None) -> JointLog:
+    """The log with columns that carry no names (:func:`unnamed`) named ``names``, in column
+    order (a preset's columns are the joints 1..n in order); a log whose columns carry names
+    (a mapping's ``joints``, a rosbag's ``JointState.name``) is returned as it is, for
+    :func:`match_joints` to match by name, never by position.
+
+    Raises:
+      ValueError: unnamed columns of another count than ``names``.
+    """
+    names = tuple(names)
+    if not unnamed(log):
+        return log
+    if len(names) != log.n:
+        raise ValueError(
+            f"{source or log.source or 'log'}: the log's {log.n} joint columns carry no names "
+            f"and the robot has {len(names)} joints {list(names)}; name the columns in the "
+            "CSV mapping (joints = [...], in column order)"
+        )
+    return log._replace(joints=names)
 
 
 def rename_joints(log: JointLog, mapping: dict[str, str]) -> JointLog:

@@ -8,15 +8,21 @@ each message's ``name`` field (they must not change within the topic); ``positio
 ``velocity`` (may be empty: no velocities) and ``effort`` (required: the observer needs the
 joint torques) are read in that order. Time stamps are the messages' ``header.stamp``
 (``stamp="header"``, the sensor's clock) or the bag's receive times (``stamp="receive"``).
+
+A bag that cannot be read (an empty or truncated storage file, one that ``metadata.yaml``
+lists but the folder lacks, a ``metadata.yaml`` that is not rosbag2's) is a ``ValueError``
+of one line naming the file at fault; rosbags' own exceptions never reach the user.
 """
 
 from __future__ import annotations
 
-from pathlib import Path
+import contextlib
+from collections.abc import Iterator
+from pathlib import Path, PurePath
 
 import numpy as np
 
-from momobs_jax.logs.joint_log import JointLog, make_log
+from momobs_jax.logs.joint_log import Fix, JointLog, LogError, make_log
 
 JOINT_STATE = "sensor_msgs/msg/JointState"
 
@@ -33,13 +39,77 @@ def _rosbags():
     return AnyReader, Writer, StoragePlugin, Stores, get_typestore
 
 
+_EXPECTED = "a rosbag2 folder (with metadata.yaml), or its .db3 or .mcap file"
+
+
+def _storage_files(path: Path) -> list[Path]:
+    """The storage files of the bag ``path`` (a file: itself; a folder: those its
+    ``metadata.yaml`` lists, which must be there); ``ValueError`` naming the file at fault."""
+    if not path.exists():
+        raise FileNotFoundError(f"no rosbag2 at '{path}'; expected {_EXPECTED}")
+    if path.is_file():
+        return [path]
+    meta = path / "metadata.yaml"
+    if not meta.is_file():
+        raise ValueError(f"{path} is a folder without metadata.yaml; expected {_EXPECTED}")
+    from ruamel.yaml import YAML  # rosbags' own YAML reader (a dependency of rosbags)
+    from ruamel.yaml.error import YAMLError
+
+    try:
+        info = YAML(typ="safe").load(meta.read_text())["rosbag2_bagfile_information"]
+        files = [path / PurePath(str(x)).name for x in info["relative_file_paths"]]
+    except (YAMLError, UnicodeDecodeError, KeyError, TypeError) as err:
+        detail = " ".join(str(err).split())[:160] or type(err).__name__
+        raise ValueError(
+            f"{meta}: not a rosbag2 metadata file ({type(err).__name__}: {detail}); expected "
+            "the metadata.yaml that ros2 bag record writes (rosbag2_bagfile_information "
+            "with relative_file_paths)"
+        ) from None
+    missing = [f for f in files if not f.is_file()]
+    if missing:
+        raise ValueError(
+            f"{missing[0]}: no such file, but {meta} lists it"
+            + (f" ({len(missing)} storage files missing)" if len(missing) > 1 else "")
+            + "; copy the whole bag folder"
+        )
+    return files
+
+
+def _unreadable(path: Path, files: list[Path], err: Exception) -> ValueError:
+    """A one-line error for a bag rosbags cannot read, naming the storage file (the bag's
+    one file, or the folder where it has several)."""
+    file = files[0] if len(files) == 1 else path
+    size = file.stat().st_size if file.is_file() else None
+    state = "empty (0 bytes)" if size == 0 else "truncated or corrupt"
+    detail = " ".join(str(err).split())[:200] or type(err).__name__
+    return ValueError(
+        f"{file}: not a readable rosbag2 storage file, {state} ({detail}); copy or record "
+        "the bag again"
+    )
+
+
+@contextlib.contextmanager
+def _open_bag(path: Path) -> Iterator:
+    """An open ``AnyReader`` on the bag; rosbags' errors (and those of its storage
+    libraries: sqlite, mcap, zstd) turned into :func:`_unreadable`'s one line. Everything
+    rosbags raises on a bad file is caught: its exception types vary with the storage."""
+    AnyReader, _, _, Stores, get_typestore = _rosbags()
+    files = _storage_files(path)
+    reader = AnyReader([path], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
+    try:
+        reader.open()
+    except Exception as err:
+        raise _unreadable(path, files, err) from None
+    try:
+        yield reader, files
+    finally:
+        with contextlib.suppress(Exception):
+            reader.close()
+
+
 def bag_topics(path) -> dict[str, str]:
     """``{topic: message type}`` of a rosbag2 folder or ``.db3`` / ``.mcap`` file."""
-    AnyReader, _, _, Stores, get_typestore = _rosbags()
-    path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"no rosbag2 at '{path}' (a folder, a .db3 or a .mcap file)")
-    with AnyReader([path], default_typestore=get_typestore(Stores.ROS2_HUMBLE)) as reader:
+    with _open_bag(Path(path)) as (reader, _):
         return {c.topic: c.msgtype for c in reader.connections}
 
 
@@ -59,24 +129,24 @@ def read_rosbag(
       nan: ``"refuse"`` or ``"skip"`` rows with NaN (see :func:`momobs_jax.logs.make_log`).
 
     Raises:
-      ValueError: no such topic or not a JointState (the bag's topics listed), joint names
-        that change, messages with missing efforts or a wrong number of values.
+      FileNotFoundError: no such path. ValueError: a bag that cannot be read (the file at
+        fault named: empty, truncated, missing from its folder, a bad metadata.yaml), no
+        such topic or not a JointState (the bag's topics listed), joint names that change,
+        messages with missing efforts or a wrong number of values.
     """
     if stamp not in ("header", "receive"):
         raise ValueError(f"stamp must be 'header' or 'receive', got {stamp!r}")
-    AnyReader, _, _, Stores, get_typestore = _rosbags()
     path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"no rosbag2 at '{path}' (a folder, a .db3 or a .mcap file)")
-    with AnyReader([path], default_typestore=get_typestore(Stores.ROS2_HUMBLE)) as reader:
+    with _open_bag(path) as (reader, files):
         topics = {c.topic: c.msgtype for c in reader.connections}
         states = sorted(t for t, m in topics.items() if m == JOINT_STATE)
         listing = ", ".join(f"{t} ({m})" for t, m in sorted(topics.items())) or "none"
         if topic is None:
             if len(states) != 1:
-                raise ValueError(
-                    f"{path}: {len(states)} {JOINT_STATE} topics; choose one with topic= "
-                    f"(--topic); the bag's topics: {listing}"
+                raise LogError(
+                    f"{path}: {len(states)} {JOINT_STATE} topics; choose one with ",
+                    Fix("topic"),
+                    f"; the bag's topics: {listing}",
                 )
             topic = states[0]
         if topic not in topics:
@@ -89,8 +159,7 @@ def read_rosbag(
         conns = [c for c in reader.connections if c.topic == topic]
         t, pos, vel, eff = [], [], [], []
         names: list[str] | None = None
-        for k, (conn, t_bag, raw) in enumerate(reader.messages(connections=conns)):
-            msg = reader.deserialize(raw, conn.msgtype)
+        for k, (t_bag, msg) in enumerate(_messages(reader, conns, path, files)):
             these = [str(x) for x in msg.name]
             if names is None:
                 names = these
@@ -124,6 +193,21 @@ def read_rosbag(
     return make_log(
         np.asarray(t), np.stack(pos), qd, np.stack(eff), None, names, f"{path}:{topic}", nan=nan
     )
+
+
+def _messages(reader, conns, path: Path, files: list[Path]) -> Iterator:
+    """``(receive time, message)`` of the connections, rosbags' errors on a truncated or
+    corrupt file (raised while reading, after the bag opened) as :func:`_unreadable`'s."""
+    it = reader.messages(connections=conns)
+    while True:
+        try:
+            conn, t_bag, raw = next(it)
+            msg = reader.deserialize(raw, conn.msgtype)
+        except StopIteration:
+            return
+        except Exception as err:
+            raise _unreadable(path, files, err) from None
+        yield t_bag, msg
 
 
 def write_rosbag(

@@ -21,7 +21,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from momobs_jax.logs.joint_log import JointLog, check_time
+from momobs_jax.logs.joint_log import Fix, JointLog, LogError, check_time
 
 
 class TimingReport(NamedTuple):
@@ -73,10 +73,11 @@ class TimingReport(NamedTuple):
         return d
 
 
-def timing_report(t, gap_factor: float = 1.5) -> TimingReport:
+def timing_report(t, gap_factor: float = 1.5, source: str = "") -> TimingReport:
     """Analyse ``(T,)`` time stamps (s): nominal dt, jitter, repeated stamps, gaps.
 
     Nothing is refused here (time going backwards is counted); :func:`resample` decides.
+    ``source`` (the log's) names the file in errors.
     """
     t = np.asarray(t, dtype=np.float64)
     if t.ndim != 1 or t.shape[0] < 2:
@@ -86,7 +87,10 @@ def timing_report(t, gap_factor: float = 1.5) -> TimingReport:
     steps = np.diff(t)
     pos = steps[steps > 0]
     if pos.size == 0:
-        raise ValueError("t never advances: every time stamp is the same")
+        raise ValueError(
+            f"{source or 'log'}: time never advances: all {t.shape[0]} time stamps are "
+            f"{t[0]:.9g} s; check the time column(s) and their scale (or the bag's stamp)"
+        )
     # the median finds the gaps; the mean of the regular steps is the period (their sum
     # telescopes, so stamp jitter of std s costs only ~ s / count, where the median's error
     # is ~ s / sqrt(count))
@@ -154,7 +158,7 @@ def resample(
     if gaps not in ("refuse", "longest", "interpolate"):
         raise ValueError(f"gaps must be 'refuse', 'longest' or 'interpolate', got {gaps!r}")
     check_time(log.t, log.source)
-    report = timing_report(log.t, gap_factor)
+    report = timing_report(log.t, gap_factor, log.source)
     if dt is None:
         dt = report.dt
     if not (isinstance(dt, (int, float)) and np.isfinite(dt) and dt > 0):
@@ -165,14 +169,17 @@ def resample(
     steps = np.diff(t)
     is_gap = steps > gap_factor * report.dt
     if is_gap.any() and gaps == "refuse":
-        raise ValueError(
+        raise LogError(
             f"{log.source or 'log'}: {int(is_gap.sum())} gap(s) in the time stamps ("
             + ", ".join(
                 f"{1e3 * s:.1f} ms at {t[k]:.3f} s"
                 for k, s in zip(np.flatnonzero(is_gap)[:3], steps[is_gap][:3], strict=True)
             )  # fmt: skip
-            + "); pass gaps='longest' (--gaps longest) to keep the longest stretch without one, "
-            "or gaps='interpolate' to bridge them"
+            + "); pass ",
+            Fix("gaps", "longest"),
+            " to keep the longest stretch without one, or ",
+            Fix("gaps", "interpolate"),
+            " to bridge them",
         )
     if is_gap.any() and gaps == "longest":
         bounds = np.concatenate([[0], np.flatnonzero(is_gap) + 1, [t.shape[0]]])

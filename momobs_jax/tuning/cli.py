@@ -184,9 +184,10 @@ class ConfigLog:
 
 
 def read_config_log(cfg) -> ConfigLog:
-    """Read ``cfg.log`` as ``momobs replay`` reads a log (match the joints, check units,
-    resample, derive velocities, friction) and check its quiet ranges against the log's
-    length; every error is a :class:`ConfigError` naming the ``[log]`` key. No JAX compute."""
+    """Read ``cfg.log`` as ``momobs replay`` reads a log (match the joints by name, check
+    units against the robot's ranges, resample, derive velocities, friction) and check its
+    quiet ranges against the log's length; every error is a :class:`ConfigError` naming the
+    ``[log]`` key, and the fixes it suggests are ``[log]`` keys. No JAX compute."""
     import warnings
 
     import momobs_jax as mo
@@ -198,20 +199,35 @@ def read_config_log(cfg) -> ConfigLog:
     robot = mo.load_robot(c.robot)
     preset = c.format if c.format in ("franka", "kuka_fri") else None
     bag = c.format == "rosbag"  # the config resolved "auto"
+    keys = {"mask": "quiet"}  # the library's arguments that [log] names otherwise
+
+    def key(fix) -> str:  # a fix as the [log] key that makes it
+        name = keys.get(fix.name, fix.name)
+        return f"[log] {name}" if fix.value is None else f"[log] {name} = {fix.value!r}"
+
+    def error(err: Exception, where: str) -> ConfigError:
+        text = err.spelled(key) if isinstance(err, logs.LogError) else str(err)
+        return ConfigError(f"{where}: {text}")
+
+    path = f"[log] path {c.path}"
+
+    def path_error(err: Exception) -> ConfigError:  # the file is named once, not twice
+        return error(err, "[log] path" if str(err).startswith(str(c.path)) else path)
+
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", logs.LogWarning)
         try:
             if bag:
                 log = logs.read_rosbag(c.path, c.topic, stamp=c.stamp, nan=c.nan)
             else:
-                log = logs.read_csv(c.path, c.mapping, preset=preset, nan=c.nan,
-                                    joints=robot.joint_names)  # fmt: skip
-            log = logs.match_joints(log, robot.joint_names)
-            hinge = np.asarray(robot.mj_model.jnt_type) == 3  # mjJNT_HINGE
-            logs.check_units(log, revolute=hinge)
+                log = logs.read_csv(c.path, c.mapping, preset=preset, nan=c.nan)
+            # a mapping's (or a bag's) joint names are matched by name; only columns that
+            # carry none (a preset's) are taken as the robot's joints in order
+            log = logs.match_joints(logs.name_joints(log, robot.joint_names), robot.joint_names)
+            logs.check_units(log, robot)
             res = logs.resample(log, c.dt, gaps=c.gaps)
-        except (ValueError, FileNotFoundError) as err:
-            raise ConfigError(f"[log] path {c.path}: {err}") from None
+        except (ValueError, OSError) as err:
+            raise path_error(err) from None
         log = logs.with_velocities(res.log, c.velocity)
         t = log.t - log.t[0]
         end = float(t[-1])
@@ -230,13 +246,16 @@ def read_config_log(cfg) -> ConfigLog:
             )
         fit, friction = None, None
         if c.friction == "identify":
-            fit = logs.identify_friction(log, robot, mask=quiet, v_c=c.v_c)
+            try:
+                fit = logs.identify_friction(log, robot, mask=quiet, v_c=c.v_c)
+            except ValueError as err:
+                raise error(err, "[log] friction = 'identify'") from None
             friction = fit.model
         elif c.friction is not None:
             try:
                 friction = logs.load_friction(c.friction, robot.nv)
-            except ValueError as err:
-                raise ConfigError(f"[log] friction: {err}") from None
+            except (ValueError, OSError) as err:
+                raise error(err, "[log] friction") from None
     notes = [str(w.message) for w in caught]
     return ConfigLog(robot, log, res.dt, quiet, ranges, friction, fit, res.report, notes)
 

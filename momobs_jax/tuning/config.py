@@ -397,6 +397,11 @@ def _log_config(raw: dict, where: str, base) -> TuningConfig:
         v["friction"] = _file(v["friction"], "friction", where, base)
     fmt, path = v["format"], Path(v["path"])
     bag = path.suffix in (".db3", ".mcap") or (path / "metadata.yaml").is_file()
+    if path.is_dir() and not bag:
+        raise ConfigError(
+            f"{where}: [log] path {path} is a folder without metadata.yaml; expected a CSV "
+            "file, or a rosbag2 (a folder with metadata.yaml, a .db3 or a .mcap file)"
+        )
     if fmt == "auto":
         fmt = "rosbag" if bag else "csv"
     if fmt == "rosbag" and not bag:
