@@ -563,3 +563,274 @@ def test_gains_tuned_on_a_log_with_injected_contacts(sim, x64):
     assert res.metrics_after["loss"] < 0.85 * res.metrics_before["loss"]
     hit = np.any(prob.tau_inj != 0, axis=(0, 1))  # joints with injected contacts
     assert np.all(np.asarray(res.gains.K)[hit] > 5.5)
+
+
+# --- joints by name, broken bags, units against the robot's ranges, replay's outputs --------
+ORDER = [3, 0, 6, 1, 5, 2, 4]  # a logger's column order, not the robot's
+
+
+def _named_csv(sim, path, log, order=ORDER):
+    """A CSV whose columns hold the joints in ``order``, named in its mapping (TOML)."""
+    cols = ["t"] + [f"{k}{i}" for k in ("q", "qd", "tau", "ext") for i in range(7)]
+    body = np.concatenate(
+        [log.t[:, None], log.q[:, order], log.qd[:, order], log.tau[:, order],
+         log.tau_ext_ref[:, order]], axis=1,
+    )  # fmt: skip
+    np.savetxt(path, body, delimiter=",", header=",".join(cols), comments="", fmt="%.17g")
+    mapping = path.with_suffix(".toml")
+    joints = ", ".join(f'"{sim.names[i]}"' for i in order)
+    mapping.write_text(
+        '[csv]\ntime = "t"\nq = "q{i}"\nqd = "qd{i}"\ntau = "tau{i}"\n'
+        f'tau_ext_ref = "ext{{i}}"\njoints = [{joints}]\n'
+    )
+    return path, mapping
+
+
+def test_a_mappings_joints_are_matched_by_name_and_joints_names_only_unnamed(sim, tmp_path):
+    log = _clean_log(sim).select(slice(0, 200))
+    path, mapping = _named_csv(sim, tmp_path / "named.csv", log)
+    got = logs.match_joints(logs.read_csv(path, mapping), sim.names)
+    np.testing.assert_array_equal(got.q, log.q)
+    np.testing.assert_array_equal(got.tau_ext_ref, log.tau_ext_ref)
+    # the robot's names never relabel a mapping's columns: named ones pass name_joints as
+    # they are, and joints= other than the mapping's is an error naming both
+    assert logs.name_joints(logs.read_csv(path, mapping), sim.names).joints == tuple(
+        sim.names[i] for i in ORDER
+    )
+    with pytest.raises(ValueError) as err:
+        logs.read_csv(path, mapping, joints=sim.names)
+    msg = str(err.value)
+    assert f"joints={list(sim.names)} conflicts with" in msg
+    assert f"joints = {[sim.names[i] for i in ORDER]}" in msg and "\n" not in msg
+    same = logs.read_csv(path, mapping, joints=[sim.names[i] for i in ORDER])
+    assert same.joints == got.joints or logs.match_joints(same, sim.names).joints == got.joints
+    # a preset's columns carry no names: joints= (or name_joints) names them in order
+    franka = _franka_csv(tmp_path / "f.csv", log)
+    plain = logs.read_csv(franka, preset="franka")
+    assert logs.unnamed(plain)
+    np.testing.assert_array_equal(logs.name_joints(plain, sim.names).q, log.q)
+    with pytest.raises(ValueError, match=r"7 joint columns carry no names and the robot has 6"):
+        logs.name_joints(plain, sim.names[:6])
+
+
+def _bag_cases(log, root):
+    """Broken rosbag2s, each with the file its error must name: truncated, empty and
+    missing storage files of both storages, a metadata.yaml that is not rosbag2's."""
+    import shutil
+
+    cases = []
+    for storage in ("sqlite3", "mcap"):
+        good = logs.write_rosbag(log, root / f"good_{storage}", storage=storage)
+        store = next(p for p in good.iterdir() if p.suffix in (".db3", ".mcap"))
+        data = store.read_bytes()
+        trunc = root / f"trunc{store.suffix}"
+        trunc.write_bytes(data[: len(data) // 2])
+        empty = root / f"empty{store.suffix}"
+        empty.write_bytes(b"")
+        folder = root / f"truncated_{storage}"  # the storage file cut inside its folder
+        shutil.copytree(good, folder)
+        (folder / store.name).write_bytes(data[: len(data) // 3])
+        missing = root / f"missing_{storage}"
+        shutil.copytree(good, missing)
+        (missing / store.name).unlink()
+        garbage = root / f"garbage_{storage}"
+        shutil.copytree(good, garbage)
+        (garbage / "metadata.yaml").write_text("rosbag2: [1, 2\n  ::: {")
+        cases += [(trunc, trunc), (empty, empty), (folder, folder / store.name),
+                  (missing, missing / store.name), (garbage, garbage / "metadata.yaml")]  # fmt: skip
+    return cases
+
+
+def test_broken_rosbags_are_one_line_naming_the_file(tmp_path, capsys):
+    from importlib import resources
+
+    from momobs_jax.apps.cli import main
+
+    arm = mo.load_robot("arm7")
+    q = np.tile(np.asarray(arm.mj_model.key_qpos[0]), (300, 1))
+    log = logs.make_log(np.arange(300) * arm.dt, q, 0 * q, 0 * q, None, arm.joint_names)
+    gains = str(resources.files("momobs_jax.studies") / "tuned" / "arm7_contact_impact.json")
+    out = tmp_path / "o"
+    for bag, file in _bag_cases(log, tmp_path):
+        with pytest.raises(ValueError) as err:
+            logs.read_log(bag)
+        assert str(err.value).startswith(f"{file}: ") and "\n" not in str(err.value), err.value
+        assert main(["replay", str(bag), "--robot", "arm7", "--gains", gains,
+                     "--out", str(out)]) == 2  # fmt: skip
+        msg = capsys.readouterr().err
+        assert len(msg.strip().splitlines()) == 1 and f"error: {file}: " in msg, msg
+        assert "Traceback" not in msg and not out.exists()
+    # stamps that never advance, a folder given for a file: named, and said what is expected
+    still = logs.write_rosbag(log._replace(t=np.zeros(300)), tmp_path / "still")
+    with pytest.raises(ValueError, match=rf"^{still}:/joint_states: time never advances"):
+        logs.resample(logs.read_log(still))
+    folder = tmp_path / "gdir"
+    folder.mkdir()
+    with pytest.raises(ValueError, match=r"gdir is a folder without metadata.yaml; expected a CSV"):
+        logs.read_log(folder)
+    with pytest.raises(ValueError, match=r"gdir is a folder; expected a CSV file"):
+        logs.read_csv(folder, preset="franka")
+    base = ["replay", str(still), "--robot", "arm7", "--out", str(out)]
+    assert main([*base, "--gains", gains]) == 2
+    assert f"error: {still}:/joint_states: time never advances" in capsys.readouterr().err
+    assert main([*base, "--gains", str(folder)]) == 2
+    assert "'" + str(folder) + "' is a folder; expected the gains.json file" in (
+        capsys.readouterr().err
+    )
+
+
+def test_fixes_are_spelled_as_replays_flags(tmp_path, capsys):
+    from importlib import resources
+
+    from momobs_jax.apps.cli import main
+
+    arm = mo.load_robot("arm7")
+    t = np.arange(400) * arm.dt
+    q = np.tile(np.asarray(arm.mj_model.key_qpos[0]), (400, 1))
+    bad = q.copy()
+    bad[7, 2] = np.nan
+    with pytest.raises(logs.LogError) as err:  # the library says its keyword
+        logs.make_log(t, bad, 0 * q, 0 * q, None, arm.joint_names)
+    assert "pass nan='skip' to drop them" in str(err.value)
+    assert err.value.fixes == (logs.Fix("nan", "skip"),)
+    csv = tmp_path / "nan.csv"
+    cols = ["time"] + [f"state.q[{i}]" for i in range(7)] + [f"state.tau_J[{i}]" for i in range(7)]
+    np.savetxt(csv, np.c_[t * 1e3, bad, 0 * q], delimiter=",", header=",".join(cols),
+               comments="", fmt="%.17g")  # fmt: skip
+    gains = str(resources.files("momobs_jax.studies") / "tuned" / "arm7_contact_impact.json")
+    argv = ["replay", str(csv), "--preset", "franka", "--robot", "arm7", "--gains", gains,
+            "--out", str(tmp_path / "o")]  # fmt: skip
+    assert main(argv) == 2
+    msg = capsys.readouterr().err
+    assert "pass --nan skip to drop them" in msg and "nan='skip'" not in msg
+    gap = logs.make_log(np.r_[t[:200], t[250:]], np.r_[q[:200], q[250:]], None,
+                        np.r_[q[:200], q[250:]], None, arm.joint_names)  # fmt: skip
+    bag = logs.write_rosbag(gap, tmp_path / "gap")
+    assert main(["replay", str(bag), *argv[4:]]) == 2
+    msg = capsys.readouterr().err
+    assert "pass --gaps longest to keep" in msg and "or --gaps interpolate" in msg
+
+
+def test_units_checked_against_the_robots_joint_ranges(sim, tmp_path):
+    log = _clean_log(sim)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert logs.check_units(log, sim.arm) == []  # rad, within arm7's ranges
+    # a small motion (+-8 deg) about a pose near 0 (joint4 at its upper limit, -4 deg),
+    # logged in degrees (velocities too, so the velocity check cannot see it): below two
+    # turns on every joint, so the old check alone did not see it either
+    rest = np.where(np.arange(7) == 3, -0.07, 0.0)
+    q = rest + np.radians(8.0) * np.sin(2 * np.pi * 0.5 * log.t)[:, None]
+    small = logs.make_log(log.t, np.degrees(q), np.degrees(np.gradient(q, log.t, axis=0)),
+                          log.tau, None, sim.names, "small.csv")  # fmt: skip
+    assert np.abs(small.q).max() < 4 * np.pi and logs.check_units(small) == []  # the old test
+    with pytest.warns(logs.LogWarning) as w:
+        msgs = logs.check_units(small, sim.arm)
+    hinge, ranges = logs.joint_ranges(sim.arm)
+    assert hinge.all() and np.all(np.isfinite(ranges))
+    named = {m.split("'")[1] for m in msgs}
+    assert {"joint1", "joint4", "joint6"} <= named  # joint1: 0 +- 8 deg outside +-2.9 rad
+    j1 = next(m for m in msgs if m.startswith("joint 'joint1'"))
+    assert "within it in degrees" in j1 and "q_scale = 0.017453292519943295" in j1
+    assert all("small.csv" in str(x.message) for x in w)
+    # a CSV mapping's q_scale converts them: nothing to warn about then
+    cols = ["t"] + [f"q{i}" for i in range(7)] + [f"dq{i}" for i in range(7)]
+    cols += [f"tau{i}" for i in range(7)]
+    path = tmp_path / "deg.csv"
+    np.savetxt(path, np.c_[small.t, small.q, small.qd, small.tau], delimiter=",",
+               header=",".join(cols), comments="", fmt="%.17g")  # fmt: skip
+    m = {"time": "t", "q": "q{i}", "qd": "dq{i}", "tau": "tau{i}", "joints": list(sim.names)}
+    scaled = logs.read_csv(path, {**m, "q_scale": np.pi / 180, "qd_scale": np.pi / 180})
+    np.testing.assert_allclose(scaled.q, q, rtol=1e-12)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert logs.check_units(scaled, sim.arm) == []
+    with pytest.raises(ValueError, match=r"mapping: q_scale must be a finite number other than 0"):
+        logs.read_csv(path, {**m, "q_scale": 0})
+    # far outside the range and not degrees either (a column in mm): said so
+    far = log._replace(q=log.q * np.where(np.arange(7) == 1, 1e3, 1.0), qd=None)
+    with pytest.warns(logs.LogWarning):
+        (msg,) = logs.check_units(far, sim.arm)
+    assert msg.startswith("joint 'joint2'") and "another unit" in msg
+
+
+def _replay_argv(csv, gains, out, *extra):
+    return ["replay", str(csv), "--robot", "arm7", "--gains", str(gains), "--out", str(out),
+            "--quiet", "0:2.1", *extra]  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def set1_gains(tmp_path_factory):
+    import json
+
+    gains = tmp_path_factory.mktemp("gains") / "gains.json"
+    set1 = {"S1": 80.0, "T1": 17.9, "S2": 1600.0, "T2": 80.0}
+    gains.write_text(json.dumps({"observer": "SOSML", "joints": 7,
+                                 **{k: [v] * 7 for k, v in set1.items()}}))  # fmt: skip
+    return gains
+
+
+def test_replay_of_a_named_csv_reports_the_contact_on_the_right_joint(sim, set1_gains, tmp_path):
+    """A CSV whose columns are in another order than the robot's, named in its mapping:
+    replay's report is the one of the same log with the columns in the robot's order."""
+    import json
+
+    from momobs_jax.apps.cli import main
+
+    log = _clean_log(sim)
+    path, mapping = _named_csv(sim, tmp_path / "named.csv", log)
+    franka = _franka_csv(tmp_path / "panda.csv", log)
+    assert main(_replay_argv(path, set1_gains, tmp_path / "a", "--mapping", str(mapping))) == 0
+    assert main(_replay_argv(franka, set1_gains, tmp_path / "b", "--preset", "franka")) == 0
+    a, b = (json.loads((tmp_path / k / "report.json").read_text()) for k in "ab")
+    np.testing.assert_allclose(a["thresholds_Nm"], b["thresholds_Nm"], rtol=1e-9)
+    assert [d["joint"] for d in a["detections"]] == [d["joint"] for d in b["detections"]]
+    (contact,) = a["contacts"]
+    big = np.argmax(np.abs(sim.run.tau_wrench).max(axis=0))
+    assert contact["first_joint"] == sim.names[big] == b["contacts"][0]["first_joint"]
+    assert CONTACT[0] < contact["start_s"] < CONTACT[0] + 0.15
+
+
+def test_replay_writes_null_for_an_undefined_correlation_and_its_outputs_as_one_set(
+    sim, set1_gains, tmp_path, monkeypatch
+):
+    import json
+
+    from momobs_jax.apps import replay as replay_app
+    from momobs_jax.apps.cli import main
+
+    log = _clean_log(sim)
+    ref = log.tau_ext_ref.copy()
+    ref[:, 2] = 0.0  # the log's own estimate is constant on joint3
+    csv = _franka_csv(tmp_path / "panda.csv", log._replace(tau_ext_ref=ref))
+    out = tmp_path / "out"
+    assert main(_replay_argv(csv, set1_gains, out, "--preset", "franka")) == 0
+    text = (out / "report.json").read_text()
+    rep = json.loads(text)  # strict JSON: json.loads takes NaN, so look for it too
+    assert "NaN" not in text and "Infinity" not in text
+    corr = rep["comparison_with_log_estimate"]["correlation"]
+    assert corr[2] is None and all(c is not None for i, c in enumerate(corr) if i != 2)
+    assert any("undefined (null in report.json)" in n and "'joint3'" in n for n in rep["notes"])
+    assert "| undefined |" in (out / "report.md").read_text()
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    assert {"report.json", "report.md", "estimates.png"} <= set(before)
+
+    # a run that fails half-way (its figures and report.json written, report.md not) leaves
+    # every file of the previous run byte for byte, and no temporary file behind
+    def boom(*args, **kwargs):
+        raise RuntimeError("injected failure while writing report.md")
+
+    monkeypatch.setattr(replay_app, "_markdown", boom)
+    with pytest.raises(RuntimeError, match="injected failure"):
+        main(_replay_argv(csv, set1_gains, out, "--preset", "franka", "--margin", "3"))
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    # ... and so does one that fails in its second figure (friction identified)
+    monkeypatch.undo()
+    monkeypatch.setattr(replay_app, "plot_friction", boom)
+    with pytest.raises(RuntimeError, match="injected failure"):
+        main(_replay_argv(csv, set1_gains, out, "--preset", "franka", "--friction", "identify"))
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    fresh = tmp_path / "fresh"  # a folder the failed run made is not left behind
+    with pytest.raises(RuntimeError, match="injected failure"):
+        main(_replay_argv(csv, set1_gains, fresh, "--preset", "franka", "--friction", "identify"))
+    assert not fresh.exists()

@@ -17,9 +17,12 @@ import pytest
 from test_certify import _exact_proof
 from test_logs import (  # noqa: F401 (sim: a fixture)
     CONTACT,
+    ORDER,
     TRUE_FRICTION,
+    _bag_cases,
     _clean_log,
     _franka_csv,
+    _named_csv,
     sim,
 )
 
@@ -224,3 +227,89 @@ def test_log_table_reads_csv_and_rosbag_alike_and_identifies_friction(sim, tmp_p
     assert np.array_equal(from_bag.quiet, got.quiet) and from_bag.friction is None
     plain = load_config(_write_config(tmp_path, 'path = "bag"\nrobot = "arm7"\n'))
     assert read_config_log(plain).ranges == [(0.0, pytest.approx(0.2 * log.t[-1]))]
+
+
+def test_log_table_matches_a_mappings_joints_by_name(sim, tmp_path):  # noqa: F811
+    """A CSV whose columns are in another order than the robot's, named in its mapping: the
+    tuner's log is the one read without joints= and matched by name (the contact on the
+    joint it loads), the same as the in-order franka CSV's."""
+    from momobs_jax.tuning.cli import read_config_log
+
+    log = _clean_log(sim)
+    path, mapping = _named_csv(sim, tmp_path / "named.csv", log)
+    _franka_csv(tmp_path / "panda.csv", log)
+    common = f'robot = "arm7"\nquiet = [[{QUIET[0]}, {QUIET[1]}]]\n'
+    named = read_config_log(load_config(_write_config(
+        tmp_path, f'path = "named.csv"\nmapping = "{mapping.name}"\n' + common)))  # fmt: skip
+    truth = logs.match_joints(logs.read_csv(path, mapping), sim.names)  # no joints=
+    inorder = read_config_log(load_config(_write_config(
+        tmp_path, 'path = "panda.csv"\nformat = "franka"\n' + common)))  # fmt: skip
+    for got in (named, inorder):
+        np.testing.assert_allclose(got.log.tau_ext_ref, logs.resample(truth).log.tau_ext_ref,
+                                   atol=1e-12)  # fmt: skip
+    big = np.argmax(np.abs(sim.run.tau_wrench).max(axis=0))  # the joint the push loads most
+    assert np.argmax(np.abs(named.log.tau_ext_ref).max(axis=0)) == big
+    assert named.log.joints == tuple(sim.names) and ORDER[0] != 0
+
+
+def test_broken_logs_in_tune_are_one_line_naming_the_file_and_the_log_key(tmp_path, capsys):
+    arm = mo.load_robot("arm7")
+    T = 400
+    t = np.arange(T) * arm.dt
+    q = np.tile(np.asarray(arm.mj_model.key_qpos[0]), (T, 1))
+    log = logs.make_log(t, q, 0 * q, 0 * q, None, arm.joint_names)
+    out = tmp_path / "o"
+    for bag, file in _bag_cases(log, tmp_path):
+        cfg = _write_config(tmp_path, f'path = "{bag.name}"\nrobot = "arm7"\n')
+        assert main(["tune", cfg, "--out", str(out)]) == 2
+        msg = capsys.readouterr().err
+        assert len(msg.strip().splitlines()) == 1 and f"[log] path: {file}: " in msg, msg
+        assert "Traceback" not in msg and not out.exists()
+    # the fixes a log's errors name are [log] keys, never replay's flags
+    bad = q.copy()
+    bad[7, 2] = np.nan
+    cols = ["time"] + [f"state.q[{i}]" for i in range(7)] + [f"state.tau_J[{i}]" for i in range(7)]
+    np.savetxt(tmp_path / "nan.csv", np.c_[t * 1e3, bad, 0 * q], delimiter=",",
+               header=",".join(cols), comments="", fmt="%.17g")  # fmt: skip
+    gap = log.select(np.r_[0:200, 250:T])
+    logs.write_rosbag(gap, tmp_path / "gap")
+    for table, fix in [
+        ('path = "nan.csv"\nformat = "franka"\n', "pass [log] nan = 'skip' to drop them"),
+        ('path = "gap"\n', "pass [log] gaps = 'longest' to keep the longest stretch without "
+         "one, or [log] gaps = 'interpolate' to bridge them"),
+        ('path = "gap"\ngaps = "longest"\nquiet = [[0.0, 0.1]]\nsettle = 0.0\n'
+         'friction = "identify"\n',
+         "for the friction fit; need at least 6: give a longer contact-free stretch ([log] "
+         "quiet) or a shorter window"),
+    ]:  # fmt: skip
+        assert main(["tune", _write_config(tmp_path, table + 'robot = "arm7"\n'),
+                     "--out", str(out)]) == 2  # fmt: skip
+        msg = capsys.readouterr().err
+        assert fix in msg and "--" not in msg and len(msg.strip().splitlines()) == 1, msg
+    folder = tmp_path / "gdir"
+    folder.mkdir()
+    with pytest.raises(ConfigError, match=r"gdir is a folder without metadata.yaml; expected a"):
+        load_config(_write_config(tmp_path, 'path = "gdir"\nrobot = "arm7"\n'))
+
+
+def test_log_table_warns_of_a_log_in_degrees(tmp_path):
+    """+-8 deg about a pose near 0 (joint4 at its limit), positions in degrees: the tuner's
+    notes name the joints, and the mapping key that converts them."""
+    from momobs_jax.tuning.cli import read_config_log
+
+    arm = mo.load_robot("arm7")
+    T = 2000
+    t = np.arange(T) * arm.dt
+    q = np.where(np.arange(7) == 3, -0.07, 0.0) + np.radians(8) * np.sin(2 * np.pi * t)[:, None]
+    cols = ["t"] + [f"q{i}" for i in range(7)] + [f"tau{i}" for i in range(7)]
+    np.savetxt(tmp_path / "deg.csv", np.c_[t, np.degrees(q), 0 * q], delimiter=",",
+               header=",".join(cols), comments="", fmt="%.17g")  # fmt: skip
+    (tmp_path / "deg.toml").write_text('time = "t"\nq = "q{i}"\ntau = "tau{i}"\n')
+    table = 'path = "deg.csv"\nmapping = "deg.toml"\nrobot = "arm7"\n'
+    notes = read_config_log(load_config(_write_config(tmp_path, table))).notes
+    j1 = [n for n in notes if "joint 'joint1'" in n]
+    assert len(j1) == 1 and "within it in degrees" in j1[0] and "q_scale" in j1[0]
+    (tmp_path / "deg.toml").write_text(
+        'time = "t"\nq = "q{i}"\ntau = "tau{i}"\nq_scale = 0.017453292519943295\n'
+    )
+    assert read_config_log(load_config(_write_config(tmp_path, table))).notes == []
