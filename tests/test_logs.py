@@ -614,8 +614,9 @@ def test_a_mappings_joints_are_matched_by_name_and_joints_names_only_unnamed(sim
 
 
 def _bag_cases(log, root):
-    """Broken rosbag2s, each with the file its error must name: truncated, empty and
-    missing storage files of both storages, a metadata.yaml that is not rosbag2's."""
+    """Broken rosbag2s, each with the file its error must name: truncated, empty, corrupt
+    (it opens, then a message fails) and missing storage files of both storages, a
+    metadata.yaml that is not rosbag2's."""
     import shutil
 
     cases = []
@@ -627,6 +628,9 @@ def _bag_cases(log, root):
         trunc.write_bytes(data[: len(data) // 2])
         empty = root / f"empty{store.suffix}"
         empty.write_bytes(b"")
+        corrupt = root / f"corrupt{store.suffix}"
+        k = int(0.6 * len(data))  # inside the messages: the index still opens
+        corrupt.write_bytes(data[:k] + b"\xff" * 64 + data[k + 64 :])
         folder = root / f"truncated_{storage}"  # the storage file cut inside its folder
         shutil.copytree(good, folder)
         (folder / store.name).write_bytes(data[: len(data) // 3])
@@ -636,8 +640,9 @@ def _bag_cases(log, root):
         garbage = root / f"garbage_{storage}"
         shutil.copytree(good, garbage)
         (garbage / "metadata.yaml").write_text("rosbag2: [1, 2\n  ::: {")
-        cases += [(trunc, trunc), (empty, empty), (folder, folder / store.name),
-                  (missing, missing / store.name), (garbage, garbage / "metadata.yaml")]  # fmt: skip
+        cases += [(trunc, trunc), (empty, empty), (corrupt, corrupt),
+                  (folder, folder / store.name), (missing, missing / store.name),
+                  (garbage, garbage / "metadata.yaml")]  # fmt: skip
     return cases
 
 
