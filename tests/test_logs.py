@@ -611,6 +611,19 @@ def test_a_mappings_joints_are_matched_by_name_and_joints_names_only_unnamed(sim
     np.testing.assert_array_equal(logs.name_joints(plain, sim.names).q, log.q)
     with pytest.raises(ValueError, match=r"7 joint columns carry no names and the robot has 6"):
         logs.name_joints(plain, sim.names[:6])
+    # a bag names its joints itself (JointState.name): joints= may only repeat them
+    bag = logs.write_rosbag(got, tmp_path / "bag")
+    assert logs.read_log(bag, joints=sim.names).joints == tuple(sim.names)
+    with pytest.raises(ValueError, match=r"conflicts with the bag's own joint names"):
+        logs.read_log(bag, joints=[sim.names[i] for i in ORDER])
+
+
+def test_report_values_that_are_not_finite_become_null():
+    from momobs_jax.apps.replay import _nulls
+
+    got, where = _nulls({"a": [1.0, float("nan")], "b": {"c": (float("inf"), 2)}, "d": "x"})
+    assert got == {"a": [1.0, None], "b": {"c": [None, 2]}, "d": "x"}
+    assert where == ["a[1]", "b.c[0]"]
 
 
 def _bag_cases(log, root):
