@@ -183,7 +183,7 @@ class _Kinds(Mapping):
     """The registered observers by name (``"FO"`` -> :class:`FirstOrderGains`), read live:
     an observer registered later is in it."""
 
-    def __getitem__(self, name: str) -> type:
+    def __getitem__(self, name: object) -> type:
         for spec in OBSERVERS.values():
             if spec.name == name:
                 return spec.gains

@@ -11,12 +11,9 @@ end with defined metrics.
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
-import functools
 import hashlib
 import json
-import os
 from pathlib import Path
 from types import MappingProxyType
 from typing import Any
@@ -37,6 +34,7 @@ from momobs_jax._toml import (
 from momobs_jax.gains_file import GAIN_KINDS, gains_from_values, read_gains_file
 from momobs_jax.observers.gains import FirstOrderGains
 from momobs_jax.observers.implicit import DISCRETIZATIONS
+from momobs_jax.robots.resolve import cached_robot, robot_file_digest, robot_name
 from momobs_jax.sim import scenarios as _scenarios
 
 
@@ -219,66 +217,9 @@ def check_study_config(raw, where: str = "study config", base=None) -> StudyConf
     return StudyConfig(study, checked, tuple(gain_sets), where)
 
 
-def robot_name(value: str, where: str, label: str, base, error) -> str:
-    """``"arm7"``, ``"point_mass"``, or the absolute path of a model file (relative paths
-    are relative to ``base``); the file must exist."""
-    if value in ("arm7", "point_mass"):
-        return value
-    path = config_path(value, base)
-    if not path.is_file():
-        raise error(
-            f"{where}: {label} = {value!r}: no such model file ({path}); give 'arm7', "
-            "'point_mass' or the path of an MJCF (.xml) or URDF (.urdf) file, relative to the "
-            "config's folder"
-        )
-    return str(path.resolve())
-
-
-@functools.lru_cache(maxsize=8)
-def _load_once(robot: str, mass: float, x64: bool, files: tuple):
-    from momobs_jax.robots.bundled import point_mass
-    from momobs_jax.robots.load import load_robot
-
-    return point_mass(mass) if robot == "point_mass" else load_robot(robot)
-
-
-#: at most this many files of a model's folder are looked at for changes (a model file in
-#: a large folder: the model file itself, and the first files the walk meets)
-_WATCHED = 2000
-
-
-def _files_state(robot: str) -> tuple:
-    """What would make a loaded model file stale: its content's digest, and the size and
-    modification time of the files in its folder (includes, meshes, assets)."""
-    if robot in ("arm7", "point_mass"):
-        return ()
-    folder = Path(robot).parent
-    seen = []
-    for root, _dirs, names in os.walk(folder):
-        for name in names:
-            path = os.path.join(root, name)
-            with contextlib.suppress(OSError):
-                st = os.stat(path)
-                seen.append((path, st.st_size, st.st_mtime_ns))
-            if len(seen) >= _WATCHED:
-                break
-        if len(seen) >= _WATCHED:
-            break
-    return (robot_file_digest(robot), *sorted(seen))
-
-
-def _load(robot: str, mass: float):
-    """A robot by name or path, loaded once per process, robot, precision (a robot loaded
-    while float64 was on has float64 dynamics: not reused in float32) and state of its
-    files (an edited model file, include or mesh is loaded anew)."""
-    import jax
-
-    return _load_once(robot, mass, bool(jax.config.read("jax_enable_x64")), _files_state(robot))
-
-
 def study_robot(study: StudySettings):
     """The study's robot (loaded once per process, robot and precision)."""
-    return _load(study.robot, study.mass)
+    return cached_robot(study.robot, study.mass)
 
 
 # --- gain sets --------------------------------------------------------------------------
@@ -409,18 +350,6 @@ def jsonable_config(cfg: StudyConfig) -> dict:
     }
 
 
-def robot_file_digest(robot: str, label: str = "[study] robot", error=StudyConfigError):
-    """The sha256 of a robot model file's bytes (None for a bundled robot, named)."""
-    if robot in ("arm7", "point_mass"):
-        return None
-    try:
-        return hashlib.sha256(Path(robot).read_bytes()).hexdigest()
-    except OSError as err:
-        raise error(
-            f"{label} = {robot!r}: cannot read the model file ({err.strerror or err})"
-        ) from None
-
-
 def config_hash(cfg: StudyConfig, simulator: str = "mjx", *, robot_by_path: bool = False) -> str:
     """The study's identity: every setting and gain value, the gain sets' order, the robot
     (a bundled one by name, a model file by its content: the study folder and the file may
@@ -429,7 +358,7 @@ def config_hash(cfg: StudyConfig, simulator: str = "mjx", *, robot_by_path: bool
     round-off, so their chunks never mix). ``robot_by_path``: the identity studies had
     before the content joined it (the file's absolute path), to resume those."""
     record = jsonable_config(cfg)
-    digest = None if robot_by_path else robot_file_digest(cfg.study.robot)
+    digest = None if robot_by_path else robot_file_digest(cfg.study.robot, error=StudyConfigError)
     if digest is not None:
         record["study"]["robot"] = f"sha256:{digest}"
     if simulator != "mjx":  # the MJX identity is the one studies had before the C path

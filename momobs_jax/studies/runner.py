@@ -323,7 +323,7 @@ def run_study(
         "simulator": simulator,
         "config": jsonable_config(cfg),
         "robot_model": {  # what the robot compiled to (checked on resume: storage.py)
-            "file_sha256": robot_file_digest(study.robot),
+            "file_sha256": robot_file_digest(study.robot, error=StudyConfigError),
             "sha256": model_digest(made.robot.mj_model),
             "mujoco": mujoco.__version__,
         },

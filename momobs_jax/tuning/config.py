@@ -269,7 +269,7 @@ def load_config(path: str | Path) -> TuningConfig:
 
 def validate(raw: dict, where: str = "config", base=None) -> TuningConfig:
     """Check a parsed tuning config (not modified) and fill in defaults."""
-    from momobs_jax.studies.config import robot_name
+    from momobs_jax.robots.resolve import robot_name
 
     allowed = [*SCHEMA, "scenarios", "log"]
     for section in raw:
@@ -318,8 +318,8 @@ def validate(raw: dict, where: str = "config", base=None) -> TuningConfig:
 
 def _robot_scenarios(cfg: TuningConfig, scenarios, where: str) -> tuple:
     """The robot problem's scenarios, checked for its robot as a study checks them."""
+    from momobs_jax.robots.resolve import cached_robot
     from momobs_jax.sim.scenarios import check_scenario
-    from momobs_jax.studies.config import _load
 
     p = cfg.problem
     duration = p.duration if p.duration is not None else _default_duration(p.robot)
@@ -334,7 +334,7 @@ def _robot_scenarios(cfg: TuningConfig, scenarios, where: str) -> tuple:
                       "contact_t0": p.contact_move_start}]  # fmt: skip
     if not isinstance(scenarios, list) or not scenarios:
         raise ConfigError(f"{where}: [[scenarios]] must be one or more tables")
-    robot = _load(p.robot, p.mass)
+    robot = cached_robot(p.robot, p.mass)
     return tuple(
         check_scenario(sc, i, robot, duration, where, ConfigError) for i, sc in enumerate(scenarios)
     )
@@ -371,7 +371,7 @@ def _file(value, key: str, where: str, base) -> str:
 
 def _log_config(raw: dict, where: str, base) -> TuningConfig:
     """A config with ``[log]``: the log's table checked, the other sections as usual."""
-    from momobs_jax.studies.config import robot_name
+    from momobs_jax.robots.resolve import robot_name
 
     if "scenarios" in raw:
         raise ConfigError(
