@@ -6,7 +6,7 @@ Study configs (:mod:`momobs_jax.studies.config`) and tuning configs
 both say the same thing the same way: ``cfg.toml: [study] seeds must be an integer, got
 2.5 (float)``, ``cfg.toml: [[scenarios]][2] 'hit' amplitude must be a number, got 'ten'
 (str)``. The records are frozen dataclasses; :class:`Keyed` gives them read-only
-``cfg["study"]["seeds"]`` access for code written against the former dict configs.
+``cfg["study"]["seeds"]`` access as well as attribute access.
 """
 
 from __future__ import annotations

@@ -329,9 +329,9 @@ def jsonable_config(cfg: StudyConfig) -> dict:
     """The config as JSON (the manifest's record of it)."""
     forms = cfg.discretization
     study = cfg.study.as_dict()
-    # the simulator a study ran on is resolved per machine and joins its identity in
-    # config_hash (and the manifest's "simulator"): the key itself is left out, so that a
-    # study from before the key keeps its identity under "mjx" (and "auto" resolving to it)
+    # the simulator a study runs on is resolved per machine and joins its identity in
+    # config_hash (and the manifest's "simulator"): the key itself is left out, so that the
+    # identity is the simulator that ran, whatever the key said ("mjx" adds nothing)
     del study["simulator"]
     return {
         "study": study,
@@ -355,13 +355,14 @@ def config_hash(cfg: StudyConfig, simulator: str = "mjx", *, robot_by_path: bool
     (a bundled one by name, a model file by its content: the study folder and the file may
     move, an edited file is another study), and the simulator that ran it (``"mjx"`` or
     ``"mujoco"``, as resolved: MJX's float32 and MuJoCo C's float64 runs differ in
-    round-off, so their chunks never mix). ``robot_by_path``: the identity studies had
-    before the content joined it (the file's absolute path), to resume those."""
+    round-off, so their chunks never mix). ``robot_by_path``: the identity with the model
+    file's absolute path instead of its content, which a folder whose manifest has no
+    ``robot_model`` record carries (it is resumed under it)."""
     record = jsonable_config(cfg)
     digest = None if robot_by_path else robot_file_digest(cfg.study.robot, error=StudyConfigError)
     if digest is not None:
         record["study"]["robot"] = f"sha256:{digest}"
-    if simulator != "mjx":  # the MJX identity is the one studies had before the C path
+    if simulator != "mjx":  # MJX adds nothing to the identity; MuJoCo C does
         record["simulator"] = simulator
     text = json.dumps(record, sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:16]

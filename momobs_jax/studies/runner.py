@@ -38,7 +38,7 @@ from momobs_jax.sim import native
 from momobs_jax.sim import scenarios as _scenarios
 from momobs_jax.sim.simulate import Noise, Trajectory, default_controller, simulate
 from momobs_jax.studies import distributed
-from momobs_jax.studies.config import (  # noqa: F401  (the former single module's names)
+from momobs_jax.studies.config import (  # noqa: F401  (re-exported: the study's API in one module)
     StudyConfig,
     StudyConfigError,
     check_study_config,
@@ -402,7 +402,7 @@ def run_study(
 
 def _folder_simulator(out: Path) -> str:
     """What ``simulator = "auto"`` means for ``out``: the simulator its study was begun
-    with (``"mjx"`` for one from before the key), so that a study resumes on another
+    with (``"mjx"`` where its manifest names none), so that a study resumes on another
     kind of machine as it began; ``"auto"`` for a new folder (or an unreadable manifest,
     which :func:`prepare_out` then refuses)."""
     path = out / "manifest.json"
