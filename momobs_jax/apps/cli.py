@@ -9,6 +9,7 @@ import json
 import os
 import sys
 import time
+import traceback
 import warnings
 from importlib.metadata import entry_points
 from pathlib import Path
@@ -204,14 +205,38 @@ def _study_command(args) -> int:
     if args.netcdf and importlib.util.find_spec("xarray") is None:  # before any compute
         raise ValueError("--netcdf needs xarray: pip install 'momobs-jax[studies]'")
     cluster = distributed.cluster_from(args.coordinator, args.processes, args.process_id)
-    if cluster is not None:  # before anything runs on a JAX device
-        distributed.initialize(cluster, timeout=args.timeout)
+    if cluster is None:
+        return _run_study(args)
+    identity = None
+    if cluster.coordinator is not None:  # what the processes must agree on, read without JAX
+        identity = distributed.study_identity(
+            args.config, seeds=args.seeds, simulator=args.simulator
+        )
+    # before anything runs on a JAX device: it raises (one line, exit 2) before JAX starts,
+    # or ends the process itself once JAX has started (a failed start, another process's
+    # failure or loss)
+    distributed.initialize(cluster, args.timeout, identity, on_failure=_error_line)
+    try:
+        _run_study(args)
+        distributed.finish()  # process 0: results written; the others wait for that
+    except (ValueError, OSError) as err:
+        distributed.abort(str(err))  # the others are told; no wait in JAX's shutdown
+    except BaseException as err:  # a bug: its traceback, then the line
+        distributed.abort(f"{type(err).__name__}: {err}", detail=traceback.format_exc())
+    return 0
+
+
+def _error_line(message: str) -> None:
+    print(f"momobs study: error: {message}", file=sys.stderr, flush=True)
+
+
+def _run_study(args) -> int:
+    from momobs_jax import _atomic
+
     _, result = study(args.config, args.out, args.seeds, not args.quiet, args.simulator)
     if args.netcdf and jax_process_index() == 0:  # process 0 writes, as results.npz
         path = args.out / "results.nc"
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-        result.to_xarray().to_netcdf(tmp, engine="scipy")
-        os.replace(tmp, path)
+        _atomic.write(path, bytes(result.to_xarray().to_netcdf(engine="scipy")))
         print(f"study: wrote {path} (xarray.open_dataset reads it)")
     return 0
 

@@ -317,6 +317,7 @@ def run_study(
         [sc.plant for sc in made.scenarios] + list(made.observers),
     )
     study_hash = config_hash(cfg, simulator)
+    distributed.agree(study_hash)  # several processes: one study (files, simulator), or none
     manifest = {
         "format": FORMAT,
         "config_hash": study_hash,
