@@ -284,7 +284,11 @@ def main(argv: list[str] | None = None) -> int:
         "--process-id", type=int, default=None, help="this process, 0..N-1 (MOMOBS_PROCESS_ID)"
     )
     p_study.add_argument(
-        "--timeout", type=float, default=60.0, help="seconds to wait for the other processes"
+        "--timeout",
+        type=float,
+        default=60.0,
+        help="seconds to wait for the other processes and JAX's start; a study that cannot "
+        "start (a peer missing, another config, a busy port, a duplicate id) ends within it",
     )
     p_study.add_argument(
         "--netcdf",

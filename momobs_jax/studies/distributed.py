@@ -214,7 +214,7 @@ class _Conn:
         """The complete lines it sent since the last call; ``None`` once it closed."""
         try:
             data = self.sock.recv(4096)
-        except BlockingIOError:
+        except (BlockingIOError, TimeoutError):
             return []
         except OSError:
             return None
@@ -225,11 +225,9 @@ class _Conn:
         return lines
 
     def say(self, line: str) -> None:
+        """Send one line (short: it fits the socket's buffer, so no blocking needed)."""
         with contextlib.suppress(OSError):
-            self.sock.setblocking(True)
-            self.sock.settimeout(1.0)
             self.sock.sendall(line.encode() + b"\n")
-            self.sock.setblocking(False)
 
 
 class _Link:
