@@ -173,7 +173,9 @@ def test_iiwa_as_shipped_sosml_tracks_a_load_and_a_joint_step():
     tau_j = np.zeros((n, 7))
     tau_j[t >= 0.6, 3] = 3.0
     dist = mo.Disturbance(jnp.asarray(tau_j), jnp.asarray(w))
-    traj = mo.simulate(robot, ref, dist, jax.random.PRNGKey(0), noise=mo.PAPER_NOISE)
+    traj = mo.simulate(
+        robot, ref, dist, jax.random.PRNGKey(0), noise=mo.PAPER_NOISE, simulator="mjx"
+    )
     # ground truth against MuJoCo C's Jacobian of link7's centre of mass
     m, d = robot.mj_model, mujoco.MjData(robot.mj_model)
     b = robot.body_id("link7")
@@ -215,7 +217,9 @@ def test_every_actuator_type_closes_the_balance(integrator):
     q0 = robot.mj_model.key_qpos[0]
     ref = mo.sinusoid_reference(q0, 0.1, 1.5, n, robot.dt)
     w = jnp.zeros((n, 6)).at[100:, 2].set(-3.0)
-    traj = mo.simulate(robot, ref, mo.Disturbance(jnp.zeros((n, 5)), w), jax.random.PRNGKey(0))
+    traj = mo.simulate(
+        robot, ref, mo.Disturbance(jnp.zeros((n, 5)), w), jax.random.PRNGKey(0), simulator="mjx"
+    )
     assert np.abs(np.asarray(traj.tau_implicit)).max() > 1e-4  # the correction is exercised
     assert_balance(robot, traj)
     # the MuJoCo C simulator drives every servo type as the MJX scan does, to round-off
@@ -242,7 +246,7 @@ def test_torque_mode_closes_the_balance():
     assert robot.mj_model.nu == 0
     n = 300
     ref = mo.sinusoid_reference(robot.mj_model.key_qpos[0], 0.1, 1.5, n, robot.dt)
-    traj = mo.simulate(robot, ref, mo.no_disturbance(n, 5), jax.random.PRNGKey(0))
+    traj = mo.simulate(robot, ref, mo.no_disturbance(n, 5), jax.random.PRNGKey(0), simulator="mjx")
     assert_balance(robot, traj)
     np.testing.assert_allclose(traj.tau_ext, 0.0, atol=1e-12)
 
@@ -255,7 +259,7 @@ def test_unsupported_actuators_are_named():
     robot = mo.Robot.from_spec(spec)
     ref = mo.hold_reference(jnp.zeros(5), 3)
     with pytest.raises(ValueError, match="actuator 'tendon_motor' has transmission.*torque"):
-        mo.simulate(robot, ref, mo.no_disturbance(3, 5), jax.random.PRNGKey(0))
+        mo.simulate(robot, ref, mo.no_disturbance(3, 5), jax.random.PRNGKey(0), simulator="mjx")
     torque = edit.with_torque_control(robot)  # the way out the message names
     assert torque.mj_model.nu == 0
 
@@ -299,14 +303,14 @@ def test_default_controller_picks_a_stable_bandwidth_and_simulate_names_the_blow
     n = 200
     ref = mo.sinusoid_reference(jnp.zeros(1), jnp.array([0.1]), 1.0, n, robot.dt)
     dist = mo.no_disturbance(n, 1)
-    ok = mo.simulate(robot, ref, dist, jax.random.PRNGKey(0), controller=safe)
+    ok = mo.simulate(robot, ref, dist, jax.random.PRNGKey(0), controller=safe, simulator="mjx")
     assert np.all(np.isfinite(np.asarray(ok.q)))
     w = 2 * np.pi * 200.0  # spectral radius 181: overflows within 140 samples
     bad = mo.Controller(kp=jnp.array([w * w]), kd=jnp.array([2 * w]))
     with pytest.raises(ValueError, match=r"not finite from sample \d+ .*unstable at dt = 0.01"):
-        mo.simulate(robot, ref, dist, jax.random.PRNGKey(0), controller=bad)
+        mo.simulate(robot, ref, dist, jax.random.PRNGKey(0), controller=bad, simulator="mjx")
     # jit-safe: under jit the check is skipped, the NaNs come back
-    run = jax.jit(lambda k: mo.simulate(robot, ref, dist, k, controller=bad).q)
+    run = jax.jit(lambda k: mo.simulate(robot, ref, dist, k, controller=bad, simulator="mjx").q)
     assert not np.all(np.isfinite(np.asarray(run(jax.random.PRNGKey(0)))))
 
 
@@ -329,7 +333,7 @@ def test_friction_loss_is_split_from_the_external_torque(mode, sticky_mass):
     ref = mo.sinusoid_reference(jnp.zeros(1), jnp.array([0.05]), 1.0, n, robot.dt)
     tau_j = jnp.asarray(np.sin(2 * np.pi * 2.0 * t)[:, None] * 2.0)
     dist = mo.Disturbance(tau_j, jnp.zeros((n, 6)))
-    traj = mo.simulate(robot, ref, dist, jax.random.PRNGKey(0), friction_loss=mode)
+    traj = mo.simulate(robot, ref, dist, jax.random.PRNGKey(0), friction_loss=mode, simulator="mjx")
     c, _ = simulate_batch(robot, ref, dist, jax.random.PRNGKey(0)[None], friction_loss=mode)
     assert "truth.friction_loss" in assert_same_run(c, traj)  # MuJoCo C: the same split
     fl = np.asarray(traj.truth.friction_loss)[:, 0]

@@ -41,7 +41,7 @@ def wrench_run(arm7):
     dt = arm7.dt
     ref, dist = load_and_bump(arm7)
     w = np.asarray(dist.wrench)
-    traj = mo.simulate(arm7, ref, dist, jax.random.PRNGKey(0), wrench_body="link7")
+    traj = mo.simulate(arm7, ref, dist, jax.random.PRNGKey(0), wrench_body="link7", simulator="mjx")
     est = mo.estimate(arm7, SET1, traj.q_mes, traj.qd_mes, traj.tau_mes, dt)
     return traj, est, w, ref, dist
 
@@ -141,7 +141,7 @@ def test_sosml_recovers_a_real_contact(arm7):
     q1 = q0 + np.array([0, 0.12, 0, 0, 0, 0, 0])
     plant = mo.with_obstacle(arm7, ee_position(arm7, q0) + np.array([0.03, 0, -0.09]), 0.04)
     ref = mo.smooth_move_reference(q0, q1, 0.5, n, dt)
-    traj = mo.simulate(plant, ref, mo.no_disturbance(n, 7), jax.random.PRNGKey(0))
+    traj = mo.simulate(plant, ref, mo.no_disturbance(n, 7), jax.random.PRNGKey(0), simulator="mjx")
     c, _ = simulate_batch(plant, ref, mo.no_disturbance(n, 7), jax.random.PRNGKey(0)[None])
     assert "truth.contact" in assert_same_run(c, traj)  # MuJoCo C's contacts are MJX's
     t = np.asarray(traj.t)
@@ -168,7 +168,12 @@ def test_first_order_noise_scales_with_gain_and_inertia():
         keys = jax.random.split(jax.random.PRNGKey(7), seeds)
         sim = jax.vmap(
             lambda k, robot=robot, ref=ref: mo.simulate(
-                robot, ref, mo.no_disturbance(n, 1), k, noise=mo.Noise(velocity_power=P)
+                robot,
+                ref,
+                mo.no_disturbance(n, 1),
+                k,
+                noise=mo.Noise(velocity_power=P),
+                simulator="mjx",
             )
         )
         trajs = sim(keys)
@@ -191,9 +196,15 @@ def test_measurement_models():
     n = 4000
     ref = mo.sinusoid_reference(jnp.zeros(1), jnp.array([0.05]), 1.0, n, robot.dt)
     noise = mo.Noise(velocity_power=1e-6, encoder_resolution=1e-4, torque_std=0.01)
-    a = mo.simulate(robot, ref, mo.no_disturbance(n, 1), jax.random.PRNGKey(1), noise=noise)
-    b = mo.simulate(robot, ref, mo.no_disturbance(n, 1), jax.random.PRNGKey(1), noise=noise)
-    c = mo.simulate(robot, ref, mo.no_disturbance(n, 1), jax.random.PRNGKey(2), noise=noise)
+    a = mo.simulate(
+        robot, ref, mo.no_disturbance(n, 1), jax.random.PRNGKey(1), noise=noise, simulator="mjx"
+    )
+    b = mo.simulate(
+        robot, ref, mo.no_disturbance(n, 1), jax.random.PRNGKey(1), noise=noise, simulator="mjx"
+    )
+    c = mo.simulate(
+        robot, ref, mo.no_disturbance(n, 1), jax.random.PRNGKey(2), noise=noise, simulator="mjx"
+    )
     keys = jnp.stack([jax.random.PRNGKey(1), jax.random.PRNGKey(2)])
     native, _ = simulate_batch(robot, ref, mo.no_disturbance(n, 1), keys, noise=noise)
     assert_same_run(native, a)  # the same noise, key for key, on MuJoCo C
@@ -214,7 +225,9 @@ def test_unmodelled_friction_shows_up_in_tau_ext():
     n = 500
     ref = mo.sinusoid_reference(jnp.zeros(1), jnp.array([0.1]), 2.0, n, robot.dt)
     fr = mo.Friction(viscous=0.5, coulomb=0.2)
-    traj = mo.simulate(robot, ref, mo.no_disturbance(n, 1), jax.random.PRNGKey(0), friction=fr)
+    traj = mo.simulate(
+        robot, ref, mo.no_disturbance(n, 1), jax.random.PRNGKey(0), friction=fr, simulator="mjx"
+    )
     qd = np.asarray(traj.qd)
     np.testing.assert_allclose(traj.tau_ext, -(0.5 * qd + 0.2 * np.tanh(qd / 1e-2)), atol=1e-12)
     key = jax.random.PRNGKey(0)[None]

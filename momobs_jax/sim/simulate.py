@@ -61,16 +61,19 @@ def _use_c(plant, simulator, *arrays) -> bool:
             raise ValueError("simulator='mujoco' runs eagerly: call simulate outside jit/vmap, "
                              "or use simulator='mjx'")  # fmt: skip
         return True
-    meshes = colliding_meshes(plant)
-    if traced or meshes == 0 or jax.default_backend() != "cpu":
+    if traced or jax.default_backend() != "cpu":
         return False
+    scalars = all(np.ndim(x) == 0 for x in jax.tree.leaves(arrays[-3:-1]))  # noise, friction
     try:
         native.check_native(plant)
-        if native.available():
+        if native.available() and scalars:
             return True
-        why = "no C compiler for MuJoCo's C path"
+        why = "no C compiler for MuJoCo's C path" if scalars else "per-joint noise or friction"
     except native.NativeUnavailable as err:
         why = str(err)
+    meshes = colliding_meshes(plant)
+    if meshes == 0:
+        return False  # MJX, at its usual speed
     n = int(np.shape(arrays[0].q)[0])
     per_step = MESH_STEP_SECONDS * meshes
     warnings.warn(
@@ -137,12 +140,13 @@ def simulate(
         would; ``"external"``: counted in ``tau_ext``.
       simulator: ``"mjx"``, ``"mujoco"`` (MuJoCo's C library,
         :func:`momobs_jax.sim.native.simulate_batch` for this one seed: float64, returned in
-        the model's float type; eager calls only) or ``"auto"`` (default): MJX, except for an
-        eager call on a CPU backend with a model whose mesh geoms collide (MJX's mesh
-        collisions take about 0.025 s per mesh geom and step there: minutes for a published
-        arm), which takes the C path; where that path cannot run, a
-        :class:`SimulationWarning` gives the time to expect and names
-        :func:`momobs_jax.with_contact_geometry`.
+        the model's float type; eager calls only) or ``"auto"`` (default, as studies choose):
+        an eager call on a CPU backend takes the C path where it can run (it is 10-1000x
+        faster there than MJX, whose compile alone takes seconds), everything else MJX (under
+        ``jit``/``vmap``/``grad``, on an accelerator). Where the C path cannot run a model
+        whose mesh geoms collide (MJX's mesh collisions take about 0.025 s per mesh geom and
+        step on a CPU: minutes for a published arm), a :class:`SimulationWarning` gives the
+        time to expect and names :func:`momobs_jax.with_contact_geometry`.
 
     Returns:
       a :class:`Trajectory`.
