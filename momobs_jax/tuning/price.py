@@ -59,6 +59,9 @@ def price_of_guarantee(kind: str, batch, dt, delta: Delta, tuned, levels, *, ste
         res = tune(starts, batch, dt, d, constraint=constraint, steps=steps, start_names=names,
                    checkpoint=None if checkpoint is None else checkpoint(name), **kw)  # fmt: skip
         assert res is not None  # only a stopped run returns None
+        # the level above's gains are a start, so the tuned loss is at most theirs; the
+        # vmapped evaluation that ranks the starts and this one may differ in float32's last
+        # bits, and the curve must not rise by them
         loss = min(res.metrics_after["loss"], points[-1].loss)
         gains = res.gains if res.metrics_after["loss"] <= points[-1].loss else previous
         points.append(PricePoint(f, None if f is None else np.asarray(d.d2, float), loss, gains))
