@@ -236,7 +236,6 @@ def _run_study(args) -> int:
 
     _, result = study(args.config, args.out, args.seeds, not args.quiet, args.simulator)
     if args.netcdf and jax_process_index() == 0:  # process 0 writes, as results.npz
-
         path = args.out / "results.nc"
         _atomic.write(path, bytes(result.to_xarray().to_netcdf(engine="scipy")))
         print(f"study: wrote {path} (xarray.open_dataset reads it)")
