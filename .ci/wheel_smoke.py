@@ -1,6 +1,6 @@
 """`make wheel-check`'s smoke test, run by the venv the wheel was installed into, from outside
 the source tree: the package and its data files come from the wheel, the observers run, the
-bundled arm loads, and the `tune` command is registered through its entry point."""
+bundled arm loads, and the `momobs` command has its subcommands."""
 
 import importlib.metadata
 import importlib.resources
@@ -26,8 +26,15 @@ except ModuleNotFoundError:
     pass
 else:
     raise AssertionError("a top-level 'tuning' module was installed")
-commands = {e.name for e in importlib.metadata.entry_points(group="momobs.commands")}
-assert "tune" in commands, commands
+from momobs_jax.apps.cli import build_parser  # noqa: E402
+
+scripts = {e.name for e in importlib.metadata.entry_points(group="console_scripts")}
+assert "momobs" in scripts, scripts
+parser = build_parser()  # every subcommand parses (none runs)
+for argv in (["demo"], ["study", "s.toml", "--out", "o"], ["tune", "t.toml", "--out", "o"],
+             ["replay", "log.csv", "--robot", "arm7", "--gains", "g.json"],
+             ["export", "g.json", "--to", "json"]):  # fmt: skip
+    assert callable(parser.parse_args(argv).handler), argv
 
 robot = mo.point_mass(1.0)
 n, dt = 1000, 1e-3

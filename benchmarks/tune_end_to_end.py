@@ -1,5 +1,5 @@
 """``momobs tune CONFIG --out DIR`` end to end, timed, in one process (what the CLI runs:
-``momobs_jax.tuning.cli.tune_from_config``), with an optional override of the loss's delay
+``momobs_jax.apps.tune.tune_from_config``), with an optional override of the loss's delay
 weight: at 0 the tuner takes the kernel's forward sensitivities on a GPU
 (``tuning/optimize.py``), so this runs that path on a real problem.
 
@@ -21,8 +21,8 @@ os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
 import jax  # noqa: E402
 from _common import emit, header  # noqa: E402
 
-from momobs_jax.tuning.cli import tune_from_config, with_discretization  # noqa: E402
-from momobs_jax.tuning.config import load_config  # noqa: E402
+from momobs_jax.apps.tune import tune_from_config  # noqa: E402
+from momobs_jax.tuning.config import load_config, with_discretization  # noqa: E402
 
 
 def main() -> None:

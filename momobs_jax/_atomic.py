@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import secrets
 from collections.abc import Callable
@@ -97,6 +98,20 @@ def write(path: str | Path, content: bytes | str | Callable[[IO[bytes]], Any],
         raise WriteError(err.errno, _describe(path, err)) from None
     _fsync_dir(path.parent)
     return path
+
+
+def with_nulls(x, where: str = "") -> tuple[Any, list[str]]:
+    """``x`` (dicts, lists, tuples, numbers) with every non-finite float as None (JSON's
+    null: strict JSON has no NaN or inf), and where they were (``"a.b[2]"``)."""
+    if isinstance(x, dict):
+        pairs = [(k, with_nulls(v, f"{where}.{k}" if where else str(k))) for k, v in x.items()]
+        return {k: v for k, (v, _) in pairs}, [p for _, (_, ps) in pairs for p in ps]
+    if isinstance(x, (list, tuple)):
+        items = [with_nulls(v, f"{where}[{i}]") for i, v in enumerate(x)]
+        return [v for v, _ in items], [p for _, ps in items for p in ps]
+    if isinstance(x, float) and not math.isfinite(x):
+        return None, [where]
+    return x, []
 
 
 def _json_text(data, indent: int) -> str:

@@ -1,12 +1,13 @@
 """The tuner's ``gains.json``: the one form gains travel in, from ``momobs tune`` to studies,
-the demo and exporters.
+the demo and exporters. Its reader and its writer are here.
 
-``momobs tune`` writes it (:mod:`momobs_jax.tuning.cli`): ``"observer"`` (``"FO"``,
-``"SOSM"`` or ``"SOSML"``), its gains as per-joint lists named as the gain types' fields
-(``S1``, ``T1``, ``S2``, ``T2`` for the SOSML, in :class:`momobs_jax.SOSMLGains`' order),
-``"joints"``, ``"discretization"``, ``"delta"``, Theorem 1's margins, the losses, and the
-tuned first-order gain under ``"first_order": {"K_after": [...]}``. :func:`load_gains`
-reads it back, checked.
+The file (:data:`FORMAT`, every key in :data:`RECORD`): ``"observer"`` (``"FO"``, ``"SOSM"``,
+``"SOSML"`` or one registered from user code), its gains as per-joint lists named as the gain
+types' fields (``S1``, ``T1``, ``S2``, ``T2`` for the SOSML, in :class:`momobs_jax.SOSMLGains`'
+order), ``"joints"``, ``"discretization"``, ``"delta"``, Theorem 1's margins, the losses, and
+the tuned first-order gain under ``"first_order": {"K_after": [...]}``. :func:`write_gains`
+writes it (``momobs tune``, :mod:`momobs_jax.tuning.run`), checked against :data:`RECORD`;
+:func:`load_gains` reads it back, checked.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from momobs_jax import _atomic
 from momobs_jax._checks import check_number
 from momobs_jax._toml import ConfigError
 from momobs_jax.observers.implicit import DISCRETIZATIONS
@@ -32,11 +34,45 @@ class GainsFileError(ConfigError):
     """A gains file that cannot be used; the message names the file and the fix."""
 
 
+#: the version of gains.json's record that :func:`write_gains` writes
+FORMAT = "momobs-gains/2"
+_NUMBER = (int, float, type(None))  # null: a number that was not finite
+_NONE = type(None)
+#: every key of a gains.json record besides the observer's gains, with the types its value may
+#: have (after non-finite numbers became null)
+RECORD: dict[str, tuple[type, ...]] = {
+    "format": (str,), "observer": (str,), "discretization": (str,), "joints": (int,),
+    "delta": (dict,), "constraint": (str,), "theorem1_form": (str,), "problem": (str,),
+    "before": (str,), "loss_before": _NUMBER, "loss_after": _NUMBER, "loss_definition": (str,),
+    "start_names": (list,), "start_losses": (list,), "start_losses_definition": (str,),
+    "skipped_starts": (list,), "surrogate_loss_before": _NUMBER,
+    "surrogate_loss_after": _NUMBER, "margins": (dict, _NONE), "theorem1_ok": (bool, _NONE),
+    "paper_set1_theorem1_ok": (bool, _NONE), "paper_set1_certified": (bool, _NONE),
+    "certificate": (dict, _NONE), "euler_stable": (list, _NONE),
+    "euler_spectral_radius": (list,), "price_of_guarantee": (dict, _NONE),
+    "metrics_before": (dict,), "metrics_after": (dict,), "steps": (int,), "best_start": (int,),
+    "best_start_name": (str,), "wall_time_s": _NUMBER, "config": (dict,),
+    "explicit_counterpart": (dict,), "first_order": (dict,),
+    # tuned on a log (docs/logs.md, "Tuning on a log")
+    "robot": (str,), "joint_names": (list,), "dt": _NUMBER, "log": (str,),
+    "thresholds": (list,), "thresholds_definition": (str,), "false_alarm_rate": _NUMBER,
+    "false_alarm_rate_measured": (list,), "quiet_ranges_s": (list,), "noise_std_Nm": (list,),
+    "friction": (str,),
+}  # fmt: skip
+#: the keys every record holds (and the observer's gains)
+REQUIRED = ("format", "observer", "discretization", "joints", "delta")
+
+
 #: the largest gain (K, S, T, S1, T1, S2, T2) anything reads: the tuned and published sets
 #: lie below 1e6, and a gain beyond 1e9 is a typo or a corrupted file, whatever its proofs say
 GAIN_MAX = 1e9
 #: the largest detection threshold, N·m (N for a slide joint or a Cartesian force)
 THRESHOLD_MAX = 1e6
+
+
+def _known(observer) -> bool:
+    """Whether ``observer`` names a registered observer (a name: a string)."""
+    return isinstance(observer, str) and observer in GAIN_KINDS
 
 
 def _short(bound: float) -> str:
@@ -112,7 +148,7 @@ def read_gains_file(path, n: int | None, observer: str | None, error, what: str 
         raise error(
             f"{path}: not valid JSON ({err}); expected the gains.json of momobs tune"
         ) from None
-    if not isinstance(data, dict) or data.get("observer") not in GAIN_KINDS:
+    if not (isinstance(data, dict) and _known(data.get("observer"))):
         raise error(
             f"{path}: not a gains.json of momobs tune (no 'observer' of {', '.join(GAIN_KINDS)})"
         )
@@ -217,3 +253,53 @@ def load_gains(path, robot=None, *, observer: str | None = None):
     """
     n = None if robot is None else (robot if isinstance(robot, int) else robot.nv)
     return read_gains_file(path, n, observer, GainsFileError)
+
+
+def write_gains(path, record: dict) -> Path:
+    """Write ``record`` to ``path`` as gains.json: checked against :data:`RECORD` (its
+    ``"format"`` :data:`FORMAT`, the keys of :data:`REQUIRED`, the observer's gains finite,
+    > 0 and one per joint or one for all, no key the format does not have), non-finite
+    numbers as null, atomically (:mod:`momobs_jax._atomic`). Returns ``path``.
+
+    Raises:
+      GainsFileError: naming the key; nothing is written.
+    """
+    path = Path(path)
+    data, _ = _atomic.with_nulls(record)
+    if data.get("format") != FORMAT:
+        raise GainsFileError(
+            f"{path}: a gains record must have format {FORMAT!r}, got {data.get('format')!r}; "
+            "nothing written"
+        )
+    missing = [k for k in REQUIRED if k not in data]
+    if missing:
+        raise GainsFileError(f"{path}: the gains record has no {missing}; nothing written")
+    if not _known(data["observer"]):
+        raise GainsFileError(
+            f"{path}: observer must be one of {', '.join(GAIN_KINDS)}, got "
+            f"{data['observer']!r}; nothing written"
+        )
+    kind = GAIN_KINDS[data["observer"]]
+    unknown = [k for k in data if k not in RECORD and k not in kind._fields]
+    if unknown:
+        raise GainsFileError(f"{path}: {FORMAT} has no key {unknown}; nothing written")
+    for key, types in RECORD.items():
+        if key in data and (not isinstance(data[key], types) or (
+                bool not in types and isinstance(data[key], bool))):  # fmt: skip
+            names = "/".join("null" if t is _NONE else t.__name__ for t in types)
+            raise GainsFileError(
+                f"{path}: '{key}' must be {names}, got {data[key]!r:.60}; nothing written"
+            )
+    if data["joints"] < 1:
+        raise GainsFileError(
+            f"{path}: 'joints' must be >= 1, got {data['joints']}; nothing written"
+        )
+    if data["discretization"] not in DISCRETIZATIONS:
+        raise GainsFileError(
+            f"{path}: discretization must be one of {list(DISCRETIZATIONS)}; nothing written"
+        )
+    missing = [k for k in kind._fields if k not in data]
+    if missing:
+        raise GainsFileError(f"{path}: {data['observer']} gains {missing} are missing")
+    gains_from_values(f"{path}: {data['observer']}", kind, data, data["joints"])
+    return _atomic.write_json(path, data)

@@ -596,8 +596,8 @@ def test_tune_refuses_a_study_folder_a_file_and_a_full_folder(whole, tmp_path, c
 
 
 def test_tune_non_finite_results_are_not_written(tmp_path):
-    from momobs_jax.tuning.cli import _check_result
     from momobs_jax.tuning.config import ConfigError
+    from momobs_jax.tuning.run import _check_result
 
     class Fake:
         gains = mo.SOSMLGains(*(np.array([1.0]),) * 3, np.array([np.nan]))
@@ -659,8 +659,8 @@ def test_tune_killed_resumes_bit_identical(tune_problem, tmp_path):
 
 
 def test_tune_out_folder_resumes_only_its_own_run(tmp_path):
-    from momobs_jax.tuning.cli import prepare_out
     from momobs_jax.tuning.config import ConfigError, validate
+    from momobs_jax.tuning.storage import prepare_out
 
     out = tmp_path / "t"
     cfg = validate({"problem": {"seeds": 1}})
@@ -678,8 +678,8 @@ def test_tune_under_auto_resumes_on_the_simulator_it_began_with(tmp_path):
     """A run begun on MJX (as auto takes it on an accelerator host) and resumed where auto
     takes MuJoCo C (here): it resumes on MJX; a new folder keeps auto."""
     from momobs_jax.sim import native
-    from momobs_jax.tuning.cli import _resume_simulator, prepare_out
     from momobs_jax.tuning.config import ConfigError, validate
+    from momobs_jax.tuning.storage import prepare_out, resume_simulator
 
     assert native.resolve_backend("auto") == "mujoco"
     out = tmp_path / "t"
@@ -687,11 +687,11 @@ def test_tune_under_auto_resumes_on_the_simulator_it_began_with(tmp_path):
     auto = validate({"problem": {"seeds": 1}})
     with pytest.raises(ConfigError, match="holds another tuning run"):
         prepare_out(out, auto)  # auto alone would be MuJoCo C: another run
-    resumed = _resume_simulator(auto, out)
+    resumed = resume_simulator(auto, out)
     assert resumed.problem.simulator == "mjx"
     prepare_out(out, resumed)
-    assert _resume_simulator(auto, tmp_path / "new").problem.simulator == "auto"
-    assert _resume_simulator(validate({"problem": {"seeds": 2}}), out).problem.simulator == "auto"
+    assert resume_simulator(auto, tmp_path / "new").problem.simulator == "auto"
+    assert resume_simulator(validate({"problem": {"seeds": 2}}), out).problem.simulator == "auto"
 
 
 def test_study_warns_on_unstable_gains_before_any_compute(tmp_path):
@@ -779,7 +779,7 @@ def test_tune_folder_follows_its_robot_file_by_content(tmp_path, monkeypatch):
     """tune.json identifies a robot model file by its content: the run resumes after the
     model's folder (with the config) moved, an edited model is another run, and a run begun
     with the path-based identity still resumes."""
-    from momobs_jax.tuning import cli as tune_cli
+    from momobs_jax.tuning import storage as tune_storage
     from momobs_jax.tuning.config import ConfigError, load_config
 
     robot_folder(tmp_path / "a")
@@ -787,21 +787,21 @@ def test_tune_folder_follows_its_robot_file_by_content(tmp_path, monkeypatch):
         '[problem]\nrobot = "pm.xml"\nseeds = 1\n[[scenarios]]\ntype = "joint_bump"\n'
     )
     out = tmp_path / "run"
-    tune_cli.prepare_out(out, load_config(tmp_path / "a" / "t.toml"))
+    tune_storage.prepare_out(out, load_config(tmp_path / "a" / "t.toml"))
     shutil.move(tmp_path / "a", tmp_path / "b")
     moved = load_config(tmp_path / "b" / "t.toml")
-    tune_cli.prepare_out(out, moved)  # the same run: accepted
+    tune_storage.prepare_out(out, moved)  # the same run: accepted
     (tmp_path / "b" / "pm.xml").write_text(
         PM_MAIN.replace('name="mass"', 'name="mass" pos="0 0 1"')
     )
     with pytest.raises(ConfigError, match="holds another tuning run"):
-        tune_cli.prepare_out(out, load_config(tmp_path / "b" / "t.toml"))
+        tune_storage.prepare_out(out, load_config(tmp_path / "b" / "t.toml"))
     (tmp_path / "b" / "pm.xml").write_text(PM_MAIN)
     old = tmp_path / "old"  # a run from before: its tune.json hash by path
-    identity = tune_cli._config_hash
+    identity = tune_storage._config_hash
     with monkeypatch.context() as m:
-        m.setattr(tune_cli, "_config_hash", lambda cfg, **_: identity(cfg, by_path=True))
-        tune_cli.prepare_out(old, moved)
+        m.setattr(tune_storage, "_config_hash", lambda cfg, **_: identity(cfg, by_path=True))
+        tune_storage.prepare_out(old, moved)
     legacy = json.loads((old / "tune.json").read_text())["config_hash"]
     assert legacy == identity(moved, by_path=True) != identity(moved)
-    tune_cli.prepare_out(old, moved)  # resumes
+    tune_storage.prepare_out(old, moved)  # resumes

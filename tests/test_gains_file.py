@@ -1,5 +1,6 @@
 """momobs_jax.gains_file: the bounds every reader of a gains.json (and a study's gain table)
-goes through: gains finite, > 0 and at most 1e9; stored thresholds at most 1e6 N·m."""
+goes through: gains finite, > 0 and at most 1e9; stored thresholds at most 1e6 N·m; the writer
+checks a record against the format's schema."""
 
 import json
 
@@ -8,11 +9,14 @@ import pytest
 
 import momobs_jax as mo
 from momobs_jax.gains_file import (
+    FORMAT,
     GAIN_MAX,
     THRESHOLD_MAX,
     GainsFileError,
     check_threshold,
     gains_from_values,
+    load_gains,
+    write_gains,
 )
 from momobs_jax.studies.config import StudyConfigError, check_study_config
 
@@ -63,3 +67,41 @@ def test_a_study_gets_the_bound_too(tmp_path):
     raw["gains"] = {"tuned": {"file": str(f)}}
     with pytest.raises(StudyConfigError, match=rf"{f}: FO K = 2e\+09 is beyond 1e9"):
         check_study_config(raw)
+
+
+def _record(**extra) -> dict:
+    delta = {k: [0.0] for k in ("d1", "d2", "d3", "d4")}
+    return {"format": FORMAT, "observer": "SOSML", "discretization": "explicit", "joints": 1,
+            "delta": delta, **{k: [v] for k, v in SOSML.items()}, **extra}  # fmt: skip
+
+
+def test_write_gains_checks_the_record_and_writes_nulls(tmp_path):
+    """write_gains: what load_gains reads back, non-finite numbers as null; a record without
+    'observer', of another format, with a key the format lacks, a value of the wrong type or
+    a gain out of bounds is refused, naming the key, and nothing is written."""
+    f = tmp_path / "gains.json"
+    assert write_gains(f, _record(loss_before=float("inf"), start_losses=[1.0, float("nan")],
+                                  steps=3)) == f  # fmt: skip
+    data = json.loads(f.read_text())
+    assert data["loss_before"] is None and data["start_losses"] == [1.0, None]
+    gains, meta = load_gains(f, 1)
+    assert gains.S2.tolist() == [SOSML["S2"]] and meta["steps"] == 3
+    bad = [
+        ({k: v for k, v in _record().items() if k != "observer"}, r"has no \['observer'\]"),
+        (_record(format="momobs-gains/1"), r"format 'momobs-gains/2', got 'momobs-gains/1'"),
+        ({k: v for k, v in _record().items() if k != "format"}, r"must have format .*got None"),
+        (_record(observer="KF"), r"observer must be one of FO, SOSM, SOSML, got 'KF'"),
+        (_record(colour="red"), r"momobs-gains/2 has no key \['colour'\]"),
+        (_record(steps="3"), r"'steps' must be int, got '3'"),
+        (_record(joints=True), r"'joints' must be int"),
+        (_record(theorem1_ok=1), r"'theorem1_ok' must be bool/null"),
+        (_record(discretization="rk4"), r"discretization must be one of"),
+        (_record(S2=[-1.0]), r"SOSML S2 must be > 0, got -1"),
+        ({k: v for k, v in _record().items() if k != "T2"}, r"SOSML gains \['T2'\] are missing"),
+    ]  # fmt: skip
+    for record, match in bad:
+        out = tmp_path / "refused.json"
+        with pytest.raises(GainsFileError, match=match) as err:
+            write_gains(out, record)
+        assert str(out) in str(err.value) and "\n" not in str(err.value)
+        assert not out.exists()

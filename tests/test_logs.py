@@ -20,6 +20,7 @@ import scipy.signal
 
 import momobs_jax as mo
 from momobs_jax import logs
+from momobs_jax.tuning.log_problem import inject, synthetic_contacts, tuning_batch
 
 N_SAMPLES = 3000  # 3 s at 1 kHz
 CONTACT = (2.2, 2.6)  # s: a smooth 25 N push on link 7
@@ -381,12 +382,12 @@ def test_injection_is_exact_for_the_first_order_observer(sim, x64):
     r[k+1] = (1 - K dt) r[k] + K dt tau_inj[k] (the discrete FO, eqs. 5-6, at rest)."""
     log = _clean_log(sim)
     K, dt = 30.0, 1e-3
-    tau_inj, _ = logs.synthetic_contacts(log.t, 7, log.t > 0.2, contacts=1, bumps=3, seed=4)
+    tau_inj, _ = synthetic_contacts(log.t, 7, log.t > 0.2, contacts=1, bumps=3, seed=4)
     tau_inj = tau_inj[0]
     assert np.abs(tau_inj).max() > 1.0
     gains = mo.FirstOrderGains(K=K)
     base = mo.observe(gains, logs.observer_inputs(log, sim.arm), dt).tau_ext
-    hit = logs.inject(log, tau_inj)
+    hit = inject(log, tau_inj)
     moved = mo.observe(gains, logs.observer_inputs(hit, sim.arm), dt).tau_ext
     response = scipy.signal.lfilter([0.0, K * dt], [1.0, -(1 - K * dt)], tau_inj, axis=0)
     np.testing.assert_allclose(np.asarray(moved) - np.asarray(base), response, atol=1e-9)
@@ -416,7 +417,7 @@ def test_tuning_batch_from_a_log_feeds_the_tuners_loss(sim, x64):
     log = _clean_log(sim)
     quiet = log.t < CONTACT[0] - 0.05
     fit = logs.identify_friction(log, sim.arm, mask=quiet, window=20, v_c=0.02)
-    prob = logs.tuning_batch(log, sim.arm, quiet=quiet, friction=fit.model, contacts=3, seed=1)
+    prob = tuning_batch(log, sim.arm, quiet=quiet, friction=fit.model, contacts=3, seed=1)
     b = prob.batch
     assert b.inputs.tau.shape == (3, N_SAMPLES, 7) and b.tau_ext.shape == (3, N_SAMPLES, 7)
     np.testing.assert_array_equal(np.asarray(b.tau_ext), prob.tau_inj)
@@ -548,6 +549,48 @@ def test_replay_refuses_bad_input_before_compute(sim, tmp_path, capsys):
     assert "holds ['SOSML', 'FO'] gains, not SOSM" in capsys.readouterr().err
 
 
+def test_prepare_log_is_the_pipeline_in_one_call(sim, tmp_path, x64):
+    """prepare_log gives what its steps give one by one (read, match, resample, the quiet mask
+    without the bridged samples, friction identified on it), takes default_quiet without
+    ranges, and raises LogErrors that name their input, their fixes in its own keywords."""
+    log = _clean_log(sim).select(np.r_[0:1200, 1202:N_SAMPLES])  # a 3 ms gap at 1.2 s
+    csv = _franka_csv(tmp_path / "panda.csv", log)
+    got = logs.prepare_log(csv, sim.arm, preset="franka", gaps="interpolate",
+                           quiet=[(0.0, 2.1)], friction="identify", v_c=0.02)  # fmt: skip
+    res = logs.resample(logs.read_csv(csv, preset="franka", joints=sim.names), gaps="interpolate")
+    np.testing.assert_array_equal(got.log.q, res.log.q)
+    np.testing.assert_array_equal(got.t, res.log.t - res.log.t[0])
+    assert got.dt == res.dt and got.report == res.report and got.velocities == "logged"
+    quiet = logs.time_mask(got.t, [(0.0, 2.1)]) & ~res.filled
+    assert res.filled.any() and np.array_equal(got.quiet, quiet) and got.ranges == [(0.0, 2.1)]
+    fit = logs.identify_friction(res.log, sim.arm, mask=quiet, v_c=0.02)
+    np.testing.assert_array_equal(got.friction.viscous, fit.model.viscous)
+    assert got.fit is not None and got.notes == []
+    plain = logs.prepare_log(csv, sim.arm, preset="franka", gaps="interpolate")
+    assert (
+        plain.ranges
+        == logs.default_quiet(float(plain.t[-1]))
+        == [(0.0, pytest.approx(0.6, abs=1e-3))]
+    )
+    assert logs.default_quiet(60.0) == [(0.0, 2.0)]  # at most 2 s
+    assert plain.friction is None and plain.fit is None
+    # the errors: the input each is about, the fix as prepare_log's keyword
+    cases = [
+        (dict(), "path", logs.Fix("gaps", "longest")),
+        (dict(gaps="longest", quiet=[(0.0, 9.0)]), "quiet", logs.Fix("quiet")),
+        (dict(gaps="longest", quiet=[(0.0, 0.1)], settle=0.1), "quiet", logs.Fix("settle")),
+        (dict(gaps="longest", quiet=[(0.0, 0.05)], settle=0.0, friction="identify"),
+         "friction", logs.Fix("quiet")),
+        (dict(gaps="longest", friction=str(tmp_path / "none.json")), "friction", None),
+    ]  # fmt: skip
+    for kw, argument, fix in cases:
+        with pytest.raises(logs.LogError) as err:
+            logs.prepare_log(csv, sim.arm, preset="franka", **kw)
+        assert err.value.argument == argument and "\n" not in str(err.value), (kw, err.value)
+        assert fix is None or fix in err.value.fixes, (kw, err.value.fixes)
+    assert "no friction model at" in str(err.value)
+
+
 @pytest.mark.slow
 def test_gains_tuned_on_a_log_with_injected_contacts(sim, x64):
     """The tuner's own optimiser on a LogProblem: after 40 steps the first-order gain has a
@@ -557,7 +600,7 @@ def test_gains_tuned_on_a_log_with_injected_contacts(sim, x64):
     log = _clean_log(sim)
     quiet = log.t < CONTACT[0] - 0.05
     fit = logs.identify_friction(log, sim.arm, mask=quiet, window=20, v_c=0.02)
-    prob = logs.tuning_batch(log, sim.arm, quiet=quiet, friction=fit.model, contacts=2, seed=2)
+    prob = tuning_batch(log, sim.arm, quiet=quiet, friction=fit.model, contacts=2, seed=2)
     start = mo.FirstOrderGains(K=jnp.full(7, 5.0))  # too slow for 50-300 ms bumps
     res = tune([start], prob.batch, prob.dt, prob.delta, steps=40, patience=40, progress=False)
     assert res.metrics_after["loss"] < 0.85 * res.metrics_before["loss"]
@@ -619,9 +662,9 @@ def test_a_mappings_joints_are_matched_by_name_and_joints_names_only_unnamed(sim
 
 
 def test_report_values_that_are_not_finite_become_null():
-    from momobs_jax.apps.replay import _nulls
+    from momobs_jax._atomic import with_nulls
 
-    got, where = _nulls({"a": [1.0, float("nan")], "b": {"c": (float("inf"), 2)}, "d": "x"})
+    got, where = with_nulls({"a": [1.0, float("nan")], "b": {"c": (float("inf"), 2)}, "d": "x"})
     assert got == {"a": [1.0, None], "b": {"c": [None, 2]}, "d": "x"}
     assert where == ["a[1]", "b.c[0]"]
 

@@ -30,6 +30,7 @@ import momobs_jax as mo
 from momobs_jax import logs
 from momobs_jax.apps.cli import main
 from momobs_jax.tuning.config import ConfigError, load_config
+from momobs_jax.tuning.log_problem import tuning_batch
 
 QUIET = (0.0, 2.1)  # s: contact-free (the push starts at 2.2 s)
 RATE = 0.01
@@ -100,7 +101,7 @@ def test_momobs_tune_on_a_log_writes_gains_and_thresholds(sim, tmp_path):  # noq
     log = logs.resample(log).log
     quiet = logs.time_mask(log.t - log.t[0], [QUIET])
     friction = logs.load_friction(tmp_path / "friction.json", 7)
-    prob = logs.tuning_batch(log, sim.arm, quiet=quiet, friction=friction, contacts=2, seed=1)
+    prob = tuning_batch(log, sim.arm, quiet=quiet, friction=friction, contacts=2, seed=1)
     weights = LossWeights(1.0, 0.0, 3.0)  # the config's [loss] defaults
     after = evaluate(gains, prob.batch, prob.dt, weights)["loss"]
     assert after == pytest.approx(data["loss_after"], rel=1e-3)
@@ -171,7 +172,7 @@ def test_log_config_errors_name_the_key(tmp_path, capsys):
     assert cfg.log.format == "franka" and cfg.log.path == str((tmp_path / "rest.csv").resolve())
     assert "problem" not in cfg.as_dict() and cfg.as_dict()["log"]["false_alarm_rate"] == 1e-3
     # --out resumes the same run on the same log, and refuses it once the log has changed
-    from momobs_jax.tuning.cli import prepare_out
+    from momobs_jax.tuning.storage import prepare_out
 
     prepare_out(tmp_path / "run", cfg)
     prepare_out(tmp_path / "run", cfg)
@@ -207,7 +208,7 @@ def test_log_table_reads_csv_and_rosbag_alike_and_identifies_friction(sim, tmp_p
     """``friction = "identify"`` fits the simulated friction on the quiet stretch (within 10 %
     of the simulated values); a rosbag2 of the same log, format found from the folder, gives
     the same samples; without ``quiet``, replay's default (first 20 %, at most 2 s)."""
-    from momobs_jax.tuning.cli import read_config_log
+    from momobs_jax.tuning.log_problem import read_config_log
 
     log = _clean_log(sim)
     _franka_csv(tmp_path / "panda.csv", log)
@@ -233,7 +234,7 @@ def test_log_table_matches_a_mappings_joints_by_name(sim, tmp_path):  # noqa: F8
     """A CSV whose columns are in another order than the robot's, named in its mapping: the
     tuner's log is the one read without joints= and matched by name (the contact on the
     joint it loads), the same as the in-order franka CSV's."""
-    from momobs_jax.tuning.cli import read_config_log
+    from momobs_jax.tuning.log_problem import read_config_log
 
     log = _clean_log(sim)
     path, mapping = _named_csv(sim, tmp_path / "named.csv", log)
@@ -295,7 +296,7 @@ def test_broken_logs_in_tune_are_one_line_naming_the_file_and_the_log_key(tmp_pa
 def test_log_table_warns_of_a_log_in_degrees(tmp_path):
     """+-8 deg about a pose near 0 (joint4 at its limit), positions in degrees: the tuner's
     notes name the joints, and the mapping key that converts them."""
-    from momobs_jax.tuning.cli import read_config_log
+    from momobs_jax.tuning.log_problem import read_config_log
 
     arm = mo.load_robot("arm7")
     T = 2000

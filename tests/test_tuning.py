@@ -161,11 +161,8 @@ def test_momobs_tune_writes_gains_json(tmp_path, capsys):
     the price of the guarantee (non-increasing as the bound falls, ending with the
     unconstrained loss), and price_of_guarantee.png; under ``constraint = "theorem1"`` the
     gains satisfy the corrected Theorem 1 and set 1's projected start is named diverged."""
-    from importlib.metadata import entry_points
-
     from momobs_jax.apps.cli import main
 
-    assert any(e.name == "tune" for e in entry_points(group="momobs.commands"))
     cfg = tmp_path / "tiny.toml"
     text = ('[problem]\nrobot = "point_mass"\nduration = 1.0\nseeds = 2\nscenarios = 1\n'
             "lipschitz = 10.0\n[observer]\nsafety = [1.3]\n[optimizer]\nsteps = 20\n")  # fmt: skip

@@ -9,7 +9,6 @@ import os
 import sys
 import time
 import warnings
-from importlib.metadata import entry_points
 from pathlib import Path
 
 # MJX on the CPU runs 20-100x faster with this flag under jaxlib 0.10 (docs/environment.md);
@@ -217,17 +216,12 @@ def _study_command(args) -> int:
     return 0
 
 
-def _plugins(sub) -> None:
-    """Commands contributed by other packages through the ``momobs.commands`` entry point
-    group (``tuning`` adds ``tune``): each entry is ``register(subparsers)``. The library
-    never imports those packages by name."""
-    for entry in entry_points(group="momobs.commands"):
-        entry.load()(sub)
+def build_parser() -> argparse.ArgumentParser:
+    """The ``momobs`` parser: ``demo`` and ``study`` here, ``tune``, ``replay`` and ``export``
+    from their modules (:mod:`momobs_jax.apps.tune`, ...); each subcommand's handler is
+    ``args.handler``."""
+    from momobs_jax.apps import export, replay, tune
 
-
-def main(argv: list[str] | None = None) -> int:
-    _set_xla_flags()
-    _compilation_cache()
     parser = argparse.ArgumentParser(prog="momobs", description="momentum observers (momobs-jax)")
     sub = parser.add_subparsers(dest="command", required=True)
     p_demo = sub.add_parser(
@@ -268,8 +262,15 @@ def main(argv: list[str] | None = None) -> int:
         help="also write results.nc (an xarray Dataset; needs momobs-jax[studies])",
     )
     p_study.set_defaults(handler=_study_command)
-    _plugins(sub)
-    args = parser.parse_args(argv)
+    for command in (tune, replay, export):
+        command.register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    _set_xla_flags()
+    _compilation_cache()
+    args = build_parser().parse_args(argv)
     # warnings (an unstable gain set, a chunk set aside) as one line each, for this command
     original = warnings.formatwarning
     warnings.formatwarning = lambda message, category, *_, **__: (

@@ -1,5 +1,4 @@
-"""``momobs export GAINS.json --to ros2|franka|c|json``: a plugin of the ``momobs`` command
-(registered through the ``momobs.commands`` entry point, like ``tune``)."""
+"""``momobs export GAINS.json --to ros2|franka|c|json``: a subcommand of ``momobs``."""
 
 from __future__ import annotations
 

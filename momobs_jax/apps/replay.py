@@ -1,9 +1,9 @@
 """``momobs replay LOG --robot R --gains gains.json``: the observers on a real robot's log.
 
-A plugin of the ``momobs`` command (entry point group ``momobs.commands``). It reads the log
-(CSV with a mapping or preset, or a rosbag2), matches its joints to the robot's, reports and
-resamples its time stamps, derives velocities if the log has none, identifies (or loads)
-friction and offsets on the contact-free stretch and compensates them, runs the observer,
+A subcommand of ``momobs``. It prepares the log (:func:`momobs_jax.logs.prepare_log`: CSV
+with a mapping or preset, or a rosbag2; its joints matched to the robot's, its time stamps
+reported and resampled, velocities derived if the log has none, friction and offsets
+identified on the contact-free stretch, or loaded), compensates the friction, runs the observer,
 calibrates per-joint thresholds on the contact-free stretch, lists the detections, compares
 with the log's own external-torque estimate, and writes ``report.md``, ``report.json`` and
 plots into ``--out`` (docs/logs.md, "Replay").
@@ -14,12 +14,11 @@ from __future__ import annotations
 import argparse
 import contextlib
 import time
-import warnings
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
+from momobs_jax import _atomic
 from momobs_jax._atomic import FileSet
 
 
@@ -64,10 +63,11 @@ def register(subparsers) -> None:
     p.set_defaults(handler=run)
 
 
-def parse_ranges(text: str | None, duration: float) -> list[tuple[float, float]]:
-    """``'0:2,5:6'`` as ``[(0, 2), (5, 6)]``; default: the first 20 % of the log, <= 2 s."""
+def parse_ranges(text: str | None) -> list[tuple[float, float]] | None:
+    """``--quiet``'s ``'0:2,5:6'`` as ``[(0, 2), (5, 6)]``; None (not given) leaves the
+    default to :func:`momobs_jax.logs.default_quiet`."""
     if text is None:
-        return [(0.0, min(0.2 * duration, 2.0))]
+        return None
     out = []
     for part in text.split(","):
         bits = part.split(":")
@@ -130,7 +130,7 @@ def _contacts(events: list, merge: float) -> list:
 
 #: how replay spells the fixes a log's errors name (:class:`momobs_jax.logs.LogError`)
 _FLAGS = {"nan": "--nan", "gaps": "--gaps", "topic": "--topic", "stamp": "--stamp",
-          "mask": "--quiet"}  # fmt: skip
+          "quiet": "--quiet", "settle": "--settle"}  # fmt: skip
 
 
 def _flag(fix) -> str:
@@ -148,19 +148,6 @@ def _correlation(a: np.ndarray, b: np.ndarray) -> float | None:
     return c if np.isfinite(c) else None
 
 
-def _nulls(x, where: str = "") -> tuple[Any, list[str]]:
-    """``x`` (a report) with every non-finite number as None (JSON's null), and where."""
-    if isinstance(x, dict):
-        pairs = [(k, _nulls(v, f"{where}.{k}" if where else str(k))) for k, v in x.items()]
-        return {k: v for k, (v, _) in pairs}, [p for _, (_, ps) in pairs for p in ps]
-    if isinstance(x, (list, tuple)):
-        items = [_nulls(v, f"{where}[{i}]") for i, v in enumerate(x)]
-        return [v for v, _ in items], [p for _, ps in items for p in ps]
-    if isinstance(x, float) and not np.isfinite(x):
-        return None, [where]
-    return x, []
-
-
 def replay(args) -> dict:
     """The replay of ``args`` (as parsed by :func:`register`'s parser); returns the report.
 
@@ -170,8 +157,9 @@ def replay(args) -> dict:
     ``--out`` as they were."""
     import jax.numpy as jnp
 
-    import momobs_jax as mo
     from momobs_jax import logs, metrics
+    from momobs_jax.observers.rollout import observe
+    from momobs_jax.robots.load import load_robot
 
     t_start = time.perf_counter()
     out: Path = args.out
@@ -179,48 +167,24 @@ def replay(args) -> dict:
         raise ValueError(f"--out {out} is a file; choose a folder")
     if not args.margin > 1:
         raise ValueError(f"--margin must be > 1, got {args.margin}")
-    robot = mo.load_robot(args.robot)
+    robot = load_robot(args.robot)
     gains, observer, form = _load_gains(args.gains, robot.nv, args.observer)
     try:
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always", logs.LogWarning)
-            log = logs.read_log(
-                args.log, topic=args.topic, mapping=args.mapping, preset=args.preset,
-                nan=args.nan, stamp=args.stamp,
-            )  # fmt: skip
-            # a mapping's (or a bag's) joint names are matched by name; only columns that
-            # carry none (a preset's) are taken as the robot's joints in order
-            log = logs.match_joints(logs.name_joints(log, robot.joint_names), robot.joint_names)
-            logs.check_units(log, robot)
-            res = logs.resample(log, args.dt, gaps=args.gaps)
-            log, dt = res.log, res.dt
-            derived = log.qd is None
-            log = logs.with_velocities(log, args.velocity)
-            t = log.t - log.t[0]
-            ranges = parse_ranges(args.quiet, float(t[-1]))
-            quiet = logs.time_mask(t, ranges) & ~res.filled
-            if quiet.sum() < 10:
-                raise ValueError(
-                    f"--quiet {ranges} selects {quiet.sum()} samples; give longer ranges"
-                )
-            fit = None
-            friction = None
-            if args.friction == "identify":
-                fit = logs.identify_friction(log, robot, mask=quiet, v_c=args.v_c)
-                friction = fit.model
-            elif args.friction is not None:
-                friction = logs.load_friction(args.friction, robot.nv)
-            raw_log = log
-            if friction is not None:
-                log = logs.compensate(log, friction)
+        prepared = logs.prepare_log(
+            args.log, robot, mapping=args.mapping, preset=args.preset, topic=args.topic,
+            nan=args.nan, stamp=args.stamp, dt=args.dt, gaps=args.gaps, velocity=args.velocity,
+            quiet=parse_ranges(args.quiet), friction=args.friction, v_c=args.v_c,
+            settle=args.settle,
+        )  # fmt: skip
     except logs.LogError as err:  # its fixes in replay's flags, not the library's keywords
         raise ValueError(err.spelled(_flag)) from None
-    notes = [str(w.message) for w in caught]
-    est = mo.observe(gains, logs.observer_inputs(log, robot), dt, discretization=form)
+    raw_log, dt, t, quiet = prepared.log, prepared.dt, prepared.t, prepared.quiet
+    fit, friction = prepared.fit, prepared.friction
+    log = raw_log if friction is None else logs.compensate(raw_log, friction)
+    notes = list(prepared.notes)
+    est = observe(gains, logs.observer_inputs(log, robot), dt, discretization=form)
     tau_hat = np.asarray(est.tau_ext, np.float64)
-    calib = quiet & (t >= args.settle)
-    if calib.sum() < 10:
-        raise ValueError("the quiet stretch ends before the observer settles (--settle)")
+    calib = quiet & (t >= args.settle)  # at least 10 samples (prepare_log)
     if args.rate is not None:
         thr = logs.thresholds_for_rate(tau_hat, calib, args.rate)
         how = f"false-alarm rate {args.rate:g} per quiet sample"
@@ -278,10 +242,10 @@ def replay(args) -> dict:
                 "observer": observer,
                 "discretization": form,
                 "gains": {k: np.asarray(v).tolist() for k, v in gains._asdict().items()},
-                "timing": res.report.as_dict(),
+                "timing": prepared.report.as_dict(),
                 "resampled_dt_s": dt,
-                "velocities": f"derived ({args.velocity})" if derived else "logged",
-                "quiet_ranges_s": ranges,
+                "velocities": prepared.velocities,
+                "quiet_ranges_s": prepared.ranges,
                 "thresholds_Nm": thr.tolist(),
                 "thresholds_from": how,
                 "noise_std_Nm": np.std(tau_hat[calib], axis=0).tolist(),
@@ -302,7 +266,7 @@ def replay(args) -> dict:
                 "figures": figures,
                 "wall_time_s": time.perf_counter() - t_start,
             }
-            report, nulls = _nulls(report)
+            report, nulls = _atomic.with_nulls(report)
             if nulls:  # strict JSON has no NaN: say which values are missing, not crash
                 report["notes"].append(
                     f"not finite, written as null: {', '.join(nulls[:8])}"

@@ -39,10 +39,14 @@ class LogError(ValueError):
     The message is built of text and :class:`Fix` parts; ``str(err)`` spells each fix as a
     Python keyword (``nan='skip'``) and :meth:`spelled` as a front end does (``momobs
     replay``'s ``--nan skip``, ``momobs tune``'s ``[log] nan = 'skip'``), so that nobody is
-    told to pass a flag of another command."""
+    told to pass a flag of another command. ``argument``: the input of
+    :func:`momobs_jax.logs.prepare_log` the error is about (``"path"``: the file and its
+    content, ``"quiet"``, ``"friction"``), for a front end that names its own key for each;
+    None elsewhere."""
 
-    def __init__(self, *parts: str | Fix):
+    def __init__(self, *parts: str | Fix, argument: str | None = None):
         self.parts = parts
+        self.argument = argument
         super().__init__(self.spelled(Fix.python))
 
     @property

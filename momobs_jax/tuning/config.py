@@ -438,3 +438,11 @@ def _log_config(raw: dict, where: str, base) -> TuningConfig:
         )
     records = {s: _RECORDS[s](**x) for s, x in values.items()}
     return TuningConfig(**records, log=LogConfig(**v))  # type: ignore[arg-type]
+
+
+def with_discretization(cfg: TuningConfig, form: str, where: str) -> TuningConfig:
+    """``cfg`` with ``[observer] discretization = form`` (``momobs tune --discretization``),
+    checked as the config's own key is."""
+    if form != "explicit" and cfg.observer.kind == "FO":
+        raise ConfigError(f"{where}: --discretization {form} applies to SOSM and SOSML only")
+    return dataclasses.replace(cfg, observer=dataclasses.replace(cfg.observer, discretization=form))

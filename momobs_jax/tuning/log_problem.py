@@ -1,5 +1,7 @@
-"""Tuning on a log: synthetic contacts injected into a real log, and thresholds for a target
-false-alarm rate (docs/logs.md, "Tuning on a log").
+"""Tuning on a robot's log (a ``[log]`` table, docs/logs.md "Tuning on a log"): the log read
+as ``momobs replay`` reads it (:func:`momobs_jax.logs.prepare_log`), synthetic contacts injected
+into its quiet stretch for the tuner's loss, and thresholds for a target false-alarm rate.
+
 
 **Injection is exact.** The observers' input is linear in the known torque: the momentum
 balance ``p' = tau + tau_e + beta`` holds for the logged motion whatever we call known. Feeding
@@ -20,20 +22,16 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
+from momobs_jax.logs import LogError, PreparedLog, prepare_log, thresholds_for_rate
 from momobs_jax.logs.friction import FrictionModel, compensate, uniform_dt
+from momobs_jax.logs.inputs import observer_inputs
 from momobs_jax.logs.joint_log import JointLog
 from momobs_jax.observers.inputs import ObserverInput
-
-
-def time_mask(t, ranges) -> np.ndarray:
-    """``(T,)`` True where ``t`` lies in any ``[start, end)`` of ``ranges`` (seconds)."""
-    t = np.asarray(t, np.float64)
-    out = np.zeros(t.shape, bool)
-    for r in ranges:
-        if len(r) != 2 or not r[0] < r[1]:
-            raise ValueError(f"a time range must be [start, end) with start < end, got {r!r}")
-        out |= (t >= r[0]) & (t < r[1])
-    return out
+from momobs_jax.observers.rollout import observe
+from momobs_jax.robots.load import load_robot
+from momobs_jax.theory.design import delta_from_lipschitz
+from momobs_jax.tuning.config import ConfigError
+from momobs_jax.tuning.loss import Batch
 
 
 def inject(log: JointLog, tau_inj) -> JointLog:
@@ -43,41 +41,6 @@ def inject(log: JointLog, tau_inj) -> JointLog:
     if tau_inj.shape != log.tau.shape:
         raise ValueError(f"tau_inj must be {log.tau.shape} (as the log's tau), got {tau_inj.shape}")
     return log._replace(tau=log.tau - tau_inj)
-
-
-def thresholds_for_rate(estimates, mask, rate: float = 1e-3) -> np.ndarray:
-    """Per-joint thresholds with at most a fraction ``rate`` of the masked (contact-free)
-    samples above them: the ``(1 - rate)`` quantile of ``|estimate|`` per joint, set midway
-    between the largest sample it must pass and the smallest it may leave above, and at least
-    8 ulps (of the estimates' float type) above the former, so that a rerun whose estimates
-    differ by rounding (a chattering observer's do, by an ulp or two) counts no more samples
-    above (pass the estimates in their own float type); ``rate = 0`` (or fewer than
-    ``1 / rate`` samples) gives the largest, as :func:`momobs_jax.metrics.calibrate_thresholds`
-    with margin 1.
-
-    Args:
-      estimates: ``(T, n)`` or ``(R, T, n)`` estimates on contact-free data.
-      mask: ``(T,)`` or ``(R, T)`` samples to count.
-      rate: the target false-alarm rate per sample, in ``[0, 1)``.
-    """
-    raw = np.asarray(estimates)
-    eps = np.finfo(raw.dtype if raw.dtype.kind == "f" else np.float64).eps
-    e = np.abs(raw.astype(np.float64))
-    if e.ndim == 2:
-        e = e[None]
-    m = np.broadcast_to(np.asarray(mask, bool), e.shape[:2])
-    if not 0 <= rate < 1:
-        raise ValueError(f"rate must be a false-alarm fraction in [0, 1), got {rate!r}")
-    x = e[m]  # (N, n)
-    if x.shape[0] == 0:
-        raise ValueError("the mask selects no contact-free samples to calibrate on")
-    k = int(np.floor(rate * x.shape[0]))  # samples allowed strictly above the threshold
-    s = np.sort(x, axis=0)[::-1]  # descending
-    if k == 0:
-        return s[0]
-    k = min(k, x.shape[0] - 1)
-    # at most k samples above: s[0 .. k-1] (fewer where ties or rounding-level gaps meet)
-    return np.maximum(0.5 * (s[k] + s[k - 1]), s[k] * (1 + 8 * eps))
 
 
 class LogProblem(NamedTuple):
@@ -155,7 +118,7 @@ def tuning_batch(
     onset_window: float = 0.05,
     seed: int = 0,
 ) -> LogProblem:
-    """Observer inputs and targets for the tuner's loss (``momobs_jax.tuning.loss``) from a log.
+    """Observer inputs and targets for the tuner's loss (:mod:`momobs_jax.tuning.loss`) from a log.
 
     The log (uniform, joints in ``robot``'s order, with velocities) is friction-compensated
     if ``friction`` is given, then ``contacts`` copies get synthetic contacts injected
@@ -166,9 +129,6 @@ def tuning_batch(
     contact-free samples after ``settle`` s, ``quiet`` = those without an injected bump (nor
     0.1 s after one), ``onset`` = the first ``onset_window`` s of each bump.
     """
-    from momobs_jax.theory.design import delta_from_lipschitz
-    from momobs_jax.tuning.loss import Batch
-
     if log.qd is None:
         raise ValueError("tuning_batch needs velocities; derive them first (with_velocities)")
     if tuple(log.joints) != tuple(robot.joint_names):
@@ -190,8 +150,6 @@ def tuning_batch(
         )
     if friction is not None:
         log = compensate(log, friction)
-    from momobs_jax.logs.inputs import observer_inputs
-
     dtype = robot.model.body_mass.dtype
     base = observer_inputs(log, robot)
     tau_inj, starts = synthetic_contacts(
@@ -228,3 +186,72 @@ def tuning_batch(
         f"{width[0]:g}-{width[1]:g} s)" + (", friction compensated" if friction else "")
     )
     return LogProblem(batch, dt, delta_from_lipschitz(slope), n, desc, tau_inj)
+
+
+def _key(fix) -> str:
+    """A fix of :func:`~momobs_jax.logs.prepare_log` as the ``[log]`` key that makes it (the
+    table's keys are its keywords)."""
+    return f"[log] {fix.name}" if fix.value is None else f"[log] {fix.name} = {fix.value!r}"
+
+
+def read_config_log(cfg) -> PreparedLog:
+    """Read ``cfg.log`` as ``momobs replay`` reads a log (:func:`~momobs_jax.logs.prepare_log`:
+    joints matched by name, units checked against the robot's ranges, resampled, velocities
+    derived, the quiet ranges checked against the log, friction); every error is a
+    :class:`ConfigError` naming the ``[log]`` key, and the fixes it suggests are ``[log]``
+    keys. No JAX compute."""
+    c = cfg.log
+    robot = load_robot(c.robot)
+    try:
+        return prepare_log(
+            c.path, robot, mapping=c.mapping,
+            preset=c.format if c.format in ("franka", "kuka_fri") else None, topic=c.topic,
+            nan=c.nan, stamp=c.stamp, dt=c.dt, gaps=c.gaps, velocity=c.velocity,
+            quiet=c.quiet, friction=c.friction, v_c=c.v_c, settle=c.settle,
+        )  # fmt: skip
+    except LogError as err:
+        text = err.spelled(_key)
+        if err.argument == "path":  # the file is named once, not twice
+            where = "[log] path" if text.startswith(str(c.path)) else f"[log] path {c.path}"
+        elif err.argument == "friction":
+            where = "[log] friction" + (" = 'identify'" if c.friction == "identify" else "")
+        else:  # the quiet ranges: the message names the key
+            raise ConfigError(text) from None
+        raise ConfigError(f"{where}: {text}") from None
+
+
+def log_problem(cfg, data: PreparedLog) -> LogProblem:
+    """The tuner's problem from a read log: its quiet stretch with synthetic contacts
+    (:func:`tuning_batch`)."""
+    c = cfg.log
+    try:
+        return tuning_batch(
+            data.log, data.robot, quiet=data.quiet, friction=data.friction,
+            contacts=c.contacts, bumps=c.bumps, amplitude=c.amplitude, width=c.width,
+            settle=c.settle, onset_window=c.onset_window, seed=c.seed,
+        )  # fmt: skip
+    except ValueError as err:
+        raise ConfigError(f"[log] quiet {data.ranges}: {err}") from None
+
+
+def log_thresholds(cfg, data: PreparedLog, gains, form: str) -> dict:
+    """Per-joint thresholds for ``[log] false_alarm_rate`` on the quiet stretch after
+    ``settle`` (the log without injected contacts, friction compensated), for gains.json."""
+    c = cfg.log
+    log = data.log if data.friction is None else compensate(data.log, data.friction)
+    est = observe(gains, observer_inputs(log, data.robot), data.dt, discretization=form)
+    tau_hat = np.asarray(est.tau_ext)  # its own float type: the margin is in its ulps
+    calib = data.quiet & (data.t >= c.settle)
+    thr = thresholds_for_rate(tau_hat, calib, c.false_alarm_rate)
+    rate = np.mean(np.abs(tau_hat[calib]) > thr, axis=0)
+    return {
+        "thresholds": thr.tolist(),
+        "thresholds_definition": f"per joint, at most a fraction {c.false_alarm_rate:g} of the "
+        f"log's quiet samples after settling ({int(calib.sum())} samples, {c.settle:g} s "
+        "settle) have |estimate| above it (the tuned gains on the log without injected "
+        "contacts" + (", friction compensated)" if data.friction is not None else ")"),
+        "false_alarm_rate": c.false_alarm_rate,
+        "false_alarm_rate_measured": rate.tolist(),
+        "quiet_ranges_s": [list(r) for r in data.ranges],
+        "noise_std_Nm": np.std(tau_hat[calib], axis=0).tolist(),
+    }
