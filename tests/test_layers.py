@@ -14,7 +14,7 @@ LAYERS = [
     {"observers", "metrics"},
     {"theory", "robots"},
     {"sim"},
-    {"logs", "gains_file"},
+    {"logs", "gains_file", "runs"},
     {"studies", "tuning", "export"},
     {"apps"},
 ]

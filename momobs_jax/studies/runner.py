@@ -333,9 +333,9 @@ def run_study(
         "chunks": n_chunks,
         "versions": _versions(),
     }
-    legacy = config_hash(cfg, simulator, robot_by_path=True)
-    study_hash = prepare_out(out, manifest, legacy if legacy != study_hash else None)
-    manifest["config_hash"] = study_hash  # a study begun before: its chunks' hash
+    by_path = config_hash(cfg, simulator, robot_by_path=True)
+    study_hash = prepare_out(out, manifest, by_path if by_path != study_hash else None)
+    manifest["config_hash"] = study_hash  # the folder's: its chunks carry it
     (out / "chunks").mkdir(exist_ok=True)
     G, S, P = len(made.gain_names), len(made.scenarios), len(made.observers)
     n, M = made.robot.nv, len(coords["metric"])

@@ -1,5 +1,6 @@
-"""A study's folder on disk: the manifest, the chunk files (each with its identity and a
-signature), the claims that let several processes share one folder.
+"""A study's folder on disk: the manifest (its identity, :mod:`momobs_jax.runs`), the chunk
+files (each with its identity and a signature), the claims that let several processes share
+one folder.
 
 Every file is written atomically and never through a link (:mod:`momobs_jax._atomic`).
 A chunk is signed with the user's key (:mod:`momobs_jax._signing`) over its values, seeds,
@@ -22,11 +23,12 @@ from pathlib import Path
 
 import numpy as np
 
-from momobs_jax import _atomic, _signing
+from momobs_jax import _atomic, _signing, runs
 from momobs_jax._checks import show
 from momobs_jax.studies.config import StudyConfigError
 
-FORMAT = "momobs-study/1"
+#: the manifest's format
+FORMAT = runs.STUDY.format
 
 
 class StudyWarning(UserWarning):
@@ -37,22 +39,16 @@ def write_json(path: Path, data) -> None:
     _atomic.write_json(path, data)
 
 
-#: what a manifest must hold, with its type (a manifest missing one is refused by name)
-_MANIFEST_KEYS = {"config_hash": str, "config": dict, "coords": dict, "dims": list}
+#: what a manifest must hold besides its format and hash, with its type (a manifest missing
+#: one is refused by name)
+_MANIFEST_KEYS = {"config": dict, "coords": dict, "dims": list}
 _DIMS = ("gain_set", "seed", "scenario", "perturbation", "joint", "metric")
 
 
 def read_manifest(path: Path) -> dict:
-    """The study manifest at ``path``, its required keys and coordinates checked (one line
-    naming the key otherwise)."""
-    try:
-        manifest = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise StudyConfigError(
-            f"{path} is corrupt ({err}); restore it, or move the folder away and start anew"
-        ) from None
-    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
-        raise StudyConfigError(f"{path} is not a {FORMAT} study manifest; choose another --out")
+    """The study manifest at ``path`` (:func:`momobs_jax.runs.read_identity`), its required
+    keys and coordinates checked (one line naming the key otherwise)."""
+    manifest = runs.read_identity(path, runs.STUDY, StudyConfigError)
     for key, kind in _MANIFEST_KEYS.items():
         if not isinstance(manifest.get(key), kind):
             raise StudyConfigError(
@@ -69,78 +65,57 @@ def read_manifest(path: Path) -> dict:
     return manifest
 
 
-def writable(out: Path, err: OSError) -> StudyConfigError:
-    return StudyConfigError(
-        f"cannot write to --out {out} ({err.strerror or err}); choose a writable folder"
-    )
+def prepare_out(out: Path, manifest: dict, by_path: str | None = None) -> str:
+    """Check that ``out`` is empty, or holds this very study (resume); never deletes
+    (:func:`momobs_jax.runs.prepare`: several processes may start on one new folder).
 
+    Returns the study's hash in the folder: ``manifest["config_hash"]``, or ``by_path``
+    (the study's hash with its robot file by path) for a study whose manifest has no
+    ``robot_model`` and holds that hash (its chunks carry it). A study whose robot compiles
+    to another model under the same MuJoCo version (an edited include or mesh file, which
+    the identity's file digest does not see) is refused, and so is a manifest whose
+    coordinates differ from the config's."""
 
-def prepare_out(out: Path, manifest: dict, legacy_hash: str | None = None) -> str:
-    """Check that ``out`` is empty, or holds this very study (resume); never deletes.
-    Several processes may start on one new folder: the manifest is created atomically
-    (a hard link, which fails if it exists), and the losers compare with it.
+    def fallback(old: dict) -> str | None:
+        return by_path if "robot_model" not in old else None
 
-    Returns the study's hash in the folder: ``manifest["config_hash"]``, or
-    ``legacy_hash`` for a study begun before the robot file's content joined the identity
-    (its manifest has no ``robot_model``; its chunks carry that hash). A study whose robot
-    compiles to another model under the same MuJoCo version (an edited include or mesh
-    file, which the identity's file digest does not see) is refused."""
-    if out.exists() and not out.is_dir():
-        raise StudyConfigError(f"--out {out} is a file, not a folder; choose a folder path")
-    path = out / "manifest.json"
-    if not path.is_file():
-        if out.exists() and any(not p.name.endswith(".tmp") for p in out.iterdir()):
-            raise StudyConfigError(
-                f"{out} is not empty and holds no study manifest; choose an empty or new --out "
-                "folder"
-            )
-        try:
-            out.mkdir(parents=True, exist_ok=True)
-            # another process may make it first: it is compared below
-            _atomic.create(path, json.dumps(manifest, indent=2, allow_nan=False) + "\n")
-        except OSError as err:
-            raise writable(out, err) from None
-    old = read_manifest(path)
-    if legacy_hash is not None and "robot_model" not in old:
-        if old.get("config_hash") == legacy_hash:
-            _check_writable(out)
-            return legacy_hash
-    if old.get("config_hash") != manifest["config_hash"]:
-        hint = _robot_hint(old, manifest)
+    def hint(old: dict) -> str:
+        found = _robot_hint(old, manifest)
         there, here = old.get("coords", {}).get("gain_set", []), manifest["coords"]["gain_set"]
-        if not hint and sorted(there) == sorted(here) and there != here:
-            hint = (
+        if not found and sorted(there) == sorted(here) and there != here:
+            found = (
                 f" (the gain sets are in another order: {there} there, {here} here; the order "
                 "is the gain_set axis)"
             )
-        was, now = old.get("simulator", "mjx"), manifest.get("simulator")  # none: before C
-        if was and now and was != now and not hint:
-            hint = (
+        was, now = old.get("simulator", "mjx"), manifest.get("simulator")  # none: MJX
+        if was and now and was != now and not found:
+            found = (
                 f" (it was simulated with {was}, this run would use {now}: set [study] "
                 f'simulator = "{was}" to resume it)'
             )
-        raise StudyConfigError(
-            f"{out} holds another study's results (config {old.get('config_hash')}, this one "
-            f"{manifest['config_hash']}){hint}; choose another --out folder (nothing was touched)"
-        )
-    edited = [d for d in _DIMS if old["coords"].get(d) != manifest["coords"][d]]
-    if edited:  # the same config, other coordinates: the manifest was edited
-        raise StudyConfigError(
-            f"{path}: coords {edited} differ from what this study's config gives ("
-            f"{old['coords'][edited[0]]!r:.80} there, {manifest['coords'][edited[0]]!r:.80} here): "
-            "the manifest was edited; restore it, or choose another --out folder (nothing was "
-            "touched)"
-        )
-    was, now = old.get("robot_model"), manifest.get("robot_model")
-    if (isinstance(was, dict) and now and was.get("mujoco") == now["mujoco"]
-            and was.get("sha256") != now["sha256"]):  # fmt: skip
-        raise StudyConfigError(
-            f"{out}: the robot {manifest['config']['study']['robot']} compiles to another model "
-            "than the study began with (an edited include, mesh or asset file?); restore it, "
-            "or choose another --out folder (nothing was touched)"
-        )
-    _check_writable(out)
-    return manifest["config_hash"]
+        return found
+
+    def check(old: dict) -> None:
+        path = out / runs.STUDY.identity
+        edited = [d for d in _DIMS if old["coords"].get(d) != manifest["coords"][d]]
+        if edited:  # the same config, other coordinates: the manifest was edited
+            raise StudyConfigError(
+                f"{path}: coords {edited} differ from what this study's config gives ("
+                f"{old['coords'][edited[0]]!r:.80} there, {manifest['coords'][edited[0]]!r:.80} "
+                "here): the manifest was edited; restore it, or choose another --out folder "
+                "(nothing was touched)"
+            )
+        was, now = old.get("robot_model"), manifest.get("robot_model")
+        if (isinstance(was, dict) and now and was.get("mujoco") == now["mujoco"]
+                and was.get("sha256") != now["sha256"]):  # fmt: skip
+            raise StudyConfigError(
+                f"{out}: the robot {manifest['config']['study']['robot']} compiles to another "
+                "model than the study began with (an edited include, mesh or asset file?); "
+                "restore it, or choose another --out folder (nothing was touched)"
+            )
+
+    return runs.prepare(out, runs.STUDY, manifest, StudyConfigError, read=read_manifest,
+                        fallback=fallback, hint=hint, check=check)  # fmt: skip
 
 
 def _robot_hint(old: dict, manifest: dict) -> str:
@@ -160,11 +135,6 @@ def _robot_hint(old: dict, manifest: dict) -> str:
         f" (the robot file {manifest['config']['study']['robot']} is not the one the study "
         "began with: its content changed)"
     )
-
-
-def _check_writable(out: Path) -> None:
-    if not os.access(out, os.W_OK):
-        raise writable(out, PermissionError(13, "Permission denied"))
 
 
 # --- chunks: each carries its identity and a signature, and is claimed before it is computed

@@ -1,6 +1,7 @@
 """A tuning run's folder (``momobs tune --out``): ``tune.json``, the run's identity (its
 config, the simulator ``auto`` resolves to, the files it reads by their content), checked
-before any compute; a folder holding the same run resumes from its checkpoints."""
+before any compute (:mod:`momobs_jax.runs`); a folder holding the same run resumes from its
+checkpoints, on the simulator it began with (:func:`resume_simulator`)."""
 
 from __future__ import annotations
 
@@ -10,20 +11,21 @@ import hashlib
 import json
 from pathlib import Path
 
-from momobs_jax import _atomic
+from momobs_jax import runs
 from momobs_jax.sim.native import NativeUnavailable, resolve_backend
 from momobs_jax.studies.config import robot_file_digest
 from momobs_jax.tuning.config import ConfigError
 
-FORMAT = "momobs-tune/1"
+#: tune.json's format
+FORMAT = runs.TUNING.format
 
 
 def _config_hash(cfg, *, by_path: bool = False) -> str:
     """The run's identity in ``tune.json``: the config, the simulator auto resolves to, and
     the files it reads by their content (a robot model file, the log, its mapping and
     friction files), not where they are: the folders may move, an edited file is another
-    run. ``by_path``: the identity runs had before (the files' absolute paths in it), to
-    resume those."""
+    run. ``by_path``: the identity with the files' absolute paths instead of their bytes
+    (a tune.json holding that hash resumes too)."""
     record = cfg.as_dict()
     problem = record.get("problem") or {}
     asked = problem.pop("simulator", "auto")  # runs from before the key keep their identity
@@ -60,40 +62,14 @@ def _digest_into(h, path: Path) -> None:
 
 
 def prepare_out(out: Path, cfg) -> None:
-    """Check ``--out`` before any compute and create it: new or empty, or holding this
-    same tuning run (``tune.json`` with this config's hash: it resumes from its
-    checkpoints). Refuses a file, a study folder, any other folder with files in it."""
-    if out.exists() and not out.is_dir():
-        raise ConfigError(f"--out {out} is a file, not a folder; choose a folder path")
-    manifest = out / "tune.json"
+    """Check ``--out`` before any compute and create it (:func:`momobs_jax.runs.prepare`):
+    new or empty, or holding this same tuning run (``tune.json`` with this config's hash, or
+    its hash by path: it resumes from its checkpoints). Refuses a file, a study folder, any
+    other folder with files in it."""
     this = {"format": FORMAT, "config_hash": _config_hash(cfg), "config": cfg.as_dict()}
-    if manifest.is_file():
-        try:
-            old = json.loads(manifest.read_text())
-        except (json.JSONDecodeError, UnicodeDecodeError) as err:
-            raise ConfigError(f"{manifest} is corrupt ({err}); choose another --out") from None
-        was = old.get("config_hash") if isinstance(old, dict) else None
-        # a run begun before the files' content joined the identity: its hash by path (only
-        # computed when needed: it digests the log's files again)
-        if was != this["config_hash"] and (was is None or was != _config_hash(cfg, by_path=True)):
-            raise ConfigError(
-                f"{out} holds another tuning run (config {was}, this one "
-                f"{this['config_hash']}); choose another --out folder (nothing was touched)"
-            )
-        return
-    if (out / "manifest.json").is_file():
-        raise ConfigError(f"{out} holds a study (manifest.json); choose another --out folder")
-    if out.exists() and any(out.iterdir()):
-        raise ConfigError(
-            f"{out} is not empty and holds no tuning run; choose an empty or new --out folder"
-        )
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        _atomic.write_json(manifest, this)
-    except OSError as err:
-        raise ConfigError(
-            f"cannot write to --out {out} ({err.strerror or err}); choose a writable folder"
-        ) from None
+    # the hash by path is computed only when needed: it digests the log's files again
+    runs.prepare(out, runs.TUNING, this, ConfigError,
+                 fallback=lambda old: _config_hash(cfg, by_path=True))  # fmt: skip
 
 
 def resume_simulator(cfg, out: Path):
@@ -103,15 +79,15 @@ def resume_simulator(cfg, out: Path):
     if cfg.log is not None or cfg.problem.simulator != "auto":
         return cfg
     try:
-        old = json.loads((out / "tune.json").read_text())["config_hash"]
-    except (OSError, ValueError, KeyError, TypeError):
-        return cfg
+        old = runs.read_identity(out / runs.TUNING.identity, runs.TUNING, ConfigError)
+    except (OSError, ConfigError):
+        return cfg  # a new folder, or one prepare_out refuses
     for simulator in ("mjx", "mujoco"):
         pinned = dataclasses.replace(
             cfg, problem=dataclasses.replace(cfg.problem, simulator=simulator)
         )
         try:
-            if old in (_config_hash(pinned), _config_hash(pinned, by_path=True)):
+            if old["config_hash"] in (_config_hash(pinned), _config_hash(pinned, by_path=True)):
                 return pinned
         except NativeUnavailable:
             pass  # not on this machine: prepare_out refuses the folder
