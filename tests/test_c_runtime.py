@@ -627,3 +627,22 @@ def test_online_observer_with_the_robots_dynamics(runtime, arm7_run):
     ref, _ = c_rollout(dep(FO), tau_k[:T], beta[:T], p[:T], runtime=runtime)
     assert np.max(np.abs(ref)) > 0.1
     assert np.max(np.abs(online - ref)) <= 1e-10
+
+
+def test_runtime_kinds_are_the_headers_enum_and_the_registrys():
+    """``runtime.KINDS`` is ``enum momobs_kind`` as momobs_observer.h declares it, and every
+    observer the registry gives a C kind names one of them, with fields of the config struct."""
+    import re
+
+    from momobs_jax.observers.registry import KINDS, c_observers, c_runtime
+
+    header = rt.HEADER.read_text()
+    body = re.search(r"enum momobs_kind \{([^}]*)\}", header).group(1)
+    enum = {k.strip(): int(v) for k, v in (item.split("=") for item in body.split(","))}
+    assert rt.KINDS == enum
+    assert c_observers() == ("FO", "SOSM", "SOSML")
+    fields = {name for name, _ in rt.load_runtime().config["float64"]._fields_}
+    for name in c_observers():
+        kind, to_config = c_runtime(name)
+        assert kind in enum and set(to_config.values()) <= fields
+        assert set(to_config) == set(KINDS[name]._fields)

@@ -139,3 +139,10 @@ def test_it_runs_through_simulate_estimate_a_study_and_tune(filtered_fo, tmp_pat
     assert data["loss_after"] <= min(data["start_losses"]) * (1 + 1e-6)
     tuned, meta = mo.load_gains(tmp_path / "tune" / "gains.json")
     assert isinstance(tuned, FilteredFOGains) and meta["observer"] == "FFO"
+    # the exporters read the registry: no C runtime for it, refused by name before writing
+    from momobs_jax.export import ExportError, load_deployment
+
+    with pytest.raises(ExportError, match="observer FFO has no C runtime.*FO, SOSM or SOSML"):
+        load_deployment(tmp_path / "tune" / "gains.json")
+    assert main(["export", str(tmp_path / "tune" / "gains.json"), "--to", "c"]) == 2
+    assert "observer FFO has no C runtime" in capsys.readouterr().err

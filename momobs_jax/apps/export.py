@@ -20,6 +20,8 @@ def _numbers(text: str) -> list[float]:
 
 
 def register(subparsers) -> None:
+    from momobs_jax.observers.registry import c_observers
+
     p = subparsers.add_parser(
         "export",
         help="export tuned gains: ROS 2 parameters, libfranka thresholds, C header, JSON",
@@ -31,7 +33,7 @@ def register(subparsers) -> None:
     p.add_argument("--out", type=Path, default=None, help="output file (default: stdout)")
     p.add_argument(
         "--observer",
-        choices=["FO", "SOSM", "SOSML"],
+        choices=c_observers(),  # the observers' registry: those the C runtime runs
         default=None,
         help="the tuned FO of a file that holds both (default: the file's observer)",
     )

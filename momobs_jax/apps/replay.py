@@ -23,6 +23,8 @@ from momobs_jax._atomic import FileSet
 
 
 def register(subparsers) -> None:
+    from momobs_jax.observers.registry import observers
+
     p = subparsers.add_parser(
         "replay",
         help="run an observer on a robot log (CSV, rosbag2): estimates, detections, report",
@@ -31,7 +33,7 @@ def register(subparsers) -> None:
     p.add_argument("log", type=Path, help="a CSV file, or a rosbag2 (folder, .db3 or .mcap)")
     p.add_argument("--robot", required=True, help="'arm7' or a path to an MJCF/URDF file")
     p.add_argument("--gains", type=Path, required=True, help="a gains.json of momobs tune")
-    p.add_argument("--observer", choices=["FO", "SOSM", "SOSML"], default=None,
+    p.add_argument("--observer", choices=observers(), default=None,
                    help="which gains of the file (default: its own observer)")  # fmt: skip
     p.add_argument("--out", type=Path, default=Path("replay"), help="output folder (./replay)")
     p.add_argument("--friction", default=None,

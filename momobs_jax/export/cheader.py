@@ -20,11 +20,8 @@ import re
 
 from momobs_jax.export._format import c_comment, c_string, provenance, real, reals
 from momobs_jax.export.deploy import ExportError, load_deployment, require
+from momobs_jax.observers.registry import c_runtime
 
-_KIND = {"FO": "MOMOBS_FO", "SOSM": "MOMOBS_SOSM", "SOSML": "MOMOBS_SOSML"}
-# the runtime's config fields for each gain of each observer
-_FIELDS = {"FO": {"K": "K"}, "SOSM": {"S": "S1", "T": "T1"},
-           "SOSML": {"S1": "S1", "T1": "T1", "S2": "S2", "T2": "T2"}}  # fmt: skip
 
 
 def to_c_header(gains, *, prefix: str = "momobs_gains", **kwargs) -> str:
@@ -39,6 +36,7 @@ def to_c_header(gains, *, prefix: str = "momobs_gains", **kwargs) -> str:
     require(dep, "dt", "the C header")
     require(dep, "explicit", "the C header")
     P, n = prefix.upper(), dep.n
+    kind, fields = c_runtime(dep.observer)  # the observers' registry
     guard = f"{P}_H"
     out = [
         "/*",
@@ -49,7 +47,7 @@ def to_c_header(gains, *, prefix: str = "momobs_gains", **kwargs) -> str:
     out += [f" * note: {c_comment(note)}" for note in dep.notes]
     out += [" */", f"#ifndef {guard}", f"#define {guard}", "", '#include "momobs_observer.h"', ""]
     out += [
-        f"#define {P}_KIND {_KIND[dep.observer]}",
+        f"#define {P}_KIND {kind}",
         f"#define {P}_N {n}",
         f"#define {P}_DT {real(float(dep.dt or 0.0))}",
         f"#define {P}_HAS_THRESHOLDS {0 if dep.thresholds is None else 1}",
@@ -60,7 +58,7 @@ def to_c_header(gains, *, prefix: str = "momobs_gains", **kwargs) -> str:
         "",
     ]
     arrays = {}
-    for name, field in _FIELDS[dep.observer].items():
+    for name, field in fields.items():
         arrays[field] = getattr(dep.gains, name)
     if dep.thresholds is not None:
         arrays["threshold"] = dep.thresholds

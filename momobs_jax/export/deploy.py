@@ -34,7 +34,8 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from momobs_jax.gains_file import GAIN_KINDS, check_gain, check_threshold
-from momobs_jax.observers.gains import FirstOrderGains, Gains, SOSMGains, SOSMLGains
+from momobs_jax.observers.gains import Gains
+from momobs_jax.observers.registry import c_runtime, observer_spec, spec_named
 
 _KINDS = GAIN_KINDS  # observer name -> gain type (the observers' registry)
 
@@ -147,11 +148,10 @@ def _theorem_and_euler(dep: dict, gains: Gains, kind: str, delta, dt, force: boo
 
     n = dep["n"]
     ok = certified = None
-    if kind != "FO":
+    if spec_named(kind).appendix is not None:  # Theorem 1 applies (the registry says)
         if delta is None:
             delta = tuple(np.zeros(n) for _ in range(4))
             notes.append("the guarantee checked at delta = 0 (no delta in the file or given)")
-        assert isinstance(gains, (SOSMGains, SOSMLGains))
         margins = theorem1(gains, delta)
         ok_joint = np.broadcast_to(np.asarray(margins.ok), (n,))
         ok = bool(np.all(ok_joint))
@@ -322,15 +322,20 @@ def load_deployment(
         path = Path(gains)
         kind, values, data, digest = _gains_from_file(path, observer)
         source = str(path)
-    elif isinstance(gains, (FirstOrderGains, SOSMGains, SOSMLGains)):
-        kind = type(gains).__name__.replace("Gains", "").replace("FirstOrder", "FO")
+    else:
+        try:
+            kind = observer_spec(gains).name
+        except TypeError:
+            raise ExportError(
+                f"gains must be a gains.json path, a gain pytree or a Deployment, got "
+                f"{type(gains).__name__}"
+            ) from None
         values = gains._asdict()
         source = "python"
-    else:
-        raise ExportError(
-            f"gains must be a gains.json path, a gain pytree or a Deployment, got "
-            f"{type(gains).__name__}"
-        )
+    try:
+        c_runtime(kind)
+    except ValueError as err:
+        raise ExportError(f"{source}: {err}") from None
     fields = _KINDS[kind]._fields
     sizes = {np.size(values[f]) for f in fields if np.ndim(values[f]) > 0}
     file_n = data.get("joints") if data is not None else None

@@ -21,9 +21,7 @@ import numpy as np
 
 from momobs_jax.export import runtime as _rt
 from momobs_jax.export.deploy import Deployment, ExportError, load_deployment, require
-
-_C_FIELDS = {"FO": {"K": "K"}, "SOSM": {"S": "S1", "T": "T1"},
-             "SOSML": {"S1": "S1", "T1": "T1", "S2": "S2", "T2": "T2"}}  # fmt: skip
+from momobs_jax.observers.registry import c_runtime
 
 
 class OnlineEstimate(NamedTuple):
@@ -42,8 +40,9 @@ def c_config(dep: Deployment, dtype: str = "float64", runtime: _rt.Runtime | Non
             f"-DMOMOBS_MAX_JOINTS={dep.n}"
         )
     cfg = runtime.config[dtype]()
-    cfg.kind, cfg.n, cfg.dt = _rt.KINDS[dep.observer], dep.n, dep.dt
-    for name, field in _C_FIELDS[dep.observer].items():
+    kind, fields = c_runtime(dep.observer)  # the observers' registry
+    cfg.kind, cfg.n, cfg.dt = _rt.KINDS[kind], dep.n, dep.dt
+    for name, field in fields.items():
         getattr(cfg, field)[: dep.n] = getattr(dep.gains, name).tolist()
     if dep.thresholds is not None:
         cfg.use_thresholds = 1

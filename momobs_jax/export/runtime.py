@@ -37,7 +37,8 @@ CFLAGS = ("-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", "-pedantic", "-ffp-c
 
 #: ``MOMOBS_ABI_VERSION``: 2 since every step is checked (``momobs_step_unchecked`` the raw one)
 ABI_VERSION = 2
-KINDS = {"FO": 0, "SOSM": 1, "SOSML": 2}
+#: ``enum momobs_kind`` of momobs_observer.h (the observers' registry names each one's kind)
+KINDS = {"MOMOBS_FO": 0, "MOMOBS_SOSM": 1, "MOMOBS_SOSML": 2}
 #: ``MOMOBS_ERR_INPUT``: a step refused a sample with a NaN or infinite input.
 STATUS_INPUT = -9
 #: ``MOMOBS_ERR_OVERFLOW``: a step refused a sample whose update would make the state or the

@@ -234,6 +234,30 @@ def default_gains(name: str, n: int, dt: float):
     return spec.default(int(n), float(dt))
 
 
+def c_runtime(name: str) -> tuple[str, dict[str, str]]:
+    """``(kind, fields)`` of observer ``name`` in the C runtime: its ``momobs_kind``
+    (``"MOMOBS_SOSML"``) and the map from its gains' fields to the runtime's config fields.
+
+    Raises:
+      ValueError: an unknown name, or an observer without a C runtime (user-registered ones).
+
+    Example:
+      >>> c_runtime("SOSM")
+      ('MOMOBS_SOSM', {'S': 'S1', 'T': 'T1'})
+    """
+    spec = spec_named(name)
+    if spec.c_kind is None:
+        has = _one_of([s.name for s in OBSERVERS.values() if s.c_kind is not None])
+        raise ValueError(f"observer {name} has no C runtime; the C, C++ and ROS 2 exports and "
+                         f"OnlineObserver run {has}")  # fmt: skip
+    return spec.c_kind
+
+
+def c_observers() -> tuple[str, ...]:
+    """The registered observers that the C runtime runs (the exporters' choices)."""
+    return tuple(s.name for s in OBSERVERS.values() if s.c_kind is not None)
+
+
 def register_observer(
     name: str,
     gains_type: type,
@@ -418,6 +442,8 @@ __all__ = [
     "check_gains",
     "observer_name",
     "KINDS",
+    "c_observers",
+    "c_runtime",
     "OBSERVERS",
     "default_gains",
     "observers",
