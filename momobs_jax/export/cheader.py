@@ -23,7 +23,6 @@ from momobs_jax.export.deploy import ExportError, load_deployment, require
 from momobs_jax.observers.registry import c_runtime
 
 
-
 def to_c_header(gains, *, prefix: str = "momobs_gains", **kwargs) -> str:
     """The constants header of a deployment (``load_deployment``'s arguments in ``kwargs``).
 

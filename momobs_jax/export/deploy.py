@@ -29,12 +29,12 @@ import json
 import math
 import os
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, cast
 
 import numpy as np
 
 from momobs_jax.gains_file import GAIN_KINDS, check_gain, check_threshold
-from momobs_jax.observers.gains import Gains
+from momobs_jax.observers.gains import Gains, SOSMGains, SOSMLGains
 from momobs_jax.observers.registry import c_runtime, observer_spec, spec_named
 
 _KINDS = GAIN_KINDS  # observer name -> gain type (the observers' registry)
@@ -152,10 +152,11 @@ def _theorem_and_euler(dep: dict, gains: Gains, kind: str, delta, dt, force: boo
         if delta is None:
             delta = tuple(np.zeros(n) for _ in range(4))
             notes.append("the guarantee checked at delta = 0 (no delta in the file or given)")
-        margins = theorem1(gains, delta)
+        sliding = cast("SOSMGains | SOSMLGains", gains)  # the types with Theorem 1's gains
+        margins = theorem1(sliding, delta)
         ok_joint = np.broadcast_to(np.asarray(margins.ok), (n,))
         ok = bool(np.all(ok_joint))
-        proven = ok_joint | np.broadcast_to(np.asarray(certify(gains, delta).ok), (n,))
+        proven = ok_joint | np.broadcast_to(np.asarray(certify(sliding, delta).ok), (n,))
         certified = bool(np.all(proven))
         if not certified:
             bad = np.flatnonzero(~proven).tolist()
