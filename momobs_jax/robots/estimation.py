@@ -14,7 +14,7 @@ from momobs_jax.observers.nonlinearities import check_eps
 from momobs_jax.observers.registry import check_gains
 from momobs_jax.observers.rollout import observe
 from momobs_jax.observers.stability import warn_unstable
-from momobs_jax.robots.robot import Robot
+from momobs_jax.robots.robot import Robot, RobotTerms, inputs_from_terms
 
 
 class RobotEstimate(NamedTuple):
@@ -47,8 +47,10 @@ def acceleration(robot: Robot, q, qd, p_hat_dot):
 def estimate(robot: Robot, gains: Gains, q, qd, tau, dt, *, smoothing=None) -> RobotEstimate:
     """Turn measurements into estimates: ``tau^_e`` from any observer and ``qdd^`` (eq. 9).
 
-    Compiled once per robot, gain type, shapes, ``dt`` and ``smoothing`` (``jax.jit``, cached),
-    so repeated calls on the same robot cost the run, not a new trace.
+    Two compiled programs, cached: the robot's dynamics terms along the trajectory
+    (:meth:`Robot.trajectory_terms`, per robot and shapes, shared with
+    :meth:`Robot.observer_input`) and the observer with eq. (9) (per gain type, shapes,
+    ``dt`` and ``smoothing``, whatever the robot), so repeated calls cost the run.
 
     Args:
       robot: the observer's model of the robot.
@@ -62,18 +64,15 @@ def estimate(robot: Robot, gains: Gains, q, qd, tau, dt, *, smoothing=None) -> R
     check_positive("dt", dt)
     check_eps(smoothing)
     warn_unstable(gains, dt, stacklevel=3)
-    return _estimate(robot, gains, jnp.asarray(q), jnp.asarray(qd), jnp.asarray(tau), float(dt),
-                     smoothing)  # fmt: skip
+    terms = robot.trajectory_terms(q, qd)  # the robot's program, shared with observer_input
+    return _estimate(gains, terms, jnp.asarray(qd), jnp.asarray(tau), float(dt), smoothing)
 
 
-@partial(jax.jit, static_argnums=(5, 6))
-def _estimate(robot: Robot, gains: Gains, q, qd, tau, dt, smoothing) -> RobotEstimate:
-    inputs = robot.observer_input(q, qd, tau)
-    est = observe(gains, inputs, dt, smoothing=smoothing)
-    qacc = jax.vmap(lambda a, b, c: acceleration(robot, a, b, c))(
-        jnp.asarray(q), jnp.asarray(qd), est.p_hat_dot
-    )
-    return RobotEstimate(est.tau_ext, qacc, est.p_hat)
+@partial(jax.jit, static_argnums=(4, 5))
+def _estimate(gains: Gains, terms: RobotTerms, qd, tau, dt, smoothing) -> RobotEstimate:
+    est = observe(gains, inputs_from_terms(terms, qd, tau), dt, smoothing=smoothing)
+    qacc = jnp.linalg.solve(terms.M, (est.p_hat_dot - terms.mass_matrix_dot_qd)[..., None])
+    return RobotEstimate(est.tau_ext, qacc[..., 0], est.p_hat)
 
 
 def wrench(

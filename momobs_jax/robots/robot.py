@@ -5,8 +5,9 @@
     p' = tau + tau_e + C^T(q, qd) qd - g(q)            (4)
 
 ``M`` is MuJoCo's joint-space inertia with armature, ``C qd + g`` is ``qfrc_bias``, ``g`` is
-``qfrc_bias`` at ``qd = 0``, and ``C^T qd = d/dq [1/2 qd^T M(q) qd]`` by autodiff through MJX
-(unique for every C with ``M' = C + C^T``; no Coriolis matrix is formed). Known passive
+``qfrc_bias`` at ``qd = 0``, and ``C^T qd = d/dq [1/2 qd^T M(q) qd] = M' qd - C qd`` by
+autodiff through MJX (unique for every C with ``M' = C + C^T``; no Coriolis matrix is
+formed). Known passive
 forces (``qfrc_passive``: joint damping, springs, gravity compensation) belong to the known
 torque; friction loss is a constraint force and is *not* modelled.
 
@@ -233,23 +234,29 @@ class Robot:
         return self.coriolis_transpose(q, qd) - self.gravity(q)
 
     def terms(self, q, qd) -> RobotTerms:
-        """Every term the observers need at one sample, sharing one kinematics pass.
+        """Every term the observers and eq. (9) need at one sample.
 
-        ``M`` and ``C^T qd`` come from one ``value_and_grad`` of the kinetic energy."""
+        ``M`` and ``M' qd`` come from one forward-mode JVP of ``M`` along ``qd``, ``C qd + g``
+        and ``g`` from MuJoCo's ``rne``, and ``C^T qd = M' qd - C qd`` (the identity
+        ``M' = C + C^T``; it equals ``d/dq [1/2 qd^T M qd]``, which :meth:`coriolis_transpose`
+        takes by reverse mode): a smaller program to compile than reverse mode through MJX."""
         q, qd = jnp.asarray(q), jnp.asarray(qd)
-
-        def kinetic(q_):
-            M = self.mass_matrix(q_)
-            return 0.5 * qd @ M @ qd, M
-
-        (_, M), ct = jax.value_and_grad(kinetic, has_aux=True)(q)
+        M, M_dot = jax.jvp(self.mass_matrix, (q,), (qd,))
+        m_dot_qd = M_dot @ qd
         d = mjx.com_vel(self.model, self._data(q, qd))
+        bias = mjx.rne(self.model, d).qfrc_bias.astype(q.dtype)
         if self.model.ntendon:
             d = mjx.tendon(self.model, d)
         passive = mjx.passive(self.model, d).qfrc_passive.astype(q.dtype)
         d0 = mjx.com_vel(self.model, d.replace(qvel=jnp.zeros_like(d.qvel)))
         g = mjx.rne(self.model, d0).qfrc_bias.astype(q.dtype)
-        return RobotTerms(M, g, ct, passive)
+        return RobotTerms(M, g, m_dot_qd - (bias - g), passive, m_dot_qd)
+
+    def trajectory_terms(self, q, qd) -> RobotTerms:
+        """:meth:`terms` at every sample of ``(T, n)`` ``q``, ``qd`` (fields ``(T, ...)``):
+        one compiled program per robot, shapes and dtype, shared by
+        :meth:`observer_input` and :func:`momobs_jax.estimate`."""
+        return _trajectory_terms(self, jnp.asarray(q), jnp.asarray(qd))
 
     # --- trajectories ---------------------------------------------------------------
     def check_measurements(self, q, qd, tau) -> None:
@@ -277,16 +284,18 @@ class Robot:
           ``ObserverInput(tau + qfrc_passive, C^T qd - g, M qd)``, each ``(T, n)``.
         """
         self.check_measurements(q, qd, tau)
-        return _observer_input(self, jnp.asarray(q), jnp.asarray(qd), jnp.asarray(tau))
+        return inputs_from_terms(self.trajectory_terms(q, qd), qd, tau)
 
 
 class RobotTerms(NamedTuple):
-    """Dynamics terms at one sample (docs/dynamics.md)."""
+    """Dynamics terms at one sample (docs/dynamics.md); from
+    :meth:`Robot.trajectory_terms` each field has a leading ``(T,)``."""
 
     M: jax.Array  # (n, n) inertia, armature included
     gravity: jax.Array  # (n,) g(q)
     coriolis_transpose: jax.Array  # (n,) C^T qd
     passive: jax.Array  # (n,) qfrc_passive
+    mass_matrix_dot_qd: jax.Array  # (n,) M' qd (eq. 9)
 
 
 jax.tree_util.register_dataclass(
@@ -295,13 +304,15 @@ jax.tree_util.register_dataclass(
 
 
 @jax.jit
-def _observer_input(robot: Robot, q, qd, tau) -> ObserverInput:
-    def one(q_, qd_, tau_):
-        terms = robot.terms(q_, qd_)
-        return ObserverInput(
-            tau=tau_ + terms.passive,
-            beta=terms.coriolis_transpose - terms.gravity,
-            p=terms.M @ qd_,
-        )
+def _trajectory_terms(robot: Robot, q, qd) -> RobotTerms:
+    return jax.vmap(robot.terms)(q, qd)
 
-    return jax.vmap(one)(q, qd, tau)
+
+@jax.jit
+def inputs_from_terms(terms: RobotTerms, qd, tau) -> ObserverInput:
+    """``ObserverInput(tau + qfrc_passive, C^T qd - g, M qd)`` of ``(T, ...)`` terms."""
+    return ObserverInput(
+        tau=jnp.asarray(tau) + terms.passive,
+        beta=terms.coriolis_transpose - terms.gravity,
+        p=jnp.einsum("tij,tj->ti", terms.M, jnp.asarray(qd)),
+    )
