@@ -180,3 +180,23 @@ def pytest_collection_modifyitems(config, items):
         if _shares_expensive_fixture(item):
             item.add_marker(pytest.mark.xdist_group(item.module.__name__))
     items.sort(key=lambda item: item.get_closest_marker("slow") is None)
+
+
+@pytest.fixture(scope="module")
+def sim():
+    """The simulated arm7 log of the log tests (tests/robot_log.py), once per module."""
+    from robot_log import simulated_log
+
+    return simulated_log()
+
+
+@pytest.fixture(scope="module")
+def whole(tmp_path_factory):
+    """The tiny study of tests/cases.py, uninterrupted: the reference every recovery of a
+    study folder must reproduce."""
+    from cases import tiny
+
+    from momobs_jax.studies.runner import check_study_config, run_study
+
+    out = tmp_path_factory.mktemp("whole") / "study"
+    return run_study(check_study_config(tiny()), out, progress=False), out

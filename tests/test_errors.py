@@ -4,12 +4,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from cases import one_line
 
 import momobs_jax as mo
 
 DT = 1e-3
 GOOD = mo.ObserverInput(jnp.zeros((10, 2)), jnp.zeros((10, 2)), jnp.zeros((10, 2)))
-G = mo.SOSMLGains(80.0, 17.9, 1600.0, 80.0)
+G = SET1 = mo.SOSMLGains(80.0, 17.9, 1600.0, 80.0)
 
 
 def test_mismatched_input_shapes():
@@ -104,3 +105,63 @@ def test_observer_input_bad_shape():
     robot = mo.point_mass(1.0)
     with pytest.raises(ValueError, match=r"qd must be \(T, 1\)"):
         robot.observer_input(jnp.zeros((5, 1)), jnp.zeros((5, 2)), jnp.zeros((5, 1)))
+
+
+# --- 6. values inside jit: debug=True gives the eager message ---------------------------
+def _last_line(fn) -> str:
+    with pytest.raises(Exception) as err:
+        jax.block_until_ready(fn())
+    return str(err.value).strip().splitlines()[-1]
+
+
+@pytest.mark.parametrize(
+    "case",
+    [
+        "nan_input",
+        "negative_S1",
+        "negative_dt",
+    ],
+)
+def test_debug_inside_jit_reads_like_the_eager_check(case):
+    p = GOOD.p.at[3, 0].set(jnp.nan)
+    gains, inputs, dt = {
+        "nan_input": (SET1, GOOD._replace(p=p), DT),
+        "negative_S1": (SET1._replace(S1=-80.0), GOOD, DT),
+        "negative_dt": (SET1, GOOD, -1e-3),
+    }[case]
+    with pytest.raises(ValueError) as eager:
+        mo.observe(gains, inputs, dt)
+    message = one_line(eager)
+    jitted = jax.jit(lambda g, x, d: mo.observe(g, x, d, debug=True).tau_ext)
+    assert _last_line(lambda: jitted(gains, inputs, jnp.asarray(dt))) == f"ValueError: {message}"
+
+
+# --- clear messages -----------------------------------------------------------------------
+@pytest.mark.parametrize(
+    "call,error,message",
+    [
+        (lambda: mo.observe(SET1._replace(S1="80"), GOOD, DT), TypeError,
+         r"^SOSMLGains\.S1 must be a number or an array of numbers, got str '80'$"),
+        (lambda: mo.observe(SET1, GOOD, "1e-3"), TypeError, r"^dt must be a number"),
+        (lambda: mo.observe(SET1, mo.ObserverInput([[0.0, 0.0]] * 3, [[0.0, 0.0]] * 3,
+                                                   [[0.0, 0.0]] * 3), DT),
+         TypeError, r"^ObserverInput\.tau must be an array, got a list; convert it"),
+        (lambda: mo.observe(SET1, mo.ObserverInput(*(x.astype(jnp.bfloat16) for x in GOOD)), DT),
+         TypeError, r"^ObserverInput\.tau must be a floating-point \(float32 or float64\) "
+                    r"array, got dtype bfloat16 \(half precision"),
+        (lambda: mo.observe_stats(SET1._replace(S1=jnp.array([80.0])), GOOD._replace(
+            p=jnp.zeros((10, 2), jnp.int32)), GOOD.p, jnp.ones(10), jnp.ones(10), DT),
+         TypeError, r"^inputs\.p must be a floating-point"),
+        (lambda: mo.observe_stats(mo.FirstOrderGains(jnp.array([25.0])), mo.ObserverInput(
+            *(jnp.zeros((0, 2)),) * 3), jnp.zeros((0, 2)), jnp.ones(0), jnp.ones(0), DT),
+         ValueError, r"^inputs need at least one seed, sample and joint, got \(S, T, n\) = "
+                     r"\(1, 0, 2\)$"),
+        (lambda: mo.observe_stats(mo.FirstOrderGains(["25"]), GOOD, GOOD.p, jnp.ones(10),
+                                  jnp.ones(10), DT),
+         TypeError, r"^gains\.K must be a number"),
+    ],
+)  # fmt: skip
+def test_messages_are_one_line(call, error, message):
+    with pytest.raises(error, match=message) as err:
+        call()
+    one_line(err)

@@ -1,5 +1,6 @@
 """momobs_jax.runs: a run folder's identity file, the one resume scheme of studies and tuning
-runs (their own checks are tested with them: test_study, test_study_trust, test_faults)."""
+runs (their own checks are tested with them: studies/test_study_storage.py,
+studies/test_study_trust.py, tuning/test_tune_runs.py)."""
 
 import json
 

@@ -7,7 +7,7 @@ against the installed ``mujoco`` wheel's own headers and library and cached like
 runtime, :mod:`momobs_jax._cbuild`), one world per seed spread over threads, and
 optionally the observer's inputs at every sample. The noise is drawn by JAX with the very
 keys and splits of the MJX path, so both paths simulate the same run: equal to round-off
-in float64 (``tests/test_native_sim.py``). It needs no compilation by XLA, which is what
+in float64 (``tests/sim/test_native.py``). It needs no compilation by XLA, which is what
 makes it the faster path without an accelerator, and with one on a host of many cores
 (``backend="auto"`` in studies and the tuner, :func:`resolve_backend`); MJX stays the path for
 gradients through the dynamics and for hosts of few cores beside a GPU.

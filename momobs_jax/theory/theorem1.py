@@ -41,7 +41,7 @@ d3`` divided by ``c``; ``k3, k4, d2, d4`` by ``c^2``) and of the unit of ``p~`` 
 times ``sqrt a``; ``k3, d2`` times ``a``), so its verdict never depends on the units one
 writes the gains in; the printed form's verdict does (26 of 10^4 random cases near the
 feasibility boundary flip when time is counted in tenths of a second, 30-45 under random
-rescalings; ``tests/test_theorem1.py``). ``form="printed"`` evaluates the text as printed,
+rescalings; ``tests/theory/test_theorem1.py``). ``form="printed"`` evaluates the text as printed,
 for comparison only.
 
 **Which inequality binds.** With ``d = 0``: ``p1 - p2 = (k1 / 2)(k3 - k1^2 / 4)``, so the
@@ -57,7 +57,7 @@ fail (4) and (6) for every L; the SOSM sets (T = 2.5 sqrt S) fail ``p1 > p2``. N
 paper's gains satisfies these (sufficient, conservative) conditions, in either form.
 (7) never binds: (1) and (5) give ``d1 < k1/2``, ``d2 < k1^2/4``, ``d3 < k2/2``, so ``p3``
 times its right-hand side is below ``(9/32 - 3/4) k1^2 k2 < 0``. (6) binds over (4) only
-where ``d3`` is large (``tests/test_theorem1.py`` has such a case).
+where ``d3`` is large (``tests/theory/test_theorem1.py`` has such a case).
 
 **SOSM limit** (``k2 = k4 = 0``, the STA, as the Appendix says): the limits of the
 expressions, without dividing by zero. Taking ``d3 = d4 = 0`` (no perturbation growing with

@@ -15,7 +15,7 @@ import pytest
 from momobs_jax.studies import distributed as dist
 from momobs_jax.studies.runner import load_study, load_study_config, run_study
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def _free_port() -> int:

@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from cases import exact_proof
 
 import momobs_jax as mo
 
@@ -188,61 +189,6 @@ def test_certificate_is_invariant_under_units_and_checks_its_input():
         mo.certify(mo.FirstOrderGains(25.0), d)
 
 
-def _exact_proof(g, d, P, tau) -> bool:
-    """The certificate ``(P, tau)`` of one SOSML gain set checked in exact rational arithmetic
-    from its float64 inputs, in the caller's units (module docstring of momobs_jax.theory.
-    certify): ``P > 0``, every vertex block ``Q1 + moved(Q2) + tau M < 0`` and ``Q2'[1:, 1:]
-    < 0``, by Sylvester's criterion (leading principal minors)."""
-    from fractions import Fraction as F
-    from itertools import product
-
-    def minors_positive(A):  # A symmetric, exact: leading minors > 0
-        n = len(A)
-        for m in range(1, n + 1):
-            B = [row[:m] for row in A[:m]]
-            det = F(0)
-            if m == 1:
-                det = B[0][0]
-            elif m == 2:
-                det = B[0][0] * B[1][1] - B[0][1] * B[1][0]
-            else:
-                det = (B[0][0] * (B[1][1] * B[2][2] - B[1][2] * B[2][1])
-                       - B[0][1] * (B[1][0] * B[2][2] - B[1][2] * B[2][0])
-                       + B[0][2] * (B[1][0] * B[2][1] - B[1][1] * B[2][0]))  # fmt: skip
-            if det <= 0:
-                return False
-        return True
-
-    k = [F(float(x)) for x in (g.T1, g.T2, g.S1, g.S2)]
-    dd = [F(float(x)) for x in (d[0], d[2], d[1], d[3])]  # k1..k4 perturbed by d1, d3, d2, d4
-    Pm = [[F(float(P[i][j])) for j in range(3)] for i in range(3)]
-    Pm = [[(Pm[i][j] + Pm[j][i]) / 2 for j in range(3)] for i in range(3)]
-    if not minors_positive(Pm):
-        return False
-    mul = lambda A, B: [[sum(A[i][m] * B[m][j] for m in range(3)) for j in range(3)]  # noqa: E731
-                        for i in range(3)]  # fmt: skip
-    tr = lambda A: [[A[j][i] for j in range(3)] for i in range(3)]  # noqa: E731
-    for v, signs in enumerate(product((-1, 1), repeat=4)):
-        k1, k2, k3, k4 = (ki - si * di for ki, si, di in zip(k, signs, dd, strict=True))
-        A1 = [[-k1 / 2, F(0), F(1, 2)], [F(0), -k1, F(0)], [-k3, F(0), F(0)]]
-        A2 = [[-k2 / 2, F(0), F(0)], [F(0), -k2, F(1)], [F(0), -k4, F(0)]]
-        Q1 = [[a + b for a, b in zip(r1, r2, strict=True)] for r1, r2 in
-              zip(mul(tr(A1), Pm), mul(Pm, A1), strict=True)]  # fmt: skip
-        Q2 = [[a + b for a, b in zip(r1, r2, strict=True)] for r1, r2 in
-              zip(mul(tr(A2), Pm), mul(Pm, A2), strict=True)]  # fmt: skip
-        t = F(float(tau[v]))
-        moved = [[F(0), Q2[0][0] / 2, F(0)], [Q2[0][0] / 2, 2 * Q2[0][1], Q2[0][2]],
-                 [F(0), Q2[0][2], F(0)]]  # fmt: skip
-        Q = [[Q1[i][j] + moved[i][j] + (t if {i, j} == {0, 1} else 0) for j in range(3)]
-             for i in range(3)]  # fmt: skip
-        if t < 0 or not minors_positive([[-x for x in row] for row in Q]):
-            return False
-        if signs[0] < 0 and signs[2] < 0:
-            if not minors_positive([[-Q2[i][j] for j in (1, 2)] for i in (1, 2)]):
-                return False
-    return True
-
-
 def test_acceptance_is_sound_at_the_boundary_in_exact_arithmetic(x64):
     """The float64 check accepts a certificate only where it holds in exact arithmetic, up
     to the last float before it fails: for 12 certified sets, S1 is lowered by bisection
@@ -258,7 +204,7 @@ def test_acceptance_is_sound_at_the_boundary_in_exact_arithmetic(x64):
         gi = mo.SOSMLGains(*(float(np.asarray(x)[i]) for x in g))
         di = tuple(float(x) for x in d[:, i])
         P, tau = cert.P[i], cert.tau[i]
-        assert _exact_proof(gi, di, P, tau)
+        assert exact_proof(gi, di, P, tau)
         lo, hi = 0.0, gi.S1  # S1 = hi is certified by (P, tau); find the last such float
         for _ in range(80):
             mid = (lo + hi) / 2
@@ -267,7 +213,7 @@ def test_acceptance_is_sound_at_the_boundary_in_exact_arithmetic(x64):
             ok = bool(mo.verify_certificate(gi._replace(S1=mid), di, P, tau).ok)
             lo, hi = (lo, mid) if ok else (mid, hi)
         assert bool(mo.verify_certificate(gi._replace(S1=hi), di, P, tau).ok)
-        assert _exact_proof(gi._replace(S1=hi), di, P, tau), (i, hi)
+        assert exact_proof(gi._replace(S1=hi), di, P, tau), (i, hi)
 
 
 def test_certifies_theorem1_sets_at_any_gain_ratio(x64):

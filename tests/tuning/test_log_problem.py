@@ -1,11 +1,11 @@
 """``momobs tune`` on a robot log (a ``[log]`` table, docs/logs.md "Tuning on a log").
 
-The log is the simulated arm7 log of ``tests/test_logs.py`` (its fixture and writers imported,
-not copied): friction, offsets, noise and a 25 N push from 2.2 to 2.6 s, written as
-libfranka's ``logToCSV`` writes it. The checks are independent of the command: the stored
-certificate checked in exact rational arithmetic (``test_certify``), the loss re-evaluated
-through the library on the same problem, the false alarms counted on an observer run made
-here.
+The log is the simulated arm7 log of ``tests/robot_log.py`` (the ``sim`` fixture and the
+writers the log tests use): friction, offsets, noise and a 25 N push from 2.2 to 2.6 s,
+written as libfranka's ``logToCSV`` writes it. The checks are independent of the command:
+the stored certificate checked in exact rational arithmetic (``tests/cases.py``), the loss
+re-evaluated through the library on the same problem, the false alarms counted on an
+observer run made here.
 """
 
 from __future__ import annotations
@@ -14,17 +14,8 @@ import json
 
 import numpy as np
 import pytest
-from test_certify import _exact_proof
-from test_logs import (  # noqa: F401 (sim: a fixture)
-    CONTACT,
-    ORDER,
-    TRUE_FRICTION,
-    _bag_cases,
-    _clean_log,
-    _franka_csv,
-    _named_csv,
-    sim,
-)
+from cases import exact_proof
+from robot_log import CONTACT, ORDER, TRUE_FRICTION, bag_cases, clean_log, franka_csv, named_csv
 
 import momobs_jax as mo
 from momobs_jax import logs
@@ -52,8 +43,8 @@ def _write_config(tmp_path, log_table: str, extra: str = "") -> str:
 
 def _log_files(sim, tmp_path):  # noqa: F811
     """The arm7 log as a franka CSV, and the friction identified on its quiet stretch."""
-    log = _clean_log(sim)
-    csv = _franka_csv(tmp_path / "panda.csv", log)
+    log = clean_log(sim)
+    csv = franka_csv(tmp_path / "panda.csv", log)
     quiet = logs.time_mask(log.t, [QUIET])
     fit = logs.identify_friction(log, sim.arm, mask=quiet, window=20, v_c=0.02)
     logs.save_friction(fit.model, tmp_path / "friction.json", sim.names)
@@ -93,7 +84,7 @@ def test_momobs_tune_on_a_log_writes_gains_and_thresholds(sim, tmp_path):  # noq
     for j in range(7):
         gj = mo.SOSMLGains(*(float(np.asarray(x)[j]) for x in gains))
         dj = tuple(float(d[k][j]) for k in ("d1", "d2", "d3", "d4"))
-        assert _exact_proof(gj, dj, np.asarray(cert["P"][j]), np.asarray(cert["tau"][j])), j
+        assert exact_proof(gj, dj, np.asarray(cert["P"][j]), np.asarray(cert["tau"][j])), j
 
     # the loss went down from the feasible starts (the paper's set 1, outside Theorem 1's
     # set, is not one): the tuned gains re-evaluated on the same log problem
@@ -210,8 +201,8 @@ def test_log_table_reads_csv_and_rosbag_alike_and_identifies_friction(sim, tmp_p
     the same samples; without ``quiet``, replay's default (first 20 %, at most 2 s)."""
     from momobs_jax.tuning.log_problem import read_config_log
 
-    log = _clean_log(sim)
-    _franka_csv(tmp_path / "panda.csv", log)
+    log = clean_log(sim)
+    franka_csv(tmp_path / "panda.csv", log)
     logs.write_rosbag(log, tmp_path / "bag", topic="/joint_states")
     common = f'robot = "arm7"\nquiet = [[{QUIET[0]}, {QUIET[1]}]]\n'
     csv = load_config(_write_config(tmp_path, 'path = "panda.csv"\nformat = "franka"\n'
@@ -236,9 +227,9 @@ def test_log_table_matches_a_mappings_joints_by_name(sim, tmp_path):  # noqa: F8
     joint it loads), the same as the in-order franka CSV's."""
     from momobs_jax.tuning.log_problem import read_config_log
 
-    log = _clean_log(sim)
-    path, mapping = _named_csv(sim, tmp_path / "named.csv", log)
-    _franka_csv(tmp_path / "panda.csv", log)
+    log = clean_log(sim)
+    path, mapping = named_csv(sim, tmp_path / "named.csv", log)
+    franka_csv(tmp_path / "panda.csv", log)
     common = f'robot = "arm7"\nquiet = [[{QUIET[0]}, {QUIET[1]}]]\n'
     named = read_config_log(load_config(_write_config(
         tmp_path, f'path = "named.csv"\nmapping = "{mapping.name}"\n' + common)))  # fmt: skip
@@ -260,7 +251,7 @@ def test_broken_logs_in_tune_are_one_line_naming_the_file_and_the_log_key(tmp_pa
     q = np.tile(np.asarray(arm.mj_model.key_qpos[0]), (T, 1))
     log = logs.make_log(t, q, 0 * q, 0 * q, None, arm.joint_names)
     out = tmp_path / "o"
-    for bag, file in _bag_cases(log, tmp_path):
+    for bag, file in bag_cases(log, tmp_path):
         cfg = _write_config(tmp_path, f'path = "{bag.name}"\nrobot = "arm7"\n')
         assert main(["tune", cfg, "--out", str(out)]) == 2
         msg = capsys.readouterr().err

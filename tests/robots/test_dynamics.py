@@ -11,7 +11,7 @@ import pytest
 import momobs_jax as mo
 from momobs_jax.sim import native
 
-DATA = Path(__file__).parent / "data"
+DATA = Path(__file__).parents[1] / "data"
 RTOL = 1e-9
 ARM3 = str(DATA / "arm3.urdf")
 _ROBOTS: dict = {}

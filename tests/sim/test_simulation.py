@@ -7,13 +7,15 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
+from cases import one_line
 from conftest import assert_same_run, load_and_bump
 
 import momobs_jax as mo
 from momobs_jax.sim.native import simulate_batch
 
 SET1 = mo.SOSMLGains(80.0, 17.9, 1600.0, 80.0)
-BAND = 2.5 * 80.0 * 1e-3  # SOSML set 1 chattering band at 1 kHz (test_observers measures it)
+# SOSML set 1's chattering band at 1 kHz (tests/observers/test_observers.py measures it)
+BAND = 2.5 * 80.0 * 1e-3
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -272,3 +274,16 @@ def test_profile_lipschitz_constants(profile, lipschitz):
     slope = np.max(np.abs(np.diff(np.asarray(profile(jnp.asarray(t)))) / np.diff(t)))
     assert slope <= lipschitz * (1 + 1e-6)
     assert slope >= 0.97 * lipschitz
+
+
+def test_simulate_int_reference_and_zero_samples():
+    robot = mo.point_mass(1.0)
+    ref = mo.hold_reference(jnp.zeros(1), 5)
+    dist = mo.Disturbance(jnp.zeros((5, 1)), jnp.zeros((5, 6)))
+    key = jax.random.PRNGKey(0)
+    with pytest.raises(TypeError, match=r"^reference\.q must be a floating-point") as err:
+        mo.simulate(robot, ref._replace(q=jnp.zeros((5, 1), jnp.int32)), dist, key)
+    one_line(err)
+    empty = mo.Reference(jnp.zeros((0, 1)), jnp.zeros((0, 1)))
+    with pytest.raises(ValueError, match=r"^reference\.q must be \(T, 1\) with T >= 1") as err:
+        mo.simulate(robot, empty, mo.Disturbance(jnp.zeros((0, 1)), jnp.zeros((0, 6))), key)

@@ -1,6 +1,6 @@
-"""The MuJoCo C simulator (sim/native.py) beyond its equality with MJX (tests/test_simulation.py,
-tests/test_own_robot.py): thread counts, shared and per-seed inputs, bad input, a machine
-without a compiler, and its cached build."""
+"""The MuJoCo C simulator (sim/native.py) beyond its equality with MJX
+(tests/sim/test_simulation.py, tests/robots/test_robot_files.py): thread counts, shared and
+per-seed inputs, bad input, a machine without a compiler, and its cached build."""
 
 import json
 from pathlib import Path

@@ -23,7 +23,7 @@ from momobs_jax.robots import edit
 from momobs_jax.sim.native import simulate_batch
 from momobs_jax.sim.simulate import loop_radius
 
-DATA = Path(__file__).parent / "data" / "menagerie"
+DATA = Path(__file__).parents[1] / "data" / "menagerie"
 IIWA = DATA / "kuka_iiwa_14" / "iiwa14.xml"
 UR5E = DATA / "universal_robots_ur5e" / "ur5e.xml"
 SET1 = mo.PAPER_GAINS[1]["SOSML"]

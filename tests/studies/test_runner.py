@@ -66,7 +66,7 @@ def test_sharded_over_4_cpu_devices_equals_single_device(tmp_path):
     single = run_study(cfg, tmp_path / "single", progress=False, devices=None)
     script = textwrap.dedent(f"""
         import jax
-        from tests.test_study import point_mass_config
+        from tests.studies.test_runner import point_mass_config
         from momobs_jax.studies.runner import run_study
         assert len(jax.devices()) == 4, jax.devices()
         out = {str(tmp_path / "sharded")!r}
@@ -74,7 +74,7 @@ def test_sharded_over_4_cpu_devices_equals_single_device(tmp_path):
     """)
     env = dict(os.environ)
     env["XLA_FLAGS"] = env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4"
-    root = Path(__file__).resolve().parents[1]
+    root = Path(__file__).resolve().parents[2]
     env["PYTHONPATH"] = str(root) + os.pathsep + env.get("PYTHONPATH", "")
     subprocess.run([sys.executable, "-c", script], check=True, env=env, cwd=root, timeout=600)
     manifest = json.loads((tmp_path / "sharded" / "manifest.json").read_text())
@@ -294,7 +294,7 @@ def test_typed_config_is_frozen_and_leaves_its_input_alone():
         MetricKey("delay")
 
 
-URDF = Path(__file__).parent / "data" / "arm3.urdf"
+URDF = Path(__file__).parents[1] / "data" / "arm3.urdf"
 MJCF = """<mujoco model="two_link">
   <option timestep="0.001" integrator="Euler"><flag eulerdamp="disable"/></option>
   <worldbody>

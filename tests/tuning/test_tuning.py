@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from cases import DATA
 
 import momobs_jax as mo
 from momobs_jax.tuning import FOParams, SOSMLParams, SOSMParams, from_gains, loss, to_gains, tune
@@ -141,7 +142,7 @@ def test_example_configs_are_valid(tmp_path):
     import tomllib
     from pathlib import Path
 
-    configs = sorted((Path(__file__).parents[1] / "tuning" / "configs").glob("*.toml"))
+    configs = sorted((Path(__file__).parents[2] / "tuning" / "configs").glob("*.toml"))
     assert {c.stem for c in configs} >= {"point_mass", "arm7_contact_impact", "franka_log"}
     for c in configs:
         log = tomllib.loads(c.read_text()).get("log")
@@ -302,7 +303,9 @@ def test_tuning_config_is_typed_and_params_keep_the_gains_order(tmp_path):
         cfg.problem.seeds = 3  # type: ignore[misc]
     assert SOSMLParams._fields == mo.SOSMLGains._fields
     assert SOSMParams._fields == mo.SOSMGains._fields
-    (tmp_path / "arm3.urdf").write_text((Path(__file__).parent / "data" / "arm3.urdf").read_text())
+    (tmp_path / "arm3.urdf").write_text(
+        (Path(__file__).parents[1] / "data" / "arm3.urdf").read_text()
+    )
     text = ('[problem]\nrobot = "arm3.urdf"\nduration = 0.8\nlipschitz = 20.0\n'
             '[[scenarios]]\ntype = "joint_bump"\njoint = "j2"\nt0 = 0.3\n')  # fmt: skip
     (tmp_path / "t.toml").write_text(text)
@@ -324,7 +327,7 @@ def test_robot_problem_is_built_from_the_named_scenarios():
     closed form on that joint (the arm is free: no contact) and 0 on the others."""
     from momobs_jax.tuning.problems import robot_problem
 
-    path = Path(__file__).parent / "data" / "arm3.urdf"
+    path = DATA / "arm3.urdf"
     sc = {"name": "b", "type": "joint_bump", "joint": "j2", "t0": 0.3, "width": 0.2,
           "amplitude": 2.0}  # fmt: skip
     p = robot_problem(str(path), [sc], duration=0.8, seeds=2, noise_power=0.0, lipschitz=20.0)

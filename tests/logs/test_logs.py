@@ -1,62 +1,34 @@
 """Real robot logs (momobs_jax.logs): readers, time stamps, differentiators, friction
 identification, injection, thresholds.
 
-The logs are written here, into tmp_path, from one MuJoCo (MJX) simulation of arm7 with known
-friction, offsets, velocity and torque noise and a contact; each format is written the way its
-vendor's tool writes it (libfranka's logToCSV header, FRI getters, rosbags' own writer), so the
-readers are checked against the file layouts, not against their own writers.
+The logs are written into tmp_path from one MuJoCo (MJX) simulation of arm7 with known
+friction, offsets, velocity and torque noise and a contact (``sim``, tests/robot_log.py); each
+format is written the way its vendor's tool writes it (libfranka's logToCSV header, FRI
+getters, rosbags' own writer), so the readers are checked against the file layouts, not
+against their own writers.
 """
 
 from __future__ import annotations
 
 import warnings
-from types import SimpleNamespace
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.signal
+from robot_log import (
+    CONTACT,
+    N_SAMPLES,
+    ORDER,
+    bag_cases,
+    clean_log,
+    franka_csv,
+    named_csv,
+)
 
 import momobs_jax as mo
 from momobs_jax import logs
 from momobs_jax.tuning.log_problem import inject, synthetic_contacts, tuning_batch
-
-N_SAMPLES = 3000  # 3 s at 1 kHz
-CONTACT = (2.2, 2.6)  # s: a smooth 25 N push on link 7
-TRUE_FRICTION = dict(
-    viscous=np.array([0.8, 0.8, 0.6, 0.6, 0.3, 0.3, 0.2]),
-    coulomb=np.array([1.0, 1.2, 0.8, 0.9, 0.5, 0.4, 0.3]),
-    offset=np.array([0.3, -0.2, 0.1, 0.25, -0.15, 0.1, 0.05]),
-)
-
-
-@pytest.fixture(scope="module")
-def sim():
-    """arm7 swinging every joint (velocities reverse), with friction + offsets, velocity noise
-    (the paper's power) and torque noise, pushed on link 7 from 2.2 to 2.6 s; float64."""
-    with jax.enable_x64(True):
-        arm = mo.load_robot("arm7")
-        true = logs.FrictionModel(**TRUE_FRICTION, stribeck=np.zeros(7), v_c=0.02)
-        friction, offset = logs.to_simulation(true, N_SAMPLES)
-        q0 = jnp.asarray(arm.mj_model.key_qpos[0])
-        ref = mo.sinusoid_reference(q0, 0.3, jnp.linspace(0.4, 0.9, 7), N_SAMPLES, arm.dt)
-        t = np.arange(N_SAMPLES) * arm.dt
-        wrench = np.zeros((N_SAMPLES, 6))
-        wrench[:, 0] = -np.asarray(mo.profiles.smooth_bump(t, CONTACT[0], 0.4, 25.0))
-        run = mo.simulate(
-            arm, ref, mo.Disturbance(offset, jnp.asarray(wrench)), jax.random.PRNGKey(3),
-            noise=mo.Noise(velocity_power=50e-9, torque_std=0.01), friction=friction,
-            wrench_body="link7",
-        )  # fmt: skip
-        run = jax.tree_util.tree_map(np.asarray, run)
-    return SimpleNamespace(arm=arm, run=run, true=true, t=t, names=arm.joint_names)
-
-
-def _clean_log(sim) -> logs.JointLog:
-    r = sim.run
-    # the log's own estimate: the true contact torque (what a vendor's observer aims at)
-    return logs.make_log(r.t, r.q_mes, r.qd_mes, r.tau_mes, r.tau_wrench, sim.names, "sim")
 
 
 # --- differentiators against closed forms ---------------------------------------------------
@@ -160,7 +132,7 @@ def test_time_going_backwards_and_nan_rows_are_named():
 
 
 def test_units_that_look_wrong_are_warned(sim):
-    log = _clean_log(sim)
+    log = clean_log(sim)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         assert logs.check_units(log) == []  # the simulated log is in rad and rad/s
@@ -173,7 +145,7 @@ def test_units_that_look_wrong_are_warned(sim):
 
 
 def test_joints_matched_by_name_in_any_order(sim):
-    log = _clean_log(sim)
+    log = clean_log(sim)
     order = [3, 0, 6, 1, 5, 2, 4]
     shuffled = logs.make_log(
         log.t, log.q[:, order], log.qd[:, order], log.tau[:, order], None,
@@ -190,33 +162,10 @@ def test_joints_matched_by_name_in_any_order(sim):
     assert "unknown to the robot: ['panda_joint4', 'j1']" in msg
 
 
-# --- CSV ------------------------------------------------------------------------------------
-def _franka_csv(path, log, sep=","):
-    """A CSV as libfranka's franka::logToCSV writes it: time in ms, state then command."""
-
-    def names(prefix, k):
-        return [f"{prefix}[{i}]" for i in range(k)]
-
-    header = ["time", "success_rate"]
-    for f in ("state.q", "state.q_d", "state.dq", "state.dq_d", "state.tau_J",
-              "state.tau_ext_hat_filtered", "cmd.q_d", "cmd.dq_d"):  # fmt: skip
-        header += names(f, 7)
-    header += names("cmd.O_T_EE_d", 16) + names("cmd.O_dP_EE_d", 6) + names("cmd.tau_J_d", 7)
-    T = log.samples
-    z7 = np.zeros((T, 7))
-    body = np.concatenate(
-        [np.round(log.t * 1e3)[:, None], np.ones((T, 1)), log.q, log.q, log.qd, z7, log.tau,
-         log.tau_ext_ref, z7, z7, np.zeros((T, 16 + 6 + 7))], axis=1,
-    )  # fmt: skip
-    rows = [sep.join(header)] + [sep.join(f"{x:.17g}" for x in r) for r in body]
-    path.write_text("\n".join(rows) + "\n")
-    return path
-
-
 def test_franka_preset_reads_logtocsv_files(sim, tmp_path):
-    log = _clean_log(sim)
+    log = clean_log(sim)
     for sep in (",", ", "):  # current libfranka, and releases that wrote ", "
-        path = _franka_csv(tmp_path / f"franka{len(sep)}.csv", log, sep)
+        path = franka_csv(tmp_path / f"franka{len(sep)}.csv", log, sep)
         got = logs.read_csv(path, preset="franka", joints=sim.names)
         np.testing.assert_allclose(got.t, np.round(log.t * 1e3) * 1e-3, atol=1e-12)
         for k in ("q", "qd", "tau", "tau_ext_ref"):
@@ -230,8 +179,8 @@ def test_franka_preset_reads_logtocsv_files(sim, tmp_path):
 
 
 def test_missing_columns_and_bad_rows_are_named(sim, tmp_path):
-    log = _clean_log(sim).select(slice(0, 50))
-    path = _franka_csv(tmp_path / "f.csv", log)
+    log = clean_log(sim).select(slice(0, 50))
+    path = franka_csv(tmp_path / "f.csv", log)
     text = path.read_text().replace("state.tau_J[", "state.tauJ[")
     path.write_text(text)
     with pytest.raises(ValueError, match=r"no column 'state.tau_J\[0\]' for tau"):
@@ -242,7 +191,7 @@ def test_missing_columns_and_bad_rows_are_named(sim, tmp_path):
         logs.read_csv(path, {"time": "time", "q": "state.q[{i}]", "tau": ["effort_1", "effort_2"]})
     with pytest.raises(ValueError, match=r"unknown key\(s\) \['torque'\]"):
         logs.read_csv(path, {"time": "time", "q": "state.q[{i}]", "torque": "x"})
-    lines = _franka_csv(tmp_path / "g.csv", log).read_text().splitlines()
+    lines = franka_csv(tmp_path / "g.csv", log).read_text().splitlines()
     lines[5] = ",".join(lines[5].split(",")[:-3])  # a truncated row
     (tmp_path / "g.csv").write_text("\n".join(lines) + "\n")
     with pytest.raises(
@@ -253,7 +202,7 @@ def test_missing_columns_and_bad_rows_are_named(sim, tmp_path):
 
 def test_kuka_fri_layout_with_derived_velocities(sim, tmp_path):
     """FRI logs positions and torques only, on the controller's Unix clock (with jitter)."""
-    log = _clean_log(sim)
+    log = clean_log(sim)
     rng = np.random.default_rng(2)
     stamps = 1.7e9 + log.t + rng.normal(0, 30e-6, log.samples)
     sec = np.floor(stamps)
@@ -278,7 +227,7 @@ def test_kuka_fri_layout_with_derived_velocities(sim, tmp_path):
 
 
 def test_csv_mapping_from_toml(sim, tmp_path):
-    log = _clean_log(sim).select(slice(0, 100))
+    log = clean_log(sim).select(slice(0, 100))
     cols = ["stamp_us"] + [f"pos{i + 1}" for i in range(7)] + [f"eff{i + 1}" for i in range(7)]
     body = np.concatenate([log.t[:, None] * 1e6, log.q, log.tau], axis=1)
     path = tmp_path / "mine.csv"
@@ -297,7 +246,7 @@ def test_csv_mapping_from_toml(sim, tmp_path):
 # --- rosbag2 --------------------------------------------------------------------------------
 @pytest.mark.parametrize("storage", ["sqlite3", "mcap"])
 def test_rosbag2_joint_states_any_order_topic_choice(sim, tmp_path, storage):
-    log = _clean_log(sim).select(slice(0, 200))
+    log = clean_log(sim).select(slice(0, 200))
     order = [6, 5, 4, 3, 2, 1, 0]
     bag_log = logs.make_log(
         log.t, np.c_[log.q[:, order], np.full(200, 0.04)], np.c_[log.qd[:, order], np.zeros(200)],
@@ -342,7 +291,7 @@ def test_friction_model_is_simulates_friction_plus_offset(sim):
 
 
 def test_friction_identified_within_a_few_percent(sim, x64):
-    log = _clean_log(sim)
+    log = clean_log(sim)
     quiet = log.t < CONTACT[0] - 0.05
     fit = logs.identify_friction(log, sim.arm, mask=quiet, window=20, v_c=0.02)
     for k in ("viscous", "coulomb", "offset"):
@@ -360,7 +309,7 @@ def test_friction_identified_within_a_few_percent(sim, x64):
 
 
 def test_compensated_log_leaves_the_contact_to_the_observer(sim, x64):
-    log = _clean_log(sim)
+    log = clean_log(sim)
     quiet = log.t < CONTACT[0] - 0.05
     fit = logs.identify_friction(log, sim.arm, mask=quiet, window=20, v_c=0.02)
     gains = mo.FirstOrderGains(K=40.0)
@@ -380,7 +329,7 @@ def test_compensated_log_leaves_the_contact_to_the_observer(sim, x64):
 def test_injection_is_exact_for_the_first_order_observer(sim, x64):
     """observer(tau - tau_inj) - observer(tau) is the FO's response to tau_inj alone:
     r[k+1] = (1 - K dt) r[k] + K dt tau_inj[k] (the discrete FO, eqs. 5-6, at rest)."""
-    log = _clean_log(sim)
+    log = clean_log(sim)
     K, dt = 30.0, 1e-3
     tau_inj, _ = synthetic_contacts(log.t, 7, log.t > 0.2, contacts=1, bumps=3, seed=4)
     tau_inj = tau_inj[0]
@@ -414,7 +363,7 @@ def test_thresholds_for_a_false_alarm_rate():
 def test_tuning_batch_from_a_log_feeds_the_tuners_loss(sim, x64):
     from momobs_jax.tuning.loss import evaluate
 
-    log = _clean_log(sim)
+    log = clean_log(sim)
     quiet = log.t < CONTACT[0] - 0.05
     fit = logs.identify_friction(log, sim.arm, mask=quiet, window=20, v_c=0.02)
     prob = tuning_batch(log, sim.arm, quiet=quiet, friction=fit.model, contacts=3, seed=1)
@@ -433,12 +382,12 @@ def test_tuning_batch_from_a_log_feeds_the_tuners_loss(sim, x64):
 
 # --- momobs replay --------------------------------------------------------------------------
 def _replay_inputs(sim, tmp_path):
-    log = _clean_log(sim)
+    log = clean_log(sim)
     rng = np.random.default_rng(6)
     # the robot's own estimate: the push plus its own noise; two lost packets (a 3 ms step)
     log = log._replace(tau_ext_ref=log.tau_ext_ref + rng.normal(0, 0.05, log.q.shape))
     log = log.select(np.r_[0:1200, 1202:N_SAMPLES])
-    return _franka_csv(tmp_path / "panda.csv", log)
+    return franka_csv(tmp_path / "panda.csv", log)
 
 
 @pytest.mark.slow
@@ -533,14 +482,14 @@ def test_replay_refuses_bad_input_before_compute(sim, tmp_path, capsys):
     from momobs_jax.apps.cli import main
 
     gains = str(resources.files("momobs_jax.studies") / "tuned" / "arm7_contact_impact.json")
-    log = _clean_log(sim).select(slice(0, 300))
+    log = clean_log(sim).select(slice(0, 300))
     bag = logs.write_rosbag(log, tmp_path / "bag", topic="/franka/joint_states")
     base = ["--robot", "arm7", "--gains", gains, "--out", str(tmp_path / "o")]
     assert main(["replay", str(bag), "--topic", "/joint_states", *base]) == 2
     assert "no topic '/joint_states'; the bag's topics: /franka/joint_states" in (
         capsys.readouterr().err
     )
-    csv = _franka_csv(tmp_path / "p.csv", log)
+    csv = franka_csv(tmp_path / "p.csv", log)
     assert main(["replay", str(csv), *base]) == 2  # a CSV needs a layout
     assert "needs 'time'" in capsys.readouterr().err
     assert main(["replay", str(csv), "--preset", "franka", "--quiet", "2-3", *base]) == 2
@@ -553,8 +502,8 @@ def test_prepare_log_is_the_pipeline_in_one_call(sim, tmp_path, x64):
     """prepare_log gives what its steps give one by one (read, match, resample, the quiet mask
     without the bridged samples, friction identified on it), takes default_quiet without
     ranges, and raises LogErrors that name their input, their fixes in its own keywords."""
-    log = _clean_log(sim).select(np.r_[0:1200, 1202:N_SAMPLES])  # a 3 ms gap at 1.2 s
-    csv = _franka_csv(tmp_path / "panda.csv", log)
+    log = clean_log(sim).select(np.r_[0:1200, 1202:N_SAMPLES])  # a 3 ms gap at 1.2 s
+    csv = franka_csv(tmp_path / "panda.csv", log)
     got = logs.prepare_log(csv, sim.arm, preset="franka", gaps="interpolate",
                            quiet=[(0.0, 2.1)], friction="identify", v_c=0.02)  # fmt: skip
     res = logs.resample(logs.read_csv(csv, preset="franka", joints=sim.names), gaps="interpolate")
@@ -597,7 +546,7 @@ def test_gains_tuned_on_a_log_with_injected_contacts(sim, x64):
     lower exact loss on the log's noise and injected bumps than where it started (too slow)."""
     from momobs_jax.tuning.optimize import tune
 
-    log = _clean_log(sim)
+    log = clean_log(sim)
     quiet = log.t < CONTACT[0] - 0.05
     fit = logs.identify_friction(log, sim.arm, mask=quiet, window=20, v_c=0.02)
     prob = tuning_batch(log, sim.arm, quiet=quiet, friction=fit.model, contacts=2, seed=2)
@@ -608,30 +557,9 @@ def test_gains_tuned_on_a_log_with_injected_contacts(sim, x64):
     assert np.all(np.asarray(res.gains.K)[hit] > 5.5)
 
 
-# --- joints by name, broken bags, units against the robot's ranges, replay's outputs --------
-ORDER = [3, 0, 6, 1, 5, 2, 4]  # a logger's column order, not the robot's
-
-
-def _named_csv(sim, path, log, order=ORDER):
-    """A CSV whose columns hold the joints in ``order``, named in its mapping (TOML)."""
-    cols = ["t"] + [f"{k}{i}" for k in ("q", "qd", "tau", "ext") for i in range(7)]
-    body = np.concatenate(
-        [log.t[:, None], log.q[:, order], log.qd[:, order], log.tau[:, order],
-         log.tau_ext_ref[:, order]], axis=1,
-    )  # fmt: skip
-    np.savetxt(path, body, delimiter=",", header=",".join(cols), comments="", fmt="%.17g")
-    mapping = path.with_suffix(".toml")
-    joints = ", ".join(f'"{sim.names[i]}"' for i in order)
-    mapping.write_text(
-        '[csv]\ntime = "t"\nq = "q{i}"\nqd = "qd{i}"\ntau = "tau{i}"\n'
-        f'tau_ext_ref = "ext{{i}}"\njoints = [{joints}]\n'
-    )
-    return path, mapping
-
-
 def test_a_mappings_joints_are_matched_by_name_and_joints_names_only_unnamed(sim, tmp_path):
-    log = _clean_log(sim).select(slice(0, 200))
-    path, mapping = _named_csv(sim, tmp_path / "named.csv", log)
+    log = clean_log(sim).select(slice(0, 200))
+    path, mapping = named_csv(sim, tmp_path / "named.csv", log)
     got = logs.match_joints(logs.read_csv(path, mapping), sim.names)
     np.testing.assert_array_equal(got.q, log.q)
     np.testing.assert_array_equal(got.tau_ext_ref, log.tau_ext_ref)
@@ -648,7 +576,7 @@ def test_a_mappings_joints_are_matched_by_name_and_joints_names_only_unnamed(sim
     same = logs.read_csv(path, mapping, joints=[sim.names[i] for i in ORDER])
     assert same.joints == got.joints or logs.match_joints(same, sim.names).joints == got.joints
     # a preset's columns carry no names: joints= (or name_joints) names them in order
-    franka = _franka_csv(tmp_path / "f.csv", log)
+    franka = franka_csv(tmp_path / "f.csv", log)
     plain = logs.read_csv(franka, preset="franka")
     assert logs.unnamed(plain)
     np.testing.assert_array_equal(logs.name_joints(plain, sim.names).q, log.q)
@@ -669,39 +597,6 @@ def test_report_values_that_are_not_finite_become_null():
     assert where == ["a[1]", "b.c[0]"]
 
 
-def _bag_cases(log, root):
-    """Broken rosbag2s, each with the file its error must name: truncated, empty, corrupt
-    (it opens, then a message fails) and missing storage files of both storages, a
-    metadata.yaml that is not rosbag2's."""
-    import shutil
-
-    cases = []
-    for storage in ("sqlite3", "mcap"):
-        good = logs.write_rosbag(log, root / f"good_{storage}", storage=storage)
-        store = next(p for p in good.iterdir() if p.suffix in (".db3", ".mcap"))
-        data = store.read_bytes()
-        trunc = root / f"trunc{store.suffix}"
-        trunc.write_bytes(data[: len(data) // 2])
-        empty = root / f"empty{store.suffix}"
-        empty.write_bytes(b"")
-        corrupt = root / f"corrupt{store.suffix}"
-        k = int(0.6 * len(data))  # inside the messages: the index still opens
-        corrupt.write_bytes(data[:k] + b"\xff" * 64 + data[k + 64 :])
-        folder = root / f"truncated_{storage}"  # the storage file cut inside its folder
-        shutil.copytree(good, folder)
-        (folder / store.name).write_bytes(data[: len(data) // 3])
-        missing = root / f"missing_{storage}"
-        shutil.copytree(good, missing)
-        (missing / store.name).unlink()
-        garbage = root / f"garbage_{storage}"
-        shutil.copytree(good, garbage)
-        (garbage / "metadata.yaml").write_text("rosbag2: [1, 2\n  ::: {")
-        cases += [(trunc, trunc), (empty, empty), (corrupt, corrupt),
-                  (folder, folder / store.name), (missing, missing / store.name),
-                  (garbage, garbage / "metadata.yaml")]  # fmt: skip
-    return cases
-
-
 def test_broken_rosbags_are_one_line_naming_the_file(tmp_path, capsys):
     from importlib import resources
 
@@ -712,7 +607,7 @@ def test_broken_rosbags_are_one_line_naming_the_file(tmp_path, capsys):
     log = logs.make_log(np.arange(300) * arm.dt, q, 0 * q, 0 * q, None, arm.joint_names)
     gains = str(resources.files("momobs_jax.studies") / "tuned" / "arm7_contact_impact.json")
     out = tmp_path / "o"
-    for bag, file in _bag_cases(log, tmp_path):
+    for bag, file in bag_cases(log, tmp_path):
         with pytest.raises(ValueError) as err:
             logs.read_log(bag)
         assert str(err.value).startswith(f"{file}: ") and "\n" not in str(err.value), err.value
@@ -773,7 +668,7 @@ def test_fixes_are_spelled_as_replays_flags(tmp_path, capsys):
 
 
 def test_units_checked_against_the_robots_joint_ranges(sim, tmp_path):
-    log = _clean_log(sim)
+    log = clean_log(sim)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         assert logs.check_units(log, sim.arm) == []  # rad, within arm7's ranges
@@ -838,9 +733,9 @@ def test_replay_of_a_named_csv_reports_the_contact_on_the_right_joint(sim, set1_
 
     from momobs_jax.apps.cli import main
 
-    log = _clean_log(sim)
-    path, mapping = _named_csv(sim, tmp_path / "named.csv", log)
-    franka = _franka_csv(tmp_path / "panda.csv", log)
+    log = clean_log(sim)
+    path, mapping = named_csv(sim, tmp_path / "named.csv", log)
+    franka = franka_csv(tmp_path / "panda.csv", log)
     assert main(_replay_argv(path, set1_gains, tmp_path / "a", "--mapping", str(mapping))) == 0
     assert main(_replay_argv(franka, set1_gains, tmp_path / "b", "--preset", "franka")) == 0
     a, b = (json.loads((tmp_path / k / "report.json").read_text()) for k in "ab")
@@ -860,10 +755,10 @@ def test_replay_writes_null_for_an_undefined_correlation_and_its_outputs_as_one_
     from momobs_jax.apps import replay as replay_app
     from momobs_jax.apps.cli import main
 
-    log = _clean_log(sim)
+    log = clean_log(sim)
     ref = log.tau_ext_ref.copy()
     ref[:, 2] = 0.0  # the log's own estimate is constant on joint3
-    csv = _franka_csv(tmp_path / "panda.csv", log._replace(tau_ext_ref=ref))
+    csv = franka_csv(tmp_path / "panda.csv", log._replace(tau_ext_ref=ref))
     out = tmp_path / "out"
     assert main(_replay_argv(csv, set1_gains, out, "--preset", "franka")) == 0
     text = (out / "report.json").read_text()

@@ -9,7 +9,7 @@ import stat
 
 import numpy as np
 import pytest
-from test_faults import tiny, whole  # noqa: F401 (whole: a fixture)
+from cases import tiny
 
 from momobs_jax import _signing
 from momobs_jax.studies import storage
