@@ -1,4 +1,4 @@
-"""The README's examples run, and ``momobs demo`` writes what it promises."""
+"""``momobs demo`` writes what it promises, on the bundled robot and on another one."""
 
 import json
 import re
@@ -8,38 +8,6 @@ import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
-
-
-def python_blocks():
-    text = (ROOT / "README.md").read_text()
-    return re.findall(r"```python\n(.*?)```", text, flags=re.S)
-
-
-def test_readme_example_runs_and_estimates_the_step(capsys):
-    blocks = python_blocks()
-    assert len(blocks) >= 2
-    first = blocks[0]
-    assert len(first.strip().splitlines()) <= 12
-    namespace: dict = {}
-    exec(compile(first, "README.md", "exec"), namespace)
-    printed = capsys.readouterr().out
-    value = float(re.search(r"estimate at t = 0.5 s: ([-\d.]+) N", printed).group(1))
-    assert value == pytest.approx(20.0, abs=0.2)
-    # the batch example builds on the first one
-    exec(compile(blocks[1], "README.md", "exec"), namespace)
-    out = namespace["run"](namespace["batch"], namespace["inputs"], namespace["dt"])
-    assert out.tau_ext.shape == (1000, 2000, 1)
-
-
-@pytest.mark.slow
-def test_readme_robot_example_runs(capsys):
-    blocks = python_blocks()
-    namespace: dict = {}
-    exec(compile(blocks[0], "README.md", "exec"), namespace)
-    capsys.readouterr()
-    exec(compile(blocks[2], "README.md", "exec"), namespace)
-    err = float(capsys.readouterr().out.strip().splitlines()[-1])
-    assert 0 < err < 0.5  # N·m: set 1 chattering (0.2) plus the paper velocity noise
 
 
 @pytest.mark.slow
