@@ -8,7 +8,6 @@ of the documents. A document's block count is pinned, so a new example is a new 
 import json
 import re
 import shutil
-from pathlib import Path
 
 import numpy as np
 import pytest

@@ -1,7 +1,6 @@
 """``momobs demo`` writes what it promises, on the bundled robot and on another one."""
 
 import json
-import re
 from pathlib import Path
 
 import numpy as np
