@@ -102,9 +102,14 @@ def test_adding_an_observer_example_registers_one_that_runs():
         assert "FFO" in mo.observers()
         gains = mo.default_gains("FFO", 2, 1e-3)
         assert isinstance(gains, ns["FilteredFOGains"])
-        x = mo.ObserverInput(*(np.zeros((50, 2), np.float32) for _ in range(3)))
-        est = mo.observe(gains, x._replace(tau=x.tau + 1.0), 1e-3)  # a known torque, no contact
-        assert np.max(np.abs(np.asarray(est.tau_ext))) < 1e-5
+        dt, t = 1e-3, np.arange(600) * 1e-3
+        push = np.where(t >= 0.1, 3.0, 0.0)  # N·m on a free point mass (explicit Euler)
+        p = np.concatenate([[0.0], np.cumsum(push[:-1]) * dt])
+        zero = np.zeros((600, 2), np.float32)
+        x = mo.ObserverInput(zero, zero, np.stack([p, 2 * p], 1).astype(np.float32))
+        est = np.asarray(mo.observe(gains, x, dt).tau_ext)
+        np.testing.assert_allclose(est[-1], [3.0, 6.0], rtol=1e-2)  # K = 30, W = 60 1/s
+        assert np.all(est[:100] == 0)
     finally:
         unregister_observer("FFO")
     assert json.dumps(mo.observers()) == json.dumps(["FO", "SOSM", "SOSML"])
