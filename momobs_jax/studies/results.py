@@ -155,6 +155,24 @@ def load_study(out) -> StudyResult:
     return StudyResult(values, manifest["coords"], manifest)
 
 
+def nanquantiles(a, qs, axis: int) -> list[np.ndarray]:
+    """``np.nanquantile(a, q, axis)`` for each ``q`` ("linear" method), by one sort of ``a``
+    instead of one Python call per slice; an all-NaN slice gives NaN."""
+    s = np.moveaxis(np.sort(a, axis=axis), axis, -1)  # NaNs sort last
+    n = np.sum(~np.isnan(s), axis=-1, keepdims=True)
+    out = []
+    for q in qs:
+        pos = q * np.maximum(n - 1, 0)
+        lo = np.floor(pos).astype(np.intp)
+        hi = np.minimum(lo + 1, np.maximum(n - 1, 0))
+        a_lo, a_hi = np.take_along_axis(s, lo, -1), np.take_along_axis(s, hi, -1)
+        t = pos - lo
+        # numpy's lerp: from the nearer end, so that q = 1 gives the largest value exactly
+        v = np.where(t >= 0.5, a_hi - (a_hi - a_lo) * (1 - t), a_lo + (a_hi - a_lo) * t)
+        out.append(np.where(n > 0, v, np.nan)[..., 0])
+    return out
+
+
 def summarize(result: StudyResult) -> dict:
     """Per gain set, scenario, perturbation, joint and metric: mean, std and 5/50/95 %
     quantiles over seeds (infinite values, e.g. missed detections, counted apart)."""
@@ -166,9 +184,13 @@ def summarize(result: StudyResult) -> dict:
         stats = {
             "mean": np.nanmean(masked, axis=1),
             "std": np.nanstd(masked, axis=1),
-            "q05": np.nanquantile(masked, 0.05, axis=1),
-            "q50": np.nanquantile(masked, 0.5, axis=1),
-            "q95": np.nanquantile(masked, 0.95, axis=1),
+            **dict(
+                zip(
+                    ("q05", "q50", "q95"),
+                    nanquantiles(masked, (0.05, 0.5, 0.95), axis=1),
+                    strict=True,
+                )
+            ),  # fmt: skip
             "fraction_infinite": np.mean(np.isinf(v), axis=1),
         }
     c = result.coords

@@ -42,3 +42,25 @@ def test_to_xarray_selects_what_sel_selects_and_round_trips_through_netcdf(tmp_p
     assert list(back["metric"].values) == ["rmse", "noise", "delay@3"]
     assert back.attrs["config_hash"] == "abc123"
     back.close()
+
+
+def test_nanquantiles_equal_numpys_bit_for_bit():
+    """The summary's quantiles by one sort equal ``np.nanquantile`` ("linear") exactly: NaNs
+    anywhere, all-NaN slices, ties, one valid value, q = 0 and 1."""
+    import warnings
+
+    from momobs_jax.studies.results import nanquantiles
+
+    rng = np.random.default_rng(0)
+    a = rng.standard_normal((4, 16, 3, 40))
+    a[rng.random(a.shape) < 0.3] = np.nan
+    a[0, :, 0, 0] = np.nan  # no valid seed
+    a[1, :, 1, 1] = 5.0  # ties
+    a[2, :, 2, 2] = np.nan
+    a[2, 3, 2, 2] = 7.0  # one valid seed
+    qs = (0.0, 0.05, 0.5, 0.95, 1.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        expected = [np.nanquantile(a, q, axis=1) for q in qs]
+    for q, got, want in zip(qs, nanquantiles(a, qs, axis=1), expected, strict=True):
+        np.testing.assert_array_equal(got, want, err_msg=f"q = {q}")
