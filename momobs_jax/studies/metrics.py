@@ -12,6 +12,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from momobs_jax import metrics
 
@@ -87,8 +88,10 @@ def run_metrics(est, truth, t, settings: MetricSettings, event_t0: float):
     )
     onset = jnp.where(jnp.isfinite(onset), onset, t[-1])
 
+    ths = jnp.asarray(settings.thresholds, est.dtype)  # (K,): one batched program for all
+
     def per_joint(e, tr):
-        row = [
+        plain = [
             metrics.rmse(e, tr, track),
             metrics.peak_error(e, tr, track),
             metrics.noise_std(e, quiet),
@@ -98,17 +101,17 @@ def run_metrics(est, truth, t, settings: MetricSettings, event_t0: float):
             metrics.lag(e, tr, t[1] - t[0], settings.max_lag),
             metrics.convergence_time_to(e, tr, t, onset, settings.band),
         ]
-        for th in settings.thresholds:
-            row += [
-                metrics.detection_delay(e, t, th, onset),
-                metrics.false_positive_rate(e, th, quiet),
-                jnp.nan,  # isolation, filled below
-            ]
-        return jnp.stack([jnp.asarray(x, est.dtype) for x in row])
+        plain = jnp.stack([jnp.asarray(x, est.dtype) for x in plain])
+        delay = jax.vmap(lambda th: metrics.detection_delay(e, t, th, onset))(ths)
+        fpr = jax.vmap(lambda th: metrics.false_positive_rate(e, th, quiet))(ths)
+        isolation = jnp.full_like(delay, jnp.nan)  # filled below
+        at = jnp.stack([delay.astype(est.dtype), fpr.astype(est.dtype), isolation], axis=1)
+        return jnp.concatenate([plain, at.reshape(-1)])  # AT_THRESHOLD per threshold
 
     out = jax.vmap(per_joint, in_axes=(1, 1))(est, truth)  # (n, M)
-    for i, th in enumerate(settings.thresholds):
-        first = metrics.first_joint(est, t, th, onset)
-        col = len(PLAIN) + len(AT_THRESHOLD) * i + AT_THRESHOLD.index("first")
-        out = out.at[:, col].set((jnp.arange(est.shape[1]) == first).astype(est.dtype))
+    if ths.size:
+        first = jax.vmap(lambda th: metrics.first_joint(est, t, th, onset))(ths)  # (K,)
+        cols = len(PLAIN) + len(AT_THRESHOLD) * np.arange(ths.size) + AT_THRESHOLD.index("first")
+        hit = jnp.arange(est.shape[1])[:, None] == first[None, :]
+        out = out.at[:, cols].set(hit.astype(est.dtype))
     return out
