@@ -144,7 +144,7 @@ def test_wrench_estimate_at_link7(arm7, wrench_run):
 def test_sosml_recovers_a_real_contact(arm7):
     """A sustained MJX contact: the arm presses link 7 onto a sphere in its path. The
     noise-free SOSML (set 1) recovers qfrc_constraint to within its chattering band."""
-    n, dt = 1200, arm7.dt
+    n, dt = 800, arm7.dt  # the wrench run's length: estimate's program is compiled once
     q0 = arm7.mj_model.key_qpos[0]
     q1 = q0 + np.array([0, 0.12, 0, 0, 0, 0, 0])
     plant = mo.with_obstacle(arm7, ee_position(arm7, q0) + np.array([0.03, 0, -0.09]), 0.04)
@@ -156,10 +156,10 @@ def test_sosml_recovers_a_real_contact(arm7):
     contact = np.max(np.abs(np.asarray(traj.tau_contact)), axis=1) > 1e-9
     assert 0.2 < t[np.argmax(contact)] < 0.35  # first touch (it bounces a few times)
     assert contact[t > 0.6].all()  # then stays in contact
-    sustained = np.max(np.abs(np.asarray(traj.tau_contact))[t > 0.9], axis=0)
+    sustained = np.max(np.abs(np.asarray(traj.tau_contact))[t > 0.65], axis=0)
     assert sustained.max() > 5.0  # N·m: a real load, not a graze
     est = mo.estimate(arm7, SET1, traj.q_mes, traj.qd_mes, traj.tau_mes, dt)
-    err = np.abs(np.asarray(est.tau_ext - traj.tau_ext))[t > 0.9]
+    err = np.abs(np.asarray(est.tau_ext - traj.tau_ext))[t > 0.65]  # bounces settled
     assert np.max(err) < BAND, np.max(err, axis=0)
 
 
