@@ -1,4 +1,4 @@
-"""``momobs tune CONFIG.toml --out DIR``: gains tuned under Theorem 1 (the tuning run itself:
+"""``momobs tune CONFIG.toml --out DIR``: gains tuned under the certificate (the tuning run itself:
 :mod:`momobs_jax.tuning.run`); this command checks the config, the log and ``--out`` before
 any compute, then prints what the run did and draws ``loss.png`` and
 ``price_of_guarantee.png``."""
