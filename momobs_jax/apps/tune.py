@@ -1,6 +1,6 @@
-"""``momobs tune CONFIG.toml --out DIR``: gains tuned under the certificate (the tuning run itself:
-:mod:`momobs_jax.tuning.run`); this command checks the config, the log and ``--out`` before
-any compute, then prints what the run did and draws ``loss.png`` and
+"""``momobs tune CONFIG.toml --out DIR``: gains tuned under the certificate (the tuning run
+itself: :mod:`momobs_jax.tuning.run`); this command checks the config, the log and ``--out``
+before any compute, then prints what the run did and draws ``loss.png`` and
 ``price_of_guarantee.png``."""
 
 from __future__ import annotations
