@@ -48,12 +48,12 @@ from momobs_jax.robots.edit import (
     with_options,
     with_torque_control,
 )
-from momobs_jax.robots.estimation import RobotEstimate, acceleration, estimate, wrench
 from momobs_jax.robots.load import load_robot
 from momobs_jax.robots.perturb import perturb_inertia
 from momobs_jax.robots.robot import Robot, RobotTerms
 from momobs_jax.robots.scene import with_obstacle
 from momobs_jax.sim import profiles
+from momobs_jax.sim.estimation import RobotEstimate, acceleration, estimate, wrench
 from momobs_jax.sim.simulate import (
     PAPER_NOISE,
     Controller,

@@ -53,7 +53,7 @@ from momobs_jax.sim.loop import (
 )
 
 SOURCE = Path(__file__).with_name("c") / "closed_loop.c"
-ABI = 2
+ABI = 3
 BACKENDS = ("auto", "mujoco", "mjx")
 
 _P, _I = ctypes.POINTER(ctypes.c_double), ctypes.POINTER(ctypes.c_int)
@@ -157,6 +157,9 @@ def _library(cc: str | None = None) -> ctypes.CDLL:
     args: list[Any] = [ctypes.c_void_p, ctypes.c_int, ctypes.c_int, *[_P] * 6, ctypes.c_int]
     so.momobs_inputs_run.argtypes = args
     so.momobs_inputs_run.restype = ctypes.c_int
+    so.momobs_accel_run.argtypes = [ctypes.c_void_p, ctypes.c_int, ctypes.c_int, *[_P] * 4,
+                                    ctypes.c_int]  # fmt: skip
+    so.momobs_accel_run.restype = ctypes.c_int
     so.momobs_last_error.restype = ctypes.c_char_p
     return so
 
@@ -261,6 +264,25 @@ def _unconstrained(m: mujoco.MjModel) -> mujoco.MjModel:
     return out
 
 
+def _trajectories(robot: Robot, names, values, threads):
+    """``(arrays as (B, T, n) float64, their leading shape, threads)``, checked: each
+    ``(T, n)`` or ``(B, T, n)`` for the robot, like the first, finite."""
+    arrays = [np.asarray(x, dtype=np.float64) for x in values]
+    for name, a in zip(names, arrays, strict=True):
+        if a.ndim not in (2, 3) or a.shape[-1] != robot.nv or a.shape != arrays[0].shape:
+            raise ValueError(
+                f"{name} must be (T, {robot.nv}) or (B, T, {robot.nv}) for {robot.name}, like "
+                f"{names[0]}; got {a.shape}"
+            )
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"{name} holds NaN or inf; clean the signal first")
+    threads = default_threads() if threads is None else threads
+    if not isinstance(threads, int) or isinstance(threads, bool) or threads < 1:
+        raise ValueError(f"threads must be a whole number >= 1, got {threads!r}")
+    lead = arrays[0].shape[:-2]
+    return [np.ascontiguousarray(a.reshape(-1, *a.shape[-2:])) for a in arrays], lead, threads
+
+
 def observer_inputs(robot: Robot, q, qd, tau, *, threads: int | None = None) -> ObserverInput:
     """``robot.observer_input(q, qd, tau)`` on MuJoCo's C library (float64 numpy; the same
     terms to round-off, ``C^T qd`` from the com Jacobians' derivatives): ``(T, n)`` arrays,
@@ -271,22 +293,10 @@ def observer_inputs(robot: Robot, q, qd, tau, *, threads: int | None = None) -> 
       ValueError: shapes that are not the robot's, or NaN/inf; NativeUnavailable: see
         :func:`check_native`.
     """
-    arrays = [np.asarray(x, dtype=np.float64) for x in (q, qd, tau)]
-    lead = arrays[0].shape[:-2] if arrays[0].ndim == 3 else ()
-    for name, a in zip(("q", "qd", "tau"), arrays, strict=True):
-        if a.ndim not in (2, 3) or a.shape[-1] != robot.nv or a.shape != arrays[0].shape:
-            raise ValueError(
-                f"{name} must be (T, {robot.nv}) or (B, T, {robot.nv}) for {robot.name}, like q; "
-                f"got {a.shape}"
-            )
-        if not np.all(np.isfinite(a)):
-            raise ValueError(f"{name} holds NaN or inf; clean the signal first")
-    threads = default_threads() if threads is None else threads
-    if not isinstance(threads, int) or isinstance(threads, bool) or threads < 1:
-        raise ValueError(f"threads must be a whole number >= 1, got {threads!r}")
+    (q3, qd3, tau3), lead, threads = _trajectories(robot, ("q", "qd", "tau"), (q, qd, tau),
+                                                   threads)  # fmt: skip
     check_native(robot, "observer")
     so = _library()
-    q3, qd3, tau3 = (np.ascontiguousarray(a.reshape(-1, *a.shape[-2:])) for a in arrays)
     n_world, n_samples = q3.shape[0], q3.shape[1]
     outs = [np.empty_like(q3) for _ in range(3)]
     model = _unconstrained(robot.mj_model)
@@ -297,6 +307,29 @@ def observer_inputs(robot: Robot, q, qd, tau, *, threads: int | None = None) -> 
     shape = (*lead, n_samples, robot.nv)
     tau_in, beta, p = (o.reshape(shape) for o in outs)
     return ObserverInput(tau_in, beta, p)  # type: ignore[arg-type]  # numpy fields
+
+
+def accelerations(robot: Robot, q, qd, p_hat_dot, *, threads: int | None = None) -> np.ndarray:
+    """Eq. (9)'s joint accelerations ``M(q)^-1 (p_hat_dot - M'(q, qd) qd)`` on MuJoCo's C
+    library (float64 numpy, ``(T, n)`` or ``(B, T, n)`` like ``q``): what
+    :func:`momobs_jax.estimate` computes through MJX, without XLA compilation.
+
+    Raises:
+      ValueError: shapes that are not the robot's, or NaN/inf; NativeUnavailable: see
+        :func:`check_native`.
+    """
+    (q3, qd3, phd3), lead, threads = _trajectories(
+        robot, ("q", "qd", "p_hat_dot"), (q, qd, p_hat_dot), threads
+    )
+    check_native(robot, "observer")
+    so = _library()
+    out = np.empty_like(q3)
+    model = _unconstrained(robot.mj_model)
+    ptr = lambda a: a.ctypes.data_as(_P)  # noqa: E731
+    status = so.momobs_accel_run(model._address, q3.shape[0], q3.shape[1], ptr(q3), ptr(qd3),
+                                 ptr(phd3), ptr(out), threads)  # fmt: skip
+    _raise_for(so, status, "accelerations")
+    return out.reshape(*lead, q3.shape[1], robot.nv)
 
 
 def _f64(x, shape=None) -> np.ndarray:

@@ -399,16 +399,24 @@ def test_edits_compose_whatever_the_robot_came_from():
 
 
 def test_estimate_compiles_once_per_robot_and_gain_type():
-    """New gain values, same type and shapes: the cached executable runs again."""
+    """New gain values, same type and shapes: the cached executable runs again, on either
+    dynamics backend (MJX: the observer with eq. 9; MuJoCo C: the observer alone)."""
+    from momobs_jax.sim import estimation
+
     robot = mo.point_mass(1.0)
     q = jnp.zeros((50, 1))
-    mo.estimate(robot, SET1, q, q, q, robot.dt)
-    before = mo.robots.estimation._estimate._cache_size()
-    for s1 in (60.0, 90.0):
-        mo.estimate(robot, SET1._replace(S1=s1), q, q + 1.0, q, robot.dt)
-    assert mo.robots.estimation._estimate._cache_size() == before  # no new trace
+    for dynamics, program in (("mjx", estimation._estimate), ("mujoco", estimation._observe)):
+        mo.estimate(robot, SET1, q, q, q, robot.dt, dynamics=dynamics)
+        before = program._cache_size()
+        for s1 in (60.0, 90.0):
+            mo.estimate(robot, SET1._replace(S1=s1), q, q + 1.0, q, robot.dt, dynamics=dynamics)
+        assert program._cache_size() == before, dynamics  # no new trace
     with pytest.raises(ValueError, match="dt"):
         mo.estimate(robot, SET1, q, q, q, -1.0)
+    with pytest.raises(ValueError, match=r"dynamics must be one of \('auto', 'mjx', 'mujoco'\)"):
+        mo.estimate(robot, SET1, q, q, q, robot.dt, dynamics="C")
+    with pytest.raises(ValueError, match="dynamics='mujoco' runs eagerly"):
+        jax.jit(lambda x: mo.estimate(robot, SET1, x, x, x, robot.dt, dynamics="mujoco"))(q)
 
 
 # --- contact geometry for MJX ------------------------------------------------------------------

@@ -44,7 +44,7 @@ def wrench_run(arm7):
     ref, dist = load_and_bump(arm7)
     w = np.asarray(dist.wrench)
     traj = mo.simulate(arm7, ref, dist, jax.random.PRNGKey(0), wrench_body="link7", simulator="mjx")
-    est = mo.estimate(arm7, SET1, traj.q_mes, traj.qd_mes, traj.tau_mes, dt)
+    est = mo.estimate(arm7, SET1, traj.q_mes, traj.qd_mes, traj.tau_mes, dt)  # on MuJoCo C here
     return traj, est, w, ref, dist
 
 
@@ -106,6 +106,21 @@ def test_sosml_recovers_wrench_torques(wrench_run):
     t = np.asarray(traj.t)
     err = np.abs(np.asarray(est.tau_ext - traj.tau_ext))[t > 0.3]
     assert np.max(err) < BAND, np.max(err, axis=0)
+
+
+@pytest.mark.slow
+def test_estimate_on_mujoco_c_equals_mjx(arm7, wrench_run):
+    """``estimate``'s two dynamics backends on the wrench run (float64): the first-order
+    observer's estimate and eq. (9)'s accelerations agree to round-off (MJX by autodiff,
+    MuJoCo C by its com Jacobians' derivatives); "auto" took MuJoCo C on this CPU."""
+    traj = wrench_run[0]
+    args = (mo.FirstOrderGains(25.0), traj.q_mes, traj.qd_mes, traj.tau_mes, arm7.dt)
+    c, x = (mo.estimate(arm7, *args, dynamics=d) for d in ("mujoco", "mjx"))
+    for field in ("tau_ext", "qacc", "p_hat"):
+        a, b = np.asarray(getattr(c, field)), np.asarray(getattr(x, field))
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-9 * np.max(np.abs(b)), err_msg=field)
+    auto = mo.estimate(arm7, *args)
+    np.testing.assert_array_equal(np.asarray(auto.qacc), np.asarray(c.qacc))
 
 
 @pytest.mark.slow

@@ -26,7 +26,7 @@
 
 #include <mujoco/mujoco.h>
 
-#define MOMOBS_SIM_ABI 2
+#define MOMOBS_SIM_ABI 3
 
 typedef struct {
   /* sizes */
@@ -228,6 +228,20 @@ static void observer_input(const mjModel *m, mjData *d, const double *q, const d
   }
   /* beta = C^T qd - g = Mdot qd - (qfrc_bias - g) - g = Mdot qd - qfrc_bias */
   for (int i = 0; i < nv; i++) o_beta[i] = mdot[i] - d->qfrc_bias[i];
+}
+
+/* Eq. (9) at (q, qd) given the observer's p_hat_dot: qacc = M^-1 (p_hat_dot - Mdot qd), with
+   Mdot qd from observer_input (work + 12 nv) and M's factor from its mj_fwdPosition.
+   work: 19 nv doubles. */
+static void acceleration(const mjModel *m, mjData *d, const double *q, const double *qd,
+                         const double *p_hat_dot, double *o_qacc, double *work) {
+  int nv = m->nv;
+  double *zero = work + 14 * nv, *scratch = zero + nv, *rhs = scratch + 3 * nv;
+  const double *mdot = work + 12 * nv;
+  mju_zero(zero, nv);
+  observer_input(m, d, q, qd, zero, scratch, scratch + nv, scratch + 2 * nv, work);
+  for (int i = 0; i < nv; i++) rhs[i] = p_hat_dot[i] - mdot[i];
+  mj_solveM(m, d, o_qacc, rhs, 1);
 }
 
 #define ROW(ptr, w, k, n) ((ptr) ? (ptr) + ((size_t)(w) * a->T + (k)) * (n) : NULL)
@@ -441,6 +455,8 @@ typedef struct {
   int nworld, T;
   const double *q, *qd, *tau;
   double *o_tau, *o_beta, *o_p;
+  const double *p_hat_dot; /* set: eq. (9)'s accelerations into o_qacc instead of the inputs */
+  double *o_qacc;
 } inputs_job;
 
 static void *inputs_worker(void *arg) {
@@ -448,7 +464,7 @@ static void *inputs_worker(void *arg) {
   const mjModel *m = jb->m;
   int nv = m->nv;
   mjData *volatile d = NULL; /* made after setjmp: see worker */
-  double *const work = (double *)malloc(sizeof(double) * (size_t)(16 * nv + 16));
+  double *const work = (double *)malloc(sizeof(double) * (size_t)(20 * nv + 16));
   jmp_buf escape;
   if (!work) {
     jb->h.failed = 1;
@@ -461,8 +477,11 @@ static void *inputs_worker(void *arg) {
       jb->h.world = w;
       for (int k = 0; k < jb->T; k++) {
         size_t at = ((size_t)w * jb->T + k) * nv;
-        observer_input(m, d, jb->q + at, jb->qd + at, jb->tau + at, jb->o_tau + at,
-                       jb->o_beta + at, jb->o_p + at, work);
+        if (jb->p_hat_dot)
+          acceleration(m, d, jb->q + at, jb->qd + at, jb->p_hat_dot + at, jb->o_qacc + at, work);
+        else
+          observer_input(m, d, jb->q + at, jb->qd + at, jb->tau + at, jb->o_tau + at,
+                         jb->o_beta + at, jb->o_p + at, work);
       }
     }
   }
@@ -483,7 +502,22 @@ int momobs_inputs_run(const mjModel *m, int nworld, int T, const double *q, cons
   inputs_job *jobs = (inputs_job *)calloc((size_t)nthread, sizeof(inputs_job));
   if (!jobs) return 1;
   for (int i = 0; i < nthread; i++)
-    jobs[i] = (inputs_job){{0, 0, 0}, m, nworld, T, q, qd, tau, o_tau, o_beta, o_p};
+    jobs[i] = (inputs_job){{0, 0, 0}, m, nworld, T, q, qd, tau, o_tau, o_beta, o_p, NULL, NULL};
+  int status = run_jobs(inputs_worker, jobs, sizeof(inputs_job), nthread);
+  free(jobs);
+  return status;
+}
+
+/* eq. (9)'s accelerations M^-1 (p_hat_dot - Mdot qd) of (nworld, T, nv) arrays on model m */
+int momobs_accel_run(const mjModel *m, int nworld, int T, const double *q, const double *qd,
+                     const double *p_hat_dot, double *o_qacc, int nthread) {
+  if (nthread < 1) nthread = 1;
+  if (nthread > nworld) nthread = nworld;
+  inputs_job *jobs = (inputs_job *)calloc((size_t)nthread, sizeof(inputs_job));
+  if (!jobs) return 1;
+  for (int i = 0; i < nthread; i++)
+    jobs[i] = (inputs_job){{0, 0, 0}, m, nworld, T, q, qd, NULL, NULL, NULL, NULL,
+                           p_hat_dot, o_qacc};
   int status = run_jobs(inputs_worker, jobs, sizeof(inputs_job), nthread);
   free(jobs);
   return status;

@@ -1,4 +1,6 @@
-"""Robot-level estimation: external torques, joint accelerations (eq. 9), task-space wrench."""
+"""Robot-level estimation from measured signals: external torques, joint accelerations
+(eq. 9), task-space wrench; the robot's dynamics on MJX or on MuJoCo's C library
+(:mod:`momobs_jax.sim.native`)."""
 
 from __future__ import annotations
 
@@ -7,14 +9,16 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-from momobs_jax._checks import check_positive
+from momobs_jax._checks import check_positive, is_concrete
 from momobs_jax.observers.gains import Gains
 from momobs_jax.observers.nonlinearities import check_eps
 from momobs_jax.observers.registry import check_gains
 from momobs_jax.observers.rollout import observe
 from momobs_jax.observers.stability import warn_unstable
 from momobs_jax.robots.robot import Robot, RobotTerms, inputs_from_terms
+from momobs_jax.sim import native
 
 
 class RobotEstimate(NamedTuple):
@@ -44,28 +48,66 @@ def acceleration(robot: Robot, q, qd, p_hat_dot):
     return jnp.linalg.solve(M, p_hat_dot - robot.mass_matrix_dot_qd(q, qd))
 
 
-def estimate(robot: Robot, gains: Gains, q, qd, tau, dt, *, smoothing=None) -> RobotEstimate:
-    """Turn measurements into estimates: ``tau^_e`` from any observer and ``qdd^`` (eq. 9).
+#: where :func:`estimate` evaluates the robot's dynamics
+DYNAMICS = ("auto", "mjx", "mujoco")
 
-    Two compiled programs, cached: the robot's dynamics terms along the trajectory
-    (:meth:`Robot.trajectory_terms`, per robot and shapes, shared with
-    :meth:`Robot.observer_input`) and the observer with eq. (9) (per gain type, shapes,
-    ``dt`` and ``smoothing``, whatever the robot), so repeated calls cost the run.
+
+def estimate(
+    robot: Robot, gains: Gains, q, qd, tau, dt, *, smoothing=None, dynamics: str = "auto"
+) -> RobotEstimate:
+    """Turn measurements into estimates: ``tau^_e`` from any observer and ``qdd^`` (eq. 9).
 
     Args:
       robot: the observer's model of the robot.
-      gains: ``FirstOrderGains``, ``SOSMGains`` or ``SOSMLGains``.
+      gains: any registered observer's gains (``FirstOrderGains``, ``SOSMLGains``, ...).
       q, qd, tau: ``(T, n)`` measured positions, velocities and motor torques.
       dt: sample period (s).
       smoothing: see :func:`momobs_jax.observe`.
+      dynamics: where the robot's terms (``M``, ``C^T qd``, ``g``, passive torques, eq. 9's
+        ``M' qd``) are evaluated: ``"mjx"`` (two compiled programs, cached: the robot's
+        :meth:`Robot.trajectory_terms`, per robot and shapes and shared with
+        :meth:`Robot.observer_input`, and the observer with eq. (9), per gain type, shapes,
+        ``dt`` and ``smoothing``), ``"mujoco"`` (MuJoCo's C library, float64, no
+        compilation but the observer's; eager calls only), or ``"auto"`` (default): MuJoCo
+        C for an eager call where ``simulate`` would take it (a CPU, a C compiler, a model
+        it supports), MJX otherwise (under ``jit``/``vmap``/``grad``, on an accelerator).
+        The two agree to float32 round-off (tests/robots/test_dynamics.py).
     """
     robot.check_measurements(q, qd, tau)  # clear errors before compiling, as observe's:
     check_gains(gains, robot.nv)
     check_positive("dt", dt)
     check_eps(smoothing)
+    if dynamics not in DYNAMICS:
+        raise ValueError(f"dynamics must be one of {DYNAMICS}, got {dynamics!r}")
     warn_unstable(gains, dt, stacklevel=3)
+    if _on_mujoco_c(robot, dynamics, q, qd, tau):
+        dtype = jnp.result_type(jnp.asarray(q))
+        inputs = jax.tree.map(
+            lambda x: jnp.asarray(x, dtype), native.observer_inputs(robot, q, qd, tau)
+        )
+        est = _observe(gains, inputs, float(dt), smoothing)
+        qacc = native.accelerations(robot, q, qd, np.asarray(est.p_hat_dot, np.float64))
+        return RobotEstimate(est.tau_ext, jnp.asarray(qacc, dtype), est.p_hat)
     terms = robot.trajectory_terms(q, qd)  # the robot's program, shared with observer_input
     return _estimate(gains, terms, jnp.asarray(qd), jnp.asarray(tau), float(dt), smoothing)
+
+
+def _on_mujoco_c(robot: Robot, dynamics: str, *arrays) -> bool:
+    if dynamics == "mjx":
+        return False
+    traced = not all(is_concrete(x) for x in arrays)
+    if dynamics == "mujoco":
+        if traced:
+            raise ValueError("dynamics='mujoco' runs eagerly: call estimate outside jit/vmap, "
+                             "or use dynamics='mjx'")  # fmt: skip
+        native.check_native(robot, "observer")
+        return True
+    return not traced and native.resolve_backend("auto", [robot]) == "mujoco"
+
+
+@partial(jax.jit, static_argnums=(2, 3))
+def _observe(gains: Gains, inputs, dt, smoothing):
+    return observe(gains, inputs, dt, smoothing=smoothing)
 
 
 @partial(jax.jit, static_argnums=(4, 5))
