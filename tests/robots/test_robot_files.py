@@ -241,6 +241,7 @@ def test_every_actuator_type_closes_the_balance(integrator):
     assert err.max() < 0.15  # and yields (compliantly) under the 3 N load
 
 
+@pytest.mark.slow  # an MJX rollout of arm7
 def test_torque_mode_closes_the_balance():
     robot = edit.with_torque_control(zoo("implicitfast"))
     assert robot.mj_model.nu == 0
@@ -320,6 +321,7 @@ def sticky_mass():
     return edit.with_friction_loss(mo.point_mass(1.0), 0.5)  # one robot: one compile
 
 
+@pytest.mark.slow  # MJX rollouts
 @pytest.mark.parametrize("mode", ["apart", "known", "external"])
 def test_friction_loss_is_split_from_the_external_torque(mode, sticky_mass):
     """A point mass with 0.5 N of frictionloss (a MuJoCo constraint) swinging under a 2 N

@@ -153,6 +153,7 @@ def test_a_cached_library_is_checked_before_use(tmp_path):
         _cbuild.build_cached("f", [src], flags, directory=tmp_path)
 
 
+@pytest.mark.slow  # CLI studies on both simulators
 def test_the_cli_chooses_the_simulator_and_says_why_it_cannot(tmp_path, monkeypatch, capsys):
     from momobs_jax.apps import cli
 
