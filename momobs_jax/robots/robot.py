@@ -7,9 +7,9 @@
 ``M`` is MuJoCo's joint-space inertia with armature, ``C qd + g`` is ``qfrc_bias``, ``g`` is
 ``qfrc_bias`` at ``qd = 0``, and ``C^T qd = d/dq [1/2 qd^T M(q) qd] = M' qd - C qd`` by
 autodiff through MJX (unique for every C with ``M' = C + C^T``; no Coriolis matrix is
-formed). Known passive
-forces (``qfrc_passive``: joint damping, springs, gravity compensation) belong to the known
-torque; friction loss is a constraint force and is *not* modelled.
+formed). Known passive forces (``qfrc_passive``: joint damping, springs, gravity
+compensation) belong to the known torque; friction loss is a constraint force and is *not*
+modelled.
 
 All functions here are single-sample and vmap-able; :meth:`Robot.observer_input` maps one
 over a trajectory.

@@ -80,7 +80,7 @@ def estimate(
     if dynamics not in DYNAMICS:
         raise ValueError(f"dynamics must be one of {DYNAMICS}, got {dynamics!r}")
     warn_unstable(gains, dt, stacklevel=3)
-    if _on_mujoco_c(robot, dynamics, q, qd, tau):
+    if _on_mujoco_c(robot, dynamics, q, qd, tau, *jax.tree.leaves(gains)):
         dtype = jnp.result_type(jnp.asarray(q))
         inputs = jax.tree.map(
             lambda x: jnp.asarray(x, dtype), native.observer_inputs(robot, q, qd, tau)
@@ -98,8 +98,8 @@ def _on_mujoco_c(robot: Robot, dynamics: str, *arrays) -> bool:
     traced = not all(is_concrete(x) for x in arrays)
     if dynamics == "mujoco":
         if traced:
-            raise ValueError("dynamics='mujoco' runs eagerly: call estimate outside jit/vmap, "
-                             "or use dynamics='mjx'")  # fmt: skip
+            raise ValueError("dynamics='mujoco' runs eagerly: call estimate outside "
+                             "jit/vmap/grad, or use dynamics='mjx'")  # fmt: skip
         native.check_native(robot, "observer")
         return True
     return not traced and native.resolve_backend("auto", [robot]) == "mujoco"

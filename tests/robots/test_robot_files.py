@@ -419,6 +419,14 @@ def test_estimate_compiles_once_per_robot_and_gain_type():
         mo.estimate(robot, SET1, q, q, q, robot.dt, dynamics="C")
     with pytest.raises(ValueError, match="dynamics='mujoco' runs eagerly"):
         jax.jit(lambda x: mo.estimate(robot, SET1, x, x, x, robot.dt, dynamics="mujoco"))(q)
+    # gradients through estimate with respect to the gains: "auto" takes MJX for them
+    push = jnp.where(jnp.arange(50)[:, None] > 10, 1.0, 0.0) * 1e-3
+    loss = lambda s1: jnp.sum(mo.estimate(robot, SET1._replace(S1=s1), q, push, q,  # noqa: E731
+                                          robot.dt, smoothing=0.05).tau_ext ** 2)  # fmt: skip
+    g = jax.grad(loss)(80.0)
+    h = 1e-2
+    central = float(loss(80.0 + h) - loss(80.0 - h)) / (2 * h)
+    assert np.isfinite(float(g)) and float(g) == pytest.approx(central, rel=1e-2)
 
 
 # --- contact geometry for MJX ------------------------------------------------------------------
