@@ -24,8 +24,12 @@ import jax
 import jax.numpy as jnp
 import mujoco
 
+from momobs_jax._checks import is_concrete
 from momobs_jax._mjx import mjx
 from momobs_jax.observers.inputs import ObserverInput
+
+#: the shortest trajectory :meth:`Robot.trajectory_terms` compiles for (shorter ones are padded)
+TERMS_BUCKET = 1024
 
 _SUPPORTED_JOINTS = {
     int(mujoco.mjtJoint.mjJNT_HINGE): "hinge",
@@ -254,9 +258,18 @@ class Robot:
 
     def trajectory_terms(self, q, qd) -> RobotTerms:
         """:meth:`terms` at every sample of ``(T, n)`` ``q``, ``qd`` (fields ``(T, ...)``):
-        one compiled program per robot, shapes and dtype, shared by
-        :meth:`observer_input` and :func:`momobs_jax.estimate`."""
-        return _trajectory_terms(self, jnp.asarray(q), jnp.asarray(qd))
+        one compiled program per robot, dtype and length bucket, shared by
+        :meth:`observer_input` and :func:`momobs_jax.estimate`. Outside ``jit``, ``T`` is
+        padded (repeating the last sample) to :data:`TERMS_BUCKET` samples or the next power
+        of two above, so that trajectories of similar length reuse one program."""
+        q, qd = jnp.asarray(q), jnp.asarray(qd)
+        T = q.shape[0]
+        size = max(TERMS_BUCKET, 1 << max(T - 1, 0).bit_length())
+        if size == T or T == 0 or not (is_concrete(q) and is_concrete(qd)):
+            return _trajectory_terms(self, q, qd)
+        pad = ((0, size - T), (0, 0))
+        terms = _trajectory_terms(self, jnp.pad(q, pad, mode="edge"), jnp.pad(qd, pad, mode="edge"))
+        return jax.tree.map(lambda x: x[:T], terms)
 
     # --- trajectories ---------------------------------------------------------------
     def check_measurements(self, q, qd, tau) -> None:

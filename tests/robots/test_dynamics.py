@@ -197,3 +197,23 @@ def test_urdf_with_unresolvable_meshes_loads_with_warning(tmp_path):
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         mo.load_robot(DATA / "arm3.urdf")  # no warning without meshes
+
+
+def test_trajectory_terms_share_one_program_per_length_bucket(x64):
+    """Trajectories of 5, 800 and 1024 samples run one compiled program (padded to 1024,
+    sliced back); 1025 samples compile the next bucket. The values are the sample-wise
+    terms: the point mass's M = m and a free slide's zero bias."""
+    from momobs_jax.robots import robot as robot_module
+
+    robot = mo.point_mass(2.0)
+    program = robot_module._trajectory_terms
+    sizes = []
+    for T in (5, 800, 1024, 1025):
+        qd = np.linspace(-1.0, 1.0, T)[:, None]
+        terms = robot.trajectory_terms(np.zeros((T, 1)), qd)
+        assert terms.M.shape == (T, 1, 1) and terms.passive.shape == (T, 1)
+        np.testing.assert_allclose(np.asarray(terms.M)[:, 0, 0], 2.0, rtol=1e-12)
+        np.testing.assert_allclose(np.asarray(robot.observer_input(0 * qd, qd, qd).p),
+                                   2.0 * qd, rtol=1e-12)  # fmt: skip
+        sizes.append(program._cache_size())
+    assert sizes[1] == sizes[2] == sizes[0] and sizes[3] == sizes[0] + 1
