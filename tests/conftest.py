@@ -156,12 +156,6 @@ def assert_same_run(native, mjx, rtol=1e-9, inputs=None, mjx_inputs=None):
 CHEAP_SHARED = {"float64", "arm7", "robot"}
 
 
-# Modules whose fixtures compile the same MJX program (arm7's dynamics terms in float64 for
-# 1024 samples, tests/robots/test_dynamics.py's trajectory test too): one xdist group, so the
-# program is compiled once and read from the compilation cache after.
-SHARED_PROGRAMS = {"test_simulation": "arm7_mjx_float64", "test_c_runtime": "arm7_mjx_float64"}
-
-
 def _shares_expensive_fixture(item) -> bool:
     info = getattr(item, "_fixtureinfo", None)
     if info is None:
@@ -184,8 +178,7 @@ def pytest_collection_modifyitems(config, items):
         return
     for item in items:
         if _shares_expensive_fixture(item):
-            group = SHARED_PROGRAMS.get(item.module.__name__, item.module.__name__)
-            item.add_marker(pytest.mark.xdist_group(group))
+            item.add_marker(pytest.mark.xdist_group(item.module.__name__))
     items.sort(key=lambda item: item.get_closest_marker("slow") is None)
 
 

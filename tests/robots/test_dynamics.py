@@ -132,7 +132,6 @@ def test_coriolis_transpose_against_pinocchio():
 
 
 @pytest.mark.slow
-@pytest.mark.xdist_group("arm7_mjx_float64")  # tests/conftest.py SHARED_PROGRAMS
 def test_observer_input_over_trajectory(robot):
     qs, qds = zip(*states(robot, n=5), strict=True)
     q, qd = np.stack(qs), np.stack(qds)
