@@ -40,8 +40,8 @@ test: lint typecheck
 	$(BIN)/python -m pytest -q -n $(PYTEST_WORKERS) --dist loadgroup --no-loadscope-reorder --durations=20 $(DOCTESTS)
 
 # The edit loop: every test not marked slow (the notebooks, the demo and CLI runs, the long
-# MJX rollouts and studies), on the same workers as `make test` (1 min 44 s here against
-# 2 min 34 s in one process, 2026-12-14).
+# MJX rollouts and studies), on the same workers as `make test` (2 min 19 s here with a warm
+# compilation cache, 2026-12-22).
 test-fast: $(BIN)/.installed
 	$(BIN)/python -m pytest -q -m "not slow" -n $(PYTEST_WORKERS) --dist loadgroup $(DOCTESTS)
 
