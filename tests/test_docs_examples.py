@@ -5,7 +5,6 @@ Each document's ```python blocks run in order in one namespace, in a folder hold
 they name (a gains.json of momobs tune, a libfranka CSV of arm7): the examples are the doctests
 of the documents. A document's block count is pinned, so a new example is a new check here."""
 
-import json
 import re
 import shutil
 
@@ -112,4 +111,4 @@ def test_adding_an_observer_example_registers_one_that_runs():
         assert np.all(est[:100] == 0)
     finally:
         unregister_observer("FFO")
-    assert json.dumps(mo.observers()) == json.dumps(["FO", "SOSM", "SOSML"])
+    assert mo.observers() == ("FO", "SOSM", "SOSML")

@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from momobs_jax._atomic import write_json
-from momobs_jax.logs.joint_log import Fix, JointLog, LogError, LogWarning
+from momobs_jax.logs.joint_log import Fix, JointLog, LogError, LogWarning, check_robot_order
 
 PARAMETERS = ("viscous", "coulomb", "offset", "stribeck")
 
@@ -189,13 +189,7 @@ def identify_friction(
       a :class:`FrictionFit`. A joint whose velocities never change sign, or hardly move,
       cannot separate Coulomb from offset: its standard errors say so, and a warning too.
     """
-    if log.qd is None:
-        raise ValueError("identify_friction needs velocities; derive them first (with_velocities)")
-    if tuple(log.joints) != tuple(robot.joint_names):
-        raise ValueError(
-            f"the log's joints {list(log.joints)} are not the robot's {list(robot.joint_names)} "
-            "in order; match them first (match_joints)"
-        )
+    check_robot_order(log, robot, "identify_friction")
     if not (isinstance(window, int) and window >= 1):
         raise ValueError(f"window must be an integer >= 1 (samples), got {window!r}")
     dt = uniform_dt(log.t, log.source or "log")
@@ -209,6 +203,7 @@ def identify_friction(
     p = np.asarray(inputs.p, np.float64)
     drive = np.asarray(inputs.tau, np.float64) + np.asarray(inputs.beta, np.float64)
     qd = log.qd
+    assert qd is not None  # check_robot_order above
     regressors = [-qd, -np.tanh(qd / v_c), np.ones_like(qd)]
     if stribeck:
         regressors.append(-np.exp(-((qd / v_s) ** 2)) * np.tanh(qd / v_c))

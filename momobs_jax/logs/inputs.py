@@ -8,7 +8,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from momobs_jax.logs.joint_log import JointLog
+from momobs_jax.logs.joint_log import JointLog, check_robot_order
 from momobs_jax.observers.inputs import ObserverInput
 
 
@@ -21,13 +21,7 @@ def observer_inputs(log: JointLog, robot, tau=None) -> ObserverInput:
     """``ObserverInput(tau + qfrc_passive, C^T qd - g, M qd)`` of ``log`` (joints in the
     robot's order, velocities present) in the robot's float dtype; ``tau`` overrides the
     log's torques (same shape)."""
-    if log.qd is None:
-        raise ValueError("the log has no velocities; derive them first (with_velocities)")
-    if tuple(log.joints) != tuple(robot.joint_names):
-        raise ValueError(
-            f"the log's joints {list(log.joints)} are not the robot's {list(robot.joint_names)}"
-            " in order; match them first (match_joints)"
-        )
+    check_robot_order(log, robot, "observer_inputs")
     dtype = robot.model.body_mass.dtype
     tau = log.tau if tau is None else tau
     from momobs_jax.sim import native

@@ -204,6 +204,18 @@ def joint_ranges(robot) -> tuple[np.ndarray, np.ndarray]:
     return hinge, ranges
 
 
+def check_robot_order(log: JointLog, robot, what: str, *, velocities: bool = True) -> None:
+    """``ValueError`` naming ``what`` unless ``log`` holds ``robot``'s joints in the robot's
+    order (:func:`match_joints` puts them there) and, with ``velocities``, has velocities."""
+    if velocities and log.qd is None:
+        raise ValueError(f"{what} needs velocities; derive them first (with_velocities)")
+    if tuple(log.joints) != tuple(robot.joint_names):
+        raise ValueError(
+            f"{what}: the log's joints {list(log.joints)} are not the robot's "
+            f"{list(robot.joint_names)} in order; match them first (match_joints)"
+        )
+
+
 def check_units(
     log: JointLog,
     robot=None,
@@ -236,11 +248,7 @@ def check_units(
         range's width, to be warned about (real joints stop at their limits).
     """
     if robot is not None:
-        if tuple(log.joints) != tuple(robot.joint_names):
-            raise ValueError(
-                f"check_units: the log's joints {list(log.joints)} are not the robot's "
-                f"{list(robot.joint_names)} in order; match them first (match_joints)"
-            )
+        check_robot_order(log, robot, "check_units", velocities=False)
         revolute, ranges = joint_ranges(robot)
     msgs = []
     rev = np.ones(log.n, bool) if revolute is None else np.asarray(revolute, bool)

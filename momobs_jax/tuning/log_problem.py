@@ -25,7 +25,7 @@ import numpy as np
 from momobs_jax.logs import LogError, PreparedLog, prepare_log, thresholds_for_rate
 from momobs_jax.logs.friction import FrictionModel, compensate, uniform_dt
 from momobs_jax.logs.inputs import observer_inputs
-from momobs_jax.logs.joint_log import JointLog
+from momobs_jax.logs.joint_log import JointLog, check_robot_order
 from momobs_jax.observers.inputs import ObserverInput
 from momobs_jax.observers.rollout import observe
 from momobs_jax.robots.load import load_robot
@@ -129,13 +129,7 @@ def tuning_batch(
     contact-free samples after ``settle`` s, ``quiet`` = those without an injected bump (nor
     0.1 s after one), ``onset`` = the first ``onset_window`` s of each bump.
     """
-    if log.qd is None:
-        raise ValueError("tuning_batch needs velocities; derive them first (with_velocities)")
-    if tuple(log.joints) != tuple(robot.joint_names):
-        raise ValueError(
-            f"the log's joints {list(log.joints)} are not the robot's {list(robot.joint_names)}"
-            " in order; match them first (match_joints)"
-        )
+    check_robot_order(log, robot, "tuning_batch")
     dt = uniform_dt(log.t, log.source or "log")
     T, n = log.q.shape
     t = log.t - log.t[0]

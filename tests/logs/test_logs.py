@@ -790,3 +790,22 @@ def test_replay_writes_null_for_an_undefined_correlation_and_its_outputs_as_one_
     with pytest.raises(RuntimeError, match="injected failure"):
         main(_replay_argv(csv, set1_gains, fresh, "--preset", "franka", "--friction", "identify"))
     assert not fresh.exists()
+
+
+def test_a_log_in_another_joint_order_or_without_velocities_is_refused(sim):
+    """Every step that needs the robot's joint order (and velocities) refuses another order
+    and a log without velocities, each in one line naming the step and the fix."""
+    log = clean_log(sim)
+    swapped = log._replace(joints=tuple(log.joints[i] for i in ORDER))
+    steps = {
+        "observer_inputs": lambda lg: logs.observer_inputs(lg, sim.arm),
+        "identify_friction": lambda lg: logs.identify_friction(lg, sim.arm),
+        "tuning_batch": lambda lg: tuning_batch(lg, sim.arm, quiet=[(0.0, 2.0)]),
+    }
+    for what, step in steps.items():
+        with pytest.raises(ValueError, match=rf"^{what}: the log's joints .* \(match_joints\)$"):
+            step(swapped)
+        with pytest.raises(ValueError, match=rf"^{what} needs velocities; derive them first"):
+            step(log._replace(qd=None))
+    with pytest.raises(ValueError, match=r"^check_units: the log's joints"):
+        logs.check_units(swapped, sim.arm)

@@ -426,7 +426,7 @@ def test_estimate_compiles_once_per_robot_and_gain_type():
     g = jax.grad(loss)(80.0)
     h = 1e-2
     central = float(loss(80.0 + h) - loss(80.0 - h)) / (2 * h)
-    assert np.isfinite(float(g)) and float(g) == pytest.approx(central, rel=1e-2)
+    assert central != 0 and float(g) == pytest.approx(central, rel=1e-2)
 
 
 # --- contact geometry for MJX ------------------------------------------------------------------
