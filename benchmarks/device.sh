@@ -79,3 +79,9 @@ run memory_small 120 python3 benchmarks/memory.py --kinds FO,SOSML --T 1000 --ov
 # issue 36's tuning targets: momobs tune's work on both shipped configs, explicit and implicit,
 # each from a new process (the first one with an empty compilation cache)
 run tune_targets 590 python3 benchmarks/tuning_targets.py --skip-log --out "$OUT/tune_targets.md"
+# where momobs tune's time goes on the GPU (compiles by function, cProfile), from a new process
+run tune_profile 300 python3 benchmarks/profile_tune.py tuning/configs/arm7_contact_impact.toml \
+  --out "$OUT/tune_profile.md"
+# the certificate's barrier search on the host's CPU and on the GPU (issue 36's tuning time)
+run certify_speed 200 python3 benchmarks/certify_speed.py --sizes 7,35,140,1344 \
+  --out "$OUT/certify_speed.md"

@@ -290,13 +290,26 @@ def _from_point(x, tau_t, b, sosm):
     return Pt / (b[:, :, None] * b[:, None, :]), tau_t / (b[:, 0] * b[:, 1])[:, None]
 
 
-def search(kn, dn, sosm: bool, start=None):
+#: the smallest batch :func:`search` compiles for on a GPU (benchmarks/certify_speed.py: 7 to
+#: 1,344 rows re-centre in 2.0 to 6.5 ms on an H100, so padding costs nothing and saves the
+#: compiles of other sizes, about a second each)
+GPU_ROWS = 256
+
+
+def search_device():
+    """Where :func:`search` runs: the default device where it is a GPU (the batched Newton
+    steps are wide and float64 is fast there), else the host's CPU (small dense systems)."""
+    dev = jax.devices()[0]
+    return dev if dev.platform == "gpu" else jax.devices("cpu")[0]
+
+
+def search(kn, dn, sosm: bool, start=None, device=None):
     """The barrier method for ``N`` joints at once (normalised gains and bounds ``(N, 4)``):
     ``(P, tau)`` in the normalised (unbalanced) basis, ``(N, 3, 3)`` and ``(N, 16)``, for
     :func:`verify` to check. ``start``: ``(P, tau)`` of a nearby certificate (normalised for
     these gains), re-centred by a few Newton steps (:data:`RECENTRE`) instead of the full
-    search (:data:`SEARCH`). Runs on the CPU; the batch is padded to a power of two (one
-    compile per size)."""
+    search (:data:`SEARCH`). Runs in float64 on ``device`` (default :func:`search_device`);
+    the batch is padded to a power of two (one compile per size)."""
     kn, dn = np.asarray(kn, float), np.asarray(dn, float)
     n = kn.shape[0]
     b = balance(kn, sosm)
@@ -307,11 +320,13 @@ def search(kn, dn, sosm: bool, start=None):
     else:
         x0, t0 = _to_point(start[0], start[1], b, sosm)
         schedule = RECENTRE
-    size = 1 << max(n - 1, 0).bit_length()
+    device = device or search_device()
+    # one compile per size: on a GPU a batch of up to GPU_ROWS costs what one row does
+    least = GPU_ROWS if device.platform == "gpu" else 1
+    size = max(1 << max(n - 1, 0).bit_length(), least)
     pad = lambda a: np.concatenate([a, np.repeat(a[-1:], size - n, 0)])  # noqa: E731
     args = [pad(np.nan_to_num(a)) for a in (kn, dn, x0, t0)]
-    # small dense systems: the host's CPU, in float64, whatever the default device
-    with jax.enable_x64(True), jax.default_device(jax.devices("cpu")[0]):
+    with jax.enable_x64(True), jax.default_device(device):
         x, tau_t = _compiled(sosm, **schedule)(*args)
         x, tau_t = np.asarray(x)[:n], np.asarray(tau_t)[:n]
     return _from_point(x, tau_t, b, sosm)

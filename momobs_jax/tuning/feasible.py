@@ -9,9 +9,11 @@ Under ``constraint="certificate"`` every iterate of every start is, on every joi
 
 After each optimiser step, :func:`accept` tries the step and, per start and joint, halves it
 until the gains are feasible (``halvings`` times; then the joint does not move). The
-certificate is carried along: each trial re-centres the previous one by a few Newton steps
-(``certify(..., start=...)``), which costs a fraction of a full search, so a step costs one
-to ``halvings + 1`` batched certifications. The certified set of a gain is not convex, but
+certificate is carried along: each trial first re-checks the carried one at the new gains
+(:func:`momobs_jax.verify_certificate`, no search: after a small step it usually holds), and
+re-centres it by a few Newton steps (``certify(..., start=...)``, a fraction of a full
+search) only on the rows where it does not, so a step costs one to ``halvings + 1`` checks
+and at most as many batched re-centrings. The certified set of a gain is not convex, but
 the feasible iterates are connected to the start: the tuner moves within the component of
 the certified set it starts in, and keeps the best iterate on the exact loss (never worse than
 its start). ``constraint="none"`` keeps only the Euler check (the reference of the price of the
@@ -27,7 +29,7 @@ import numpy as np
 
 from momobs_jax.observers.registry import observer_spec
 from momobs_jax.observers.stability import discrete_stability
-from momobs_jax.theory.certify import Certificate, certify
+from momobs_jax.theory.certify import Certificate, certify, verify_certificate
 from momobs_jax.tuning.parametrize import check_constraint, to_gains
 
 
@@ -68,14 +70,25 @@ def check(gains, delta, dt, constraint: str, discretization: str, start: Carried
         return ok, Carried(*none)
     flat = _flat(gains, shape)
     d = _flat_delta(delta, shape)
-    begin = None
-    if start is not None:
-        begin = Certificate(ok=None, P=start.P.reshape(-1, 3, 3), rate=None,  # type: ignore[arg-type]
-                            tau=start.tau.reshape(-1, 16))  # fmt: skip
-    cert = certify(flat, d, start=begin)
-    assert cert.tau is not None  # certify always returns the multipliers
-    ok &= cert.ok.reshape(shape)
-    return ok, Carried(cert.P.reshape(*shape, 3, 3), cert.tau.reshape(*shape, 16))
+    if start is None:
+        cert = certify(flat, d)
+        assert cert.tau is not None  # certify always returns the multipliers
+        P, tau, certified = cert.P, cert.tau, cert.ok
+    else:
+        # the carried certificate first (a float64 check, no search): after a small step it
+        # usually still holds; only the rows where it does not are re-centred
+        P0, tau0 = start.P.reshape(-1, 3, 3), start.tau.reshape(-1, 16)
+        certified = np.asarray(verify_certificate(flat, d, P0, tau0).ok)
+        P, tau = P0.copy(), tau0.copy()
+        redo = ~certified & ok.ravel()  # (Euler-unstable rows are out whatever P is)
+        if redo.any():
+            sub = type(flat)(*(x[redo] for x in flat))
+            begin = Certificate(ok=None, P=P0[redo], rate=None, tau=tau0[redo])  # type: ignore[arg-type]
+            cert = certify(sub, tuple(x[redo] for x in d), start=begin)
+            assert cert.tau is not None
+            certified[redo], P[redo], tau[redo] = cert.ok, cert.P, cert.tau
+    ok &= certified.reshape(shape)
+    return ok, Carried(P.reshape(*shape, 3, 3), tau.reshape(*shape, 16))
 
 
 def start_certificates(params, delta, dt, constraint, discretization, names) -> Carried:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -157,13 +158,28 @@ def joint_losses(
     return jnp.where(jnp.isfinite(total), total, UNSTABLE_LOSS)
 
 
+_STATIC = ("dt", "weights", "discretization")
+
+
+@functools.partial(jax.jit, static_argnames=_STATIC)
+def _exact_total(gains, batch: Batch, dt, weights: LossWeights, discretization):
+    """:func:`evaluate`'s numbers, compiled once per gain type, batch shape and settings
+    (each tuning run evaluates many gain sets on one batch)."""
+    est = _estimates(gains, batch, dt, None, discretization)
+    return _total(est, gains, batch, dt, weights, discretization)
+
+
+#: :func:`loss` compiled (one compile per gain type, batch shape and settings)
+jitted_loss = jax.jit(loss, static_argnames=(*_STATIC, "smoothing"))
+
+
 def evaluate(
     gains, batch: Batch, dt, weights: LossWeights = DEFAULT_WEIGHTS, discretization="explicit"
 ) -> dict:
     """Metrics of the *exact* observer (no smoothing): the loss and its parts, per joint
     RMSE after settling and estimate-noise std in quiet windows."""
-    est = _estimates(gains, batch, dt, None, discretization)
-    total, (track, noise, delay) = _total(est, gains, batch, dt, weights, discretization)
+    weights = LossWeights(*(float(w) for w in weights))  # hashable: compile-time settings
+    total, (track, noise, delay) = _exact_total(gains, batch, float(dt), weights, discretization)
     return {
         "loss": float(total),
         "rmse": [float(x) for x in jnp.sqrt(track)],

@@ -147,23 +147,36 @@ def family(kind: str, delta, n: int, dt: float = 1e-3):
 
 
 def swept_start(kind: str, delta, dt, n: int, constraint: str, discretization: str, batch,
-                weights):  # fmt: skip
+                weights, chunk: int = 8):  # fmt: skip
     """On each joint, the feasible member of :func:`family` with the lowest exact loss of that
     joint (:func:`momobs_jax.tuning.loss.joint_losses`, gain sets a few at a time); None
     where no member is feasible on some joint. Returns ``(gains, losses)``: the start and
-    the family's ``(B, n)`` losses (inf where infeasible)."""
+    the family's ``(B, n)`` exact losses.
+
+    Feasibility is checked in order of loss, ``chunk`` members of each joint's ranking at a
+    time, until every joint has its member: the same pick as checking the whole family,
+    for the price of the few members ranked above it (the certificate's search dominates
+    the cost, the losses are one batched evaluation)."""
     from momobs_jax.tuning.loss import joint_losses
 
     fam = family(kind, delta, n, dt)
-    ok, _ = check(fam, delta, dt, constraint, discretization)
     per = jax.jit(lambda g: joint_losses(g, batch, dt, weights, discretization))
     losses = np.asarray(jax.lax.map(per, fam, batch_size=8), dtype=float)
-    losses = np.where(ok, losses, np.inf)
-    if not np.all(np.isfinite(losses.min(axis=0))):
-        return None, losses
-    pick = np.argmin(losses, axis=0)
+    leaves = [np.asarray(x, float) for x in fam]
+    order = np.argsort(np.where(np.isfinite(losses), losses, np.inf), axis=0, kind="stable")
     cols = np.arange(n)
-    return type(fam)(*(jnp.asarray(np.asarray(x)[pick, cols]) for x in fam)), losses
+    pick = np.full(n, -1)
+    for lo in range(0, len(losses), chunk):
+        rows = order[lo : lo + chunk]  # (c, n): the next members of each joint's ranking
+        ok, _ = check(type(fam)(*(x[rows, cols] for x in leaves)), delta, dt, constraint,
+                      discretization)  # fmt: skip
+        ok &= np.isfinite(losses[rows, cols])
+        first = np.argmax(ok, axis=0)
+        found = (pick < 0) & ok[first, cols]
+        pick[found] = rows[first, cols][found]
+        if np.all(pick >= 0):
+            return type(fam)(*(jnp.asarray(x[pick, cols]) for x in leaves)), losses
+    return None, losses
 
 
 def choose_starts(kind: str, delta, dt, n: int, constraint: str, discretization: str,

@@ -390,3 +390,28 @@ def test_starts_are_inside_the_constraint_and_say_what_was_left_out():
     with pytest.raises(ValueError, match=r"no start is feasible under constraint = "
                        r"'certificate'.*unstable under explicit Euler"):  # fmt: skip
         choose_starts("SOSML", delta(400.0), 0.05, n, "certificate", "explicit", (1.3,))
+
+
+@pytest.mark.parametrize("chunk", [1, 8])
+def test_swept_start_checks_in_loss_order_and_picks_what_the_whole_family_would(
+    small_problem, chunk
+):
+    """The swept family's start: per joint, the certified member of lowest exact loss. It is
+    checked a few members at a time in order of loss; the pick equals the brute force (every
+    member checked), at a bound where the best members by loss are not certified."""
+    from momobs_jax.tuning.feasible import check
+    from momobs_jax.tuning.loss import DEFAULT_WEIGHTS
+    from momobs_jax.tuning.starts import family, swept_start
+
+    p = small_problem
+    delta = mo.Delta(*(jnp.full(p.n, x) for x in (0.0, 10.0, 0.0, 0.0)))
+    best, losses = swept_start("SOSML", delta, p.dt, p.n, "certificate", "explicit", p.batch,
+                               DEFAULT_WEIGHTS, chunk=chunk)  # fmt: skip
+    fam = family("SOSML", delta, p.n, p.dt)
+    ok, _ = check(fam, delta, p.dt, "certificate", "explicit")
+    brute = np.argmin(np.where(ok, losses, np.inf), axis=0)
+    assert not ok[np.argmin(losses, axis=0), np.arange(p.n)].all()  # the search is needed
+    for name in fam._fields:
+        np.testing.assert_array_equal(
+            np.asarray(getattr(best, name)), np.asarray(getattr(fam, name))[brute, np.arange(p.n)]
+        )
