@@ -25,8 +25,10 @@ from momobs_jax.observers.registry import (
 from momobs_jax.observers.stability import warn_unstable
 
 
-def rollout(observer: Observer, gains, inputs: ObserverInput, dt, eps=None) -> Estimate:
-    """Run ``observer`` over every sample of ``inputs`` with one ``lax.scan``.
+def rollout(observer: Observer, gains, inputs: ObserverInput, dt, eps=None, unroll: int = 1
+            ) -> Estimate:  # fmt: skip
+    """Run ``observer`` over every sample of ``inputs`` with one ``lax.scan`` (``unroll``
+    steps per loop iteration).
 
     No validation or casting: :func:`observe` is the checked entry point.
     """
@@ -36,7 +38,7 @@ def rollout(observer: Observer, gains, inputs: ObserverInput, dt, eps=None) -> E
     def body(state, x):
         return observer.step(gains, state, x, dt, eps)
 
-    _, out = jax.lax.scan(body, state, inputs)
+    _, out = jax.lax.scan(body, state, inputs, unroll=unroll)
     return out
 
 
@@ -64,6 +66,7 @@ def observe(
     smoothing: Validated[float | None] = None,
     debug: bool = False,
     discretization: Validated[str] = "explicit",
+    unroll: int = 1,
 ) -> Estimate:
     """Estimate the external joint torque with the observer chosen by the gains' type.
 
@@ -89,6 +92,9 @@ def observe(
         whose last line is the eager check's message. Concrete (eager) values are always
         checked, and gains for which explicit Euler diverges at ``dt`` are warned about
         (:class:`momobs_jax.DiscretizationWarning`).
+      unroll: samples per iteration of the compiled loop (``lax.scan``'s ``unroll``): the
+        same arithmetic; a GPU runs the loop faster unrolled (the tuner's loss uses 8
+        there), at a longer compile.
 
     Returns:
       An :class:`Estimate` with ``tau_ext``, ``p_hat`` and ``p_hat_dot``, each ``(T, n)``.
@@ -123,6 +129,10 @@ def observe(
     check_gains(gains, n)
     check_positive("dt", dt)
     check_eps(smoothing)
+    if isinstance(unroll, bool) or not isinstance(unroll, int) or unroll < 1:
+        raise ValueError(
+            f"unroll must be an integer >= 1 (samples per loop iteration), got {unroll!r}"
+        )
     observer = spec.observer(discretization)  # checks discretization
     if jnp.ndim(dt) != 0:
         raise ValueError(f"dt must be a scalar sample period in seconds, got shape {jnp.shape(dt)}")
@@ -134,7 +144,8 @@ def observe(
         jax.debug.callback(check, gains, inputs, dt)
     dtype = jnp.result_type(inputs.tau)
     dt = jnp.asarray(dt, dtype)
-    return rollout(observer, _prepare(spec.canonical(gains), n, dtype), inputs, dt, smoothing)
+    gains = _prepare(spec.canonical(gains), n, dtype)
+    return rollout(observer, gains, inputs, dt, smoothing, unroll)
 
 
 __all__ = [

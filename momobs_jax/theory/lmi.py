@@ -290,10 +290,11 @@ def _from_point(x, tau_t, b, sosm):
     return Pt / (b[:, :, None] * b[:, None, :]), tau_t / (b[:, 0] * b[:, 1])[:, None]
 
 
-#: the smallest batch :func:`search` compiles for on a GPU (benchmarks/certify_speed.py: 7 to
-#: 1,344 rows re-centre in 2.0 to 6.5 ms on an H100, so padding costs nothing and saves the
-#: compiles of other sizes, about a second each)
-GPU_ROWS = 256
+#: the smallest batch :func:`search` compiles for, on a GPU and on a CPU: every size is a
+#: compile (about a second), and on a GPU padding costs nothing (benchmarks/certify_speed.py:
+#: 7 to 1,344 rows re-centre in 2.0 to 6.5 ms on an H100), while a CPU's time grows with the
+#: rows (16 re-centre in about 8 ms on the 2-core development machine)
+GPU_ROWS, CPU_ROWS = 256, 16
 
 
 def search_device():
@@ -309,7 +310,8 @@ def search(kn, dn, sosm: bool, start=None, device=None):
     :func:`verify` to check. ``start``: ``(P, tau)`` of a nearby certificate (normalised for
     these gains), re-centred by a few Newton steps (:data:`RECENTRE`) instead of the full
     search (:data:`SEARCH`). Runs in float64 on ``device`` (default :func:`search_device`);
-    the batch is padded to a power of two (one compile per size)."""
+    the batch is padded to a power of two, at least ``GPU_ROWS`` or ``CPU_ROWS`` (one
+    compile per size)."""
     kn, dn = np.asarray(kn, float), np.asarray(dn, float)
     n = kn.shape[0]
     b = balance(kn, sosm)
@@ -321,8 +323,7 @@ def search(kn, dn, sosm: bool, start=None, device=None):
         x0, t0 = _to_point(start[0], start[1], b, sosm)
         schedule = RECENTRE
     device = device or search_device()
-    # one compile per size: on a GPU a batch of up to GPU_ROWS costs what one row does
-    least = GPU_ROWS if device.platform == "gpu" else 1
+    least = GPU_ROWS if device.platform == "gpu" else CPU_ROWS  # one compile per size
     size = max(1 << max(n - 1, 0).bit_length(), least)
     pad = lambda a: np.concatenate([a, np.repeat(a[-1:], size - n, 0)])  # noqa: E731
     args = [pad(np.nan_to_num(a)) for a in (kn, dn, x0, t0)]

@@ -57,9 +57,13 @@ def uses_certificate(gains, constraint: str) -> bool:
     return constraint == "certificate" and observer_spec(gains).appendix is not None
 
 
-def check(gains, delta, dt, constraint: str, discretization: str, start: Carried | None = None):
-    """``(ok, carried)`` of gains ``(S, n)``: feasible per start and joint, and the certificate
-    found (re-centred from ``start`` where given)."""
+def check(gains, delta, dt, constraint: str, discretization: str, start: Carried | None = None,
+          ordered: bool = False):  # fmt: skip
+    """``(ok, carried)`` of gains ``(..., S, n)``: feasible per entry, and the certificate
+    found. With ``start`` (broadcast to the gains), the carried certificate is re-checked
+    first and re-centred only where it does not hold; ``ordered``: the leading axis lists
+    trials in order of preference, and a trial after one the carried certificate proves is
+    not searched (its verdict is the check's alone: :func:`accept` takes the first)."""
     check_constraint(constraint)
     shape = np.broadcast_shapes(*(np.shape(x) for x in gains))
     ok = np.ones(shape, bool)
@@ -77,10 +81,15 @@ def check(gains, delta, dt, constraint: str, discretization: str, start: Carried
     else:
         # the carried certificate first (a float64 check, no search): after a small step it
         # usually still holds; only the rows where it does not are re-centred
-        P0, tau0 = start.P.reshape(-1, 3, 3), start.tau.reshape(-1, 16)
+        P0 = np.broadcast_to(start.P, (*shape, 3, 3)).reshape(-1, 3, 3)
+        tau0 = np.broadcast_to(start.tau, (*shape, 16)).reshape(-1, 16)
         certified = np.asarray(verify_certificate(flat, d, P0, tau0).ok)
         P, tau = P0.copy(), tau0.copy()
-        redo = ~certified & ok.ravel()  # (Euler-unstable rows are out whatever P is)
+        wanted = (~certified & ok.ravel()).reshape(shape)  # (Euler-unstable rows are out)
+        if ordered:  # nothing after the first trial the carried certificate proves
+            proven = certified.reshape(shape)
+            wanted &= np.cumsum(proven, axis=0) - proven == 0
+        redo = wanted.ravel()
         if redo.any():
             sub = type(flat)(*(x[redo] for x in flat))
             begin = Certificate(ok=None, P=P0[redo], rate=None, tau=tau0[redo])  # type: ignore[arg-type]
@@ -113,27 +122,24 @@ def accept(old, candidate, carried: Carried, delta, dt, constraint: str, discret
            halvings: int = 3):  # fmt: skip
     """The step from parameters ``old`` to ``candidate`` (leaves ``(S, n)``), shortened per
     start and joint to the largest of ``1, 1/2, ..., 2**-halvings`` whose gains are feasible
-    (0 where none is). Returns ``(params, carried, alpha)``; ``carried`` the certificates of
-    the new parameters."""
+    (0 where none is). Every trial length is checked in one batch (:func:`check`,
+    ``ordered``). Returns ``(params, carried, alpha)``; ``carried`` the certificates of the
+    new parameters."""
     if constraint == "theorem1":
         return candidate, carried, np.ones(np.shape(jax.tree.leaves(old)[0]))
     old = jax.tree.map(lambda x: np.asarray(x, float), old)
     step = jax.tree.map(lambda c, o: np.asarray(c, float) - o, candidate, old)
-    shape = np.shape(jax.tree.leaves(old)[0])
-    alpha = np.zeros(shape)
-    P, tau = carried.P.copy(), carried.tau.copy()
-    pending = np.ones(shape, bool)
-    for h in range(halvings + 1):
-        a = 0.5**h
-        trial = jax.tree.map(lambda o, s: o + a * s, old, step)  # noqa: B023
-        ok, found = check(to_gains(trial, delta, constraint), delta, dt, constraint,
-                          discretization, start=carried)  # fmt: skip
-        take = pending & ok
-        alpha[take] = a
-        P[take], tau[take] = found.P[take], found.tau[take]
-        pending &= ~ok
-        if not pending.any():
-            break
+    lengths = 0.5 ** np.arange(halvings + 1)
+    trials = jax.tree.map(lambda o, s: o + lengths[:, None, None] * s, old, step)  # (H, S, n)
+    ok, found = check(to_gains(trials, delta, constraint), delta, dt, constraint,
+                      discretization, start=carried, ordered=True)  # fmt: skip
+    first = np.argmax(ok, axis=0)  # (S, n): the longest feasible trial
+    moved = np.take_along_axis(ok, first[None], 0)[0]
+    alpha = np.where(moved, lengths[first], 0.0)
+    pick = lambda x: np.take_along_axis(  # noqa: E731  (S, n, ...) at each entry's trial
+        x, first.reshape(1, *first.shape, *(1,) * (x.ndim - 3)), 0)[0]  # fmt: skip
+    P = np.where(moved[..., None, None], pick(found.P), carried.P)
+    tau = np.where(moved[..., None], pick(found.tau), carried.tau)
     params = jax.tree.map(lambda o, s, c: (o + alpha * s).astype(np.asarray(c).dtype),
                           old, step, candidate)  # fmt: skip
     return params, Carried(P, tau), alpha

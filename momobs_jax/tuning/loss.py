@@ -50,9 +50,17 @@ DEFAULT_WEIGHTS = LossWeights()
 UNSTABLE_LOSS = 1e30
 
 
+#: samples per loop iteration of the tuner's rollouts on a GPU (a loop iteration there costs
+#: a few microseconds whatever it holds; the CPU keeps 1)
+GPU_UNROLL = 8
+
+
 def _estimates(gains, batch: Batch, dt, smoothing, discretization="explicit"):
+    unroll = GPU_UNROLL if jax.default_backend() == "gpu" else 1
+
     def one(x):
-        return observe(gains, x, dt, smoothing=smoothing, discretization=discretization)
+        return observe(gains, x, dt, smoothing=smoothing, discretization=discretization,
+                       unroll=unroll)  # fmt: skip
 
     return jax.vmap(lambda x: one(x).tau_ext)(batch.inputs)
 

@@ -22,6 +22,7 @@ from __future__ import annotations
 from typing import Any, NamedTuple
 
 import jax.numpy as jnp
+import numpy as np
 
 from momobs_jax.observers.gains import FirstOrderGains, SOSMGains, SOSMLGains
 from momobs_jax.observers.registry import observer_spec
@@ -96,7 +97,9 @@ def to_gains(params, delta, constraint: str = "theorem1"):
     if type(params) not in GAINS:
         raise TypeError(f"unknown parameter type {type(params).__name__}")
     if constraint != "theorem1" or isinstance(params, FOParams):
-        return GAINS[type(params)](*(jnp.exp(x) for x in params))
+        # numpy in, numpy out (the feasibility checks run on the host, eagerly)
+        exp = np.exp if all(isinstance(x, np.ndarray) for x in params) else jnp.exp
+        return GAINS[type(params)](*(exp(x) for x in params))
     if isinstance(params, SOSMParams):
         T = _floor(bound_T1(delta)) + jnp.exp(params.T)
         S = _floor(bound_S1(T, jnp.zeros_like(T), delta, sosm=True)) + jnp.exp(params.S)

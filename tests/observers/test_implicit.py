@@ -199,7 +199,9 @@ def test_tuning_the_implicit_observer():
     res = tune(starts, problem.batch, problem.dt, problem.delta, steps=20, eval_every=5,
                progress=False, discretization="implicit")  # fmt: skip
     assert bool(np.all(res.certificate.ok)) and bool(np.all(mo.certify(res.gains, res.delta).ok))
-    assert res.metrics_after["loss"] <= min(res.start_losses) * (1 + 1e-6)
+    # (the starts are ranked by the vmapped exact loss, metrics_after by evaluate: two
+    # compiled programs whose float32 sums over the batch differ in the last bits)
+    assert res.metrics_after["loss"] <= min(res.start_losses) * (1 + 1e-5)
     cfg = validate({"problem": {"robot": "point_mass"}, "observer": {"discretization": "implicit"}})
     assert cfg.observer.discretization == "implicit"
     with pytest.raises(ConfigError, match=r"discretization must be one of"):

@@ -351,3 +351,21 @@ def test_a_new_gain_type_needs_one_registry_entry(monkeypatch, x64):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert not bool(mo.discrete_stability(_TimeConstantGains(1e-4), DT).ok)  # K dt = 10 > 2
     assert bool(mo.discrete_stability(_TimeConstantGains(0.04), DT).ok)
+
+
+def test_unrolled_loop_gives_the_same_estimates_and_unroll_is_checked():
+    """``observe(..., unroll=k)`` runs k samples per loop iteration (the tuner's GPU loss):
+    the same arithmetic, so the same estimates; a nonsense unroll is refused by name."""
+    rng = np.random.default_rng(3)
+    p = np.cumsum(rng.normal(size=(203, 2)), 0).astype(np.float32) * 1e-3
+    x = mo.ObserverInput(tau=0 * p, beta=0 * p, p=p)
+    for g in (mo.FirstOrderGains(K=25.0), mo.PAPER_GAINS[1]["SOSML"]):
+        for form in ("explicit", "implicit"):
+            one = mo.observe(g, x, 1e-3, discretization=form).tau_ext
+            eight = mo.observe(g, x, 1e-3, discretization=form, unroll=8).tau_ext
+            np.testing.assert_allclose(eight, one, rtol=1e-6, atol=1e-7)
+    for bad in (0, -3):
+        with pytest.raises(ValueError, match="unroll must be an integer >= 1"):
+            mo.observe(mo.FirstOrderGains(K=25.0), x, 1e-3, unroll=bad)
+    with pytest.raises((TypeError, ValueError), match="unroll"):  # the type checker, or ours
+        mo.observe(mo.FirstOrderGains(K=25.0), x, 1e-3, unroll=2.5)  # type: ignore[arg-type]
