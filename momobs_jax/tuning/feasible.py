@@ -12,8 +12,8 @@ until the gains are feasible (``halvings`` times; then the joint does not move).
 certificate is carried along: each trial first re-checks the carried one at the new gains
 (:func:`momobs_jax.verify_certificate`, no search: after a small step it usually holds), and
 re-centres it by a few Newton steps (``certify(..., start=...)``, a fraction of a full
-search) only on the rows where it does not, so a step costs one to ``halvings + 1`` checks
-and at most as many batched re-centrings. The certified set of a gain is not convex, but
+search) only on the rows where it does not. Every step length is tried at once, so a step
+costs one batched check and at most one batched re-centring. The certified set of a gain is not convex, but
 the feasible iterates are connected to the start: the tuner moves within the component of
 the certified set it starts in, and keeps the best iterate on the exact loss (never worse than
 its start). ``constraint="none"`` keeps only the Euler check (the reference of the price of the
