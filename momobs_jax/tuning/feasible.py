@@ -13,11 +13,12 @@ certificate is carried along: each trial first re-checks the carried one at the 
 (:func:`momobs_jax.verify_certificate`, no search: after a small step it usually holds), and
 re-centres it by a few Newton steps (``certify(..., start=...)``, a fraction of a full
 search) only on the rows where it does not. Every step length is tried at once, so a step
-costs one batched check and at most one batched re-centring. The certified set of a gain is not convex, but
-the feasible iterates are connected to the start: the tuner moves within the component of
-the certified set it starts in, and keeps the best iterate on the exact loss (never worse than
-its start). ``constraint="none"`` keeps only the Euler check (the reference of the price of the
-guarantee); ``"theorem1"`` needs no check (its parametrisation satisfies Theorem 1).
+costs one batched check and at most one batched re-centring. The certified set of a gain is
+not convex, but the feasible iterates are connected to the start: the tuner moves within the
+component of the certified set it starts in, and keeps the best iterate on the exact loss
+(never worse than its start). ``constraint="none"`` keeps only the Euler check (the
+reference of the price of the guarantee); ``"theorem1"`` needs no check (its
+parametrisation satisfies Theorem 1).
 """
 
 from __future__ import annotations
