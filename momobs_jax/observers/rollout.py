@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from momobs_jax._checks import check_positive
+from momobs_jax._checks import check_number, check_positive
 from momobs_jax._types import Validated
 from momobs_jax.observers.estimate import Estimate
 from momobs_jax.observers.gains import FirstOrderGains, Gains
@@ -129,10 +129,7 @@ def observe(
     check_gains(gains, n)
     check_positive("dt", dt)
     check_eps(smoothing)
-    if isinstance(unroll, bool) or not isinstance(unroll, int) or unroll < 1:
-        raise ValueError(
-            f"unroll must be an integer >= 1 (samples per loop iteration), got {unroll!r}"
-        )
+    check_number("unroll", unroll, low=1, integer=True)  # samples per loop iteration
     observer = spec.observer(discretization)  # checks discretization
     if jnp.ndim(dt) != 0:
         raise ValueError(f"dt must be a scalar sample period in seconds, got shape {jnp.shape(dt)}")

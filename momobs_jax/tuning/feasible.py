@@ -135,7 +135,7 @@ def accept(old, candidate, carried: Carried, delta, dt, constraint: str, discret
     ok, found = check(to_gains(trials, delta, constraint), delta, dt, constraint,
                       discretization, start=carried, ordered=True)  # fmt: skip
     first = np.argmax(ok, axis=0)  # (S, n): the longest feasible trial
-    moved = np.take_along_axis(ok, first[None], 0)[0]
+    moved = ok.any(axis=0)
     alpha = np.where(moved, lengths[first], 0.0)
     pick = lambda x: np.take_along_axis(  # noqa: E731  (S, n, ...) at each entry's trial
         x, first.reshape(1, *first.shape, *(1,) * (x.ndim - 3)), 0)[0]  # fmt: skip

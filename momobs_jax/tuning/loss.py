@@ -177,8 +177,18 @@ def _exact_total(gains, batch: Batch, dt, weights: LossWeights, discretization):
     return _total(est, gains, batch, dt, weights, discretization)
 
 
-#: :func:`loss` compiled (one compile per gain type, batch shape and settings)
-jitted_loss = jax.jit(loss, static_argnames=(*_STATIC, "smoothing"))
+_loss = jax.jit(loss, static_argnames=(*_STATIC, "smoothing"))
+
+
+def _settings(dt, weights) -> tuple[float, LossWeights]:
+    """``dt`` and ``weights`` as hashable Python floats (the compiled programs' settings)."""
+    return float(dt), LossWeights(*(float(w) for w in weights))
+
+
+def jitted_loss(gains, batch: Batch, dt, weights: LossWeights = DEFAULT_WEIGHTS,
+                smoothing=1e-3, discretization: str = "explicit"):  # fmt: skip
+    """:func:`loss` compiled once per gain type, batch shape and settings."""
+    return _loss(gains, batch, *_settings(dt, weights), smoothing, discretization)
 
 
 def evaluate(
@@ -186,8 +196,8 @@ def evaluate(
 ) -> dict:
     """Metrics of the *exact* observer (no smoothing): the loss and its parts, per joint
     RMSE after settling and estimate-noise std in quiet windows."""
-    weights = LossWeights(*(float(w) for w in weights))  # hashable: compile-time settings
-    total, (track, noise, delay) = _exact_total(gains, batch, float(dt), weights, discretization)
+    total, (track, noise, delay) = _exact_total(gains, batch, *_settings(dt, weights),
+                                                discretization)  # fmt: skip
     return {
         "loss": float(total),
         "rmse": [float(x) for x in jnp.sqrt(track)],

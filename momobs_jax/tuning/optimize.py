@@ -343,7 +343,7 @@ def tune(
         loss_history=losses,
         best_start=k,
         loss_before=float(losses[0, k]) if len(losses) else float("nan"),
-        loss_after=float(jitted_loss(gains, batch, float(dt), weights, smoothing, discretization)),
+        loss_after=float(jitted_loss(gains, batch, dt, weights, smoothing, discretization)),
         metrics_before=evaluate(starts[0], batch, dt, weights, discretization),
         metrics_after=evaluate(gains, batch, dt, weights, discretization),
         start_losses=[float(x) for x in start_losses],

@@ -365,7 +365,7 @@ def test_unrolled_loop_gives_the_same_estimates_and_unroll_is_checked():
             eight = mo.observe(g, x, 1e-3, discretization=form, unroll=8).tau_ext
             np.testing.assert_allclose(eight, one, rtol=1e-6, atol=1e-7)
     for bad in (0, -3):
-        with pytest.raises(ValueError, match="unroll must be an integer >= 1"):
+        with pytest.raises(ValueError, match=rf"unroll must be >= 1, got {bad}$"):
             mo.observe(mo.FirstOrderGains(K=25.0), x, 1e-3, unroll=bad)
     with pytest.raises((TypeError, ValueError), match="unroll"):  # the type checker, or ours
         mo.observe(mo.FirstOrderGains(K=25.0), x, 1e-3, unroll=2.5)  # type: ignore[arg-type]
