@@ -180,7 +180,7 @@ def _exact_total(gains, batch: Batch, dt, weights: LossWeights, discretization):
 _loss = jax.jit(loss, static_argnames=(*_STATIC, "smoothing"))
 
 
-def _settings(dt, weights) -> tuple[float, LossWeights]:
+def static_settings(dt, weights) -> tuple[float, LossWeights]:
     """``dt`` and ``weights`` as hashable Python floats (the compiled programs' settings)."""
     return float(dt), LossWeights(*(float(w) for w in weights))
 
@@ -188,7 +188,7 @@ def _settings(dt, weights) -> tuple[float, LossWeights]:
 def jitted_loss(gains, batch: Batch, dt, weights: LossWeights = DEFAULT_WEIGHTS,
                 smoothing=1e-3, discretization: str = "explicit"):  # fmt: skip
     """:func:`loss` compiled once per gain type, batch shape and settings."""
-    return _loss(gains, batch, *_settings(dt, weights), smoothing, discretization)
+    return _loss(gains, batch, *static_settings(dt, weights), smoothing, discretization)
 
 
 def evaluate(
@@ -196,7 +196,7 @@ def evaluate(
 ) -> dict:
     """Metrics of the *exact* observer (no smoothing): the loss and its parts, per joint
     RMSE after settling and estimate-noise std in quiet windows."""
-    total, (track, noise, delay) = _exact_total(gains, batch, *_settings(dt, weights),
+    total, (track, noise, delay) = _exact_total(gains, batch, *static_settings(dt, weights),
                                                 discretization)  # fmt: skip
     return {
         "loss": float(total),

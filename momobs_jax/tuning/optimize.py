@@ -3,6 +3,7 @@ initial parameters), early stopping, a progress bar, and a result that keeps eve
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import time
 import zipfile
@@ -28,6 +29,7 @@ from momobs_jax.tuning.loss import (
     evaluate,
     jitted_loss,
     loss,
+    static_settings,
     stats_loss,
 )
 from momobs_jax.tuning.parametrize import check_constraint, from_gains, to_gains
@@ -99,9 +101,14 @@ class _Loop(NamedTuple):
     accepted: list
 
 
+#: the layout of a checkpoint's loop state (2: Adam's state without a schedule's count)
+CHECKPOINT_FORMAT = 2
+
+
 def _identity(params0, batch, *settings) -> str:
-    """What a checkpoint must match to be resumed: the starts, the batch, the settings."""
-    h = hashlib.sha256(repr(settings).encode())
+    """What a checkpoint must match to be resumed: the starts, the batch, the settings, the
+    loop state's layout."""
+    h = hashlib.sha256(repr((CHECKPOINT_FORMAT, settings)).encode())
     for leaf in jax.tree.leaves((params0, batch)):
         h.update(np.ascontiguousarray(leaf).tobytes())
     return h.hexdigest()
@@ -130,11 +137,12 @@ def _load_checkpoint(path: Path, identity: str, fresh: _Loop) -> _Loop:
                 why = "belongs to another tuning run (other config, starts or settings)"
             else:
                 why = None
+                stored = [z[f"leaf{i}"] for i in range(len(leaves))]
+                if any(np.shape(a) != np.shape(x) for a, x in zip(stored, leaves, strict=True)):
+                    raise ValueError("its loop state has other shapes than this run's")
                 saved = [
-                    np.asarray(z[f"leaf{i}"], x.dtype)
-                    if isinstance(x, np.ndarray)
-                    else jnp.asarray(z[f"leaf{i}"], x.dtype)
-                    for i, x in enumerate(leaves)
+                    np.asarray(a, x.dtype) if isinstance(x, np.ndarray) else jnp.asarray(a, x.dtype)
+                    for a, x in zip(stored, leaves, strict=True)
                 ]
                 params, state, best_params, carried, best_carried = jax.tree.unflatten(
                     treedef, saved)  # fmt: skip
@@ -151,12 +159,35 @@ def _load_checkpoint(path: Path, identity: str, fresh: _Loop) -> _Loop:
     return fresh
 
 
+def _values_and_grads(params, batch: Batch, delta, dt, weights, smoothing, discretization,
+                      gradient, constraint, block):  # fmt: skip
+    """Every start's surrogate loss and its gradient (non-finite entries zeroed), over a
+    leading axis of starts: reverse mode vmapped over starts, or all starts at once by
+    forward sensitivities (:func:`make_step`)."""
+
+    def objective(p):
+        return loss(to_gains(p, delta, constraint), batch, dt, weights, smoothing, discretization)
+
+    def objectives(params):  # (starts,): the starts are independent, so grad(sum) is theirs
+        gains = jax.vmap(lambda p: to_gains(p, delta, constraint))(params)
+        values = stats_loss(gains, batch, dt, weights, smoothing, discretization, block=block)
+        return jnp.sum(values), values
+
+    if gradient == "forward":
+        (_, values), grads = jax.value_and_grad(objectives, has_aux=True)(params)
+    else:
+        values, grads = jax.vmap(jax.value_and_grad(objective))(params)
+    grads = jax.tree.map(lambda g: jnp.nan_to_num(g, nan=0.0, posinf=0.0, neginf=0.0), grads)
+    return values, grads
+
+
 def make_step(batch: Batch, dt, delta, opt, weights=DEFAULT_WEIGHTS, smoothing=1e-3,
               discretization="explicit", gradient="reverse", block="auto",
               constraint="theorem1"):  # fmt: skip
     """The surrogate objective of one start's parameters, and the jitted optimiser step
     ``update(params, state) -> (params, state, losses)`` over a leading axis of starts
-    (loss and gradient over the whole batch of scenarios x seeds, vmapped over starts).
+    (loss and gradient over the whole batch of scenarios x seeds, vmapped over starts), for
+    any optax optimiser ``opt`` (:func:`tune` uses one compiled Adam step for all its calls).
 
     ``gradient="reverse"`` (default): reverse-mode autodiff through the observer's scan;
     ``"forward"``: every start at once through :func:`momobs_jax.tuning.loss.stats_loss`
@@ -170,22 +201,69 @@ def make_step(batch: Batch, dt, delta, opt, weights=DEFAULT_WEIGHTS, smoothing=1
     def objective(p):
         return loss(to_gains(p, delta, constraint), batch, dt, weights, smoothing, discretization)
 
-    def objectives(params):  # (starts,): the starts are independent, so grad(sum) is theirs
-        gains = jax.vmap(lambda p: to_gains(p, delta, constraint))(params)
-        values = stats_loss(gains, batch, dt, weights, smoothing, discretization, block=block)
-        return jnp.sum(values), values
-
     @jax.jit
     def update(params, state):
-        if gradient == "forward":
-            (_, values), grads = jax.value_and_grad(objectives, has_aux=True)(params)
-        else:
-            values, grads = jax.vmap(jax.value_and_grad(objective))(params)
-        grads = jax.tree.map(lambda g: jnp.nan_to_num(g, nan=0.0, posinf=0.0, neginf=0.0), grads)
+        values, grads = _values_and_grads(params, batch, delta, dt, weights, smoothing,
+                                          discretization, gradient, constraint, block)  # fmt: skip
         updates, state = opt.update(grads, state, params)
         return optax.apply_updates(params, updates), state, values
 
     return objective, update
+
+
+#: the optimiser of :func:`tune`: Adam (optax's defaults), its rate an argument of the step
+_ADAM = optax.scale_by_adam()
+_SETTINGS = ("dt", "weights", "smoothing", "discretization", "gradient", "constraint", "block")
+
+
+@functools.partial(jax.jit, static_argnames=_SETTINGS)
+def _adam_step(params, state, rate, batch, delta, *, dt, weights, smoothing, discretization,
+               gradient, constraint, block="auto"):  # fmt: skip
+    """One Adam step at learning ``rate``: compiled once per gain type, start count, batch
+    shape and settings, whatever the ``delta``, the batch's values or the rate (every
+    :func:`tune` call of a run: the main tune, the price levels)."""
+    values, grads = _values_and_grads(params, batch, delta, dt, weights, smoothing,
+                                      discretization, gradient, constraint, block)  # fmt: skip
+    updates, state = _ADAM.update(grads, state, params)
+    updates = jax.tree.map(lambda u: -rate * u, updates)
+    return optax.apply_updates(params, updates), state, values
+
+
+@functools.partial(jax.jit, static_argnames=("dt", "weights", "discretization", "constraint"))
+def _exact_losses(params, batch, delta, *, dt, weights, discretization, constraint):
+    """The exact observer's loss of every start (no smoothing), compiled as :func:`_adam_step`."""
+    return jax.vmap(lambda p: loss(to_gains(p, delta, constraint), batch, dt, weights, None,
+                                   discretization))(params)  # fmt: skip
+
+
+def _rate(learning_rate: float, step: int, steps: int) -> float:
+    """Adam's rate at ``step``: ``learning_rate`` decayed exponentially to 10 % over
+    ``steps`` (optax's ``exponential_decay(learning_rate, steps, 0.1)``)."""
+    return learning_rate * 0.1 ** (step / max(steps, 1))
+
+
+#: on a GPU the starts are padded (with copies of the last) to a multiple of this, so that
+#: every tune call of a run (4 or 5 starts, 1 at a time for a fallback) shares one compiled
+#: step; the CPU pays per start, and keeps the count
+GPU_START_MULTIPLE = 8
+
+
+def _start_multiple() -> int:
+    return GPU_START_MULTIPLE if jax.default_backend() == "gpu" else 1
+
+
+@functools.partial(jax.jit, static_argnums=1)
+def _pad(tree, size: int):
+    """Leaves with a leading axis of starts, padded to ``size`` with copies of the last."""
+    return jax.tree.map(
+        lambda x: x if x.ndim == 0 else jnp.concatenate([x, jnp.repeat(x[-1:], size - len(x), 0)]),
+        tree,
+    )
+
+
+@functools.partial(jax.jit, static_argnums=1)
+def _unpad(tree, size: int):
+    return jax.tree.map(lambda x: x if x.ndim == 0 else x[:size], tree)
 
 
 def tune(
@@ -256,22 +334,46 @@ def tune(
                            *[from_gains(g, delta, n, constraint) for g in starts])  # fmt: skip
     carried0 = start_certificates(params0, delta, dt, constraint, discretization, names)
 
-    schedule = optax.exponential_decay(
-        learning_rate, transition_steps=max(steps, 1), decay_rate=0.1
-    )
-    opt = optax.adam(schedule)
     # on a GPU, gradients by the kernel's forward sensitivities (every start in one kernel;
     # benchmarks/RESULTS.md: 32x the reverse-mode step at 64 starts x 64 seeds on an H100);
     # they need no delay term, and the CPU keeps reverse mode (faster there)
-    gpu = jax.default_backend() == "gpu" and weights.delay == 0
-    _, update = make_step(batch, dt, delta, opt, weights, smoothing, discretization,
-                          gradient="forward" if gpu else "reverse",
-                          constraint=constraint)  # fmt: skip
+    gpu = jax.default_backend() == "gpu"
+    dt_s, weights_s = static_settings(dt, weights)
+    # one compiled step and exact loss for every call of a run: the settings are static, the
+    # delta, the batch and the rate arguments ("certificate" and "none" share the log-gains)
+    form = "theorem1" if constraint == "theorem1" else "none"
+    size = -(-len(starts) // _start_multiple()) * _start_multiple()
+    settings = dict(dt=dt_s, weights=weights_s, smoothing=float(smoothing),
+                    discretization=discretization, constraint=form,
+                    gradient="forward" if gpu and weights.delay == 0 else "reverse")  # fmt: skip
+
+    def pad(tree):
+        return _pad(tree, size) if size > len(starts) else tree
+
+    def unpad(tree):
+        return _unpad(tree, len(starts)) if size > len(starts) else tree
+
+    def update(params, state, step):
+        rate = np.float32(_rate(learning_rate, step, steps))
+        return unpad(_adam_step(*pad((params, state)), rate, batch, delta, **settings))
+
+    def exact(params):
+        return unpad(
+            _exact_losses(
+                pad(params),
+                batch,
+                delta,
+                dt=dt_s,
+                weights=weights_s,
+                discretization=discretization,
+                constraint=form,
+            )
+        )
+
     as_gains = lambda p: to_gains(p, delta, constraint)  # noqa: E731
-    exact = jax.jit(jax.vmap(lambda p: loss(as_gains(p), batch, dt, weights, None, discretization)))
 
     t0 = time.perf_counter()
-    params, state = params0, opt.init(params0)
+    params, state = params0, _ADAM.init(params0)
     # each start's best iterate judged on the *exact* observer, checked every `eval_every`
     # steps: the surrogate ranks gains well only where its smoothing is small against the
     # chattering, so the exact loss decides what is kept
@@ -293,7 +395,7 @@ def tune(
         if stop_after is not None and this_call >= stop_after:
             bar.close()
             return None
-        candidate, state, values = update(params, state)
+        candidate, state, values = update(params, state, step)
         params, carried, alpha = accept(params, candidate, carried, delta, dt, constraint,
                                         discretization)  # fmt: skip
         params = jax.tree.map(jnp.asarray, params)

@@ -6,6 +6,7 @@ import json
 import re
 import shutil
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -128,6 +129,15 @@ def test_tune_killed_resumes_bit_identical(tune_problem, tmp_path):
     with pytest.warns(UserWarning, match="belongs to another tuning run.*checkpoint.npz.bad1"):
         tune(starts[:1], p.batch, p.dt, p.delta, checkpoint=ck, stop_after=0, **kw)
     assert (tmp_path / "checkpoint.npz.bad").is_file()  # the first one kept
+    # this run's identity over a loop state of other shapes (an older layout): set aside
+    assert tune(starts, p.batch, p.dt, p.delta, checkpoint=ck, stop_after=10, **kw) is None
+    with np.load(ck) as z:
+        fields = dict(z)
+    fields["leaf0"] = fields["leaf0"][:1]
+    np.savez(ck, **fields)
+    with pytest.warns(UserWarning, match="other shapes than this run's.*checkpoint.npz.bad2"):
+        again = tune(starts, p.batch, p.dt, p.delta, checkpoint=ck, **kw)
+    np.testing.assert_array_equal(again.loss_history, whole.loss_history)
 
 
 def test_tune_out_folder_resumes_only_its_own_run(tmp_path):
@@ -196,3 +206,41 @@ def test_tune_folder_follows_its_robot_file_by_content(tmp_path, monkeypatch):
     legacy = json.loads((old / "tune.json").read_text())["config_hash"]
     assert legacy == identity(moved, by_path=True) != identity(moved)
     tune_storage.prepare_out(old, moved)  # resumes
+
+
+def test_tune_steps_are_optax_adam_and_share_one_compiled_step(tune_problem, monkeypatch):
+    """tune's step is optax's Adam at exponential_decay(rate, steps, 0.1) (the reference
+    here: make_step with that optimiser, looped by hand), compiled once for every call of a
+    run: another delta, rate or step budget reuses it, and with the starts padded (as on a
+    GPU) two and three starts share one program with the same losses as unpadded."""
+    import optax
+
+    from momobs_jax.tuning import from_gains, optimize
+    from momobs_jax.tuning.optimize import _adam_step, _exact_losses, make_step, tune
+
+    p = tune_problem
+    starts = [mo.PAPER_GAINS[1]["SOSML"], mo.min_feasible_gains(p.delta, 1.3)]
+    kw = dict(constraint="theorem1", progress=False, smoothing=1e-4, eval_every=100)
+    res = tune(starts, p.batch, p.dt, p.delta, steps=6, learning_rate=0.2, **kw)
+    opt = optax.adam(optax.exponential_decay(0.2, transition_steps=6, decay_rate=0.1))
+    _, update = make_step(p.batch, p.dt, res.delta, opt, smoothing=1e-4, constraint="theorem1")
+    params = jax.tree.map(lambda *x: jnp.stack(x),
+                          *[from_gains(g, res.delta, 1, "theorem1") for g in starts])  # fmt: skip
+    state, values = opt.init(params), []
+    for _ in range(6):
+        params, state, v = update(params, state)
+        values.append(np.asarray(v))
+    np.testing.assert_allclose(res.loss_history, np.stack(values), rtol=2e-5)
+
+    compiled = _adam_step._cache_size(), _exact_losses._cache_size()
+    other = p.delta._replace(d2=0.5 * np.asarray(p.delta.d2))
+    tune(starts, p.batch, p.dt, other, steps=3, learning_rate=0.1, **kw)
+    assert (_adam_step._cache_size(), _exact_losses._cache_size()) == compiled
+
+    monkeypatch.setattr(optimize, "_start_multiple", lambda: 4)
+    padded = tune(starts, p.batch, p.dt, p.delta, steps=6, learning_rate=0.2, **kw)
+    np.testing.assert_allclose(padded.loss_history, res.loss_history, rtol=1e-5)
+    np.testing.assert_allclose(padded.start_losses, res.start_losses, rtol=1e-5)
+    compiled = _adam_step._cache_size()
+    three = tune([*starts, starts[0]], p.batch, p.dt, p.delta, steps=2, **kw)
+    assert _adam_step._cache_size() == compiled and three.loss_history.shape == (2, 3)
