@@ -7,6 +7,10 @@ BIN    := $(VENV)/bin
 export XLA_FLAGS ?= --xla_cpu_use_fusion_emitters=false
 # pytest workers for `make test` (pytest-xdist); `make test PYTEST_WORKERS=0` runs in-process.
 PYTEST_WORKERS ?= 2
+# Bytecode of the package and tests (pytest's assertion rewrites) is cached between runs
+# (__pycache__, git-ignored): with PYTHONDONTWRITEBYTECODE set, every worker of every run
+# recompiles them (about 4 s each here).
+unexport PYTHONDONTWRITEBYTECODE
 WHEEL_DIR := build/wheel-check
 # The docstrings' examples run with the suite (pytest's doctest collection over the package).
 DOCTESTS := --doctest-modules tests momobs_jax
@@ -40,8 +44,9 @@ test: lint typecheck
 	$(BIN)/python -m pytest -q -n $(PYTEST_WORKERS) --dist loadgroup --no-loadscope-reorder --durations=20 $(DOCTESTS)
 
 # The edit loop: every test not marked slow (the notebooks, the demo and CLI runs, the long
-# MJX rollouts and studies), on the same workers as `make test` (2 min 19 s here with a warm
-# compilation cache, 2026-12-22).
+# MJX rollouts and studies, the compile-count tests, and all but one form or dtype of each
+# parametrised equality), on the same workers as `make test` (1 min 47 s to 2 min 4 s here with
+# a warm compilation cache, 2026-12-22; a third of it tracing and lowering to XLA).
 test-fast: $(BIN)/.installed
 	$(BIN)/python -m pytest -q -m "not slow" -n $(PYTEST_WORKERS) --dist loadgroup $(DOCTESTS)
 

@@ -64,19 +64,18 @@ def rescaled(gains, a):
     return gains
 
 
-def _rescaled_to_certify(gains, delta, dt, discretization, n, most: int = 40):
+def _rescaled_to_certify(gains, delta, dt, discretization, n, most: int = 40, chunk: int = 8):
     """Set 1 rescaled by the smallest ``a = 2^(k/2)``, ``k = 1..most``, that certifies every
-    joint (per joint: each its own ``a``); None where no such ``a`` does."""
+    joint (per joint: each its own ``a``); None where no such ``a`` does. The scales are
+    checked ``chunk`` at a time (one batched certificate search each), smallest first."""
     base = _per_joint(gains, n)
-    a = np.ones(n)
-    done = np.zeros(n, bool)
-    for k in range(1, most + 1):
-        trial = rescaled(base, jnp.asarray(np.where(done, a, 2 ** (k / 2))))
-        ok, _ = check(_batch(trial), delta, dt, "certificate", discretization)
-        ok = ok[0]
-        a = np.where(done, a, 2 ** (k / 2))
-        done |= ok
-        if done.all():
+    a = np.full(n, np.nan)  # each joint's smallest certifying scale (NaN: none yet)
+    for k0 in range(1, most + 1, chunk):
+        scales = 2 ** (np.arange(k0, min(k0 + chunk, most + 1)) / 2)
+        trial = rescaled(base, jnp.asarray(np.repeat(scales[:, None], n, 1)))  # (chunk, n)
+        ok, _ = check(trial, delta, dt, "certificate", discretization)
+        a = np.where(np.isnan(a) & ok.any(axis=0), scales[np.argmax(ok, axis=0)], a)
+        if not np.isnan(a).any():
             return rescaled(base, jnp.asarray(a))
     return None
 

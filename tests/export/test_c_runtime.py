@@ -105,7 +105,7 @@ def chattering_onset(p_hat, p):
     return flips.argmax(0) + 1
 
 
-@pytest.mark.parametrize("kind", ["FO", "SOSM", "SOSML"])
+@pytest.mark.parametrize("kind", ["FO", pytest.param("SOSM", marks=pytest.mark.slow), "SOSML"])
 def test_c_equals_library_in_the_same_operation_order(runtime, synthetic, kind):
     tau, beta, p = (x[:500] for x in synthetic[:3])  # reaching, then 0.4 s of chattering
     c, _ = c_rollout(dep(ALL[kind]), tau, beta, p, runtime=runtime)

@@ -747,6 +747,7 @@ def test_replay_of_a_named_csv_reports_the_contact_on_the_right_joint(sim, set1_
     assert CONTACT[0] < contact["start_s"] < CONTACT[0] + 0.15
 
 
+@pytest.mark.slow
 def test_replay_writes_null_for_an_undefined_correlation_and_its_outputs_as_one_set(
     sim, set1_gains, tmp_path, monkeypatch
 ):

@@ -125,7 +125,7 @@ def _tuning_batch(dtype=np.float64):
     return Batch(inputs, jnp.asarray(tau_e, dtype), w(t > 0.2), w(t < 0.1), w(t < 0))
 
 
-@pytest.mark.parametrize("kind", ["SOSML", "SOSM", "FO"])
+@pytest.mark.parametrize("kind", ["SOSML", pytest.param("SOSM", marks=pytest.mark.slow), "FO"])
 def test_forward_tuning_step_equals_the_reverse_mode_step(kind, x64):
     """make_step(gradient='forward') (stats_loss: observe_stats' forward sensitivities over
     all starts at once) gives the losses and the gradient step of reverse-mode autodiff of

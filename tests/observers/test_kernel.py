@@ -52,7 +52,9 @@ def _case(pb, which):
     return pb[which.removesuffix("_implicit")], "implicit" if "implicit" in which else "explicit"
 
 
-@pytest.mark.parametrize("which", CASES)
+@pytest.mark.parametrize(
+    "which", [c if c != "sosm" else pytest.param(c, marks=pytest.mark.slow) for c in CASES]
+)
 def test_scan_statistics_equal_observe_and_the_metrics_module(which, x64):
     pb = _problem(jnp.float64)
     (gains, disc), inputs, truth, t = _case(pb, which), pb["inputs"], pb["truth"], pb["t"]
@@ -241,7 +243,10 @@ def _small(dtype):
 
 @pytest.mark.parametrize(
     ("which", "dtype"),
-    [(c, "float32") for c in CASES] + [("sosml", "float64"), ("sosml_implicit", "float64")],
+    # the SOSML in float32 in `make test-fast`; the other forms and float64 in `make test`
+    [("sosml", "float32")]
+    + [pytest.param(c, "float32", marks=pytest.mark.slow) for c in CASES[1:]]
+    + [pytest.param(c, "float64", marks=pytest.mark.slow) for c in ("sosml", "sosml_implicit")],
 )
 def test_forward_sensitivities_equal_the_scans_autodiff(which, dtype, request):
     """derivative='forward' (tangents carried in the loop: the scan, and the kernel in
@@ -285,6 +290,7 @@ def test_forward_sensitivities_equal_the_scans_autodiff(which, dtype, request):
                                    atol=1e-4 * float(jnp.max(jnp.abs(J))))  # fmt: skip
 
 
+@pytest.mark.slow
 def test_forward_derivatives_with_respect_to_the_signals_come_from_the_scan(f32, x64):
     """Tangents on the signals (here truth) fall back to the scan's own forward mode: equal
     to reverse mode, and to central differences."""

@@ -54,7 +54,7 @@ def _same(a, b):
             np.testing.assert_array_equal(np.asarray(x), np.asarray(y), err_msg=name)
 
 
-@pytest.mark.parametrize("kind", ["SOSML", "FO"])
+@pytest.mark.parametrize("kind", ["SOSML", pytest.param("FO", marks=pytest.mark.slow)])
 def test_chunked_statistics_are_bit_identical_to_the_whole_call(kind, pb):
     whole = _stats(pb, pb[kind], fused=False)
     assert np.any(np.asarray(whole.first) < T) and np.any(np.asarray(whole.alarms) > 0)

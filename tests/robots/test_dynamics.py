@@ -199,6 +199,7 @@ def test_urdf_with_unresolvable_meshes_loads_with_warning(tmp_path):
         mo.load_robot(DATA / "arm3.urdf")  # no warning without meshes
 
 
+@pytest.mark.slow
 def test_trajectory_terms_share_one_program_per_length_bucket(x64):
     """Trajectories of 5, 800 and 1024 samples run one compiled program (padded to 1024,
     sliced back); 1025 samples compile the next bucket. The values are the sample-wise

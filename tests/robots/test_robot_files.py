@@ -400,6 +400,7 @@ def test_edits_compose_whatever_the_robot_came_from():
         mo.with_obstacle(scene, [0, 0, 1.0])
 
 
+@pytest.mark.slow
 def test_estimate_compiles_once_per_robot_and_gain_type():
     """New gain values, same type and shapes: the cached executable runs again, on either
     dynamics backend (MJX: the observer with eq. 9; MuJoCo C: the observer alone)."""

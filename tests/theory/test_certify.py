@@ -216,6 +216,7 @@ def test_acceptance_is_sound_at_the_boundary_in_exact_arithmetic(x64):
         assert exact_proof(gi._replace(S1=hi), di, P, tau), (i, hi)
 
 
+@pytest.mark.slow
 def test_certifies_theorem1_sets_at_any_gain_ratio(x64):
     """Every set the corrected Theorem 1 accepts is certified, whatever the gain ratios: the
     issue's two that a fixed tolerance missed (S2 / T2^2 = 2.5e7, S2 / T2^2 = 2.5e8 with d2 =

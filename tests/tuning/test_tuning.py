@@ -387,12 +387,19 @@ def test_starts_are_inside_the_constraint_and_say_what_was_left_out():
     assert bool(np.all(mo.certify(scaled, delta(400.0)).ok))
     np.testing.assert_allclose(scaled.S2, 1600.0)  # the linear gains are set 1's
     assert float(scaled.S1[0]) > 400.0
+    # the smallest scale 2^(k/2) that certifies: one step smaller does not (on any joint)
+    from momobs_jax.tuning.starts import rescaled
+
+    a = np.asarray(scaled.S1) / 80.0
+    np.testing.assert_allclose(np.log2(a) * 2, np.round(np.log2(a) * 2), atol=1e-9)
+    smaller = rescaled(mo.PAPER_GAINS[1]["SOSML"], a / np.sqrt(2))
+    assert not np.any(mo.certify(smaller, delta(400.0)).ok)
     with pytest.raises(ValueError, match=r"no start is feasible under constraint = "
                        r"'certificate'.*unstable under explicit Euler"):  # fmt: skip
         choose_starts("SOSML", delta(400.0), 0.05, n, "certificate", "explicit", (1.3,))
 
 
-@pytest.mark.parametrize("chunk", [1, 8])
+@pytest.mark.parametrize("chunk", [pytest.param(1, marks=pytest.mark.slow), 8])
 def test_swept_start_checks_in_loss_order_and_picks_what_the_whole_family_would(
     small_problem, chunk
 ):
