@@ -52,6 +52,11 @@ def gain_arrays(kind, B, seed=1):
     rng = np.random.default_rng(seed)
     if kind == "FO":
         return (rng.uniform(10, 100, (B, N)),)
+    if kind == "FFO":  # the FO's range, a low-pass 2-10x faster
+        K = rng.uniform(10, 100, (B, N))
+        return K, K * rng.uniform(2, 10, (B, N))
+    if kind == "MO2":
+        return rng.uniform(40, 200, (B, N)), rng.uniform(10, 50, (B, N))
     S1 = rng.uniform(20, 200, (B, N))  # SOSML and SOSMLi: the same gains
     if kind == "SOSM":
         return S1, 1.8 * np.sqrt(S1), np.zeros((B, N)), np.zeros((B, N))
@@ -60,8 +65,9 @@ def gain_arrays(kind, B, seed=1):
 
 def to_gains(kind, arrays, dtype):
     a = [jnp.asarray(x, dtype) for x in arrays]
-    if kind == "FO":
-        return mo.FirstOrderGains(*a)
+    simple = {"FO": mo.FirstOrderGains, "FFO": mo.FilteredFOGains, "MO2": mo.SecondOrderGains}
+    if kind in simple:
+        return simple[kind](*a)
     return mo.SOSMGains(a[0], a[1]) if kind == "SOSM" else mo.SOSMLGains(*a)
 
 
@@ -77,17 +83,23 @@ def numpy_stats(kind, g, tau, beta, p, truth, track, quiet, onset, dtype):
     shape = g[0].shape
     sse, qs, qq, alarms = (np.zeros(shape, dtype) for _ in range(4))
     first = np.full(shape, T, dtype)
-    if kind == "FO":
-        (K,) = g
-        integral = np.zeros(shape, dtype)
+    if kind in ("FO", "FFO", "MO2"):
+        integral, z = np.zeros(shape, dtype), np.zeros(shape, dtype)
     else:
         S1, T1, S2, T2 = g
         p_hat, sigma = np.broadcast_to(p[0], shape).astype(dtype), np.zeros(shape, dtype)
         drive = np.zeros(shape, dtype)
     for k in range(T):
-        if kind == "FO":
-            est = K * (p[k] - p[0] - integral)
-            integral += dt * (tau[k] + beta[k] + est)
+        if kind in ("FO", "FFO"):
+            r = g[0] * (p[k] - p[0] - integral)
+            integral += dt * (tau[k] + beta[k] + r)
+            est = r if kind == "FO" else z + g[1] * dt * (r - z)
+            z = est
+        elif kind == "MO2":
+            e = p[k] - p[0] - integral
+            integral += dt * (tau[k] + beta[k] + z)
+            z = z + dt * (g[0] * (g[1] * e - z))
+            est = z
         elif kind == "SOSMLi":  # backward Euler, the step solved in closed form
             w = p_hat + dt * (drive + sigma) - p[k]
             a, b, c = 1 + dt * T2 + dt * (dt * S2), dt * T1, dt * (dt * S1)

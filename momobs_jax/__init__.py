@@ -14,8 +14,10 @@ from momobs_jax.gains_file import GainsFileError, load_gains
 from momobs_jax.observers.estimate import Estimate
 from momobs_jax.observers.gains import (
     PAPER_GAINS,
+    FilteredFOGains,
     FirstOrderGains,
     Gains,
+    SecondOrderGains,
     SOSMGains,
     SOSMLGains,
     critically_damped,
@@ -166,7 +168,9 @@ __all__ = [
     "StudyConfig",
     "load_gains",
     "Estimate",
+    "FilteredFOGains",
     "FirstOrderGains",
+    "SecondOrderGains",
     "Gains",
     "Observer",
     "ObserverInput",

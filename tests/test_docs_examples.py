@@ -98,8 +98,8 @@ def test_adding_an_observer_example_registers_one_that_runs():
 
     try:
         ns = run_blocks("docs/observers.md", {})
-        assert "FFO" in mo.observers()
-        gains = mo.default_gains("FFO", 2, 1e-3)
+        assert "LPFO" in mo.observers()
+        gains = mo.default_gains("LPFO", 2, 1e-3)
         assert isinstance(gains, ns["FilteredFOGains"])
         dt, t = 1e-3, np.arange(600) * 1e-3
         push = np.where(t >= 0.1, 3.0, 0.0)  # N·m on a free point mass (explicit Euler)
@@ -110,5 +110,5 @@ def test_adding_an_observer_example_registers_one_that_runs():
         np.testing.assert_allclose(est[-1], [3.0, 6.0], rtol=1e-2)  # K = 30, W = 60 1/s
         assert np.all(est[:100] == 0)
     finally:
-        unregister_observer("FFO")
-    assert mo.observers() == ("FO", "SOSM", "SOSML")
+        unregister_observer("LPFO")
+    assert mo.observers() == ("FO", "SOSM", "SOSML", "FFO", "MO2")

@@ -77,7 +77,10 @@ def test_non_positive_gains_inside_vmap_with_debug():
 
 
 def test_wrong_gain_type():
-    with pytest.raises(TypeError, match="FirstOrderGains, SOSMGains or SOSMLGains"):
+    with pytest.raises(
+        TypeError,
+        match="FirstOrderGains, SOSMGains, SOSMLGains, FilteredFOGains or SecondOrderGains",  # noqa: E501
+    ):
         mo.observe({"K": 25.0}, GOOD, DT)
 
 

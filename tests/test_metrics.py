@@ -130,7 +130,10 @@ def test_shape_annotations_are_checked_at_run_time_in_the_tests():
     with pytest.raises(jaxtyping.TypeCheckError, match="mask"):
         M.calibrate_thresholds(jnp.ones((2, 10, 3)), jnp.ones((3, 10)))
     assert float(M.rmse(e, 0 * e, e > 0)) == 1.0  # right shapes pass
-    with pytest.raises(TypeError, match="^gains must be FirstOrderGains, SOSMGains or SOSMLGains"):
+    with pytest.raises(
+        TypeError,
+        match="^gains must be FirstOrderGains, SOSMGains, SOSMLGains, FilteredFOGains or Second",
+    ):
         mo.observe({"K": 25.0}, mo.ObserverInput(e[:, None], e[:, None], e[:, None]), DT)
 
 

@@ -89,6 +89,8 @@ def _print_summary(summary, result, kind, unstable, cfg) -> None:
         "theorem1": f"Theorem 1 ok: {summary['theorem1_ok']}",
         "none": "no convergence guarantee",
     }[constraint]
+    if constraint == "certificate" and summary["certificate"] is None:
+        guarantee = "no certificate applies to it"  # (a linear observer: Euler decides)
     if summary["euler_stable"] is not None:
         guarantee += ", Euler-stable" if all(summary["euler_stable"]) else ", NOT Euler-stable"
     print(

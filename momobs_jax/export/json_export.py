@@ -16,7 +16,15 @@ UNITS = {
     "T1": "X^1/2/s",
     "S2": "1/s^2",
     "T2": "1/s",
+    "W": "1/s",
+    "K1": "1/s",
+    "K2": "1/s",
 }
+
+
+def unit(field: str) -> str:
+    """The unit of a gain field (a user-registered observer's: not known here)."""
+    return UNITS.get(field, "unknown (a user-registered observer's gain)")
 
 
 def to_dict(gains, **kwargs) -> dict:
@@ -31,7 +39,7 @@ def to_dict(gains, **kwargs) -> dict:
         "robot": dep.robot,
         "dt_s": dep.dt,
         "gains": {k: v.tolist() for k, v in dep.gains._asdict().items()},
-        "gain_units": {k: UNITS[k] for k in dep.gains._fields}
+        "gain_units": {k: unit(k) for k in dep.gains._fields}
         | {"X": "momentum: N·m·s (hinge) or N·s (slide)"},
         "thresholds": None if dep.thresholds is None else dep.thresholds.tolist(),
         "thresholds_unit": "N·m (hinge) or N (slide); flag where |tau_ext| > threshold",

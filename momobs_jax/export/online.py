@@ -214,6 +214,7 @@ class OnlineObserver:
             self._np_in = (z[0], z[1], z[2], z[3])
         self._x = np.zeros(self.n, self.dtype)
         self._y = np.zeros(self.n, self.dtype)
+        self._z = np.zeros(self.n, self.dtype)  # FFO: f_(k-1); MO2: r_k
 
     # -- one sample -------------------------------------------------------------------
     def step(self, q, qd, tau, dt=None) -> OnlineEstimate:
@@ -343,15 +344,23 @@ class OnlineObserver:
             th = np.array([math.tanh(float(x)) for x in qd / vc], self.dtype)
             with np.errstate(over="ignore", invalid="ignore"):
                 t = tau - ((v * qd + c * th) + o)
-        x, y = self._x, self._y
+        x, y, z = self._x, self._y, self._z
+        momentum = dep.observer in ("SOSM", "SOSML")  # the state starts at p^ = p_0
         if not self._started:  # init(gains, first sample) of the library
             zero = np.zeros(self.n, self.dtype)
-            x, y = (zero, p.copy()) if dep.observer == "FO" else (p.copy(), zero)
+            x, y, z = (p.copy(), zero, zero) if momentum else (zero, p.copy(), zero)
         g = {k: np.asarray(v, self.dtype) for k, v in dep.gains._asdict().items()}
+        nz = z
         with np.errstate(over="ignore", invalid="ignore"):
-            if dep.observer == "FO":
+            if dep.observer in ("FO", "FFO"):
                 out = g["K"] * ((p - y) - x)
                 nx, ny = x + dt * ((t + beta) + out), y
+                if dep.observer == "FFO":  # the low-pass of r
+                    out = nz = z + (g["W"] * dt) * (out - z)
+            elif dep.observer == "MO2":
+                e = (p - y) - x
+                out = nz = z + dt * (g["K1"] * (g["K2"] * e - z))
+                nx, ny = x + dt * ((t + beta) + z), y
             else:
                 S1, T1 = (g["S1"], g["T1"]) if "S1" in g else (g["S"], g["T"])
                 zero = np.zeros(self.n, self.dtype)
@@ -363,11 +372,11 @@ class OnlineObserver:
                 sigma_dot = (-S1) * s - S2 * e
                 out = y
                 nx, ny = x + dt * p_hat_dot, y + dt * sigma_dot
-        bad = ~(np.isfinite(nx) & np.isfinite(ny))  # and so the estimate (the C comment)
+        bad = ~(np.isfinite(nx) & np.isfinite(ny) & np.isfinite(nz))  # and so the estimate
         if bad.any():
             raise _overflow(int(np.argmax(bad)), tau, beta, p,
                             qd if dep.friction is not None else None)  # fmt: skip
-        self._x, self._y, self._started = nx, ny, True
+        self._x, self._y, self._z, self._started = nx, ny, nz, True
         if dep.thresholds is None:
             flags = np.zeros(self.n, bool)
         else:

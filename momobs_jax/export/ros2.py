@@ -15,7 +15,7 @@ import re
 
 from momobs_jax.export._format import provenance, real, reals, yaml_comment, yaml_string
 from momobs_jax.export.deploy import ExportError, load_deployment, require
-from momobs_jax.export.json_export import UNITS
+from momobs_jax.export.json_export import unit
 
 _TOKEN = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")  # fullmatch: "$" would let a final "\n" in
 
@@ -55,7 +55,7 @@ def to_ros2(gains, *, node: str = "momobs_observer", namespace: str = "", **kwar
         "# ROS 2 parameters file: ros2 run <package> <executable> --ros-args --params-file <this>",
         "# units: dt in s; torques and thresholds in N·m (hinge) or N (slide); gains as in the",
         "# paper, with X = momentum in N·m·s or N·s: "
-        + ", ".join(f"{k} {UNITS[k]}" for k in dep.gains._fields),
+        + ", ".join(f"{k} {unit(k)}" for k in dep.gains._fields),
     ]
     lines += [f"# note: {yaml_comment(note)}" for note in dep.notes]
     if ns:
@@ -76,7 +76,7 @@ def to_ros2(gains, *, node: str = "momobs_observer", namespace: str = "", **kwar
     lines.append(f"{p}dt: {real(float(dep.dt or 0.0))}  # s")
     lines.append(f"{p}gains:")
     for name, values in dep.gains._asdict().items():
-        lines.append(f"{p}  {name}: [{reals(values)}]  # {UNITS[name]}")
+        lines.append(f"{p}  {name}: [{reals(values)}]  # {unit(name)}")
     lines.append(f"{p}detection:")
     if dep.thresholds is None:
         lines.append(f"{p}  enabled: false  # no calibrated thresholds were given")

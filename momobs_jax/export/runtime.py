@@ -35,10 +35,11 @@ DRIVER_SOURCE = C_DIR / "momobs_driver.c"
 #: library's float64 arithmetic does.
 CFLAGS = ("-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", "-pedantic", "-ffp-contract=off")
 
-#: ``MOMOBS_ABI_VERSION``: 2 since every step is checked (``momobs_step_unchecked`` the raw one)
-ABI_VERSION = 2
+#: ``MOMOBS_ABI_VERSION``: 3 since the filtered first-order and second-order observers (the
+#: config's ``K2``, the observer's third state); 2 checked every step
+ABI_VERSION = 3
 #: ``enum momobs_kind`` of momobs_observer.h (the observers' registry names each one's kind)
-KINDS = {"MOMOBS_FO": 0, "MOMOBS_SOSM": 1, "MOMOBS_SOSML": 2}
+KINDS = {"MOMOBS_FO": 0, "MOMOBS_SOSM": 1, "MOMOBS_SOSML": 2, "MOMOBS_FFO": 3, "MOMOBS_MO2": 4}
 #: ``MOMOBS_ERR_INPUT``: a step refused a sample with a NaN or infinite input.
 STATUS_INPUT = -9
 #: ``MOMOBS_ERR_OVERFLOW``: a step refused a sample whose update would make the state or the
@@ -84,7 +85,7 @@ def build_library(cc: str | None = None, directory: Path | None = None) -> Path:
 def _config_type(real, joints: int):
     arr = real * joints
     fields = [("kind", ctypes.c_int), ("n", ctypes.c_int), ("dt", real)]
-    fields += [(name, arr) for name in ("K", "S1", "T1", "S2", "T2")]
+    fields += [(name, arr) for name in ("K", "S1", "T1", "S2", "T2", "K2")]
     fields += [("use_thresholds", ctypes.c_int), ("threshold", arr), ("use_friction", ctypes.c_int)]
     fields += [(name, arr) for name in ("viscous", "coulomb", "v_c", "offset")]
     return type(f"momobs_config_{real.__name__}", (ctypes.Structure,), {"_fields_": fields})

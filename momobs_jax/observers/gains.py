@@ -47,6 +47,24 @@ class SOSMLGains(NamedTuple):
     T2: GainLeaf
 
 
+class FilteredFOGains(NamedTuple):
+    """Gains of the filtered first-order observer: the FO (``K``, 1/s) followed by a
+    first-order low-pass of bandwidth ``W`` (1/s), Orocos KDL's ChainExternalWrenchEstimator
+    structure: ``tau^ / tau_e = K W / ((s + K)(s + W))``."""
+
+    K: GainLeaf
+    W: GainLeaf
+
+
+class SecondOrderGains(NamedTuple):
+    """Gains of the second-order momentum observer: ``r' = K1 (K2 (p - p^) - r)``, so that
+    ``r / tau_e = K1 K2 / (s^2 + K1 s + K1 K2)`` (``K1``, ``K2`` in 1/s; natural frequency
+    ``sqrt(K1 K2)``, damping ``sqrt(K1 / K2) / 2``: critical at ``K1 = 4 K2``)."""
+
+    K1: GainLeaf
+    K2: GainLeaf
+
+
 @runtime_checkable
 class GainPytree(Protocol):
     """What a gain pytree is: a ``NamedTuple`` of gain leaves (a user-registered observer's,
@@ -61,7 +79,7 @@ class GainPytree(Protocol):
 
 #: a gain pytree: one of the built-in types above or a user-registered one; the registry
 #: (:mod:`momobs_jax.observers.registry`) says which observer runs it
-Gains = FirstOrderGains | SOSMGains | SOSMLGains | GainPytree
+Gains = FirstOrderGains | SOSMGains | SOSMLGains | FilteredFOGains | SecondOrderGains | GainPytree
 
 #: The paper's parameter sets of Fig. 5 (m = 1 kg), as ``{set: {kind: gains}}``.
 PAPER_GAINS = {

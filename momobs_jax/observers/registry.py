@@ -30,10 +30,20 @@ import numpy as np
 
 from momobs_jax._checks import check_positive
 from momobs_jax._types import Validated
+from momobs_jax.observers import filtered_first_order as _filtered
 from momobs_jax.observers import first_order as _first_order
 from momobs_jax.observers import implicit as _implicit
+from momobs_jax.observers import second_order as _second_order
 from momobs_jax.observers import sliding_mode as _sliding_mode
-from momobs_jax.observers.gains import FirstOrderGains, Gains, SOSMGains, SOSMLGains, as_sosml
+from momobs_jax.observers.gains import (
+    FilteredFOGains,
+    FirstOrderGains,
+    Gains,
+    SecondOrderGains,
+    SOSMGains,
+    SOSMLGains,
+    as_sosml,
+)
 from momobs_jax.observers.implicit import check_discretization
 
 
@@ -57,6 +67,8 @@ class Observer(NamedTuple):
 FIRST_ORDER = Observer(_first_order.init, _first_order.step)
 SLIDING_MODE = Observer(_sliding_mode.init, _sliding_mode.step)  # SOSM and SOSML
 SLIDING_MODE_IMPLICIT = Observer(_implicit.init, _implicit.step)  # backward Euler
+FILTERED_FIRST_ORDER = Observer(_filtered.init, _filtered.step)
+SECOND_ORDER = Observer(_second_order.init, _second_order.step)
 
 
 class ObserverSpec(NamedTuple):
@@ -175,8 +187,40 @@ OBSERVERS: dict[type, ObserverSpec] = {
             c_kind=("MOMOBS_SOSML", {"S1": "S1", "T1": "T1", "S2": "S2", "T2": "T2"}),
             kernel=True,
         ),
+        ObserverSpec(
+            name="FFO",
+            gains=FilteredFOGains,
+            explicit=FILTERED_FIRST_ORDER,
+            implicit=None,
+            canonical=_identity,
+            may_be_zero=(),
+            appendix=None,
+            example="momobs_jax.FilteredFOGains(K=25., W=100.)",
+            default=_filtered.default_gains,
+            stability=_filtered.euler_stability,
+            advice=_filtered.euler_advice,
+            c_kind=("MOMOBS_FFO", {"K": "K", "W": "K2"}),
+            kernel=True,
+        ),
+        ObserverSpec(
+            name="MO2",
+            gains=SecondOrderGains,
+            explicit=SECOND_ORDER,
+            implicit=None,
+            canonical=_identity,
+            may_be_zero=(),
+            appendix=None,
+            example="momobs_jax.SecondOrderGains(K1=100., K2=25.)",
+            default=_second_order.default_gains,
+            stability=_second_order.euler_stability,
+            advice=_second_order.euler_advice,
+            c_kind=("MOMOBS_MO2", {"K1": "K", "K2": "K2"}),
+            kernel=True,
+        ),
     )
 }
+#: the observers built into the library (never unregistered)
+BUILT_IN = tuple(spec.name for spec in OBSERVERS.values())
 
 
 class _Kinds(Mapping):
@@ -331,7 +375,7 @@ def register_observer(
 
 def unregister_observer(name: str) -> None:
     """Remove a user-registered observer (tests); the built-in ones stay."""
-    if name in ("FO", "SOSM", "SOSML"):
+    if name in BUILT_IN:
         raise ValueError(f"{name} is built in")
     for cls, spec in list(OBSERVERS.items()):
         if spec.name == name:

@@ -32,8 +32,8 @@ from momobs_jax._toml import (
     read_toml,
 )
 from momobs_jax.gains_file import GAIN_KINDS, gains_from_values, read_gains_file
-from momobs_jax.observers.gains import FirstOrderGains
 from momobs_jax.observers.implicit import DISCRETIZATIONS
+from momobs_jax.observers.registry import OBSERVERS, observer_spec
 from momobs_jax.robots.resolve import cached_robot, robot_file_digest, robot_name
 from momobs_jax.sim import scenarios as _scenarios
 
@@ -246,10 +246,12 @@ def _gain_sets(section, n: int, where: str, base) -> list[GainSetConfig]:
         else:
             gains = _gain_from_table(table, n, label)
         form = form or "explicit"
-        if form != "explicit" and isinstance(gains, FirstOrderGains):
+        spec = observer_spec(gains)
+        if form != "explicit" and spec.implicit is None:
+            two = [s.name for s in OBSERVERS.values() if s.implicit is not None]
             raise StudyConfigError(
-                f"{label} discretization = {form!r} applies to the SOSM and SOSML only; the "
-                "first-order observer has one form: remove the key"
+                f"{label} discretization = {form!r} applies to the {' and '.join(two)} only; "
+                f"the {spec.name} observer has one form: remove the key"
             )
         out.append(GainSetConfig(name, gains, form, file))
     return out
@@ -258,9 +260,10 @@ def _gain_sets(section, n: int, where: str, base) -> list[GainSetConfig]:
 def _gain_from_table(table: dict, n: int, label: str):
     kind = next((k for k in GAIN_KINDS.values() if set(k._fields) == set(table)), None)
     if kind is None:
+        known = "; ".join(f"{', '.join(k._fields)} ({name})" for name, k in GAIN_KINDS.items())
         raise StudyConfigError(
-            f"{label} has keys {sorted(table)}; give K (first order), S and T (SOSM), S1, T1, "
-            'S2, T2 (SOSML), or file = "gains.json" (from momobs tune)'
+            f"{label} has keys {sorted(table)}; give the gains of one observer ({known}), or "
+            'file = "gains.json" (from momobs tune)'
         )
     for key, value in table.items():
         vals = value if isinstance(value, list) else [value]
@@ -283,7 +286,9 @@ def _gain_from_file(table: dict, n: int, label: str, base):
         raise StudyConfigError(f"{label} file must be a path (string), got {table['file']!r}")
     observer = table.get("observer")
     if observer is not None and observer not in GAIN_KINDS:
-        raise StudyConfigError(f"{label} observer must be FO, SOSM or SOSML, got {observer!r}")
+        raise StudyConfigError(
+            f"{label} observer must be one of {', '.join(GAIN_KINDS)}, got {observer!r}"
+        )
     path = config_path(table["file"], base)
     gains, meta = read_gains_file(path, n, observer, StudyConfigError, what="the study's robot")
     return gains, str(path), meta["discretization"]
@@ -299,7 +304,9 @@ def _random_gains(spec, where: str) -> list[GainSetConfig]:
     kind_name = spec.get("kind", "SOSML")
     kind = GAIN_KINDS.get(kind_name)
     if kind is None:
-        raise StudyConfigError(f"{where}: {label} kind must be FO, SOSM or SOSML")
+        raise StudyConfigError(
+            f"{where}: {label} kind must be one of {', '.join(GAIN_KINDS)}, got {kind_name!r}"
+        )
     keys = {"kind": Key("choice", "SOSML", choices=tuple(GAIN_KINDS)),
             "n": Key("integer", 16, low=1), "seed": Key("integer", 0, low=0),
             **{f: Key("numbers", None, **_POSITIVE) for f in kind._fields}}  # fmt: skip

@@ -30,7 +30,7 @@ from momobs_jax._toml import (
     read_toml,
 )
 from momobs_jax.observers.implicit import DISCRETIZATIONS
-from momobs_jax.observers.registry import KINDS
+from momobs_jax.observers.registry import KINDS, OBSERVERS, spec_named
 from momobs_jax.tuning.parametrize import CONSTRAINTS
 
 _POS: dict[str, Any] = {"low": 0, "low_open": True}
@@ -299,11 +299,7 @@ def validate(raw: dict, where: str = "config", base=None) -> TuningConfig:
             f"{where}: [problem] key(s) {sorted(extra)} do not apply to robot '{robot}'"
         )
     o = values["observer"]
-    if o["discretization"] != "explicit" and o["kind"] == "FO":
-        raise ConfigError(
-            f"{where}: [observer] discretization = {o['discretization']!r} applies to SOSM "
-            "and SOSML only"
-        )
+    _check_form(o["kind"], o["discretization"], f"{where}: [observer] discretization = ")
     cfg = TuningConfig(**{s: _RECORDS[s](**v) for s, v in values.items()})
     scenarios = raw.get("scenarios")
     if p["robot"] == "point_mass":
@@ -431,18 +427,20 @@ def _log_config(raw: dict, where: str, base) -> TuningConfig:
     values["problem"] = read_table({}, SCHEMA["problem"], where, "[problem]", ConfigError)
     values["problem"]["robot"] = v["robot"]
     o = values["observer"]
-    if o["discretization"] != "explicit" and o["kind"] == "FO":
-        raise ConfigError(
-            f"{where}: [observer] discretization = {o['discretization']!r} applies to SOSM "
-            "and SOSML only"
-        )
+    _check_form(o["kind"], o["discretization"], f"{where}: [observer] discretization = ")
     records = {s: _RECORDS[s](**x) for s, x in values.items()}
     return TuningConfig(**records, log=LogConfig(**v))  # type: ignore[arg-type]
+
+
+def _check_form(kind: str, form: str, what: str) -> None:
+    """A discretisation other than explicit Euler only for an observer that has one."""
+    if form != "explicit" and spec_named(kind).implicit is None:
+        two = " and ".join(s.name for s in OBSERVERS.values() if s.implicit is not None)
+        raise ConfigError(f"{what}{form!r} applies to {two} only ({kind} has one form)")
 
 
 def with_discretization(cfg: TuningConfig, form: str, where: str) -> TuningConfig:
     """``cfg`` with ``[observer] discretization = form`` (``momobs tune --discretization``),
     checked as the config's own key is."""
-    if form != "explicit" and cfg.observer.kind == "FO":
-        raise ConfigError(f"{where}: --discretization {form} applies to SOSM and SOSML only")
+    _check_form(cfg.observer.kind, form, f"{where}: --discretization ")
     return dataclasses.replace(cfg, observer=dataclasses.replace(cfg.observer, discretization=form))

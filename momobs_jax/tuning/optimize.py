@@ -289,7 +289,7 @@ def tune(
     """Tune gains by gradient descent on the smoothed surrogate, from several starts at once.
 
     Args:
-      starts: initial gain sets, all of one type (FO, SOSM or SOSML). Under
+      starts: initial gain sets, all of one registered observer's type. Under
         ``constraint="certificate"`` (and ``"none"``) each must be feasible
         (:mod:`momobs_jax.tuning.feasible`: certified for ``delta`` and, for the explicit
         observer, Euler-stable; ``ValueError`` naming the start and joint otherwise); under

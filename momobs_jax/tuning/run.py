@@ -19,6 +19,7 @@ import numpy as np
 from momobs_jax.gains_file import FORMAT, write_gains
 from momobs_jax.logs import PreparedLog, save_friction
 from momobs_jax.observers.gains import PAPER_GAINS
+from momobs_jax.observers.registry import spec_named
 from momobs_jax.observers.stability import discrete_stability
 from momobs_jax.theory.certify import certify
 from momobs_jax.theory.theorem1 import Delta, theorem1
@@ -226,7 +227,7 @@ def run_tuning(plan: TuningPlan, out: Path, progress: bool = True) -> TuningRun:
         paper_ok = bool(jnp.all(theorem1(paper, delta).ok))
         paper_certified = bool(np.all(certify(paper, delta).ok))
     price = None
-    if kind != "FO" and constraint == "certificate" and o["price_levels"]:
+    if spec_named(kind).appendix is not None and constraint == "certificate" and o["price_levels"]:
         steps = o["price_steps"] or max(opt["steps"] // 3, 10)
         points = price_of_guarantee(
             kind, problem.batch, problem.dt, delta, result, o["price_levels"], steps=steps,

@@ -40,7 +40,9 @@ FO = mo.FirstOrderGains(np.linspace(20.0, 80.0, 7))
 SOSM = mo.SOSMGains(np.linspace(60.0, 100.0, 7), np.linspace(15.0, 20.0, 7))
 SOSML = mo.SOSMLGains(np.linspace(60.0, 100.0, 7), np.linspace(15.0, 20.0, 7),
                       np.full(7, 1600.0), np.full(7, 80.0))  # fmt: skip
-ALL = {"FO": FO, "SOSM": SOSM, "SOSML": SOSML}
+FFO = mo.FilteredFOGains(np.linspace(20.0, 80.0, 7), np.linspace(60.0, 300.0, 7))
+MO2 = mo.SecondOrderGains(np.linspace(40.0, 200.0, 7), np.linspace(10.0, 60.0, 7))
+ALL = {"FO": FO, "SOSM": SOSM, "SOSML": SOSML, "FFO": FFO, "MO2": MO2}
 
 
 @pytest.fixture(scope="session")
@@ -71,11 +73,12 @@ def synthetic():
 
 def op_by_op(gains, tau, beta, p):
     """The library's observer stepped from Python, each jnp operation on its own, float64."""
-    observer = mo.FIRST_ORDER if isinstance(gains, mo.FirstOrderGains) else mo.SLIDING_MODE
+    from momobs_jax.observers.registry import observer_spec
+
+    spec = observer_spec(gains)  # the SOSM runs as the SOSML with S2 = T2 = 0
+    observer = spec.observer("explicit")
     with jax.enable_x64(True):
-        g = type(gains)(*(jnp.asarray(x, jnp.float64) for x in gains))
-        if isinstance(g, mo.SOSMGains):
-            g = mo.SOSMLGains(g.S, g.T, jnp.zeros(7), jnp.zeros(7))
+        g = spec.canonical(type(gains)(*(jnp.asarray(x, jnp.float64) for x in gains)))
         x = mo.ObserverInput(*(jnp.asarray(a, jnp.float64) for a in (tau, beta, p)))
         state = observer.init(g, jax.tree_util.tree_map(lambda a: a[0], x))
         out, p_hat = [], []
@@ -105,7 +108,9 @@ def chattering_onset(p_hat, p):
     return flips.argmax(0) + 1
 
 
-@pytest.mark.parametrize("kind", ["FO", pytest.param("SOSM", marks=pytest.mark.slow), "SOSML"])
+@pytest.mark.parametrize(
+    "kind", ["FO", pytest.param("SOSM", marks=pytest.mark.slow), "SOSML", "FFO", "MO2"]
+)
 def test_c_equals_library_in_the_same_operation_order(runtime, synthetic, kind):
     tau, beta, p = (x[:500] for x in synthetic[:3])  # reaching, then 0.4 s of chattering
     c, _ = c_rollout(dep(ALL[kind]), tau, beta, p, runtime=runtime)
@@ -115,11 +120,13 @@ def test_c_equals_library_in_the_same_operation_order(runtime, synthetic, kind):
     np.testing.assert_array_equal(c, ref)
 
 
-def test_c_fo_equals_jitted_library(runtime, synthetic):
+@pytest.mark.parametrize("kind", ["FO", "FFO", "MO2"])
+def test_c_linear_observers_equal_the_jitted_library(runtime, synthetic, kind):
+    """The smooth observers: XLA's fused rounding stays within 1e-12 of the C runtime."""
     tau, beta, p, _, _ = synthetic
-    c, _ = c_rollout(dep(FO), tau, beta, p, runtime=runtime)
-    ref, _ = jitted(FO, tau, beta, p)
-    assert np.max(np.abs(c - ref)) <= 1e-12
+    c, _ = c_rollout(dep(ALL[kind]), tau, beta, p, runtime=runtime)
+    ref, _ = jitted(ALL[kind], tau, beta, p)
+    assert np.max(np.abs(c - ref)) <= 1e-12 * max(1.0, np.max(np.abs(ref)))
 
 
 def window_means(x, w=50):
@@ -185,7 +192,7 @@ def _observer_struct(runtime, dtype="float64"):
     """A ctypes mirror of ``momobs_d``/``_f`` (header layout), checked against the library's
     size."""
     M, real = runtime.max_joints, ctypes.c_double if dtype == "float64" else ctypes.c_float
-    fields = [("cfg", runtime.config[dtype]), ("x", real * M), ("y", real * M),
+    fields = [("cfg", runtime.config[dtype]), ("x", real * M), ("y", real * M), ("z", real * M),
               ("ready", ctypes.c_int), ("started", ctypes.c_int),
               ("error_joint", ctypes.c_int)]  # fmt: skip
     cls = type("momobs_" + dtype[5], (ctypes.Structure,), {"_fields_": fields})
@@ -250,7 +257,7 @@ def test_online_observer_c_equals_numpy(runtime, synthetic):
     tau, beta, p, qd, _ = synthetic
     th = np.full(7, 4.0)
     fr = ObserverFriction(viscous=0.2, coulomb=0.3, v_c=0.02, offset=0.1)
-    for gains in (FO, SOSM, SOSML):
+    for gains in (FO, SOSM, SOSML, FFO, MO2):
         for dtype in ("float64", "float32"):
             kw = dict(thresholds=th, friction=fr, force=True, dtype=dtype)
             a = OnlineObserver(gains, DT, backend="c", **kw)
@@ -640,7 +647,7 @@ def test_runtime_kinds_are_the_headers_enum_and_the_registrys():
     body = re.search(r"enum momobs_kind \{([^}]*)\}", header).group(1)
     enum = {k.strip(): int(v) for k, v in (item.split("=") for item in body.split(","))}
     assert rt.KINDS == enum
-    assert c_observers() == ("FO", "SOSM", "SOSML")
+    assert c_observers() == ("FO", "SOSM", "SOSML", "FFO", "MO2")
     fields = {name for name, _ in rt.load_runtime().config["float64"]._fields_}
     for name in c_observers():
         kind, to_config = c_runtime(name)

@@ -33,8 +33,11 @@ def _problem(dtype):
     w = lambda m: jnp.asarray(m, dtype)  # noqa: E731
     truth = jnp.broadcast_to(jnp.asarray(tau_e, dtype), (S, T, N))
     sosm = mo.SOSMGains(sosml.S1, sosml.T1)  # runs as the SOSML with S2 = T2 = 0 (registry)
+    ffo = mo.FilteredFOGains(fo.K, jnp.asarray(rng.uniform(50, 300, (B, N)), dtype))
+    mo2 = mo.SecondOrderGains(*(jnp.asarray(rng.uniform(*r, (B, N)), dtype)
+                                for r in ((40, 200), (10, 50))))  # fmt: skip
     return dict(
-        sosml=sosml, sosm=sosm, fo=fo, inputs=inputs, truth=truth, t=t,
+        sosml=sosml, sosm=sosm, fo=fo, ffo=ffo, mo2=mo2, inputs=inputs, truth=truth, t=t,
         track=w(t > 0.3), quiet=w(t < 0.1), onset=w((t >= 0.1) & (t < 0.2)),
     )  # fmt: skip
 
@@ -44,7 +47,10 @@ def f32():
     return _problem(jnp.float32)
 
 
-CASES = ["sosml", "sosm", "fo", "sosml_implicit"]
+CASES = ["sosml", "sosm", "fo", "sosml_implicit", "ffo", "mo2"]
+#: the cases of the first-order family beyond FO, run in `make test` only where a
+#: parametrisation is costly
+LINEAR = ("ffo", "mo2")
 
 
 def _case(pb, which):
@@ -53,7 +59,8 @@ def _case(pb, which):
 
 
 @pytest.mark.parametrize(
-    "which", [c if c != "sosm" else pytest.param(c, marks=pytest.mark.slow) for c in CASES]
+    "which",
+    [c if c not in ("sosm", *LINEAR) else pytest.param(c, marks=pytest.mark.slow) for c in CASES],
 )
 def test_scan_statistics_equal_observe_and_the_metrics_module(which, x64):
     pb = _problem(jnp.float64)
@@ -109,7 +116,9 @@ def test_fused_kernel_equals_scan_bit_for_bit_in_interpret_mode(which, f32):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
-@pytest.mark.parametrize("which", CASES)
+@pytest.mark.parametrize(
+    "which", [c if c not in LINEAR else pytest.param(c, marks=pytest.mark.slow) for c in CASES]
+)
 def test_fused_kernel_lowers_to_triton_for_cuda(which, f32):
     """jax.export lowers for a CUDA target on any machine: the Pallas -> Triton lowering
     (which once failed on an H100 with an unsupported primitive) is checked here."""
@@ -186,7 +195,7 @@ def test_one_trajectory_sosm_and_bad_inputs(f32):
     b = observe_stats(mo.SOSMLGains(g.S1, g.T1, 0 * g.S1, 0 * g.T1), inputs, truth, track,
                       quiet, DT)  # fmt: skip
     np.testing.assert_array_equal(a.sse, b.sse)
-    with pytest.raises(TypeError, match="FirstOrderGains, SOSMGains or SOSMLGains"):
+    with pytest.raises(TypeError, match="SOSMLGains, FilteredFOGains or SecondOrderGains"):
         observe_stats({"K": 1.0}, inputs, truth, track, quiet, DT)
     with pytest.raises(ValueError, match="truth must have the shape"):
         observe_stats(g, inputs, truth[:, :3], track, quiet, DT)
@@ -238,7 +247,7 @@ def _small(dtype):
     lanes = lambda g: type(g)(*(x[:8, :3] for x in g))  # noqa: E731
     return dict(inputs=inputs, truth=cut(pb["truth"]), track=pb["track"][:200] + 0.5,
                 quiet=pb["quiet"][:200], onset=pb["onset"][:200],
-                sosml=lanes(pb["sosml"]), sosm=lanes(pb["sosm"]), fo=lanes(pb["fo"]))  # fmt: skip
+                **{k: lanes(pb[k]) for k in ("sosml", "sosm", "fo", "ffo", "mo2")})  # fmt: skip
 
 
 @pytest.mark.parametrize(

@@ -279,13 +279,13 @@ def test_the_registry_holds_every_gain_type_once():
         g = spec.default(3, 1e-3)
         assert isinstance(g, spec.gains) and bool(np.all(mo.discrete_stability(g, 1e-3).ok))
         assert spec.stability is not None and spec.c_kind is not None and spec.kernel
-    assert (
-        [s.name for s in OBSERVERS.values()] == list(mo.PAPER_GAINS[1]) == ["FO", "SOSM", "SOSML"]
-    )
+    names = [s.name for s in OBSERVERS.values()]
+    assert names == [*mo.PAPER_GAINS[1], "FFO", "MO2"] == ["FO", "SOSM", "SOSML", "FFO", "MO2"]
     for spec in OBSERVERS.values():
         assert spec_named(spec.name) is spec
-        assert observer_spec(mo.PAPER_GAINS[1][spec.name]) is spec
-        canon = spec.canonical(mo.PAPER_GAINS[1][spec.name])
+        example = mo.PAPER_GAINS[1].get(spec.name, spec.default(1, 1e-3))
+        assert observer_spec(example) is spec
+        canon = spec.canonical(example)
         assert spec.may_be_zero == tuple(f for f in ("S2", "T2") if f in canon._fields)
     sosm = observer_spec(mo.SOSMGains(80.0, 22.4))
     assert (
@@ -301,7 +301,10 @@ class _Other(NamedTuple):
 
 def test_an_unknown_gain_type_is_one_type_error_listing_the_known_ones():
     x = inputs_from(step_signal(20, DT, 1.0, 0.01), np.float32)
-    known = r"^gains must be FirstOrderGains, SOSMGains or SOSMLGains, got _Other; build them"
+    known = (
+        r"^gains must be FirstOrderGains, SOSMGains, SOSMLGains, FilteredFOGains or "
+        r"SecondOrderGains, got _Other; build them"
+    )
     calls = [
         lambda: mo.observe(_Other(25.0), x, DT),
         lambda: mo.observe_stats(_Other(jnp.ones(2)), x, x.p, jnp.ones(20), jnp.ones(20), DT),
@@ -315,7 +318,7 @@ def test_an_unknown_gain_type_is_one_type_error_listing_the_known_ones():
     for g in (_Other(25.0), mo.FirstOrderGains(25.0)):
         with pytest.raises(TypeError, match=covered + type(g).__name__):
             mo.theorem1(g, (0, 0, 0, 0))
-    with pytest.raises(ValueError, match=r"^observer must be 'FO', 'SOSM' or 'SOSML', got 'X'"):
+    with pytest.raises(ValueError, match=r"^observer must be 'FO', .*'FFO' or 'MO2', got 'X'"):
         spec_named("X")
 
 

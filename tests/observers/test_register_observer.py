@@ -58,16 +58,16 @@ def reference(K, W, p, tau, beta, dt):
 @pytest.fixture
 def filtered_fo():
     spec = mo.register_observer(
-        "FFO", FilteredFOGains, init, step, stability=stability,
+        "LPFO", FilteredFOGains, init, step, stability=stability,
         default=lambda n, dt: FilteredFOGains(K=np.full(n, 30.0), W=np.full(n, 60.0)),
     )  # fmt: skip
     yield spec
-    unregister_observer("FFO")
+    unregister_observer("LPFO")
 
 
 def test_it_runs_through_observe_and_observe_stats(filtered_fo):
-    assert "FFO" in mo.observers()
-    g = mo.default_gains("FFO", 1, 1e-3)
+    assert "LPFO" in mo.observers()
+    g = mo.default_gains("LPFO", 1, 1e-3)
     assert isinstance(g, FilteredFOGains) and float(g.K[0]) == 30.0
     dt, T = 1e-3, 600
     t = np.arange(T) * dt
@@ -88,13 +88,13 @@ def test_it_runs_through_observe_and_observe_stats(filtered_fo):
         e = reference(float(K), 60.0, p, 0 * p, 0 * p, dt)
         sse = np.sum(((e - tau_e) ** 2)[t >= 0.1])
         np.testing.assert_allclose(np.asarray(st.sse)[i, 0], sse, rtol=2e-4)
-    with pytest.raises(ValueError, match=r"fused=True: observer FFO was registered without"):
+    with pytest.raises(ValueError, match=r"fused=True: observer LPFO was registered without"):
         mo.observe_stats(batch, x, jnp.asarray(tau_e[:, None]), track, quiet, dt, fused=True)
     # its own stability fact drives the warning
     with pytest.warns(mo.DiscretizationWarning, match=r"FilteredFOGains: explicit Euler"):
         mo.observe(FilteredFOGains(K=30.0, W=3000.0), x, dt)
-    with pytest.raises(ValueError, match=r"an observer named 'FFO' is registered already"):
-        mo.register_observer("FFO", FilteredFOGains, init, step)
+    with pytest.raises(ValueError, match=r"an observer named 'LPFO' is registered already"):
+        mo.register_observer("LPFO", FilteredFOGains, init, step)
 
 
 @pytest.mark.slow
@@ -129,20 +129,21 @@ def test_it_runs_through_simulate_estimate_a_study_and_tune(filtered_fo, tmp_pat
     # momobs tune, in this process (the observer is registered here)
     cfg = tmp_path / "ffo.toml"
     cfg.write_text('[problem]\nrobot = "point_mass"\nduration = 1.0\nseeds = 2\nscenarios = 1\n'
-                   'lipschitz = 10.0\n[observer]\nkind = "FFO"\ncompare_fo = false\n'
+                   'lipschitz = 10.0\n[observer]\nkind = "LPFO"\ncompare_fo = false\n'
                    "[optimizer]\nsteps = 15\n")  # fmt: skip
     assert main(["tune", str(cfg), "--out", str(tmp_path / "tune"), "--quiet"]) == 0
     printed = capsys.readouterr().out
-    assert "FFO: loss (exact)" in printed and "(default gains" in printed
+    assert "LPFO: loss (exact)" in printed and "(default gains" in printed
     data = json.loads((tmp_path / "tune" / "gains.json").read_text())
-    assert data["observer"] == "FFO" and data["certificate"] is None
+    assert data["observer"] == "LPFO" and data["certificate"] is None
     assert data["loss_after"] <= min(data["start_losses"]) * (1 + 1e-6)
     tuned, meta = mo.load_gains(tmp_path / "tune" / "gains.json")
-    assert isinstance(tuned, FilteredFOGains) and meta["observer"] == "FFO"
+    assert isinstance(tuned, FilteredFOGains) and meta["observer"] == "LPFO"
     # the exporters read the registry: no C runtime for it, refused by name before writing
     from momobs_jax.export import ExportError, load_deployment
 
-    with pytest.raises(ExportError, match="observer FFO has no C runtime.*FO, SOSM or SOSML"):
+    no_c = "observer LPFO has no C runtime.*FO, SOSM, SOSML, FFO or MO2"
+    with pytest.raises(ExportError, match=no_c):
         load_deployment(tmp_path / "tune" / "gains.json")
     assert main(["export", str(tmp_path / "tune" / "gains.json"), "--to", "c"]) == 2
-    assert "observer FFO has no C runtime" in capsys.readouterr().err
+    assert "observer LPFO has no C runtime" in capsys.readouterr().err

@@ -118,9 +118,14 @@ def test_config_errors_name_the_fix(tmp_path):
     ):
         validate({"optimizer": {"steps": "100"}})
     with pytest.raises(
-        ConfigError, match=r"\[observer\] kind must be one of 'FO', 'SOSM', 'SOSML', got 'PID'"
+        ConfigError,
+        match=r"\[observer\] kind must be one of 'FO', 'SOSM', 'SOSML', 'FFO', 'MO2', got 'PID'",
     ):
         validate({"observer": {"kind": "PID"}})
+    for kind in ("FO", "FFO", "MO2"):  # one form each (the registry says)
+        with pytest.raises(ConfigError, match=r"\[observer\] discretization = 'implicit' applies "
+                           rf"to SOSM and SOSML only \({kind} has one form\)"):  # fmt: skip
+            validate({"observer": {"kind": kind, "discretization": "implicit"}})
     with pytest.raises(ConfigError, match=r"do not apply to robot 'arm7'"):
         validate({"problem": {"robot": "arm7", "mass": 2.0}})
     with pytest.raises(ConfigError, match=r"seeds must be >= 1"):
@@ -422,3 +427,21 @@ def test_swept_start_checks_in_loss_order_and_picks_what_the_whole_family_would(
         np.testing.assert_array_equal(
             np.asarray(getattr(best, name)), np.asarray(getattr(fam, name))[brute, np.arange(p.n)]
         )
+
+
+@pytest.mark.parametrize("kind", ["FFO", "MO2"])
+def test_linear_observers_tune_from_their_defaults(small_problem, kind):
+    """The filtered and second-order observers tune like any other: starts from their
+    defaults (and a family of them scaled), no certificate (no Theorem 1 for them), every
+    iterate Euler-stable, and the result never worse than the best start on the exact
+    loss; on this problem the steps improve on it."""
+    from momobs_jax.tuning.starts import choose_starts
+
+    p = small_problem
+    st = choose_starts(kind, p.delta, p.dt, 1, "certificate", "explicit", batch=p.batch)
+    assert st.names[0] == "default gains"
+    result = tune(st.gains, p.batch, p.dt, p.delta, steps=25, progress=False, smoothing=1e-4)
+    assert result.certificate is None and result.margins is None
+    assert bool(np.all(mo.discrete_stability(result.gains, p.dt).ok))
+    assert result.metrics_after["loss"] <= min(result.start_losses) * (1 + 1e-6)
+    assert result.metrics_after["loss"] < 0.99 * min(result.start_losses)

@@ -32,7 +32,9 @@
  * never detected. momobs_step_unchecked_d skips both checks; use it only where every input
  * is checked upstream (momobs_inputs_finite_d) and bounded.
  *
- * ABI 2 (MOMOBS_ABI_VERSION): momobs_step and momobs_step_dt refuse what ABI 1's
+ * ABI 3 (MOMOBS_ABI_VERSION): the filtered first-order (MOMOBS_FFO) and second-order
+ * (MOMOBS_MO2) observers, the config's K2 and the observer's third state z.
+ * ABI 2: momobs_step and momobs_step_dt refuse what ABI 1's
  * momobs_step_checked refused and, in addition, an update that overflows;
  * momobs_step_checked is gone (momobs_step_dt is it), and ABI 1's unchecked step is
  * momobs_step_unchecked.
@@ -62,7 +64,7 @@
 #ifndef MOMOBS_OBSERVER_H
 #define MOMOBS_OBSERVER_H
 
-#define MOMOBS_ABI_VERSION 2
+#define MOMOBS_ABI_VERSION 3
 
 /* Largest joint count a config can hold (storage is inline, no allocation). */
 #ifndef MOMOBS_MAX_JOINTS
@@ -73,13 +75,13 @@
 extern "C" {
 #endif
 
-enum momobs_kind { MOMOBS_FO = 0, MOMOBS_SOSM = 1, MOMOBS_SOSML = 2 };
+enum momobs_kind { MOMOBS_FO = 0, MOMOBS_SOSM = 1, MOMOBS_SOSML = 2, MOMOBS_FFO = 3, MOMOBS_MO2 = 4 };
 
 /* Return codes; steps return the number of flagged joints (>= 0) on success. */
 enum momobs_status {
     MOMOBS_OK = 0,
     MOMOBS_ERR_NULL = -1,      /* a required pointer is NULL */
-    MOMOBS_ERR_KIND = -2,      /* kind is not MOMOBS_FO, MOMOBS_SOSM or MOMOBS_SOSML */
+    MOMOBS_ERR_KIND = -2,      /* kind is not one of enum momobs_kind */
     MOMOBS_ERR_JOINTS = -3,    /* n outside 1..MOMOBS_MAX_JOINTS */
     MOMOBS_ERR_DT = -4,        /* dt not finite and > 0 */
     MOMOBS_ERR_GAIN = -5,      /* a gain not finite and > 0 (joint in error_joint) */
@@ -92,8 +94,9 @@ enum momobs_status {
 };
 
 /* Configuration (per joint j < n). FO reads K; SOSM reads S1 (= S) and T1 (= T); SOSML reads
- * S1, T1, S2, T2. Units as in the paper: K, T2 in 1/s, T1 in X^1/2/s, S1 in X/s^2, S2 in
- * 1/s^2 (X = N m s or N s). */
+ * S1, T1, S2, T2; FFO reads K and K2 (= W, the low-pass bandwidth); MO2 reads K (= K1) and
+ * K2. Units as in the paper: K, K2, T2 in 1/s, T1 in X^1/2/s, S1 in X/s^2, S2 in 1/s^2
+ * (X = N m s or N s). */
 typedef struct {
     int kind;
     int n;
@@ -103,6 +106,7 @@ typedef struct {
     double T1[MOMOBS_MAX_JOINTS];
     double S2[MOMOBS_MAX_JOINTS];
     double T2[MOMOBS_MAX_JOINTS];
+    double K2[MOMOBS_MAX_JOINTS];
     int use_thresholds;                    /* 1: flags[j] = |tau_ext[j]| > threshold[j] */
     double threshold[MOMOBS_MAX_JOINTS];   /* N m or N, > 0 */
     int use_friction;                      /* 1: subtract tau_f from tau (needs qd) */
@@ -114,8 +118,9 @@ typedef struct {
 
 typedef struct {
     momobs_config_d cfg;
-    double x[MOMOBS_MAX_JOINTS]; /* FO: I_k;  SOSM/SOSML: p^_k */
-    double y[MOMOBS_MAX_JOINTS]; /* FO: p_0;  SOSM/SOSML: sigma_k */
+    double x[MOMOBS_MAX_JOINTS]; /* FO, FFO, MO2: I_k;  SOSM/SOSML: p^_k */
+    double y[MOMOBS_MAX_JOINTS]; /* FO, FFO, MO2: p_0;  SOSM/SOSML: sigma_k */
+    double z[MOMOBS_MAX_JOINTS]; /* FFO: f_(k-1);  MO2: r_k;  else unused */
     int ready;                   /* 1 after a successful init */
     int started;                 /* 1 once the first sample set the initial state */
     int error_joint;             /* joint of the last init or step error, -1 if none */
@@ -130,6 +135,7 @@ typedef struct {
     float T1[MOMOBS_MAX_JOINTS];
     float S2[MOMOBS_MAX_JOINTS];
     float T2[MOMOBS_MAX_JOINTS];
+    float K2[MOMOBS_MAX_JOINTS];
     int use_thresholds;
     float threshold[MOMOBS_MAX_JOINTS];
     int use_friction;
@@ -143,6 +149,7 @@ typedef struct {
     momobs_config_f cfg;
     float x[MOMOBS_MAX_JOINTS];
     float y[MOMOBS_MAX_JOINTS];
+    float z[MOMOBS_MAX_JOINTS];
     int ready;
     int started;
     int error_joint;
@@ -200,7 +207,7 @@ const char *momobs_status_string(int status)
     switch (status) {
     case MOMOBS_OK: return "ok";
     case MOMOBS_ERR_NULL: return "a required pointer is NULL";
-    case MOMOBS_ERR_KIND: return "kind must be MOMOBS_FO, MOMOBS_SOSM or MOMOBS_SOSML";
+    case MOMOBS_ERR_KIND: return "kind must be MOMOBS_FO, MOMOBS_SOSM, MOMOBS_SOSML, MOMOBS_FFO or MOMOBS_MO2";
     case MOMOBS_ERR_JOINTS: return "n must be between 1 and MOMOBS_MAX_JOINTS";
     case MOMOBS_ERR_DT: return "dt must be finite and > 0";
     case MOMOBS_ERR_GAIN: return "every gain must be finite and > 0";
@@ -244,8 +251,7 @@ const char *momobs_status_string(int status)
         obs->started = 0;                                                                     \
         obs->error_joint = -1;                                                                \
         if (!cfg) return MOMOBS_ERR_NULL;                                                     \
-        if (cfg->kind != MOMOBS_FO && cfg->kind != MOMOBS_SOSM && cfg->kind != MOMOBS_SOSML)  \
-            return MOMOBS_ERR_KIND;                                                           \
+        if (cfg->kind < MOMOBS_FO || cfg->kind > MOMOBS_MO2) return MOMOBS_ERR_KIND;          \
         if (cfg->n < 1 || cfg->n > MOMOBS_MAX_JOINTS) return MOMOBS_ERR_JOINTS;               \
         if (!momobs__positive##sfx(cfg->dt)) return MOMOBS_ERR_DT;                            \
         for (j = 0; j < cfg->n; ++j) {                                                        \
@@ -253,8 +259,10 @@ const char *momobs_status_string(int status)
             obs->error_joint = j;                                                             \
             if (cfg->kind == MOMOBS_FO)                                                       \
                 ok = momobs__positive##sfx(cfg->K[j]);                                        \
+            else if (cfg->kind == MOMOBS_FFO || cfg->kind == MOMOBS_MO2)                      \
+                ok = momobs__positive##sfx(cfg->K[j]) && momobs__positive##sfx(cfg->K2[j]);   \
             else                                                                              \
-                ok = momobs__positive##sfx(cfg->S1[j]) && momobs__positive##sfx(cfg->T1[j]) && \
+                ok = momobs__positive##sfx(cfg->S1[j]) && momobs__positive##sfx(cfg->T1[j]) &&\
                      (cfg->kind == MOMOBS_SOSM || (momobs__positive##sfx(cfg->S2[j]) &&       \
                                                    momobs__positive##sfx(cfg->T2[j])));       \
             if (!ok) return MOMOBS_ERR_GAIN;                                                  \
@@ -299,28 +307,41 @@ const char *momobs_status_string(int status)
         return MOMOBS_OK;                                                                     \
     }                                                                                         \
                                                                                               \
-    /* One sample's update, written to nx, ny (the next state) and out (the estimate); the    \
-     * observer is only read, so that a refused sample leaves it as it was. */                \
+    /* One sample's update, written to nx, ny, nz (the next state) and out (the               \
+     * estimate); the observer is only read, so that a refused sample leaves it as it was. */ \
     static void momobs__update##sfx(const momobs##sfx *obs, real dt, const real *tau,         \
                                     const real *beta, const real *p, const real *qd,          \
-                                    real *nx, real *ny, real *out)                            \
+                                    real *nx, real *ny, real *nz, real *out)                  \
     {                                                                                         \
         const momobs_config##sfx *c = &obs->cfg;                                              \
         int j;                                                                                \
         for (j = 0; j < c->n; ++j) {                                                          \
-            real x = obs->x[j], y = obs->y[j], t = tau[j];                                    \
+            real x = obs->x[j], y = obs->y[j], z = obs->z[j], t = tau[j];                     \
+            int momentum = c->kind == MOMOBS_SOSM || c->kind == MOMOBS_SOSML;                 \
             if (!obs->started) { /* init(gains, first sample) of the library */               \
-                x = c->kind == MOMOBS_FO ? (real)0 : p[j];                                    \
-                y = c->kind == MOMOBS_FO ? p[j] : (real)0;                                    \
+                x = momentum ? p[j] : (real)0;                                                \
+                y = momentum ? (real)0 : p[j];                                                \
+                z = (real)0;                                                                  \
             }                                                                                 \
             if (c->use_friction)                                                              \
                 t = t - ((c->viscous[j] * qd[j] + c->coulomb[j] * TANH(qd[j] / c->v_c[j])) +  \
                          c->offset[j]);                                                       \
-            if (c->kind == MOMOBS_FO) {                                                       \
+            nz[j] = z;                                                                        \
+            if (c->kind == MOMOBS_FO || c->kind == MOMOBS_FFO) {                              \
                 real r = c->K[j] * ((p[j] - y) - x); /* eq. 5 */                              \
                 out[j] = r;                                                                   \
                 nx[j] = x + dt * ((t + beta[j]) + r);                                         \
                 ny[j] = y;                                                                    \
+                if (c->kind == MOMOBS_FFO) { /* the low-pass of r */                          \
+                    out[j] = z + (c->K2[j] * dt) * (r - z);                                   \
+                    nz[j] = out[j];                                                           \
+                }                                                                             \
+            } else if (c->kind == MOMOBS_MO2) {                                               \
+                real e = (p[j] - y) - x;                                                      \
+                out[j] = z + dt * (c->K[j] * (c->K2[j] * e - z));                             \
+                nx[j] = x + dt * ((t + beta[j]) + z);                                         \
+                ny[j] = y;                                                                    \
+                nz[j] = out[j];                                                               \
             } else {                                                                          \
                 real e = x - p[j];                                                            \
                 real s = momobs__sign##sfx(e);                                                \
@@ -337,13 +358,15 @@ const char *momobs_status_string(int status)
                                                                                               \
     /* Take an update in: the state, tau_ext and flags; the number of flagged joints. */      \
     static int momobs__commit##sfx(momobs##sfx *obs, const real *nx, const real *ny,          \
-                                   const real *out, real *tau_ext, int *flags)                \
+                                   const real *nz, const real *out, real *tau_ext,            \
+                                   int *flags)                                                \
     {                                                                                         \
         const momobs_config##sfx *c = &obs->cfg;                                              \
         int j, flagged = 0;                                                                   \
         for (j = 0; j < c->n; ++j) {                                                          \
             obs->x[j] = nx[j];                                                                \
             obs->y[j] = ny[j];                                                                \
+            obs->z[j] = nz[j];                                                                \
             tau_ext[j] = out[j];                                                              \
             if (c->use_thresholds) {                                                          \
                 int hit = FABS(out[j]) > c->threshold[j];                                     \
@@ -362,17 +385,19 @@ const char *momobs_status_string(int status)
                                    const real *beta, const real *p, const real *qd,           \
                                    real *tau_ext, int *flags)                                 \
     {                                                                                         \
-        real nx[MOMOBS_MAX_JOINTS], ny[MOMOBS_MAX_JOINTS], out[MOMOBS_MAX_JOINTS];            \
+        real nx[MOMOBS_MAX_JOINTS], ny[MOMOBS_MAX_JOINTS], nz[MOMOBS_MAX_JOINTS];             \
+        real out[MOMOBS_MAX_JOINTS];                                                          \
         int status = momobs__usable##sfx(obs, dt, tau, beta, p, qd, tau_ext);                 \
         if (status != MOMOBS_OK) return status;                                               \
-        momobs__update##sfx(obs, dt, tau, beta, p, qd, nx, ny, out);                          \
-        return momobs__commit##sfx(obs, nx, ny, out, tau_ext, flags);                         \
+        momobs__update##sfx(obs, dt, tau, beta, p, qd, nx, ny, nz, out);                      \
+        return momobs__commit##sfx(obs, nx, ny, nz, out, tau_ext, flags);                     \
     }                                                                                         \
                                                                                               \
     int momobs_step_dt##sfx(momobs##sfx *obs, real dt, const real *tau, const real *beta,     \
                             const real *p, const real *qd, real *tau_ext, int *flags)         \
     {                                                                                         \
-        real nx[MOMOBS_MAX_JOINTS], ny[MOMOBS_MAX_JOINTS], out[MOMOBS_MAX_JOINTS];            \
+        real nx[MOMOBS_MAX_JOINTS], ny[MOMOBS_MAX_JOINTS], nz[MOMOBS_MAX_JOINTS];             \
+        real out[MOMOBS_MAX_JOINTS];                                                          \
         int j, status = momobs__usable##sfx(obs, dt, tau, beta, p, qd, tau_ext);              \
         if (status != MOMOBS_OK) return status;                                               \
         j = momobs__bad_input##sfx(obs, tau, beta, p, qd);                                    \
@@ -380,15 +405,15 @@ const char *momobs_status_string(int status)
             obs->error_joint = j;                                                             \
             return MOMOBS_ERR_INPUT;                                                          \
         }                                                                                     \
-        momobs__update##sfx(obs, dt, tau, beta, p, qd, nx, ny, out);                          \
-        /* the estimate is finite where the next state is: FO's r enters nx, SOSML's is y */ \
+        momobs__update##sfx(obs, dt, tau, beta, p, qd, nx, ny, nz, out);                      \
+        /* the estimate is finite where the next state is: FO's r enters nx, SOSML's is y */  \
         for (j = 0; j < obs->cfg.n; ++j) {                                                    \
-            if (!isfinite(nx[j]) || !isfinite(ny[j])) {                                       \
+            if (!isfinite(nx[j]) || !isfinite(ny[j]) || !isfinite(nz[j])) {                   \
                 obs->error_joint = j;                                                         \
                 return MOMOBS_ERR_OVERFLOW;                                                   \
             }                                                                                 \
         }                                                                                     \
-        return momobs__commit##sfx(obs, nx, ny, out, tau_ext, flags);                         \
+        return momobs__commit##sfx(obs, nx, ny, nz, out, tau_ext, flags);                     \
     }                                                                                         \
                                                                                               \
     int momobs_step##sfx(momobs##sfx *obs, const real *tau, const real *beta, const real *p,  \

@@ -1,0 +1,136 @@
+"""The filtered first-order (FFO) and second-order (MO2) momentum observers against their
+transfer functions: step responses in closed form (discrete, and the continuous limit),
+the noise gain as the H2 norm of a state-space model written here (scipy's discrete
+Lyapunov solution), explicit Euler's stability region, and the registry's facts."""
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.linalg
+from conftest import euler_momentum
+
+import momobs_jax as mo
+
+
+def _run(gains, p, dt):
+    """The observer's estimate (float64) on a point mass whose momentum is ``p``."""
+    zero = jnp.zeros((len(p), 1))
+    x = mo.ObserverInput(zero, zero, jnp.asarray(p, zero.dtype)[:, None])
+    return np.asarray(mo.observe(gains, x, dt).tau_ext)[:, 0]
+
+
+def _ffo_step(K, W, dt, k):
+    """The FFO's unit-step response at samples ``k`` (step at 0), in closed form: the FO's
+    ``r_k = 1 - u^k`` low-passed, ``f_k = (1 - v^(k+1)) - a (v^(k+1) - u^(k+1)) / (v - u)``
+    with ``u = 1 - K dt``, ``a = W dt``, ``v = 1 - a``."""
+    u, a = 1 - K * dt, W * dt
+    v = 1 - a
+    return (1 - v ** (k + 1)) - a * (v ** (k + 1) - u ** (k + 1)) / (v - u)
+
+
+def _mo2_model(K1, K2, dt):
+    """The MO2 in state space over ``(e, r)`` driven by ``tau_e`` (the plant's Euler step
+    included), and its output ``r_{k+1}``: ``A``, ``B``, ``C``, ``D``."""
+    A = np.array([[1.0, -dt], [dt * K1 * K2, 1 - dt * K1]])
+    return A, np.array([dt, 0.0]), A[1], 0.0
+
+
+def test_step_responses_equal_the_closed_forms(x64):
+    """A 2 N·m step on a point mass (the plant in explicit Euler): the FFO's response is the
+    discrete cascade's closed form and the MO2's is ``x* - A^k x*`` of its state-space model,
+    to 1e-12; both start at 0 and settle on the step."""
+    dt, T, k0 = 1e-3, 1500, 100
+    tau_e = np.where(np.arange(T) >= k0, 2.0, 0.0)
+    p = euler_momentum(tau_e, dt)
+    k = np.arange(T - k0)
+    K, W = 30.0, 120.0
+    got = _run(mo.FilteredFOGains(K, W), p, dt)
+    np.testing.assert_allclose(got[k0:], 2.0 * _ffo_step(K, W, dt, k), rtol=0, atol=1e-12)
+    assert np.all(got[:k0] == 0.0)
+    K1, K2 = 90.0, 30.0  # under-damped (K1 < 4 K2)
+    A, B, C, _ = _mo2_model(K1, K2, dt)
+    fixed = np.linalg.solve(np.eye(2) - A, 2.0 * B)  # x* = A x* + B tau_e
+    want = [C @ (fixed - np.linalg.matrix_power(A, j) @ fixed) for j in k]
+    got = _run(mo.SecondOrderGains(K1, K2), p, dt)
+    np.testing.assert_allclose(got[k0:], want, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(fixed, [2.0 / K2, 2.0])  # e* = tau_e / K2, r* = tau_e
+    assert np.all(got[:k0] == 0.0) and abs(got[-1] - 2.0) < 1e-3
+
+
+@pytest.mark.parametrize("K1, K2", [(60.0, 40.0), (200.0, 50.0), (400.0, 20.0)])
+def test_continuous_limit_is_the_transfer_function(K1, K2, x64):
+    """At dt = 1e-5 the step responses approach those of ``K W / ((s + K)(s + W))`` and
+    ``K1 K2 / (s^2 + K1 s + K1 K2)`` (under-, critically and over-damped), within O(dt)."""
+    dt, T = 1e-5, 20000
+    p = euler_momentum(np.ones(T), dt)
+    t = np.arange(T) * dt
+    w = np.sqrt(K1 * K2)  # the natural frequency
+    lam = np.roots([1.0, K1, K1 * K2]).astype(complex)  # the poles
+    if np.isclose(lam[0], lam[1]):  # critically damped
+        want = 1 - np.exp(-w * t) * (1 + w * t)
+    else:  # l0 l1 / ((s - l0)(s - l1)) times 1/s, by residues
+        want = 1 + np.real((lam[1] * np.exp(lam[0] * t) - lam[0] * np.exp(lam[1] * t))
+                           / (lam[0] - lam[1]))  # fmt: skip
+    got = _run(mo.SecondOrderGains(K1, K2), p, dt)
+    np.testing.assert_allclose(got, want, atol=3 * w * dt)
+    K, W = K1, K2 * 3
+    want = 1 - (W * np.exp(-K * t) - K * np.exp(-W * t)) / (W - K)
+    np.testing.assert_allclose(_run(mo.FilteredFOGains(K, W), p, dt), want, atol=3 * W * dt)
+
+
+def _h2(A, B, C, D):
+    P = scipy.linalg.solve_discrete_lyapunov(A, np.outer(B, B))
+    return float(np.sqrt(C @ P @ C + D**2))
+
+
+def test_noise_gain_is_the_h2_norm(x64):
+    """White noise on the measured momentum: the estimate's variance per unit noise variance
+    is the squared H2 norm of the map from ``p``-noise to the estimate. The observers'
+    impulse responses (an impulse in ``p`` at sample 1) sum to it; the low-pass and the
+    second stage cut the first-order observer's noise gain (about ``K``: it passes ``K``
+    times the noise straight through) four- and fivefold here."""
+    dt, T = 1e-3, 6000
+    p = np.zeros(T)
+    p[1] = 1.0
+    K, W = 30.0, 120.0
+    a = W * dt  # FFO over (I_k, f_(k-1)); r_k = K (n_k - I_k), f_k = v f_(k-1) + a r_k
+    A = np.array([[1 - K * dt, 0.0], [-a * K, 1 - a]])
+    ffo = _h2(A, np.array([K * dt, a * K]), A[1], a * K)
+    h = _run(mo.FilteredFOGains(K, W), p, dt)[1:]
+    np.testing.assert_allclose(np.sqrt(np.sum(h**2)), ffo, rtol=1e-9)
+    K1, K2 = 100.0, 25.0  # MO2 over (I_k, r_k): e_k = n_k - I_k; output r_(k+1)
+    A = np.array([[1.0, dt], [-dt * K1 * K2, 1 - dt * K1]])
+    mo2 = _h2(A, np.array([0.0, dt * K1 * K2]), A[1], dt * K1 * K2)
+    h = _run(mo.SecondOrderGains(K1, K2), p, dt)[1:]
+    np.testing.assert_allclose(np.sqrt(np.sum(h**2)), mo2, rtol=1e-9)
+    fo = _h2(np.array([[1 - K * dt]]), np.array([K * dt]), np.array([-K]), K)
+    h = _run(mo.FirstOrderGains(K), p, dt)[1:]
+    np.testing.assert_allclose(np.sqrt(np.sum(h**2)), fo, rtol=1e-9)
+    assert ffo < fo / 4 and mo2 < fo / 5  # 30.2 (FO) against 6.9 (FFO) and 5.8 (MO2)
+
+
+def test_euler_stability_region_and_the_registry():
+    """Explicit Euler: the FFO is stable iff ``K dt`` and ``W dt`` lie in (0, 2); the MO2's
+    spectral radius is the modulus of its error map's eigenvalues, and ``K1 dt < 2``,
+    ``K2 dt < 1`` suffice (checked on a grid). A growing rollout where it says unstable."""
+    dt = 1e-3
+    ffo = mo.FilteredFOGains(np.array([1500.0, 2100.0, 10.0]), np.array([10.0, 10.0, 1999.0]))
+    ok = mo.discrete_stability(ffo, dt).ok
+    np.testing.assert_array_equal(np.asarray(ok), [True, False, True])
+    K1, K2 = np.meshgrid(np.linspace(10, 1990, 40), np.linspace(10, 990, 40))
+    res = mo.discrete_stability(mo.SecondOrderGains(K1.ravel(), K2.ravel()), dt)
+    assert np.all(np.asarray(res.ok))
+    bad = mo.SecondOrderGains(np.array([100.0]), np.array([2000.0]))  # K2 dt > 1: |l| = 1.05
+    assert not bool(np.asarray(mo.discrete_stability(bad, dt).ok)[0])
+    p = euler_momentum(np.ones(400), dt)
+    with pytest.warns(mo.DiscretizationWarning, match="SecondOrderGains: explicit Euler"):
+        est = _run(bad, p, dt)
+    assert np.max(np.abs(est)) > 1e3  # it does grow
+    assert mo.observers()[:5] == ("FO", "SOSM", "SOSML", "FFO", "MO2")
+    for name, cls in (("FFO", mo.FilteredFOGains), ("MO2", mo.SecondOrderGains)):
+        g = mo.default_gains(name, 3, 1e-3)
+        assert isinstance(g, cls) and bool(np.all(mo.discrete_stability(g, 1e-3).ok))
+        slow = mo.default_gains(name, 1, 0.02)  # a long sample period: still stable
+        assert bool(np.all(mo.discrete_stability(slow, 0.02).ok))
+    with pytest.raises(ValueError, match="W"):
+        mo.check_gains(mo.FilteredFOGains(25.0, -1.0))
