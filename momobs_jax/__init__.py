@@ -17,12 +17,15 @@ from momobs_jax.observers.gains import (
     FilteredFOGains,
     FirstOrderGains,
     Gains,
+    KalmanGains,
     SecondOrderGains,
     SOSMGains,
     SOSMLGains,
+    SteadyKalmanGains,
     critically_damped,
 )
 from momobs_jax.observers.inputs import ObserverInput, check_inputs
+from momobs_jax.observers.kalman import steady_kalman_gains
 from momobs_jax.observers.registry import (
     check_gains,
     default_gains,
@@ -170,7 +173,10 @@ __all__ = [
     "Estimate",
     "FilteredFOGains",
     "FirstOrderGains",
+    "KalmanGains",
     "SecondOrderGains",
+    "SteadyKalmanGains",
+    "steady_kalman_gains",
     "Gains",
     "Observer",
     "ObserverInput",

@@ -79,7 +79,7 @@ def test_non_positive_gains_inside_vmap_with_debug():
 def test_wrong_gain_type():
     with pytest.raises(
         TypeError,
-        match="FirstOrderGains, SOSMGains, SOSMLGains, FilteredFOGains or SecondOrderGains",  # noqa: E501
+        match="FirstOrderGains, SOSMGains, SOSMLGains, .* or SteadyKalmanGains",
     ):
         mo.observe({"K": 25.0}, GOOD, DT)
 

@@ -90,7 +90,7 @@ def test_write_gains_checks_the_record_and_writes_nulls(tmp_path):
         ({k: v for k, v in _record().items() if k != "observer"}, r"has no \['observer'\]"),
         (_record(format="momobs-gains/1"), r"format 'momobs-gains/2', got 'momobs-gains/1'"),
         ({k: v for k, v in _record().items() if k != "format"}, r"must have format .*got None"),
-        (_record(observer="KF"), r"observer must be one of FO, SOSM, SOSML, FFO, MO2, got 'KF'"),
+        (_record(observer="PID"), r"observer must be one of FO, SOSM, SOSML, .*KFSS, got 'PID'"),
         (_record(colour="red"), r"momobs-gains/2 has no key \['colour'\]"),
         (_record(steps="3"), r"'steps' must be int, got '3'"),
         (_record(joints=True), r"'joints' must be int"),

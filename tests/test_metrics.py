@@ -132,7 +132,7 @@ def test_shape_annotations_are_checked_at_run_time_in_the_tests():
     assert float(M.rmse(e, 0 * e, e > 0)) == 1.0  # right shapes pass
     with pytest.raises(
         TypeError,
-        match="^gains must be FirstOrderGains, SOSMGains, SOSMLGains, FilteredFOGains or Second",
+        match="^gains must be FirstOrderGains, SOSMGains, SOSMLGains, .* or SteadyKalmanGains",
     ):
         mo.observe({"K": 25.0}, mo.ObserverInput(e[:, None], e[:, None], e[:, None]), DT)
 

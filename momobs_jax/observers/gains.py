@@ -65,6 +65,23 @@ class SecondOrderGains(NamedTuple):
     K2: GainLeaf
 
 
+class KalmanGains(NamedTuple):
+    """Noise levels of the Kalman-filter momentum observer (docs/observers.md): ``Q``, the
+    intensity of ``tau_e``'s random walk, (N·m)²/s; ``R``, the variance of each momentum
+    sample, (N·m·s)² (N·s for a slide joint)."""
+
+    Q: GainLeaf
+    R: GainLeaf
+
+
+class SteadyKalmanGains(NamedTuple):
+    """The steady-state Kalman filter's fixed gains: ``L1`` (dimensionless) on the momentum,
+    ``L2`` (1/s) on ``tau_e`` (:func:`momobs_jax.steady_kalman_gains` from ``Q``, ``R``)."""
+
+    L1: GainLeaf
+    L2: GainLeaf
+
+
 @runtime_checkable
 class GainPytree(Protocol):
     """What a gain pytree is: a ``NamedTuple`` of gain leaves (a user-registered observer's,
@@ -79,7 +96,16 @@ class GainPytree(Protocol):
 
 #: a gain pytree: one of the built-in types above or a user-registered one; the registry
 #: (:mod:`momobs_jax.observers.registry`) says which observer runs it
-Gains = FirstOrderGains | SOSMGains | SOSMLGains | FilteredFOGains | SecondOrderGains | GainPytree
+Gains = (
+    FirstOrderGains
+    | SOSMGains
+    | SOSMLGains
+    | FilteredFOGains
+    | SecondOrderGains
+    | KalmanGains
+    | SteadyKalmanGains
+    | GainPytree
+)
 
 #: The paper's parameter sets of Fig. 5 (m = 1 kg), as ``{set: {kind: gains}}``.
 PAPER_GAINS = {

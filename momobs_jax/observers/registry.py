@@ -33,15 +33,18 @@ from momobs_jax._types import Validated
 from momobs_jax.observers import filtered_first_order as _filtered
 from momobs_jax.observers import first_order as _first_order
 from momobs_jax.observers import implicit as _implicit
+from momobs_jax.observers import kalman as _kalman
 from momobs_jax.observers import second_order as _second_order
 from momobs_jax.observers import sliding_mode as _sliding_mode
 from momobs_jax.observers.gains import (
     FilteredFOGains,
     FirstOrderGains,
     Gains,
+    KalmanGains,
     SecondOrderGains,
     SOSMGains,
     SOSMLGains,
+    SteadyKalmanGains,
     as_sosml,
 )
 from momobs_jax.observers.implicit import check_discretization
@@ -69,6 +72,8 @@ SLIDING_MODE = Observer(_sliding_mode.init, _sliding_mode.step)  # SOSM and SOSM
 SLIDING_MODE_IMPLICIT = Observer(_implicit.init, _implicit.step)  # backward Euler
 FILTERED_FIRST_ORDER = Observer(_filtered.init, _filtered.step)
 SECOND_ORDER = Observer(_second_order.init, _second_order.step)
+KALMAN = Observer(_kalman.init, _kalman.step)
+STEADY_KALMAN = Observer(_kalman.steady_init, _kalman.steady_step)
 
 
 class ObserverSpec(NamedTuple):
@@ -215,6 +220,36 @@ OBSERVERS: dict[type, ObserverSpec] = {
             stability=_second_order.euler_stability,
             advice=_second_order.euler_advice,
             c_kind=("MOMOBS_MO2", {"K1": "K", "K2": "K2"}),
+            kernel=True,
+        ),
+        ObserverSpec(
+            name="KF",
+            gains=KalmanGains,
+            explicit=KALMAN,
+            implicit=None,
+            canonical=_identity,
+            may_be_zero=(),
+            appendix=None,
+            example="momobs_jax.KalmanGains(Q=6.25e-3, R=1e-6)",
+            default=_kalman.default_gains,
+            stability=_kalman.stability,
+            advice=_kalman.steady_advice,
+            c_kind=None,  # the C runtime holds three states per joint; the filter five
+            kernel=True,
+        ),
+        ObserverSpec(
+            name="KFSS",
+            gains=SteadyKalmanGains,
+            explicit=STEADY_KALMAN,
+            implicit=None,
+            canonical=_identity,
+            may_be_zero=(),
+            appendix=None,
+            example="momobs_jax.steady_kalman_gains(Q=6.25e-3, R=1e-6, dt=1e-3)",
+            default=_kalman.steady_default_gains,
+            stability=_kalman.steady_stability,
+            advice=_kalman.steady_advice,
+            c_kind=None,
             kernel=True,
         ),
     )

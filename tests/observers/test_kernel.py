@@ -36,8 +36,12 @@ def _problem(dtype):
     ffo = mo.FilteredFOGains(fo.K, jnp.asarray(rng.uniform(50, 300, (B, N)), dtype))
     mo2 = mo.SecondOrderGains(*(jnp.asarray(rng.uniform(*r, (B, N)), dtype)
                                 for r in ((40, 200), (10, 50))))  # fmt: skip
+    Q, R = np.exp(rng.uniform(np.log(1e-4), np.log(1e-1), (2, B, N))) * [[[1.0]], [[1e-4]]]
+    kf = mo.KalmanGains(jnp.asarray(Q, dtype), jnp.asarray(R, dtype))
+    kfss = mo.SteadyKalmanGains(*(jnp.asarray(x, dtype) for x in mo.steady_kalman_gains(Q, R, DT)))
     return dict(
-        sosml=sosml, sosm=sosm, fo=fo, ffo=ffo, mo2=mo2, inputs=inputs, truth=truth, t=t,
+        sosml=sosml, sosm=sosm, fo=fo, ffo=ffo, mo2=mo2, kf=kf, kfss=kfss, inputs=inputs,
+        truth=truth, t=t,
         track=w(t > 0.3), quiet=w(t < 0.1), onset=w((t >= 0.1) & (t < 0.2)),
     )  # fmt: skip
 
@@ -47,10 +51,10 @@ def f32():
     return _problem(jnp.float32)
 
 
-CASES = ["sosml", "sosm", "fo", "sosml_implicit", "ffo", "mo2"]
+CASES = ["sosml", "sosm", "fo", "sosml_implicit", "ffo", "mo2", "kf", "kfss"]
 #: the cases of the first-order family beyond FO, run in `make test` only where a
 #: parametrisation is costly
-LINEAR = ("ffo", "mo2")
+LINEAR = ("ffo", "mo2", "kf", "kfss")
 
 
 def _case(pb, which):
@@ -100,7 +104,13 @@ def test_fused_kernel_equals_scan_bit_for_bit_in_interpret_mode(which, f32):
     )
     for a, b in zip(got, ref, strict=True):
         assert a.shape == (S, B, N)
-        if disc == "explicit":
+        if which == "kf":
+            # the time-varying Kalman filter's divisions round differently in the kernel
+            # (dt a literal there): 1e-5 N·m on the estimates, as large as the scan's own
+            # float32 error against float64 (4e-5 here), which the squared-error sums carry
+            scale = float(np.abs(np.asarray(b)).max())
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0, atol=3e-3 * scale)
+        elif disc == "explicit":
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
         else:
             # the same step function, but XLA rounds it differently where dt is a literal (the
@@ -195,7 +205,7 @@ def test_one_trajectory_sosm_and_bad_inputs(f32):
     b = observe_stats(mo.SOSMLGains(g.S1, g.T1, 0 * g.S1, 0 * g.T1), inputs, truth, track,
                       quiet, DT)  # fmt: skip
     np.testing.assert_array_equal(a.sse, b.sse)
-    with pytest.raises(TypeError, match="SOSMLGains, FilteredFOGains or SecondOrderGains"):
+    with pytest.raises(TypeError, match="SOSMLGains, .*KalmanGains or SteadyKalmanGains"):
         observe_stats({"K": 1.0}, inputs, truth, track, quiet, DT)
     with pytest.raises(ValueError, match="truth must have the shape"):
         observe_stats(g, inputs, truth[:, :3], track, quiet, DT)
@@ -247,7 +257,7 @@ def _small(dtype):
     lanes = lambda g: type(g)(*(x[:8, :3] for x in g))  # noqa: E731
     return dict(inputs=inputs, truth=cut(pb["truth"]), track=pb["track"][:200] + 0.5,
                 quiet=pb["quiet"][:200], onset=pb["onset"][:200],
-                **{k: lanes(pb[k]) for k in ("sosml", "sosm", "fo", "ffo", "mo2")})  # fmt: skip
+                **{k: lanes(pb[k]) for k in CASES if "implicit" not in k})  # fmt: skip
 
 
 @pytest.mark.parametrize(

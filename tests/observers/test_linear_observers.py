@@ -126,7 +126,7 @@ def test_euler_stability_region_and_the_registry():
     with pytest.warns(mo.DiscretizationWarning, match="SecondOrderGains: explicit Euler"):
         est = _run(bad, p, dt)
     assert np.max(np.abs(est)) > 1e3  # it does grow
-    assert mo.observers()[:5] == ("FO", "SOSM", "SOSML", "FFO", "MO2")
+    assert mo.observers()[:7] == ("FO", "SOSM", "SOSML", "FFO", "MO2", "KF", "KFSS")
     for name, cls in (("FFO", mo.FilteredFOGains), ("MO2", mo.SecondOrderGains)):
         g = mo.default_gains(name, 3, 1e-3)
         assert isinstance(g, cls) and bool(np.all(mo.discrete_stability(g, 1e-3).ok))
@@ -134,3 +134,62 @@ def test_euler_stability_region_and_the_registry():
         assert bool(np.all(mo.discrete_stability(slow, 0.02).ok))
     with pytest.raises(ValueError, match="W"):
         mo.check_gains(mo.FilteredFOGains(25.0, -1.0))
+
+
+def _textbook_kalman(Q, R, dt, u, y):
+    """The Kalman filter as textbooks write it, in matrices (float64): the state ``(p,
+    tau_e)``, ``x+ = x- + K (y - C x-)``, ``P+ = (I - K C) P-``, ``x- = A x+ + B u``,
+    ``P- = A P+ A^T + Q``; the prior ``(y_0, 0)``, ``diag(R, Q x 1 s)``."""
+    A, B, C = np.array([[1.0, dt], [0.0, 1.0]]), np.array([dt, 0.0]), np.array([[1.0, 0.0]])
+    W = np.diag([0.0, Q * dt])
+    x, P, out, gains = np.array([y[0], 0.0]), np.diag([R, Q * 1.0]), [], []
+    for k in range(len(y)):
+        K = P @ C.T / (C @ P @ C.T + R)
+        x = x + (K * (y[k] - C @ x)).ravel()
+        P = (np.eye(2) - K @ C) @ P
+        out.append(x[1])
+        gains.append(K.ravel())
+        x, P = A @ x + B * u[k], A @ P @ A.T + W
+    return np.array(out), np.array(gains)
+
+
+def test_kalman_filter_equals_a_textbook_filter(x64):
+    """The KF momentum observer on a noisy point mass (a 3 N·m push, momentum noise of
+    1e-3 N·m·s) against the matrix filter written above: the same estimates to 1e-12
+    (relative to their range), and it tracks the push."""
+    dt, T = 1e-3, 2000
+    rng = np.random.default_rng(0)
+    tau = np.sin(np.arange(T) * dt * 7.0)
+    tau_e = np.where(np.arange(T) >= 800, 3.0, 0.0)
+    y = euler_momentum(tau_e, dt, tau) + 1e-3 * rng.standard_normal(T)
+    Q, R = 6.25e-3, 1e-6
+    want, K = _textbook_kalman(Q, R, dt, tau, y)
+    x = mo.ObserverInput(*(jnp.asarray(a, jnp.float64)[:, None] for a in (tau, 0 * tau, y)))
+    got = np.asarray(mo.observe(mo.KalmanGains(Q, R), x, dt).tau_ext)[:, 0]
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-12 * np.ptp(want))
+    assert abs(np.mean(got[1500:]) - 3.0) < 0.1 and abs(np.mean(got[300:800])) < 0.1
+    # the filter's gain settles on the steady state's (the Riccati equation's fixed point)
+    steady = mo.steady_kalman_gains(Q, R, dt)
+    np.testing.assert_allclose(K[-1], [steady.L1, steady.L2], rtol=1e-6)
+    fixed = np.asarray(mo.observe(steady, x, dt).tau_ext)[:, 0]
+    np.testing.assert_allclose(fixed[1000:], got[1000:], atol=1e-6)  # the same filter then
+
+
+@pytest.mark.parametrize("dt", [1e-3, 2e-4])
+def test_steady_kalman_gains_solve_the_discrete_riccati_equation(dt, x64):
+    """The closed form against scipy's discrete algebraic Riccati solution, over 18 decades
+    of ``rho = Q dt^3 / R``; every such filter is stable and the registry's defaults are."""
+    Q = np.geomspace(1e-6, 1e6, 13)[:, None] * np.ones((1, 3))
+    R = np.geomspace(1e-8, 1e-2, 3)[None, :] * np.ones((13, 1))
+    got = mo.steady_kalman_gains(Q, R, dt)
+    A, C = np.array([[1.0, dt], [0.0, 1.0]]), np.array([[1.0], [0.0]])
+    for q, r, l1, l2 in zip(Q.ravel(), R.ravel(), got.L1.ravel(), got.L2.ravel(), strict=True):
+        P = scipy.linalg.solve_discrete_are(A.T, C, np.diag([0.0, q * dt]), np.array([[r]]))
+        K = P[:, 0] / (P[0, 0] + r)
+        np.testing.assert_allclose([l1, l2], K, rtol=1e-7)
+    assert bool(np.all(np.asarray(mo.discrete_stability(got, dt).ok)))
+    for name in ("KF", "KFSS"):
+        g = mo.default_gains(name, 2, dt)
+        assert bool(np.all(np.asarray(mo.discrete_stability(g, dt).ok)))
+    d = mo.default_gains("KFSS", 1, 1e-3)  # about the continuous filter's at 50 rad/s
+    np.testing.assert_allclose([d.L1[0], d.L2[0]], [np.sqrt(2) * 50e-3, 2.5], rtol=0.05)

@@ -278,9 +278,11 @@ def test_the_registry_holds_every_gain_type_once():
     for spec in OBSERVERS.values():  # each built-in carries its facts
         g = spec.default(3, 1e-3)
         assert isinstance(g, spec.gains) and bool(np.all(mo.discrete_stability(g, 1e-3).ok))
-        assert spec.stability is not None and spec.c_kind is not None and spec.kernel
+        assert spec.stability is not None and spec.kernel
+        # the C runtime holds three states per joint: the Kalman filters are not in it
+        assert (spec.c_kind is None) == (spec.name in ("KF", "KFSS"))
     names = [s.name for s in OBSERVERS.values()]
-    assert names == [*mo.PAPER_GAINS[1], "FFO", "MO2"] == ["FO", "SOSM", "SOSML", "FFO", "MO2"]
+    assert names == [*mo.PAPER_GAINS[1], "FFO", "MO2", "KF", "KFSS"]
     for spec in OBSERVERS.values():
         assert spec_named(spec.name) is spec
         example = mo.PAPER_GAINS[1].get(spec.name, spec.default(1, 1e-3))
@@ -302,8 +304,8 @@ class _Other(NamedTuple):
 def test_an_unknown_gain_type_is_one_type_error_listing_the_known_ones():
     x = inputs_from(step_signal(20, DT, 1.0, 0.01), np.float32)
     known = (
-        r"^gains must be FirstOrderGains, SOSMGains, SOSMLGains, FilteredFOGains or "
-        r"SecondOrderGains, got _Other; build them"
+        r"^gains must be FirstOrderGains, SOSMGains, SOSMLGains, FilteredFOGains, "
+        r"SecondOrderGains, KalmanGains or SteadyKalmanGains, got _Other; build them"
     )
     calls = [
         lambda: mo.observe(_Other(25.0), x, DT),
@@ -318,7 +320,7 @@ def test_an_unknown_gain_type_is_one_type_error_listing_the_known_ones():
     for g in (_Other(25.0), mo.FirstOrderGains(25.0)):
         with pytest.raises(TypeError, match=covered + type(g).__name__):
             mo.theorem1(g, (0, 0, 0, 0))
-    with pytest.raises(ValueError, match=r"^observer must be 'FO', .*'FFO' or 'MO2', got 'X'"):
+    with pytest.raises(ValueError, match=r"^observer must be 'FO', .*'KF' or 'KFSS', got 'X'"):
         spec_named("X")
 
 

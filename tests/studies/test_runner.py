@@ -102,7 +102,7 @@ def test_sharded_over_4_cpu_devices_equals_single_device(tmp_path):
             r"\['name', 'noise_power', 'type'\]",
         ),
         ({"gains": {"x": {"K": -1.0}}}, r"\[gains.x\] K must be > 0"),
-        ({"gains": {"x": {"S1": 1.0}}}, r"gains of one observer \(K \(FO\);.*K1, K2 \(MO2\)\)"),
+        ({"gains": {"x": {"S1": 1.0}}}, r"gains of one observer \(K \(FO\);.*L1, L2 \(KFSS\)\)"),
         ({"bogus": {}}, r"unknown section \[bogus\]"),
     ],
 )

@@ -119,7 +119,7 @@ def test_config_errors_name_the_fix(tmp_path):
         validate({"optimizer": {"steps": "100"}})
     with pytest.raises(
         ConfigError,
-        match=r"\[observer\] kind must be one of 'FO', 'SOSM', 'SOSML', 'FFO', 'MO2', got 'PID'",
+        match=r"\[observer\] kind must be one of 'FO', 'SOSM', 'SOSML', .*'KFSS', got 'PID'",
     ):
         validate({"observer": {"kind": "PID"}})
     for kind in ("FO", "FFO", "MO2"):  # one form each (the registry says)
