@@ -14,6 +14,7 @@ from momobs_jax.gains_file import GainsFileError, load_gains
 from momobs_jax.observers.estimate import Estimate
 from momobs_jax.observers.gains import (
     PAPER_GAINS,
+    ESOGains,
     FilteredFOGains,
     FirstOrderGains,
     Gains,
@@ -171,6 +172,7 @@ __all__ = [
     "StudyConfig",
     "load_gains",
     "Estimate",
+    "ESOGains",
     "FilteredFOGains",
     "FirstOrderGains",
     "KalmanGains",

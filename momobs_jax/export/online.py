@@ -345,7 +345,7 @@ class OnlineObserver:
             with np.errstate(over="ignore", invalid="ignore"):
                 t = tau - ((v * qd + c * th) + o)
         x, y, z = self._x, self._y, self._z
-        momentum = dep.observer in ("SOSM", "SOSML")  # the state starts at p^ = p_0
+        momentum = dep.observer in ("SOSM", "SOSML", "ESO")  # the state starts at p^ = p_0
         if not self._started:  # init(gains, first sample) of the library
             zero = np.zeros(self.n, self.dtype)
             x, y, z = (p.copy(), zero, zero) if momentum else (zero, p.copy(), zero)
@@ -357,6 +357,11 @@ class OnlineObserver:
                 nx, ny = x + dt * ((t + beta) + out), y
                 if dep.observer == "FFO":  # the low-pass of r
                     out = nz = z + (g["W"] * dt) * (out - z)
+            elif dep.observer == "ESO":
+                e = p - x
+                w = g["W0"]
+                out = ny = y + dt * ((w * w) * e)
+                nx = x + dt * (((t + beta) + y) + (self.dtype.type(2) * w) * e)
             elif dep.observer == "MO2":
                 e = (p - y) - x
                 out = nz = z + dt * (g["K1"] * (g["K2"] * e - z))

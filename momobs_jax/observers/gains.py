@@ -65,6 +65,13 @@ class SecondOrderGains(NamedTuple):
     K2: GainLeaf
 
 
+class ESOGains(NamedTuple):
+    """Bandwidth of the linear extended-state observer (Gao's parametrisation): observer
+    gains ``l1 = 2 W0``, ``l2 = W0²`` (``W0`` in rad/s), so ``tau^ / tau_e = W0² / (s + W0)²``."""
+
+    W0: GainLeaf
+
+
 class KalmanGains(NamedTuple):
     """Noise levels of the Kalman-filter momentum observer (docs/observers.md): ``Q``, the
     intensity of ``tau_e``'s random walk, (N·m)²/s; ``R``, the variance of each momentum
@@ -102,6 +109,7 @@ Gains = (
     | SOSMLGains
     | FilteredFOGains
     | SecondOrderGains
+    | ESOGains
     | KalmanGains
     | SteadyKalmanGains
     | GainPytree

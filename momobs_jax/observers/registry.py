@@ -30,6 +30,7 @@ import numpy as np
 
 from momobs_jax._checks import check_positive
 from momobs_jax._types import Validated
+from momobs_jax.observers import extended_state as _eso
 from momobs_jax.observers import filtered_first_order as _filtered
 from momobs_jax.observers import first_order as _first_order
 from momobs_jax.observers import implicit as _implicit
@@ -37,6 +38,7 @@ from momobs_jax.observers import kalman as _kalman
 from momobs_jax.observers import second_order as _second_order
 from momobs_jax.observers import sliding_mode as _sliding_mode
 from momobs_jax.observers.gains import (
+    ESOGains,
     FilteredFOGains,
     FirstOrderGains,
     Gains,
@@ -72,6 +74,7 @@ SLIDING_MODE = Observer(_sliding_mode.init, _sliding_mode.step)  # SOSM and SOSM
 SLIDING_MODE_IMPLICIT = Observer(_implicit.init, _implicit.step)  # backward Euler
 FILTERED_FIRST_ORDER = Observer(_filtered.init, _filtered.step)
 SECOND_ORDER = Observer(_second_order.init, _second_order.step)
+EXTENDED_STATE = Observer(_eso.init, _eso.step)
 KALMAN = Observer(_kalman.init, _kalman.step)
 STEADY_KALMAN = Observer(_kalman.steady_init, _kalman.steady_step)
 
@@ -220,6 +223,21 @@ OBSERVERS: dict[type, ObserverSpec] = {
             stability=_second_order.euler_stability,
             advice=_second_order.euler_advice,
             c_kind=("MOMOBS_MO2", {"K1": "K", "K2": "K2"}),
+            kernel=True,
+        ),
+        ObserverSpec(
+            name="ESO",
+            gains=ESOGains,
+            explicit=EXTENDED_STATE,
+            implicit=None,
+            canonical=_identity,
+            may_be_zero=(),
+            appendix=None,
+            example="momobs_jax.ESOGains(W0=50.)",
+            default=_eso.default_gains,
+            stability=_eso.euler_stability,
+            advice=_eso.euler_advice,
+            c_kind=("MOMOBS_ESO", {"W0": "K"}),
             kernel=True,
         ),
         ObserverSpec(

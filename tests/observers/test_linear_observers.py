@@ -126,7 +126,7 @@ def test_euler_stability_region_and_the_registry():
     with pytest.warns(mo.DiscretizationWarning, match="SecondOrderGains: explicit Euler"):
         est = _run(bad, p, dt)
     assert np.max(np.abs(est)) > 1e3  # it does grow
-    assert mo.observers()[:7] == ("FO", "SOSM", "SOSML", "FFO", "MO2", "KF", "KFSS")
+    assert mo.observers()[:8] == ("FO", "SOSM", "SOSML", "FFO", "MO2", "ESO", "KF", "KFSS")
     for name, cls in (("FFO", mo.FilteredFOGains), ("MO2", mo.SecondOrderGains)):
         g = mo.default_gains(name, 3, 1e-3)
         assert isinstance(g, cls) and bool(np.all(mo.discrete_stability(g, 1e-3).ok))
@@ -193,3 +193,29 @@ def test_steady_kalman_gains_solve_the_discrete_riccati_equation(dt, x64):
         assert bool(np.all(np.asarray(mo.discrete_stability(g, dt).ok)))
     d = mo.default_gains("KFSS", 1, 1e-3)  # about the continuous filter's at 50 rad/s
     np.testing.assert_allclose([d.L1[0], d.L2[0]], [np.sqrt(2) * 50e-3, 2.5], rtol=0.05)
+
+
+def test_extended_state_observer_is_its_transfer_function(x64):
+    """The ESO with Gao's bandwidth parametrisation: its step response is ``x* - A^k x*`` of
+    its error model (1e-12), approaches ``1 - e^{-W0 t} (1 + W0 t)`` (``W0² / (s + W0)²``) at
+    dt = 1e-5, its noise gain is its model's H2 norm, and explicit Euler is stable iff
+    ``W0 dt < 2`` (the double pole ``1 - W0 dt``)."""
+    dt, T, W0 = 1e-3, 1200, 60.0
+    p = euler_momentum(np.ones(T), dt)
+    got = _run(mo.ESOGains(W0), p, dt)
+    # errors (p - z1, tau_e - z2) from (0, 1): e_k = A^k e_0; the estimate is z2_{k+1}
+    A = np.array([[1 - 2 * W0 * dt, dt], [-W0 * W0 * dt, 1.0]])
+    errors = [np.linalg.matrix_power(A, k + 1) @ [0.0, 1.0] for k in range(T)]
+    np.testing.assert_allclose(got, 1.0 - np.array(errors)[:, 1], rtol=0, atol=1e-12)
+    dt = 1e-5
+    t = np.arange(20000) * dt
+    fine = _run(mo.ESOGains(W0), euler_momentum(np.ones(len(t)), dt), dt)
+    np.testing.assert_allclose(fine, 1 - np.exp(-W0 * t) * (1 + W0 * t), atol=3 * W0 * dt)
+    dt, q = 1e-3, np.zeros(6000)
+    q[1] = 1.0  # an impulse in p: the map from p-noise to z2_{k+1} over (z1, z2)
+    Am = np.array([[1 - 2 * W0 * dt, dt], [-W0 * W0 * dt, 1.0]])
+    h2 = _h2(Am, np.array([2 * W0 * dt, W0 * W0 * dt]), Am[1], W0 * W0 * dt)
+    h = _run(mo.ESOGains(W0), q, dt)[1:]
+    np.testing.assert_allclose(np.sqrt(np.sum(h**2)), h2, rtol=1e-9)
+    ok = mo.discrete_stability(mo.ESOGains(np.array([1999.0, 2001.0])), dt).ok
+    np.testing.assert_array_equal(np.asarray(ok), [True, False])

@@ -32,8 +32,9 @@
  * never detected. momobs_step_unchecked_d skips both checks; use it only where every input
  * is checked upstream (momobs_inputs_finite_d) and bounded.
  *
- * ABI 3 (MOMOBS_ABI_VERSION): the filtered first-order (MOMOBS_FFO) and second-order
- * (MOMOBS_MO2) observers, the config's K2 and the observer's third state z.
+ * ABI 3 (MOMOBS_ABI_VERSION): the filtered first-order (MOMOBS_FFO), second-order
+ * (MOMOBS_MO2) and extended-state (MOMOBS_ESO) observers, the config's K2 and the
+ * observer's third state z.
  * ABI 2: momobs_step and momobs_step_dt refuse what ABI 1's
  * momobs_step_checked refused and, in addition, an update that overflows;
  * momobs_step_checked is gone (momobs_step_dt is it), and ABI 1's unchecked step is
@@ -75,7 +76,14 @@
 extern "C" {
 #endif
 
-enum momobs_kind { MOMOBS_FO = 0, MOMOBS_SOSM = 1, MOMOBS_SOSML = 2, MOMOBS_FFO = 3, MOMOBS_MO2 = 4 };
+enum momobs_kind {
+    MOMOBS_FO = 0,
+    MOMOBS_SOSM = 1,
+    MOMOBS_SOSML = 2,
+    MOMOBS_FFO = 3,
+    MOMOBS_MO2 = 4,
+    MOMOBS_ESO = 5
+};
 
 /* Return codes; steps return the number of flagged joints (>= 0) on success. */
 enum momobs_status {
@@ -95,7 +103,7 @@ enum momobs_status {
 
 /* Configuration (per joint j < n). FO reads K; SOSM reads S1 (= S) and T1 (= T); SOSML reads
  * S1, T1, S2, T2; FFO reads K and K2 (= W, the low-pass bandwidth); MO2 reads K (= K1) and
- * K2. Units as in the paper: K, K2, T2 in 1/s, T1 in X^1/2/s, S1 in X/s^2, S2 in 1/s^2
+ * K2; ESO reads K (= W0, its bandwidth in rad/s). Units as in the paper: K, K2, T2 in 1/s, T1 in X^1/2/s, S1 in X/s^2, S2 in 1/s^2
  * (X = N m s or N s). */
 typedef struct {
     int kind;
@@ -118,8 +126,8 @@ typedef struct {
 
 typedef struct {
     momobs_config_d cfg;
-    double x[MOMOBS_MAX_JOINTS]; /* FO, FFO, MO2: I_k;  SOSM/SOSML: p^_k */
-    double y[MOMOBS_MAX_JOINTS]; /* FO, FFO, MO2: p_0;  SOSM/SOSML: sigma_k */
+    double x[MOMOBS_MAX_JOINTS]; /* FO, FFO, MO2: I_k;  SOSM/SOSML: p^_k;  ESO: z1_k */
+    double y[MOMOBS_MAX_JOINTS]; /* FO, FFO, MO2: p_0;  SOSM/SOSML: sigma_k;  ESO: z2_k */
     double z[MOMOBS_MAX_JOINTS]; /* FFO: f_(k-1);  MO2: r_k;  else unused */
     int ready;                   /* 1 after a successful init */
     int started;                 /* 1 once the first sample set the initial state */
@@ -207,7 +215,7 @@ const char *momobs_status_string(int status)
     switch (status) {
     case MOMOBS_OK: return "ok";
     case MOMOBS_ERR_NULL: return "a required pointer is NULL";
-    case MOMOBS_ERR_KIND: return "kind must be MOMOBS_FO, MOMOBS_SOSM, MOMOBS_SOSML, MOMOBS_FFO or MOMOBS_MO2";
+    case MOMOBS_ERR_KIND: return "kind must be one of enum momobs_kind (MOMOBS_FO ... MOMOBS_ESO)";
     case MOMOBS_ERR_JOINTS: return "n must be between 1 and MOMOBS_MAX_JOINTS";
     case MOMOBS_ERR_DT: return "dt must be finite and > 0";
     case MOMOBS_ERR_GAIN: return "every gain must be finite and > 0";
@@ -251,13 +259,13 @@ const char *momobs_status_string(int status)
         obs->started = 0;                                                                     \
         obs->error_joint = -1;                                                                \
         if (!cfg) return MOMOBS_ERR_NULL;                                                     \
-        if (cfg->kind < MOMOBS_FO || cfg->kind > MOMOBS_MO2) return MOMOBS_ERR_KIND;          \
+        if (cfg->kind < MOMOBS_FO || cfg->kind > MOMOBS_ESO) return MOMOBS_ERR_KIND;          \
         if (cfg->n < 1 || cfg->n > MOMOBS_MAX_JOINTS) return MOMOBS_ERR_JOINTS;               \
         if (!momobs__positive##sfx(cfg->dt)) return MOMOBS_ERR_DT;                            \
         for (j = 0; j < cfg->n; ++j) {                                                        \
             int ok;                                                                           \
             obs->error_joint = j;                                                             \
-            if (cfg->kind == MOMOBS_FO)                                                       \
+            if (cfg->kind == MOMOBS_FO || cfg->kind == MOMOBS_ESO)                            \
                 ok = momobs__positive##sfx(cfg->K[j]);                                        \
             else if (cfg->kind == MOMOBS_FFO || cfg->kind == MOMOBS_MO2)                      \
                 ok = momobs__positive##sfx(cfg->K[j]) && momobs__positive##sfx(cfg->K2[j]);   \
@@ -317,7 +325,8 @@ const char *momobs_status_string(int status)
         int j;                                                                                \
         for (j = 0; j < c->n; ++j) {                                                          \
             real x = obs->x[j], y = obs->y[j], z = obs->z[j], t = tau[j];                     \
-            int momentum = c->kind == MOMOBS_SOSM || c->kind == MOMOBS_SOSML;                 \
+            int momentum = c->kind == MOMOBS_SOSM || c->kind == MOMOBS_SOSML ||               \
+                           c->kind == MOMOBS_ESO;                                             \
             if (!obs->started) { /* init(gains, first sample) of the library */               \
                 x = momentum ? p[j] : (real)0;                                                \
                 y = momentum ? (real)0 : p[j];                                                \
@@ -336,6 +345,12 @@ const char *momobs_status_string(int status)
                     out[j] = z + (c->K2[j] * dt) * (r - z);                                   \
                     nz[j] = out[j];                                                           \
                 }                                                                             \
+            } else if (c->kind == MOMOBS_ESO) {                                               \
+                real e = p[j] - x;                                                            \
+                real w = c->K[j];                                                             \
+                out[j] = y + dt * ((w * w) * e);                                              \
+                nx[j] = x + dt * (((t + beta[j]) + y) + ((real)2 * w) * e);                   \
+                ny[j] = out[j];                                                               \
             } else if (c->kind == MOMOBS_MO2) {                                               \
                 real e = (p[j] - y) - x;                                                      \
                 out[j] = z + dt * (c->K[j] * (c->K2[j] * e - z));                             \
