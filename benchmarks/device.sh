@@ -87,5 +87,5 @@ run certify_speed 200 python3 benchmarks/certify_speed.py --sizes 7,35,140,1344 
   --out "$OUT/certify_speed.md"
 # the filtered first-order and second-order observers in the fused kernel against the SOSML
 # (issue 29: each at >= 50 % of the SOSML's lane-steps/s)
-run linear_throughput 200 python3 benchmarks/observer_throughput.py --kinds SOSML,FO,FFO,MO2,ESO,KF,KFSS \
+run linear_throughput 200 python3 benchmarks/observer_throughput.py --kinds SOSML,FO,FFO,MO2,ESO,DOB,KF,KFSS \
   --B 1048576 --T 1000 --numpy-max-work 0 --out "$OUT/linear_throughput.md"

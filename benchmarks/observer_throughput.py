@@ -59,6 +59,8 @@ def gain_arrays(kind, B, seed=1):
         return rng.uniform(40, 200, (B, N)), rng.uniform(10, 50, (B, N))
     if kind == "ESO":
         return (rng.uniform(20, 150, (B, N)),)
+    if kind == "DOB":
+        return (rng.uniform(10, 100, (B, N)),)
     if kind in ("KF", "KFSS"):  # noise levels around the default's (50 rad/s)
         R = np.full((B, N), 1e-6)
         Q = 50.0**4 * R * DT * np.exp(rng.uniform(-3, 3, (B, N)))
@@ -72,7 +74,7 @@ def gain_arrays(kind, B, seed=1):
 def to_gains(kind, arrays, dtype):
     a = [jnp.asarray(x, dtype) for x in arrays]
     simple = {"FO": mo.FirstOrderGains, "FFO": mo.FilteredFOGains, "MO2": mo.SecondOrderGains,
-              "ESO": mo.ESOGains, "KF": mo.KalmanGains,
+              "ESO": mo.ESOGains, "DOB": mo.DOBGains, "KF": mo.KalmanGains,
               "KFSS": mo.SteadyKalmanGains}  # fmt: skip
     if kind in simple:
         return simple[kind](*a)
@@ -177,7 +179,7 @@ def measure(kind, T, B, data, dtype, gpu, numpy_max_work, fused_config):
         except Exception as err:  # report it and go on with the other paths
             row["fused_equal"] = f"failed: {type(err).__name__}: {str(err)[:300]}"
             print(row["fused_equal"], file=sys.stderr, flush=True)
-    if T * B <= numpy_max_work and kind not in ("ESO", "KF", "KFSS"):  # (no numpy reference)
+    if T * B <= numpy_max_work and kind not in ("ESO", "DOB", "KF", "KFSS"):  # (no numpy reference)
         t0 = time.perf_counter()
         sse = numpy_stats(kind, arrays, tau.astype(dtype), beta.astype(dtype), p.astype(dtype),
                           tau_e.astype(dtype), track, quiet, onset, dtype)  # fmt: skip

@@ -14,6 +14,7 @@ from momobs_jax.gains_file import GainsFileError, load_gains
 from momobs_jax.observers.estimate import Estimate
 from momobs_jax.observers.gains import (
     PAPER_GAINS,
+    DOBGains,
     ESOGains,
     FilteredFOGains,
     FirstOrderGains,
@@ -172,6 +173,7 @@ __all__ = [
     "StudyConfig",
     "load_gains",
     "Estimate",
+    "DOBGains",
     "ESOGains",
     "FilteredFOGains",
     "FirstOrderGains",

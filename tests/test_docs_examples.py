@@ -111,4 +111,4 @@ def test_adding_an_observer_example_registers_one_that_runs():
         assert np.all(est[:100] == 0)
     finally:
         unregister_observer("LPFO")
-    assert mo.observers() == ("FO", "SOSM", "SOSML", "FFO", "MO2", "ESO", "KF", "KFSS")
+    assert mo.observers() == ("FO", "SOSM", "SOSML", "FFO", "MO2", "ESO", "DOB", "KF", "KFSS")

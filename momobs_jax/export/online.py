@@ -14,6 +14,8 @@ under ``jax.jit``) or from the caller (``step_terms(tau, beta, p)``).
 from __future__ import annotations
 
 import ctypes
+import ctypes.util
+import functools
 import math
 from typing import NamedTuple
 
@@ -340,12 +342,14 @@ class OnlineObserver:
             _check_finite("qd", qd)
             fr = dep.friction
             v, c, vc, o = (np.asarray(a, self.dtype) for a in fr)
-            # libm's tanh, as the C runtime calls it (numpy's SIMD tanh may round otherwise)
-            th = np.array([math.tanh(float(x)) for x in qd / vc], self.dtype)
+            # libm's tanh (tanhf in float32), as the C runtime calls it (numpy's SIMD tanh,
+            # or a double tanh rounded to float, may round otherwise)
+            tanh = math.tanh if self.dtype == np.float64 else _tanhf()
+            th = np.array([tanh(float(x)) for x in qd / vc], self.dtype)
             with np.errstate(over="ignore", invalid="ignore"):
                 t = tau - ((v * qd + c * th) + o)
         x, y, z = self._x, self._y, self._z
-        momentum = dep.observer in ("SOSM", "SOSML", "ESO")  # the state starts at p^ = p_0
+        momentum = dep.observer in ("SOSM", "SOSML", "ESO", "DOB")  # x starts at p_0
         if not self._started:  # init(gains, first sample) of the library
             zero = np.zeros(self.n, self.dtype)
             x, y, z = (p.copy(), zero, zero) if momentum else (zero, p.copy(), zero)
@@ -357,6 +361,9 @@ class OnlineObserver:
                 nx, ny = x + dt * ((t + beta) + out), y
                 if dep.observer == "FFO":  # the low-pass of r
                     out = nz = z + (g["W"] * dt) * (out - z)
+            elif dep.observer == "DOB":
+                out = nz = z + (g["G"] * (p - x) - (g["G"] * dt) * (y + z))
+                nx, ny = p.copy(), t + beta
             elif dep.observer == "ESO":
                 e = p - x
                 w = g["W0"]
@@ -390,6 +397,21 @@ class OnlineObserver:
 
 
 _new = tuple.__new__  # OnlineEstimate(a, b) without NamedTuple's Python-level __new__
+
+
+@functools.cache
+def _tanhf():
+    """libm's ``tanhf`` (what the C runtime's float32 step calls), or the double ``tanh``
+    where no C math library can be loaded (then within an ulp of it)."""
+    name = ctypes.util.find_library("m")
+    try:
+        f = ctypes.CDLL(name).tanhf if name else None
+    except (OSError, AttributeError):
+        f = None
+    if f is None:
+        return math.tanh
+    f.argtypes, f.restype = [ctypes.c_float], ctypes.c_float
+    return f
 
 
 def _check_dt(dt) -> None:

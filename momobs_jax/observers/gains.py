@@ -65,6 +65,13 @@ class SecondOrderGains(NamedTuple):
     K2: GainLeaf
 
 
+class DOBGains(NamedTuple):
+    """Cut-off ``G`` (rad/s) of the disturbance observer's first-order Q filter:
+    ``tau^ = G / (s + G) (p' - tau - beta)``."""
+
+    G: GainLeaf
+
+
 class ESOGains(NamedTuple):
     """Bandwidth of the linear extended-state observer (Gao's parametrisation): observer
     gains ``l1 = 2 W0``, ``l2 = W0²`` (``W0`` in rad/s), so ``tau^ / tau_e = W0² / (s + W0)²``."""
@@ -109,6 +116,7 @@ Gains = (
     | SOSMLGains
     | FilteredFOGains
     | SecondOrderGains
+    | DOBGains
     | ESOGains
     | KalmanGains
     | SteadyKalmanGains

@@ -30,6 +30,7 @@ import numpy as np
 
 from momobs_jax._checks import check_positive
 from momobs_jax._types import Validated
+from momobs_jax.observers import disturbance as _dob
 from momobs_jax.observers import extended_state as _eso
 from momobs_jax.observers import filtered_first_order as _filtered
 from momobs_jax.observers import first_order as _first_order
@@ -38,6 +39,7 @@ from momobs_jax.observers import kalman as _kalman
 from momobs_jax.observers import second_order as _second_order
 from momobs_jax.observers import sliding_mode as _sliding_mode
 from momobs_jax.observers.gains import (
+    DOBGains,
     ESOGains,
     FilteredFOGains,
     FirstOrderGains,
@@ -75,6 +77,7 @@ SLIDING_MODE_IMPLICIT = Observer(_implicit.init, _implicit.step)  # backward Eul
 FILTERED_FIRST_ORDER = Observer(_filtered.init, _filtered.step)
 SECOND_ORDER = Observer(_second_order.init, _second_order.step)
 EXTENDED_STATE = Observer(_eso.init, _eso.step)
+DISTURBANCE = Observer(_dob.init, _dob.step)
 KALMAN = Observer(_kalman.init, _kalman.step)
 STEADY_KALMAN = Observer(_kalman.steady_init, _kalman.steady_step)
 
@@ -238,6 +241,21 @@ OBSERVERS: dict[type, ObserverSpec] = {
             stability=_eso.euler_stability,
             advice=_eso.euler_advice,
             c_kind=("MOMOBS_ESO", {"W0": "K"}),
+            kernel=True,
+        ),
+        ObserverSpec(
+            name="DOB",
+            gains=DOBGains,
+            explicit=DISTURBANCE,
+            implicit=None,
+            canonical=_identity,
+            may_be_zero=(),
+            appendix=None,
+            example="momobs_jax.DOBGains(G=25.)",
+            default=_dob.default_gains,
+            stability=_dob.euler_stability,
+            advice=_dob.euler_advice,
+            c_kind=("MOMOBS_DOB", {"G": "K"}),
             kernel=True,
         ),
         ObserverSpec(

@@ -43,7 +43,8 @@ SOSML = mo.SOSMLGains(np.linspace(60.0, 100.0, 7), np.linspace(15.0, 20.0, 7),
 FFO = mo.FilteredFOGains(np.linspace(20.0, 80.0, 7), np.linspace(60.0, 300.0, 7))
 MO2 = mo.SecondOrderGains(np.linspace(40.0, 200.0, 7), np.linspace(10.0, 60.0, 7))
 ESO = mo.ESOGains(np.linspace(20.0, 120.0, 7))
-ALL = {"FO": FO, "SOSM": SOSM, "SOSML": SOSML, "FFO": FFO, "MO2": MO2, "ESO": ESO}
+DOB = mo.DOBGains(np.linspace(20.0, 80.0, 7))
+ALL = {"FO": FO, "SOSM": SOSM, "SOSML": SOSML, "FFO": FFO, "MO2": MO2, "ESO": ESO, "DOB": DOB}
 
 
 @pytest.fixture(scope="session")
@@ -110,7 +111,8 @@ def chattering_onset(p_hat, p):
 
 
 @pytest.mark.parametrize(
-    "kind", ["FO", pytest.param("SOSM", marks=pytest.mark.slow), "SOSML", "FFO", "MO2", "ESO"]
+    "kind",
+    ["FO", pytest.param("SOSM", marks=pytest.mark.slow), "SOSML", "FFO", "MO2", "ESO", "DOB"],
 )
 def test_c_equals_library_in_the_same_operation_order(runtime, synthetic, kind):
     tau, beta, p = (x[:500] for x in synthetic[:3])  # reaching, then 0.4 s of chattering
@@ -121,7 +123,7 @@ def test_c_equals_library_in_the_same_operation_order(runtime, synthetic, kind):
     np.testing.assert_array_equal(c, ref)
 
 
-@pytest.mark.parametrize("kind", ["FO", "FFO", "MO2", "ESO"])
+@pytest.mark.parametrize("kind", ["FO", "FFO", "MO2", "ESO", "DOB"])
 def test_c_linear_observers_equal_the_jitted_library(runtime, synthetic, kind):
     """The smooth observers: XLA's fused rounding stays within 1e-12 of the C runtime."""
     tau, beta, p, _, _ = synthetic
@@ -258,7 +260,7 @@ def test_online_observer_c_equals_numpy(runtime, synthetic):
     tau, beta, p, qd, _ = synthetic
     th = np.full(7, 4.0)
     fr = ObserverFriction(viscous=0.2, coulomb=0.3, v_c=0.02, offset=0.1)
-    for gains in (FO, SOSM, SOSML, FFO, MO2, ESO):
+    for gains in (FO, SOSM, SOSML, FFO, MO2, ESO, DOB):
         for dtype in ("float64", "float32"):
             kw = dict(thresholds=th, friction=fr, force=True, dtype=dtype)
             a = OnlineObserver(gains, DT, backend="c", **kw)
@@ -648,7 +650,7 @@ def test_runtime_kinds_are_the_headers_enum_and_the_registrys():
     body = re.search(r"enum momobs_kind \{([^}]*)\}", header).group(1)
     enum = {k.strip(): int(v) for k, v in (item.split("=") for item in body.split(","))}
     assert rt.KINDS == enum
-    assert c_observers() == ("FO", "SOSM", "SOSML", "FFO", "MO2", "ESO")
+    assert c_observers() == ("FO", "SOSM", "SOSML", "FFO", "MO2", "ESO", "DOB")
     fields = {name for name, _ in rt.load_runtime().config["float64"]._fields_}
     for name in c_observers():
         kind, to_config = c_runtime(name)

@@ -38,10 +38,12 @@ def _problem(dtype):
                                 for r in ((40, 200), (10, 50))))  # fmt: skip
     Q, R = np.exp(rng.uniform(np.log(1e-4), np.log(1e-1), (2, B, N))) * [[[1.0]], [[1e-4]]]
     eso = mo.ESOGains(jnp.asarray(rng.uniform(20, 150, (B, N)), dtype))
+    dob = mo.DOBGains(fo.K)
     kf = mo.KalmanGains(jnp.asarray(Q, dtype), jnp.asarray(R, dtype))
     kfss = mo.SteadyKalmanGains(*(jnp.asarray(x, dtype) for x in mo.steady_kalman_gains(Q, R, DT)))
     return dict(
-        sosml=sosml, sosm=sosm, fo=fo, ffo=ffo, mo2=mo2, eso=eso, kf=kf, kfss=kfss, inputs=inputs,
+        sosml=sosml, sosm=sosm, fo=fo, ffo=ffo, mo2=mo2, eso=eso, dob=dob, kf=kf, kfss=kfss,
+        inputs=inputs,
         truth=truth, t=t,
         track=w(t > 0.3), quiet=w(t < 0.1), onset=w((t >= 0.1) & (t < 0.2)),
     )  # fmt: skip
@@ -52,10 +54,10 @@ def f32():
     return _problem(jnp.float32)
 
 
-CASES = ["sosml", "sosm", "fo", "sosml_implicit", "ffo", "mo2", "eso", "kf", "kfss"]
+CASES = ["sosml", "sosm", "fo", "sosml_implicit", "ffo", "mo2", "eso", "dob", "kf", "kfss"]
 #: the cases of the first-order family beyond FO, run in `make test` only where a
 #: parametrisation is costly
-LINEAR = ("ffo", "mo2", "eso", "kf", "kfss")
+LINEAR = ("ffo", "mo2", "eso", "dob", "kf", "kfss")
 
 
 def _case(pb, which):

@@ -126,7 +126,7 @@ def test_euler_stability_region_and_the_registry():
     with pytest.warns(mo.DiscretizationWarning, match="SecondOrderGains: explicit Euler"):
         est = _run(bad, p, dt)
     assert np.max(np.abs(est)) > 1e3  # it does grow
-    assert mo.observers()[:8] == ("FO", "SOSM", "SOSML", "FFO", "MO2", "ESO", "KF", "KFSS")
+    assert mo.observers()[:9] == ("FO", "SOSM", "SOSML", "FFO", "MO2", "ESO", "DOB", "KF", "KFSS")
     for name, cls in (("FFO", mo.FilteredFOGains), ("MO2", mo.SecondOrderGains)):
         g = mo.default_gains(name, 3, 1e-3)
         assert isinstance(g, cls) and bool(np.all(mo.discrete_stability(g, 1e-3).ok))
@@ -218,4 +218,25 @@ def test_extended_state_observer_is_its_transfer_function(x64):
     h = _run(mo.ESOGains(W0), q, dt)[1:]
     np.testing.assert_allclose(np.sqrt(np.sum(h**2)), h2, rtol=1e-9)
     ok = mo.discrete_stability(mo.ESOGains(np.array([1999.0, 2001.0])), dt).ok
+    np.testing.assert_array_equal(np.asarray(ok), [True, False])
+
+
+def test_disturbance_observer_is_the_first_order_observer_sample_for_sample(x64):
+    """The DOB (backward difference of the momentum, first-order Q filter ``G / (s + G)``)
+    and the first-order observer with ``K = G`` are one filter in discrete time, on a noisy
+    point mass with a known torque: equal to 1e-9 of the range (the DOB divides by dt);
+    its backward difference is the disturbance one sample late on the Euler plant."""
+    dt, T, G = 1e-3, 1500, 40.0
+    rng = np.random.default_rng(2)
+    tau = np.cos(np.arange(T) * dt * 5.0)
+    tau_e = np.where(np.arange(T) >= 400, 2.0, 0.0) + 0.3 * np.sin(np.arange(T) * dt * 9.0)
+    p = euler_momentum(tau_e, dt, tau) + 1e-4 * rng.standard_normal(T)
+    x = mo.ObserverInput(*(jnp.asarray(a, jnp.float64)[:, None] for a in (tau, 0 * tau, p)))
+    dob = np.asarray(mo.observe(mo.DOBGains(G), x, dt).tau_ext)[:, 0]
+    fo = np.asarray(mo.observe(mo.FirstOrderGains(G), x, dt).tau_ext)[:, 0]
+    np.testing.assert_allclose(dob, fo, rtol=0, atol=1e-9 * np.ptp(fo))
+    clean = mo.ObserverInput(x.tau, x.beta, jnp.asarray(euler_momentum(tau_e, dt, tau))[:, None])
+    d1 = np.asarray(mo.observe(mo.DOBGains(1.0 / dt), clean, dt).tau_ext)[:, 0]  # Q = 1
+    np.testing.assert_allclose(d1[1:], tau_e[:-1], atol=1e-9)
+    ok = mo.discrete_stability(mo.DOBGains(np.array([1999.0, 2001.0])), dt).ok
     np.testing.assert_array_equal(np.asarray(ok), [True, False])

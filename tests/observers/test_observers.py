@@ -282,7 +282,7 @@ def test_the_registry_holds_every_gain_type_once():
         # the C runtime holds three states per joint: the Kalman filters are not in it
         assert (spec.c_kind is None) == (spec.name in ("KF", "KFSS"))
     names = [s.name for s in OBSERVERS.values()]
-    assert names == [*mo.PAPER_GAINS[1], "FFO", "MO2", "ESO", "KF", "KFSS"]
+    assert names == [*mo.PAPER_GAINS[1], "FFO", "MO2", "ESO", "DOB", "KF", "KFSS"]
     for spec in OBSERVERS.values():
         assert spec_named(spec.name) is spec
         example = mo.PAPER_GAINS[1].get(spec.name, spec.default(1, 1e-3))
@@ -305,7 +305,8 @@ def test_an_unknown_gain_type_is_one_type_error_listing_the_known_ones():
     x = inputs_from(step_signal(20, DT, 1.0, 0.01), np.float32)
     known = (
         r"^gains must be FirstOrderGains, SOSMGains, SOSMLGains, FilteredFOGains, "
-        r"SecondOrderGains, ESOGains, KalmanGains or SteadyKalmanGains, got _Other; build them"
+        r"SecondOrderGains, ESOGains, DOBGains, KalmanGains or SteadyKalmanGains, got _Other; "
+        r"build them"
     )
     calls = [
         lambda: mo.observe(_Other(25.0), x, DT),
