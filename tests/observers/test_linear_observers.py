@@ -240,3 +240,64 @@ def test_disturbance_observer_is_the_first_order_observer_sample_for_sample(x64)
     np.testing.assert_allclose(d1[1:], tau_e[:-1], atol=1e-9)
     ok = mo.discrete_stability(mo.DOBGains(np.array([1999.0, 2001.0])), dt).ok
     np.testing.assert_array_equal(np.asarray(ok), [True, False])
+
+
+# --- against mikhel1984/ext_observer's observers, their recursions written here from the
+# --- equations of lib/disturbance_kalman_filter.h, lib/kalman_filter.h and
+# --- lib/disturbance_observer.h (read, not copied)
+
+
+def _ext_observer_kalman(Qm, R, dt, u, y):
+    """ext_observer's DKalmanObserver with H = 1, S = 0 (a random-walk disturbance): the
+    state (p, w) starts at (y_0, 0) with P = 0; each later sample predicts with
+    ``A_t = I + dt A`` and the sample's own input, adds the per-step covariance ``Qm``, then
+    updates with ``y``; the estimate is ``w``."""
+    At, B, C = np.array([[1.0, dt], [0.0, 1.0]]), np.array([dt, 0.0]), np.array([[1.0, 0.0]])
+    x, P, out = np.array([y[0], 0.0]), np.zeros((2, 2)), [0.0]
+    for k in range(1, len(y)):
+        x, P = At @ x + B * u[k], At @ P @ At.T + Qm
+        K = P @ C.T / (C @ P @ C.T + R)
+        x = x + (K * (y[k] - C @ x)).ravel()
+        P = (np.eye(2) - K @ C) @ P
+        out.append(x[1])
+    return np.array(out)
+
+
+def test_kalman_filter_converges_to_ext_observers_disturbance_kalman_filter(x64):
+    """The same model (ext_observer's per-step covariance ``diag(0, Q dt)``), another prior
+    (theirs P = 0) and the input of the sample predicted to (theirs) or predicted from (ours:
+    the known torque is zero here, so that does not matter): once both have forgotten their
+    start, the estimates are equal to 1e-9 N·m."""
+    dt, T = 1e-3, 3000
+    rng = np.random.default_rng(3)
+    tau_e = np.cumsum(0.05 * rng.standard_normal(T)) + np.where(np.arange(T) > 1500, 2.0, 0.0)
+    y = euler_momentum(tau_e, dt) + 1e-3 * rng.standard_normal(T)
+    Q, R = 6.25e-3, 1e-6
+    theirs = _ext_observer_kalman(np.diag([0.0, Q * dt]), R, dt, np.zeros(T), y)
+    zero = jnp.zeros((T, 1))
+    x = mo.ObserverInput(zero, zero, jnp.asarray(y)[:, None])
+    ours = np.asarray(mo.observe(mo.KalmanGains(Q, R), x, dt).tau_ext)[:, 0]
+    assert np.max(np.abs(ours[:50] - theirs[:50])) > 1e-3  # they start apart
+    np.testing.assert_allclose(ours[1000:], theirs[1000:], rtol=0, atol=1e-9)
+
+
+def test_disturbance_observer_matches_ext_observers_in_the_continuous_limit(x64):
+    """ext_observer's DisturbanceObserver (Mohammadi et al.'s, gain ``L = k M^-1``, its state
+    by backward Euler from the measured velocity) on a 1 kg point mass is a first-order filter
+    of bandwidth ``k``, as ours with ``G = k``: at dt = 1e-5 the two agree within O(k dt) on a
+    step and a sine."""
+    dt, T, k, m = 1e-5, 40000, 40.0, 1.0
+    t = np.arange(T) * dt
+    tau = np.sin(7.0 * t)
+    tau_e = np.where(t >= 0.1, 2.0, 0.0) + 0.5 * np.sin(11.0 * t)
+    p = euler_momentum(tau_e, dt, tau)
+    qd = p / m
+    L = k / m * dt  # theirs: z <- (z + L (g - tau - k qd)) / (1 + L), estimate k qd + z
+    z, theirs = -k * qd[0], []
+    for i in range(T):
+        if i:
+            z = (z + L * (0.0 - tau[i] - k * qd[i])) / (1.0 + L)
+        theirs.append(k * qd[i] + z)
+    x = mo.ObserverInput(*(jnp.asarray(a)[:, None] for a in (tau, 0 * tau, p)))
+    ours = np.asarray(mo.observe(mo.DOBGains(k), x, dt).tau_ext)[:, 0]
+    np.testing.assert_allclose(ours, np.array(theirs), atol=5 * k * dt * np.ptp(tau_e))
