@@ -349,7 +349,7 @@ class OnlineObserver:
             with np.errstate(over="ignore", invalid="ignore"):
                 t = tau - ((v * qd + c * th) + o)
         x, y, z = self._x, self._y, self._z
-        momentum = dep.observer in ("SOSM", "SOSML", "ESO", "DOB")  # x starts at p_0
+        momentum = dep.observer in ("SOSM", "SOSML", "ESO", "DOB", "KFSS")  # x starts at p_0
         if not self._started:  # init(gains, first sample) of the library
             zero = np.zeros(self.n, self.dtype)
             x, y, z = (p.copy(), zero, zero) if momentum else (zero, p.copy(), zero)
@@ -361,6 +361,11 @@ class OnlineObserver:
                 nx, ny = x + dt * ((t + beta) + out), y
                 if dep.observer == "FFO":  # the low-pass of r
                     out = nz = z + (g["W"] * dt) * (out - z)
+            elif dep.observer == "KFSS":  # update with p_k, then predict
+                innovation = p - x
+                p_now = x + g["L1"] * innovation
+                out = ny = y + g["L2"] * innovation
+                nx = p_now + dt * ((t + beta) + out)
             elif dep.observer == "DOB":
                 out = nz = z + (g["G"] * (p - x) - (g["G"] * dt) * (y + z))
                 nx, ny = p.copy(), t + beta

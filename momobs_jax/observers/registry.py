@@ -270,7 +270,7 @@ OBSERVERS: dict[type, ObserverSpec] = {
             default=_kalman.default_gains,
             stability=_kalman.stability,
             advice=_kalman.steady_advice,
-            c_kind=None,  # the C runtime holds three states per joint; the filter five
+            c_kind=None,  # the C runtime holds three states per joint; this filter five
             kernel=True,
         ),
         ObserverSpec(
@@ -285,7 +285,7 @@ OBSERVERS: dict[type, ObserverSpec] = {
             default=_kalman.steady_default_gains,
             stability=_kalman.steady_stability,
             advice=_kalman.steady_advice,
-            c_kind=None,
+            c_kind=("MOMOBS_KFSS", {"L1": "K", "L2": "K2"}),
             kernel=True,
         ),
     )

@@ -44,7 +44,9 @@ FFO = mo.FilteredFOGains(np.linspace(20.0, 80.0, 7), np.linspace(60.0, 300.0, 7)
 MO2 = mo.SecondOrderGains(np.linspace(40.0, 200.0, 7), np.linspace(10.0, 60.0, 7))
 ESO = mo.ESOGains(np.linspace(20.0, 120.0, 7))
 DOB = mo.DOBGains(np.linspace(20.0, 80.0, 7))
-ALL = {"FO": FO, "SOSM": SOSM, "SOSML": SOSML, "FFO": FFO, "MO2": MO2, "ESO": ESO, "DOB": DOB}
+KFSS = mo.steady_kalman_gains(6.25e-3 * np.geomspace(0.1, 10.0, 7), np.full(7, 1e-6), DT)
+ALL = {"FO": FO, "SOSM": SOSM, "SOSML": SOSML, "FFO": FFO, "MO2": MO2, "ESO": ESO, "DOB": DOB,
+       "KFSS": KFSS}  # fmt: skip
 
 
 @pytest.fixture(scope="session")
@@ -112,7 +114,16 @@ def chattering_onset(p_hat, p):
 
 @pytest.mark.parametrize(
     "kind",
-    ["FO", pytest.param("SOSM", marks=pytest.mark.slow), "SOSML", "FFO", "MO2", "ESO", "DOB"],
+    [
+        "FO",
+        pytest.param("SOSM", marks=pytest.mark.slow),
+        "SOSML",
+        "FFO",
+        "MO2",
+        "ESO",
+        "DOB",
+        "KFSS",
+    ],  # fmt: skip
 )
 def test_c_equals_library_in_the_same_operation_order(runtime, synthetic, kind):
     tau, beta, p = (x[:500] for x in synthetic[:3])  # reaching, then 0.4 s of chattering
@@ -123,7 +134,7 @@ def test_c_equals_library_in_the_same_operation_order(runtime, synthetic, kind):
     np.testing.assert_array_equal(c, ref)
 
 
-@pytest.mark.parametrize("kind", ["FO", "FFO", "MO2", "ESO", "DOB"])
+@pytest.mark.parametrize("kind", ["FO", "FFO", "MO2", "ESO", "DOB", "KFSS"])
 def test_c_linear_observers_equal_the_jitted_library(runtime, synthetic, kind):
     """The smooth observers: XLA's fused rounding stays within 1e-12 of the C runtime."""
     tau, beta, p, _, _ = synthetic
@@ -229,7 +240,7 @@ def _init(runtime, gains=SOSML, **fields):
         ({"T2": (2, math.inf)}, -5),
         ({"n": 0}, -3),
         ({"n": 10_000}, -3),
-        ({"kind": 7}, -2),
+        ({"kind": 8}, -2),  # past enum momobs_kind
         ({"use_thresholds": 1}, -6),  # thresholds left at 0
         ({"use_friction": 1}, -7),  # v_c left at 0
     ],
@@ -260,7 +271,7 @@ def test_online_observer_c_equals_numpy(runtime, synthetic):
     tau, beta, p, qd, _ = synthetic
     th = np.full(7, 4.0)
     fr = ObserverFriction(viscous=0.2, coulomb=0.3, v_c=0.02, offset=0.1)
-    for gains in (FO, SOSM, SOSML, FFO, MO2, ESO, DOB):
+    for gains in (FO, SOSM, SOSML, FFO, MO2, ESO, DOB, KFSS):
         for dtype in ("float64", "float32"):
             kw = dict(thresholds=th, friction=fr, force=True, dtype=dtype)
             a = OnlineObserver(gains, DT, backend="c", **kw)
@@ -650,7 +661,7 @@ def test_runtime_kinds_are_the_headers_enum_and_the_registrys():
     body = re.search(r"enum momobs_kind \{([^}]*)\}", header).group(1)
     enum = {k.strip(): int(v) for k, v in (item.split("=") for item in body.split(","))}
     assert rt.KINDS == enum
-    assert c_observers() == ("FO", "SOSM", "SOSML", "FFO", "MO2", "ESO", "DOB")
+    assert c_observers() == ("FO", "SOSM", "SOSML", "FFO", "MO2", "ESO", "DOB", "KFSS")
     fields = {name for name, _ in rt.load_runtime().config["float64"]._fields_}
     for name in c_observers():
         kind, to_config = c_runtime(name)

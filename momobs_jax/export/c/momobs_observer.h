@@ -33,8 +33,8 @@
  * is checked upstream (momobs_inputs_finite_d) and bounded.
  *
  * ABI 3 (MOMOBS_ABI_VERSION): the filtered first-order (MOMOBS_FFO), second-order
- * (MOMOBS_MO2), extended-state (MOMOBS_ESO) and disturbance (MOMOBS_DOB) observers, the
- * config's K2 and the observer's third state z.
+ * (MOMOBS_MO2), extended-state (MOMOBS_ESO) and disturbance (MOMOBS_DOB) observers and the
+ * steady-state Kalman filter (MOMOBS_KFSS), the config's K2 and the observer's third state z.
  * ABI 2: momobs_step and momobs_step_dt refuse what ABI 1's
  * momobs_step_checked refused and, in addition, an update that overflows;
  * momobs_step_checked is gone (momobs_step_dt is it), and ABI 1's unchecked step is
@@ -83,7 +83,8 @@ enum momobs_kind {
     MOMOBS_FFO = 3,
     MOMOBS_MO2 = 4,
     MOMOBS_ESO = 5,
-    MOMOBS_DOB = 6
+    MOMOBS_DOB = 6,
+    MOMOBS_KFSS = 7
 };
 
 /* Return codes; steps return the number of flagged joints (>= 0) on success. */
@@ -105,7 +106,7 @@ enum momobs_status {
 /* Configuration (per joint j < n). FO reads K; SOSM reads S1 (= S) and T1 (= T); SOSML reads
  * S1, T1, S2, T2; FFO reads K and K2 (= W, the low-pass bandwidth); MO2 reads K (= K1) and
  * K2; ESO reads K (= W0, its bandwidth in rad/s); DOB reads K (= G, its Q filter's
- * cut-off). Units as in the paper: K, K2, T2 in 1/s, T1 in X^1/2/s, S1 in X/s^2, S2 in
+ * cut-off); KFSS reads K (= L1) and K2 (= L2). Units as in the paper: K, K2, T2 in 1/s, T1 in X^1/2/s, S1 in X/s^2, S2 in
  * 1/s^2 (X = N m s or N s). */
 typedef struct {
     int kind;
@@ -128,8 +129,8 @@ typedef struct {
 
 typedef struct {
     momobs_config_d cfg;
-    /* x: FO, FFO, MO2: I_k; SOSM/SOSML: p^_k; ESO: z1_k; DOB: p_(k-1)
-     * y: FO, FFO, MO2: p_0; SOSM/SOSML: sigma_k; ESO: z2_k; DOB: tau + beta at k-1
+    /* x: FO, FFO, MO2: I_k; SOSM/SOSML: p^_k; ESO: z1_k; DOB: p_(k-1); KFSS: p predicted
+     * y: FO, FFO, MO2: p_0; SOSM/SOSML: sigma_k; ESO: z2_k; DOB: tau + beta at k-1; KFSS: d
      * z: FFO, DOB: f_(k-1); MO2: r_k; else unused */
     double x[MOMOBS_MAX_JOINTS];
     double y[MOMOBS_MAX_JOINTS];
@@ -220,7 +221,7 @@ const char *momobs_status_string(int status)
     switch (status) {
     case MOMOBS_OK: return "ok";
     case MOMOBS_ERR_NULL: return "a required pointer is NULL";
-    case MOMOBS_ERR_KIND: return "kind must be one of enum momobs_kind (MOMOBS_FO ... MOMOBS_DOB)";
+    case MOMOBS_ERR_KIND: return "kind must be one of enum momobs_kind (MOMOBS_FO ... MOMOBS_KFSS)";
     case MOMOBS_ERR_JOINTS: return "n must be between 1 and MOMOBS_MAX_JOINTS";
     case MOMOBS_ERR_DT: return "dt must be finite and > 0";
     case MOMOBS_ERR_GAIN: return "every gain must be finite and > 0";
@@ -264,7 +265,7 @@ const char *momobs_status_string(int status)
         obs->started = 0;                                                                     \
         obs->error_joint = -1;                                                                \
         if (!cfg) return MOMOBS_ERR_NULL;                                                     \
-        if (cfg->kind < MOMOBS_FO || cfg->kind > MOMOBS_DOB) return MOMOBS_ERR_KIND;          \
+        if (cfg->kind < MOMOBS_FO || cfg->kind > MOMOBS_KFSS) return MOMOBS_ERR_KIND;         \
         if (cfg->n < 1 || cfg->n > MOMOBS_MAX_JOINTS) return MOMOBS_ERR_JOINTS;               \
         if (!momobs__positive##sfx(cfg->dt)) return MOMOBS_ERR_DT;                            \
         for (j = 0; j < cfg->n; ++j) {                                                        \
@@ -272,7 +273,8 @@ const char *momobs_status_string(int status)
             obs->error_joint = j;                                                             \
             if (cfg->kind == MOMOBS_FO || cfg->kind == MOMOBS_ESO || cfg->kind == MOMOBS_DOB) \
                 ok = momobs__positive##sfx(cfg->K[j]);                                        \
-            else if (cfg->kind == MOMOBS_FFO || cfg->kind == MOMOBS_MO2)                      \
+            else if (cfg->kind == MOMOBS_FFO || cfg->kind == MOMOBS_MO2 ||                    \
+                     cfg->kind == MOMOBS_KFSS)                                                \
                 ok = momobs__positive##sfx(cfg->K[j]) && momobs__positive##sfx(cfg->K2[j]);   \
             else                                                                              \
                 ok = momobs__positive##sfx(cfg->S1[j]) && momobs__positive##sfx(cfg->T1[j]) &&\
@@ -331,7 +333,8 @@ const char *momobs_status_string(int status)
         for (j = 0; j < c->n; ++j) {                                                          \
             real x = obs->x[j], y = obs->y[j], z = obs->z[j], t = tau[j];                     \
             int momentum = c->kind == MOMOBS_SOSM || c->kind == MOMOBS_SOSML ||               \
-                           c->kind == MOMOBS_ESO || c->kind == MOMOBS_DOB;                    \
+                           c->kind == MOMOBS_ESO || c->kind == MOMOBS_DOB ||                  \
+                           c->kind == MOMOBS_KFSS;                                            \
             if (!obs->started) { /* init(gains, first sample) of the library */               \
                 x = momentum ? p[j] : (real)0;                                                \
                 y = momentum ? (real)0 : p[j];                                                \
@@ -350,6 +353,12 @@ const char *momobs_status_string(int status)
                     out[j] = z + (c->K2[j] * dt) * (r - z);                                   \
                     nz[j] = out[j];                                                           \
                 }                                                                             \
+            } else if (c->kind == MOMOBS_KFSS) { /* update with p_k, then predict */          \
+                real innovation = p[j] - x;                                                   \
+                real p_now = x + c->K[j] * innovation;                                        \
+                out[j] = y + c->K2[j] * innovation;                                           \
+                nx[j] = p_now + dt * ((t + beta[j]) + out[j]);                                \
+                ny[j] = out[j];                                                               \
             } else if (c->kind == MOMOBS_DOB) {                                               \
                 out[j] = z + (c->K[j] * (p[j] - x) - (c->K[j] * dt) * (y + z));               \
                 nx[j] = p[j];                                                                 \
