@@ -24,6 +24,7 @@ import numpy as np
 
 from momobs_jax._types import JointVector
 from momobs_jax.observers.estimate import Estimate
+from momobs_jax.observers.first_order import pole_advice, pole_stability
 from momobs_jax.observers.gains import DOBGains
 from momobs_jax.observers.inputs import ObserverInput
 
@@ -53,12 +54,11 @@ def step(gains: DOBGains, state: DOBState, x: ObserverInput, dt, eps=None):
 
 def euler_stability(gains: DOBGains, dt):
     """The Q filter's pole ``1 - G dt``: stable iff ``0 < G dt < 2``; no chattering."""
-    radius = np.abs(1.0 - np.asarray(gains.G, float) * dt)
-    return radius, 0.0 * radius
+    return pole_stability([gains.G], dt)
 
 
 def euler_advice(dt: float) -> str:
-    return f"keep G*dt < 2 (G < {2 / dt:g} rad/s at dt = {dt:g} s) or sample faster"
+    return pole_advice(["G"], dt, " rad/s")
 
 
 def default_gains(n: int, dt: float) -> DOBGains:

@@ -24,6 +24,7 @@ import numpy as np
 
 from momobs_jax._types import JointVector
 from momobs_jax.observers.estimate import Estimate
+from momobs_jax.observers.first_order import pole_advice, pole_stability
 from momobs_jax.observers.gains import ESOGains
 from momobs_jax.observers.inputs import ObserverInput
 
@@ -59,12 +60,11 @@ def error_map(gains: ESOGains, dt):
 
 def euler_stability(gains: ESOGains, dt):
     """The double pole ``1 - W0 dt``: stable iff ``0 < W0 dt < 2``; no chattering."""
-    radius = np.abs(1.0 - np.asarray(gains.W0, float) * dt)
-    return radius, 0.0 * radius
+    return pole_stability([gains.W0], dt)
 
 
 def euler_advice(dt: float) -> str:
-    return f"keep W0*dt < 2 (W0 < {2 / dt:g} rad/s at dt = {dt:g} s) or sample faster"
+    return pole_advice(["W0"], dt, " rad/s")
 
 
 def default_gains(n: int, dt: float) -> ESOGains:

@@ -18,6 +18,7 @@ import numpy as np
 
 from momobs_jax._types import JointVector
 from momobs_jax.observers.estimate import Estimate
+from momobs_jax.observers.first_order import pole_advice, pole_stability
 from momobs_jax.observers.gains import FilteredFOGains
 from momobs_jax.observers.inputs import ObserverInput
 
@@ -48,13 +49,11 @@ def step(gains: FilteredFOGains, state: FilteredFOState, x: ObserverInput, dt, e
 def euler_stability(gains: FilteredFOGains, dt):
     """The error map's poles ``1 - K dt`` and ``1 - W dt``: spectral radius the larger
     modulus (< 1 iff ``0 < K dt < 2`` and ``0 < W dt < 2``), no chattering. Numpy leaves."""
-    K, W = (np.asarray(g, float) for g in gains)
-    radius = np.maximum(np.abs(1.0 - K * dt), np.abs(1.0 - W * dt))
-    return radius, 0.0 * radius
+    return pole_stability([gains.K, gains.W], dt)
 
 
 def euler_advice(dt: float) -> str:
-    return f"keep K*dt < 2 and W*dt < 2 (below {2 / dt:g} at dt = {dt:g} s) or sample faster"
+    return pole_advice(["K", "W"], dt)
 
 
 def default_gains(n: int, dt: float) -> FilteredFOGains:

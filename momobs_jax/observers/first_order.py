@@ -39,18 +39,32 @@ def step(gains: FirstOrderGains, state: FirstOrderState, x: ObserverInput, dt, e
     return new, est
 
 
-def euler_stability(gains: FirstOrderGains, dt):
-    """Explicit Euler's error map ``r_{k+1} - tau_e = (1 - K dt)(r_k - tau_e)``: its spectral
-    radius ``|1 - K dt|`` (< 1 iff ``0 < K dt < 2``) and the chattering scale (none: 0).
-    ``gains`` leaves are numpy arrays."""
+def pole_stability(rates, dt):
+    """Explicit Euler's real poles ``1 - rate dt``, one per rate (numpy leaves): the spectral
+    radius, the largest ``|1 - rate dt|`` (< 1 iff every ``0 < rate dt < 2``), and the
+    chattering scale (none: 0). The first-order family's stability (FO, FFO, DOB, ESO)."""
     import numpy as np
 
-    radius = np.abs(1.0 - np.asarray(gains.K, float) * dt)
+    poles = np.broadcast_arrays(*(np.abs(1.0 - np.asarray(r, float) * dt) for r in rates))
+    radius = np.max(poles, axis=0)
     return radius, 0.0 * radius
 
 
+def pole_advice(names, dt: float, unit: str = "") -> str:
+    """What to change where :func:`pole_stability` says unstable: every ``name * dt < 2``."""
+    keep = " and ".join(f"{name}*dt < 2" for name in names)
+    bound = f"{names[0]} <" if len(names) == 1 else "below"
+    return f"keep {keep} ({bound} {2 / dt:g}{unit} at dt = {dt:g} s) or sample faster"
+
+
+def euler_stability(gains: FirstOrderGains, dt):
+    """Explicit Euler's error map ``r_{k+1} - tau_e = (1 - K dt)(r_k - tau_e)``: its pole
+    ``1 - K dt`` (:func:`pole_stability`)."""
+    return pole_stability([gains.K], dt)
+
+
 def euler_advice(dt: float) -> str:
-    return f"keep K*dt < 2 (K < {2 / dt:g} at dt = {dt:g} s) or sample faster"
+    return pole_advice(["K"], dt)
 
 
 def default_gains(n: int, dt: float) -> FirstOrderGains:
