@@ -216,7 +216,7 @@ class OnlineObserver:
             self._np_in = (z[0], z[1], z[2], z[3])
         self._x = np.zeros(self.n, self.dtype)
         self._y = np.zeros(self.n, self.dtype)
-        self._z = np.zeros(self.n, self.dtype)  # FFO: f_(k-1); MO2: r_k
+        self._z = np.zeros(self.n, self.dtype)  # FFO, DOB: f_(k-1); MO2: r_k (the C z)
 
     # -- one sample -------------------------------------------------------------------
     def step(self, q, qd, tau, dt=None) -> OnlineEstimate:

@@ -149,24 +149,30 @@ def _full(cls, **values):
     return lambda n, dt: cls(**{k: np.full(n, v) for k, v in values.items()})
 
 
+def _plain(name: str, gains: type, explicit: Observer, example: str, *, default=None,
+           stability=None, advice=None, c_kind=None, kernel=True,
+           implicit=None) -> ObserverSpec:  # fmt: skip
+    """The spec of an observer outside Theorem 1 whose steps take its own gains, none of
+    them 0: the first-order family, the Kalman filters, a user's plug-in."""
+    return ObserverSpec(name=name, gains=gains, explicit=explicit, implicit=implicit,
+                        canonical=_identity, may_be_zero=(), appendix=None, example=example,
+                        default=default, stability=stability, advice=advice, c_kind=c_kind,
+                        kernel=kernel)  # fmt: skip
+
+
 #: gain class -> :class:`ObserverSpec`, in the order error messages list them
 OBSERVERS: dict[type, ObserverSpec] = {
     spec.gains: spec
     for spec in (
-        ObserverSpec(
-            name="FO",
-            gains=FirstOrderGains,
-            explicit=FIRST_ORDER,
-            implicit=None,
-            canonical=_identity,
-            may_be_zero=(),
-            appendix=None,
-            example="momobs_jax.FirstOrderGains(K=25.)",
+        _plain(
+            "FO",
+            FirstOrderGains,
+            FIRST_ORDER,
+            "momobs_jax.FirstOrderGains(K=25.)",
             default=_first_order.default_gains,
             stability=_first_order.euler_stability,
             advice=_first_order.euler_advice,
             c_kind=("MOMOBS_FO", {"K": "K"}),
-            kernel=True,
         ),
         ObserverSpec(
             name="SOSM",
@@ -198,95 +204,65 @@ OBSERVERS: dict[type, ObserverSpec] = {
             c_kind=("MOMOBS_SOSML", {"S1": "S1", "T1": "T1", "S2": "S2", "T2": "T2"}),
             kernel=True,
         ),
-        ObserverSpec(
-            name="FFO",
-            gains=FilteredFOGains,
-            explicit=FILTERED_FIRST_ORDER,
-            implicit=None,
-            canonical=_identity,
-            may_be_zero=(),
-            appendix=None,
-            example="momobs_jax.FilteredFOGains(K=25., W=100.)",
+        _plain(
+            "FFO",
+            FilteredFOGains,
+            FILTERED_FIRST_ORDER,
+            "momobs_jax.FilteredFOGains(K=25., W=100.)",
             default=_filtered.default_gains,
             stability=_filtered.euler_stability,
             advice=_filtered.euler_advice,
             c_kind=("MOMOBS_FFO", {"K": "K", "W": "K2"}),
-            kernel=True,
         ),
-        ObserverSpec(
-            name="MO2",
-            gains=SecondOrderGains,
-            explicit=SECOND_ORDER,
-            implicit=None,
-            canonical=_identity,
-            may_be_zero=(),
-            appendix=None,
-            example="momobs_jax.SecondOrderGains(K1=100., K2=25.)",
+        _plain(
+            "MO2",
+            SecondOrderGains,
+            SECOND_ORDER,
+            "momobs_jax.SecondOrderGains(K1=100., K2=25.)",
             default=_second_order.default_gains,
             stability=_second_order.euler_stability,
             advice=_second_order.euler_advice,
             c_kind=("MOMOBS_MO2", {"K1": "K", "K2": "K2"}),
-            kernel=True,
         ),
-        ObserverSpec(
-            name="ESO",
-            gains=ESOGains,
-            explicit=EXTENDED_STATE,
-            implicit=None,
-            canonical=_identity,
-            may_be_zero=(),
-            appendix=None,
-            example="momobs_jax.ESOGains(W0=50.)",
+        _plain(
+            "ESO",
+            ESOGains,
+            EXTENDED_STATE,
+            "momobs_jax.ESOGains(W0=50.)",
             default=_eso.default_gains,
             stability=_eso.euler_stability,
             advice=_eso.euler_advice,
             c_kind=("MOMOBS_ESO", {"W0": "K"}),
-            kernel=True,
         ),
-        ObserverSpec(
-            name="DOB",
-            gains=DOBGains,
-            explicit=DISTURBANCE,
-            implicit=None,
-            canonical=_identity,
-            may_be_zero=(),
-            appendix=None,
-            example="momobs_jax.DOBGains(G=25.)",
+        _plain(
+            "DOB",
+            DOBGains,
+            DISTURBANCE,
+            "momobs_jax.DOBGains(G=25.)",
             default=_dob.default_gains,
             stability=_dob.euler_stability,
             advice=_dob.euler_advice,
             c_kind=("MOMOBS_DOB", {"G": "K"}),
-            kernel=True,
         ),
-        ObserverSpec(
-            name="KF",
-            gains=KalmanGains,
-            explicit=KALMAN,
-            implicit=None,
-            canonical=_identity,
-            may_be_zero=(),
-            appendix=None,
-            example="momobs_jax.KalmanGains(Q=6.25e-3, R=1e-6)",
+        _plain(
+            "KF",
+            KalmanGains,
+            KALMAN,
+            "momobs_jax.KalmanGains(Q=6.25e-3, R=1e-6)",
             default=_kalman.default_gains,
             stability=_kalman.stability,
             advice=_kalman.steady_advice,
             c_kind=None,  # the C runtime holds three states per joint; this filter five
-            kernel=True,
         ),
-        ObserverSpec(
-            name="KFSS",
-            gains=SteadyKalmanGains,
-            explicit=STEADY_KALMAN,
-            implicit=None,
-            canonical=_identity,
-            may_be_zero=(),
-            appendix=None,
-            example="momobs_jax.steady_kalman_gains(Q=6.25e-3, R=1e-6, dt=1e-3)",
+        _plain(
+            "KFSS",
+            SteadyKalmanGains,
+            STEADY_KALMAN,
+            "momobs_jax.steady_kalman_gains(Q=6.25e-3, R=1e-6, dt=1e-3)",
             default=_kalman.steady_default_gains,
             stability=_kalman.steady_stability,
             advice=_kalman.steady_advice,
             c_kind=("MOMOBS_KFSS", {"L1": "K", "L2": "K2"}),
-            kernel=True,
         ),
     )
 }
@@ -368,6 +344,12 @@ def c_runtime(name: str) -> tuple[str, dict[str, str]]:
     return spec.c_kind
 
 
+def two_forms() -> tuple[str, ...]:
+    """The registered observers with an implicit (backward-Euler) form besides the explicit
+    one (``discretization="implicit"`` applies to them only)."""
+    return tuple(s.name for s in OBSERVERS.values() if s.implicit is not None)
+
+
 def c_observers() -> tuple[str, ...]:
     """The registered observers that the C runtime runs (the exporters' choices)."""
     return tuple(s.name for s in OBSERVERS.values() if s.c_kind is not None)
@@ -425,21 +407,10 @@ def register_observer(
     for label, f in (("init", init), ("step", step)):
         if not callable(f):
             raise TypeError(f"{label} must be a function, got {f!r}")
-    spec = ObserverSpec(
-        name=name,
-        gains=gains_type,
-        explicit=Observer(init, step),
-        implicit=implicit,
-        canonical=_identity,
-        may_be_zero=(),
-        appendix=None,
-        example=example or f"{gains_type.__name__}({', '.join(gains_type._fields)})",
-        default=default,
-        stability=stability,
-        advice=advice,
-        c_kind=None,
-        kernel=kernel,
-    )
+    spec = _plain(name, gains_type, Observer(init, step),
+                  example or f"{gains_type.__name__}({', '.join(gains_type._fields)})",
+                  default=default, stability=stability, advice=advice, kernel=kernel,
+                  implicit=implicit)  # fmt: skip
     OBSERVERS[gains_type] = spec
     return spec
 

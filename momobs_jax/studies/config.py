@@ -33,7 +33,7 @@ from momobs_jax._toml import (
 )
 from momobs_jax.gains_file import GAIN_KINDS, gains_from_values, read_gains_file
 from momobs_jax.observers.implicit import DISCRETIZATIONS
-from momobs_jax.observers.registry import OBSERVERS, observer_spec
+from momobs_jax.observers.registry import observer_spec, two_forms
 from momobs_jax.robots.resolve import cached_robot, robot_file_digest, robot_name
 from momobs_jax.sim import scenarios as _scenarios
 
@@ -248,9 +248,9 @@ def _gain_sets(section, n: int, where: str, base) -> list[GainSetConfig]:
         form = form or "explicit"
         spec = observer_spec(gains)
         if form != "explicit" and spec.implicit is None:
-            two = [s.name for s in OBSERVERS.values() if s.implicit is not None]
+            two = " and ".join(two_forms())
             raise StudyConfigError(
-                f"{label} discretization = {form!r} applies to the {' and '.join(two)} only; "
+                f"{label} discretization = {form!r} applies to the {two} only; "
                 f"the {spec.name} observer has one form: remove the key"
             )
         out.append(GainSetConfig(name, gains, form, file))

@@ -30,7 +30,7 @@ from momobs_jax._toml import (
     read_toml,
 )
 from momobs_jax.observers.implicit import DISCRETIZATIONS
-from momobs_jax.observers.registry import KINDS, OBSERVERS, spec_named
+from momobs_jax.observers.registry import KINDS, spec_named, two_forms
 from momobs_jax.tuning.parametrize import CONSTRAINTS
 
 _POS: dict[str, Any] = {"low": 0, "low_open": True}
@@ -435,7 +435,7 @@ def _log_config(raw: dict, where: str, base) -> TuningConfig:
 def _check_form(kind: str, form: str, what: str) -> None:
     """A discretisation other than explicit Euler only for an observer that has one."""
     if form != "explicit" and spec_named(kind).implicit is None:
-        two = " and ".join(s.name for s in OBSERVERS.values() if s.implicit is not None)
+        two = " and ".join(two_forms())
         raise ConfigError(f"{what}{form!r} applies to {two} only ({kind} has one form)")
 
 

@@ -357,18 +357,10 @@ def tune(
         rate = np.float32(_rate(learning_rate, step, steps))
         return unpad(_adam_step(*pad((params, state)), rate, batch, delta, **settings))
 
+    exact_settings = {k: settings[k] for k in ("dt", "weights", "discretization", "constraint")}
+
     def exact(params):
-        return unpad(
-            _exact_losses(
-                pad(params),
-                batch,
-                delta,
-                dt=dt_s,
-                weights=weights_s,
-                discretization=discretization,
-                constraint=form,
-            )
-        )
+        return unpad(_exact_losses(pad(params), batch, delta, **exact_settings))
 
     as_gains = lambda p: to_gains(p, delta, constraint)  # noqa: E731
 

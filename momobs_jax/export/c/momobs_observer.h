@@ -106,8 +106,8 @@ enum momobs_status {
 /* Configuration (per joint j < n). FO reads K; SOSM reads S1 (= S) and T1 (= T); SOSML reads
  * S1, T1, S2, T2; FFO reads K and K2 (= W, the low-pass bandwidth); MO2 reads K (= K1) and
  * K2; ESO reads K (= W0, its bandwidth in rad/s); DOB reads K (= G, its Q filter's
- * cut-off); KFSS reads K (= L1) and K2 (= L2). Units as in the paper: K, K2, T2 in 1/s, T1 in X^1/2/s, S1 in X/s^2, S2 in
- * 1/s^2 (X = N m s or N s). */
+ * cut-off); KFSS reads K (= L1) and K2 (= L2). Units as in the paper: K, K2, T2 in 1/s,
+ * T1 in X^1/2/s, S1 in X/s^2, S2 in 1/s^2 (X = N m s or N s). */
 typedef struct {
     int kind;
     int n;
