@@ -132,7 +132,7 @@ def test_euler_stability_region_and_the_registry():
         assert isinstance(g, cls) and bool(np.all(mo.discrete_stability(g, 1e-3).ok))
         slow = mo.default_gains(name, 1, 0.02)  # a long sample period: still stable
         assert bool(np.all(mo.discrete_stability(slow, 0.02).ok))
-    with pytest.raises(ValueError, match="W"):
+    with pytest.raises(ValueError, match=r"^FilteredFOGains\.W must be finite and > 0"):
         mo.check_gains(mo.FilteredFOGains(25.0, -1.0))
 
 
