@@ -28,6 +28,7 @@ from momobs_jax.observers.gains import (
 )
 from momobs_jax.observers.inputs import ObserverInput, check_inputs
 from momobs_jax.observers.kalman import steady_kalman_gains
+from momobs_jax.observers.poles import PoleRegion, discrete_poles
 from momobs_jax.observers.registry import (
     check_gains,
     default_gains,
@@ -167,6 +168,8 @@ __all__ = [
     "DiscreteStability",
     "DiscretizationWarning",
     "discrete_stability",
+    "discrete_poles",
+    "PoleRegion",
     "StudyWarning",
     "GainsFileError",
     "MetricKey",

@@ -42,7 +42,8 @@ _NONE = type(None)
 #: have (after non-finite numbers became null)
 RECORD: dict[str, tuple[type, ...]] = {
     "format": (str,), "observer": (str,), "discretization": (str,), "joints": (int,),
-    "delta": (dict,), "constraint": (str,), "theorem1_form": (str,), "problem": (str,),
+    "delta": (dict,), "constraint": (str,), "pole_region": (dict, _NONE),
+    "theorem1_form": (str,), "problem": (str,),
     "before": (str,), "loss_before": _NUMBER, "loss_after": _NUMBER, "loss_definition": (str,),
     "start_names": (list,), "start_losses": (list,), "start_losses_definition": (str,),
     "skipped_starts": (list,), "surrogate_loss_before": _NUMBER,

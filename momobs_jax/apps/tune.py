@@ -93,6 +93,9 @@ def _print_summary(summary, result, kind, unstable, cfg) -> None:
         guarantee = "no certificate applies to it"  # (a linear observer: Euler decides)
     if summary["euler_stable"] is not None:
         guarantee += ", Euler-stable" if all(summary["euler_stable"]) else ", NOT Euler-stable"
+    region = summary.get("pole_region")
+    if region is not None:
+        guarantee += ", poles in the region" if region["inside"] else ", poles OUTSIDE the region"
     print(
         f"{kind}: loss (exact) {before:.4g} ({summary['before']}{where}) -> {after:.4g} ({label}, "
         f"{guarantee}) in {result.steps} steps, {result.wall_time:.1f} s"

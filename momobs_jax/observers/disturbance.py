@@ -24,7 +24,7 @@ import numpy as np
 
 from momobs_jax._types import JointVector
 from momobs_jax.observers.estimate import Estimate
-from momobs_jax.observers.first_order import pole_advice, pole_stability
+from momobs_jax.observers.first_order import pole_advice, pole_stability, rate_poles
 from momobs_jax.observers.gains import DOBGains
 from momobs_jax.observers.inputs import ObserverInput
 
@@ -55,6 +55,11 @@ def step(gains: DOBGains, state: DOBState, x: ObserverInput, dt, eps=None):
 def euler_stability(gains: DOBGains, dt):
     """The Q filter's pole ``1 - G dt``: stable iff ``0 < G dt < 2``; no chattering."""
     return pole_stability([gains.G], dt)
+
+
+def euler_poles(gains: DOBGains, dt):
+    """The error map's poles: the Q filter's ``1 - G dt`` (``(..., m)``, complex)."""
+    return rate_poles([gains.G], dt)
 
 
 def euler_advice(dt: float) -> str:

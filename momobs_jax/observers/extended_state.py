@@ -24,7 +24,7 @@ import numpy as np
 
 from momobs_jax._types import JointVector
 from momobs_jax.observers.estimate import Estimate
-from momobs_jax.observers.first_order import pole_advice, pole_stability
+from momobs_jax.observers.first_order import pole_advice, pole_stability, rate_poles
 from momobs_jax.observers.gains import ESOGains
 from momobs_jax.observers.inputs import ObserverInput
 
@@ -61,6 +61,11 @@ def error_map(gains: ESOGains, dt):
 def euler_stability(gains: ESOGains, dt):
     """The double pole ``1 - W0 dt``: stable iff ``0 < W0 dt < 2``; no chattering."""
     return pole_stability([gains.W0], dt)
+
+
+def euler_poles(gains: ESOGains, dt):
+    """The error map's poles: the double pole ``1 - W0 dt`` (``(..., m)``, complex)."""
+    return rate_poles([gains.W0, gains.W0], dt)
 
 
 def euler_advice(dt: float) -> str:

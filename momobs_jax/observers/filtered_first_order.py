@@ -18,7 +18,7 @@ import numpy as np
 
 from momobs_jax._types import JointVector
 from momobs_jax.observers.estimate import Estimate
-from momobs_jax.observers.first_order import pole_advice, pole_stability
+from momobs_jax.observers.first_order import pole_advice, pole_stability, rate_poles
 from momobs_jax.observers.gains import FilteredFOGains
 from momobs_jax.observers.inputs import ObserverInput
 
@@ -50,6 +50,11 @@ def euler_stability(gains: FilteredFOGains, dt):
     """The error map's poles ``1 - K dt`` and ``1 - W dt``: spectral radius the larger
     modulus (< 1 iff ``0 < K dt < 2`` and ``0 < W dt < 2``), no chattering. Numpy leaves."""
     return pole_stability([gains.K, gains.W], dt)
+
+
+def euler_poles(gains: FilteredFOGains, dt):
+    """The error map's poles: ``1 - K dt`` and ``1 - W dt`` (``(..., m)``, complex)."""
+    return rate_poles([gains.K, gains.W], dt)
 
 
 def euler_advice(dt: float) -> str:

@@ -39,15 +39,30 @@ def step(gains: FirstOrderGains, state: FirstOrderState, x: ObserverInput, dt, e
     return new, est
 
 
-def pole_stability(rates, dt):
-    """Explicit Euler's real poles ``1 - rate dt``, one per rate (numpy leaves): the spectral
-    radius, the largest ``|1 - rate dt|`` (< 1 iff every ``0 < rate dt < 2``), and the
-    chattering scale (none: 0). The first-order family's stability (FO, FFO, DOB, ESO)."""
+def rate_poles(rates, dt):
+    """Explicit Euler's real poles ``1 - rate dt``, one per rate, on a last axis (numpy,
+    complex): the first-order family's error maps (FO, FFO, DOB, ESO) are diagonal or
+    triangular with these on the diagonal."""
     import numpy as np
 
-    poles = np.broadcast_arrays(*(np.abs(1.0 - np.asarray(r, float) * dt) for r in rates))
-    radius = np.max(poles, axis=0)
+    return np.stack(np.broadcast_arrays(*(1.0 - np.asarray(r, float) * dt for r in rates)),
+                    axis=-1).astype(complex)  # fmt: skip
+
+
+def radius_of(poles):
+    """``(radius, chatter)`` of an error map's poles ``(..., m)``: the spectral radius, the
+    largest ``|pole|`` (< 1: explicit Euler is stable), and no chattering (0)."""
+    import numpy as np
+
+    radius = np.max(np.abs(poles), axis=-1)
     return radius, 0.0 * radius
+
+
+def pole_stability(rates, dt):
+    """Explicit Euler's real poles ``1 - rate dt`` (:func:`rate_poles`): the spectral radius,
+    the largest ``|1 - rate dt|`` (< 1 iff every ``0 < rate dt < 2``), and the chattering
+    scale (none: 0). The first-order family's stability (FO, FFO, DOB, ESO)."""
+    return radius_of(rate_poles(rates, dt))
 
 
 def pole_advice(names, dt: float, unit: str = "") -> str:
@@ -61,6 +76,11 @@ def euler_stability(gains: FirstOrderGains, dt):
     """Explicit Euler's error map ``r_{k+1} - tau_e = (1 - K dt)(r_k - tau_e)``: its pole
     ``1 - K dt`` (:func:`pole_stability`)."""
     return pole_stability([gains.K], dt)
+
+
+def euler_poles(gains: FirstOrderGains, dt):
+    """The error map's pole ``1 - K dt`` (``(..., 1)``, complex)."""
+    return rate_poles([gains.K], dt)
 
 
 def euler_advice(dt: float) -> str:

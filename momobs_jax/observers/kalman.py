@@ -26,6 +26,7 @@ import numpy as np
 
 from momobs_jax._types import JointVector
 from momobs_jax.observers.estimate import Estimate
+from momobs_jax.observers.first_order import radius_of
 from momobs_jax.observers.gains import KalmanGains, SteadyKalmanGains
 from momobs_jax.observers.inputs import ObserverInput
 
@@ -119,16 +120,25 @@ def error_map(gains: SteadyKalmanGains, dt):
                      np.stack([-L2, 1.0 + 0 * L1], -1)], -2)  # fmt: skip
 
 
+def steady_poles(gains: SteadyKalmanGains, dt):
+    """The eigenvalues of :func:`error_map` (``(..., 2)``, complex)."""
+    return np.linalg.eigvals(error_map(gains, dt)).astype(complex)
+
+
 def steady_stability(gains: SteadyKalmanGains, dt):
     """The spectral radius of :func:`error_map` (< 1: stable); no chattering."""
-    radius = np.max(np.abs(np.linalg.eigvals(error_map(gains, dt))), axis=-1)
-    return radius, 0.0 * radius
+    return radius_of(steady_poles(gains, dt))
+
+
+def poles(gains: KalmanGains, dt):
+    """The time-varying filter's limit: the steady filter's poles (:func:`steady_poles`)."""
+    return steady_poles(steady_kalman_gains(gains.Q, gains.R, dt), dt)
 
 
 def stability(gains: KalmanGains, dt):
     """The time-varying filter converges to the steady one: its error map's radius (the
     Kalman filter of this detectable, stabilisable model is stable for any ``Q, R > 0``)."""
-    return steady_stability(steady_kalman_gains(gains.Q, gains.R, dt), dt)
+    return radius_of(poles(gains, dt))
 
 
 def steady_advice(dt: float) -> str:

@@ -110,6 +110,9 @@ class ObserverSpec(NamedTuple):
         to the runtime's (``{"S": "S1", ...}``); None: no C runtime.
       kernel: whether :func:`momobs_jax.observe_stats`' fused kernel may run its step (plain
         elementwise arithmetic on rows of gain sets and inputs); else the scan path.
+      poles: ``poles(gains with numpy leaves, dt) -> (..., m)`` complex: the eigenvalues of
+        explicit Euler's error map, for a linear observer (:func:`momobs_jax.
+        discrete_poles`, the tuner's pole region); None: not a linear observer.
     """
 
     name: str
@@ -125,6 +128,7 @@ class ObserverSpec(NamedTuple):
     advice: Callable[[float], str] | None = None
     c_kind: tuple[str, dict[str, str]] | None = None
     kernel: bool = False
+    poles: Callable[[Any, float], Any] | None = None
 
     @property
     def linear(self) -> bool:
@@ -150,14 +154,17 @@ def _full(cls, **values):
 
 
 def _plain(name: str, gains: type, explicit: Observer, example: str, *, default=None,
-           stability=None, advice=None, c_kind=None, kernel=True,
-           implicit=None) -> ObserverSpec:  # fmt: skip
+           stability=None, advice=None, c_kind=None, kernel=True, implicit=None,
+           poles=None) -> ObserverSpec:  # fmt: skip
     """The spec of an observer outside Theorem 1 whose steps take its own gains, none of
-    them 0: the first-order family, the Kalman filters, a user's plug-in."""
+    them 0: the first-order family, the Kalman filters, a user's plug-in. A linear observer
+    gives its ``poles``; its stability is then their spectral radius."""
+    if stability is None and poles is not None:
+        stability = lambda g, dt: _first_order.radius_of(poles(g, dt))  # noqa: E731
     return ObserverSpec(name=name, gains=gains, explicit=explicit, implicit=implicit,
                         canonical=_identity, may_be_zero=(), appendix=None, example=example,
                         default=default, stability=stability, advice=advice, c_kind=c_kind,
-                        kernel=kernel)  # fmt: skip
+                        kernel=kernel, poles=poles)  # fmt: skip
 
 
 #: gain class -> :class:`ObserverSpec`, in the order error messages list them
@@ -170,7 +177,7 @@ OBSERVERS: dict[type, ObserverSpec] = {
             FIRST_ORDER,
             "momobs_jax.FirstOrderGains(K=25.)",
             default=_first_order.default_gains,
-            stability=_first_order.euler_stability,
+            poles=_first_order.euler_poles,
             advice=_first_order.euler_advice,
             c_kind=("MOMOBS_FO", {"K": "K"}),
         ),
@@ -210,7 +217,7 @@ OBSERVERS: dict[type, ObserverSpec] = {
             FILTERED_FIRST_ORDER,
             "momobs_jax.FilteredFOGains(K=25., W=100.)",
             default=_filtered.default_gains,
-            stability=_filtered.euler_stability,
+            poles=_filtered.euler_poles,
             advice=_filtered.euler_advice,
             c_kind=("MOMOBS_FFO", {"K": "K", "W": "K2"}),
         ),
@@ -220,7 +227,7 @@ OBSERVERS: dict[type, ObserverSpec] = {
             SECOND_ORDER,
             "momobs_jax.SecondOrderGains(K1=100., K2=25.)",
             default=_second_order.default_gains,
-            stability=_second_order.euler_stability,
+            poles=_second_order.euler_poles,
             advice=_second_order.euler_advice,
             c_kind=("MOMOBS_MO2", {"K1": "K", "K2": "K2"}),
         ),
@@ -230,7 +237,7 @@ OBSERVERS: dict[type, ObserverSpec] = {
             EXTENDED_STATE,
             "momobs_jax.ESOGains(W0=50.)",
             default=_eso.default_gains,
-            stability=_eso.euler_stability,
+            poles=_eso.euler_poles,
             advice=_eso.euler_advice,
             c_kind=("MOMOBS_ESO", {"W0": "K"}),
         ),
@@ -240,7 +247,7 @@ OBSERVERS: dict[type, ObserverSpec] = {
             DISTURBANCE,
             "momobs_jax.DOBGains(G=25.)",
             default=_dob.default_gains,
-            stability=_dob.euler_stability,
+            poles=_dob.euler_poles,
             advice=_dob.euler_advice,
             c_kind=("MOMOBS_DOB", {"G": "K"}),
         ),
@@ -250,7 +257,7 @@ OBSERVERS: dict[type, ObserverSpec] = {
             KALMAN,
             "momobs_jax.KalmanGains(Q=6.25e-3, R=1e-6)",
             default=_kalman.default_gains,
-            stability=_kalman.stability,
+            poles=_kalman.poles,
             advice=_kalman.steady_advice,
             c_kind=None,  # the C runtime holds three states per joint; this filter five
         ),
@@ -260,7 +267,7 @@ OBSERVERS: dict[type, ObserverSpec] = {
             STEADY_KALMAN,
             "momobs_jax.steady_kalman_gains(Q=6.25e-3, R=1e-6, dt=1e-3)",
             default=_kalman.steady_default_gains,
-            stability=_kalman.steady_stability,
+            poles=_kalman.steady_poles,
             advice=_kalman.steady_advice,
             c_kind=("MOMOBS_KFSS", {"L1": "K", "L2": "K2"}),
         ),
@@ -367,6 +374,7 @@ def register_observer(
     advice: Callable[[float], str] | None = None,
     example: str | None = None,
     kernel: bool = False,
+    poles: Callable[[Any, float], Any] | None = None,
 ) -> ObserverSpec:
     """Add an observer from user code: it then runs through :func:`momobs_jax.observe`,
     :func:`momobs_jax.observe_stats` (scan path; the kernel with ``kernel=True``),
@@ -387,6 +395,9 @@ def register_observer(
       advice: ``advice(dt) -> str`` for the instability warning.
       example: how to build its gains, for error messages.
       kernel: the fused kernel may run its step.
+      poles: ``poles(gains, dt) -> (..., m)`` complex, the eigenvalues of a linear
+        observer's error map: its stability (if ``stability`` is None) and the tuner's pole
+        region (``[observer] pole_*``).
 
     Returns:
       its :class:`ObserverSpec`.
@@ -410,7 +421,7 @@ def register_observer(
     spec = _plain(name, gains_type, Observer(init, step),
                   example or f"{gains_type.__name__}({', '.join(gains_type._fields)})",
                   default=default, stability=stability, advice=advice, kernel=kernel,
-                  implicit=implicit)  # fmt: skip
+                  implicit=implicit, poles=poles)  # fmt: skip
     OBSERVERS[gains_type] = spec
     return spec
 

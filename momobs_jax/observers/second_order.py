@@ -25,6 +25,7 @@ import numpy as np
 
 from momobs_jax._types import JointVector
 from momobs_jax.observers.estimate import Estimate
+from momobs_jax.observers.first_order import radius_of
 from momobs_jax.observers.gains import SecondOrderGains
 from momobs_jax.observers.inputs import ObserverInput
 
@@ -60,10 +61,14 @@ def error_map(gains: SecondOrderGains, dt):
                      np.stack([dt * K1 * K2, 1.0 - dt * K1], -1)], -2)  # fmt: skip
 
 
+def euler_poles(gains: SecondOrderGains, dt):
+    """The eigenvalues of :func:`error_map` (``(..., 2)``, complex)."""
+    return np.linalg.eigvals(error_map(gains, dt)).astype(complex)
+
+
 def euler_stability(gains: SecondOrderGains, dt):
     """The spectral radius of :func:`error_map` (< 1: stable), no chattering."""
-    radius = np.max(np.abs(np.linalg.eigvals(error_map(gains, dt))), axis=-1)
-    return radius, 0.0 * radius
+    return radius_of(euler_poles(gains, dt))
 
 
 def euler_advice(dt: float) -> str:

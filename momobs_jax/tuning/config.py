@@ -30,6 +30,7 @@ from momobs_jax._toml import (
     read_toml,
 )
 from momobs_jax.observers.implicit import DISCRETIZATIONS
+from momobs_jax.observers.poles import PoleRegion, linear_kinds
 from momobs_jax.observers.registry import KINDS, spec_named, two_forms
 from momobs_jax.tuning.parametrize import CONSTRAINTS
 
@@ -72,6 +73,11 @@ SCHEMA: dict[str, dict[str, Key]] = {
                             empty=True),
         # optimiser steps of each price level (default: a third of [optimizer] steps)
         "price_steps": Key("integer", None, low=1),
+        # a linear observer's pole region (momobs_jax.observers.poles), in s = ln(z) / dt:
+        # the least decay rate -Re s (1/s), the least damping ratio, the largest |s| (rad/s)
+        "pole_decay": Key("number", 0.0, low=0),
+        "pole_damping": Key("number", 0.0, low=0, high=1, high_open=True),
+        "pole_bandwidth": Key("number", None, **_POS),
     },
     "loss": {
         "noise_weight": Key("number", 1.0, low=0),
@@ -162,6 +168,17 @@ class ObserverConfig(Keyed):
     constraint: str = "certificate"
     price_levels: tuple = (0.5, 0.2, 0.0)
     price_steps: int | None = None
+    pole_decay: float = 0.0
+    pole_damping: float = 0.0
+    pole_bandwidth: float | None = None
+
+    @property
+    def pole_region(self) -> PoleRegion | None:
+        """The pole region the ``pole_*`` keys give (None: none set, only stability)."""
+        if self.pole_decay == 0 and self.pole_damping == 0 and self.pole_bandwidth is None:
+            return None
+        bandwidth = float("inf") if self.pole_bandwidth is None else self.pole_bandwidth
+        return PoleRegion(self.pole_decay, self.pole_damping, bandwidth)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -300,6 +317,7 @@ def validate(raw: dict, where: str = "config", base=None) -> TuningConfig:
         )
     o = values["observer"]
     _check_form(o["kind"], o["discretization"], f"{where}: [observer] discretization = ")
+    _check_pole_region(o, where)
     cfg = TuningConfig(**{s: _RECORDS[s](**v) for s, v in values.items()})
     scenarios = raw.get("scenarios")
     if p["robot"] == "point_mass":
@@ -428,6 +446,7 @@ def _log_config(raw: dict, where: str, base) -> TuningConfig:
     values["problem"]["robot"] = v["robot"]
     o = values["observer"]
     _check_form(o["kind"], o["discretization"], f"{where}: [observer] discretization = ")
+    _check_pole_region(o, where)
     records = {s: _RECORDS[s](**x) for s, x in values.items()}
     return TuningConfig(**records, log=LogConfig(**v))  # type: ignore[arg-type]
 
@@ -437,6 +456,27 @@ def _check_form(kind: str, form: str, what: str) -> None:
     if form != "explicit" and spec_named(kind).implicit is None:
         two = " and ".join(two_forms())
         raise ConfigError(f"{what}{form!r} applies to {two} only ({kind} has one form)")
+
+
+def _check_pole_region(o: dict, where: str) -> None:
+    """``pole_*`` keys only for a linear observer, and a region some pole can be in."""
+    region = ObserverConfig(**o).pole_region
+    if region is None:
+        return
+    set_keys = [k for k in ("pole_decay", "pole_damping", "pole_bandwidth")
+                if o[k] not in (0.0, None)]  # fmt: skip
+    if o["kind"] not in linear_kinds():
+        raise ConfigError(
+            f"{where}: [observer] {', '.join(set_keys)} apply to the linear observers "
+            f"({', '.join(linear_kinds())}), not {o['kind']} (its constraint is the "
+            "certificate); remove them"
+        )
+    if region.decay > region.bandwidth:  # (each key's range is checked by the schema)
+        raise ConfigError(
+            f"{where}: [observer] pole_decay = {region.decay:g} 1/s exceeds pole_bandwidth = "
+            f"{region.bandwidth:g} rad/s: no pole has both (-Re s <= |s|); lower pole_decay "
+            "or raise pole_bandwidth"
+        )
 
 
 def with_discretization(cfg: TuningConfig, form: str, where: str) -> TuningConfig:

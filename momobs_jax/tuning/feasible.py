@@ -5,7 +5,10 @@ Under ``constraint="certificate"`` every iterate of every start is, on every joi
 - certified by :func:`momobs_jax.certify` at the problem's ``delta`` (a Lyapunov matrix and
   S-procedure multipliers that the float64 check accepts), and
 - stable under explicit Euler at the sample period (:func:`momobs_jax.discrete_stability`),
-  for the explicit observer (backward Euler is stable for any gains).
+  for the explicit observer (backward Euler is stable for any gains);
+- with a pole ``region`` (a linear observer's ``[observer] pole_decay``, ``pole_damping``,
+  ``pole_bandwidth``), its error map's poles inside it (:func:`momobs_jax.observers.poles.
+  in_region`), under every constraint.
 
 After each optimiser step, :func:`accept` tries the step and, per start and joint, halves it
 until the gains are feasible (``halvings`` times; then the joint does not move). The
@@ -28,6 +31,7 @@ from typing import NamedTuple
 import jax
 import numpy as np
 
+from momobs_jax.observers.poles import PoleRegion, in_region
 from momobs_jax.observers.registry import observer_spec
 from momobs_jax.observers.stability import discrete_stability
 from momobs_jax.theory.certify import Certificate, certify, verify_certificate
@@ -59,17 +63,20 @@ def uses_certificate(gains, constraint: str) -> bool:
 
 
 def check(gains, delta, dt, constraint: str, discretization: str, start: Carried | None = None,
-          ordered: bool = False):  # fmt: skip
+          ordered: bool = False, region: PoleRegion | None = None):  # fmt: skip
     """``(ok, carried)`` of gains ``(..., S, n)``: feasible per entry, and the certificate
     found. With ``start`` (broadcast to the gains), the carried certificate is re-checked
     first and re-centred only where it does not hold; ``ordered``: the leading axis lists
     trials in order of preference, and a trial after one the carried certificate proves is
-    not searched (its verdict is the check's alone: :func:`accept` takes the first)."""
+    not searched (its verdict is the check's alone: :func:`accept` takes the first);
+    ``region``: a linear observer's poles must lie in it."""
     check_constraint(constraint)
     shape = np.broadcast_shapes(*(np.shape(x) for x in gains))
     ok = np.ones(shape, bool)
     if constraint != "theorem1" and discretization == "explicit":
         ok &= np.broadcast_to(np.asarray(discrete_stability(gains, dt).ok), shape)
+    if region is not None:
+        ok &= np.broadcast_to(in_region(gains, dt, region), shape)
     none = np.full((*shape, 3, 3), np.nan), np.full((*shape, 16), np.nan)
     if not uses_certificate(gains, constraint):
         return ok, Carried(*none)
@@ -101,17 +108,17 @@ def check(gains, delta, dt, constraint: str, discretization: str, start: Carried
     return ok, Carried(P.reshape(*shape, 3, 3), tau.reshape(*shape, 16))
 
 
-def start_certificates(params, delta, dt, constraint, discretization, names) -> Carried:
+def start_certificates(params, delta, dt, constraint, discretization, names,
+                       region: PoleRegion | None = None) -> Carried:  # fmt: skip
     """The starts' certificates (a full search); ``ValueError`` naming each start and joint
     that is not feasible (a start must be: the tuner never leaves the feasible set)."""
     gains = to_gains(jax.tree.map(np.asarray, params), delta, constraint)
-    ok, carried = check(gains, delta, dt, constraint, discretization)
+    ok, carried = check(gains, delta, dt, constraint, discretization, region=region)
     if not np.all(ok):
-        stable, _ = check(gains, delta, dt, "none", discretization)
-        bad = [f"{names[s]} (joint {j}: "
-               + ("not certified for this delta" if stable[s, j] else
-                  f"unstable under explicit Euler at dt = {dt:g} s") + ")"
-               for s, j in np.argwhere(~ok)[:6]]  # fmt: skip
+        bad = [f"{names[s]} (joint {j}: {why})"
+               for (s, j), why in zip(np.argwhere(~ok)[:6],
+                                      reasons(gains, delta, dt, constraint, discretization,
+                                              region, ~ok), strict=False)]  # fmt: skip
         raise ValueError(
             f"start(s) outside constraint = {constraint!r}: {', '.join(bad)}; give starts "
             "inside it (momobs_jax.tuning.starts) or lower the Lipschitz bound"
@@ -119,8 +126,30 @@ def start_certificates(params, delta, dt, constraint, discretization, names) -> 
     return carried
 
 
+def reasons(gains, delta, dt, constraint, discretization, region, bad) -> list[str]:
+    """Why each entry of ``gains`` where ``bad`` is not feasible, in ``argwhere`` order: the
+    first check it fails (Euler stability, the pole region, the certificate)."""
+    stable, _ = check(gains, delta, dt, "none", discretization)
+    placed = (np.ones_like(stable) if region is None else
+              np.broadcast_to(in_region(gains, dt, region), stable.shape))  # fmt: skip
+    out = []
+    for idx in map(tuple, np.argwhere(bad)):
+        if not stable[idx]:
+            out.append(f"unstable under explicit Euler at dt = {dt:g} s")
+        elif not placed[idx]:
+            out.append(f"poles outside the region {_region_text(region)}")
+        else:
+            out.append("not certified for this delta")
+    return out
+
+
+def _region_text(region) -> str:
+    return (f"(decay >= {region.decay:g} 1/s, damping >= {region.damping:g}, "
+            f"|s| <= {region.bandwidth:g} rad/s)")  # fmt: skip
+
+
 def accept(old, candidate, carried: Carried, delta, dt, constraint: str, discretization: str,
-           halvings: int = 3):  # fmt: skip
+           halvings: int = 3, region: PoleRegion | None = None):  # fmt: skip
     """The step from parameters ``old`` to ``candidate`` (leaves ``(S, n)``), shortened per
     start and joint to the largest of ``1, 1/2, ..., 2**-halvings`` whose gains are feasible
     (0 where none is). Every trial length is checked in one batch (:func:`check`,
@@ -133,7 +162,7 @@ def accept(old, candidate, carried: Carried, delta, dt, constraint: str, discret
     lengths = 0.5 ** np.arange(halvings + 1)
     trials = jax.tree.map(lambda o, s: o + lengths[:, None, None] * s, old, step)  # (H, S, n)
     ok, found = check(to_gains(trials, delta, constraint), delta, dt, constraint,
-                      discretization, start=carried, ordered=True)  # fmt: skip
+                      discretization, start=carried, ordered=True, region=region)  # fmt: skip
     first = np.argmax(ok, axis=0)  # (S, n): the longest feasible trial
     moved = ok.any(axis=0)
     alpha = np.where(moved, lengths[first], 0.0)

@@ -17,6 +17,7 @@ import optax
 from tqdm.auto import tqdm
 
 from momobs_jax import _atomic
+from momobs_jax.observers.poles import PoleRegion, check_region
 from momobs_jax.observers.registry import observer_spec
 from momobs_jax.studies.storage import set_aside
 from momobs_jax.theory.certify import Certificate, certify, verify_certificate
@@ -285,6 +286,7 @@ def tune(
     checkpoint: str | Path | None = None,
     stop_after: int | None = None,
     start_names: list[str] | None = None,
+    pole_region: PoleRegion | None = None,
 ) -> TuneResult | None:
     """Tune gains by gradient descent on the smoothed surrogate, from several starts at once.
 
@@ -318,6 +320,9 @@ def tune(
         is unreadable or another run's is renamed ``*.bad`` (with a warning) and ignored.
       stop_after: return None after this many steps of this call (tests of resumption).
       start_names: the starts' names, for error messages.
+      pole_region: a linear observer's poles stay in it (:class:`momobs_jax.observers.
+        poles.PoleRegion`), every iterate, as the constraint (steps shortened until they
+        are); each start must be inside it.
     """
     check_constraint(constraint)
     if not starts:
@@ -328,11 +333,19 @@ def tune(
             f"all starts must be one gain type, got {sorted(k.__name__ for k in kinds)}"
         )
     names = start_names or [f"start {i}" for i in range(len(starts))]
+    if pole_region is not None:
+        pole_region = check_region(pole_region)
+        if observer_spec(starts[0]).poles is None:
+            raise ValueError(
+                f"pole_region applies to linear observers (FO, FFO, MO2, ESO, DOB, KF, KFSS), "
+                f"not {observer_spec(starts[0]).name}"
+            )
     n = batch.inputs.tau.shape[-1]
     delta = Delta(*(jnp.broadcast_to(jnp.asarray(x, float), (n,)) for x in Delta(*delta)))
     params0 = jax.tree.map(lambda *xs: jnp.stack(xs),
                            *[from_gains(g, delta, n, constraint) for g in starts])  # fmt: skip
-    carried0 = start_certificates(params0, delta, dt, constraint, discretization, names)
+    carried0 = start_certificates(params0, delta, dt, constraint, discretization, names,
+                                  pole_region)  # fmt: skip
 
     # on a GPU, gradients by the kernel's forward sensitivities (every start in one kernel;
     # benchmarks/RESULTS.md: 32x the reverse-mode step at 64 starts x 64 seeds on an H100);
@@ -374,7 +387,8 @@ def tune(
     loop = _Loop(params, state, [], np.inf, 0, 0, best_exact, params0, False, carried0, carried0,
                  [])  # fmt: skip
     identity = _identity(params0, batch, dt, delta, weights, steps, learning_rate, patience, tol,
-                         smoothing, eval_every, discretization, constraint)  # fmt: skip
+                         smoothing, eval_every, discretization, constraint,
+                         *(() if pole_region is None else (tuple(pole_region),)))  # fmt: skip
     if checkpoint is not None:
         loop = _load_checkpoint(Path(checkpoint), identity, loop)
     (params, state, history, best, since, taken, best_exact, best_params, finished, carried,
@@ -389,7 +403,7 @@ def tune(
             return None
         candidate, state, values = update(params, state, step)
         params, carried, alpha = accept(params, candidate, carried, delta, dt, constraint,
-                                        discretization)  # fmt: skip
+                                        discretization, region=pole_region)  # fmt: skip
         params = jax.tree.map(jnp.asarray, params)
         values = np.asarray(values)
         history.append(values)

@@ -19,6 +19,7 @@ import numpy as np
 from momobs_jax.gains_file import FORMAT, write_gains
 from momobs_jax.logs import PreparedLog, save_friction
 from momobs_jax.observers.gains import PAPER_GAINS
+from momobs_jax.observers.poles import continuous_poles, discrete_poles, in_region, pole_margins
 from momobs_jax.observers.registry import spec_named
 from momobs_jax.observers.stability import discrete_stability
 from momobs_jax.theory.certify import certify
@@ -168,10 +169,32 @@ def plan_tuning(cfg: TuningConfig, log: PreparedLog | None = None) -> TuningPlan
     constraint = o["constraint"]
     try:
         starts = choose_starts(o["kind"], delta, problem.dt, n, constraint, o["discretization"],
-                               o["safety"], problem.batch, weights)  # fmt: skip
+                               o["safety"], problem.batch, weights,
+                               region=cfg.observer.pole_region)  # fmt: skip
     except ValueError as err:
         raise ConfigError(f"[observer] constraint = {constraint!r}: {err}") from None
     return TuningPlan(cfg, problem, log, delta, weights, starts)
+
+
+def _pole_record(gains, dt: float, region) -> dict:
+    """The region and where the tuned gains' poles are in it (per joint, continuous)."""
+    poles = discrete_poles(gains, dt)
+    margins = pole_margins(poles, dt, region)
+    s = continuous_poles(poles, dt)
+    return {
+        "decay_min_per_s": region.decay,
+        "damping_min": region.damping,
+        "bandwidth_max_rad_s": None if np.isinf(region.bandwidth) else region.bandwidth,
+        "inside": bool(np.all(in_region(gains, dt, region))),
+        "poles_s": [[[float(x.real), float(x.imag)] for x in row] for row in np.atleast_2d(s)],
+        "margins": {
+            k: [float(x) if np.isfinite(x) else None for x in np.atleast_1d(v)]
+            for k, v in margins.items()
+        },  # fmt: skip
+        "definition": "poles_s: per joint, the continuous poles s = ln(z)/dt [re, im] of the "
+        "error map's eigenvalues z; margins >= 0 inside (decay 1/s, damping, bandwidth rad/s; "
+        "null: no limit)",
+    }
 
 
 def run_tuning(plan: TuningPlan, out: Path, progress: bool = True) -> TuningRun:
@@ -188,8 +211,10 @@ def run_tuning(plan: TuningPlan, out: Path, progress: bool = True) -> TuningRun:
     n = problem.n
     paper_name, paper = reference_gains(kind, n, problem.dt)
     opt = cfg["optimizer"]
+    region = cfg.observer.pole_region
     kw = dict(
         weights=weights,
+        pole_region=region,
         steps=opt["steps"],
         learning_rate=opt["learning_rate"],
         patience=opt["patience"],
@@ -240,6 +265,7 @@ def run_tuning(plan: TuningPlan, out: Path, progress: bool = True) -> TuningRun:
         "observer": kind,
         "discretization": form,
         "constraint": constraint,
+        "pole_region": None if region is None else _pole_record(result.gains, problem.dt, region),
         "theorem1_form": "consistent",
         "problem": problem.description,
         "joints": n,
@@ -298,9 +324,13 @@ def run_tuning(plan: TuningPlan, out: Path, progress: bool = True) -> TuningRun:
             summary["friction"] = cfg.log.friction
     curves = {kind: result.loss_history}
     if o["compare_fo"] and kind != "FO":
-        fo = tune([PAPER_GAINS[1]["FO"]], problem.batch, problem.dt, delta,
-                  constraint=constraint, checkpoint=out / "checkpoint_FO.npz",
-                  start_names=["K_O = 25"], **kw)  # fmt: skip
+        fo_starts, fo_names = [PAPER_GAINS[1]["FO"]], ["K_O = 25"]
+        if region is not None:  # the same pole region: the FO's starts inside it
+            own = choose_starts("FO", delta, problem.dt, n, constraint, "explicit",
+                                batch=problem.batch, weights=weights, region=region)  # fmt: skip
+            fo_starts, fo_names = own.gains, own.names
+        fo = tune(fo_starts, problem.batch, problem.dt, delta, constraint=constraint,
+                  checkpoint=out / "checkpoint_FO.npz", start_names=fo_names, **kw)  # fmt: skip
         assert fo is not None  # None only when stopped early (stop_after)
         _check_result("FO", fo, out)
         summary["first_order"] = {

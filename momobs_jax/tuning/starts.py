@@ -39,7 +39,7 @@ import numpy as np
 from momobs_jax.observers.gains import PAPER_GAINS, SOSMGains, SOSMLGains
 from momobs_jax.observers.registry import default_gains, spec_named
 from momobs_jax.theory.design import min_feasible_gains
-from momobs_jax.tuning.feasible import check
+from momobs_jax.tuning.feasible import check, reasons
 
 
 class Starts(NamedTuple):
@@ -84,17 +84,15 @@ def _batch(gains):
     return type(gains)(*(jnp.asarray(x)[None] for x in gains))
 
 
-def _reason(gains, delta, dt, constraint, discretization) -> str | None:
-    """Why ``gains`` is not a feasible start (None: it is)."""
-    ok, _ = check(_batch(gains), delta, dt, constraint, discretization)
+def _reason(gains, delta, dt, constraint, discretization, region=None) -> str | None:
+    """Why ``gains`` is not a feasible start (None: it is): the first check a joint fails."""
+    one = _batch(gains)
+    ok, _ = check(one, delta, dt, constraint, discretization, region=region)
     if ok.all():
         return None
+    why = reasons(one, delta, dt, constraint, discretization, region, ~ok)
     bad = np.nonzero(~ok[0])[0].tolist()
-    if constraint != "none":
-        stable, _ = check(_batch(gains), delta, dt, "none", discretization)
-        if stable.all():
-            return f"not certified for this delta on joint(s) {bad}"
-    return f"unstable under explicit Euler at dt = {dt:g} s on joint(s) {bad}"
+    return f"{why[0]} on joint(s) {bad}"
 
 
 def reference_gains(kind: str, n: int, dt: float):
@@ -146,7 +144,7 @@ def family(kind: str, delta, n: int, dt: float = 1e-3):
 
 
 def swept_start(kind: str, delta, dt, n: int, constraint: str, discretization: str, batch,
-                weights, chunk: int = 8):  # fmt: skip
+                weights, chunk: int = 8, region=None):  # fmt: skip
     """On each joint, the feasible member of :func:`family` with the lowest exact loss of that
     joint (:func:`momobs_jax.tuning.loss.joint_losses`, gain sets a few at a time); None
     where no member is feasible on some joint. Returns ``(gains, losses)``: the start and
@@ -168,7 +166,7 @@ def swept_start(kind: str, delta, dt, n: int, constraint: str, discretization: s
     for lo in range(0, len(losses), chunk):
         rows = order[lo : lo + chunk]  # (c, n): the next members of each joint's ranking
         ok, _ = check(type(fam)(*(x[rows, cols] for x in leaves)), delta, dt, constraint,
-                      discretization)  # fmt: skip
+                      discretization, region=region)  # fmt: skip
         ok &= np.isfinite(losses[rows, cols])
         first = np.argmax(ok, axis=0)
         found = (pick < 0) & ok[first, cols]
@@ -179,10 +177,12 @@ def swept_start(kind: str, delta, dt, n: int, constraint: str, discretization: s
 
 
 def choose_starts(kind: str, delta, dt, n: int, constraint: str, discretization: str,
-                  safety=(1.05, 1.3, 2.0), batch=None, weights=None) -> Starts:  # fmt: skip
+                  safety=(1.05, 1.3, 2.0), batch=None, weights=None,
+                  region=None) -> Starts:  # fmt: skip
     """The tuner's starts for an observer ``kind`` (``"FO"``, ``"SOSM"``, ``"SOSML"``) at
     ``delta`` (per joint, ``(n,)`` leaves) and sample period ``dt`` (module docstring);
-    ``batch`` and ``weights`` (the problem's): add the best of the swept family.
+    ``batch`` and ``weights`` (the problem's): add the best of the swept family; ``region``:
+    a linear observer's pole region (every start inside it).
 
     Raises:
       ValueError: no candidate is feasible (the message says why each was left out).
@@ -204,12 +204,13 @@ def choose_starts(kind: str, delta, dt, n: int, constraint: str, discretization:
         from momobs_jax.tuning.loss import DEFAULT_WEIGHTS
 
         best, _ = swept_start(kind, delta, dt, n, constraint, discretization, batch,
-                              weights if weights is not None else DEFAULT_WEIGHTS)  # fmt: skip
+                              weights if weights is not None else DEFAULT_WEIGHTS,
+                              region=region)  # fmt: skip
         if best is not None:
             candidates.append(("best of the swept family", best))
     chosen, names, skipped = [], [], []
     for name, g in candidates:
-        why = _reason(g, delta, dt, constraint, discretization)
+        why = _reason(g, delta, dt, constraint, discretization, region)
         if why is None:
             chosen.append(g)
             names.append(name)
