@@ -217,6 +217,8 @@ class OnlineObserver:
         self._x = np.zeros(self.n, self.dtype)
         self._y = np.zeros(self.n, self.dtype)
         self._z = np.zeros(self.n, self.dtype)  # FFO, DOB: f_(k-1); MO2: r_k (the C z)
+        zero = np.zeros(self.n, self.dtype)
+        self._P = (zero, zero, zero)  # KF: the predicted covariance (the C P11, P12, P22)
 
     # -- one sample -------------------------------------------------------------------
     def step(self, q, qd, tau, dt=None) -> OnlineEstimate:
@@ -349,12 +351,15 @@ class OnlineObserver:
             with np.errstate(over="ignore", invalid="ignore"):
                 t = tau - ((v * qd + c * th) + o)
         x, y, z = self._x, self._y, self._z
-        momentum = dep.observer in ("SOSM", "SOSML", "ESO", "DOB", "KFSS")  # x starts at p_0
+        P11, P12, P22 = self._P
+        momentum = dep.observer in ("SOSM", "SOSML", "ESO", "DOB", "KFSS", "KF")  # x: p_0
+        g = {k: np.asarray(v, self.dtype) for k, v in dep.gains._asdict().items()}
         if not self._started:  # init(gains, first sample) of the library
             zero = np.zeros(self.n, self.dtype)
             x, y, z = (p.copy(), zero, zero) if momentum else (zero, p.copy(), zero)
-        g = {k: np.asarray(v, self.dtype) for k, v in dep.gains._asdict().items()}
-        nz = z
+            if dep.observer == "KF":  # the prior: variance R on p_0, Q x 1 s on d = 0
+                P11, P12, P22 = g["R"].copy(), zero, g["Q"].copy()
+        nz, nP = z, (P11, P12, P22)
         with np.errstate(over="ignore", invalid="ignore"):
             if dep.observer in ("FO", "FFO"):
                 out = g["K"] * ((p - y) - x)
@@ -366,6 +371,17 @@ class OnlineObserver:
                 p_now = x + g["L1"] * innovation
                 out = ny = y + g["L2"] * innovation
                 nx = p_now + dt * ((t + beta) + out)
+            elif dep.observer == "KF":  # update with p_k (gains P C^T / S), then predict
+                S = P11 + g["R"]
+                k1, k2 = P11 / S, P12 / S
+                innovation = p - x
+                p_now = x + k1 * innovation
+                a11, a12 = P11 * (g["R"] / S), P12 * (g["R"] / S)
+                a22 = P22 - k2 * P12  # the updated covariance
+                out = ny = y + k2 * innovation
+                nx = p_now + dt * ((t + beta) + out)
+                two = self.dtype.type(2)
+                nP = (a11 + dt * (two * a12 + dt * a22), a12 + dt * a22, a22 + g["Q"] * dt)
             elif dep.observer == "DOB":
                 out = nz = z + (g["G"] * (p - x) - (g["G"] * dt) * (y + z))
                 nx, ny = p.copy(), t + beta
@@ -390,10 +406,11 @@ class OnlineObserver:
                 out = y
                 nx, ny = x + dt * p_hat_dot, y + dt * sigma_dot
         bad = ~(np.isfinite(nx) & np.isfinite(ny) & np.isfinite(nz))  # and so the estimate
+        bad |= ~(np.isfinite(nP[0]) & np.isfinite(nP[1]) & np.isfinite(nP[2]))
         if bad.any():
             raise _overflow(int(np.argmax(bad)), tau, beta, p,
                             qd if dep.friction is not None else None)  # fmt: skip
-        self._x, self._y, self._z, self._started = nx, ny, nz, True
+        self._x, self._y, self._z, self._P, self._started = nx, ny, nz, nP, True
         if dep.thresholds is None:
             flags = np.zeros(self.n, bool)
         else:

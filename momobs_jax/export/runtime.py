@@ -35,13 +35,14 @@ DRIVER_SOURCE = C_DIR / "momobs_driver.c"
 #: library's float64 arithmetic does.
 CFLAGS = ("-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", "-pedantic", "-ffp-contract=off")
 
-#: ``MOMOBS_ABI_VERSION``: 3 since the filtered first-order, second-order, extended-state and
-#: disturbance observers and the steady-state Kalman filter (the config's ``K2``, a third
+#: ``MOMOBS_ABI_VERSION``: 4 since the time-varying Kalman filter (the observer's covariance
+#: ``P11``, ``P12``, ``P22``); 3 since the filtered first-order, second-order, extended-state
+#: and disturbance observers and the steady-state Kalman filter (the config's ``K2``, a third
 #: state); 2 checked every step
-ABI_VERSION = 3
+ABI_VERSION = 4
 #: ``enum momobs_kind`` of momobs_observer.h (the observers' registry names each one's kind)
 KINDS = {"MOMOBS_FO": 0, "MOMOBS_SOSM": 1, "MOMOBS_SOSML": 2, "MOMOBS_FFO": 3, "MOMOBS_MO2": 4,
-         "MOMOBS_ESO": 5, "MOMOBS_DOB": 6, "MOMOBS_KFSS": 7}  # fmt: skip
+         "MOMOBS_ESO": 5, "MOMOBS_DOB": 6, "MOMOBS_KFSS": 7, "MOMOBS_KF": 8}  # fmt: skip
 #: ``MOMOBS_ERR_INPUT``: a step refused a sample with a NaN or infinite input.
 STATUS_INPUT = -9
 #: ``MOMOBS_ERR_OVERFLOW``: a step refused a sample whose update would make the state or the

@@ -259,7 +259,7 @@ OBSERVERS: dict[type, ObserverSpec] = {
             default=_kalman.default_gains,
             poles=_kalman.poles,
             advice=_kalman.steady_advice,
-            c_kind=None,  # the C runtime holds three states per joint; this filter five
+            c_kind=("MOMOBS_KF", {"Q": "K", "R": "K2"}),
         ),
         _plain(
             "KFSS",

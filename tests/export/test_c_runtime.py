@@ -45,8 +45,9 @@ MO2 = mo.SecondOrderGains(np.linspace(40.0, 200.0, 7), np.linspace(10.0, 60.0, 7
 ESO = mo.ESOGains(np.linspace(20.0, 120.0, 7))
 DOB = mo.DOBGains(np.linspace(20.0, 80.0, 7))
 KFSS = mo.steady_kalman_gains(6.25e-3 * np.geomspace(0.1, 10.0, 7), np.full(7, 1e-6), DT)
+KF = mo.KalmanGains(6.25e-3 * np.geomspace(0.1, 10.0, 7), np.full(7, 1e-6))
 ALL = {"FO": FO, "SOSM": SOSM, "SOSML": SOSML, "FFO": FFO, "MO2": MO2, "ESO": ESO, "DOB": DOB,
-       "KFSS": KFSS}  # fmt: skip
+       "KFSS": KFSS, "KF": KF}  # fmt: skip
 
 
 @pytest.fixture(scope="session")
@@ -75,15 +76,17 @@ def synthetic():
     return plant()
 
 
-def op_by_op(gains, tau, beta, p):
-    """The library's observer stepped from Python, each jnp operation on its own, float64."""
+def op_by_op(gains, tau, beta, p, dtype="float64"):
+    """The library's observer stepped from Python, each jnp operation on its own (float64,
+    or float32 with the gains and inputs rounded to float first, as the C `_f` run has
+    them)."""
     from momobs_jax.observers.registry import observer_spec
 
     spec = observer_spec(gains)  # the SOSM runs as the SOSML with S2 = T2 = 0
     observer = spec.observer("explicit")
-    with jax.enable_x64(True):
-        g = spec.canonical(type(gains)(*(jnp.asarray(x, jnp.float64) for x in gains)))
-        x = mo.ObserverInput(*(jnp.asarray(a, jnp.float64) for a in (tau, beta, p)))
+    with jax.enable_x64(dtype == "float64"):
+        g = spec.canonical(type(gains)(*(jnp.asarray(np.asarray(x, dtype)) for x in gains)))
+        x = mo.ObserverInput(*(jnp.asarray(np.asarray(a, dtype)) for a in (tau, beta, p)))
         state = observer.init(g, jax.tree_util.tree_map(lambda a: a[0], x))
         out, p_hat = [], []
         for k in range(tau.shape[0]):
@@ -123,6 +126,7 @@ def chattering_onset(p_hat, p):
         "ESO",
         "DOB",
         "KFSS",
+        "KF",
     ],  # fmt: skip
 )
 def test_c_equals_library_in_the_same_operation_order(runtime, synthetic, kind):
@@ -134,13 +138,24 @@ def test_c_equals_library_in_the_same_operation_order(runtime, synthetic, kind):
     np.testing.assert_array_equal(c, ref)
 
 
-@pytest.mark.parametrize("kind", ["FO", "FFO", "MO2", "ESO", "DOB", "KFSS"])
+@pytest.mark.parametrize("kind", ["FO", "FFO", "MO2", "ESO", "DOB", "KFSS", "KF"])
 def test_c_linear_observers_equal_the_jitted_library(runtime, synthetic, kind):
     """The smooth observers: XLA's fused rounding stays within 1e-12 of the C runtime."""
     tau, beta, p, _, _ = synthetic
     c, _ = c_rollout(dep(ALL[kind]), tau, beta, p, runtime=runtime)
     ref, _ = jitted(ALL[kind], tau, beta, p)
     assert np.max(np.abs(c - ref)) <= 1e-12 * max(1.0, np.max(np.abs(ref)))
+
+
+@pytest.mark.parametrize("kind", ["KFSS", "KF"])
+def test_c_float32_kalman_filters_equal_the_library_float32_op_by_op(runtime, synthetic, kind):
+    """The `_f` step of the Kalman filters (KF's gains and covariance: two divisions a
+    sample): bit-identical to the library's float32 step in the same operation order."""
+    tau, beta, p = (x.astype(np.float32) for x in synthetic[:3])
+    c, _ = c_rollout(dep(ALL[kind]), tau, beta, p, dtype="float32", runtime=runtime)
+    ref, _ = op_by_op(ALL[kind], tau, beta, p, dtype="float32")
+    assert c.dtype == ref.dtype == np.float32 and np.max(np.abs(ref)) > 1.0
+    np.testing.assert_array_equal(c, ref)
 
 
 def window_means(x, w=50):
@@ -207,6 +222,7 @@ def _observer_struct(runtime, dtype="float64"):
     size."""
     M, real = runtime.max_joints, ctypes.c_double if dtype == "float64" else ctypes.c_float
     fields = [("cfg", runtime.config[dtype]), ("x", real * M), ("y", real * M), ("z", real * M),
+              ("P11", real * M), ("P12", real * M), ("P22", real * M),
               ("ready", ctypes.c_int), ("started", ctypes.c_int),
               ("error_joint", ctypes.c_int)]  # fmt: skip
     cls = type("momobs_" + dtype[5], (ctypes.Structure,), {"_fields_": fields})
@@ -240,7 +256,7 @@ def _init(runtime, gains=SOSML, **fields):
         ({"T2": (2, math.inf)}, -5),
         ({"n": 0}, -3),
         ({"n": 10_000}, -3),
-        ({"kind": 8}, -2),  # past enum momobs_kind
+        ({"kind": 9}, -2),  # past enum momobs_kind
         ({"use_thresholds": 1}, -6),  # thresholds left at 0
         ({"use_friction": 1}, -7),  # v_c left at 0
     ],
@@ -265,13 +281,22 @@ def test_init_rejects_fo_gain_and_names_joint(runtime):
     assert status == -8
 
 
+@pytest.mark.parametrize("field, joint", [("K", 2), ("K2", 5)])
+def test_init_rejects_a_kalman_noise_that_is_not_positive(runtime, field, joint):
+    """KF reads Q as K and R as K2: either not finite and > 0 is MOMOBS_ERR_GAIN at its joint."""
+    for bad in (0.0, -1e-6, math.nan, math.inf):
+        status, obs = _init(runtime, KF, **{field: (joint, bad)})
+        assert status == -5 and obs.error_joint == joint and not obs.ready
+    assert _init(runtime, KF)[0] == 0
+
+
 def test_online_observer_c_equals_numpy(runtime, synthetic):
     """OnlineObserver, one sample at a time, through ctypes and through numpy: the same
     numbers (bit for bit, chattering included), and the C rollout's."""
     tau, beta, p, qd, _ = synthetic
     th = np.full(7, 4.0)
     fr = ObserverFriction(viscous=0.2, coulomb=0.3, v_c=0.02, offset=0.1)
-    for gains in (FO, SOSM, SOSML, FFO, MO2, ESO, DOB, KFSS):
+    for gains in (FO, SOSM, SOSML, FFO, MO2, ESO, DOB, KFSS, KF):
         for dtype in ("float64", "float32"):
             kw = dict(thresholds=th, friction=fr, force=True, dtype=dtype)
             a = OnlineObserver(gains, DT, backend="c", **kw)
@@ -355,7 +380,7 @@ TH = np.full(7, 5.0)
 
 
 @pytest.mark.parametrize("dtype", ["float64", "float32"])
-@pytest.mark.parametrize("kind", ["FO", "SOSML"])
+@pytest.mark.parametrize("kind", ["FO", "SOSML", "KF"])
 def test_step_refuses_a_sample_that_would_overflow_the_state(runtime, kind, dtype):
     """A finite p = 1e308 (float64) or 3e38 (float32) at one sample: momobs_step_d refuses
     it with MOMOBS_ERR_OVERFLOW naming the joint, writes nothing (state, tau_ext, flags), and
@@ -604,6 +629,31 @@ def test_generated_header_and_driver_program(runtime, synthetic, tmp_path):
     assert res.returncode == 1 and "every gain must be finite and > 0 (joint 0)" in res.stderr
 
 
+def test_kalman_filter_exports_to_the_c_header_and_driver(runtime, synthetic, tmp_path):
+    """`momobs export GAINS --to c` of a KF gains file: Q and R land in K and K2 under
+    MOMOBS_KF, and the driver's run equals the runtime's through Python."""
+    from momobs_jax.apps.cli import main
+
+    tau, beta, p, qd, _ = synthetic
+    record = {"observer": "KF", "joints": 7, "discretization": "explicit",
+              "Q": KF.Q.tolist(), "R": KF.R.tolist()}  # fmt: skip
+    (tmp_path / "kf.json").write_text(json.dumps(record))
+    header = tmp_path / "momobs_gains.h"
+    args = ["export", str(tmp_path / "kf.json"), "--to", "c", "--dt", str(DT), "--force"]
+    assert main([*args, "--out", str(header)]) == 0
+    text = header.read_text()
+    assert "#define MOMOBS_GAINS_KIND MOMOBS_KF" in text
+    assert "#define MOMOBS_GAINS_K {" in text and "#define MOMOBS_GAINS_K2 {" in text
+    exe = tmp_path / "driver"
+    rt.compile_c(rt.find_compiler(), [rt.DRIVER_SOURCE], exe, shared=False,
+                 extra=["-I", tmp_path])  # fmt: skip
+    np.concatenate([tau, beta, p, qd], axis=1).astype("<f8").tofile(tmp_path / "in.bin")
+    subprocess.run([exe, tmp_path / "in.bin", tmp_path / "out.bin"], check=True)
+    est = np.frombuffer((tmp_path / "out.bin").read_bytes()[: len(tau) * 7 * 8], "<f8")
+    ref, _ = c_rollout(dep(KF), tau, beta, p, runtime=runtime)
+    np.testing.assert_array_equal(est.reshape(len(tau), 7), ref)
+
+
 @pytest.fixture(scope="module")
 def arm7_run():
     """arm7 along a sinusoid with a load hanging from link 7 and a bump on joint 4 (MJX,
@@ -661,7 +711,7 @@ def test_runtime_kinds_are_the_headers_enum_and_the_registrys():
     body = re.search(r"enum momobs_kind \{([^}]*)\}", header).group(1)
     enum = {k.strip(): int(v) for k, v in (item.split("=") for item in body.split(","))}
     assert rt.KINDS == enum
-    assert c_observers() == ("FO", "SOSM", "SOSML", "FFO", "MO2", "ESO", "DOB", "KFSS")
+    assert c_observers() == ("FO", "SOSM", "SOSML", "FFO", "MO2", "ESO", "DOB", "KF", "KFSS")
     fields = {name for name, _ in rt.load_runtime().config["float64"]._fields_}
     for name in c_observers():
         kind, to_config = c_runtime(name)

@@ -279,8 +279,8 @@ def test_the_registry_holds_every_gain_type_once():
         g = spec.default(3, 1e-3)
         assert isinstance(g, spec.gains) and bool(np.all(mo.discrete_stability(g, 1e-3).ok))
         assert spec.stability is not None and spec.kernel
-        # the C runtime holds three states per joint: the time-varying Kalman filter five
-        assert (spec.c_kind is None) == (spec.name == "KF")
+        # the C runtime runs every built-in observer (the Kalman filters included)
+        assert spec.c_kind is not None
     names = [s.name for s in OBSERVERS.values()]
     assert names == [*mo.PAPER_GAINS[1], "FFO", "MO2", "ESO", "DOB", "KF", "KFSS"]
     for spec in OBSERVERS.values():

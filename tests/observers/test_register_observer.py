@@ -142,7 +142,7 @@ def test_it_runs_through_simulate_estimate_a_study_and_tune(filtered_fo, tmp_pat
     # the exporters read the registry: no C runtime for it, refused by name before writing
     from momobs_jax.export import ExportError, load_deployment
 
-    no_c = "observer LPFO has no C runtime.*FO, SOSM, SOSML, FFO, MO2, ESO, DOB or KFSS"
+    no_c = "observer LPFO has no C runtime.*FO, SOSM, SOSML, FFO, MO2, ESO, DOB, KF or KFSS"
     with pytest.raises(ExportError, match=no_c):
         load_deployment(tmp_path / "tune" / "gains.json")
     assert main(["export", str(tmp_path / "tune" / "gains.json"), "--to", "c"]) == 2

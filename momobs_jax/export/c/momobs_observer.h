@@ -32,9 +32,11 @@
  * never detected. momobs_step_unchecked_d skips both checks; use it only where every input
  * is checked upstream (momobs_inputs_finite_d) and bounded.
  *
- * ABI 3 (MOMOBS_ABI_VERSION): the filtered first-order (MOMOBS_FFO), second-order
- * (MOMOBS_MO2), extended-state (MOMOBS_ESO) and disturbance (MOMOBS_DOB) observers and the
- * steady-state Kalman filter (MOMOBS_KFSS), the config's K2 and the observer's third state z.
+ * ABI 4 (MOMOBS_ABI_VERSION): the time-varying Kalman filter (MOMOBS_KF, Q and R as K and
+ * K2) and the observer's covariance P11, P12, P22 (after z; every other kind as in ABI 3).
+ * ABI 3: the filtered first-order (MOMOBS_FFO), second-order (MOMOBS_MO2), extended-state
+ * (MOMOBS_ESO) and disturbance (MOMOBS_DOB) observers and the steady-state Kalman filter
+ * (MOMOBS_KFSS), the config's K2 and the observer's third state z.
  * ABI 2: momobs_step and momobs_step_dt refuse what ABI 1's
  * momobs_step_checked refused and, in addition, an update that overflows;
  * momobs_step_checked is gone (momobs_step_dt is it), and ABI 1's unchecked step is
@@ -65,7 +67,7 @@
 #ifndef MOMOBS_OBSERVER_H
 #define MOMOBS_OBSERVER_H
 
-#define MOMOBS_ABI_VERSION 3
+#define MOMOBS_ABI_VERSION 4
 
 /* Largest joint count a config can hold (storage is inline, no allocation). */
 #ifndef MOMOBS_MAX_JOINTS
@@ -84,7 +86,8 @@ enum momobs_kind {
     MOMOBS_MO2 = 4,
     MOMOBS_ESO = 5,
     MOMOBS_DOB = 6,
-    MOMOBS_KFSS = 7
+    MOMOBS_KFSS = 7,
+    MOMOBS_KF = 8
 };
 
 /* Return codes; steps return the number of flagged joints (>= 0) on success. */
@@ -106,8 +109,10 @@ enum momobs_status {
 /* Configuration (per joint j < n). FO reads K; SOSM reads S1 (= S) and T1 (= T); SOSML reads
  * S1, T1, S2, T2; FFO reads K and K2 (= W, the low-pass bandwidth); MO2 reads K (= K1) and
  * K2; ESO reads K (= W0, its bandwidth in rad/s); DOB reads K (= G, its Q filter's
- * cut-off); KFSS reads K (= L1) and K2 (= L2). Units as in the paper: K, K2, T2 in 1/s,
- * T1 in X^1/2/s, S1 in X/s^2, S2 in 1/s^2 (X = N m s or N s). */
+ * cut-off); KFSS reads K (= L1) and K2 (= L2); KF reads K (= Q, tau_e's random-walk
+ * intensity in (N m)^2/s) and K2 (= R, the momentum's noise variance in X^2). Units as in
+ * the paper otherwise: K, K2, T2 in 1/s, T1 in X^1/2/s, S1 in X/s^2, S2 in 1/s^2
+ * (X = N m s or N s). */
 typedef struct {
     int kind;
     int n;
@@ -129,12 +134,18 @@ typedef struct {
 
 typedef struct {
     momobs_config_d cfg;
-    /* x: FO, FFO, MO2: I_k; SOSM/SOSML: p^_k; ESO: z1_k; DOB: p_(k-1); KFSS: p predicted
-     * y: FO, FFO, MO2: p_0; SOSM/SOSML: sigma_k; ESO: z2_k; DOB: tau + beta at k-1; KFSS: d
-     * z: FFO, DOB: f_(k-1); MO2: r_k; else unused */
+    /* x: FO, FFO, MO2: I_k; SOSM/SOSML: p^_k; ESO: z1_k; DOB: p_(k-1); KFSS, KF: p
+     *    predicted
+     * y: FO, FFO, MO2: p_0; SOSM/SOSML: sigma_k; ESO: z2_k; DOB: tau + beta at k-1; KFSS,
+     *    KF: d predicted
+     * z: FFO, DOB: f_(k-1); MO2: r_k; else unused
+     * P11, P12, P22: KF: the predicted covariance's entries (p, p), (p, d), (d, d); else 0 */
     double x[MOMOBS_MAX_JOINTS];
     double y[MOMOBS_MAX_JOINTS];
     double z[MOMOBS_MAX_JOINTS];
+    double P11[MOMOBS_MAX_JOINTS];
+    double P12[MOMOBS_MAX_JOINTS];
+    double P22[MOMOBS_MAX_JOINTS];
     int ready;                   /* 1 after a successful init */
     int started;                 /* 1 once the first sample set the initial state */
     int error_joint;             /* joint of the last init or step error, -1 if none */
@@ -164,6 +175,9 @@ typedef struct {
     float x[MOMOBS_MAX_JOINTS];
     float y[MOMOBS_MAX_JOINTS];
     float z[MOMOBS_MAX_JOINTS];
+    float P11[MOMOBS_MAX_JOINTS];
+    float P12[MOMOBS_MAX_JOINTS];
+    float P22[MOMOBS_MAX_JOINTS];
     int ready;
     int started;
     int error_joint;
@@ -221,7 +235,7 @@ const char *momobs_status_string(int status)
     switch (status) {
     case MOMOBS_OK: return "ok";
     case MOMOBS_ERR_NULL: return "a required pointer is NULL";
-    case MOMOBS_ERR_KIND: return "kind must be one of enum momobs_kind (MOMOBS_FO ... MOMOBS_KFSS)";
+    case MOMOBS_ERR_KIND: return "kind must be one of enum momobs_kind (MOMOBS_FO ... MOMOBS_KF)";
     case MOMOBS_ERR_JOINTS: return "n must be between 1 and MOMOBS_MAX_JOINTS";
     case MOMOBS_ERR_DT: return "dt must be finite and > 0";
     case MOMOBS_ERR_GAIN: return "every gain must be finite and > 0";
@@ -265,7 +279,7 @@ const char *momobs_status_string(int status)
         obs->started = 0;                                                                     \
         obs->error_joint = -1;                                                                \
         if (!cfg) return MOMOBS_ERR_NULL;                                                     \
-        if (cfg->kind < MOMOBS_FO || cfg->kind > MOMOBS_KFSS) return MOMOBS_ERR_KIND;         \
+        if (cfg->kind < MOMOBS_FO || cfg->kind > MOMOBS_KF) return MOMOBS_ERR_KIND;           \
         if (cfg->n < 1 || cfg->n > MOMOBS_MAX_JOINTS) return MOMOBS_ERR_JOINTS;               \
         if (!momobs__positive##sfx(cfg->dt)) return MOMOBS_ERR_DT;                            \
         for (j = 0; j < cfg->n; ++j) {                                                        \
@@ -274,7 +288,7 @@ const char *momobs_status_string(int status)
             if (cfg->kind == MOMOBS_FO || cfg->kind == MOMOBS_ESO || cfg->kind == MOMOBS_DOB) \
                 ok = momobs__positive##sfx(cfg->K[j]);                                        \
             else if (cfg->kind == MOMOBS_FFO || cfg->kind == MOMOBS_MO2 ||                    \
-                     cfg->kind == MOMOBS_KFSS)                                                \
+                     cfg->kind == MOMOBS_KFSS || cfg->kind == MOMOBS_KF)                      \
                 ok = momobs__positive##sfx(cfg->K[j]) && momobs__positive##sfx(cfg->K2[j]);   \
             else                                                                              \
                 ok = momobs__positive##sfx(cfg->S1[j]) && momobs__positive##sfx(cfg->T1[j]) &&\
@@ -322,28 +336,39 @@ const char *momobs_status_string(int status)
         return MOMOBS_OK;                                                                     \
     }                                                                                         \
                                                                                               \
-    /* One sample's update, written to nx, ny, nz (the next state) and out (the               \
-     * estimate); the observer is only read, so that a refused sample leaves it as it was. */ \
+    /* One sample's update, written to nx, ny, nz, n11, n12, n22 (the next state) and out     \
+     * (the estimate); the observer is only read, so that a refused sample leaves it as it    \
+     * was. */                                                                                \
     static void momobs__update##sfx(const momobs##sfx *obs, real dt, const real *tau,         \
                                     const real *beta, const real *p, const real *qd,          \
-                                    real *nx, real *ny, real *nz, real *out)                  \
+                                    real *nx, real *ny, real *nz, real *n11, real *n12,       \
+                                    real *n22, real *out)                                     \
     {                                                                                         \
         const momobs_config##sfx *c = &obs->cfg;                                              \
         int j;                                                                                \
         for (j = 0; j < c->n; ++j) {                                                          \
             real x = obs->x[j], y = obs->y[j], z = obs->z[j], t = tau[j];                     \
+            real P11 = obs->P11[j], P12 = obs->P12[j], P22 = obs->P22[j];                     \
+            int kf = c->kind == MOMOBS_KF;                                                    \
             int momentum = c->kind == MOMOBS_SOSM || c->kind == MOMOBS_SOSML ||               \
                            c->kind == MOMOBS_ESO || c->kind == MOMOBS_DOB ||                  \
-                           c->kind == MOMOBS_KFSS;                                            \
+                           c->kind == MOMOBS_KFSS || kf;                                      \
             if (!obs->started) { /* init(gains, first sample) of the library */               \
                 x = momentum ? p[j] : (real)0;                                                \
                 y = momentum ? (real)0 : p[j];                                                \
                 z = (real)0;                                                                  \
+                /* KF's prior: p_0 with variance R, d = 0 with variance Q x 1 s */            \
+                P11 = kf ? c->K2[j] : (real)0;                                                \
+                P12 = (real)0;                                                                \
+                P22 = kf ? c->K[j] : (real)0;                                                 \
             }                                                                                 \
             if (c->use_friction)                                                              \
                 t = t - ((c->viscous[j] * qd[j] + c->coulomb[j] * TANH(qd[j] / c->v_c[j])) +  \
                          c->offset[j]);                                                       \
             nz[j] = z;                                                                        \
+            n11[j] = P11;                                                                     \
+            n12[j] = P12;                                                                     \
+            n22[j] = P22;                                                                     \
             if (c->kind == MOMOBS_FO || c->kind == MOMOBS_FFO) {                              \
                 real r = c->K[j] * ((p[j] - y) - x); /* eq. 5 */                              \
                 out[j] = r;                                                                   \
@@ -359,6 +384,19 @@ const char *momobs_status_string(int status)
                 out[j] = y + c->K2[j] * innovation;                                           \
                 nx[j] = p_now + dt * ((t + beta[j]) + out[j]);                                \
                 ny[j] = out[j];                                                               \
+            } else if (kf) { /* update with p_k (gains P C^T / S), then predict */            \
+                real S = P11 + c->K2[j];                                                      \
+                real k1 = P11 / S, k2 = P12 / S;                                              \
+                real innovation = p[j] - x;                                                   \
+                real p_now = x + k1 * innovation;                                             \
+                real a11 = P11 * (c->K2[j] / S), a12 = P12 * (c->K2[j] / S);                  \
+                real a22 = P22 - k2 * P12; /* the updated covariance */                       \
+                out[j] = y + k2 * innovation;                                                 \
+                nx[j] = p_now + dt * ((t + beta[j]) + out[j]);                                \
+                ny[j] = out[j];                                                               \
+                n11[j] = a11 + dt * ((real)2 * a12 + dt * a22);                               \
+                n12[j] = a12 + dt * a22;                                                      \
+                n22[j] = a22 + c->K[j] * dt;                                                  \
             } else if (c->kind == MOMOBS_DOB) {                                               \
                 out[j] = z + (c->K[j] * (p[j] - x) - (c->K[j] * dt) * (y + z));               \
                 nx[j] = p[j];                                                                 \
@@ -392,7 +430,8 @@ const char *momobs_status_string(int status)
                                                                                               \
     /* Take an update in: the state, tau_ext and flags; the number of flagged joints. */      \
     static int momobs__commit##sfx(momobs##sfx *obs, const real *nx, const real *ny,          \
-                                   const real *nz, const real *out, real *tau_ext,            \
+                                   const real *nz, const real *n11, const real *n12,          \
+                                   const real *n22, const real *out, real *tau_ext,           \
                                    int *flags)                                                \
     {                                                                                         \
         const momobs_config##sfx *c = &obs->cfg;                                              \
@@ -401,6 +440,9 @@ const char *momobs_status_string(int status)
             obs->x[j] = nx[j];                                                                \
             obs->y[j] = ny[j];                                                                \
             obs->z[j] = nz[j];                                                                \
+            obs->P11[j] = n11[j];                                                             \
+            obs->P12[j] = n12[j];                                                             \
+            obs->P22[j] = n22[j];                                                             \
             tau_ext[j] = out[j];                                                              \
             if (c->use_thresholds) {                                                          \
                 int hit = FABS(out[j]) > c->threshold[j];                                     \
@@ -420,17 +462,19 @@ const char *momobs_status_string(int status)
                                    real *tau_ext, int *flags)                                 \
     {                                                                                         \
         real nx[MOMOBS_MAX_JOINTS], ny[MOMOBS_MAX_JOINTS], nz[MOMOBS_MAX_JOINTS];             \
+        real n11[MOMOBS_MAX_JOINTS], n12[MOMOBS_MAX_JOINTS], n22[MOMOBS_MAX_JOINTS];          \
         real out[MOMOBS_MAX_JOINTS];                                                          \
         int status = momobs__usable##sfx(obs, dt, tau, beta, p, qd, tau_ext);                 \
         if (status != MOMOBS_OK) return status;                                               \
-        momobs__update##sfx(obs, dt, tau, beta, p, qd, nx, ny, nz, out);                      \
-        return momobs__commit##sfx(obs, nx, ny, nz, out, tau_ext, flags);                     \
+        momobs__update##sfx(obs, dt, tau, beta, p, qd, nx, ny, nz, n11, n12, n22, out);       \
+        return momobs__commit##sfx(obs, nx, ny, nz, n11, n12, n22, out, tau_ext, flags);      \
     }                                                                                         \
                                                                                               \
     int momobs_step_dt##sfx(momobs##sfx *obs, real dt, const real *tau, const real *beta,     \
                             const real *p, const real *qd, real *tau_ext, int *flags)         \
     {                                                                                         \
         real nx[MOMOBS_MAX_JOINTS], ny[MOMOBS_MAX_JOINTS], nz[MOMOBS_MAX_JOINTS];             \
+        real n11[MOMOBS_MAX_JOINTS], n12[MOMOBS_MAX_JOINTS], n22[MOMOBS_MAX_JOINTS];          \
         real out[MOMOBS_MAX_JOINTS];                                                          \
         int j, status = momobs__usable##sfx(obs, dt, tau, beta, p, qd, tau_ext);              \
         if (status != MOMOBS_OK) return status;                                               \
@@ -439,15 +483,16 @@ const char *momobs_status_string(int status)
             obs->error_joint = j;                                                             \
             return MOMOBS_ERR_INPUT;                                                          \
         }                                                                                     \
-        momobs__update##sfx(obs, dt, tau, beta, p, qd, nx, ny, nz, out);                      \
+        momobs__update##sfx(obs, dt, tau, beta, p, qd, nx, ny, nz, n11, n12, n22, out);       \
         /* the estimate is finite where the next state is: FO's r enters nx, SOSML's is y */  \
         for (j = 0; j < obs->cfg.n; ++j) {                                                    \
-            if (!isfinite(nx[j]) || !isfinite(ny[j]) || !isfinite(nz[j])) {                   \
+            if (!isfinite(nx[j]) || !isfinite(ny[j]) || !isfinite(nz[j]) ||                   \
+                !isfinite(n11[j]) || !isfinite(n12[j]) || !isfinite(n22[j])) {                \
                 obs->error_joint = j;                                                         \
                 return MOMOBS_ERR_OVERFLOW;                                                   \
             }                                                                                 \
         }                                                                                     \
-        return momobs__commit##sfx(obs, nx, ny, nz, out, tau_ext, flags);                     \
+        return momobs__commit##sfx(obs, nx, ny, nz, n11, n12, n22, out, tau_ext, flags);      \
     }                                                                                         \
                                                                                               \
     int momobs_step##sfx(momobs##sfx *obs, const real *tau, const real *beta, const real *p,  \
