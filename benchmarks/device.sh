@@ -89,3 +89,9 @@ run certify_speed 200 python3 benchmarks/certify_speed.py --sizes 7,35,140,1344 
 # (issue 29: each at >= 50 % of the SOSML's lane-steps/s)
 run linear_throughput 200 python3 benchmarks/observer_throughput.py --kinds SOSML,FO,FFO,MO2,ESO,DOB,KF,KFSS \
   --B 1048576 --T 1000 --numpy-max-work 0 --out "$OUT/linear_throughput.md"
+# every observer tuned on arm7's contact problem (issue 29's comparison study: the shipped
+# tuned sets momobs_jax/studies/tuned/arm7_<KIND>.json), `momobs tune --observer KIND`
+for kind in FFO MO2 ESO DOB KF KFSS; do
+  run "tune_$kind" 240 python3 -c "import sys; from momobs_jax.apps.cli import main; sys.exit(main(sys.argv[1:]))" \
+    tune tuning/configs/arm7_contact_impact.toml --observer "$kind" --out "$OUT/tune_$kind" --quiet
+done

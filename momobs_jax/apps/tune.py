@@ -22,16 +22,21 @@ def register(subparsers) -> None:
     p.add_argument("--discretization", choices=("explicit", "implicit"), default=None,
                    help="override [observer] discretization (e.g. tune the implicit SOSML on a "
                    "config written for the explicit one)")  # fmt: skip
+    p.add_argument("--observer", default=None, metavar="KIND",
+                   help="override [observer] kind: the same problem for another observer (FO, "
+                   "SOSM, SOSML, FFO, MO2, ESO, DOB, KF, KFSS or a registered one)")  # fmt: skip
     p.set_defaults(handler=run)
 
 
 def run(args: argparse.Namespace) -> int:
     # imported here: the command line sets XLA's flags before anything imports JAX
-    from momobs_jax.tuning.config import load_config, with_discretization
+    from momobs_jax.tuning.config import load_config, with_discretization, with_observer
     from momobs_jax.tuning.log_problem import read_config_log
     from momobs_jax.tuning.storage import prepare_out, resume_simulator
 
     cfg = load_config(args.config)
+    if args.observer is not None:
+        cfg = with_observer(cfg, args.observer, str(args.config))
     if args.discretization is not None:
         cfg = with_discretization(cfg, args.discretization, str(args.config))
     cfg = resume_simulator(cfg, args.out)  # fails before any compute

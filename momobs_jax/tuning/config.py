@@ -479,6 +479,19 @@ def _check_pole_region(o: dict, where: str) -> None:
         )
 
 
+def with_observer(cfg: TuningConfig, kind: str, where: str) -> TuningConfig:
+    """``cfg`` with ``[observer] kind = kind`` (``momobs tune --observer``: the same problem
+    for another observer), checked as the config's own key is (a registered observer, its
+    discretisation, its pole region)."""
+    if kind not in KINDS:
+        raise ConfigError(f"{where}: --observer must be one of {', '.join(KINDS)}, got {kind!r}")
+    o = dataclasses.replace(cfg.observer, kind=kind)
+    _check_form(kind, o.discretization, f"{where}: --observer {kind} with [observer] "
+                "discretization = ")  # fmt: skip
+    _check_pole_region(dataclasses.asdict(o), f"{where}: --observer {kind}")
+    return dataclasses.replace(cfg, observer=o)
+
+
 def with_discretization(cfg: TuningConfig, form: str, where: str) -> TuningConfig:
     """``cfg`` with ``[observer] discretization = form`` (``momobs tune --discretization``),
     checked as the config's own key is."""
