@@ -245,7 +245,7 @@ def build_parser() -> argparse.ArgumentParser:
     """The ``momobs`` parser: ``demo`` and ``study`` here, ``tune``, ``replay`` and ``export``
     from their modules (:mod:`momobs_jax.apps.tune`, ...); each subcommand's handler is
     ``args.handler``."""
-    from momobs_jax.apps import export, replay, tune
+    from momobs_jax.apps import compare, export, replay, tune
 
     parser = argparse.ArgumentParser(prog="momobs", description="momentum observers (momobs-jax)")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -291,7 +291,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="also write results.nc (an xarray Dataset; needs momobs-jax[studies])",
     )
     p_study.set_defaults(handler=_study_command)
-    for command in (tune, replay, export):
+    for command in (tune, replay, export, compare):
         command.register(sub)
     return parser
 

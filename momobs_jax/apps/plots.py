@@ -127,6 +127,49 @@ def plot_operating_characteristic(curves: dict, runs: int, path, events: dict) -
     return _save(fig, path)
 
 
+def plot_pareto(rows, path, runs: int, false_alarm: float, event: str = "impact") -> Path:
+    """The observers' noise-delay plane (:func:`momobs_jax.studies.compare.compare`'s rows):
+    estimate noise against the impact's delay at equal false-alarm rate, the Pareto front
+    joined, each observer family in one colour; right, the contact RMSE with the exact and
+    the perturbed model."""
+    fig = Figure(figsize=(12.0, 4.6), layout="constrained")
+    ax, ax_m = fig.subplots(1, 2, width_ratios=(3, 2))
+    families = list(dict.fromkeys(r.observer for r in rows))
+    color = {k: f"C{i % 10}" for i, k in enumerate(families)}
+    for r in rows:
+        ax.scatter([r.noise_std], [r.delay_ms], s=60 if r.pareto else 30, color=color[r.observer],
+                   edgecolor="k" if r.pareto else "none", zorder=3)  # fmt: skip
+        ax.annotate(r.name, (r.noise_std, r.delay_ms), fontsize=7, xytext=(4, 3),
+                    textcoords="offset points")  # fmt: skip
+    front = sorted((r for r in rows if r.pareto), key=lambda r: r.noise_std)
+    if front:
+        ax.step([r.noise_std for r in front], [r.delay_ms for r in front], where="post",
+                color="0.4", lw=1, ls="--", label="Pareto front")  # fmt: skip
+    for k in families:
+        ax.scatter([], [], color=color[k], label=k)
+    ax.set_xscale("log")
+    ax.set_xlabel("estimate-noise std, mean of joints [N·m] (contact-free runs)")
+    ax.set_ylabel(f"{event}: mean detection delay [ms]")
+    rate = (
+        "no contact-free run exceeds" if false_alarm == 0 else f"false-alarm rate {false_alarm:g}"
+    )
+    ax.set_title(f"thresholds calibrated per observer and joint ({rate}; {runs} runs)")
+    ax.legend(fontsize=7, ncol=2)
+    ax.grid(alpha=0.3, which="both")
+    perts = sorted({p for r in rows for p in r.model_error})
+    y = np.arange(len(rows))
+    ax_m.barh(y, [r.rmse for r in rows], height=0.4, color="tab:blue", label="exact model")
+    for i, p in enumerate(perts):
+        ax_m.barh(y + 0.4 * (i + 1), [r.model_error[p][0] for r in rows], height=0.4,
+                  color="tab:orange", alpha=0.8 / (i + 1),
+                  label=f"{100 * p:g} % inertia error")  # fmt: skip
+    ax_m.set_yticks(y + 0.2 * len(perts), [r.name for r in rows], fontsize=7)
+    ax_m.set_xlabel("sustained contact: tracking RMSE, mean of joints [N·m]")
+    ax_m.legend(fontsize=7)
+    ax_m.grid(alpha=0.3, axis="x")
+    return _save(fig, path)
+
+
 def _save(fig, path, dpi: int = 110) -> Path:
     """The figure as a PNG at ``path``, written atomically (:mod:`momobs_jax._atomic`)."""
     path = Path(path)

@@ -18,7 +18,8 @@ def test_demo_writes_png_json_and_report(tmp_path):
     check_demo_outputs(tmp_path)
 
 
-DEMO_SETS = {"FO25", "FO_tuned", "SOSML_set1", "SOSML_tuned", "SOSML_implicit_tuned"}
+DEMO_SETS = {"FO25", "FO_tuned", "SOSML_set1", "SOSML_tuned", "SOSML_implicit_tuned",
+             *(f"{k}_tuned" for k in ("FFO", "MO2", "ESO", "DOB", "KF", "KFSS"))}  # fmt: skip
 
 
 def check_demo_outputs(tmp_path):
@@ -114,6 +115,7 @@ def test_demo_on_another_robot_is_configured_for_it(capsys):
         "SOSML_set1",
         "SOSML_tuned",
         "SOSML_implicit_tuned",
+        *(f"{k}_tuned" for k in ("FFO", "MO2", "ESO", "DOB", "KF", "KFSS")),
     ]
     assert main(["demo", "--robot", "nowhere.xml", "--out", "/tmp/momobs_never"]) == 2
     err = capsys.readouterr().err.strip().splitlines()

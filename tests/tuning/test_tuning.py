@@ -226,9 +226,37 @@ def test_momobs_tune_writes_gains_json(tmp_path, capsys):
 
 TUNED_DIR = Path(mo.__path__[0]) / "studies" / "tuned"
 SHIPPED = sorted(str(p) for p in TUNED_DIR.glob("*.json"))
+#: the other families' sets, tuned on arm7's problem (`momobs tune ... --observer KIND`)
+SHIPPED_LINEAR = [p for p in SHIPPED if json.loads(open(p).read())["observer"] != "SOSML"]
+SHIPPED_SOSML = [p for p in SHIPPED if p not in SHIPPED_LINEAR]
 
 
-@pytest.mark.parametrize("path", SHIPPED, ids=lambda p: p.rsplit("/", 1)[-1])
+@pytest.mark.parametrize("path", SHIPPED_LINEAR, ids=lambda p: p.rsplit("/", 1)[-1])
+def test_shipped_linear_observer_gains_are_stable_and_beat_their_defaults(path):
+    """Each family's shipped arm7 set: read back checked, explicit Euler stable at 1 kHz
+    (recomputed from its poles), its poles those the file records as stable, the tuned
+    exact loss at most 0.5 x the family's default gains on the same problem and no worse
+    than any start, tuned on the SOSML's problem (the same config), and the demo and the
+    comparison study read it as it is."""
+    data = json.loads(open(path).read())
+    gains, meta = mo.load_gains(path)
+    kind = data["observer"]
+    assert path.endswith(f"arm7_{kind}.json") and data["joints"] == 7
+    assert bool(np.all(mo.discrete_stability(gains, 1e-3).ok)) and all(data["euler_stable"])
+    radius = np.max(np.abs(mo.discrete_poles(gains, 1e-3)), axis=-1)
+    np.testing.assert_allclose(radius, data["euler_spectral_radius"], rtol=1e-6)
+    assert data["loss_after"] <= 0.5 * data["loss_before"] and data["before"] == "default gains"
+    assert data["loss_after"] <= min(data["start_losses"]) * (1 + 1e-6)
+    sosml = json.loads((TUNED_DIR / "arm7_contact_impact.json").read_text())
+    assert data["problem"] == sosml["problem"]
+    for study in ("demo", "observers"):
+        cfg = mo.load_study_config(mo.__path__[0] + f"/studies/{study}.toml")
+        read = cfg["gains"][f"{kind}_tuned"]
+        for f in gains._fields:
+            np.testing.assert_allclose(np.asarray(getattr(read, f)), data[f], rtol=1e-12)
+
+
+@pytest.mark.parametrize("path", SHIPPED_SOSML, ids=lambda p: p.rsplit("/", 1)[-1])
 def test_shipped_tuned_gains_are_certified_euler_stable_and_beat_set1(path, x64):
     """The gain sets the project ships (the tuner's own gains.json, as written) are certified
     on every joint for the delta they were tuned for (a fresh search, and the stored
