@@ -118,3 +118,41 @@ def test_a_study_without_a_role_is_refused_naming_it():
         compare(_study(perturbations=(0.1,)))
     with pytest.raises(CompareError, match=r"false_alarm must be in \[0, 1\), got 1.5"):
         compare(_study(), 1.5)
+
+
+@pytest.mark.slow
+def test_momobs_compare_on_a_real_study(tmp_path, capsys):
+    """``momobs compare DIR`` on the shipped comparison study (2 seeds, three of its gain
+    sets): its files, and FO25's delay recomputed from the stored metrics by hand (per joint
+    the smallest grid threshold no contact-free run's max exceeds; the first joint over it)."""
+    import dataclasses
+
+    import momobs_jax as mo
+    from momobs_jax.apps.cli import main
+
+    cfg = mo.load_study_config(mo.__path__[0] + "/studies/observers.toml").with_seeds(2)
+    keep = [g for g in cfg.gain_sets if g.name in ("FO25", "SOSML_set1", "KF_tuned")]
+    cfg = dataclasses.replace(cfg, gain_sets=tuple(keep))
+    mo.run_study(cfg, tmp_path / "study", progress=False)
+    assert main(["compare", str(tmp_path / "study"), "--out", str(tmp_path / "cmp")]) == 0
+    out = capsys.readouterr().out
+    assert "| FO25 | FO |" in out and "## Conclusions" in out
+    assert (tmp_path / "cmp" / "pareto.png").read_bytes()[:4] == b"\x89PNG"
+    rec = json.loads((tmp_path / "cmp" / "compare.json").read_text())
+    assert [r["name"] for r in rec["rows"]] == ["FO25", "SOSML_set1", "KF_tuned"]
+    assert rec["event"] == "touch" and len(rec["rows"][0]["by_noise"]) == 3
+    study = mo.load_study(tmp_path / "study")
+    grid = np.asarray(sorted(set(cfg.study.thresholds)))
+
+    def sel(scenario, metric, g="FO25"):
+        return study.sel(gain_set=g, scenario=scenario, perturbation=0.0, metric=metric)
+
+    thr = [grid[np.argmax(grid >= m)] for m in sel("free", "quiet_max").max(axis=0)]
+    first = np.min([sel("touch", f"delay@{t:g}")[:, j] for j, t in enumerate(thr)], axis=0)
+    assert rec["rows"][0]["delay_ms"] == pytest.approx(1e3 * first[np.isfinite(first)].mean())
+    assert rec["rows"][0]["noise_std_Nm"] == pytest.approx(sel("free", "noise_std").mean())
+    # nonsense refused in one line
+    assert main(["compare", str(tmp_path / "study"), "--false-alarm", "1.5"]) == 2
+    assert main(["compare", str(tmp_path / "nowhere")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and "--false-alarm must be in [0, 1)" in err[0] and "no study" in err[1]
