@@ -6,9 +6,11 @@ same order, hence the same numbers: the C runtime (``momobs_observer.h``, compil
 on first use, called through ``ctypes``) and numpy. ``backend="auto"`` takes C when a
 compiler is available.
 
-The dynamics terms come either from a ``Robot`` (``step(q, qd, tau)``: ``M``, ``C^T qd``,
-``g`` and MuJoCo's passive torque at each sample, by the robot's single-sample functions
-under ``jax.jit``) or from the caller (``step_terms(tau, beta, p)``).
+The dynamics terms come either from a ``Robot`` (``step(q, qd, tau)``: ``M qd``, ``C^T qd -
+g`` and MuJoCo's passive torque at each sample; on the C backend in float64 by MuJoCo's C
+library in the same call as the step, ``momobs_mujoco.h``, no JAX per sample; else by the
+robot's single-sample functions under ``jax.jit``) or from the caller (``step_terms(tau,
+beta, p)``).
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ import ctypes
 import ctypes.util
 import functools
 import math
+import weakref
 from typing import NamedTuple
 
 import numpy as np
@@ -117,6 +120,7 @@ class OnlineObserver:
         self._robot = None
         self._friction = dep.friction is not None
         self._fast: tuple | None = None  # the C backend's buffers and call (see _pick)
+        self._mujoco = False  # step(q, qd, tau)'s terms in C (momobs_mujoco.h)
         if robot is not None:
             from momobs_jax.robots.load import load_robot
             from momobs_jax.robots.robot import Robot
@@ -131,7 +135,7 @@ class OnlineObserver:
         if backend == "numpy":
             return "numpy"
         try:
-            runtime = _rt.load_runtime()
+            runtime = self._mujoco_runtime() or _rt.load_runtime()
         except _rt.CompilerError:
             if backend == "c":
                 raise
@@ -172,7 +176,43 @@ class OnlineObserver:
         # step_terms' fast path, one attribute to read per call
         # (a reused byref(): ctypes passes it on without a conversion, the cheapest argument)
         self._fast = (*self._views, self._flags, dep.n, self._c_step_cfg, ctypes.byref(self._bound))
+        if self._mujoco:
+            self._bind_mujoco(runtime)
         return "c"
+
+    def _mujoco_runtime(self):
+        """The runtime with the terms in C (momobs_mujoco.h), where step(q, qd, tau) can use
+        it: a robot, float64; None otherwise (then the JAX terms feed the plain runtime)."""
+        self._mujoco = False
+        if self._robot is None or self.dtype != np.float64:
+            return None
+        try:
+            runtime = _rt.load_mujoco_runtime()
+        except _rt.CompilerError:
+            return None  # (no MuJoCo headers: the JAX terms)
+        self._mujoco = True
+        return runtime
+
+    def _bind_mujoco(self, runtime) -> None:
+        """The model's copy and workspace (momobs_dynamics_init), and step()'s bound call."""
+        lib = runtime.lib
+        self._dyn = (ctypes.c_double * -(-lib.momobs_sizeof_dynamics() // 8))()
+        assert self._robot is not None
+        status = lib.momobs_dynamics_init(ctypes.addressof(self._dyn),
+                                          self._robot.mj_model._address)  # fmt: skip
+        if status != 0:
+            raise ExportError(f"C runtime dynamics: {_rt.status_string(runtime, status)}")
+        weakref.finalize(self, lib.momobs_dynamics_free, self._dyn)  # (holds the buffer)
+        self._mj_in = {k: np.zeros(self.n, np.float64) for k in ("q", "qd", "tau")}
+        self._mj_bound = (ctypes.c_double * -(-lib.momobs_sizeof_bound_mujoco() // 8))()
+        lib.momobs_bind_mujoco(
+            ctypes.addressof(self._mj_bound), self._ptr["obs"], ctypes.addressof(self._dyn),
+            *(self._mj_in[k].ctypes.data for k in ("q", "qd", "tau")), self._ptr["out"],
+            self._ptr["flags"], self._dt_cell.ctypes.data,
+        )  # fmt: skip
+        self._mj_fast = (self._mj_in["q"], self._mj_in["qd"], self._mj_in["tau"],
+                         lib.momobs_step_bound_mujoco, lib.momobs_step_bound_mujoco_at,
+                         ctypes.byref(self._mj_bound))  # fmt: skip
 
     @property
     def inputs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -223,14 +263,62 @@ class OnlineObserver:
     # -- one sample -------------------------------------------------------------------
     def step(self, q, qd, tau, dt=None) -> OnlineEstimate:
         """One sample from measured ``q``, ``qd`` and motor torque ``tau`` (each ``(n,)``):
-        the robot gives ``tau + qfrc_passive``, ``beta = C^T qd - g`` and ``p = M qd``."""
+        the robot gives ``tau + qfrc_passive``, ``beta = C^T qd - g`` and ``p = M qd``.
+
+        On the C backend in float64 the terms and the step are one C call (MuJoCo's C
+        library on a copy of the robot's model, ``momobs_mujoco.h``; ``benchmarks/
+        c_runtime.py``); otherwise the terms come from the robot under ``jax.jit``. A NaN
+        or infinite ``q``, ``qd`` or ``tau`` raises :class:`ExportError` naming it, as does
+        a sample whose terms or update would not be finite; the state is left as it was."""
         if self._robot is None:
             raise ExportError(
                 "step(q, qd, tau) needs a robot (OnlineObserver(..., robot=...)); without one "
                 "call step_terms(tau, beta, p)"
             )
+        if self.backend == "c" and self._mujoco:
+            b_q, b_qd, b_tau, call, call_at, ref = self._mj_fast
+            for name, x, buf in (("q", q, b_q), ("qd", qd, b_qd), ("tau", tau, b_tau)):
+                try:  # len(): a scalar or an (n, k) array must not broadcast into the buffer
+                    ok = len(x) == self.n
+                    if ok:
+                        buf[...] = x
+                except (TypeError, ValueError):
+                    ok = False
+                if not ok:
+                    buf[...] = self._sample(name, x)  # names the argument and the shape
+            if dt is None:
+                status = call(ref)
+            else:
+                if type(dt) is not float:
+                    _check_dt(dt)
+                self._dt_cell[0] = dt
+                status = call_at(ref)
+            if status < 0:
+                self._raise_mujoco(status, dt)
+            return _new(OnlineEstimate, (self._views[4].copy(), self._flags.copy()))
         tau_known, beta, p = self._terms(np.asarray(q), np.asarray(qd), np.asarray(tau))
         return self.step_terms(tau_known, beta, p, qd=qd, dt=dt)
+
+    def _raise_mujoco(self, status: int, dt=None):
+        """The C (q, qd, tau) step's refusal, as an ExportError naming what was wrong."""
+        if status == _rt.STATUS_DT and dt is not None:
+            _check_dt(dt)
+        names = ("q", "qd", "tau")
+        if status == _rt.STATUS_INPUT:
+            for name in names:
+                _check_finite(name, self._mj_in[name])
+            raise ExportError(
+                "sample refused: the dynamics terms at this q, qd came out NaN or infinite "
+                f"(q {self._mj_in['q'].tolist()}); the observer's state is unchanged"
+            )
+        if status == _rt.STATUS_OVERFLOW:
+            joint = self._c_error_joint(self._ptr["obs"])
+            tau, beta, p = (np.zeros(self.n) for _ in range(3))
+            self._runtime.lib.momobs_dynamics_last(
+                ctypes.addressof(self._dyn), tau.ctypes.data, beta.ctypes.data, p.ctypes.data
+            )
+            raise _overflow(joint, tau, beta, p, self._mj_in["qd"] if self._friction else None)
+        raise ExportError(f"C runtime step: {_rt.status_string(self._runtime, status)}")
 
     def step_terms(self, tau, beta, p, qd=None, dt=None) -> OnlineEstimate:
         """One sample from the known torque, ``beta = C^T qd - g`` and ``p = M qd`` (each

@@ -29,6 +29,17 @@ C_DIR = Path(__file__).with_name("c")
 HEADER = C_DIR / "momobs_observer.h"
 LIBRARY_SOURCE = C_DIR / "momobs_observer_lib.c"
 DRIVER_SOURCE = C_DIR / "momobs_driver.c"
+#: the observer's inputs from (q, qd, tau) with MuJoCo's C library (momobs_mujoco.h; its
+#: terms in the simulator's momobs_terms.h) and the library OnlineObserver.step loads
+MUJOCO_HEADER = C_DIR / "momobs_mujoco.h"
+MUJOCO_SOURCE = C_DIR / "momobs_mujoco_lib.c"
+TERMS_DIR = C_DIR.parents[1] / "sim" / "c"
+#: ``MOMOBS_MUJOCO_ABI_VERSION``
+MUJOCO_ABI_VERSION = 1
+#: momobs_mujoco.h's codes beside momobs_observer.h's
+MUJOCO_STATUS = {-20: "the model: NULL, nq != nv (free or ball joints) or more joints than "
+                      "the runtime holds", -21: "out of memory",
+                 -22: "the observer's joint count is not the model's"}  # fmt: skip
 
 #: What the runtime is compiled with: strict C99, warnings as errors, and no fused
 #: multiply-add contraction (``-ffp-contract=off``), so that the C arithmetic rounds as the
@@ -163,4 +174,56 @@ def load_runtime(cc: str | None = None, directory: Path | None = None) -> Runtim
 
 
 def status_string(runtime: Runtime, status: int) -> str:
+    if status in MUJOCO_STATUS:
+        return MUJOCO_STATUS[status]
     return runtime.lib.momobs_status_string(status).decode()
+
+
+def _mujoco_build_args(cc: str | None, directory: Path | None) -> dict:
+    import mujoco
+
+    root = Path(mujoco.__file__).parent
+    libs = sorted(root.glob("libmujoco.so*")) + sorted(root.glob("libmujoco*.dylib"))
+    if not libs or not (root / "include" / "mujoco" / "mujoco.h").is_file():
+        raise CompilerError(f"the mujoco package at {root} ships no libmujoco or headers")
+    # MuJoCo's headers are C11 and not -pedantic clean: the runtime's warnings, minus those
+    flags = ["-std=c11", "-O2", "-Wall", "-Wextra", "-Werror", "-ffp-contract=off", "-I",
+             str(C_DIR), "-I", str(TERMS_DIR), "-I", str(root / "include")]  # fmt: skip
+    return dict(
+        stem="momobs_mujoco", sources=[MUJOCO_SOURCE], flags=flags,
+        depends=[HEADER, LIBRARY_SOURCE, MUJOCO_HEADER, TERMS_DIR / "momobs_terms.h",
+                 root / "include" / "mujoco" / "mujoco.h"],
+        libs=[str(libs[0]), f"-Wl,-rpath,{root}", "-lm"], cc=cc, directory=directory,
+        missing="install one or use backend='numpy'",
+    )  # fmt: skip
+
+
+@cache
+def load_mujoco_runtime(cc: str | None = None, directory: Path | None = None) -> Runtime:
+    """The runtime built with ``momobs_mujoco.h`` (the terms from ``(q, qd, tau)`` in C,
+    linked against the mujoco wheel's library): the same :class:`Runtime` (every runtime
+    function) plus ``momobs_dynamics_*`` and the bound ``(q, qd, tau)`` step."""
+    lib, path = _cbuild.load_cached(**_mujoco_build_args(cc, directory))
+    if lib.momobs_mujoco_abi_version() != MUJOCO_ABI_VERSION:
+        raise CompilerError(
+            f"{path}: momobs_mujoco ABI {lib.momobs_mujoco_abi_version()}, expected "
+            f"{MUJOCO_ABI_VERSION}"
+        )
+    ptr = ctypes.c_void_p
+    for name in ("dynamics", "bound_mujoco"):
+        getattr(lib, f"momobs_sizeof_{name}").restype = ctypes.c_size_t
+    lib.momobs_dynamics_init.argtypes, lib.momobs_dynamics_init.restype = [ptr, ptr], ctypes.c_int
+    lib.momobs_dynamics_free.argtypes, lib.momobs_dynamics_free.restype = [ptr], None
+    lib.momobs_dynamics_last.argtypes, lib.momobs_dynamics_last.restype = [ptr] * 4, None
+    lib.momobs_terms.argtypes, lib.momobs_terms.restype = [ptr] * 7, ctypes.c_int
+    lib.momobs_step_mujoco_d.argtypes = [ptr] * 7
+    lib.momobs_step_mujoco_d.restype = ctypes.c_int
+    lib.momobs_bind_mujoco.argtypes, lib.momobs_bind_mujoco.restype = [ptr] * 9, None
+    lib.momobs_rollout_mujoco_d.argtypes = [ptr, ptr, ctypes.c_long, ptr, ptr, ptr, ptr]
+    lib.momobs_rollout_mujoco_d.restype = ctypes.c_int
+    lib.momobs_terms_rollout.argtypes = [ptr, ctypes.c_long, *[ptr] * 6]
+    lib.momobs_terms_rollout.restype = ctypes.c_int
+    # argtypes left unset: OnlineObserver passes a ready byref (the cheapest argument)
+    lib.momobs_step_bound_mujoco.restype = ctypes.c_int
+    lib.momobs_step_bound_mujoco_at.restype = ctypes.c_int
+    return _wrap(lib, str(path))

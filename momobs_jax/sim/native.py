@@ -53,6 +53,8 @@ from momobs_jax.sim.loop import (
 )
 
 SOURCE = Path(__file__).with_name("c") / "closed_loop.c"
+#: the observer's terms, included by closed_loop.c and by the runtime's momobs_mujoco.h
+TERMS = SOURCE.with_name("momobs_terms.h")
 ABI = 3
 BACKENDS = ("auto", "mujoco", "mjx")
 
@@ -138,7 +140,8 @@ def _library(cc: str | None = None) -> ctypes.CDLL:
     libs = [str(lib), f"-Wl,-rpath,{root}", "-lm", "-pthread"]
     try:
         so, path = _cbuild.load_cached(
-            "momobs_closed_loop", [SOURCE], flags, depends=[root / "include/mujoco/mujoco.h"],
+            "momobs_closed_loop", [SOURCE], flags,
+            depends=[root / "include/mujoco/mujoco.h", TERMS],
             libs=libs, cc=cc, missing="use simulator = 'mjx' (backend='mjx')",
         )  # fmt: skip
     except _cbuild.CompilerError as err:  # not CacheError: an unsafe cache is no fallback

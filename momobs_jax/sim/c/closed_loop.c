@@ -13,7 +13,8 @@
  *   optionally the observer's inputs at the measured state on the observer's model:
  *             p = M qd, beta = C^T qd - g, tau + qfrc_passive, with
  *             C^T qd = Mdot qd - C qd and Mdot qd summed over bodies from the com Jacobians
- *             and their time derivatives (mj_jac, mj_jacDot).
+ *             and their time derivatives (mj_jac, mj_jacDot): momobs_observer_terms of the
+ *             momobs_terms.h, which the deployable runtime shares.
  * Built by momobs_jax/sim/native.py against the mujoco wheel's own headers and library.
  */
 #include <math.h>
@@ -25,6 +26,8 @@
 #include <string.h>
 
 #include <mujoco/mujoco.h>
+
+#include "momobs_terms.h" /* the observer's terms, shared with the deployable runtime */
 
 #define MOMOBS_SIM_ABI 3
 
@@ -180,54 +183,13 @@ static void gravity(const mjModel *m, mjData *d, const double *q, double *g) {
   mj_rne(m, d, 0, g);
 }
 
-/* The observer's inputs at (q, qd) with measured torque tau_m. work: 14 nv doubles. */
+/* The observer's inputs at (q, qd) with measured torque tau_m (work: 14 nv doubles): the
+   terms of momobs_terms.h, which the deployable runtime (export/c/momobs_mujoco.h) steps
+   on too: one copy for both. */
 static void observer_input(const mjModel *m, mjData *d, const double *q, const double *qd,
                            const double *tau_m, double *o_tau, double *o_beta, double *o_p,
                            double *work) {
-  int nv = m->nv;
-  double *jp = work, *jr = jp + 3 * nv, *jdp = jr + 3 * nv, *jdr = jdp + 3 * nv;
-  double *mdot = jdr + 3 * nv, *tmp = mdot + nv;
-  mju_copy(d->qpos, q, m->nq);
-  mju_copy(d->qvel, qd, nv);
-  mj_fwdPosition(m, d);
-  mj_fwdVelocity(m, d);
-  mj_mulM(m, d, o_p, qd);
-  for (int i = 0; i < nv; i++) o_tau[i] = tau_m[i] + d->qfrc_passive[i];
-  /* Mdot qd = sum_b m (Jp'^T v + Jp^T Jp' qd) + Jr'^T I w + Jr^T (w x I w) + Jr^T I Jr' qd */
-  mju_zero(mdot, nv);
-  for (int b = 1; b < m->nbody; b++) {
-    double mass = m->body_mass[b], v[3], a[3], w[3], wd[3], Iw[3], h[3], Iwd[3], R[9], Il[3];
-    mj_jac(m, d, jp, jr, d->xipos + 3 * b, b);
-    mj_jacDot(m, d, jdp, jdr, d->xipos + 3 * b, b);
-    mju_mulMatVec(v, jp, qd, 3, nv);
-    mju_mulMatVec(a, jdp, qd, 3, nv);
-    mju_mulMatVec(w, jr, qd, 3, nv);
-    mju_mulMatVec(wd, jdr, qd, 3, nv);
-    mju_copy(R, d->ximat + 9 * b, 9);
-    /* I w = R diag(inertia) R^T w */
-    mju_mulMatTVec3(Il, R, w);
-    for (int i = 0; i < 3; i++) Il[i] *= m->body_inertia[3 * b + i];
-    mju_mulMatVec3(Iw, R, Il);
-    mju_mulMatTVec3(Il, R, wd);
-    for (int i = 0; i < 3; i++) Il[i] *= m->body_inertia[3 * b + i];
-    mju_mulMatVec3(Iwd, R, Il);
-    mju_cross(h, w, Iw);
-    for (int i = 0; i < 3; i++) {
-      v[i] *= mass;
-      a[i] *= mass;
-      h[i] += Iwd[i];
-    }
-    mju_mulMatTVec(tmp, jdp, v, 3, nv);
-    mju_addTo(mdot, tmp, nv);
-    mju_mulMatTVec(tmp, jp, a, 3, nv);
-    mju_addTo(mdot, tmp, nv);
-    mju_mulMatTVec(tmp, jdr, Iw, 3, nv);
-    mju_addTo(mdot, tmp, nv);
-    mju_mulMatTVec(tmp, jr, h, 3, nv);
-    mju_addTo(mdot, tmp, nv);
-  }
-  /* beta = C^T qd - g = Mdot qd - (qfrc_bias - g) - g = Mdot qd - qfrc_bias */
-  for (int i = 0; i < nv; i++) o_beta[i] = mdot[i] - d->qfrc_bias[i];
+  momobs_observer_terms(m, d, q, qd, tau_m, o_tau, o_beta, o_p, work);
 }
 
 /* Eq. (9) at (q, qd) given the observer's p_hat_dot: qacc = M^-1 (p_hat_dot - Mdot qd), with
