@@ -242,10 +242,10 @@ def _run_study(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    """The ``momobs`` parser: ``demo`` and ``study`` here, ``tune``, ``replay`` and ``export``
-    from their modules (:mod:`momobs_jax.apps.tune`, ...); each subcommand's handler is
-    ``args.handler``."""
-    from momobs_jax.apps import compare, export, replay, tune
+    """The ``momobs`` parser: ``demo`` and ``study`` here, ``tune``, ``replay``, ``export``,
+    ``compare`` and ``ros2`` from their modules (:mod:`momobs_jax.apps.tune`, ...); each
+    subcommand's handler is ``args.handler``."""
+    from momobs_jax.apps import compare, export, replay, ros2_node, tune
 
     parser = argparse.ArgumentParser(prog="momobs", description="momentum observers (momobs-jax)")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -291,7 +291,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="also write results.nc (an xarray Dataset; needs momobs-jax[studies])",
     )
     p_study.set_defaults(handler=_study_command)
-    for command in (tune, replay, export, compare):
+    for command in (tune, replay, export, compare, ros2_node):
         command.register(sub)
     return parser
 

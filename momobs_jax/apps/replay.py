@@ -15,6 +15,7 @@ import argparse
 import contextlib
 import time
 from pathlib import Path
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -150,25 +151,26 @@ def _correlation(a: np.ndarray, b: np.ndarray) -> float | None:
     return c if np.isfinite(c) else None
 
 
-def replay(args) -> dict:
-    """The replay of ``args`` (as parsed by :func:`register`'s parser); returns the report.
+class ReplayEstimates(NamedTuple):
+    """What :func:`replay_estimates` computes: the prepared log and the observer's estimate."""
 
-    Its outputs (``report.json``, ``report.md``, ``estimates.png`` and, with ``--friction
-    identify``, ``friction.png`` and ``friction.json``) are written as one set
-    (:class:`momobs_jax._atomic.FileSet`): a run that fails leaves a previous run's files in
-    ``--out`` as they were."""
-    import jax.numpy as jnp
+    robot: Any
+    prepared: Any  # momobs_jax.logs.PreparedLog
+    log: Any  # the log the observer ran on (friction compensated where asked)
+    observer: str
+    form: str  # "explicit" or "implicit"
+    gains: Any
+    tau_ext: np.ndarray  # (T, n) float64, at the prepared log's samples (prepared.t)
 
-    from momobs_jax import logs, metrics
+
+def replay_estimates(args) -> ReplayEstimates:
+    """The first half of :func:`replay`: the log prepared (``prepare_log``) and the observer
+    run on it, in the robot's float dtype; no file is written. ``momobs ros2``'s tests compare
+    the live node with it."""
+    from momobs_jax import logs
     from momobs_jax.observers.rollout import observe
     from momobs_jax.robots.load import load_robot
 
-    t_start = time.perf_counter()
-    out: Path = args.out
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"--out {out} is a file; choose a folder")
-    if not args.margin > 1:
-        raise ValueError(f"--margin must be > 1, got {args.margin}")
     robot = load_robot(args.robot)
     gains, observer, form = _load_gains(args.gains, robot.nv, args.observer)
     try:
@@ -180,12 +182,36 @@ def replay(args) -> dict:
         )  # fmt: skip
     except logs.LogError as err:  # its fixes in replay's flags, not the library's keywords
         raise ValueError(err.spelled(_flag)) from None
+    friction = prepared.friction
+    log = prepared.log if friction is None else logs.compensate(prepared.log, friction)
+    est = observe(gains, logs.observer_inputs(log, robot), prepared.dt, discretization=form)
+    tau_hat = np.asarray(est.tau_ext, np.float64)
+    return ReplayEstimates(robot, prepared, log, observer, form, gains, tau_hat)
+
+
+def replay(args) -> dict:
+    """The replay of ``args`` (as parsed by :func:`register`'s parser); returns the report.
+
+    Its outputs (``report.json``, ``report.md``, ``estimates.png`` and, with ``--friction
+    identify``, ``friction.png`` and ``friction.json``) are written as one set
+    (:class:`momobs_jax._atomic.FileSet`): a run that fails leaves a previous run's files in
+    ``--out`` as they were."""
+    import jax.numpy as jnp
+
+    from momobs_jax import logs, metrics
+
+    t_start = time.perf_counter()
+    out: Path = args.out
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} is a file; choose a folder")
+    if not args.margin > 1:
+        raise ValueError(f"--margin must be > 1, got {args.margin}")
+    r = replay_estimates(args)
+    robot, prepared, log, observer, form, gains = r[:6]
+    tau_hat = r.tau_ext
     raw_log, dt, t, quiet = prepared.log, prepared.dt, prepared.t, prepared.quiet
     fit, friction = prepared.fit, prepared.friction
-    log = raw_log if friction is None else logs.compensate(raw_log, friction)
     notes = list(prepared.notes)
-    est = observe(gains, logs.observer_inputs(log, robot), dt, discretization=form)
-    tau_hat = np.asarray(est.tau_ext, np.float64)
     calib = quiet & (t >= args.settle)  # at least 10 samples (prepare_log)
     if args.rate is not None:
         thr = logs.thresholds_for_rate(tau_hat, calib, args.rate)
