@@ -7,8 +7,9 @@ order, other joints ignored) and, for every accepted message, publishes
 - ``~/external_torque`` (``sensor_msgs/JointState``: the robot's joint names, ``effort`` =
   the estimated external torques in N·m (N), ``header.stamp`` = the input's);
 - ``~/wrench`` (``geometry_msgs/WrenchStamped``: the wrench on the robot at a body or site,
-  from the torque estimate by :func:`momobs_jax.sim.estimation.wrench`, expressed in that
-  body's or site's frame, torque about its origin; computed only while someone subscribes);
+  from the torque estimate as :func:`momobs_jax.sim.estimation.wrench` computes it,
+  expressed in that body's or site's frame, torque about its origin; computed only while
+  someone subscribes);
 - ``~/collision`` (``std_msgs/Bool``: a joint is above its threshold) and
   ``~/collision_joints`` (``sensor_msgs/JointState``: the joints above it, with their
   estimates), where detection is on (thresholds given);
@@ -404,7 +405,7 @@ def prepare(args: argparse.Namespace) -> Prepared:
         sources.update(dict.fromkeys(got, f"params file {f}"))
     params.update(overrides)
     sources.update(dict.fromkeys(overrides, "--ros-args -p"))
-    with jax.enable_x64(True):  # the wrench's Jacobian in float64 (the observer is C, float64)
+    with jax.enable_x64(True):  # float64 terms where the observer falls back on JAX's
         try:
             robot = load_robot(args.robot)
         except (ValueError, OSError) as err:
@@ -592,53 +593,47 @@ class LiveObserver:
 
     def wrench(self, q: np.ndarray, tau_ext: np.ndarray) -> np.ndarray:
         """``(6,)`` force (N) and torque (N·m) on the robot at the chosen body or site, in
-        its frame, the torque about its origin: :func:`momobs_jax.sim.estimation.wrench`
-        (world axes, at the body's centre of mass or the site's origin) moved to the frame by
-        MuJoCo's kinematics at ``q``."""
-        import jax
+        its frame, the torque about its origin.
+
+        The library's wrench (:func:`momobs_jax.sim.estimation.wrench`: damped least squares
+        ``w = (J J^T + damping^2 I)^-1 J tau`` at the body's centre of mass or the site's
+        origin, world axes) at one sample, with MuJoCo C's Jacobian (``mj_jac``, which
+        ``mjx.jac`` mirrors) and its Cholesky solve: about 30 µs, where the jitted JAX
+        function takes 0.14 ms a call alone and, inside the node, pushed its callback's p99
+        to 1.5 ms, more than a 1 kHz period (the tests compare the two). Then moved to the
+        frame: rotated into its axes and, for a body, the torque taken about its origin."""
         import mujoco
 
-        if self._wrench is None:
-            self._wrench = (
-                _wrench_fn(self.robot, self.settings),
-                mujoco.MjData(self.robot.mj_model),
-            )
-        fn, data = self._wrench
-        with jax.enable_x64(True):
-            w = np.asarray(fn(q, tau_ext), np.float64)
         m = self.robot.mj_model
+        if self._wrench is None:
+            s = self.settings
+            site = self.robot.site_id(s.wrench_site) if s.wrench_site else None
+            if site is not None:
+                body = int(m.site_bodyid[site])
+            else:
+                body = self.robot.body_id(str(s.wrench_body))
+            self._wrench = (mujoco.MjData(m), site, body, np.zeros((3, m.nv)),
+                            np.zeros((3, m.nv)), s.wrench_damping**2 * np.eye(6))  # fmt: skip
+        data, site, body, jacp, jacr, damp = self._wrench
         data.qpos[:] = q
         mujoco.mj_kinematics(m, data)
-        f, tq = w[:3], w[3:]
-        if self.settings.wrench_site:
-            i = self.robot.site_id(self.settings.wrench_site)
-            R = data.site_xmat[i].reshape(3, 3)
+        mujoco.mj_comPos(m, data)
+        if site is not None:
+            point, R = data.site_xpos[site], data.site_xmat[site].reshape(3, 3)
         else:
-            b = self.robot.body_id(self.settings.wrench_body)
-            R = data.xmat[b].reshape(3, 3)
-            tq = tq + np.cross(data.xipos[b] - data.xpos[b], f)  # about the body's origin
-        return np.concatenate([R.T @ f, R.T @ tq])
-
-
-#: the jitted wrench of each (robot, point, damping): nodes of one robot share one compile
-_WRENCH_FNS: dict[tuple, tuple[Any, Any]] = {}
-
-
-def _wrench_fn(robot, s: NodeSettings):
-    """:func:`momobs_jax.sim.estimation.wrench` at one sample, jitted in float64."""
-    import jax
-
-    from momobs_jax.sim.estimation import wrench
-
-    key = (id(robot), s.wrench_body, s.wrench_site, s.wrench_damping)
-    if key not in _WRENCH_FNS:
-        point = {"site": s.wrench_site} if s.wrench_site else {"body": s.wrench_body}
-
-        def one(q_, t_):
-            return wrench(robot, q_[None], t_[None], damping=s.wrench_damping, **point)[0]
-
-        _WRENCH_FNS[key] = (robot, jax.jit(one))  # the robot kept: its id stays its own
-    return _WRENCH_FNS[key][1]
+            point, R = data.xipos[body], data.xmat[body].reshape(3, 3)
+        mujoco.mj_jac(m, data, jacp, jacr, point, body)
+        J = np.concatenate([jacp, jacr])
+        A = J @ J.T + damp  # symmetric positive definite (damping > 0): Cholesky
+        mujoco.mju_cholFactor(A, 0.0)
+        w = np.empty(6)
+        mujoco.mju_cholSolve(w, A, J @ tau_ext)
+        f, tq = w[:3], w[3:]
+        if site is None:  # the torque about the body's origin: + (com - origin) x f
+            r0, r1, r2 = (point - data.xpos[body]).tolist()
+            f0, f1, f2 = f.tolist()
+            tq = tq + np.array([r1 * f2 - r2 * f1, r2 * f0 - r0 * f2, r0 * f1 - r1 * f0])
+        return (R.T @ np.stack([f, tq], axis=1)).T.reshape(6)
 
 
 def diagnostic_values(live: LiveObserver, callback_us: np.ndarray) -> list[tuple[str, str]]:
@@ -733,8 +728,6 @@ def create_node(prepared: Prepared, context=None, backend: str = "auto"):
         )
     )
     live = LiveObserver(prepared, backend=backend)
-    q0 = np.asarray(prepared.robot.mj_model.qpos0, np.float64)
-    live.wrench(q0, np.zeros(live.n))  # compiled now, not at the first subscriber's message
     s = prepared.settings
     qos = QoSProfile(
         depth=s.queue_depth, history=HistoryPolicy.KEEP_LAST,
@@ -759,8 +752,10 @@ def create_node(prepared: Prepared, context=None, backend: str = "auto"):
     window = _Window(live.counters.as_dict())
     clock = node.get_clock()
     perf = time.perf_counter_ns
-    tau_msg = JointState()
+    tau_msg = JointState()  # the messages are reused: publish() serialises them at once
     tau_msg.name = names
+    hit, which, out = Bool(), JointState(), WrenchStamped()
+    out.header.frame_id = s.wrench_frame
     thresholds = live.deployment.thresholds
 
     def on_joint_state(msg) -> None:
@@ -775,10 +770,8 @@ def create_node(prepared: Prepared, context=None, backend: str = "auto"):
         tau_msg.effort = array.array("d", est.tau_ext.tobytes())
         pub_tau.publish(tau_msg)
         if pub_hit is not None and pub_joints is not None:
-            hit = Bool()
             hit.data = bool(est.flags.any())
             pub_hit.publish(hit)
-            which = JointState()
             which.header.stamp = stamp
             which.name = [names[j] for j in range(n) if est.flags[j]]
             which.effort = array.array("d", est.tau_ext[est.flags].tobytes())
@@ -786,9 +779,7 @@ def create_node(prepared: Prepared, context=None, backend: str = "auto"):
         if pub_wrench.get_subscription_count() > 0:
             w = live.wrench(est.q, est.tau_ext)
             if np.isfinite(w).all():
-                out = WrenchStamped()
                 out.header.stamp = stamp
-                out.header.frame_id = s.wrench_frame
                 f, m = out.wrench.force, out.wrench.torque
                 f.x, f.y, f.z, m.x, m.y, m.z = (float(x) for x in w)
                 pub_wrench.publish(out)

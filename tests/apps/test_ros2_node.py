@@ -466,6 +466,42 @@ def test_a_sample_the_checked_step_refuses_is_dropped_and_the_state_kept(arm_log
     np.testing.assert_array_equal(e.tau_ext, ref.step(log.q[6], log.qd[6], log.tau[6]).tau_ext)
 
 
+@pytest.mark.parametrize(
+    "point", [pytest.param({"body": "link5"}, marks=pytest.mark.slow), {"site": "ee"}]
+)
+def test_the_wrench_is_the_librarys_moved_to_the_frame(arm_log, tmp_path, point):
+    """The node's per-sample wrench (MuJoCo C's Jacobian) against
+    momobs_jax.sim.estimation.wrench (MJX, float64), rotated into the body's or site's
+    frame (a body's torque about its origin), on samples of the simulated run."""
+    import jax
+    import mujoco
+
+    ((kind, name),) = point.items()
+    params = _params(tmp_path, f"wrench:\n  {kind}: {name}\n  damping: 0.01")
+    live = ros2_node.LiveObserver(prepared_for(arm_log["gains"], params=params))
+    arm = live.robot
+    rng = np.random.default_rng(0)
+    ks = rng.choice(T, 12, replace=False)
+    q = arm_log["log"].q[ks]
+    tau = rng.normal(0.0, 5.0, (12, 7))
+    with jax.enable_x64(True):
+        world = np.asarray(mo.wrench(arm, q, tau, damping=0.01, **point))
+    data = mujoco.MjData(arm.mj_model)
+    for i in range(12):
+        w = live.wrench(q[i], tau[i])
+        data.qpos[:] = q[i]
+        mujoco.mj_kinematics(arm.mj_model, data)
+        if kind == "site":
+            s = arm.site_id(name)
+            R, shift = data.site_xmat[s].reshape(3, 3), np.zeros(3)
+        else:
+            b = arm.body_id(name)
+            R = data.xmat[b].reshape(3, 3)
+            shift = np.cross(data.xipos[b] - data.xpos[b], world[i, :3])
+        np.testing.assert_allclose(R @ w[:3], world[i, :3], atol=1e-9 * np.abs(world).max())
+        np.testing.assert_allclose(R @ w[3:], world[i, 3:] + shift, atol=1e-9 * np.abs(world).max())
+
+
 def test_diagnostic_levels():
     before = ros2_node.InputCounters().as_dict()
     now = dict(before, received=10, accepted=10)
