@@ -598,11 +598,14 @@ class LiveObserver:
         The library's wrench (:func:`momobs_jax.sim.estimation.wrench`: damped least squares
         ``w = (J J^T + damping^2 I)^-1 J tau`` at the body's centre of mass or the site's
         origin, world axes) at one sample, with MuJoCo C's Jacobian (``mj_jac``, which
-        ``mjx.jac`` mirrors) and its Cholesky solve: about 30 µs, where the jitted JAX
+        ``mjx.jac`` mirrors) and the library's step on numpy (:func:`momobs_jax.sim.
+        estimation.damped_wrench`): tens of µs, where the jitted JAX
         function takes 0.14 ms a call alone and, inside the node, pushed its callback's p99
         to 1.5 ms, more than a 1 kHz period (the tests compare the two). Then moved to the
         frame: rotated into its axes and, for a body, the torque taken about its origin."""
         import mujoco
+
+        from momobs_jax.sim.estimation import damped_wrench
 
         m = self.robot.mj_model
         if self._wrench is None:
@@ -613,8 +616,8 @@ class LiveObserver:
             else:
                 body = self.robot.body_id(str(s.wrench_body))
             self._wrench = (mujoco.MjData(m), site, body, np.zeros((3, m.nv)),
-                            np.zeros((3, m.nv)), s.wrench_damping**2 * np.eye(6))  # fmt: skip
-        data, site, body, jacp, jacr, damp = self._wrench
+                            np.zeros((3, m.nv)), s.wrench_damping)  # fmt: skip
+        data, site, body, jacp, jacr, damping = self._wrench
         data.qpos[:] = q
         mujoco.mj_kinematics(m, data)
         mujoco.mj_comPos(m, data)
@@ -623,11 +626,7 @@ class LiveObserver:
         else:
             point, R = data.xipos[body], data.xmat[body].reshape(3, 3)
         mujoco.mj_jac(m, data, jacp, jacr, point, body)
-        J = np.concatenate([jacp, jacr])
-        A = J @ J.T + damp  # symmetric positive definite (damping > 0): Cholesky
-        mujoco.mju_cholFactor(A, 0.0)
-        w = np.empty(6)
-        mujoco.mju_cholSolve(w, A, J @ tau_ext)
+        w = damped_wrench(np.concatenate([jacp, jacr]), np.asarray(tau_ext), damping, xp=np)
         f, tq = w[:3], w[3:]
         if site is None:  # the torque about the body's origin: + (com - origin) x f
             r0, r1, r2 = (point - data.xpos[body]).tolist()

@@ -117,6 +117,14 @@ def _estimate(gains: Gains, terms: RobotTerms, qd, tau, dt, smoothing) -> RobotE
     return RobotEstimate(est.tau_ext, qacc[..., 0], est.p_hat)
 
 
+def damped_wrench(J, tau, damping: float, xp=jnp):
+    """``w = (J J^T + damping^2 I)^-1 J tau``, damped least squares on ``tau = J^T w``, at one
+    sample (``J`` ``(6, n)``, ``tau`` ``(n,)``): :func:`wrench`'s step, with numpy
+    (``xp=np``) where a loop calls it per sample (the ROS 2 node)."""
+    A = J @ J.T + damping**2 * xp.eye(6, dtype=J.dtype)
+    return xp.linalg.solve(A, J @ tau)
+
+
 def wrench(
     robot: Robot,
     q,
@@ -149,8 +157,6 @@ def wrench(
         return robot.site_jacobian(q_, robot.site_id(site))[0]
 
     def one(q_, t_):
-        J = jac(q_)
-        A = J @ J.T + damping**2 * jnp.eye(6, dtype=J.dtype)
-        return jnp.linalg.solve(A, J @ t_)
+        return damped_wrench(jac(q_), t_, damping)
 
     return jax.jit(jax.vmap(one))(jnp.asarray(q), jnp.asarray(tau_ext))
