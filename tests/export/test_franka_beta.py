@@ -14,9 +14,9 @@ replaying that table. References, independent of the header's time differences:
 
 - fast lane: ``C^T qd - g`` with ``Mdot qd`` by a five-point central difference of
   ``mj_fullM`` along ``qd`` in configuration space (step 5e-4 in ``s`` of ``q + s qd``):
-  within 9e-12 N·m of the library's beta here (the slow lane asserts 1e-10);
-- slow lane: the library's ``robot.coriolis_transpose(q, qd) - robot.gravity(q)`` (reverse-mode
-  autodiff through MJX), and ``momobs_jax.observe`` on inputs built from it.
+  within 9e-12 N·m of the library's beta here (measured when written; the library's terms
+  equal MuJoCo C's to 1e-12, tests/export/test_mujoco_runtime.py, so no slow lane repeats
+  that comparison through reverse-mode MJX).
 
 The tolerance on beta is the finite-difference error's leading term, computed from ``M(q(t))``
 sampled around each instant (``-(h^2/3) M''' qd`` for the second-order difference,
@@ -293,24 +293,3 @@ def test_example_program_on_arm7(example, runs):
     assert ex["flags"][:, [1, 3]].any(axis=0).all() and not ex["flags"][:, [0, 2, 4, 5, 6]].any()
     peak = np.max(np.abs(ex["tau_ext"]), axis=0)
     assert peak[3] > 0.8 * 4.0 and peak[1] > 0.8 * 3.0
-
-
-@pytest.mark.slow
-def test_example_against_the_library_beta(example, runs):
-    """The same against the library itself: the fast lane's reference equals
-    robot.coriolis_transpose(q, qd) - robot.gravity(q) (reverse-mode autodiff through MJX) to
-    1e-10 N·m; the example's beta is within the predicted error of it, and its tau_ext within
-    the implied bound of momobs_jax.observe on inputs built from the library's beta and p."""
-    r, ex = runs[1000], example
-    n = len(ex["time"])
-    with jax.enable_x64(True):
-        robot = mo.load_robot("arm7")
-        q, qd = jnp.asarray(r["q"][:n]), jnp.asarray(r["qd"][:n])
-        beta = np.asarray(jax.jit(jax.vmap(robot.beta))(q, qd))
-        p = np.asarray(jax.jit(jax.vmap(robot.momentum))(q, qd))
-    assert np.max(np.abs(r["beta"][:n] - beta)) <= 1e-10
-    err = ex["beta"][2:] - beta[2:]
-    lead = r["lead"]["bdf2"][2:n]
-    assert np.max(np.abs(err - lead)) <= 0.05 * np.max(np.abs(lead)) + 1e-10
-    ref = library_fo(ex["tau_j"][2:n], beta[2:], p[2:])
-    assert np.all(np.max(np.abs(ex["tau_ext"][2:] - ref), axis=0) <= fo_bound(err))
