@@ -39,7 +39,8 @@ def _dynamics(robot):
     return lib, dyn
 
 
-@pytest.mark.parametrize("name", ["arm7", pytest.param("iiwa14", marks=pytest.mark.slow)])
+@pytest.mark.slow  # (float64 MJX compiles for 20-30 s: the edit loop runs the refusals below)
+@pytest.mark.parametrize("name", ["arm7", "iiwa14"])
 def test_c_terms_equal_the_librarys_observer_input(name):
     with jax.enable_x64(True):  # the robot's MJX model in float64 too
         robot = mo.load_robot("arm7" if name == "arm7" else str(KUKA))
