@@ -45,10 +45,16 @@ from momobs_jax.logs.joint_log import JointLog, make_log
 #: ``ControlException`` carries, also written by many users' loggers): a header row
 #: ``time,success_rate,state.q[0..6],state.q_d[..],state.dq[..],state.dq_d[..],
 #: state.tau_J[..],state.tau_ext_hat_filtered[..],cmd....``, ``time`` in milliseconds
-#: (``Duration::toMSec``). Older libfranka releases separate with ``", "``; spaces around
-#: names are ignored. ``tau`` is ``tau_J`` (the measured link-side joint torque, gravity
-#: included); ``tau_ext_hat_filtered`` is the robot's own estimate. The columns are the
-#: joints 1..7 in order and carry no names: give ``joints=`` (or ``joints`` in a mapping).
+#: (``Duration::toMSec``); spaces around names are ignored. That is libfranka 0.9.1 on
+#: (July 2022, "Make column names in logToCSV unique"). Releases up to 0.9.0 wrote the
+#: layout of :data:`FRANKA_0_9_0`: ``duration, success rate, q[0], q[1], ...,
+#: tau_ext_hat_filtered[6],sent commands,q_d[0], ..., tau_J_d[6]`` (``duration`` the same
+#: ``toMSec`` stamp), an empty cell under ``sent commands``, and the state and the command
+#: both naming ``q_d[i]``, ``dq_d[i]``. The preset tells the two apart by the header and
+#: reads the state's columns, left of ``sent commands``. ``tau`` is ``tau_J`` (the measured
+#: link-side joint torque, gravity included); ``tau_ext_hat_filtered`` is the robot's own
+#: estimate. The columns are the joints 1..7 in order and carry no names: give ``joints=``
+#: (or ``joints`` in a mapping).
 #:
 #: ``kuka_fri``: KUKA ships no CSV logger with the FRI client SDK; this preset assumes one
 #: column per value of ``LBRState``'s getters, named after them:
@@ -75,6 +81,19 @@ PRESETS: dict[str, dict] = {
     },
 }
 
+#: The ``franka`` preset for libfranka <= 0.9.0's logToCSV (see :data:`PRESETS`), chosen by
+#: the header: the state's columns, found left of the ``sent commands`` separator column.
+FRANKA_0_9_0: dict = {
+    "time": "duration",
+    "time_scale": 1e-3,
+    "q": "q[{i}]",
+    "qd": "dq[{i}]",
+    "tau": "tau_J[{i}]",
+    "tau_ext_ref": "tau_ext_hat_filtered[{i}]",
+    "index_base": 0,
+}
+_FRANKA_SEPARATOR = "sent commands"
+
 _KEYS = {
     "time", "time_scale", "q", "qd", "tau", "tau_ext_ref", "tau_ext_ref_sign", "q_scale",
     "qd_scale", "index_base", "joints", "delimiter", "preset",
@@ -99,8 +118,11 @@ def _mapping(mapping, preset) -> tuple[dict, str]:
     if preset is not None:
         if preset not in PRESETS:
             raise ValueError(f"{where}: unknown preset {preset!r}; choose one of {sorted(PRESETS)}")
+        given = mapping
         mapping = {**PRESETS[preset], **mapping}
-    unknown = sorted(set(mapping) - _KEYS)
+        if preset == "franka":  # which libfranka release: decided by the header (read_csv)
+            mapping["_franka"] = sorted(given)
+    unknown = sorted(set(mapping) - _KEYS - {"_franka"})
     if unknown:
         raise ValueError(f"{where}: unknown key(s) {unknown}; allowed: {sorted(_KEYS)}")
     for key in ("time", "q", "tau"):
@@ -216,6 +238,9 @@ def read_csv(
     names, data = _read_table(path, delimiter)
     if data.size == 0:
         raise ValueError(f"{path}: no data rows below the header")
+    lookup = names  # where the signals' columns are looked up
+    if "_franka" in mapping:
+        mapping, lookup = _franka_layout(mapping, names, path)
     base = int(mapping.get("index_base", 0))
     tcols = mapping["time"] if isinstance(mapping["time"], list) else [mapping["time"]]
     missing = [c for c in tcols if c not in names]
@@ -233,7 +258,7 @@ def read_csv(
             signals[key] = None
             continue
         try:
-            cols = _columns(spec, names, key, base, where, path)
+            cols = _columns(spec, lookup, key, base, where, path)
         except ValueError:
             if key in _OPTIONAL_SIGNALS and preset_optional(mapping, key):
                 signals[key] = None
@@ -272,7 +297,26 @@ def read_csv(
 
 def preset_optional(mapping: dict, key: str) -> bool:
     """A preset's optional signal (velocities, the log's own estimate) may be absent."""
-    return any(mapping.get(key) == p.get(key) for p in PRESETS.values())
+    return any(mapping.get(key) == p.get(key) for p in (*PRESETS.values(), FRANKA_0_9_0))
+
+
+def _franka_layout(mapping: dict, names: list[str], path: Path) -> tuple[dict, list[str]]:
+    """The ``franka`` preset for the header's libfranka release: the mapping (keys the user
+    gave beside the preset kept) and the column names to look the signals up in (the
+    state's, for <= 0.9.0, whose command repeats the state's ``q_d[i]``, ``dq_d[i]``)."""
+    mapping = dict(mapping)
+    given = {k: mapping[k] for k in mapping.pop("_franka")}
+    current = PRESETS["franka"]
+    if current["time"] in names and current["q"].format(i=0) in names:
+        return mapping, names
+    if FRANKA_0_9_0["time"] in names and _FRANKA_SEPARATOR in names:
+        cut = names.index(_FRANKA_SEPARATOR)
+        return {**mapping, **FRANKA_0_9_0, **given}, names[:cut]
+    raise ValueError(
+        f"{path}: not a libfranka logToCSV header; expected 'time,success_rate,state.q[0],...' "
+        f"(libfranka >= 0.9.1) or 'duration, success rate, q[0], ..., sent commands, ...' "
+        f"(<= 0.9.0); the file's first columns: {names[:6]}"
+    )
 
 
 def write_csv(log: JointLog, path, preset: str = "franka") -> Path:

@@ -178,6 +178,65 @@ def test_franka_preset_reads_logtocsv_files(sim, tmp_path):
         logs.match_joints(flipped, sim.names)
 
 
+def _libfranka_csv(path, t_ms, state, command, release):
+    """A file as libfranka's ``franka::logToCSV`` writes it (src/log.cpp, frankaemika/libfranka):
+    ``release="0.9.0"`` the layout up to 0.9.0, ``"0.9.1"`` the one since (commits 5b7e8cf,
+    ffa8d42); values through ``std::ostream``'s default format (``%g``), time ``toMSec``."""
+
+    def names(prefix, k, sep):  # csvName: "name[0]<sep>...name[k-1]"
+        return sep.join(f"{prefix}[{i}]" for i in range(k))
+
+    fields = (("q", 7), ("q_d", 7), ("dq", 7), ("dq_d", 7), ("tau_J", 7),
+              ("tau_ext_hat_filtered", 7))  # fmt: skip
+    cmd = (("q_d", 7), ("dq_d", 7), ("O_T_EE_d", 16), ("O_dP_EE_d", 6), ("tau_J_d", 7))
+    if release == "0.9.0":
+        head = "duration, success rate, " + ",".join(names(f, k, ", ") for f, k in fields)
+        head += ",sent commands," + ",".join(names(f, k, ", ") for f, k in cmd)
+        gap = ",,"  # the empty cell under 'sent commands'
+    else:
+        head = "time,success_rate," + ",".join(names(f"state.{f}", k, ",") for f, k in fields)
+        head += "," + ",".join(names(f"cmd.{f}", k, ",") for f, k in cmd)
+        gap = ","
+
+    def line(row):
+        return ",".join(f"{x:g}" for x in row)
+
+    rows = [
+        f"{int(ms)},1," + line(s) + gap + line(c)
+        for ms, s, c in zip(t_ms, state, command, strict=True)
+    ]
+    path.write_text(head + "\n" + "\n".join(rows) + "\n")
+    return path
+
+
+def test_franka_preset_reads_both_libfranka_layouts_by_the_header(tmp_path):
+    rng = np.random.default_rng(0)
+    T = 40
+    q, qd, tau, ext = (rng.normal(size=(T, 7)) for _ in range(4))
+    # the state's desired q_d, dq_d and the command's q_d, dq_d differ from q, dq: a reader
+    # that took a command column, or the state's q_d for q, reads other numbers
+    state = np.concatenate([q, q + 0.1, qd, qd + 0.2, tau, ext], axis=1)
+    command = np.concatenate([q + 0.3, qd + 0.4, rng.normal(size=(T, 16 + 6)), tau + 0.5], axis=1)
+    t_ms = 1_000_000 + np.arange(T)  # the robot's clock, 1 kHz
+    got = {}
+    for release in ("0.9.0", "0.9.1"):
+        path = _libfranka_csv(tmp_path / f"{release}.csv", t_ms, state, command, release)
+        got[release] = logs.read_log(path, preset="franka")
+    old, new = got["0.9.0"], got["0.9.1"]
+    for k in ("t", "q", "qd", "tau", "tau_ext_ref"):
+        np.testing.assert_array_equal(getattr(old, k), getattr(new, k))
+    np.testing.assert_allclose(old.t, t_ms * 1e-3, rtol=1e-15)
+    for k, x in (("q", q), ("qd", qd), ("tau", tau), ("tau_ext_ref", ext)):
+        np.testing.assert_allclose(getattr(old, k), x, rtol=1e-5, atol=1e-6)  # %g: 6 digits
+    bad = tmp_path / "neither.csv"
+    bad.write_text("stamp,q0,q1\n0,1,2\n")
+    with pytest.raises(ValueError, match=r"neither.csv: not a libfranka logToCSV header") as err:
+        logs.read_log(bad, preset="franka")
+    msg = str(err.value)
+    assert "\n" not in msg and "'time,success_rate,state.q[0]" in msg
+    assert "'duration, success rate, q[0], ..., sent commands" in msg
+
+
 def test_missing_columns_and_bad_rows_are_named(sim, tmp_path):
     log = clean_log(sim).select(slice(0, 50))
     path = franka_csv(tmp_path / "f.csv", log)
