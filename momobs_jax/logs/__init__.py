@@ -26,6 +26,7 @@ from momobs_jax.logs.differentiate import (
 )
 from momobs_jax.logs.friction import (
     FrictionFit,
+    FrictionMisfitWarning,
     FrictionModel,
     compensate,
     friction_data,
@@ -60,6 +61,7 @@ __all__ = [
     "PRESETS",
     "PreparedLog",
     "FrictionFit",
+    "FrictionMisfitWarning",
     "Fix",
     "FrictionModel",
     "JointLog",

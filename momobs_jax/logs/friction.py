@@ -20,6 +20,16 @@ integrates (eq. 4): over samples ``k .. k+N``,
 exact for an explicit-Euler plant, needing no acceleration and no filter. Windows do not share
 end samples, so with white velocity noise their residuals are independent and the ordinary
 least-squares standard errors ``sqrt(diag(sigma^2 (X^T X)^-1))`` hold.
+
+With ``v_c="identify"`` the width is found per joint by variable projection: the residual sum
+of squares of that linear fit, as a function of ``u = log v_c`` alone, is searched on a log
+grid and its minimum refined by golden section; the width's standard error is Gauss-Newton's
+over all the parameters at once (the residual's curvature in ``u`` with the linear parameters
+free, the Jacobian column ``d X/du . theta``). Each joint's model, viscous / + Coulomb
+(/ + Stribeck), is the one of least BIC ``W log(RSS/W) + k log W`` (the width counted in
+``k``). After any fit, the residuals binned by velocity are tested against their noise (a
+chi-square over the bins' means, the noise from neighbouring residuals in velocity order):
+a :class:`FrictionMisfitWarning` names the joints whose friction has a shape the model lacks.
 """
 
 from __future__ import annotations
@@ -36,6 +46,13 @@ from momobs_jax._atomic import write_json
 from momobs_jax.logs.joint_log import Fix, JointLog, LogError, LogWarning, check_robot_order
 
 PARAMETERS = ("viscous", "coulomb", "offset", "stribeck")
+#: The models ``identify_friction(v_c="identify")`` chooses among, per joint (by BIC).
+FAMILIES = ("viscous", "coulomb", "stribeck")
+
+
+class FrictionMisfitWarning(LogWarning):
+    """The friction fit's residual varies with the velocity beyond its noise: the friction
+    has a shape the model family lacks (a width, a Stribeck bump, a law other than these)."""
 
 
 class FrictionModel(NamedTuple):
@@ -46,7 +63,7 @@ class FrictionModel(NamedTuple):
     coulomb: np.ndarray
     offset: np.ndarray
     stribeck: np.ndarray
-    v_c: float = 1e-2
+    v_c: float | np.ndarray = 1e-2  # one width, or one per joint (identified)
     v_s: float = 5e-2
 
     @staticmethod
@@ -57,7 +74,7 @@ class FrictionModel(NamedTuple):
     def as_dict(self) -> dict:
         return {
             **{k: np.asarray(getattr(self, k), float).tolist() for k in PARAMETERS},
-            "v_c": float(self.v_c),
+            "v_c": float(self.v_c) if np.ndim(self.v_c) == 0 else np.asarray(self.v_c).tolist(),
             "v_s": float(self.v_s),
         }
 
@@ -92,7 +109,8 @@ def to_simulation(model: FrictionModel, n_samples: int):
     offset)``, where ``offset`` is a ``(T, n)`` joint torque for ``Disturbance.joint_torque``
     (simulate's ``Friction`` has no offset; an injected joint torque is the same unmodelled
     constant torque). ``simulate`` has no Stribeck term: a model with ``stribeck != 0`` is
-    refused."""
+    refused, and it has one sign width: identified widths that differ between joints are
+    refused too."""
     from momobs_jax.sim.simulate import Friction
 
     if np.any(np.asarray(model.stribeck) != 0):
@@ -100,10 +118,18 @@ def to_simulation(model: FrictionModel, n_samples: int):
             "simulate's Friction is viscous + Coulomb (tanh) only; this model has a Stribeck "
             "term (stribeck != 0): identify with stribeck=False to simulate it"
         )
+    widths = np.unique(np.asarray(model.v_c, float))
+    if widths.size != 1:
+        raise ValueError(
+            f"simulate's Friction has one sign width v_c; this model has one per joint "
+            f"({np.asarray(model.v_c).tolist()}, identified): give it one width to simulate it"
+        )
     n = np.size(model.viscous)
     offset = np.broadcast_to(np.asarray(model.offset, float), (n_samples, n))
     friction = Friction(
-        viscous=jnp.asarray(model.viscous), coulomb=jnp.asarray(model.coulomb), v_c=model.v_c
+        viscous=jnp.asarray(model.viscous),
+        coulomb=jnp.asarray(model.coulomb),
+        v_c=float(widths[0]),
     )
     return friction, jnp.asarray(offset)
 
@@ -122,6 +148,8 @@ class FrictionFit(NamedTuple):
       velocity: ``(W, n)`` each window's mean velocity (rad/s).
       torque: ``(W, n)`` each window's unexplained torque, the left side of the balance over
         ``dt N`` (N·m): the points the model was fitted to (plot them against ``velocity``).
+      family: each joint's model, ``"viscous"``, ``"coulomb"`` or ``"stribeck"`` (chosen by
+        BIC with ``v_c="identify"``; else the one asked for).
     """
 
     model: FrictionModel
@@ -132,10 +160,13 @@ class FrictionFit(NamedTuple):
     window: int
     velocity: np.ndarray
     torque: np.ndarray
+    family: tuple[str, ...] = ()
 
     def table(self, joints) -> str:
         """A markdown table of the parameters with their standard errors."""
         names = [k for k in PARAMETERS if np.any(getattr(self.stderr, k) != 0)]
+        if np.ndim(self.stderr.v_c):  # identified widths
+            names.append("v_c")
         head = "| joint | " + " | ".join(names) + " | residual [N·m] | R² |"
         rows = [head, "|" + "---|" * (len(names) + 3)]
         for j, name in enumerate(joints):
@@ -170,7 +201,7 @@ def identify_friction(
     *,
     mask=None,
     window: int = 20,
-    v_c: float = 1e-2,
+    v_c: float | str = 1e-2,
     stribeck: bool = False,
     v_s: float = 5e-2,
 ) -> FrictionFit:
@@ -182,16 +213,27 @@ def identify_friction(
       robot: the robot model (``observer_input``).
       mask: ``(T,)`` True on contact-free samples (default: all); windows lie inside it.
       window: samples per window (20 at 1 kHz: 20 ms).
-      v_c, v_s: widths of the smoothed sign and of the Stribeck bump (rad/s), fixed.
-      stribeck: also fit the Stribeck amplitude.
+      v_c: the smoothed sign's width (rad/s), fixed; or ``"identify"``: per joint, by variable
+        projection (module doc), with its standard error in ``fit.stderr.v_c``, and each
+        joint's model chosen by BIC among viscous, + Coulomb and, with ``stribeck``,
+        + Stribeck (``fit.family``).
+      v_s: the Stribeck bump's width (rad/s), fixed.
+      stribeck: fit the Stribeck amplitude (with ``v_c="identify"``: allow it).
 
     Returns:
       a :class:`FrictionFit`. A joint whose velocities never change sign, or hardly move,
-      cannot separate Coulomb from offset: its standard errors say so, and a warning too.
+      cannot separate Coulomb from offset: its standard errors say so, and a warning too. A
+      residual that varies with the velocity beyond its noise warns
+      (:class:`FrictionMisfitWarning`).
     """
     check_robot_order(log, robot, "identify_friction")
     if not (isinstance(window, int) and window >= 1):
         raise ValueError(f"window must be an integer >= 1 (samples), got {window!r}")
+    identify = isinstance(v_c, str)
+    if identify and v_c != "identify":
+        raise ValueError(f"v_c must be a width in rad/s or 'identify', got {v_c!r}")
+    if not identify and not (isinstance(v_c, (int, float)) and v_c > 0):
+        raise ValueError(f"v_c must be a width in rad/s > 0 or 'identify', got {v_c!r}")
     dt = uniform_dt(log.t, log.source or "log")
     T = log.samples
     mask = np.ones(T, bool) if mask is None else np.asarray(mask, bool)
@@ -204,10 +246,6 @@ def identify_friction(
     drive = np.asarray(inputs.tau, np.float64) + np.asarray(inputs.beta, np.float64)
     qd = log.qd
     assert qd is not None  # check_robot_order above
-    regressors = [-qd, -np.tanh(qd / v_c), np.ones_like(qd)]
-    if stribeck:
-        regressors.append(-np.exp(-((qd / v_s) ** 2)) * np.tanh(qd / v_c))
-    R = np.stack(regressors, axis=-1)  # (T, n, m)
 
     def window_sums(x):  # sum over samples k .. k+N-1 for every start k
         c = np.concatenate([np.zeros((1,) + x.shape[1:]), np.cumsum(x, axis=0)])
@@ -219,42 +257,63 @@ def identify_friction(
     # windows on a fixed grid of starts k = i (N + 1): consecutive windows share no sample
     starts = np.arange(0, T - window, window + 1)
     starts = starts[good[starts]]
-    m = R.shape[-1]
-    if starts.size < 2 * m:
+    m = 4 if stribeck else 3
+    if starts.size < 2 * (m + identify):
         raise LogError(
             f"{log.source or 'log'}: only {starts.size} contact-free windows of {window} "
-            f"samples for the friction fit; need at least {2 * m}: give a longer contact-free "
-            "stretch (",
+            f"samples for the friction fit; need at least {2 * (m + identify)}: give a longer "
+            "contact-free stretch (",
             Fix("mask"),
             ") or a shorter window",
         )
     y = p[starts + window] - p[starts] - dt * window_sums(drive)[starts]  # (W, n)
-    X = dt * window_sums(R)[starts]  # (W, n, m)
+    idx = starts[:, None] + np.arange(window)  # (W, N) the windows' samples
     n = log.n
-    theta = np.zeros((n, m))
-    se = np.zeros((n, m))
-    resid_std = np.zeros(n)
-    r2 = np.zeros(n)
     W = starts.size
+    theta = np.zeros((n, 4))
+    se = np.zeros((n, 4))
+    widths = np.full(n, 1e-2 if identify else float(v_c))
+    se_widths = np.zeros(n)
+    family = []
+    resid = np.zeros((W, n))
     for j in range(n):  # joints are independent regressions (n <= ~10)
-        Xj, yj = X[:, j, :], y[:, j]
-        coef, *_ = np.linalg.lstsq(Xj, yj, rcond=None)
-        e = yj - Xj @ coef
-        sigma2 = float(e @ e) / max(W - m, 1)
-        cov = sigma2 * np.linalg.pinv(Xj.T @ Xj)
-        theta[j], se[j] = coef, np.sqrt(np.maximum(np.diag(cov), 0))
-        resid_std[j] = np.sqrt(sigma2) / (dt * window)
-        var = float(np.var(yj))
-        r2[j] = 1 - float(np.mean(e**2)) / var if var > 0 else 0.0
+        qw, yj = qd[idx, j], y[:, j]
+        if identify:
+            fam, cols, coef, cov, width, se_width = _select(qw, yj, dt, v_s, stribeck)
+        else:
+            fam = "stribeck" if stribeck else "coulomb"
+            cols = _PARTS[fam]
+            Xj = _design(qw, float(v_c), v_s, cols, dt)
+            coef, *_ = np.linalg.lstsq(Xj, yj, rcond=None)
+            e = yj - Xj @ coef
+            cov = float(e @ e) / max(W - len(cols), 1) * np.linalg.pinv(Xj.T @ Xj)
+            width, se_width = float(v_c), 0.0
+        Xj = _design(qw, width, v_s, cols, dt)
+        resid[:, j] = yj - Xj @ coef
+        family.append(fam)
+        for c, k in enumerate(cols):
+            theta[j, k], se[j, k] = coef[c], np.sqrt(max(cov[c, c], 0.0))
+        if fam != "viscous":
+            widths[j], se_widths[j] = width, se_width
+    k_used = np.array([len(_PARTS[f]) + (identify and f != "viscous") for f in family])
+    sigma2 = np.sum(resid**2, axis=0) / np.maximum(W - k_used, 1)
+    resid_std = np.sqrt(sigma2) / (dt * window)
+    var = np.var(y, axis=0)
+    r2 = np.where(var > 0, 1 - np.mean(resid**2, axis=0) / np.where(var > 0, var, 1), 0.0)
     pad = np.zeros(n)
+    wid: float | np.ndarray = widths if identify else float(v_c)
+    se_wid: float | np.ndarray = se_widths if identify else float(v_c)
     model = FrictionModel(
-        theta[:, 0], theta[:, 1], theta[:, 2], theta[:, 3] if stribeck else pad, v_c, v_s
+        theta[:, 0], theta[:, 1], theta[:, 2], theta[:, 3] if stribeck else pad, wid, v_s
     )
-    stderr = FrictionModel(se[:, 0], se[:, 1], se[:, 2], se[:, 3] if stribeck else pad, v_c, v_s)
+    stderr = FrictionModel(se[:, 0], se[:, 1], se[:, 2], se[:, 3] if stribeck else pad, se_wid, v_s)
     weak = [
         log.joints[j]
         for j in range(n)
-        if se[j, 1] > max(0.5 * abs(theta[j, 1]), 0.05) or se[j, 2] > 0.05 + 0.5 * abs(theta[j, 2])
+        if family[j] != "viscous"
+        and (
+            se[j, 1] > max(0.5 * abs(theta[j, 1]), 0.05) or se[j, 2] > 0.05 + 0.5 * abs(theta[j, 2])
+        )
     ]
     if weak:
         warnings.warn(
@@ -264,7 +323,119 @@ def identify_friction(
             stacklevel=2,
         )
     v_mean = window_sums(qd)[starts] / window
-    return FrictionFit(model, stderr, resid_std, r2, int(W), window, v_mean, y / (dt * window))
+    misfit = [log.joints[j] for j in range(n) if _structured(resid[:, j], v_mean[:, j])]
+    if misfit:
+        hint = "" if identify else f'; the width is fixed at v_c={v_c:g} rad/s: try v_c="identify"'
+        warnings.warn(
+            f"the friction fit's residual of joint(s) {misfit} varies with the velocity beyond "
+            f"its noise (p < {_MISFIT_P:g}): the friction has a shape the model lacks{hint}; "
+            "plot fit.torque against fit.velocity",
+            FrictionMisfitWarning,
+            stacklevel=2,
+        )
+    return FrictionFit(
+        model, stderr, resid_std, r2, int(W), window, v_mean, y / (dt * window), tuple(family)
+    )
+
+
+#: Each family's columns of the regressor: 0 viscous, 1 Coulomb, 2 offset, 3 Stribeck.
+_PARTS = {"viscous": (0, 2), "coulomb": (0, 1, 2), "stribeck": (0, 1, 2, 3)}
+_MISFIT_P = 1e-3
+_GRID = 48  # log-spaced widths searched before the golden section
+
+
+def _design(qw, v_c: float, v_s: float, cols, dt: float) -> np.ndarray:
+    """``(W, len(cols))``: the windows' sums of the regressors ``[-qd, -tanh(qd/v_c), 1,
+    -exp(-(qd/v_s)^2) tanh(qd/v_c)]`` (``qw``: ``(W, N)`` the windows' velocities) times dt."""
+    sign = np.tanh(qw / v_c)
+    columns = {
+        0: lambda: -qw,
+        1: lambda: -sign,
+        2: lambda: np.ones_like(qw),
+        3: lambda: -np.exp(-((qw / v_s) ** 2)) * sign,
+    }
+    return dt * np.stack([columns[c]().sum(axis=1) for c in cols], axis=-1)
+
+
+def _select(qw, y, dt: float, v_s: float, stribeck: bool):
+    """One joint's model of least BIC, with the width by variable projection (module doc):
+    ``(family, columns, coef, cov, v_c, se(v_c))``."""
+    W = y.size
+
+    def fit(cols, v_c):
+        X = _design(qw, v_c, v_s, cols, dt)
+        coef, *_ = np.linalg.lstsq(X, y, rcond=None)
+        e = y - X @ coef
+        return float(e @ e), coef, X
+
+    best = None
+    for fam in FAMILIES[: 3 if stribeck else 2]:
+        cols = _PARTS[fam]
+        if fam == "viscous":
+            rss, coef, X = fit(cols, 1e-2)
+            sigma2 = rss / max(W - len(cols), 1)
+            cov, v_c, se_vc = sigma2 * np.linalg.pinv(X.T @ X), 1e-2, 0.0
+            k = len(cols)
+        else:
+            hi = max(float(np.max(np.abs(qw))), 2e-4)
+            grid = np.linspace(np.log(1e-4), np.log(hi), _GRID)
+            cost = [fit(cols, np.exp(u))[0] for u in grid]
+            i = int(np.argmin(cost))
+            u = _golden(lambda u, cols=cols: fit(cols, np.exp(u))[0], grid[max(i - 1, 0)],
+                        grid[min(i + 1, _GRID - 1)])  # fmt: skip
+            v_c = float(np.exp(u))
+            rss, coef, X = fit(cols, v_c)
+            k = len(cols) + 1
+            # Gauss-Newton over (theta, u): the column d(X theta)/du; sech^2 x . x per sample
+            x = qw / v_c
+            dsign = x / np.cosh(x) ** 2  # d tanh(qd e^-u) / du = -x sech^2 x, times -1
+            ju = coef[1] * dt * dsign.sum(axis=1)
+            if fam == "stribeck":
+                ju = ju + coef[3] * dt * (np.exp(-((qw / v_s) ** 2)) * dsign).sum(axis=1)
+            J = np.concatenate([X, ju[:, None]], axis=1)
+            sigma2 = rss / max(W - k, 1)
+            full = sigma2 * np.linalg.pinv(J.T @ J)
+            cov, se_vc = full[:-1, :-1], v_c * float(np.sqrt(max(full[-1, -1], 0.0)))
+        bic = W * np.log(max(rss, 1e-300) / W) + k * np.log(W)
+        if best is None or bic < best[0]:
+            best = (bic, fam, cols, coef, cov, v_c, se_vc)
+    assert best is not None
+    return best[1:]
+
+
+def _golden(f, a: float, b: float, tol: float = 1e-5) -> float:
+    """The minimiser of a unimodal ``f`` on ``[a, b]`` by golden-section search."""
+    g = (np.sqrt(5) - 1) / 2
+    c, d = b - g * (b - a), a + g * (b - a)
+    fc, fd = f(c), f(d)
+    while b - a > tol:
+        if fc < fd:
+            b, d, fd = d, c, fc
+            c = b - g * (b - a)
+            fc = f(c)
+        else:
+            a, c, fc = c, d, fd
+            d = a + g * (b - a)
+            fd = f(d)
+    return (a + b) / 2
+
+
+def _structured(e, v, bins: int = 10) -> bool:
+    """Whether the residuals ``e`` of windows of mean velocity ``v`` vary with ``v`` beyond
+    their noise: the bins' (equal counts, in velocity order) means against a chi-square of
+    ``bins`` degrees of freedom at ``_MISFIT_P``, the noise from neighbours in velocity order
+    (a smooth misfit hardly moves it). Quantile by Wilson-Hilferty (no SciPy)."""
+    bins = min(bins, e.size // 5)
+    if bins < 2:
+        return False
+    es = e[np.argsort(v, kind="stable")]
+    noise2 = float(np.mean(np.diff(es) ** 2)) / 2
+    if not noise2 > 0:
+        return False
+    stat = sum(g.size * float(g.mean()) ** 2 for g in np.array_split(es, bins)) / noise2
+    z = 3.090232306167813  # the normal's 1 - 1e-3 quantile (_MISFIT_P)
+    k = bins
+    return stat > k * (1 - 2 / (9 * k) + z * np.sqrt(2 / (9 * k))) ** 3
 
 
 def friction_data(model: FrictionModel, joints=None, extra: dict | None = None) -> dict:
@@ -307,9 +478,25 @@ def load_friction(path, n: int | None = None) -> FrictionModel:
             raise ValueError(f"{path}: {k} must be finite numbers")
         vals[k] = np.broadcast_to(a, (n,)).copy() if n is not None else a
     for k in ("v_c", "v_s"):
-        if k in data and not (isinstance(data[k], (int, float)) and data[k] > 0):
-            raise ValueError(f"{path}: {k} must be a width in rad/s > 0, got {data[k]!r}")
+        x = data.get(k, 1.0)
+        ok = isinstance(x, (int, float)) and not isinstance(x, bool) and x > 0
+        if k == "v_c" and isinstance(x, list):  # one per joint (identified)
+            ok = (
+                bool(x)
+                and all(
+                    isinstance(a, (int, float)) and not isinstance(a, bool) and a > 0 for a in x
+                )
+                and (n is None or len(x) in (1, n))
+            )
+        if not ok:
+            raise ValueError(
+                f"{path}: {k} must be a width in rad/s > 0"
+                + (" (or one per joint)" if k == "v_c" else "")
+                + f", got {x!r}"
+            )
+    v_c = data.get("v_c", 1e-2)
     return FrictionModel(
         vals["viscous"], vals["coulomb"], vals["offset"], vals["stribeck"],
-        float(data.get("v_c", 1e-2)), float(data.get("v_s", 5e-2)),
+        np.asarray(v_c, np.float64) if isinstance(v_c, list) else float(v_c),
+        float(data.get("v_s", 5e-2)),
     )  # fmt: skip

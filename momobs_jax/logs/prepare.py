@@ -132,7 +132,7 @@ def prepare_log(
     velocity: str = "savgol",
     quiet=None,
     friction=None,
-    v_c: float = 1e-2,
+    v_c: float | str = 1e-2,
     settle: float = 0.2,
 ) -> PreparedLog:
     """Read a log and prepare it for ``robot``'s observer (module doc), before any compute.
@@ -148,8 +148,9 @@ def prepare_log(
         (:func:`~momobs_jax.logs.with_velocities`).
       quiet: contact-free ``[(start, end), ...]`` in s from the log's start, each within the
         log; default :func:`default_quiet`.
-      friction: ``"identify"`` (on the quiet stretch, smoothed sign of width ``v_c`` rad/s),
-        a ``friction.json`` path, or None.
+      friction: ``"identify"`` (on the quiet stretch, smoothed sign of width ``v_c`` rad/s,
+        or ``v_c="identify"``: the width and the model per joint from the data, as
+        :func:`identify_friction`), a ``friction.json`` path, or None.
       settle: the observer's settling time (s): at least 10 quiet samples must follow it.
 
     Returns:

@@ -535,6 +535,79 @@ def test_friction_standard_errors_are_calibrated(x64):
     assert np.all((0.8 < z.std(axis=0)) & (z.std(axis=0) < 1.25)), z.std(axis=0)
 
 
+def _swing(T=5001, dt=2e-3):
+    t = np.arange(T) * dt
+    return (0.8 * np.sin(2 * np.pi * 0.4 * t) + 0.1 * np.sin(2 * np.pi * 2.3 * t))[:, None], dt
+
+
+def test_the_sign_width_is_identified_by_variable_projection(x64):
+    """The issue's case: viscous 0.8, Coulomb 1.5, a smoothed sign of width 0.2 rad/s. With
+    the default width (0.01) the fit is off and says its residual has structure; with
+    v_c="identify" every parameter is back within 3 %, the width within 10 %, each within 4
+    of its standard errors (Gauss-Newton's, in log v_c)."""
+    robot = mo.point_mass(2.0)
+    qd, dt = _swing()
+    true = logs.FrictionModel(
+        np.array([0.8]), np.array([1.5]), np.array([0.1]), np.zeros(1), v_c=0.2
+    )
+    log = _point_mass_log(robot, true, qd, dt, noise=1e-4, rng=np.random.default_rng(1))
+    with pytest.warns(logs.FrictionMisfitWarning, match=r"joint\(s\) \['x'\].*v_c=\"identify\""):
+        fixed = logs.identify_friction(log, robot, window=10)
+    assert fixed.model.viscous[0] > 1.5 * 0.8  # the issue's 2.4 against 0.8
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        fit = logs.identify_friction(log, robot, window=10, v_c="identify")
+    assert fit.family == ("coulomb",)
+    for k, rtol in (("viscous", 0.03), ("coulomb", 0.03), ("offset", 0.03), ("v_c", 0.1)):
+        got, want, se = (
+            getattr(fit.model, k)[0],
+            np.ravel(getattr(true, k))[0],
+            getattr(fit.stderr, k)[0],
+        )
+        assert abs(got - want) <= rtol * abs(want), (k, got, want)
+        assert 0 < se and abs(got - want) <= 4 * se, (k, got, want, se)
+    np.testing.assert_allclose(fit.model.v_c, 0.2, rtol=0.1)
+    assert "v_c" in fit.table(["x"])
+
+
+def test_the_friction_family_is_chosen_by_bic_and_a_shape_it_lacks_warns(x64):
+    robot = mo.point_mass(2.0)
+    qd, dt = _swing()
+    rng = np.random.default_rng(3)
+    viscous = logs.FrictionModel(np.array([0.8]), np.zeros(1), np.array([0.1]), np.zeros(1))
+    fit = logs.identify_friction(
+        _point_mass_log(robot, viscous, qd, dt, 1e-4, rng), robot, window=10, v_c="identify",
+        stribeck=True,
+    )  # fmt: skip
+    assert fit.family == ("viscous",) and fit.model.coulomb[0] == 0 == fit.stderr.coulomb[0]
+    np.testing.assert_allclose(fit.model.viscous, 0.8, rtol=0.01)
+    # a Stribeck bump the fit is not allowed: the residual keeps it, and says so
+    bump = logs.FrictionModel(
+        np.array([0.8]), np.array([1.0]), np.array([0.1]), np.array([1.0]), v_c=0.02, v_s=0.1
+    )
+    log = _point_mass_log(robot, bump, qd, dt, 1e-4, rng)
+    with pytest.warns(logs.FrictionMisfitWarning, match="has a shape the model lacks") as rec:
+        logs.identify_friction(log, robot, window=10, v_c="identify")
+    assert all("\n" not in str(w.message) for w in rec)
+    allowed = logs.identify_friction(log, robot, window=10, v_c="identify", stribeck=True, v_s=0.1)
+    assert allowed.family == ("stribeck",)
+    for k in ("viscous", "coulomb", "offset", "stribeck", "v_c"):
+        np.testing.assert_allclose(getattr(allowed.model, k), np.ravel(getattr(bump, k)), rtol=0.03)
+    with pytest.raises(ValueError, match="v_c must be a width in rad/s or 'identify'"):
+        logs.identify_friction(log, robot, v_c="fit")
+
+
+def test_identified_widths_per_joint_round_trip_through_friction_json(tmp_path):
+    model = logs.FrictionModel(
+        np.ones(2), np.ones(2), np.zeros(2), np.zeros(2), np.array([0.2, 0.05])
+    )
+    path = logs.save_friction(model, tmp_path / "friction.json", ["a", "b"])
+    back = logs.load_friction(path, 2)
+    np.testing.assert_array_equal(back.v_c, [0.2, 0.05])
+    qd = np.linspace(-1, 1, 9)[:, None] * np.ones(2)
+    np.testing.assert_array_equal(logs.friction_torque(back, qd), logs.friction_torque(model, qd))
+
+
 def test_replay_refuses_bad_input_before_compute(sim, tmp_path, capsys):
     from importlib import resources
 
