@@ -10,6 +10,8 @@ Nothing global happens at import: float64 stays opt-in (``jax.config.update(
 
 from momobs_jax import logs, metrics
 from momobs_jax._version import __version__ as __version__
+from momobs_jax.contact.candidates import Candidates, contact_candidates
+from momobs_jax.contact.localize import Localization, localize
 from momobs_jax.gains_file import GainsFileError, load_gains
 from momobs_jax.observers.estimate import Estimate
 from momobs_jax.observers.gains import (
@@ -170,6 +172,10 @@ __all__ = [
     "discrete_stability",
     "discrete_poles",
     "PoleRegion",
+    "localize",
+    "Localization",
+    "contact_candidates",
+    "Candidates",
     "StudyWarning",
     "GainsFileError",
     "MetricKey",

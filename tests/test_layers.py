@@ -13,7 +13,7 @@ LAYERS = [
     {"_types", "_checks", "_atomic", "_signing", "_toml", "_cbuild", "_mjx", "_version"},
     {"observers", "metrics"},
     {"theory", "robots"},
-    {"sim"},
+    {"sim", "contact"},
     {"logs", "gains_file", "runs"},
     {"studies", "tuning", "export"},
     {"apps"},

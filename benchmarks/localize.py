@@ -1,0 +1,85 @@
+"""Localisation of one contact over C candidate points (issue 32's target: one 7-joint
+sample over >= 1,000 candidates in <= 1 ms on the CPU, jitted and batched), against a
+baseline in the same run: the same least squares per candidate in a Python loop with MuJoCo
+C's ``mj_jac`` (what a single-trajectory implementation does).
+
+    python benchmarks/localize.py [--spacing 0.022] [--samples 64] [--repeat 5] [--out FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from _common import emit, header
+
+import momobs_jax as mo
+from momobs_jax.contact.localize import _solve_samples
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--spacing", type=float, default=0.022)
+    ap.add_argument("--samples", type=int, default=64)
+    ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args()
+    arm = mo.load_robot("arm7")
+    cand = mo.contact_candidates(arm, args.spacing)
+    links, index = np.unique(cand.body, return_inverse=True)
+    rng = np.random.default_rng(0)
+    q = arm.mj_model.key_qpos[0] + rng.normal(0, 0.3, (args.samples, 7))
+    tau = rng.normal(0, 2.0, (args.samples, 7))
+    consts = (arm.model, jnp.asarray(cand.body), jnp.asarray(cand.point),
+              jnp.asarray(cand.normal), jnp.asarray(index))  # fmt: skip
+
+    def batched(k):
+        out = _solve_samples(*consts, jnp.asarray(q[:k]), jnp.asarray(tau[:k]), 0.5, 1e-6,
+                             n_links=len(links))  # fmt: skip
+        jax.block_until_ready(out)
+
+    m, d = arm.mj_model, mujoco.MjData(arm.mj_model)
+    jacp = np.zeros((3, 7))
+
+    def loop():  # one sample, candidate by candidate
+        d.qpos[:] = q[0]
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_comPos(m, d)
+        best = np.inf
+        for b, p in zip(cand.body, cand.point, strict=True):
+            x = d.xpos[b] + d.xmat[b].reshape(3, 3) @ p
+            mujoco.mj_jac(m, d, jacp, None, x, int(b))
+            f = np.linalg.lstsq(jacp.T, tau[0], rcond=None)[0]
+            best = min(best, float(np.linalg.norm(jacp.T @ f - tau[0])))
+        return best
+
+    batched(1)
+    batched(args.samples)  # compile both shapes
+    fns = {"one sample, jitted": (lambda: batched(1), 1),
+           f"{args.samples} samples in one call, jitted": (lambda: batched(args.samples),
+                                                            args.samples),
+           "one sample, Python loop over candidates (mj_jac + lstsq)": (loop, 1)}  # fmt: skip
+    best = {k: np.inf for k in fns}
+    for _ in range(args.repeat):
+        for name, (fn, count) in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            best[name] = min(best[name], (time.perf_counter() - t0) / count)
+    base = best["one sample, Python loop over candidates (mj_jac + lstsq)"]
+    cmd = "python benchmarks/localize.py " + " ".join(sys.argv[1:])
+    lines = [header("float32", cmd.strip()), "",
+             f"arm7, {len(cand.body)} candidates (spacing {args.spacing:g} m)", "",
+             "| path | ms per sample | candidates x samples per s | x the loop |",
+             "|---|---|---|---|"]  # fmt: skip
+    for name, t in best.items():
+        lines.append(f"| {name} | {1e3 * t:.3f} | {len(cand.body) / t:.3g} | {base / t:.0f} |")
+    emit("\n".join(lines) + "\n", args.out)
+
+
+if __name__ == "__main__":
+    main()
