@@ -598,11 +598,13 @@ class LiveObserver:
         The library's wrench (:func:`momobs_jax.sim.estimation.wrench`: damped least squares
         ``w = (J J^T + damping^2 I)^-1 J tau`` at the body's centre of mass or the site's
         origin, world axes) at one sample, with MuJoCo C's Jacobian (``mj_jac``, which
-        ``mjx.jac`` mirrors) and the library's step on numpy (:func:`momobs_jax.sim.
-        estimation.damped_wrench`): tens of µs, where the jitted JAX
-        function takes 0.14 ms a call alone and, inside the node, pushed its callback's p99
-        to 1.5 ms, more than a 1 kHz period (the tests compare the two). Then moved to the
-        frame: rotated into its axes and, for a body, the torque taken about its origin."""
+        ``mjx.jac`` mirrors), then moved to the frame: rotated into its axes and, for a body,
+        the torque taken about its origin. On the observer's C backend all of it in C
+        (:meth:`momobs_jax.export.OnlineObserver.wrench`: a few µs; the node's p99 with a
+        wrench subscriber fell from 1.1-1.2 ms to 0.82 ms); otherwise here, with the
+        library's step on numpy (:func:`momobs_jax.sim.estimation.damped_wrench`, 28 µs),
+        where the jitted JAX function takes 0.14 ms a call alone and, inside the node, pushed
+        its callback's p99 to 1.5 ms (the tests compare both with the library's)."""
         import mujoco
 
         from momobs_jax.sim.estimation import damped_wrench
@@ -618,6 +620,10 @@ class LiveObserver:
             self._wrench = (mujoco.MjData(m), site, body, np.zeros((3, m.nv)),
                             np.zeros((3, m.nv)), s.wrench_damping)  # fmt: skip
         data, site, body, jacp, jacr, damping = self._wrench
+        if self.observer._mujoco and self.observer.backend == "c":
+            # all of it in C (momobs_wrench_d): a few µs
+            at = -1 if site is None else site
+            return self.observer.wrench(q, tau_ext, body=body, site=at, damping=damping)
         data.qpos[:] = q
         mujoco.mj_kinematics(m, data)
         mujoco.mj_comPos(m, data)

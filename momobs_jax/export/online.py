@@ -299,6 +299,28 @@ class OnlineObserver:
         tau_known, beta, p = self._terms(np.asarray(q), np.asarray(qd), np.asarray(tau))
         return self.step_terms(tau_known, beta, p, qd=qd, dt=dt)
 
+    def wrench(self, q, tau_ext, *, body: int = -1, site: int = -1, damping: float = 1e-3):
+        """``(6,)`` force (N) and torque (N·m) on the robot that explain ``tau_ext`` at
+        ``site``'s origin or ``body``'s centre of mass at configuration ``q``, in that site's
+        or body's axes, the torque about its origin (``momobs_wrench_d`` of
+        ``momobs_mujoco.h``: the damped least squares of :func:`momobs_jax.sim.estimation.
+        wrench`, in C). Needs the C terms (a robot, the C backend, float64); ``body`` and
+        ``site`` are ids (``site`` >= 0 takes precedence)."""
+        if not self._mujoco or self.backend != "c":
+            raise ExportError("wrench() needs step(q, qd, tau) on the C backend in float64")
+        q = np.ascontiguousarray(q, np.float64)
+        tau = np.ascontiguousarray(tau_ext, np.float64)
+        if tau.shape != (self.n,) or q.shape != (self.n,):
+            raise ExportError(f"q and tau_ext must be ({self.n},), got {q.shape}, {tau.shape}")
+        out = np.empty(6)
+        status = self._runtime.lib.momobs_wrench_d(
+            ctypes.addressof(self._dyn), q.ctypes.data, body, site, tau.ctypes.data, damping,
+            out.ctypes.data,
+        )  # fmt: skip
+        if status != 0:
+            raise ExportError(f"wrench: {_rt.status_string(self._runtime, status)}")
+        return out
+
     def _raise_mujoco(self, status: int, dt=None):
         """The C (q, qd, tau) step's refusal, as an ExportError naming what was wrong."""
         if status == _rt.STATUS_DT and dt is not None:

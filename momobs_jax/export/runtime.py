@@ -221,6 +221,9 @@ def load_mujoco_runtime(cc: str | None = None, directory: Path | None = None) ->
     lib.momobs_bind_mujoco.argtypes, lib.momobs_bind_mujoco.restype = [ptr] * 9, None
     lib.momobs_rollout_mujoco_d.argtypes = [ptr, ptr, ctypes.c_long, ptr, ptr, ptr, ptr]
     lib.momobs_rollout_mujoco_d.restype = ctypes.c_int
+    lib.momobs_wrench_d.argtypes = [ptr, ptr, ctypes.c_int, ctypes.c_int, ptr, ctypes.c_double,
+                                    ptr]  # fmt: skip
+    lib.momobs_wrench_d.restype = ctypes.c_int
     lib.momobs_terms_rollout.argtypes = [ptr, ctypes.c_long, *[ptr] * 6]
     lib.momobs_terms_rollout.restype = ctypes.c_int
     # argtypes left unset: OnlineObserver passes a ready byref (the cheapest argument)

@@ -181,3 +181,28 @@ int main(int argc, char **argv) {
         want = mo.observe(mo.FirstOrderGains(K=25.0), r64.observer_input(q, qd, tau),
                           robot.dt).tau_ext  # fmt: skip
     np.testing.assert_allclose(out, np.asarray(want), rtol=0, atol=1e-12)
+
+
+def test_wrench_in_c_equals_the_librarys(x64):
+    """OnlineObserver.wrench (momobs_wrench_d, in C) against momobs_jax.wrench (MJX, float64)
+    rotated into the site's frame, at random configurations and torques."""
+    robot = mo.load_robot("arm7")
+    obs = OnlineObserver(mo.FirstOrderGains(K=25.0), dt=robot.dt, robot=robot, backend="c")
+    rng = np.random.default_rng(4)
+    q = robot.mj_model.key_qpos[0] + rng.normal(0, 0.4, (6, 7))
+    tau = rng.normal(0, 5.0, (6, 7))
+    site = robot.site_id("ee")
+    world = np.asarray(mo.wrench(robot, q, tau, site="ee", damping=0.01))
+    data = mujoco.MjData(robot.mj_model)
+    for i in range(6):
+        w = obs.wrench(q[i], tau[i], site=site, damping=0.01)
+        data.qpos[:] = q[i]
+        mujoco.mj_kinematics(robot.mj_model, data)
+        R = data.site_xmat[site].reshape(3, 3)
+        scale = np.abs(world).max()
+        np.testing.assert_allclose(R @ w[:3], world[i, :3], atol=1e-9 * scale)
+        np.testing.assert_allclose(R @ w[3:], world[i, 3:], atol=1e-9 * scale)
+    with pytest.raises(ExportError, match="wrench: the model"):
+        obs.wrench(q[0], tau[0], body=99)
+    with pytest.raises(ExportError, match=r"q and tau_ext must be \(7,\)"):
+        obs.wrench(q[0][:3], tau[0])

@@ -78,6 +78,14 @@ int momobs_terms(momobs_dynamics *dyn, const double *q, const double *qd, const 
  * error code, nothing written on error). qd is passed on for friction compensation. */
 int momobs_step_mujoco_d(momobs_d *obs, momobs_dynamics *dyn, const double *q,
                          const double *qd, const double *tau, double *tau_ext, int *flags);
+/* The wrench [f; m] (N, N m) that explains tau_ext at one point at configuration q (dyn's
+ * data is overwritten with q's kinematics; nothing else depends on it): damped least squares
+ * w = (J J^T + damping^2 I)^-1 J tau_ext on the 6 x nv Jacobian of site's origin (site >= 0)
+ * or body's centre of mass (site < 0), then in that site's or body's axes, the torque about
+ * its origin (momobs_jax.sim.estimation.wrench, moved to the frame). MOMOBS_ERR_MODEL for an
+ * id out of range, MOMOBS_ERR_INPUT for a non-finite result (nothing written). */
+int momobs_wrench_d(momobs_dynamics *dyn, const double *q, int body, int site,
+                    const double *tau_ext, double damping, double *w);
 /* The same with a dt of its own (a measured period, > 0). */
 int momobs_step_mujoco_dt_d(momobs_d *obs, momobs_dynamics *dyn, double dt, const double *q,
                             const double *qd, const double *tau, double *tau_ext, int *flags);
@@ -171,6 +179,57 @@ int momobs_step_mujoco_d(momobs_d *obs, momobs_dynamics *dyn, const double *q,
 {
     if (!obs) return MOMOBS_ERR_NULL;
     return momobs_step_mujoco_dt_d(obs, dyn, obs->cfg.dt, q, qd, tau, tau_ext, flags);
+}
+
+int momobs_wrench_d(momobs_dynamics *dyn, const double *q, int body, int site,
+                    const double *tau_ext, double damping, double *w)
+{
+    const mjModel *m;
+    mjData *d;
+    double A[36], rhs[6], x[6], point[3], R[9], r[3], t[3], *jac;
+    int nv, i, j, k;
+    if (!dyn || !dyn->m || !q || !tau_ext || !w) return MOMOBS_ERR_NULL;
+    m = dyn->m;
+    d = dyn->d;
+    nv = dyn->nv;
+    if (!momobs__all_finite(q, nv) || !momobs__all_finite(tau_ext, nv)) return MOMOBS_ERR_INPUT;
+    mju_copy(d->qpos, q, m->nq);
+    mj_kinematics(m, d);
+    mj_comPos(m, d);
+    jac = dyn->work; /* 6 nv: the translational rows, then the rotational (scratch) */
+    if (site >= 0) {
+        if (site >= m->nsite) return MOMOBS_ERR_MODEL;
+        body = m->site_bodyid[site];
+        mju_copy3(point, d->site_xpos + 3 * site);
+        mju_copy(R, d->site_xmat + 9 * site, 9);
+    } else {
+        if (body < 1 || body >= m->nbody) return MOMOBS_ERR_MODEL;
+        mju_copy3(point, d->xipos + 3 * body);
+        mju_copy(R, d->xmat + 9 * body, 9);
+    }
+    mj_jac(m, d, jac, jac + 3 * nv, point, body);
+    for (i = 0; i < 6; i++) {
+        rhs[i] = 0;
+        for (k = 0; k < nv; k++) rhs[i] += jac[i * nv + k] * tau_ext[k];
+        for (j = 0; j < 6; j++) {
+            A[6 * i + j] = i == j ? damping * damping : 0;
+            for (k = 0; k < nv; k++) A[6 * i + j] += jac[i * nv + k] * jac[j * nv + k];
+        }
+    }
+    if (mju_cholFactor(A, 6, 0) < 6) return MOMOBS_ERR_INPUT;
+    mju_cholSolve(x, A, rhs, 6);
+    if (site < 0) { /* the torque about the body's origin: + (com - origin) x f */
+        mju_sub3(r, point, d->xpos + 3 * body);
+        mju_cross(t, r, x);
+        mju_addTo3(x + 3, t);
+    }
+    mju_mulMatTVec3(t, R, x);
+    mju_mulMatTVec3(r, R, x + 3);
+    for (i = 0; i < 3; i++)
+        if (!isfinite(t[i]) || !isfinite(r[i])) return MOMOBS_ERR_INPUT;
+    mju_copy3(w, t);
+    mju_copy3(w + 3, r);
+    return MOMOBS_OK;
 }
 
 #endif /* MOMOBS_MUJOCO_IMPLEMENTATION_DONE */
