@@ -59,3 +59,17 @@ def kernel_shape_spec(spec: str):
 def kernel_shape_name(shape) -> str:
     """The :func:`kernel_shape_spec` name of a ``KernelShape``."""
     return f"{shape.block}x{shape.num_warps}" + ("p" if shape.prefetch else "")
+
+
+def rounds(fns, repeat):
+    """Best time of each function over ``repeat`` rounds, one call of each per round (after a
+    warm-up call each), so that a load spike on a shared machine hits them alike."""
+    for fn in fns.values():
+        fn()  # warm-up
+    best = dict.fromkeys(fns, float("inf"))
+    for _ in range(repeat):
+        for name, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            best[name] = min(best[name], time.perf_counter() - t0)
+    return best

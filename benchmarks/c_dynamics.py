@@ -21,10 +21,9 @@ from __future__ import annotations
 import argparse
 import ctypes
 import sys
-import time
 
 import numpy as np
-from _common import emit, header
+from _common import emit, header, rounds
 
 import momobs_jax as mo
 from momobs_jax.export import OnlineObserver, load_deployment
@@ -86,12 +85,8 @@ def main():
            "C, in C (the terms alone)": (terms_in_c, args.T),
            "OnlineObserver.step, terms in C": (per_call(c_obs), args.calls),
            "OnlineObserver.step, JAX terms (before)": (per_call(jax_obs), args.calls)}  # fmt: skip
-    best = {k: np.inf for k in fns}
-    for _ in range(args.repeat):
-        for name, (fn, count) in fns.items():
-            t0 = time.perf_counter()
-            fn()
-            best[name] = min(best[name], (time.perf_counter() - t0) / count)
+    times = rounds({k: fn for k, (fn, _) in fns.items()}, args.repeat)
+    best = {k: times[k] / count for k, (_, count) in fns.items()}
     base = best["OnlineObserver.step, JAX terms (before)"]
     cmd = "python benchmarks/c_dynamics.py " + " ".join(sys.argv[1:])
     lines = [header("float64", cmd.strip()), "",

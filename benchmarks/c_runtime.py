@@ -27,12 +27,11 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from _common import emit, header
+from _common import emit, header, rounds
 
 import momobs_jax as mo
 from momobs_jax.export import OnlineObserver, c_rollout, load_deployment
@@ -119,19 +118,6 @@ def output_copies(obs, calls):
             flags.copy()
 
     return run
-
-
-def rounds(fns, repeat):
-    """Best time of each function over ``repeat`` rounds, one call of each per round."""
-    for fn in fns.values():
-        fn()  # warm-up
-    best = dict.fromkeys(fns, float("inf"))
-    for _ in range(repeat):
-        for name, fn in fns.items():
-            t0 = time.perf_counter()
-            fn()
-            best[name] = min(best[name], time.perf_counter() - t0)
-    return best
 
 
 def jax_step(gains, tau, beta, p, calls):

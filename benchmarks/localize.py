@@ -10,13 +10,12 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 
 import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from _common import emit, header
+from _common import emit, header, rounds
 
 import momobs_jax as mo
 from momobs_jax.contact.localize import _solve_samples
@@ -64,12 +63,8 @@ def main():
            f"{args.samples} samples in one call, jitted": (lambda: batched(args.samples),
                                                             args.samples),
            "one sample, Python loop over candidates (mj_jac + lstsq)": (loop, 1)}  # fmt: skip
-    best = {k: np.inf for k in fns}
-    for _ in range(args.repeat):
-        for name, (fn, count) in fns.items():
-            t0 = time.perf_counter()
-            fn()
-            best[name] = min(best[name], (time.perf_counter() - t0) / count)
+    times = rounds({k: fn for k, (fn, _) in fns.items()}, args.repeat)
+    best = {k: times[k] / count for k, (_, count) in fns.items()}
     base = best["one sample, Python loop over candidates (mj_jac + lstsq)"]
     cmd = "python benchmarks/localize.py " + " ".join(sys.argv[1:])
     lines = [header("float32", cmd.strip()), "",
