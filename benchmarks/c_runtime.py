@@ -34,8 +34,10 @@ import numpy as np
 from _common import emit, header, rounds
 
 import momobs_jax as mo
+from momobs_jax import _cbuild
 from momobs_jax.export import OnlineObserver, c_rollout, load_deployment
 from momobs_jax.export import runtime as rt
+from momobs_jax.observers.gains import as_sosml
 
 N, DT = 7, 1e-3
 GAINS = {
@@ -122,7 +124,7 @@ def output_copies(obs, calls):
 
 def jax_step(gains, tau, beta, p, calls):
     g = (
-        mo.SOSMLGains(*(jnp.asarray(x) for x in mo.observers.gains.as_sosml(gains)))
+        mo.SOSMLGains(*(jnp.asarray(x) for x in as_sosml(gains)))
         if not isinstance(gains, mo.FirstOrderGains)
         else mo.FirstOrderGains(jnp.asarray(gains.K))
     )
@@ -177,7 +179,7 @@ def main():
     cmd = "python benchmarks/c_runtime.py " + " ".join(sys.argv[1:])
     lines = [
         header("float64", cmd.strip()),
-        f"compiler: {rt._compiler_id(rt.find_compiler() or 'cc').splitlines()[1]}; flags "
+        f"compiler: {_cbuild.compiler_id(rt.find_compiler() or 'cc').splitlines()[1]}; flags "
         f"{' '.join(rt.CFLAGS)}; 1-min load average {load:.2f} (highest seen, "
         f"{os.cpu_count()} cores); best of {args.repeat} interleaved rounds",
         "",
