@@ -11,7 +11,7 @@ ROOT = Path(momobs_jax.__file__).parent
 #: layer of each top-level room (a module or a folder), bottom first
 LAYERS = [
     {"_types", "_checks", "_atomic", "_signing", "_toml", "_cbuild", "_mjx", "_version"},
-    {"observers", "metrics"},
+    {"observers", "metrics", "detection"},
     {"theory", "robots"},
     {"sim", "contact"},
     {"logs", "gains_file", "runs"},
