@@ -1,7 +1,9 @@
 """Localisation of one contact over C candidate points (issue 32's target: one 7-joint
 sample over >= 1,000 candidates in <= 1 ms on the CPU, jitted and batched), against a
 baseline in the same run: the same least squares per candidate in a Python loop with MuJoCo
-C's ``mj_jac`` (what a single-trajectory implementation does).
+C's ``mj_jac`` (what a single-trajectory implementation does); and the library's two
+Jacobian forms: the static ancestor mask (one cross product per candidate and dof, the
+default) against ``vmap(mjx.jac)`` per candidate.
 
     python benchmarks/localize.py [--spacing 0.022] [--samples 64] [--repeat 5] [--out FILE]
 """
@@ -18,7 +20,7 @@ import numpy as np
 from _common import emit, header, rounds
 
 import momobs_jax as mo
-from momobs_jax.contact.localize import _solve_samples
+from momobs_jax.contact.localize import samples_program
 
 
 def main():
@@ -30,16 +32,13 @@ def main():
     args = ap.parse_args()
     arm = mo.load_robot("arm7")
     cand = mo.contact_candidates(arm, args.spacing)
-    links, index = np.unique(cand.body, return_inverse=True)
     rng = np.random.default_rng(0)
     q = arm.mj_model.key_qpos[0] + rng.normal(0, 0.3, (args.samples, 7))
     tau = rng.normal(0, 2.0, (args.samples, 7))
-    consts = (arm.model, jnp.asarray(cand.body), jnp.asarray(cand.point),
-              jnp.asarray(cand.normal), jnp.asarray(index))  # fmt: skip
+    progs = {jac: samples_program(arm, cand, jac) for jac in ("mask", "mjx")}
 
-    def batched(k):
-        out = _solve_samples(*consts, jnp.asarray(q[:k]), jnp.asarray(tau[:k]), 0.5, 1e-6,
-                             n_links=len(links))  # fmt: skip
+    def batched(k, jac="mask"):
+        out = progs[jac](jnp.asarray(q[:k]), jnp.asarray(tau[:k]), 0.5, 1e-6)
         jax.block_until_ready(out)
 
     m, d = arm.mj_model, mujoco.MjData(arm.mj_model)
@@ -57,11 +56,15 @@ def main():
             best = min(best, float(np.linalg.norm(jacp.T @ f - tau[0])))
         return best
 
-    batched(1)
-    batched(args.samples)  # compile both shapes
-    fns = {"one sample, jitted": (lambda: batched(1), 1),
-           f"{args.samples} samples in one call, jitted": (lambda: batched(args.samples),
-                                                            args.samples),
+    for jac in progs:
+        batched(1, jac)
+        batched(args.samples, jac)  # compile both shapes
+    fns = {"one sample, jitted (ancestor mask)": (lambda: batched(1), 1),
+           f"{args.samples} samples in one call, jitted (ancestor mask)": (
+               lambda: batched(args.samples), args.samples),
+           "one sample, jitted (vmap(mjx.jac) per candidate)": (lambda: batched(1, "mjx"), 1),
+           f"{args.samples} samples in one call, jitted (vmap(mjx.jac))": (
+               lambda: batched(args.samples, "mjx"), args.samples),
            "one sample, Python loop over candidates (mj_jac + lstsq)": (loop, 1)}  # fmt: skip
     times = rounds({k: fn for k, (fn, _) in fns.items()}, args.repeat)
     best = {k: times[k] / count for k, (_, count) in fns.items()}

@@ -22,6 +22,7 @@ axes produces no torque at all.
 
 from __future__ import annotations
 
+import hashlib
 from functools import partial
 from typing import NamedTuple
 
@@ -29,8 +30,9 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
 
+from momobs_jax._mjx import mjx
+from momobs_jax.contact._kinematics import Chain, chain, kinematics, point_jacobians, solve_sym3
 from momobs_jax.contact.candidates import Candidates, contact_candidates
 from momobs_jax.robots.robot import Robot
 
@@ -63,35 +65,114 @@ def _cone(f, nu, mu):
     return jnp.where(inside, f, jnp.where(polar, jnp.zeros_like(f), proj))
 
 
-def _solve(model, body, point, normal, link_index, q, tau, mu, damping, n_links):
-    """One sample: every candidate's force and residual, the best one, each link's best."""
-    d = mjx.make_data(model).replace(qpos=q.astype(jnp.result_type(float)))
-    d = mjx.com_pos(model, mjx.kinematics(model, d))
-    R = d.xmat[body]  # (C, 3, 3)
-    x = d.xpos[body] + jnp.einsum("cij,cj->ci", R, point)
-    nu = jnp.einsum("cij,cj->ci", R, normal)
-    jacp = jax.vmap(lambda p, b: mjx.jac(model, d, p, b)[0])(x, body)  # (C, n, 3)
+def candidate_forces(jacp, tau, nu, mu, damping):
+    """Every candidate's force and residual at one sample: the damped least squares of
+    ``J^T f = tau``, projected onto the push cone. ``jacp`` ``(C, n, 3)`` (row ``j`` dof
+    ``j``), ``tau`` ``(n,)``, ``nu`` ``(C, 3)`` world outward normals; returns ``f``
+    ``(C, 3)`` and ``|J^T f - tau|`` ``(C,)`` (inf where not finite)."""
     tau = tau.astype(jacp.dtype)
     JJ = jnp.einsum("cni,cnj->cij", jacp, jacp)
     # damping relative to J J^T's size (float32: an absolute 1e-8 is below its rounding)
     scale = jnp.trace(JJ, axis1=1, axis2=2)[:, None, None] / 3.0 + 1e-12
     A = JJ + damping * scale * jnp.eye(3, dtype=jacp.dtype)
-    f = jnp.linalg.solve(A, jnp.einsum("cni,n->ci", jacp, tau)[..., None])[..., 0]
+    f = solve_sym3(A, jnp.einsum("cni,n->ci", jacp, tau))
     f = jax.vmap(_cone, in_axes=(0, 0, None))(f, nu, mu)
     res = jnp.linalg.norm(jnp.einsum("cni,ci->cn", jacp, f) - tau, axis=1)
-    res = jnp.where(jnp.isfinite(res), res, jnp.inf)  # (a degenerate candidate never wins)
+    return f, jnp.where(jnp.isfinite(res), res, jnp.inf)  # (a degenerate one never wins)
+
+
+def _solve(model, ch, body, point, normal, link_index, q, tau, mu, damping, n_links,
+           jacobian="mask"):  # fmt: skip
+    """One sample: every candidate's force and residual, the best one, each link's best.
+    ``jacobian="mask"``: :func:`point_jacobians` (the default); ``"mjx"``: ``mjx.jac`` per
+    candidate (the baseline of benchmarks/localize.py)."""
+    d = kinematics(model, q)
+    R = d.xmat[body]  # (C, 3, 3)
+    x = d.xpos[body] + jnp.einsum("cij,cj->ci", R, point)
+    nu = jnp.einsum("cij,cj->ci", R, normal)
+    if jacobian == "mjx":
+        d = mjx.com_pos(model, d)
+        jacp = jax.vmap(lambda p, b: mjx.jac(model, d, p, b)[0])(x, body)  # (C, n, 3)
+    else:
+        jacp = point_jacobians(ch, d, body, x)
+    f, res = candidate_forces(jacp, tau, nu, mu, damping)
     best = jnp.argmin(res)
     per_link = jax.ops.segment_min(res, link_index, num_segments=n_links)
     return best, x[best], f[best], res[best], per_link
 
 
-@partial(jax.jit, static_argnames=("n_links",))
-def _solve_samples(model, body, point, normal, link_index, q, tau, mu, damping, n_links):
-    """:func:`_solve` over samples ``(T, n)``: one compiled program per robot, candidate
-    count and sample count."""
-    one = partial(_solve, model, body, point, normal, link_index, mu=mu, damping=damping,
-                  n_links=n_links)  # fmt: skip
-    return jax.vmap(one)(q, tau)
+class Setup(NamedTuple):
+    """What the compiled programs close over for one robot and candidate set: the MJX model,
+    the :class:`Chain` and the candidates (body ids, local points and normals, link index per
+    candidate, ``links`` the candidate links' body ids)."""
+
+    model: object
+    chain: Chain
+    body: np.ndarray
+    point: np.ndarray
+    normal: np.ndarray
+    link_index: np.ndarray
+    links: np.ndarray
+
+
+_CACHE: dict = {}
+
+
+def cached(robot: Robot, cand: Candidates, what: str, build):
+    """``build(setup)`` once per robot, candidate set and ``what`` (a few kept): the model is
+    closed over rather than passed, since flattening its 124 leaves on every call costs
+    0.4 ms, more than the localisation itself (benchmarks/localize.py)."""
+    digest = hashlib.blake2b(digest_size=16)
+    for a in cand:
+        digest.update(np.ascontiguousarray(a).tobytes())
+    key = (id(robot), digest.hexdigest(), what)  # candidates by content: rebuilt ones hit
+    if key not in _CACHE:
+        if len(_CACHE) >= 16:
+            _CACHE.pop(next(iter(_CACHE)))
+        links, index = np.unique(cand.body, return_inverse=True)
+        setup = Setup(robot.model, chain(robot), np.asarray(cand.body), np.asarray(cand.point),
+                      np.asarray(cand.normal), index, links)  # fmt: skip
+        _CACHE[key] = (robot, build(setup))  # (the robot kept: its id stays its own)
+    return _CACHE[key][1]
+
+
+def samples_program(robot: Robot, cand: Candidates, jacobian: str = "mask"):
+    """The jitted :func:`_solve` over samples: ``fn(q (T, n), tau (T, n), mu, damping) ->
+    (best, point, force, residual, per_link)``, one compile per sample count."""
+
+    def build(s: Setup):
+        one = partial(_solve, s.model, s.chain, s.body, s.point, s.normal, s.link_index,
+                      n_links=len(s.links), jacobian=jacobian)  # fmt: skip
+        return jax.jit(jax.vmap(one, in_axes=(0, 0, None, None)))
+
+    return cached(robot, cand, "samples-" + jacobian, build)
+
+
+def check_samples(robot: Robot, q, tau_ext, friction, damping):
+    """``q``, ``tau_ext`` as float arrays, checked (:func:`localize`'s errors)."""
+    q, tau = np.asarray(q, float), np.asarray(tau_ext, float)
+    n = robot.nv
+    if q.shape != tau.shape or q.ndim not in (1, 2) or q.shape[-1] != n:
+        raise ValueError(
+            f"q and tau_ext must both be ({n},) or (T, {n}) for {robot.name}; got {q.shape} "
+            f"and {tau.shape}"
+        )
+    for name, a in (("q", q), ("tau_ext", tau)):
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"{name} holds NaN or inf; clean the signal first")
+    if not (np.isfinite(friction) and friction >= 0):
+        raise ValueError(f"friction must be a number >= 0, got {friction!r}")
+    if not (np.isfinite(damping) and damping > 0):
+        raise ValueError(f"damping must be a number > 0, got {damping!r}")
+    return q, tau
+
+
+def body_names(robot: Robot, ids) -> np.ndarray:
+    """The bodies' names, as a string array shaped like ``ids``."""
+    ids = np.asarray(ids)
+    names = [mujoco.mj_id2name(robot.mj_model, mujoco.mjtObj.mjOBJ_BODY, int(b))
+             for b in ids.ravel()]  # fmt: skip
+    return np.array(names, dtype=str).reshape(ids.shape)
 
 
 def localize(robot: Robot, q, tau_ext, *, candidates: Candidates | None = None,
@@ -111,35 +192,17 @@ def localize(robot: Robot, q, tau_ext, *, candidates: Candidates | None = None,
       ValueError: shapes that are not ``(n,)``/``(T, n)`` alike, NaN/inf, or a negative
         friction or non-positive damping.
     """
-    q, tau = np.asarray(q, float), np.asarray(tau_ext, float)
-    n = robot.nv
-    if q.shape != tau.shape or q.ndim not in (1, 2) or q.shape[-1] != n:
-        raise ValueError(
-            f"q and tau_ext must both be ({n},) or (T, {n}) for {robot.name}; got {q.shape} "
-            f"and {tau.shape}"
-        )
-    for name, a in (("q", q), ("tau_ext", tau)):
-        if not np.all(np.isfinite(a)):
-            raise ValueError(f"{name} holds NaN or inf; clean the signal first")
-    if not (np.isfinite(friction) and friction >= 0):
-        raise ValueError(f"friction must be a number >= 0, got {friction!r}")
-    if not (np.isfinite(damping) and damping > 0):
-        raise ValueError(f"damping must be a number > 0, got {damping!r}")
+    q, tau = check_samples(robot, q, tau_ext, friction, damping)
     cand = candidates if candidates is not None else contact_candidates(robot, spacing)
-    links, link_index = np.unique(cand.body, return_inverse=True)
-    model = robot.model
-    args = (jnp.asarray(cand.body), jnp.asarray(cand.point), jnp.asarray(cand.normal),
-            jnp.asarray(link_index))  # fmt: skip
+    links = np.unique(cand.body)
     one = q.ndim == 1
-    best, point, force, res, per_link = (np.asarray(a) for a in _solve_samples(
-        model, *args, jnp.atleast_2d(q), jnp.atleast_2d(tau), friction, damping,
-        n_links=len(links)))  # fmt: skip
+    fn = samples_program(robot, cand)
+    best, point, force, res, per_link = (
+        np.asarray(a) for a in fn(jnp.atleast_2d(q), jnp.atleast_2d(tau), friction, damping)
+    )
     body = cand.body[best]
-    names = np.array([mujoco.mj_id2name(robot.mj_model, mujoco.mjtObj.mjOBJ_BODY, int(b))
-                      for b in body])  # fmt: skip
-    out = Localization(names, body, point, force, res, per_link,
-                       tuple(mujoco.mj_id2name(robot.mj_model, mujoco.mjtObj.mjOBJ_BODY, int(b))
-                             for b in links))  # fmt: skip
+    out = Localization(body_names(robot, body), body, point, force, res, per_link,
+                       tuple(body_names(robot, links)))  # fmt: skip
     if one:
         out = out._replace(**{f: getattr(out, f)[0] for f in out._fields if f != "links"})
     return out
