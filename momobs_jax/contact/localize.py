@@ -118,10 +118,12 @@ class Setup(NamedTuple):
 _CACHE: dict = {}
 
 
-def cached(robot: Robot, cand: Candidates, what: str, build):
-    """``build(setup)`` once per robot, candidate set and ``what`` (a few kept): the model is
-    closed over rather than passed, since flattening its 124 leaves on every call costs
-    0.4 ms, more than the localisation itself (benchmarks/localize.py)."""
+def cached(robot: Robot, cand: Candidates | None, what: str, build):
+    """``build(setup)`` once per robot, candidate set (None: none) and ``what`` (a few
+    kept): the model is closed over rather than passed, since flattening its 124 leaves on
+    every call costs 0.4 ms, more than the localisation itself (benchmarks/localize.py)."""
+    if cand is None:
+        cand = Candidates(np.zeros(0, int), np.zeros((0, 3)), np.zeros((0, 3)))
     digest = hashlib.blake2b(digest_size=16)
     for a in cand:
         digest.update(np.ascontiguousarray(a).tobytes())
