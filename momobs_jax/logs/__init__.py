@@ -1,5 +1,6 @@
 """Real robot logs: read (CSV, rosbag2), check time stamps, resample, derive velocities,
-identify friction and offsets; :func:`prepare_log` does it all in one call (docs/logs.md).
+identify friction, offsets and a payload; :func:`prepare_log` does it all in one call
+(docs/logs.md).
 
     import momobs_jax as mo
     from momobs_jax import logs
@@ -52,6 +53,22 @@ from momobs_jax.logs.joint_log import (
     rename_joints,
     unnamed,
 )
+from momobs_jax.logs.offsets import (
+    OffsetFit,
+    OffsetState,
+    identify_offsets,
+    offsets_init,
+    offsets_update,
+    online_offsets,
+)
+from momobs_jax.logs.payload import (
+    Payload,
+    PayloadFit,
+    identify_payload,
+    payload_regressor,
+    payload_torque,
+    with_payload,
+)
 from momobs_jax.logs.prepare import PreparedLog, prepare_log, read_log
 from momobs_jax.logs.quiet import default_quiet, thresholds_for_rate, time_mask
 from momobs_jax.logs.rosbag import bag_topics, read_rosbag, write_rosbag
@@ -67,6 +84,10 @@ __all__ = [
     "JointLog",
     "LogError",
     "LogWarning",
+    "OffsetFit",
+    "OffsetState",
+    "Payload",
+    "PayloadFit",
     "Resampled",
     "TimingReport",
     "bag_topics",
@@ -80,11 +101,18 @@ __all__ = [
     "first_order_lag",
     "friction_torque",
     "identify_friction",
+    "identify_offsets",
+    "identify_payload",
     "joint_ranges",
     "load_friction",
     "load_mapping",
     "make_log",
     "observer_inputs",
+    "offsets_init",
+    "offsets_update",
+    "online_offsets",
+    "payload_regressor",
+    "payload_torque",
     "prepare_log",
     "match_joints",
     "name_joints",
@@ -103,6 +131,7 @@ __all__ = [
     "unnamed",
     "uniform_dt",
     "velocities",
+    "with_payload",
     "with_velocities",
     "write_csv",
     "write_rosbag",

@@ -87,13 +87,34 @@ def friction_torque(model: FrictionModel, qd):
     return -(model.viscous * qd + (model.coulomb + model.stribeck * bump) * sign) + model.offset
 
 
-def compensate(log: JointLog, model: FrictionModel) -> JointLog:
-    """The log with ``tau + f(qd)``: what the observers should see as known torque so that
-    their estimate is the contact torque alone."""
+def compensate(
+    log: JointLog, model: FrictionModel | None = None, *, payload=None, robot=None
+) -> JointLog:
+    """The log with ``tau + f(qd)`` (and ``+ tau_P``, the payload's torque): what the observers
+    should see as known torque so that their estimate is the contact torque alone.
+
+    Args:
+      log: a log with velocities.
+      model: the friction and offsets (:class:`FrictionModel`), or None.
+      payload: a :class:`~momobs_jax.logs.payload.Payload` the robot model lacks, or None; it
+        needs ``robot``. Its torque is :func:`~momobs_jax.logs.payload.payload_torque`: with
+        it, the first-order observer's estimate on ``robot`` is the one on
+        ``with_payload(robot, payload)``, exactly (docs/logs.md, "Payload").
+      robot: the robot model (joints in the log's order), for ``payload``.
+    """
     if log.qd is None:
         raise ValueError("compensate needs velocities; derive them first (with_velocities)")
-    _check_size(model, log.n)
-    return log._replace(tau=log.tau + friction_torque(model, log.qd))
+    tau = log.tau
+    if model is not None:
+        _check_size(model, log.n)
+        tau = tau + friction_torque(model, log.qd)
+    if payload is not None:
+        if robot is None:
+            raise ValueError("compensate: payload= needs robot= (the model without the payload)")
+        from momobs_jax.logs.payload import payload_torque
+
+        tau = tau + payload_torque(log, robot, payload)
+    return log._replace(tau=tau)
 
 
 def _check_size(model: FrictionModel, n: int) -> None:
@@ -195,6 +216,73 @@ def uniform_dt(t, what: str = "log", rtol: float = 1e-6) -> float:
     return dt
 
 
+class Windows(NamedTuple):
+    """The momentum balance over windows of contact-free samples (module doc), shared by the
+    friction, payload and offset fits: window ``i`` spans samples ``starts[i] .. starts[i] +
+    window``; no two windows share a sample.
+
+    Attributes:
+      dt: the log's period (s).
+      starts: ``(W,)`` first sample of each window.
+      idx: ``(W, N)`` the samples ``k .. k+N-1`` whose terms each window sums.
+      y: ``(W, n)`` ``p[k+N] - p[k] - dt sum_j (tau_j + beta_j)`` (N·m·s).
+      qd: ``(T, n)`` the log's velocities.
+      v_mean: ``(W, n)`` each window's mean velocity.
+      inputs: the log's :class:`~momobs_jax.observers.inputs.ObserverInput` (float64 numpy).
+    """
+
+    dt: float
+    starts: np.ndarray
+    idx: np.ndarray
+    y: np.ndarray
+    qd: np.ndarray
+    v_mean: np.ndarray
+    inputs: tuple
+
+
+def window_sums(x: np.ndarray, window: int) -> np.ndarray:
+    """``sum_{j=k}^{k+N-1} x[j]`` for every start ``k`` (axis 0), by a cumulative sum."""
+    c = np.concatenate([np.zeros((1,) + x.shape[1:]), np.cumsum(x, axis=0)])
+    return c[window:] - c[:-window]
+
+
+def balance_windows(log: JointLog, robot, mask, window: int, need: int, what: str) -> Windows:
+    """The :class:`Windows` of ``log`` inside ``mask`` (default: all samples); fewer than
+    ``need`` windows is a :class:`LogError` naming ``mask`` (``what`` says which fit)."""
+    if not (isinstance(window, int) and not isinstance(window, bool) and window >= 1):
+        raise ValueError(f"window must be an integer >= 1 (samples), got {window!r}")
+    dt = uniform_dt(log.t, log.source or "log")
+    T = log.samples
+    mask = np.ones(T, bool) if mask is None else np.asarray(mask, bool)
+    if mask.shape != (T,):
+        raise ValueError(f"mask must be (T,) = ({T},) booleans, got shape {mask.shape}")
+    from momobs_jax.logs.inputs import observer_inputs
+
+    x = observer_inputs(log, robot)
+    inputs = tuple(np.asarray(a, np.float64) for a in x)
+    tau, beta, p = inputs
+    drive = tau + beta
+    qd = log.qd
+    assert qd is not None  # check_robot_order
+    # a window [k, k+N] needs every sample contact-free; windows share no sample
+    good = window_sums(mask[:, None].astype(float), window)[:-1, 0] == window
+    good &= mask[window:]
+    # windows on a fixed grid of starts k = i (N + 1): consecutive windows share no sample
+    starts = np.arange(0, T - window, window + 1)
+    starts = starts[good[starts]]
+    if starts.size < need:
+        raise LogError(
+            f"{log.source or 'log'}: only {starts.size} contact-free windows of {window} "
+            f"samples for {what}; need at least {need}: give a longer contact-free stretch (",
+            Fix("mask"),
+            ") or a shorter window",
+        )
+    y = p[starts + window] - p[starts] - dt * window_sums(drive, window)[starts]
+    idx = starts[:, None] + np.arange(window)
+    v_mean = window_sums(qd, window)[starts] / window
+    return Windows(dt, starts, idx, y, qd, v_mean, inputs)
+
+
 def identify_friction(
     log: JointLog,
     robot,
@@ -227,47 +315,15 @@ def identify_friction(
       (:class:`FrictionMisfitWarning`).
     """
     check_robot_order(log, robot, "identify_friction")
-    if not (isinstance(window, int) and window >= 1):
-        raise ValueError(f"window must be an integer >= 1 (samples), got {window!r}")
     identify = isinstance(v_c, str)
     if identify and v_c != "identify":
         raise ValueError(f"v_c must be a width in rad/s or 'identify', got {v_c!r}")
     if not identify and not (isinstance(v_c, (int, float)) and v_c > 0):
         raise ValueError(f"v_c must be a width in rad/s > 0 or 'identify', got {v_c!r}")
-    dt = uniform_dt(log.t, log.source or "log")
-    T = log.samples
-    mask = np.ones(T, bool) if mask is None else np.asarray(mask, bool)
-    if mask.shape != (T,):
-        raise ValueError(f"mask must be (T,) = ({T},) booleans, got shape {mask.shape}")
-    from momobs_jax.logs.inputs import observer_inputs
-
-    inputs = observer_inputs(log, robot)
-    p = np.asarray(inputs.p, np.float64)
-    drive = np.asarray(inputs.tau, np.float64) + np.asarray(inputs.beta, np.float64)
-    qd = log.qd
-    assert qd is not None  # check_robot_order above
-
-    def window_sums(x):  # sum over samples k .. k+N-1 for every start k
-        c = np.concatenate([np.zeros((1,) + x.shape[1:]), np.cumsum(x, axis=0)])
-        return c[window:] - c[:-window]
-
-    # a window [k, k+N] needs every sample contact-free; windows share no sample
-    good = window_sums(mask[:, None].astype(float))[:-1, 0] == window
-    good &= mask[window:]
-    # windows on a fixed grid of starts k = i (N + 1): consecutive windows share no sample
-    starts = np.arange(0, T - window, window + 1)
-    starts = starts[good[starts]]
     m = 4 if stribeck else 3
-    if starts.size < 2 * (m + identify):
-        raise LogError(
-            f"{log.source or 'log'}: only {starts.size} contact-free windows of {window} "
-            f"samples for the friction fit; need at least {2 * (m + identify)}: give a longer "
-            "contact-free stretch (",
-            Fix("mask"),
-            ") or a shorter window",
-        )
-    y = p[starts + window] - p[starts] - dt * window_sums(drive)[starts]  # (W, n)
-    idx = starts[:, None] + np.arange(window)  # (W, N) the windows' samples
+    bal = balance_windows(log, robot, mask, window, 2 * (m + identify), "the friction fit")
+    dt, starts, y, qd = bal.dt, bal.starts, bal.y, bal.qd
+    idx = bal.idx
     n = log.n
     W = starts.size
     theta = np.zeros((n, 4))
@@ -322,7 +378,7 @@ def identify_friction(
             LogWarning,
             stacklevel=2,
         )
-    v_mean = window_sums(qd)[starts] / window
+    v_mean = bal.v_mean
     misfit = [log.joints[j] for j in range(n) if _structured(resid[:, j], v_mean[:, j])]
     if misfit:
         hint = "" if identify else f'; the width is fixed at v_c={v_c:g} rad/s: try v_c="identify"'
