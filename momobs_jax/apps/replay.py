@@ -2,8 +2,9 @@
 
 A subcommand of ``momobs``. It prepares the log (:func:`momobs_jax.logs.prepare_log`: CSV
 with a mapping or preset, or a rosbag2; its joints matched to the robot's, its time stamps
-reported and resampled, velocities derived if the log has none, friction and offsets
-identified on the contact-free stretch, or loaded), compensates the friction, runs the observer,
+reported and resampled, velocities derived if the log has none, friction, offsets and a
+payload identified on the contact-free stretch (``--identify``), or friction loaded),
+compensates them, runs the observer,
 calibrates per-joint thresholds on the contact-free stretch, lists the detections, compares
 with the log's own external-torque estimate, and writes ``report.md``, ``report.json`` and
 plots into ``--out`` (docs/logs.md, "Replay").
@@ -38,7 +39,14 @@ def register(subparsers) -> None:
                    help="which gains of the file (default: its own observer)")  # fmt: skip
     p.add_argument("--out", type=Path, default=Path("replay"), help="output folder (./replay)")
     p.add_argument("--friction", default=None,
-                   help="'identify' (on the contact-free stretch) or a friction.json")  # fmt: skip
+                   help="a friction.json, or 'identify' (= --identify friction)")  # fmt: skip
+    p.add_argument("--identify", type=parse_identify, default=(),
+                   help="what to identify on the contact-free stretch, any of "
+                   "'friction,payload,offsets' (friction fits the offsets too)")  # fmt: skip
+    p.add_argument("--payload-body", dest="payload_body", default=None,
+                   help="the payload's body (default: the robot's end body)")  # fmt: skip
+    p.add_argument("--payload-inertia", dest="payload_inertia", action="store_true",
+                   help="identify the payload's inertia too (default: a point mass)")  # fmt: skip
     p.add_argument("--preset", choices=["franka", "kuka_fri"], default=None, help="CSV layout")
     p.add_argument("--mapping", type=Path, default=None, help="CSV column mapping (TOML)")
     p.add_argument("--topic", default=None, help="the rosbag2's JointState topic")
@@ -60,10 +68,37 @@ def register(subparsers) -> None:
     p.add_argument("--settle", type=float, default=0.2, help="observer settling time (s)")
     p.add_argument("--merge", type=float, default=0.05,
                    help="detections less than this apart (s) count as one")  # fmt: skip
-    p.add_argument("--v-c", dest="v_c", type=float, default=1e-2,
-                   help="width of the Coulomb friction's smoothed sign (rad/s) for --friction "
-                   "identify")  # fmt: skip
+    p.add_argument("--v-c", dest="v_c", type=parse_v_c, default="identify",
+                   help="width of the Coulomb friction's smoothed sign (rad/s) when friction is "
+                   "identified, or 'identify' (default: per joint, from the data)")  # fmt: skip
     p.set_defaults(handler=run)
+
+
+def parse_identify(text: str) -> tuple[str, ...]:
+    """``--identify``'s ``'friction,payload'`` as a tuple of
+    :data:`momobs_jax.logs.prepare.IDENTIFY`'s names."""
+    from momobs_jax.logs.prepare import IDENTIFY
+
+    items = tuple(x.strip() for x in text.split(",") if x.strip())
+    bad = [x for x in items if x not in IDENTIFY]
+    if bad or not items:
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: unknown item(s) {bad}; give any of {','.join(IDENTIFY)}, comma-separated"
+        )
+    return items
+
+
+def parse_v_c(text: str) -> float | str:
+    """``--v-c``: a width in rad/s > 0, or ``identify``."""
+    if text == "identify":
+        return text
+    try:
+        v = float(text)
+    except ValueError:
+        v = float("nan")
+    if not v > 0 or v == float("inf"):
+        raise argparse.ArgumentTypeError(f"{text!r}: give a width in rad/s > 0, or 'identify'")
+    return v
 
 
 def parse_ranges(text: str | None) -> list[tuple[float, float]] | None:
@@ -133,7 +168,8 @@ def _contacts(events: list, merge: float) -> list:
 
 #: how replay spells the fixes a log's errors name (:class:`momobs_jax.logs.LogError`)
 _FLAGS = {"nan": "--nan", "gaps": "--gaps", "topic": "--topic", "stamp": "--stamp",
-          "quiet": "--quiet", "settle": "--settle"}  # fmt: skip
+          "quiet": "--quiet", "settle": "--settle", "identify": "--identify",
+          "payload_body": "--payload-body"}  # fmt: skip
 
 
 def _flag(fix) -> str:
@@ -178,12 +214,16 @@ def replay_estimates(args) -> ReplayEstimates:
             args.log, robot, mapping=args.mapping, preset=args.preset, topic=args.topic,
             nan=args.nan, stamp=args.stamp, dt=args.dt, gaps=args.gaps, velocity=args.velocity,
             quiet=parse_ranges(args.quiet), friction=args.friction, v_c=args.v_c,
-            settle=args.settle,
+            settle=args.settle, identify=getattr(args, "identify", ()),
+            payload_body=getattr(args, "payload_body", None),
+            payload_inertia=getattr(args, "payload_inertia", False),
         )  # fmt: skip
     except logs.LogError as err:  # its fixes in replay's flags, not the library's keywords
         raise ValueError(err.spelled(_flag)) from None
-    friction = prepared.friction
-    log = prepared.log if friction is None else logs.compensate(prepared.log, friction)
+    friction, payload = prepared.friction, prepared.payload
+    log = prepared.log
+    if friction is not None or payload is not None:
+        log = logs.compensate(log, friction, payload=payload, robot=robot)
     est = observe(gains, logs.observer_inputs(log, robot), prepared.dt, discretization=form)
     tau_hat = np.asarray(est.tau_ext, np.float64)
     return ReplayEstimates(robot, prepared, log, observer, form, gains, tau_hat)
@@ -192,8 +232,8 @@ def replay_estimates(args) -> ReplayEstimates:
 def replay(args) -> dict:
     """The replay of ``args`` (as parsed by :func:`register`'s parser); returns the report.
 
-    Its outputs (``report.json``, ``report.md``, ``estimates.png`` and, with ``--friction
-    identify``, ``friction.png`` and ``friction.json``) are written as one set
+    Its outputs (``report.json``, ``report.md``, ``estimates.png`` and, with the friction
+    identified, ``friction.png`` and ``friction.json``) are written as one set
     (:class:`momobs_jax._atomic.FileSet`): a run that fails leaves a previous run's files in
     ``--out`` as they were."""
     import jax.numpy as jnp
@@ -289,6 +329,20 @@ def replay(args) -> dict:
                     "r2": fit.r2.tolist(),
                     "windows": fit.windows,
                 },  # fmt: skip
+                "payload": None
+                if prepared.payload_fit is None
+                else {
+                    **prepared.payload_fit.payload.as_dict(),
+                    "stderr": prepared.payload_fit.stderr.as_dict(),
+                    "windows": prepared.payload_fit.windows,
+                },
+                "offsets_fit": None
+                if prepared.offsets_fit is None
+                else {
+                    "offset_Nm": prepared.offsets_fit.offset.tolist(),
+                    "stderr_Nm": prepared.offsets_fit.stderr.tolist(),
+                    "windows": prepared.offsets_fit.windows,
+                },
                 "merge_s": args.merge,
                 "notes": notes,
                 "figures": figures,
@@ -301,7 +355,7 @@ def replay(args) -> dict:
                     + (f" (+{len(nulls) - 8} more)" if len(nulls) > 8 else "")
                 )
             files.write_json("report.json", report)
-            files.write("report.md", _markdown(report, robot.joint_names, fit))
+            files.write("report.md", _markdown(report, robot.joint_names, fit, prepared))
     except BaseException:
         if created:  # nothing of this run is left; a folder it made goes too
             with contextlib.suppress(OSError):
@@ -368,13 +422,22 @@ def plot_friction(log, fit):
     return fig
 
 
-def _markdown(r: dict, joints, fit) -> str:
+def _markdown(r: dict, joints, fit, prepared=None) -> str:
     lines = [
         f"# Replay: {r['observer']} on `{r['log']}`",
         "",
         f"Robot `{r['robot']}`, {r['observer']} ({r['discretization']}), velocities "
         f"{r['velocities']}, friction "
-        + ("none" if r["friction"] is None else ("identified" if fit else "from file"))
+        + (
+            "none"
+            if r["friction"] is None
+            else (
+                "identified"
+                if fit
+                else ("none, offsets identified" if r.get("offsets_fit") else "from file")
+            )
+        )
+        + (f", a payload on `{r['payload']['body']}` identified" if r.get("payload") else "")
         + ".",
         "",
         "## Time stamps",
@@ -416,6 +479,18 @@ def _markdown(r: dict, joints, fit) -> str:
     if fit is not None:
         lines += ["", "## Friction and offsets (identified)", "", fit.table(joints), "",
                   "![friction](friction.png)"]  # fmt: skip
+    pfit = None if prepared is None else prepared.payload_fit
+    if pfit is not None:
+        lines += ["", f"## Payload on `{pfit.payload.body}` (identified)", "",
+                  f"From {pfit.windows} windows of {pfit.window} samples, with the friction "
+                  "and offsets in the same least squares; standard errors from it.", "",
+                  pfit.table()]  # fmt: skip
+    ofit = None if prepared is None else prepared.offsets_fit
+    if ofit is not None:
+        lines += ["", "## Offsets (identified alone)", "", "| joint | offset [N·m] |",
+                  "|---|---|"]  # fmt: skip
+        lines += [f"| {name} | {o:.4g} ± {s:.2g} |"
+                  for name, o, s in zip(joints, ofit.offset, ofit.stderr, strict=True)]  # fmt: skip
     if r["notes"]:
         lines += ["", "## Notes", ""] + [f"- {n}" for n in r["notes"]]
     return "\n".join(lines) + "\n"

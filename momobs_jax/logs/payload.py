@@ -100,7 +100,7 @@ def _inertia_matrix(inertia) -> np.ndarray:
             f"the centre of mass in kg m², got {inertia!r}"
         )
     w = np.linalg.eigvalsh(a)
-    if w[0] < -1e-12 or w[2] > w[0] + w[1] + 1e-9:
+    if w[0] < -1e-9 * max(w[2], 1e-3) or w[2] > w[0] + w[1] + 1e-9:
         raise ValueError(
             f"payload inertia has principal moments {w.tolist()}: not a rigid body's (each >= "
             "0, none above the sum of the other two)"
@@ -226,17 +226,19 @@ def _regressors(robot, body: str, samples):
 def payload_torque(log: JointLog, robot, payload: Payload) -> np.ndarray:
     """``(T, n)`` ``tau_P[k] = beta_P[k] - (p_P[k+1] - p_P[k]) / dt``: the payload's torque
     as a model without it sees it (module doc), the momentum's forward difference at the
-    last sample repeated. Added to the logged torque (:func:`compensate`), the first-order
-    observer on ``robot`` gives exactly its estimate on ``with_payload(robot, payload)``: the
-    differences telescope in its integral (tested to round-off)."""
+    last sample repeated, by :func:`payload_regressor` (any parameters, a rigid body's or
+    not). Added to the logged torque (:func:`compensate`), the first-order observer on
+    ``robot`` gives exactly its estimate on ``with_payload(robot, payload)``: the differences
+    telescope in its integral (tested to round-off)."""
     from momobs_jax.logs.friction import uniform_dt
 
     check_robot_order(log, robot, "payload_torque")
     dt = uniform_dt(log.t, log.source or "log")
     assert log.qd is not None
-    b0, p0 = _momentum_terms(robot, log.q, log.qd)
-    b1, p1 = _momentum_terms(with_payload(robot, payload), log.q, log.qd)
-    beta, p = b1 - b0, p1 - p0
+    # by the regressor, linear in pi: an identified inertia need not be a rigid body's
+    ((y_b, y_p),) = _regressors(robot, _body_name(robot, payload.body), [(log.q, log.qd)])
+    pi = payload.parameters()
+    beta, p = y_b @ pi, y_p @ pi
     dp = np.diff(p, axis=0) / dt
     return beta - np.concatenate([dp, dp[-1:]], axis=0)
 
@@ -353,6 +355,8 @@ def identify_payload(
         robot, body, [(log.q[need], qd[need]), (log.q[starts], np.zeros((W, n)))]
     )
     excitation = _excitation(-g_b[:, :, :4], offsets or fit_friction)
+    if excitation < MIN_EXCITATION:  # before any fit: holding still, or nearly
+        _too_little(log, body, excitation, f"below {MIN_EXCITATION:g}")
     at = np.searchsorted(need, idx)  # (W, N) rows of need
     g = dt * y_b[at].sum(axis=1) - (y_p[np.searchsorted(need, starts + window)]
                                    - y_p[np.searchsorted(need, starts)])  # fmt: skip
@@ -388,18 +392,14 @@ def identify_payload(
     a, names = _assemble(qd[idx], g, cols, widths, dt, n_pi)
     rhs = y - (g[:, :, 4:] @ i_origin if not inertia else 0.0)
     theta, cov, resid, rank = _gls(a, rhs)
-    if rank < a.shape[-1] or excitation < MIN_EXCITATION:
-        raise LogError(
-            f"{log.source or 'log'}: too little motion to identify a payload on '{body}' (its "
-            f"poses' excitation {excitation:.2g} < {MIN_EXCITATION:g}, regressor rank {rank} "
-            f"of {a.shape[-1]}): give a contact-free stretch (",
-            Fix("mask"),
-            ") where the arm moves through poses that turn the body relative to gravity",
-        )
+    if rank < a.shape[-1]:
+        _too_little(log, body, excitation, f"the regressor has rank {rank} of {a.shape[-1]}")
     pi = np.r_[theta[:n_pi], i_origin] if not inertia else theta[:n_pi]
     cov_pi = np.zeros((10, 10))
     cov_pi[:n_pi, :n_pi] = cov[:n_pi, :n_pi]
     payload, stderr = _payload_stats(pi, cov_pi, body, inertia)
+    if not inertia:  # a point mass: exactly none about its centre (not round-off's)
+        payload = payload._replace(inertia=np.zeros((3, 3)))
     m_ref = max(abs(payload.mass), 0.1)
     if stderr.mass > 0.05 * m_ref or np.max(stderr.com) > 0.01:
         warnings.warn(
@@ -438,6 +438,15 @@ def _excitation(grav, centred: bool) -> float:
     return float(low / top) if top > 0 else 0.0
 
 
+def _too_little(log, body: str, excitation: float, why: str) -> None:
+    raise LogError(
+        f"{log.source or 'log'}: too little motion to identify a payload on '{body}' (its "
+        f"poses' excitation {excitation:.2g}, {why}): give a contact-free stretch (",
+        Fix("mask"),
+        ") where the arm moves through poses that turn the body relative to gravity",
+    )
+
+
 def _point_inertia(pi4) -> np.ndarray:
     """The 6 inertia entries about the body origin of a point mass of ``(m, m c)``:
     ``m (|c|² 1 - c c^T) = (|h|² 1 - h h^T) / m``, ``h = m c`` (0 for a mass near 0)."""
@@ -460,7 +469,7 @@ def _assemble(qw, g, cols, widths, dt, n_pi):
     then each joint's friction columns (zero on the other joints); and their names."""
     W, n = g.shape[:2]
     blocks = [g[:, :, :n_pi]]
-    names: list[tuple[int, int]] = [(-1, i) for i in range(n_pi)]
+    names = [(-1, i) for i in range(n_pi)]
     for j in range(n):
         if not cols[j]:
             continue

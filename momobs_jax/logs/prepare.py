@@ -1,11 +1,12 @@
 """A robot log prepared for an observer, in one pipeline: read (CSV or rosbag2), joints matched
 to the robot's by name, units checked against its ranges, time stamps reported and resampled,
-velocities derived where the log has none, the quiet (contact-free) mask, friction identified
-on it or loaded (docs/logs.md). ``momobs replay`` and ``momobs tune``'s ``[log]`` table both
-read their log through :func:`prepare_log`.
+velocities derived where the log has none, the quiet (contact-free) mask, friction, offsets
+and a payload identified on it, or friction loaded (docs/logs.md). ``momobs replay`` and
+``momobs tune``'s ``[log]`` table both read their log through :func:`prepare_log`.
 
 Every error is a :class:`~momobs_jax.logs.LogError` whose ``argument`` says which input it
-is about (``"path"``: the file and what it holds, ``"quiet"``, ``"friction"``) and whose
+is about (``"path"``: the file and what it holds, ``"quiet"``, ``"friction"``,
+``"identify"``, ``"payload_body"``) and whose
 fixes are :func:`prepare_log`'s own keywords (``nan``, ``gaps``, ``topic``, ``quiet``,
 ``settle``, ...), for the front end to spell as its flags or keys (:meth:`LogError.spelled`).
 """
@@ -32,9 +33,14 @@ from momobs_jax.logs.joint_log import (
     match_joints,
     name_joints,
 )
+from momobs_jax.logs.offsets import OffsetFit, identify_offsets
+from momobs_jax.logs.payload import Payload, PayloadFit, identify_payload
 from momobs_jax.logs.quiet import default_quiet, time_mask
 from momobs_jax.logs.rosbag import read_rosbag
 from momobs_jax.logs.timing import TimingReport, resample
+
+#: what ``identify=`` may hold (any subset); "friction" fits the offsets with it
+IDENTIFY = ("friction", "payload", "offsets")
 
 #: the keywords of the steps that :func:`prepare_log` takes under another name
 _OURS = {"mask": "quiet"}  # identify_friction's mask is the quiet stretch
@@ -81,10 +87,15 @@ class PreparedLog(NamedTuple):
       velocities: ``"logged"``, or ``"derived (METHOD)"``.
       ranges: the quiet ranges (s from the log's start), given or :func:`default_quiet`'s.
       quiet: ``(T,)`` True on quiet samples (not those bridged across a gap).
-      friction: the friction model (identified, loaded), or None.
-      fit: the identification (``friction="identify"``), or None.
+      friction: the friction and offsets model (identified, loaded), or None.
+      fit: the friction identification (``"friction"`` identified), or None.
       notes: the messages of the warnings raised on the way (every
         :class:`~momobs_jax.logs.LogWarning`, each time).
+      payload: the identified :class:`~momobs_jax.logs.Payload`, or None.
+      payload_fit: its :class:`~momobs_jax.logs.PayloadFit` (with the friction and offsets
+        fit beside it), or None.
+      offsets_fit: the offsets-only :class:`~momobs_jax.logs.OffsetFit` (``"offsets"``
+        without ``"friction"`` or ``"payload"``), or None.
     """
 
     robot: Any
@@ -97,6 +108,9 @@ class PreparedLog(NamedTuple):
     friction: FrictionModel | None
     fit: FrictionFit | None
     notes: list[str]
+    payload: Payload | None = None
+    payload_fit: PayloadFit | None = None
+    offsets_fit: OffsetFit | None = None
 
     @property
     def t(self) -> np.ndarray:
@@ -134,6 +148,9 @@ def prepare_log(
     friction=None,
     v_c: float | str = 1e-2,
     settle: float = 0.2,
+    identify=(),
+    payload_body: str | None = None,
+    payload_inertia: bool = False,
 ) -> PreparedLog:
     """Read a log and prepare it for ``robot``'s observer (module doc), before any compute.
 
@@ -152,6 +169,12 @@ def prepare_log(
         or ``v_c="identify"``: the width and the model per joint from the data, as
         :func:`identify_friction`), a ``friction.json`` path, or None.
       settle: the observer's settling time (s): at least 10 quiet samples must follow it.
+      identify: what to identify on the quiet stretch, any of :data:`IDENTIFY`: ``"friction"``
+        (the same as ``friction="identify"``; its offsets with it), ``"offsets"`` (alone:
+        :func:`~momobs_jax.logs.identify_offsets`, the friction of a ``friction.json``
+        compensated), ``"payload"`` (on ``payload_body``, default the robot's end body: one
+        least squares with those of the others asked for,
+        :func:`~momobs_jax.logs.identify_payload`; its inertia with ``payload_inertia``).
 
     Returns:
       a :class:`PreparedLog`.
@@ -192,13 +215,60 @@ def prepare_log(
                 "); give longer contact-free ranges",
                 argument="quiet",
             )
+        items = _identify_items(identify, friction)
+        if payload_body is not None:
+            try:
+                robot.body_id(payload_body)
+            except ValueError as err:
+                raise LogError(Fix("payload_body"), f" {payload_body!r}: {err}",
+                               argument="payload_body") from None  # fmt: skip
         fit, model = None, None
+        payload = payload_fit = offsets_fit = None
         with _about("friction"):
-            if friction == "identify":
+            if friction is not None and friction != "identify":
+                model = load_friction(friction, robot.nv)
+        # friction="identify"'s errors are about "friction", as they were before identify=
+        with _about("friction" if friction == "identify" else "identify"):
+            if "payload" in items:
+                payload_fit = identify_payload(
+                    log, robot, mask=mask, body=payload_body, inertia=payload_inertia,
+                    friction=True if "friction" in items else (model or False),
+                    offsets="offsets" in items or "friction" in items, v_c=v_c,
+                )  # fmt: skip
+                payload = payload_fit.payload
+                if payload_fit.friction is not None:
+                    model = payload_fit.friction.model
+                    fit = payload_fit.friction if "friction" in items else None
+            elif "friction" in items:
                 fit = identify_friction(log, robot, mask=mask, v_c=v_c)
                 model = fit.model
-            elif friction is not None:
-                model = load_friction(friction, robot.nv)
+            elif "offsets" in items:
+                offsets_fit = identify_offsets(log, robot, mask=mask, friction=model)
+                model = offsets_fit.model
     notes = [str(w.message) for w in caught]
     return PreparedLog(robot, log, res.dt, res.report, velocities, ranges, mask, model, fit,
-                       notes)  # fmt: skip
+                       notes, payload, payload_fit, offsets_fit)  # fmt: skip
+
+
+def _identify_items(identify, friction) -> tuple[str, ...]:
+    """``identify`` checked (a collection of :data:`IDENTIFY`'s names), with ``"friction"``
+    added for ``friction="identify"``."""
+    if isinstance(identify, str):
+        identify = [identify]
+    items = [str(x) for x in identify]
+    bad = [x for x in items if x not in IDENTIFY]
+    if bad:
+        raise LogError(
+            Fix("identify"),
+            f" {items}: unknown item(s) {bad}; choose any of {', '.join(IDENTIFY)}",
+            argument="identify",
+        )
+    if friction == "identify" and "friction" not in items:
+        items.append("friction")
+    if friction not in (None, "identify") and "friction" in items:
+        raise LogError(
+            Fix("identify"),
+            " friction beside a friction file: identify the friction or load it, not both",
+            argument="identify",
+        )
+    return tuple(x for x in IDENTIFY if x in items)

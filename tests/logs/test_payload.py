@@ -122,6 +122,7 @@ def test_payload_friction_and_offsets_are_exact_on_an_exact_balance(arm):
     np.testing.assert_allclose(fit.payload.com, COM, atol=1e-8)
 
 
+@pytest.mark.slow
 def test_payload_with_noise_within_its_standard_errors_and_widths_identified(arm):
     plant = _plant(arm)
     log = _exact_log(arm, plant, noise=np.sqrt(5e-8), seed=2)

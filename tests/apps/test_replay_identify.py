@@ -1,0 +1,97 @@
+"""``momobs replay --identify friction,payload,offsets``: a CSV of a log whose momentum
+balance is exact for arm7 with a payload, friction and offsets (tests/logs/test_payload.py's
+builder, MuJoCo C's terms): the report's payload and friction are the simulated ones, the
+compensated estimate is ~0, and bad values are one line naming the flag."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "logs"))
+from test_payload import COM, FRICTION, MASS, _exact_log, _plant  # noqa: E402
+
+import momobs_jax as mo  # noqa: E402
+
+
+def _csv(log, path: Path) -> tuple[Path, Path]:
+    cols = ["t"] + [f"{k}{i}" for k in ("q", "qd", "tau") for i in range(7)]
+    body = np.concatenate([log.t[:, None], log.q, log.qd, log.tau], axis=1)
+    np.savetxt(path, body, delimiter=",", header=",".join(cols), comments="", fmt="%.17g")
+    mapping = path.with_suffix(".toml")
+    names = ", ".join(f'"{n}"' for n in log.joints)
+    mapping.write_text(
+        f'[csv]\ntime = "t"\nq = "q{{i}}"\nqd = "qd{{i}}"\ntau = "tau{{i}}"\njoints = [{names}]\n'
+    )
+    return path, mapping
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+    import jax
+
+    root = tmp_path_factory.mktemp("replay_identify")
+    with jax.enable_x64(True):
+        arm = mo.load_robot("arm7")
+        moving = _csv(_exact_log(arm, _plant(arm)), root / "moving.csv")
+        still = _csv(_exact_log(arm, _plant(arm), noise=1e-4, still=True), root / "still.csv")
+    gains = root / "gains.json"
+    gains.write_text(json.dumps({"observer": "FO", "joints": 7, "K": [25.0] * 7}))
+    return moving, still, gains
+
+
+def _argv(csv, gains, out, *extra):
+    path, mapping = csv
+    return ["replay", str(path), "--mapping", str(mapping), "--robot", "arm7", "--gains",
+            str(gains), "--out", str(out), "--quiet", "0:2.4", *extra]  # fmt: skip
+
+
+@pytest.mark.slow
+def test_replay_identifies_the_payload_friction_and_offsets(files, tmp_path):
+    from momobs_jax.apps.cli import main
+
+    moving, _, gains = files
+    out = tmp_path / "r"
+    argv = _argv(
+        moving, gains, out, "--identify", "friction,payload", "--v-c", "0.05", "--payload-inertia"
+    )
+    assert main(argv) == 0
+    r = json.loads((out / "report.json").read_text())
+    assert r["payload"]["body"] == "link7"
+    assert r["payload"]["mass_kg"] == pytest.approx(MASS, rel=1e-4)
+    np.testing.assert_allclose(r["payload"]["com_m"], COM, atol=1e-5)
+    assert r["payload"]["stderr"]["mass_kg"] >= 0
+    for k in ("viscous", "coulomb", "offset"):
+        np.testing.assert_allclose(r["friction"][k], getattr(FRICTION, k), atol=1e-3)
+    # compensated for all three, the observer's estimate is round-off (before: the payload's
+    # gravity, newtons-metres)
+    assert max(r["noise_std_Nm"]) < 1e-3
+    md = (out / "report.md").read_text()
+    assert "## Payload on `link7` (identified)" in md and "| mass [kg] | 1.5" in md
+    assert (out / "friction.json").is_file()
+
+
+def test_replay_refuses_bad_identify_values_in_one_line(files, tmp_path, capsys):
+    from momobs_jax.apps.cli import main
+
+    moving, still, gains = files
+    out = tmp_path / "o"
+    with pytest.raises(SystemExit):
+        main(_argv(moving, gains, out, "--identify", "friction,bias"))
+    err = capsys.readouterr().err
+    assert "--identify: 'friction,bias': unknown item(s) ['bias']" in err
+    with pytest.raises(SystemExit):
+        main(_argv(moving, gains, out, "--v-c", "0"))
+    assert "give a width in rad/s > 0, or 'identify'" in capsys.readouterr().err
+    assert main(_argv(moving, gains, out, "--identify", "payload", "--payload-body", "tool")) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--payload-body 'tool': arm7 has no body 'tool'" in err[0]
+    assert main(_argv(still, gains, out, "--identify", "payload,offsets")) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "too little motion to identify a payload on 'link7'" in err[0]
+    assert "--quiet" in err[0]
+    assert not out.exists()
