@@ -45,8 +45,8 @@ def register(subparsers) -> None:
                    "'friction,payload,offsets' (friction fits the offsets too)")  # fmt: skip
     p.add_argument("--payload-body", dest="payload_body", default=None,
                    help="the payload's body (default: the robot's end body)")  # fmt: skip
-    p.add_argument("--payload-inertia", dest="payload_inertia", action="store_true",
-                   help="identify the payload's inertia too (default: a point mass)")  # fmt: skip
+    p.add_argument("--payload-point-mass", dest="payload_inertia", action="store_false",
+                   help="the payload as a point mass (default: its inertia too)")  # fmt: skip
     p.add_argument("--preset", choices=["franka", "kuka_fri"], default=None, help="CSV layout")
     p.add_argument("--mapping", type=Path, default=None, help="CSV column mapping (TOML)")
     p.add_argument("--topic", default=None, help="the rosbag2's JointState topic")
@@ -216,7 +216,7 @@ def replay_estimates(args) -> ReplayEstimates:
             quiet=parse_ranges(args.quiet), friction=args.friction, v_c=args.v_c,
             settle=args.settle, identify=getattr(args, "identify", ()),
             payload_body=getattr(args, "payload_body", None),
-            payload_inertia=getattr(args, "payload_inertia", False),
+            payload_inertia=getattr(args, "payload_inertia", True),
         )  # fmt: skip
     except logs.LogError as err:  # its fixes in replay's flags, not the library's keywords
         raise ValueError(err.spelled(_flag)) from None

@@ -247,7 +247,7 @@ class PayloadFit(NamedTuple):
     """:func:`identify_payload`'s result.
 
     Attributes:
-      payload: the identified :class:`Payload` (inertia 0 unless ``inertia=True``).
+      payload: the identified :class:`Payload` (inertia 0 with ``inertia=False``).
       stderr: standard errors as a Payload: of the mass, each coordinate of the centre of
         mass, each entry of the inertia (by the delta method from ``cov``).
       parameters: ``(10,)`` ``pi`` (module doc).
@@ -289,11 +289,11 @@ def identify_payload(
     *,
     mask=None,
     body: str | None = None,
-    inertia: bool = False,
+    inertia: bool = True,
     friction: bool | FrictionModel = True,
     offsets: bool = True,
     window: int = 20,
-    v_c: float | str = 1e-2,
+    v_c: float | str = "identify",
     iterations: int = 6,
 ) -> PayloadFit:
     """Identify a rigid payload on ``body`` from contact-free motion, with the joints' friction
@@ -309,11 +309,14 @@ def identify_payload(
         without the payload.
       mask: ``(T,)`` True on contact-free samples (default: all).
       body: the body the payload is fixed to (default :attr:`Robot.end_body`).
-      inertia: fit the payload's inertia too (10 parameters); False (default): a point mass,
-        the inertia about its centre 0 (4 parameters, the point mass's inertia about the body
-        origin by fixed-point iteration on ``m c``).
+      inertia: fit the payload's inertia too (default: all 10 parameters, exact for a rigid
+        body); False: a point mass, the inertia about its centre 0 (4 parameters, the point
+        mass's inertia about the body origin by fixed-point iteration on ``m c``): fewer
+        unknowns for a short log, a model error for a payload that has inertia
+        (benchmarks/identify.py: centre of mass off by 2.4 mm and friction by 14 % for a
+        1.5 kg box on arm7, against 0.09 mm and 4.7 % with its inertia).
       friction: True: identify viscous + Coulomb per joint (width ``v_c``: fixed, or
-        ``"identify"``: per joint by variable projection with the payload's part removed,
+        ``"identify"`` (default): per joint by variable projection with the payload's part removed,
         alternated with the joint fit ``iterations`` times at most, the model per joint by
         BIC, as :func:`~momobs_jax.logs.identify_friction`); a :class:`FrictionModel`:
         known, compensated, not fit (its offsets too unless ``offsets``); False: none.

@@ -150,7 +150,7 @@ def prepare_log(
     settle: float = 0.2,
     identify=(),
     payload_body: str | None = None,
-    payload_inertia: bool = False,
+    payload_inertia: bool = True,
 ) -> PreparedLog:
     """Read a log and prepare it for ``robot``'s observer (module doc), before any compute.
 
@@ -174,7 +174,8 @@ def prepare_log(
         :func:`~momobs_jax.logs.identify_offsets`, the friction of a ``friction.json``
         compensated), ``"payload"`` (on ``payload_body``, default the robot's end body: one
         least squares with those of the others asked for,
-        :func:`~momobs_jax.logs.identify_payload`; its inertia with ``payload_inertia``).
+        :func:`~momobs_jax.logs.identify_payload`; its inertia too unless
+        ``payload_inertia=False``: a point mass).
 
     Returns:
       a :class:`PreparedLog`.

@@ -56,9 +56,7 @@ def test_replay_identifies_the_payload_friction_and_offsets(files, tmp_path):
 
     moving, _, gains = files
     out = tmp_path / "r"
-    argv = _argv(
-        moving, gains, out, "--identify", "friction,payload", "--v-c", "0.05", "--payload-inertia"
-    )
+    argv = _argv(moving, gains, out, "--identify", "friction,payload", "--v-c", "0.05")
     assert main(argv) == 0
     r = json.loads((out / "report.json").read_text())
     assert r["payload"]["body"] == "link7"
@@ -95,3 +93,33 @@ def test_replay_refuses_bad_identify_values_in_one_line(files, tmp_path, capsys)
     assert len(err) == 1 and "too little motion to identify a payload on 'link7'" in err[0]
     assert "--quiet" in err[0]
     assert not out.exists()
+
+
+@pytest.mark.slow
+def test_replay_identifies_offsets_alone_on_a_log_holding_still(files, tmp_path):
+    """Holding still, the offsets are the sensor's plus the payload's gravity torque, which
+    the model lacks: FRICTION.offset - (qfrc_bias with the payload - without), MuJoCo C."""
+    import jax
+    import mujoco
+
+    from momobs_jax.apps.cli import main
+
+    _, still, gains = files
+    out = tmp_path / "s"
+    assert main(_argv(still, gains, out, "--identify", "offsets")) == 0
+    r = json.loads((out / "report.json").read_text())
+    with jax.enable_x64(True):
+        arm = mo.load_robot("arm7")
+        plant = _plant(arm)
+    bias = []
+    for m in (arm.mj_model, plant.mj_model):
+        d = mujoco.MjData(m)
+        d.qpos[:] = arm.mj_model.key_qpos[0] + 0.6 * np.sin(np.linspace(0, 2, 7))
+        mujoco.mj_forward(m, d)
+        bias.append(d.qfrc_bias.copy())
+    want = FRICTION.offset - (bias[1] - bias[0])
+    got = np.asarray(r["offsets_fit"]["offset_Nm"])
+    se = np.asarray(r["offsets_fit"]["stderr_Nm"])
+    assert np.all(np.abs(got - want) < 4 * se + 1e-9), (got - want, se)
+    assert "## Offsets (identified alone)" in (out / "report.md").read_text()
+    assert r["friction"]["viscous"] == [0.0] * 7

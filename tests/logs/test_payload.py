@@ -108,7 +108,7 @@ def test_with_payload_is_the_rigid_body_of_mujocos_jacobians(arm):
 def test_payload_friction_and_offsets_are_exact_on_an_exact_balance(arm):
     plant = _plant(arm)
     log = _exact_log(arm, plant)
-    fit = logs.identify_payload(log, arm, inertia=True, v_c=0.05)
+    fit = logs.identify_payload(log, arm, v_c=0.05)
     assert fit.payload.mass == pytest.approx(MASS, rel=1e-8)
     np.testing.assert_allclose(fit.payload.com, COM, atol=1e-9)
     np.testing.assert_allclose(fit.payload.inertia, INERTIA, atol=1e-8)
@@ -117,7 +117,7 @@ def test_payload_friction_and_offsets_are_exact_on_an_exact_balance(arm):
                                    atol=1e-8)  # fmt: skip
     # a point mass is exact with inertia=False (the fixed point on m c)
     point = _plant(arm, inertia=np.full((3, 3), 0.0) + 1e-12 * np.eye(3))
-    fit = logs.identify_payload(_exact_log(arm, point), arm, v_c=0.05)
+    fit = logs.identify_payload(_exact_log(arm, point), arm, inertia=False, v_c=0.05)
     assert fit.payload.mass == pytest.approx(MASS, rel=1e-7)
     np.testing.assert_allclose(fit.payload.com, COM, atol=1e-8)
 
@@ -126,7 +126,7 @@ def test_payload_friction_and_offsets_are_exact_on_an_exact_balance(arm):
 def test_payload_with_noise_within_its_standard_errors_and_widths_identified(arm):
     plant = _plant(arm)
     log = _exact_log(arm, plant, noise=np.sqrt(5e-8), seed=2)
-    fit = logs.identify_payload(log, arm, inertia=True, v_c="identify")
+    fit = logs.identify_payload(log, arm)  # the defaults: inertia, widths
     err_m, err_c = fit.payload.mass - MASS, fit.payload.com - COM
     assert abs(err_m) < 4 * fit.stderr.mass and abs(err_m) < 0.05 * MASS
     assert np.all(np.abs(err_c) < 4 * fit.stderr.com) and np.all(np.abs(err_c) < 0.01)
