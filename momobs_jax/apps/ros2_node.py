@@ -73,7 +73,8 @@ NODE_PARAMETERS: dict[str, tuple[Any, str]] = {
 #: the keys ``momobs export --to ros2`` writes (the deployment), besides ``gains.<field>``
 EXPORT_PARAMETERS = (
     "observer", "discretization", "joints", "joint_names", "dt", "detection.enabled",
-    "detection.thresholds", "detection.threshold_source", "friction.enabled",
+    "detection.thresholds", "detection.threshold_source", "detection.qd_gain",
+    "detection.qdd_gain", "detection.tau_gain", "detection.qdd_cutoff", "friction.enabled",
     "friction.viscous", "friction.coulomb", "friction.v_c", "friction.offset",
 )  # fmt: skip
 #: ROS 2's own, passed through unchecked
@@ -232,13 +233,15 @@ def _reals(where: str, value, n: int, *, low: float | None, strict: bool) -> np.
     return a
 
 
-def check_parameters(params: dict[str, Any], where: str, robot, n: int):
+def check_parameters(params: dict[str, Any], where: str, robot, n: int, *, whole: bool = True):
     """The node's settings and the deployment's keyword arguments from flat ROS parameters
-    (a params file's, ``-p`` overrides'); ``ValueError`` naming ``where: key``.
+    (a params file's, ``-p`` overrides'; ``whole``: all of them, else one source's, where a
+    key may need another source's); ``ValueError`` naming ``where: key``.
 
     Returns ``(settings, deployment_kwargs, exported)``: ``exported`` holds the keys of
     ``momobs export --to ros2`` that must agree with the gains file (observer, joints, joint
     names, gains), checked by :func:`check_against`."""
+    from momobs_jax.detection.rule import state_thresholds
     from momobs_jax.export import ObserverFriction
     from momobs_jax.observers.registry import observers
 
@@ -310,6 +313,19 @@ def check_parameters(params: dict[str, Any], where: str, robot, n: int):
             f"{where}: detection.thresholds", params["detection.thresholds"], n, low=0,
             strict=True,
         )  # fmt: skip
+    rule_keys = [k for k in ("qd_gain", "qdd_gain", "tau_gain") if f"detection.{k}" in params]
+    if rule_keys or "detection.qdd_cutoff" in params:
+        base = kwargs.get("thresholds")
+        if base is False or (base is None and whole):
+            raise ValueError(f"{where}: detection.{(rule_keys or ['qdd_cutoff'])[0]} needs "
+                             "detection.enabled true and detection.thresholds")  # fmt: skip
+        cutoff = params.get("detection.qdd_cutoff", 10.0)
+        if not (_is_real(cutoff) and cutoff > 0):
+            raise bad("detection.qdd_cutoff", "a frequency in Hz > 0")
+        rule = {k: _reals(f"{where}: detection.{k}", params.get(f"detection.{k}", 0.0), n, low=0,
+                          strict=False) for k in ("qd_gain", "qdd_gain", "tau_gain")}  # fmt: skip
+        if base is not None:  # (a file of several may set the base, another the gains)
+            kwargs["thresholds"] = state_thresholds(base, **rule, qdd_cutoff=float(cutoff), n=n)
     source = params.get("detection.threshold_source", "")
     if not isinstance(source, str):
         raise bad("detection.threshold_source", "a string")
@@ -413,7 +429,7 @@ def prepare(args: argparse.Namespace) -> Prepared:
     # each key is checked where it came from (the last file or -p that set it)
     for src in dict.fromkeys(sources.values()):
         subset = {k: v for k, v in params.items() if sources[k] == src}
-        check_parameters(subset, src, robot, robot.nv)
+        check_parameters(subset, src, robot, robot.nv, whole=False)
     settings, kwargs, exported = check_parameters(params, "parameters", robot, robot.nv)
     thresholds = kwargs.pop("thresholds", None)
     off = thresholds is False
@@ -422,7 +438,7 @@ def prepare(args: argparse.Namespace) -> Prepared:
         thresholds=None if off else thresholds, **kwargs,
     )  # fmt: skip
     if off:
-        dep = dep._replace(thresholds=None, threshold_source=None)
+        dep = dep._replace(thresholds=None, threshold_source=None, state_thresholds=None)
     require(dep, "dt", "momobs ros2")
     require(dep, "explicit", "momobs ros2")
     by_source: dict[str, dict[str, Any]] = {}

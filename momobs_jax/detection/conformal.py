@@ -4,8 +4,9 @@ finite-sample guarantee: split conformal calibration of a state-dependent rule.
 Two halves of the contact-free data (docs/detection.md):
 
 1. **The shape** (fit half). Per joint, ``|tau_ext|`` is regressed on the rule's features,
-   ``|tau_ext_j| ~ c0 + c1 |qd_j| + c2 |a_j|`` with ``c0 > 0`` and ``c1, c2 >= 0`` (least
-   squares over the few active sets: exact non-negative least squares for three unknowns).
+   ``|tau_ext_j| ~ c0 + c1 |qd_j| + c2 |a_j| + c3 |tau_j|`` with ``c0 > 0`` and the slopes
+   ``>= 0`` (least squares over every active set: exact non-negative least squares for these
+   few unknowns).
    This is the mean noise-and-model-error floor as the motion changes it; without features it
    is the joint's mean ``|tau_ext|``.
 2. **The scale** (calibration half). The score of a sample is ``s = max_j |tau_ext_j| / h_j``,
@@ -38,10 +39,15 @@ from typing import NamedTuple
 import jax
 import numpy as np
 
-from momobs_jax.detection.rule import StateThresholds, features, state_thresholds
+from momobs_jax.detection.rule import (
+    StateThresholds,
+    features,
+    state_thresholds,
+    threshold_series,
+)
 
 UNITS = ("sample", "run")
-FEATURES = ("qd", "qdd")
+FEATURES = ("qd", "qdd", "tau")
 
 
 class Calibration(NamedTuple):
@@ -90,20 +96,32 @@ def _runs(name: str, x, ndim: int) -> np.ndarray:
     return a
 
 
-def _check(estimates, qd, mask):
+def _check(estimates, qd, mask, tau=None):
     e = _runs("estimates", estimates, 3).astype(np.float64)
     v = _runs("qd", qd, 3).astype(np.float64)
     if v.shape != e.shape:
         raise ValueError(f"qd must have the estimates' shape {e.shape}, got {v.shape}")
+    u = None
+    if tau is not None:
+        u = _runs("tau", tau, 3).astype(np.float64)
+        if u.shape != e.shape:
+            raise ValueError(f"tau must have the estimates' shape {e.shape}, got {u.shape}")
     m = np.ones(e.shape[:2], bool) if mask is None else np.asarray(mask, bool)
     if m.ndim == 1:
         m = np.broadcast_to(m, e.shape[:2])
     if m.shape != e.shape[:2]:
         raise ValueError(f"mask must be (T,) or (R, T) = {e.shape[:2]}, got {m.shape}")
-    for name, a in (("estimates", e), ("qd", v)):
-        if not np.all(np.isfinite(a[m])):
+    for name, a in (("estimates", e), ("qd", v), ("tau", u)):
+        if a is not None and not np.all(np.isfinite(a[m])):
             raise ValueError(f"{name} has NaN or infinite values on the masked samples")
-    return e, v, m
+    return e, v, m, u
+
+
+def _series(v, u, fn):
+    """``fn(qd, tau)`` over runs (``tau`` None or ``(R, T, n)``)."""
+    if u is None:
+        return jax.vmap(lambda x: fn(x, None))(v)
+    return jax.vmap(fn)(v, u)
 
 
 def _nonnegative_fit(X: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -126,36 +144,51 @@ def _nonnegative_fit(X: np.ndarray, y: np.ndarray) -> np.ndarray:
     return best
 
 
-def fit_shape(estimates, qd, dt: float, *, mask=None, features_used=FEATURES, qdd_cutoff=10.0):
-    """The rule's shape from contact-free data (module doc, 1): a :class:`StateThresholds`
-    with ``base = c0``, ``qd_gain = c1``, ``qdd_gain = c2`` per joint (unscaled)."""
-    e, v, m = _check(estimates, qd, mask)
-    bad = set(features_used) - set(FEATURES)
+def _features_used(features_used, tau) -> tuple:
+    if features_used is None:
+        return FEATURES if tau is not None else ("qd", "qdd")
+    used = tuple(features_used)
+    bad = set(used) - set(FEATURES)
     if bad:
         raise ValueError(f"features must be among {FEATURES}, got {sorted(bad)}")
-    speed, acc = jax.vmap(lambda x: features(x, dt, qdd_cutoff))(v)
-    speed, acc = np.asarray(speed, np.float64)[m], np.asarray(acc, np.float64)[m]
+    if "tau" in used and tau is None:
+        raise ValueError("feature 'tau' needs the observer's torque input: pass tau")
+    return used
+
+
+def fit_shape(
+    estimates, qd, dt: float, *, tau=None, mask=None, features_used=None, qdd_cutoff=10.0
+) -> StateThresholds:
+    """The rule's shape from contact-free data (module doc, 1): a :class:`StateThresholds`
+    with ``base = c0``, ``qd_gain = c1``, ``qdd_gain = c2``, ``tau_gain = c3`` per joint
+    (unscaled). ``features_used``: None for all that the data allow."""
+    e, v, m, u = _check(estimates, qd, mask, tau)
+    used = _features_used(features_used, tau)
+    feats = _series(v, u, lambda x, t: features(x, dt, qdd_cutoff, t))
     y = np.abs(e[m])
     if y.shape[0] == 0:
         raise ValueError("the mask selects no contact-free samples to calibrate on")
+    cols = [np.asarray(f, np.float64)[m] for f in feats]  # each (N, n)
     n = e.shape[2]
-    coef = np.zeros((n, 3))
+    coef = np.zeros((n, 4))
     for j in range(n):  # a handful of joints; each fit is vectorised over samples
-        cols = [np.ones(y.shape[0])]
-        cols.append(speed[:, j] if "qd" in features_used else np.zeros(y.shape[0]))
-        cols.append(acc[:, j] if "qdd" in features_used else np.zeros(y.shape[0]))
-        coef[j] = _nonnegative_fit(np.stack(cols, axis=1), y[:, j])
-    return state_thresholds(coef[:, 0], coef[:, 1], coef[:, 2], qdd_cutoff, n=n)
+        X = [np.ones(y.shape[0])] + [
+            c[:, j] if name in used else np.zeros(y.shape[0])
+            for name, c in zip(FEATURES, cols, strict=True)
+        ]
+        coef[j] = _nonnegative_fit(np.stack(X, axis=1), y[:, j])
+    return state_thresholds(
+        coef[:, 0], coef[:, 1], coef[:, 2], coef[:, 3], qdd_cutoff=qdd_cutoff, n=n
+    )
 
 
-def scores(rule: StateThresholds, estimates, qd, dt: float) -> np.ndarray:
+def scores(rule: StateThresholds, estimates, qd, dt: float, tau=None) -> np.ndarray:
     """``(R, T)`` scores ``max_j |tau_ext_j| / h_j`` (module doc, 2); ``> 1`` is an alarm of
     ``rule``."""
-    from momobs_jax.detection.rule import threshold_series
-
     e = _runs("estimates", estimates, 3)
     v = _runs("qd", qd, 3).astype(e.dtype)
-    h = np.asarray(jax.vmap(lambda x: threshold_series(rule, x, dt))(v), np.float64)
+    u = None if tau is None else _runs("tau", tau, 3).astype(e.dtype)
+    h = np.asarray(_series(v, u, lambda x, t: threshold_series(rule, x, dt, t)), np.float64)
     return np.max(np.abs(e.astype(np.float64)) / h, axis=2)
 
 
@@ -190,10 +223,11 @@ def calibrate(
     qd,
     dt: float,
     *,
+    tau=None,
     mask=None,
     alpha: float = 1e-3,
     unit: str = "sample",
-    features_used=FEATURES,
+    features_used=None,
     qdd_cutoff: float = 10.0,
     fit_fraction: float = 0.5,
 ) -> Calibration:
@@ -204,11 +238,13 @@ def calibrate(
       estimates: ``(R, T, n)`` (or ``(T, n)``: one run) contact-free ``tau_ext`` estimates.
       qd: the measured velocities, the same shape.
       dt: the sample period (s).
+      tau: the observer's torque input, the same shape (for the ``"tau"`` feature).
       mask: ``(T,)`` or ``(R, T)``: samples to use (e.g. after the observer settles).
       alpha: the target false-alarm rate per sample, in ``(0, 1)``.
       unit: ``"sample"`` (exchangeable samples) or ``"run"`` (exchangeable runs), module doc.
-      features_used: the threshold's features, among ``("qd", "qdd")``; ``()`` gives constant
-        per-joint thresholds with the same guarantee.
+      features_used: the threshold's features, among ``("qd", "qdd", "tau")``; None: all
+        the data allow (``"tau"`` where ``tau`` is given); ``()`` gives constant per-joint
+        thresholds with the same guarantee.
       qdd_cutoff: the acceleration filter's cut-off (Hz).
       fit_fraction: the share of runs (of samples, for one run) that fits the shape; the
         rest calibrates ``k``.
@@ -224,7 +260,8 @@ def calibrate(
         raise ValueError(f"fit_fraction must be in (0, 1), got {fit_fraction!r}")
     if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0):
         raise ValueError(f"dt must be a sample period > 0 (s), got {dt!r}")
-    e, v, m = _check(estimates, qd, mask)
+    e, v, m, u = _check(estimates, qd, mask, tau)
+    used = _features_used(features_used, u)
     R, T = m.shape
     if R >= 2:
         n_fit = min(max(1, int(round(fit_fraction * R))), R - 1)
@@ -234,13 +271,16 @@ def calibrate(
     else:  # one log: its first part fits the shape, the rest calibrates
         cut = max(1, min(T - 1, int(round(fit_fraction * T))))
         fit, cal = (slice(None), slice(0, cut)), (slice(None), slice(cut, None))
-    shape = fit_shape(e[fit], v[fit], dt, mask=m[fit], features_used=features_used,
+    part = lambda x, w: None if x is None else x[w]  # noqa: E731
+    shape = fit_shape(e[fit], v[fit], dt, tau=part(u, fit), mask=m[fit], features_used=used,
                       qdd_cutoff=qdd_cutoff)  # fmt: skip
-    s = scores(shape, e[cal], v[cal], dt)
+    s = scores(shape, e[cal], v[cal], dt, part(u, cal))
     k = conformal_scale(s, m[cal], alpha, unit)
     if not k > 0:
         raise ValueError("the calibration scores are all zero: nothing to calibrate on")
-    rule = state_thresholds(k * shape.base, k * shape.qd_gain, k * shape.qdd_gain, qdd_cutoff)
+    rule = state_thresholds(
+        k * shape.base, k * shape.qd_gain, k * shape.qdd_gain, k * shape.tau_gain, qdd_cutoff
+    )
     mc = m[cal]
     rate = float(np.mean(s[mc] > k))
     if unit == "sample":
@@ -257,7 +297,7 @@ def calibrate(
     return Calibration(rule, float(alpha), unit, k, fitted, count, rate, text)
 
 
-def false_alarm_rate(rule: StateThresholds, estimates, qd, dt: float, mask=None) -> float:
+def false_alarm_rate(rule: StateThresholds, estimates, qd, dt: float, mask=None, tau=None):
     """The fraction of the masked samples where any joint alarms under ``rule``."""
-    e, v, m = _check(estimates, qd, mask)
-    return float(np.mean(scores(rule, e, v, dt)[m] > 1.0))
+    e, v, m, u = _check(estimates, qd, mask, tau)
+    return float(np.mean(scores(rule, e, v, dt, u)[m] > 1.0))

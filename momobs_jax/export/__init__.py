@@ -16,6 +16,7 @@ from momobs_jax.export.deploy import (
     Deployment,
     ExportError,
     ObserverFriction,
+    calibration_record,
     load_deployment,
 )
 from momobs_jax.export.franka import franka_cpp, franka_thresholds
@@ -45,6 +46,7 @@ __all__ = [
     "build_library",
     "c_rollout",
     "calibrate_from_noise",
+    "calibration_record",
     "write_calibration",
     "find_compiler",
     "franka_cpp",

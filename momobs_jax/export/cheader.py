@@ -51,6 +51,7 @@ def to_c_header(gains, *, prefix: str = "momobs_gains", **kwargs) -> str:
         f"#define {P}_DT {real(float(dep.dt or 0.0))}",
         f"#define {P}_HAS_THRESHOLDS {0 if dep.thresholds is None else 1}",
         f"#define {P}_HAS_FRICTION {0 if dep.friction is None else 1}",
+        f"#define {P}_HAS_STATE_THRESHOLDS {0 if dep.state_thresholds is None else 1}",
         f"#if MOMOBS_MAX_JOINTS < {n}",
         f"#error {c_string(f'{prefix}: {n} joints need MOMOBS_MAX_JOINTS >= {n}')}",
         "#endif",
@@ -63,8 +64,14 @@ def to_c_header(gains, *, prefix: str = "momobs_gains", **kwargs) -> str:
         arrays["threshold"] = dep.thresholds
     if dep.friction is not None:
         arrays.update(dep.friction._asdict())
+    rule = dep.state_thresholds
+    if rule is not None:  # h = threshold + threshold_qd |qd| + threshold_qdd |a| + ... |tau|
+        arrays.update(threshold_qd=rule.qd_gain, threshold_qdd=rule.qdd_gain,
+                      threshold_tau=rule.tau_gain)  # fmt: skip
     for field, values in arrays.items():
         out.append(f"#define {P}_{field.upper()} {{{reals(values)}}}")
+    if rule is not None:
+        out.append(f"#define {P}_QDD_CUTOFF {real(rule.qdd_cutoff)} /* Hz */")
     out.append("")
     for real_t, sfx, cast in (("double", "d", ""), ("float", "f", "(float)")):
         out.append(f"static inline void {prefix}_config_{sfx}(momobs_config_{sfx} *cfg)")
@@ -78,6 +85,9 @@ def to_c_header(gains, *, prefix: str = "momobs_gains", **kwargs) -> str:
         out.append(f"    cfg->dt = {cast}{P}_DT;")
         out.append(f"    cfg->use_thresholds = {P}_HAS_THRESHOLDS;")
         out.append(f"    cfg->use_friction = {P}_HAS_FRICTION;")
+        out.append(f"    cfg->use_state_thresholds = {P}_HAS_STATE_THRESHOLDS;")
+        if rule is not None:
+            out.append(f"    cfg->qdd_cutoff = {cast}{P}_QDD_CUTOFF;")
         out.append(f"    for (j = 0; j < {P}_N; ++j) {{")
         for field in arrays:
             out.append(f"        cfg->{field}[j] = {field}[j];")

@@ -19,7 +19,12 @@ Every exporter (ROS 2, libfranka, C header, JSON) and :class:`OnlineObserver` st
 - thresholds: never invented. They come from ``thresholds=`` (scalar or per joint, N·m or
   N), else a calibration file (``calibration=``: JSON with ``"thresholds"`` and optionally
   ``"wrench_thresholds"``), else the gains file's own ``"thresholds"``; with none, detection
-  is off and the record says so (``thresholds is None``).
+  is off and the record says so (``thresholds is None``). State-dependent thresholds
+  (``momobs_jax.detection``: ``base + qd_gain |qd| + qdd_gain |a| + tau_gain |tau|``) come
+  from ``thresholds=`` a ``StateThresholds`` or ``Calibration``, or a calibration file with a
+  ``"state_thresholds"`` table (:func:`calibration_record`); ``thresholds`` then holds their
+  ``base`` and ``state_thresholds`` the rule, which every exporter carries (the C runtime
+  evaluates it) or refuses by name (libfranka's collision thresholds are constant).
 """
 
 from __future__ import annotations
@@ -33,6 +38,9 @@ from typing import Any, NamedTuple, cast
 
 import numpy as np
 
+from momobs_jax.detection.conformal import Calibration
+from momobs_jax.detection.rule import GAINS as RULE_GAINS
+from momobs_jax.detection.rule import StateThresholds, state_thresholds
 from momobs_jax.gains_file import GAIN_KINDS, check_gain, check_threshold
 from momobs_jax.observers.gains import Gains, SOSMGains, SOSMLGains
 from momobs_jax.observers.registry import c_runtime, observer_spec, spec_named
@@ -68,6 +76,7 @@ class Deployment(NamedTuple):
     thresholds: np.ndarray | None  # (n,) detection thresholds, N·m (N)
     threshold_source: str | None
     wrench_thresholds: np.ndarray | None  # (6,) Fx Fy Fz [N], Mx My Mz [N·m]
+    state_thresholds: StateThresholds | None  # the state-dependent rule (base = thresholds)
     friction: ObserverFriction | None  # leaves (n,)
     delta: tuple | None  # (d1, d2, d3, d4), each (n,), as checked
     theorem1_ok: bool | None  # None for the FO (no such theorem)
@@ -231,8 +240,60 @@ def _sample_period(dt, data, robot, source: str, force: bool, notes: list) -> fl
     return timestep
 
 
+def calibration_record(cal: Calibration) -> dict:
+    """A calibration file's content (for ``calibration=`` / ``momobs export --calibration``)
+    from :func:`momobs_jax.detection.calibrate`'s result: strict-JSON ready."""
+    rule = cal.rule.as_json()
+    how = {k: v for k, v in cal.as_json().items() if k not in rule}
+    return {
+        "thresholds": rule.pop("base"),
+        "state_thresholds": rule,
+        "how": {"method": "split conformal (momobs_jax.detection.calibrate)", **how},
+    }
+
+
+def _rule_from(where: str, table, base: np.ndarray, n: int) -> StateThresholds:
+    """A calibration file's ``"state_thresholds"`` table, checked (ExportError naming it)."""
+    if not isinstance(table, dict):
+        raise ExportError(f"{where} must be a table of {', '.join(RULE_GAINS)}, qdd_cutoff")
+    unknown = set(table) - {*RULE_GAINS, "qdd_cutoff"}
+    if unknown:
+        raise ExportError(f"{where}: unknown key(s) {sorted(unknown)}")
+    gains = {
+        k: _finite_list(f"{where}.{k}", table.get(k, 0.0), n, positive=True, allow_zero=True)
+        for k in RULE_GAINS
+    }
+    cutoff = table.get("qdd_cutoff", 10.0)
+    if isinstance(cutoff, bool) or not isinstance(cutoff, (int, float)):
+        raise ExportError(f"{where}.qdd_cutoff must be a frequency in Hz, got {cutoff!r}")
+    try:
+        return state_thresholds(base, **gains, qdd_cutoff=float(cutoff), n=n)
+    except ValueError as err:
+        raise ExportError(f"{where}: {err}") from None
+
+
+def _state_rule(thresholds, n: int) -> StateThresholds:
+    rule = thresholds.rule if isinstance(thresholds, Calibration) else thresholds
+    if rule.n != n:
+        raise ExportError(f"thresholds: a rule for {rule.n} joints, the gains have {n}")
+    for name, value in rule._asdict().items():
+        if name == "qdd_cutoff":
+            continue
+        _finite_list(f"thresholds.{name}", value, n, positive=True, allow_zero=name != "base",
+                     check=check_threshold if name == "base" else None)  # fmt: skip
+    return rule
+
+
 def _thresholds_from(thresholds, calibration, data, n, notes):
-    """``(thresholds, source, wrench)``."""
+    """``(thresholds, source, wrench, state rule)``."""
+    t, source, wrench, rule = _constant_from(thresholds, calibration, data, n, notes)
+    if isinstance(thresholds, (StateThresholds, Calibration)):
+        rule = _state_rule(thresholds, n)
+        t, source = np.asarray(rule.base, np.float64), "given (state-dependent)"
+    return t, source, wrench, rule
+
+
+def _constant_from(thresholds, calibration, data, n, notes):
     wrench = None
     if isinstance(calibration, dict):  # a record of calibrate_from_noise
         how = calibration.get("how", {})
@@ -253,23 +314,29 @@ def _thresholds_from(thresholds, calibration, data, n, notes):
         if cal.get("wrench_thresholds") is not None:
             wrench = _finite_list(f"{path}: wrench_thresholds", cal["wrench_thresholds"], 6,
                                   positive=True, check=check_threshold)  # fmt: skip
+        rule = None
+        if cal.get("state_thresholds") is not None:
+            rule = _rule_from(f"{path}: state_thresholds", cal["state_thresholds"], cal_t, n)
         if thresholds is None:
-            return cal_t, (path if isinstance(path, str) else f"calibration file {path}"), wrench
+            label = path if isinstance(path, str) else f"calibration file {path}"
+            return cal_t, label, wrench, rule
         notes.append(f"thresholds given explicitly; {path}'s joint thresholds not used")
+    if isinstance(thresholds, (StateThresholds, Calibration)):
+        return None, None, wrench, None  # _thresholds_from takes it
     if thresholds is not None:
         t = _finite_list("thresholds", thresholds, n, positive=True, check=check_threshold)
-        return t, "given", wrench
+        return t, "given", wrench, None
     if data is not None and data.get("thresholds") is not None:
         t = _finite_list("gains file: thresholds", data["thresholds"], n, positive=True,
                          check=check_threshold)  # fmt: skip
         if data.get("wrench_thresholds") is not None:
             wrench = _finite_list("gains file: wrench_thresholds", data["wrench_thresholds"],
                                   6, positive=True, check=check_threshold)  # fmt: skip
-        return t, "gains file", wrench
+        return t, "gains file", wrench, None
     notes.append(
         "no thresholds: detection off (pass thresholds=/--thresholds or a calibration file)"
     )
-    return None, None, wrench
+    return None, None, wrench, None
 
 
 def load_deployment(
@@ -300,10 +367,12 @@ def load_deployment(
         the robot's timestep. A file's ``dt`` and the robot's timestep that differ are
         refused (``dt=`` chooses), and so is a ``dt`` other than the file's unless
         ``force``.
-      thresholds: detection thresholds, a scalar or one per joint (N·m or N), > 0.
+      thresholds: detection thresholds, a scalar or one per joint (N·m or N), > 0; or a
+        state-dependent rule (``momobs_jax.detection.StateThresholds`` or ``Calibration``).
       calibration: a JSON file with ``"thresholds"`` (and optionally ``"wrench_thresholds"``:
         Fx, Fy, Fz in N, Mx, My, Mz in N·m), or the record of
-        :func:`momobs_jax.export.calibrate_from_noise`.
+        :func:`momobs_jax.export.calibrate_from_noise`; with a ``"state_thresholds"``
+        table (:func:`calibration_record`), state-dependent thresholds.
       wrench_thresholds: 6 Cartesian thresholds (as above), e.g. for libfranka.
       friction: :class:`ObserverFriction` (or ``momobs_jax.Friction``) to compensate.
       delta: ``(d1, d2, d3, d4)`` for Theorem 1; default the file's.
@@ -429,7 +498,7 @@ def load_deployment(
     delta, theorem_ok, certified = _theorem_and_euler(record, gains_np, kind, delta, dt, force,
                                                       notes)  # fmt: skip
 
-    t, t_source, wrench = _thresholds_from(thresholds, calibration, data, n, notes)
+    t, t_source, wrench, rule = _thresholds_from(thresholds, calibration, data, n, notes)
     if wrench_thresholds is not None:
         wrench = _finite_list("wrench_thresholds", wrench_thresholds, 6, positive=True,
                               check=check_threshold)  # fmt: skip
@@ -459,6 +528,7 @@ def load_deployment(
         thresholds=t,
         threshold_source=t_source,
         wrench_thresholds=wrench,
+        state_thresholds=rule,
         friction=fr,
         delta=delta,
         theorem1_ok=theorem_ok,

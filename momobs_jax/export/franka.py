@@ -79,6 +79,12 @@ def franka_thresholds(
             "libfranka export needs calibrated joint thresholds: pass --thresholds (N·m, one "
             "or seven) or --calibration FILE (JSON with 'thresholds'); none are invented"
         )
+    if dep.state_thresholds is not None:
+        raise ExportError(
+            "libfranka's collision thresholds are constant, and these grow with the motion "
+            "(state-dependent): calibrate constant ones (momobs_jax.detection.calibrate("
+            "..., features_used=())) for the libfranka export"
+        )
     if dep.wrench_thresholds is None:
         raise ExportError(
             "libfranka export needs Cartesian thresholds too (no wrench was calibrated): pass "

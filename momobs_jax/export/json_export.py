@@ -50,6 +50,11 @@ def to_dict(gains, **kwargs) -> dict:
         "thresholds": None if dep.thresholds is None else dep.thresholds.tolist(),
         "thresholds_unit": "N·m (hinge) or N (slide); flag where |tau_ext| > threshold",
         "threshold_source": dep.threshold_source,
+        "state_thresholds": None
+        if dep.state_thresholds is None
+        else {k: v for k, v in dep.state_thresholds.as_json().items() if k != "base"},
+        "state_thresholds_rule": "thresholds + qd_gain |qd| + qdd_gain |a| + tau_gain |tau|, "
+        "a: qd's backward difference through a first-order low-pass at qdd_cutoff Hz",
         "wrench_thresholds": None
         if dep.wrench_thresholds is None
         else dep.wrench_thresholds.tolist(),

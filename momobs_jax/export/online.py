@@ -56,6 +56,13 @@ def c_config(dep: Deployment, dtype: str = "float64", runtime: _rt.Runtime | Non
         cfg.use_friction = 1
         for field, values in dep.friction._asdict().items():
             getattr(cfg, field)[: dep.n] = values.tolist()
+    rule = dep.state_thresholds
+    if rule is not None:
+        cfg.use_state_thresholds = 1
+        for field, values in (("threshold_qd", rule.qd_gain), ("threshold_qdd", rule.qdd_gain),
+                              ("threshold_tau", rule.tau_gain)):  # fmt: skip
+            getattr(cfg, field)[: dep.n] = np.asarray(values).tolist()
+        cfg.qdd_cutoff = rule.qdd_cutoff
     return cfg
 
 
@@ -118,7 +125,8 @@ class OnlineObserver:
         self.n = dep.n
         self.dtype = np.dtype(dtype)
         self._robot = None
-        self._friction = dep.friction is not None
+        # a step reads qd: friction compensation, state-dependent thresholds
+        self._friction = dep.friction is not None or dep.state_thresholds is not None
         self._fast: tuple | None = None  # the C backend's buffers and call (see _pick)
         self._mujoco = False  # step(q, qd, tau)'s terms in C (momobs_mujoco.h)
         if robot is not None:
@@ -243,8 +251,7 @@ class OnlineObserver:
         if dt is not None:
             _check_dt(dt)
         tau, beta, p, qd = self._np_in
-        friction = self.deployment.friction is not None
-        return self._numpy_step(tau, beta, p, qd if friction else None, dt)
+        return self._numpy_step(tau, beta, p, qd if self._friction else None, dt)
 
     def reset(self) -> None:
         """Forget the state: the next sample is sample 0 again."""
@@ -259,6 +266,8 @@ class OnlineObserver:
         self._z = np.zeros(self.n, self.dtype)  # FFO, DOB: f_(k-1); MO2: r_k (the C z)
         zero = np.zeros(self.n, self.dtype)
         self._P = (zero, zero, zero)  # KF: the predicted covariance (the C P11, P12, P22)
+        self._qdd = zero  # state thresholds: the filtered acceleration (the C qdd)
+        self._qd_prev = zero  # and the last accepted qd (the C qd_prev)
 
     # -- one sample -------------------------------------------------------------------
     def step(self, q, qd, tau, dt=None) -> OnlineEstimate:
@@ -399,7 +408,7 @@ class OnlineObserver:
         if qd is not None:
             qd = self._sample("qd", qd)
         elif self._friction:
-            raise ExportError("friction compensation needs qd (step_terms(..., qd=...))")
+            raise ExportError(_NEEDS_QD)
         if self.backend == "c":
             b_tau, b_beta, b_p, b_qd, out = self._views
             b_tau[...] = tau
@@ -448,10 +457,11 @@ class OnlineObserver:
         _check_finite("beta", beta)
         _check_finite("p", p)
         t = tau
-        if dep.friction is not None:
+        if self._friction:
             if qd is None:
-                raise ExportError("friction compensation needs qd (step_terms(..., qd=...))")
+                raise ExportError(_NEEDS_QD)
             _check_finite("qd", qd)
+        if dep.friction is not None:
             fr = dep.friction
             v, c, vc, o = (np.asarray(a, self.dtype) for a in fr)
             # libm's tanh (tanhf in float32), as the C runtime calls it (numpy's SIMD tanh,
@@ -520,14 +530,33 @@ class OnlineObserver:
         if bad.any():
             raise _overflow(int(np.argmax(bad)), tau, beta, p,
                             qd if dep.friction is not None else None)  # fmt: skip
+        rule = dep.state_thresholds
+        if rule is not None:  # the C runtime's (and momobs_jax.detection's) rule
+            assert qd is not None
+            lam = f(1.0 - math.exp(-2.0 * math.pi * float(f(rule.qdd_cutoff)) * float(dt)))
+            with np.errstate(over="ignore", invalid="ignore"):
+                if self._started:
+                    a = self._qdd + lam * ((qd - self._qd_prev) / dt - self._qdd)
+                else:
+                    a = np.zeros(self.n, self.dtype)
+                k = [np.asarray(x, self.dtype) for x in (rule.base, rule.qd_gain, rule.qdd_gain,
+                                                          rule.tau_gain)]  # fmt: skip
+                h = ((k[0] + k[1] * np.abs(qd)) + k[2] * np.abs(a)) + k[3] * np.abs(tau)
+            bad = ~(np.isfinite(a) & np.isfinite(h))
+            if bad.any():
+                raise _overflow(int(np.argmax(bad)), tau, beta, p, qd)
+            self._qdd, self._qd_prev = a, qd.copy()
         self._x, self._y, self._z, self._P, self._started = nx, ny, nz, nP, True
         if dep.thresholds is None:
             flags = np.zeros(self.n, bool)
+        elif rule is not None:
+            flags = np.abs(out) > h
         else:
             flags = np.abs(out) > dep.thresholds.astype(self.dtype)
         return OnlineEstimate(np.array(out, self.dtype), flags)
 
 
+_NEEDS_QD = "friction compensation and state-dependent thresholds need qd (step_terms(..., qd=...))"
 _new = tuple.__new__  # OnlineEstimate(a, b) without NamedTuple's Python-level __new__
 
 

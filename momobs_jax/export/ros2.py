@@ -84,6 +84,15 @@ def to_ros2(gains, *, node: str = "momobs_observer", namespace: str = "", **kwar
         lines.append(f"{p}  enabled: true  # flag joint j where |tau_ext_j| > thresholds[j]")
         lines.append(f"{p}  thresholds: [{reals(dep.thresholds)}]  # N·m or N")
         lines.append(f"{p}  threshold_source: {yaml_string(dep.threshold_source or '')}")
+        rule = dep.state_thresholds
+        if rule is not None:
+            lines.append(f"{p}  # state-dependent: thresholds[j] + qd_gain[j] |qd_j| + "
+                         "qdd_gain[j] |a_j| + tau_gain[j] |tau_j|")  # fmt: skip
+            lines.append(f"{p}  # a: qd's backward difference through a low-pass at qdd_cutoff")
+            lines.append(f"{p}  qd_gain: [{reals(rule.qd_gain)}]  # N·m·s/rad or N·s/m")
+            lines.append(f"{p}  qdd_gain: [{reals(rule.qdd_gain)}]  # N·m·s²/rad or N·s²/m")
+            lines.append(f"{p}  tau_gain: [{reals(rule.tau_gain)}]  # 1")
+            lines.append(f"{p}  qdd_cutoff: {real(rule.qdd_cutoff)}  # Hz")
     if dep.friction is not None:
         lines.append(f"{p}friction:  # tau_f = viscous qd + coulomb tanh(qd / v_c) + offset")
         lines.append(f"{p}  enabled: true")

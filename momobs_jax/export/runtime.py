@@ -46,11 +46,13 @@ MUJOCO_STATUS = {-20: "the model: NULL, nq != nv (free or ball joints) or more j
 #: library's float64 arithmetic does.
 CFLAGS = ("-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", "-pedantic", "-ffp-contract=off")
 
-#: ``MOMOBS_ABI_VERSION``: 4 since the time-varying Kalman filter (the observer's covariance
+#: ``MOMOBS_ABI_VERSION``: 5 since state-dependent thresholds (``use_state_thresholds``,
+#: ``threshold_qd``/``_qdd``/``_tau``, ``qdd_cutoff``; the observer's ``qd_prev``, ``qdd``);
+#: 4 since the time-varying Kalman filter (the observer's covariance
 #: ``P11``, ``P12``, ``P22``); 3 since the filtered first-order, second-order, extended-state
 #: and disturbance observers and the steady-state Kalman filter (the config's ``K2``, a third
 #: state); 2 checked every step
-ABI_VERSION = 4
+ABI_VERSION = 5
 #: ``enum momobs_kind`` of momobs_observer.h (the observers' registry names each one's kind)
 KINDS = {"MOMOBS_FO": 0, "MOMOBS_SOSM": 1, "MOMOBS_SOSML": 2, "MOMOBS_FFO": 3, "MOMOBS_MO2": 4,
          "MOMOBS_ESO": 5, "MOMOBS_DOB": 6, "MOMOBS_KFSS": 7, "MOMOBS_KF": 8}  # fmt: skip
@@ -102,6 +104,9 @@ def _config_type(real, joints: int):
     fields += [(name, arr) for name in ("K", "S1", "T1", "S2", "T2", "K2")]
     fields += [("use_thresholds", ctypes.c_int), ("threshold", arr), ("use_friction", ctypes.c_int)]
     fields += [(name, arr) for name in ("viscous", "coulomb", "v_c", "offset")]
+    fields += [("use_state_thresholds", ctypes.c_int)]
+    fields += [(name, arr) for name in ("threshold_qd", "threshold_qdd", "threshold_tau")]
+    fields += [("qdd_cutoff", real)]
     return type(f"momobs_config_{real.__name__}", (ctypes.Structure,), {"_fields_": fields})
 
 

@@ -23,17 +23,23 @@ def test_acceleration_of_a_velocity_ramp_is_the_first_order_step_response():
 
 
 def test_threshold_series_and_alarms_are_the_rule():
-    rule = d.state_thresholds([0.5, 1.0], qd_gain=[0.2, 0.0], qdd_gain=[0.0, 0.1], qdd_cutoff=5.0)
+    rule = d.state_thresholds(
+        [0.5, 1.0], qd_gain=[0.2, 0.0], qdd_gain=[0.0, 0.1], tau_gain=[0.0, 0.5], qdd_cutoff=5.0
+    )
     dt = 1e-2
     qd = np.array([[0.0, 0.0], [1.0, -1.0], [1.0, -1.0]])
+    tau = np.array([[3.0, 0.0], [3.0, -2.0], [3.0, 0.0]])
     lam = 1 - math.exp(-2 * math.pi * 5.0 * dt)
     a1 = lam * 100.0  # the velocity jumped by 1 over dt = 0.01
-    want = np.array([[0.5, 1.0], [0.7, 1.0 + 0.1 * a1], [0.7, 1.0 + 0.1 * a1 * (1 - lam)]])
-    np.testing.assert_allclose(np.asarray(d.threshold_series(rule, qd, dt)), want, rtol=1e-6)
-    tau = np.array([[0.6, 0.0], [0.6, 0.0], [0.71, -0.99]])
+    want = np.array([[0.5, 1.0], [0.7, 2.0 + 0.1 * a1], [0.7, 1.0 + 0.1 * a1 * (1 - lam)]])
+    np.testing.assert_allclose(np.asarray(d.threshold_series(rule, qd, dt, tau)), want, rtol=1e-6)
+    est = np.array([[0.6, 0.0], [0.6, 0.0], [0.71, -0.99]])
     np.testing.assert_array_equal(
-        np.asarray(d.alarms(rule, tau, qd, dt)), [[True, False], [False, False], [True, False]]
+        np.asarray(d.alarms(rule, est, qd, dt, tau)),
+        [[True, False], [False, False], [True, False]],
     )
+    with pytest.raises(ValueError, match="pass tau"):
+        d.threshold_series(rule, qd, dt)
 
 
 @pytest.mark.parametrize("n, alpha", [(99, 0.05), (39, 0.1)])
@@ -91,7 +97,7 @@ def test_shape_fit_is_the_constrained_least_squares():
     dt, T = 1e-3, 3000
     t = np.arange(T) * dt
     qd = np.stack([np.sin(3 * t), 0.5 * np.cos(7 * t)], axis=1)
-    speed, acc = (np.asarray(x) for x in d.rule.features(qd, dt, 10.0))
+    speed, acc, _ = (np.asarray(x) for x in d.rule.features(qd, dt, 10.0))
     # joint 0: exactly 0.02 + 0.3 |qd| + 0.01 |a|; joint 1: a negative speed slope, clipped
     y0 = 0.02 + 0.3 * speed[:, 0] + 0.01 * acc[:, 0]
     y1 = 0.5 - 0.2 * speed[:, 1] + 0.05 * acc[:, 1] + 0.01 * rng.standard_normal(T)
@@ -138,7 +144,8 @@ def test_calibrate_names_the_bad_argument():
         ({"alpha": 0.0}, "alpha must be"),
         ({"alpha": 0.1, "unit": "seed"}, "unit must be"),
         ({"alpha": 0.1, "fit_fraction": 1.0}, "fit_fraction"),
-        ({"alpha": 0.1, "features_used": ("tau",)}, "features must be"),
+        ({"alpha": 0.1, "features_used": ("torque",)}, "features must be"),
+        ({"alpha": 0.1, "features_used": ("tau",)}, "pass tau"),
     ):
         with pytest.raises(ValueError, match=msg):
             d.calibrate(good, good, 1e-3, **kwargs)

@@ -223,6 +223,7 @@ def _observer_struct(runtime, dtype="float64"):
     M, real = runtime.max_joints, ctypes.c_double if dtype == "float64" else ctypes.c_float
     fields = [("cfg", runtime.config[dtype]), ("x", real * M), ("y", real * M), ("z", real * M),
               ("P11", real * M), ("P12", real * M), ("P22", real * M),
+              ("qd_prev", real * M), ("qdd", real * M),
               ("ready", ctypes.c_int), ("started", ctypes.c_int),
               ("error_joint", ctypes.c_int)]  # fmt: skip
     cls = type("momobs_" + dtype[5], (ctypes.Structure,), {"_fields_": fields})
@@ -523,7 +524,11 @@ def test_online_observer_refuses_bad_samples_and_keeps_its_state(synthetic, back
         ((tau[5], nan_beta, p[5]), {}, "beta must be finite: joint 3 is nan"),
         ((tau[5].tolist(), nan_beta, p[5]), {"dt": DT}, "beta must be finite: joint 3 is nan"),
         ((tau[5], beta[5], p[5]), {"qd": inf_qd}, "qd must be finite: joint 6 is -inf"),
-        ((tau[5], beta[5], p[5]), {}, "friction compensation needs qd"),
+        (
+            (tau[5], beta[5], p[5]),
+            {},
+            "friction compensation and state-dependent thresholds need qd",
+        ),
     ]
     dts = ((0.0, "0.0"), (-DT, "-0.001"), (math.nan, "nan"), (math.inf, "inf"),
            ("1e-3", "'1e-3'"), (True, "True"), (np.array([DT]), "array"))  # fmt: skip

@@ -32,7 +32,9 @@
  * never detected. momobs_step_unchecked_d skips both checks; use it only where every input
  * is checked upstream (momobs_inputs_finite_d) and bounded.
  *
- * ABI 4 (MOMOBS_ABI_VERSION): the time-varying Kalman filter (MOMOBS_KF, Q and R as K and
+ * ABI 5 (MOMOBS_ABI_VERSION): state-dependent thresholds (use_state_thresholds,
+ * threshold_qd, threshold_qdd, threshold_tau, qdd_cutoff; the observer's qd_prev and qdd).
+ * ABI 4: the time-varying Kalman filter (MOMOBS_KF, Q and R as K and
  * K2) and the observer's covariance P11, P12, P22 (after z; every other kind as in ABI 3).
  * ABI 3: the filtered first-order (MOMOBS_FFO), second-order (MOMOBS_MO2), extended-state
  * (MOMOBS_ESO) and disturbance (MOMOBS_DOB) observers and the steady-state Kalman filter
@@ -46,9 +48,17 @@
  *   tau   known joint torque: motor torque + modelled passive torque        [N m or N]
  *   beta  C(q, qd)^T qd - g(q)                                             [N m or N]
  *   p     generalised momentum M(q) qd                                     [N m s or N s]
- *   qd    joint velocity; read only when friction compensation is on (else may be NULL)
+ *   qd    joint velocity; read only when friction compensation or state-dependent
+ *         thresholds are on (else may be NULL)
  * Output: tau_ext, the external torque estimate at this sample [N m or N], and optionally
- * flags[j] = 1 where |tau_ext[j]| > threshold[j] (0 everywhere when thresholds are off).
+ * flags[j] = 1 where |tau_ext[j]| > h[j] (0 everywhere when thresholds are off), with
+ *   h[j] = threshold[j]                                   (constant thresholds), or
+ *   h[j] = ((threshold[j] + threshold_qd[j] |qd[j]|) + threshold_qdd[j] |a[j]|)
+ *          + threshold_tau[j] |tau[j]|                    (use_state_thresholds = 1),
+ *   a[j] = a[j] + lam ((qd[j] - qd_prev[j]) / dt - a[j]),  lam = 1 - exp(-2 pi qdd_cutoff dt)
+ *          (computed in double), a = 0 and qd_prev = qd at the first sample; tau as passed
+ *          (before friction compensation): momobs_jax.detection's rule, calibrated there
+ *          for a false-alarm rate (docs/detection.md).
  *
  * Equations (p~ = p^ - p; per joint; dt is the period the update after this sample covers):
  *   FO:     r_k = K ((p_k - p_0) - I_k);   I_{k+1} = I_k + dt ((tau_k + beta_k) + r_k);  out r_k
@@ -67,7 +77,7 @@
 #ifndef MOMOBS_OBSERVER_H
 #define MOMOBS_OBSERVER_H
 
-#define MOMOBS_ABI_VERSION 4
+#define MOMOBS_ABI_VERSION 5
 
 /* Largest joint count a config can hold (storage is inline, no allocation). */
 #ifndef MOMOBS_MAX_JOINTS
@@ -98,7 +108,9 @@ enum momobs_status {
     MOMOBS_ERR_JOINTS = -3,    /* n outside 1..MOMOBS_MAX_JOINTS */
     MOMOBS_ERR_DT = -4,        /* dt not finite and > 0 */
     MOMOBS_ERR_GAIN = -5,      /* a gain not finite and > 0 (joint in error_joint) */
-    MOMOBS_ERR_THRESHOLD = -6, /* a threshold not finite and > 0 */
+    MOMOBS_ERR_THRESHOLD = -6, /* a threshold not finite and > 0, a state-dependent gain not
+                                  finite and >= 0, qdd_cutoff not finite and > 0, or state
+                                  thresholds without use_thresholds */
     MOMOBS_ERR_FRICTION = -7,  /* viscous/coulomb < 0, v_c <= 0 or a non-finite value */
     MOMOBS_ERR_STATE = -8,     /* step on an observer whose init failed or never ran */
     MOMOBS_ERR_INPUT = -9,     /* a sample's input is NaN or infinite (joint in error_joint) */
@@ -130,6 +142,11 @@ typedef struct {
     double coulomb[MOMOBS_MAX_JOINTS];     /* N m, >= 0 */
     double v_c[MOMOBS_MAX_JOINTS];         /* rad/s, > 0: width of the tanh */
     double offset[MOMOBS_MAX_JOINTS];      /* N m, finite */
+    int use_state_thresholds;              /* 1: thresholds grow with |qd|, |a|, |tau| */
+    double threshold_qd[MOMOBS_MAX_JOINTS];  /* N m s/rad, >= 0 */
+    double threshold_qdd[MOMOBS_MAX_JOINTS]; /* N m s^2/rad, >= 0 */
+    double threshold_tau[MOMOBS_MAX_JOINTS]; /* 1, >= 0 */
+    double qdd_cutoff;                       /* Hz, > 0: the acceleration's low-pass */
 } momobs_config_d;
 
 typedef struct {
@@ -146,6 +163,8 @@ typedef struct {
     double P11[MOMOBS_MAX_JOINTS];
     double P12[MOMOBS_MAX_JOINTS];
     double P22[MOMOBS_MAX_JOINTS];
+    double qd_prev[MOMOBS_MAX_JOINTS]; /* state thresholds: the last accepted qd */
+    double qdd[MOMOBS_MAX_JOINTS];     /* state thresholds: the filtered acceleration a */
     int ready;                   /* 1 after a successful init */
     int started;                 /* 1 once the first sample set the initial state */
     int error_joint;             /* joint of the last init or step error, -1 if none */
@@ -168,6 +187,11 @@ typedef struct {
     float coulomb[MOMOBS_MAX_JOINTS];
     float v_c[MOMOBS_MAX_JOINTS];
     float offset[MOMOBS_MAX_JOINTS];
+    int use_state_thresholds;
+    float threshold_qd[MOMOBS_MAX_JOINTS];
+    float threshold_qdd[MOMOBS_MAX_JOINTS];
+    float threshold_tau[MOMOBS_MAX_JOINTS];
+    float qdd_cutoff;
 } momobs_config_f;
 
 typedef struct {
@@ -178,6 +202,8 @@ typedef struct {
     float P11[MOMOBS_MAX_JOINTS];
     float P12[MOMOBS_MAX_JOINTS];
     float P22[MOMOBS_MAX_JOINTS];
+    float qd_prev[MOMOBS_MAX_JOINTS];
+    float qdd[MOMOBS_MAX_JOINTS];
     int ready;
     int started;
     int error_joint;
@@ -239,7 +265,9 @@ const char *momobs_status_string(int status)
     case MOMOBS_ERR_JOINTS: return "n must be between 1 and MOMOBS_MAX_JOINTS";
     case MOMOBS_ERR_DT: return "dt must be finite and > 0";
     case MOMOBS_ERR_GAIN: return "every gain must be finite and > 0";
-    case MOMOBS_ERR_THRESHOLD: return "every threshold must be finite and > 0";
+    case MOMOBS_ERR_THRESHOLD:
+        return "every threshold must be finite and > 0, every state-dependent gain finite and "
+               ">= 0, qdd_cutoff finite and > 0 (state thresholds need use_thresholds)";
     case MOMOBS_ERR_FRICTION:
         return "friction needs viscous >= 0, coulomb >= 0, v_c > 0, all finite";
     case MOMOBS_ERR_STATE: return "the observer was not initialised (or its init failed)";
@@ -255,6 +283,12 @@ const char *momobs_status_string(int status)
  * (docs/observers.md); do not "simplify" it, or double runs stop equalling float64 ones. */
 #define MOMOBS__DEFINE(real, sfx, SQRT, FABS, TANH)                                           \
     static int momobs__positive##sfx(real x) { return x > (real)0 && isfinite(x); }           \
+    static int momobs__gain_ok##sfx(real x) { return x >= (real)0 && isfinite(x); }           \
+    /* Does a step read qd? (friction compensation, state-dependent thresholds) */            \
+    static int momobs__reads_qd##sfx(const momobs_config##sfx *c)                             \
+    {                                                                                         \
+        return c->use_friction || c->use_state_thresholds;                                    \
+    }                                                                                         \
                                                                                               \
     static real momobs__sign##sfx(real x)                                                     \
     {                                                                                         \
@@ -282,6 +316,9 @@ const char *momobs_status_string(int status)
         if (cfg->kind < MOMOBS_FO || cfg->kind > MOMOBS_KF) return MOMOBS_ERR_KIND;           \
         if (cfg->n < 1 || cfg->n > MOMOBS_MAX_JOINTS) return MOMOBS_ERR_JOINTS;               \
         if (!momobs__positive##sfx(cfg->dt)) return MOMOBS_ERR_DT;                            \
+        if (cfg->use_state_thresholds &&                                                      \
+            !(cfg->use_thresholds && momobs__positive##sfx(cfg->qdd_cutoff)))                 \
+            return MOMOBS_ERR_THRESHOLD;                                                      \
         for (j = 0; j < cfg->n; ++j) {                                                        \
             int ok;                                                                           \
             obs->error_joint = j;                                                             \
@@ -296,6 +333,11 @@ const char *momobs_status_string(int status)
                                                    momobs__positive##sfx(cfg->T2[j])));       \
             if (!ok) return MOMOBS_ERR_GAIN;                                                  \
             if (cfg->use_thresholds && !momobs__positive##sfx(cfg->threshold[j]))             \
+                return MOMOBS_ERR_THRESHOLD;                                                  \
+            if (cfg->use_state_thresholds &&                                                  \
+                !(momobs__gain_ok##sfx(cfg->threshold_qd[j]) &&                               \
+                  momobs__gain_ok##sfx(cfg->threshold_qdd[j]) &&                              \
+                  momobs__gain_ok##sfx(cfg->threshold_tau[j])))                               \
                 return MOMOBS_ERR_THRESHOLD;                                                  \
             if (cfg->use_friction &&                                                          \
                 !(cfg->viscous[j] >= (real)0 && isfinite(cfg->viscous[j]) &&                  \
@@ -319,7 +361,7 @@ const char *momobs_status_string(int status)
         int j;                                                                                \
         for (j = 0; j < obs->cfg.n; ++j) {                                                    \
             if (!isfinite(tau[j]) || !isfinite(beta[j]) || !isfinite(p[j])) return j;         \
-            if (obs->cfg.use_friction && !isfinite(qd[j])) return j;                          \
+            if (momobs__reads_qd##sfx(&obs->cfg) && !isfinite(qd[j])) return j;              \
         }                                                                                     \
         return -1;                                                                            \
     }                                                                                         \
@@ -331,21 +373,39 @@ const char *momobs_status_string(int status)
     {                                                                                         \
         if (!obs || !tau || !beta || !p || !tau_ext) return MOMOBS_ERR_NULL;                  \
         if (!obs->ready) return MOMOBS_ERR_STATE;                                             \
-        if (obs->cfg.use_friction && !qd) return MOMOBS_ERR_NULL;                             \
+        if (momobs__reads_qd##sfx(&obs->cfg) && !qd) return MOMOBS_ERR_NULL;                 \
         if (!momobs__positive##sfx(dt)) return MOMOBS_ERR_DT;                                 \
         return MOMOBS_OK;                                                                     \
     }                                                                                         \
                                                                                               \
-    /* One sample's update, written to nx, ny, nz, n11, n12, n22 (the next state) and out     \
-     * (the estimate); the observer is only read, so that a refused sample leaves it as it    \
-     * was. */                                                                                \
+    /* One sample's update, written to nx, ny, nz, n11, n12, n22 (the next state), out (the   \
+     * estimate), na (the filtered acceleration) and nh (the thresholds); the observer is     \
+     * only read, so that a refused sample leaves it as it was. */                            \
     static void momobs__update##sfx(const momobs##sfx *obs, real dt, const real *tau,         \
                                     const real *beta, const real *p, const real *qd,          \
                                     real *nx, real *ny, real *nz, real *n11, real *n12,       \
-                                    real *n22, real *out)                                     \
+                                    real *n22, real *out, real *na, real *nh)                 \
     {                                                                                         \
         const momobs_config##sfx *c = &obs->cfg;                                              \
         int j;                                                                                \
+        real lam = (real)0;                                                                   \
+        if (c->use_state_thresholds) /* in double, as momobs_jax.detection computes it */     \
+            lam = (real)(1.0 - exp(-2.0 * 3.14159265358979323846 * (double)c->qdd_cutoff *    \
+                                   (double)dt));                                              \
+        for (j = 0; j < c->n; ++j) {                                                          \
+            if (c->use_state_thresholds) {                                                    \
+                real a = obs->started ? obs->qdd[j] + lam * ((qd[j] - obs->qd_prev[j]) / dt - \
+                                                             obs->qdd[j])                     \
+                                      : (real)0;                                              \
+                na[j] = a;                                                                    \
+                nh[j] = ((c->threshold[j] + c->threshold_qd[j] * FABS(qd[j])) +               \
+                         c->threshold_qdd[j] * FABS(a)) +                                     \
+                        c->threshold_tau[j] * FABS(tau[j]);                                   \
+            } else {                                                                          \
+                na[j] = (real)0;                                                              \
+                nh[j] = c->threshold[j];                                                      \
+            }                                                                                 \
+        }                                                                                     \
         for (j = 0; j < c->n; ++j) {                                                          \
             real x = obs->x[j], y = obs->y[j], z = obs->z[j], t = tau[j];                     \
             real P11 = obs->P11[j], P12 = obs->P12[j], P22 = obs->P22[j];                     \
@@ -431,12 +491,16 @@ const char *momobs_status_string(int status)
     /* Take an update in: the state, tau_ext and flags; the number of flagged joints. */      \
     static int momobs__commit##sfx(momobs##sfx *obs, const real *nx, const real *ny,          \
                                    const real *nz, const real *n11, const real *n12,          \
-                                   const real *n22, const real *out, real *tau_ext,           \
-                                   int *flags)                                                \
+                                   const real *n22, const real *out, const real *na,          \
+                                   const real *nh, const real *qd, real *tau_ext, int *flags) \
     {                                                                                         \
         const momobs_config##sfx *c = &obs->cfg;                                              \
         int j, flagged = 0;                                                                   \
         for (j = 0; j < c->n; ++j) {                                                          \
+            if (c->use_state_thresholds) {                                                    \
+                obs->qd_prev[j] = qd[j];                                                      \
+                obs->qdd[j] = na[j];                                                          \
+            }                                                                                 \
             obs->x[j] = nx[j];                                                                \
             obs->y[j] = ny[j];                                                                \
             obs->z[j] = nz[j];                                                                \
@@ -445,7 +509,7 @@ const char *momobs_status_string(int status)
             obs->P22[j] = n22[j];                                                             \
             tau_ext[j] = out[j];                                                              \
             if (c->use_thresholds) {                                                          \
-                int hit = FABS(out[j]) > c->threshold[j];                                     \
+                int hit = FABS(out[j]) > nh[j];                                               \
                 flagged += hit;                                                               \
                 if (flags) flags[j] = hit;                                                    \
             } else if (flags) {                                                               \
@@ -463,11 +527,12 @@ const char *momobs_status_string(int status)
     {                                                                                         \
         real nx[MOMOBS_MAX_JOINTS], ny[MOMOBS_MAX_JOINTS], nz[MOMOBS_MAX_JOINTS];             \
         real n11[MOMOBS_MAX_JOINTS], n12[MOMOBS_MAX_JOINTS], n22[MOMOBS_MAX_JOINTS];          \
-        real out[MOMOBS_MAX_JOINTS];                                                          \
+        real out[MOMOBS_MAX_JOINTS], na[MOMOBS_MAX_JOINTS], nh[MOMOBS_MAX_JOINTS];            \
         int status = momobs__usable##sfx(obs, dt, tau, beta, p, qd, tau_ext);                 \
         if (status != MOMOBS_OK) return status;                                               \
-        momobs__update##sfx(obs, dt, tau, beta, p, qd, nx, ny, nz, n11, n12, n22, out);       \
-        return momobs__commit##sfx(obs, nx, ny, nz, n11, n12, n22, out, tau_ext, flags);      \
+        momobs__update##sfx(obs, dt, tau, beta, p, qd, nx, ny, nz, n11, n12, n22, out, na, nh);\
+        return momobs__commit##sfx(obs, nx, ny, nz, n11, n12, n22, out, na, nh, qd, tau_ext,  \
+                                   flags);                                                    \
     }                                                                                         \
                                                                                               \
     int momobs_step_dt##sfx(momobs##sfx *obs, real dt, const real *tau, const real *beta,     \
@@ -475,7 +540,7 @@ const char *momobs_status_string(int status)
     {                                                                                         \
         real nx[MOMOBS_MAX_JOINTS], ny[MOMOBS_MAX_JOINTS], nz[MOMOBS_MAX_JOINTS];             \
         real n11[MOMOBS_MAX_JOINTS], n12[MOMOBS_MAX_JOINTS], n22[MOMOBS_MAX_JOINTS];          \
-        real out[MOMOBS_MAX_JOINTS];                                                          \
+        real out[MOMOBS_MAX_JOINTS], na[MOMOBS_MAX_JOINTS], nh[MOMOBS_MAX_JOINTS];            \
         int j, status = momobs__usable##sfx(obs, dt, tau, beta, p, qd, tau_ext);              \
         if (status != MOMOBS_OK) return status;                                               \
         j = momobs__bad_input##sfx(obs, tau, beta, p, qd);                                    \
@@ -483,16 +548,18 @@ const char *momobs_status_string(int status)
             obs->error_joint = j;                                                             \
             return MOMOBS_ERR_INPUT;                                                          \
         }                                                                                     \
-        momobs__update##sfx(obs, dt, tau, beta, p, qd, nx, ny, nz, n11, n12, n22, out);       \
+        momobs__update##sfx(obs, dt, tau, beta, p, qd, nx, ny, nz, n11, n12, n22, out, na, nh);\
         /* the estimate is finite where the next state is: FO's r enters nx, SOSML's is y */  \
         for (j = 0; j < obs->cfg.n; ++j) {                                                    \
             if (!isfinite(nx[j]) || !isfinite(ny[j]) || !isfinite(nz[j]) ||                   \
-                !isfinite(n11[j]) || !isfinite(n12[j]) || !isfinite(n22[j])) {                \
+                !isfinite(n11[j]) || !isfinite(n12[j]) || !isfinite(n22[j]) ||                \
+                !isfinite(na[j]) || !isfinite(nh[j])) {                                       \
                 obs->error_joint = j;                                                         \
                 return MOMOBS_ERR_OVERFLOW;                                                   \
             }                                                                                 \
         }                                                                                     \
-        return momobs__commit##sfx(obs, nx, ny, nz, n11, n12, n22, out, tau_ext, flags);      \
+        return momobs__commit##sfx(obs, nx, ny, nz, n11, n12, n22, out, na, nh, qd, tau_ext,  \
+                                   flags);                                                    \
     }                                                                                         \
                                                                                               \
     int momobs_step##sfx(momobs##sfx *obs, const real *tau, const real *beta, const real *p,  \
@@ -505,7 +572,7 @@ const char *momobs_status_string(int status)
     int momobs_inputs_finite##sfx(const momobs##sfx *obs, const real *tau, const real *beta,  \
                                   const real *p, const real *qd)                              \
     {                                                                                         \
-        if (!obs || !tau || !beta || !p || (obs->cfg.use_friction && !qd)) return 0;          \
+        if (!obs || !tau || !beta || !p || (momobs__reads_qd##sfx(&obs->cfg) && !qd)) return 0;\
         return momobs__bad_input##sfx(obs, tau, beta, p, qd) < 0;                             \
     }
 

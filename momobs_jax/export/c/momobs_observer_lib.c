@@ -79,8 +79,10 @@ MOMOBS__ROLLOUT(float, _f)
     void momobs_bind_dt##sfx(momobs_bound##sfx *b, const real *dt) { b->dt = dt; }            \
     int momobs_step_bound##sfx(momobs_bound##sfx *b, real dt)                                 \
     {                                                                                         \
+        const momobs_config##sfx *c = &b->obs->cfg;                                           \
         int j, status = momobs_step_dt##sfx(b->obs, dt, b->tau, b->beta, b->p,                \
-                                            b->obs->cfg.use_friction ? b->qd : NULL,          \
+                                            c->use_friction || c->use_state_thresholds ? b->qd \
+                                                                                       : NULL, \
                                             b->tau_ext, b->scratch);                          \
         if (status >= 0)                                                                      \
             for (j = 0; j < b->obs->cfg.n; ++j) b->flags[j] = (unsigned char)b->scratch[j];   \
