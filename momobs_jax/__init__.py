@@ -13,6 +13,7 @@ from momobs_jax._version import __version__ as __version__
 from momobs_jax.contact.candidates import Candidates, contact_candidates
 from momobs_jax.contact.localize import Localization, localize
 from momobs_jax.gains_file import GainsFileError, load_gains
+from momobs_jax.logs.payload import with_payload
 from momobs_jax.observers.estimate import Estimate
 from momobs_jax.observers.gains import (
     PAPER_GAINS,
@@ -157,6 +158,7 @@ __all__ = [
     "smooth_move_reference",
     "step_response",
     "with_obstacle",
+    "with_payload",
     "with_contact_geometry",
     "with_friction_loss",
     "with_options",

@@ -111,9 +111,7 @@ def compensate(
     if payload is not None:
         if robot is None:
             raise ValueError("compensate: payload= needs robot= (the model without the payload)")
-        from momobs_jax.logs.payload import payload_torque
-
-        tau = tau + payload_torque(log, robot, payload)
+        tau = tau + payload.torque(log, robot)  # payload.py's payload_torque
     return log._replace(tau=tau)
 
 

@@ -72,6 +72,10 @@ class Payload(NamedTuple):
             i_origin[a, b] = i_origin[b, a] = v
         return Payload(m, c, i_origin - m * (c @ c * np.eye(3) - np.outer(c, c)), body)
 
+    def torque(self, log: JointLog, robot) -> np.ndarray:
+        """:func:`payload_torque` of this payload on ``log`` (what :func:`compensate` adds)."""
+        return payload_torque(log, robot, self)
+
     def as_dict(self) -> dict:
         return {
             "body": self.body,
