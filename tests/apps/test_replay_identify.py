@@ -6,6 +6,7 @@ compensated estimate is ~0, and bad values are one line naming the flag."""
 from __future__ import annotations
 
 import json
+import re
 import sys
 from pathlib import Path
 
@@ -93,6 +94,18 @@ def test_replay_refuses_bad_identify_values_in_one_line(files, tmp_path, capsys)
     assert len(err) == 1 and "too little motion to identify a payload on 'link7'" in err[0]
     assert "--quiet" in err[0]
     assert not out.exists()
+    # prepare_log's own checks, for the library's callers (momobs tune's [log] too)
+    from momobs_jax import logs
+
+    arm = mo.load_robot("arm7")
+    for kw, argument, text in (
+        (dict(identify=["bias"]), "identify", "unknown item(s) ['bias']"),
+        (dict(identify="friction", friction="f.json"), "identify", "not both"),
+        (dict(identify="payload", payload_body="tool"), "payload_body", "no body 'tool'"),
+    ):
+        with pytest.raises(logs.LogError, match=re.escape(text)) as err:
+            logs.prepare_log(moving[0], arm, mapping=moving[1], quiet=[(0.0, 2.4)], **kw)
+        assert err.value.argument == argument
 
 
 @pytest.mark.slow

@@ -115,11 +115,17 @@ def test_payload_friction_and_offsets_are_exact_on_an_exact_balance(arm):
     for k in ("viscous", "coulomb", "offset"):
         np.testing.assert_allclose(getattr(fit.friction.model, k), getattr(FRICTION, k),
                                    atol=1e-8)  # fmt: skip
-    # a point mass is exact with inertia=False (the fixed point on m c)
+
+
+@pytest.mark.slow
+def test_a_point_mass_is_exact_with_inertia_false(arm):
+    """The fixed point on m c: the point mass's inertia about the body origin."""
     point = _plant(arm, inertia=np.full((3, 3), 0.0) + 1e-12 * np.eye(3))
     fit = logs.identify_payload(_exact_log(arm, point), arm, inertia=False, v_c=0.05)
     assert fit.payload.mass == pytest.approx(MASS, rel=1e-7)
     np.testing.assert_allclose(fit.payload.com, COM, atol=1e-8)
+    np.testing.assert_array_equal(fit.payload.inertia, 0.0)
+    assert np.all(fit.stderr.inertia == 0)
 
 
 @pytest.mark.slow
@@ -135,6 +141,11 @@ def test_payload_with_noise_within_its_standard_errors_and_widths_identified(arm
     np.testing.assert_allclose(fit.friction.model.viscous, FRICTION.viscous, rtol=0.1)
     assert fit.friction.family == ("coulomb",) * 7
     assert "| mass [kg] |" in fit.table()
+    # a known friction compensated, not fit (its offsets fit beside the payload)
+    known = logs.identify_payload(log, arm, friction=FRICTION._replace(offset=np.zeros(7)))
+    assert abs(known.payload.mass - MASS) < 4 * known.stderr.mass
+    np.testing.assert_allclose(known.friction.model.offset, FRICTION.offset, atol=0.02)
+    np.testing.assert_array_equal(known.friction.model.viscous, FRICTION.viscous)
 
 
 def test_compensating_the_payload_is_observing_with_it(arm):
