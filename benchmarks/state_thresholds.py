@@ -2,8 +2,8 @@
 (issue 31's target: held-out false-alarm rate <= alpha = 1e-3 per sample, and a detection
 delay >= 30 % shorter than constant thresholds' on arm7's moving scenarios).
 
-arm7 moving (two motions: point-to-point moves with pauses, random poses within 0.3 rad of
-the reference pose; and every joint on a sinusoid of random amplitude and frequency), at the
+arm7 moving (two motions of momobs_jax.sim.motions: point-to-point moves with pauses to random
+poses within 0.3 rad of the reference pose; every joint on a sinusoid), at the
 paper's velocity noise (5e-8), with a model the plant does not match: joint friction the
 observer does not know (viscous 0.3 N·m·s/rad, Coulomb 0.3 N·m of width 0.05 rad/s) and a 3 %
 (s.d.) inertia error per link. The FO (K = 25). Per motion:
@@ -40,6 +40,7 @@ from momobs_jax.robots.load import load_robot
 from momobs_jax.robots.perturb import perturb_inertia
 from momobs_jax.sim import profiles
 from momobs_jax.sim.loop import Disturbance, Friction, Noise, Reference
+from momobs_jax.sim.motions import move_pause, sinusoids
 from momobs_jax.sim.native import simulate_batch
 from momobs_jax.sim.scenarios import reference_pose
 
@@ -47,33 +48,6 @@ ALPHA = 1e-3
 DURATION = 1.5
 SETTLE = 0.2
 RULES = {"state: qd, a, tau": ("qd", "qdd", "tau"), "qd only": ("qd",), "constant": ()}
-
-
-def quintic(s):
-    return 10 * s**3 - 15 * s**4 + 6 * s**5, 30 * s**2 - 60 * s**3 + 30 * s**4
-
-
-def move_pause(rng, B: int, T: int, n: int, dt: float):
-    """Rest 0.1-0.4 s, then moves (quintic, 0.3-0.6 s) to random offsets within 0.3 rad,
-    each followed by a pause of 0.2-0.5 s."""
-    q, v = np.zeros((B, T, n)), np.zeros((B, T, n))
-    for b in range(B):  # a few segments per run; the benchmark's set-up, not timed
-        cur, k = np.zeros(n), int(rng.uniform(0.1, 0.4) / dt)
-        while k < T:
-            dur = rng.uniform(0.3, 0.6)
-            m, target = int(dur / dt), rng.uniform(-0.3, 0.3, n)
-            s, ds = quintic(np.clip(np.arange(T - k) / m, 0.0, 1.0))
-            q[b, k:] = cur + s[:, None] * (target - cur)
-            v[b, k:] = ds[:, None] / dur * (target - cur)
-            cur, k = target, k + m + int(rng.uniform(0.2, 0.5) / dt)
-    return q, v
-
-
-def sines(rng, B: int, T: int, n: int, dt: float):
-    """Every joint on ``A (1 - cos(2 pi f t))``, A in [0.05, 0.3] rad, f in [0.3, 1] Hz."""
-    t = np.arange(T)[None, :, None] * dt
-    amp, w = rng.uniform(0.05, 0.3, (B, 1, n)), 2 * np.pi * rng.uniform(0.3, 1.0, (B, 1, n))
-    return amp * (1 - np.cos(w * t)), amp * w * np.sin(w * t)
 
 
 def main():
@@ -95,8 +69,8 @@ def main():
     observe_runs = jax.jit(jax.vmap(lambda i: observe(gains, i, dt).tau_ext))
 
     def runs(motion, B, seed, wrench=None):
-        q, v = motion(rng, B, T, n, dt)
-        ref = Reference(jnp.asarray(q + q0), jnp.asarray(v))
+        q, v = motion(rng, q0, B, T, dt)
+        ref = Reference(jnp.asarray(q), jnp.asarray(v))
         w = np.zeros((T, 6)) if wrench is None else wrench
         dist = Disturbance(jnp.zeros(w.shape[:-1] + (n,)), jnp.asarray(w))
         keys = jax.random.split(jax.random.PRNGKey(seed), B)
@@ -114,7 +88,7 @@ def main():
              "| mean delay of detected (ms) |", "|---|---|---|---|---|---|---|"]  # fmt: skip
     t_all = time.perf_counter()
     t = np.arange(T) * dt
-    for name, motion in (("move-pause", move_pause), ("sinusoids", sines)):
+    for name, motion in (("move-pause", move_pause), ("sinusoids", sinusoids)):
         t0 = time.perf_counter()
         e, qd, tau = runs(motion, args.fit + args.cal, 1)
         eh, qh, th = runs(motion, args.held, 2)
