@@ -428,15 +428,7 @@ def _markdown(r: dict, joints, fit, prepared=None) -> str:
         "",
         f"Robot `{r['robot']}`, {r['observer']} ({r['discretization']}), velocities "
         f"{r['velocities']}, friction "
-        + (
-            "none"
-            if r["friction"] is None
-            else (
-                "identified"
-                if fit
-                else ("none, offsets identified" if r.get("offsets_fit") else "from file")
-            )
-        )
+        + _friction_label(r, fit, prepared)
         + (f", a payload on `{r['payload']['body']}` identified" if r.get("payload") else "")
         + ".",
         "",
@@ -494,6 +486,18 @@ def _markdown(r: dict, joints, fit, prepared=None) -> str:
     if r["notes"]:
         lines += ["", "## Notes", ""] + [f"- {n}" for n in r["notes"]]
     return "\n".join(lines) + "\n"
+
+
+def _friction_label(r: dict, fit, prepared) -> str:
+    """How the report's friction came: none, identified, only its offsets, from a file."""
+    if r["friction"] is None:
+        return "none"
+    if fit is not None:
+        return "identified"
+    pfit = None if prepared is None else prepared.payload_fit
+    if r.get("offsets_fit") or (pfit is not None and pfit.friction is not None):
+        return "none, offsets identified"
+    return "from file"
 
 
 def _g(x, spec: str = ".3g") -> str:

@@ -134,5 +134,6 @@ def test_replay_identifies_offsets_alone_on_a_log_holding_still(files, tmp_path)
     got = np.asarray(r["offsets_fit"]["offset_Nm"])
     se = np.asarray(r["offsets_fit"]["stderr_Nm"])
     assert np.all(np.abs(got - want) < 4 * se + 1e-9), (got - want, se)
-    assert "## Offsets (identified alone)" in (out / "report.md").read_text()
+    md = (out / "report.md").read_text()
+    assert "## Offsets (identified alone)" in md and "friction none, offsets identified." in md
     assert r["friction"]["viscous"] == [0.0] * 7
