@@ -130,7 +130,7 @@ def simulate_contacts(robot: Robot, contacts: Contacts, reference: Reference, ke
     wrench = np.zeros((n, T, 6))
     for _ in range(iterations + 1):  # (a few runs of the whole batch, not a loop over time)
         traj, inputs = native.simulate_batch(
-            robot, reference, Disturbance(tau, wrench), keys, noise=noise,
+            robot, reference, Disturbance(jnp.asarray(tau), jnp.asarray(wrench)), keys, noise=noise,
             controller=controller, observer=observer or robot,
         )  # fmt: skip
         injected = tau
