@@ -73,12 +73,12 @@ class FilterParams(NamedTuple):
 
 
 class FilterState(NamedTuple):
-    """``P`` particles: ``index`` ``(P,)`` candidates, ``log_w`` ``(P,)`` normalised log
-    weights, ``info`` ``(P, 3, 3)`` and ``vec`` ``(P, 3)`` the discounted sums of ``G^T G``
-    and ``G^T tau`` (``G = J^T R_b``: the force's least squares in the link's frame),
-    ``key`` the PRNG key."""
+    """``P`` particles: ``candidate`` ``(P,)`` their candidates' indices, ``log_w``
+    ``(P,)`` normalised log weights, ``info`` ``(P, 3, 3)`` and ``vec`` ``(P, 3)`` the
+    discounted sums of ``G^T G`` and ``G^T tau`` (``G = J^T R_b``: the force's least
+    squares in the link's frame), ``key`` the PRNG key."""
 
-    index: jax.Array
+    candidate: jax.Array
     log_w: jax.Array
     info: jax.Array
     vec: jax.Array
@@ -86,12 +86,12 @@ class FilterState(NamedTuple):
 
 
 class FilterOut(NamedTuple):
-    """Per sample: ``index`` the candidate carrying the most weight (the estimate), ``point``
+    """Per sample: ``candidate`` the candidate carrying the most weight (the estimate), ``point``
     ``(3,)`` it in the world (m), ``force`` ``(3,)`` its heaviest particle's force (N),
     ``residual`` that particle's ``r_k`` (N·m), ``spread`` the weighted RMS distance of the
     particles from ``point`` (m), ``ess`` the effective sample size before resampling."""
 
-    index: jax.Array
+    candidate: jax.Array
     point: jax.Array
     force: jax.Array
     residual: jax.Array
@@ -162,15 +162,15 @@ def step(tables: Tables, params: FilterParams, state: FilterState, q, tau):
 
     Returns ``(state, FilterOut)``."""
     s = tables.setup
-    P, C = state.index.shape[0], len(s.body)
+    P, C = state.candidate.shape[0], len(s.body)
     key, k_move, k_nb, k_jump, k_res = jax.random.split(state.key, 5)
     # 1. motion
     u = jax.random.uniform(k_move, (P,))
     nb = jnp.asarray(tables.neighbours)[
-        state.index, jax.random.randint(k_nb, (P,), 0, tables.neighbours.shape[1])
+        state.candidate, jax.random.randint(k_nb, (P,), 0, tables.neighbours.shape[1])
     ]
     jump = u > 1.0 - params.jump
-    index = jnp.where(u < params.move, nb, state.index)
+    index = jnp.where(u < params.move, nb, state.candidate)
     index = jnp.where(jump, jax.random.randint(k_jump, (P,), 0, C), index)
     info = jnp.where(jump[:, None, None], 0.0, state.info)
     vec = jnp.where(jump[:, None], 0.0, state.vec)
@@ -244,7 +244,7 @@ def filter_program(robot: Robot, cand: Candidates, particles: int = 256, k: int 
 class Track(NamedTuple):
     """:func:`track`'s result per sample (leading axes of ``q``): ``link`` names, ``body``
     ids, ``point`` ``(..., 3)`` world (m), ``force`` ``(..., 3)`` world (N), ``residual``
-    (N·m), ``spread`` (m), ``ess``, and ``index`` the candidate."""
+    (N·m), ``spread`` (m), ``ess``, and ``candidate`` the candidate's index."""
 
     link: np.ndarray
     body: np.ndarray
@@ -253,7 +253,7 @@ class Track(NamedTuple):
     residual: np.ndarray
     spread: np.ndarray
     ess: np.ndarray
-    index: np.ndarray
+    candidate: np.ndarray
 
 
 #: the default parameters
@@ -302,7 +302,7 @@ def track(robot: Robot, q, tau_ext, params: FilterParams = DEFAULT_PARAMS, *, ke
     fn = filter_program(robot, cand, particles)
     params = FilterParams(*(jnp.asarray(p, jnp.result_type(float)) for p in params))
     out = jax.tree.map(np.asarray, fn(params, jnp.asarray(q3), jnp.asarray(tau3), keys))
-    body = cand.body[out.index]
+    body = cand.body[out.candidate]
     res = Track(body_names(robot, body), body, out.point, out.force, out.residual, out.spread,
-                out.ess, out.index)  # fmt: skip
+                out.ess, out.candidate)  # fmt: skip
     return jax.tree.map(lambda a: a[0], res) if single else res
