@@ -14,7 +14,13 @@ from cases import ROOT
 
 import momobs_jax as mo
 
-EXPECTED_BLOCKS = {"README.md": 4, "docs/export.md": 1, "docs/logs.md": 2, "docs/observers.md": 1}
+EXPECTED_BLOCKS = {
+    "README.md": 4,
+    "docs/detection.md": 1,
+    "docs/export.md": 1,
+    "docs/logs.md": 2,
+    "docs/observers.md": 1,
+}
 
 
 def python_blocks(doc: str) -> list[str]:
@@ -112,3 +118,12 @@ def test_adding_an_observer_example_registers_one_that_runs():
     finally:
         unregister_observer("LPFO")
     assert mo.observers() == ("FO", "SOSM", "SOSML", "FFO", "MO2", "ESO", "DOB", "KF", "KFSS")
+
+
+def test_detection_example_calibrates_a_rule_that_grows_with_the_speed():
+    ns = run_blocks("docs/detection.md", {})
+    cal = ns["cal"]
+    assert "1000 calibration runs" in cal.guarantee
+    # the floor is 0.01 + 0.05 |qd|: the rule's slope over its base is near 5 s/rad
+    assert cal.rule.qd_gain[0] / cal.rule.base[0] == pytest.approx(5.0, rel=0.3)
+    assert not ns["est"].flags[0]

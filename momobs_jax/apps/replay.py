@@ -65,6 +65,10 @@ def register(subparsers) -> None:
                    help="thresholds: margin x the largest quiet |estimate|")  # fmt: skip
     p.add_argument("--rate", type=float, default=None,
                    help="instead: thresholds for this false-alarm rate per sample")  # fmt: skip
+    p.add_argument("--thresholds", choices=["constant", "state"], default="constant",
+                   help="'state': thresholds that grow with |qd|, |a|, |tau|, calibrated by "
+                   "split conformal on the quiet stretch for --rate (docs/detection.md); "
+                   "calibration.json is written for momobs export --calibration")  # fmt: skip
     p.add_argument("--settle", type=float, default=0.2, help="observer settling time (s)")
     p.add_argument("--merge", type=float, default=0.05,
                    help="detections less than this apart (s) count as one")  # fmt: skip
@@ -197,6 +201,7 @@ class ReplayEstimates(NamedTuple):
     form: str  # "explicit" or "implicit"
     gains: Any
     tau_ext: np.ndarray  # (T, n) float64, at the prepared log's samples (prepared.t)
+    tau: np.ndarray  # (T, n) the observer's torque input (the state thresholds' |tau|)
 
 
 def replay_estimates(args) -> ReplayEstimates:
@@ -224,9 +229,11 @@ def replay_estimates(args) -> ReplayEstimates:
     log = prepared.log
     if friction is not None or payload is not None:
         log = logs.compensate(log, friction, payload=payload, robot=robot)
-    est = observe(gains, logs.observer_inputs(log, robot), prepared.dt, discretization=form)
+    inputs = logs.observer_inputs(log, robot)
+    est = observe(gains, inputs, prepared.dt, discretization=form)
     tau_hat = np.asarray(est.tau_ext, np.float64)
-    return ReplayEstimates(robot, prepared, log, observer, form, gains, tau_hat)
+    tau = np.asarray(inputs.tau, np.float64)
+    return ReplayEstimates(robot, prepared, log, observer, form, gains, tau_hat, tau)
 
 
 def replay(args) -> dict:
@@ -246,6 +253,11 @@ def replay(args) -> dict:
         raise ValueError(f"--out {out} is a file; choose a folder")
     if not args.margin > 1:
         raise ValueError(f"--margin must be > 1, got {args.margin}")
+    state = getattr(args, "thresholds", "constant") == "state"
+    if state and args.rate is None:
+        raise ValueError("--thresholds state needs --rate ALPHA (the false-alarm rate per sample)")
+    if state and not 0 < args.rate < 1:
+        raise ValueError(f"--rate must be a false-alarm rate in (0, 1), got {args.rate}")
     r = replay_estimates(args)
     robot, prepared, log, observer, form, gains = r[:6]
     tau_hat = r.tau_ext
@@ -253,7 +265,11 @@ def replay(args) -> dict:
     fit, friction = prepared.fit, prepared.friction
     notes = list(prepared.notes)
     calib = quiet & (t >= args.settle)  # at least 10 samples (prepare_log)
-    if args.rate is not None:
+    calibration: dict[str, Any] | None = None
+    h = None  # (T, n) state-dependent thresholds
+    if state:
+        h, thr, calibration, how = _state_thresholds(r, calib, args.rate)
+    elif args.rate is not None:
         thr = logs.thresholds_for_rate(tau_hat, calib, args.rate)
         how = f"false-alarm rate {args.rate:g} per quiet sample"
     else:
@@ -261,8 +277,10 @@ def replay(args) -> dict:
             metrics.calibrate_thresholds(jnp.asarray(tau_hat[None]), calib, args.margin)
         )
         how = f"{args.margin:g} x the largest |estimate| on the quiet stretch"
+    if calibration is None:
+        calibration = {"thresholds": thr.tolist(), "how": {"method": how}}
     judged = t >= args.settle
-    above = (np.abs(tau_hat) > thr) & judged[:, None]
+    above = (np.abs(tau_hat) > (thr if h is None else h)) & judged[:, None]
     events = _events(above & ~quiet[:, None], t, tau_hat, robot.joint_names, args.merge)
     contacts = _contacts(events, args.merge)
     comparison = None
@@ -290,9 +308,10 @@ def replay(args) -> dict:
     try:
         with FileSet(out) as files:
             fig = plot_replay(
-                t, tau_hat, thr, quiet, robot.joint_names, ref=log.tau_ext_ref, events=events,
-                title=f"{observer} on {Path(args.log).name}",
+                t, tau_hat, thr if h is None else h, quiet, robot.joint_names,
+                ref=log.tau_ext_ref, events=events, title=f"{observer} on {Path(args.log).name}",
             )  # fmt: skip
+            files.write_json("calibration.json", calibration)
             files.write("estimates.png", lambda f: fig.savefig(f, format="png", dpi=110))
             figures = ["estimates.png"]
             if fit is not None:
@@ -316,6 +335,7 @@ def replay(args) -> dict:
                 "quiet_ranges_s": prepared.ranges,
                 "thresholds_Nm": thr.tolist(),
                 "thresholds_from": how,
+                "state_thresholds": calibration.get("state_thresholds"),
                 "noise_std_Nm": np.std(tau_hat[calib], axis=0).tolist(),
                 "contacts": contacts,
                 "detections": events,
@@ -364,9 +384,27 @@ def replay(args) -> dict:
     return report
 
 
+def _state_thresholds(r, calib, alpha: float):
+    """``(h (T, n), base (n,), calibration record, how)``: the rule calibrated on the quiet
+    stretch of one log (``unit="sample"``: its guarantee assumes exchangeable samples)."""
+    from momobs_jax import detection
+    from momobs_jax.export.deploy import calibration_record
+
+    qd = r.log.qd
+    dt = r.prepared.dt
+    try:
+        cal = detection.calibrate(r.tau_ext, qd, dt, tau=r.tau, mask=calib, alpha=alpha)
+    except ValueError as err:
+        raise ValueError(f"--thresholds state: {err} (lengthen --quiet, or raise --rate)") from None
+    h = np.asarray(detection.threshold_series(cal.rule, qd, dt, r.tau), np.float64)
+    how = f"state-dependent, split conformal for a false-alarm rate {alpha:g}: {cal.guarantee}"
+    return h, np.asarray(cal.rule.base), calibration_record(cal), how
+
+
 def plot_replay(t, est, thr, quiet, joints, *, ref=None, events=(), title=""):
-    """One panel per joint: the estimate, +-threshold, the log's own estimate, the quiet
-    stretch shaded, detections marked; the figure (``fig.savefig(...)`` writes it)."""
+    """One panel per joint: the estimate, +-threshold (``(n,)`` constant or ``(T, n)``
+    state-dependent), the log's own estimate, the quiet stretch shaded, detections marked;
+    the figure (``fig.savefig(...)`` writes it)."""
     from matplotlib.figure import Figure
 
     n = est.shape[1]
@@ -380,7 +418,10 @@ def plot_replay(t, est, thr, quiet, joints, *, ref=None, events=(), title=""):
             ax.plot(t, ref[:, j], color="tab:blue", lw=0.7, alpha=0.8,
                     label="log's own estimate" if j == 0 else None)  # fmt: skip
         for s in (1, -1):
-            ax.axhline(s * thr[j], color="k", ls="--", lw=0.6)
+            if np.ndim(thr) == 1:
+                ax.axhline(s * thr[j], color="k", ls="--", lw=0.6)
+            else:
+                ax.plot(t, s * thr[:, j], color="k", ls="--", lw=0.6)
         for e in events:
             if e["joint"] == joints[j]:
                 ax.axvspan(e["start_s"], e["end_s"], color="tab:orange", alpha=0.3)
@@ -440,7 +481,9 @@ def _markdown(r: dict, joints, fit, prepared=None) -> str:
         "## Estimates and detections",
         "",
         f"Contact-free (quiet) stretch: {r['quiet_ranges_s']} s. Thresholds: "
-        f"{r['thresholds_from']}.",
+        f"{r['thresholds_from']}. They are in calibration.json, for `momobs export GAINS "
+        "--calibration calibration.json`"
+        + (" (the thresholds below are their values at rest)." if r["state_thresholds"] else "."),
         "",
         "![estimates](estimates.png)",
         "",

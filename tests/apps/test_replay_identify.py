@@ -137,3 +137,38 @@ def test_replay_identifies_offsets_alone_on_a_log_holding_still(files, tmp_path)
     md = (out / "report.md").read_text()
     assert "## Offsets (identified alone)" in md and "friction none, offsets identified." in md
     assert r["friction"]["viscous"] == [0.0] * 7
+
+
+@pytest.mark.slow
+def test_replay_state_thresholds_are_calibrated_and_exported(files, tmp_path, capsys):
+    """``--thresholds state --rate A`` on the payload log (not compensated: the payload's
+    torque is the model error): the rule's alarms on the quiet stretch are at most A, its
+    calibration.json deploys (load_deployment, the JSON export), and without --rate it is
+    refused in one line."""
+    from momobs_jax import detection
+    from momobs_jax.apps.cli import build_parser, main
+    from momobs_jax.apps.replay import replay_estimates
+    from momobs_jax.export import load_deployment, to_dict
+
+    moving, _, gains = files
+    out = tmp_path / "st"
+    assert main(_argv(moving, gains, out, "--thresholds", "state")) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--thresholds state needs --rate" in err[0]
+    argv = _argv(moving, gains, out, "--thresholds", "state", "--rate", "0.01")
+    assert main(argv) == 0
+    r = json.loads((out / "report.json").read_text())
+    assert "split conformal" in r["thresholds_from"] and r["state_thresholds"] is not None
+    cal_file = out / "calibration.json"
+    dep = load_deployment(str(gains), robot=mo.load_robot("arm7"), calibration=cal_file)
+    rule = dep.state_thresholds
+    assert rule is not None and np.array_equal(dep.thresholds, r["thresholds_Nm"])
+    assert to_dict(dep)["state_thresholds"]["qdd_cutoff"] == rule.qdd_cutoff
+    # the exported rule on replay's own estimates: within the rate on the quiet stretch
+    est = replay_estimates(build_parser().parse_args(argv))
+    t = est.prepared.t
+    quiet = est.prepared.quiet & (t >= 0.2)
+    rate = detection.false_alarm_rate(rule, est.tau_ext, est.log.qd, est.prepared.dt,
+                                      quiet, est.tau)  # fmt: skip
+    assert rate <= 0.01 * 1.5
+    assert "calibration.json" in (out / "report.md").read_text()
