@@ -10,6 +10,7 @@ from momobs_jax.sim.motions import move_pause
 from momobs_jax.studies.model_error import ModelError, model_error_study
 
 
+@pytest.mark.slow
 def test_a_payload_breaks_exact_model_thresholds_and_own_calibration_holds_alpha():
     robot = mo.point_mass()
     alpha = 0.02
