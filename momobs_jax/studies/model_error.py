@@ -140,14 +140,14 @@ def model_error_study(
         for name, g in gains.items()
     }
 
-    def simulate(err: ModelError, count: int, key):
+    def simulate(err: ModelError, count: int, key, model_key):
         ref = MOTIONS[motion](rng, q0, count, T, dt)
         plant = robot
         if err.payload > 0:
             plant = with_payload(robot, err.payload, np.asarray(err.payload_com))
         model = robot
         if err.inertia > 0:
-            model = perturb_inertia(robot, jax.random.fold_in(key, 1), err.inertia)
+            model = perturb_inertia(robot, model_key, err.inertia)  # one robot per error
         friction = Friction(viscous=jnp.full(n, err.viscous), coulomb=jnp.full(n, err.coulomb),
                             v_c=err.v_c)  # fmt: skip
         traj, inputs = simulate_batch(
@@ -162,16 +162,17 @@ def model_error_study(
         return est, np.asarray(traj.qd_mes, np.float32), np.asarray(inputs.tau)
 
     key = jax.random.PRNGKey(seed)
-    exact, cal_exact = simulate(ModelError(), runs, jax.random.fold_in(key, 0)), {}
+    exact = simulate(ModelError(), runs, jax.random.fold_in(key, 0), None)
+    cal_exact = {}
     for name in gains:
         cal_exact[name] = calibrate(exact[0][name], exact[1], dt, mask=mask, alpha=alpha,
                                     unit=unit, features_used=())  # fmt: skip
     rows, guarantee = [], ""
     cases = {"exact": ModelError(), **errors}
     for i, (err_name, err) in enumerate(cases.items()):
-        k = jax.random.fold_in(key, 2 * i + 1)
-        cal_runs = exact if err_name == "exact" else simulate(err, runs, k)
-        est_h, qd_h, tau_h = simulate(err, held, jax.random.fold_in(key, 2 * i + 2))
+        k, model_key = jax.random.fold_in(key, 3 * i + 1), jax.random.fold_in(key, 3 * i + 3)
+        cal_runs = exact if err_name == "exact" else simulate(err, runs, k, model_key)
+        est_h, qd_h, tau_h = simulate(err, held, jax.random.fold_in(key, 3 * i + 2), model_key)
         hmask = np.broadcast_to(mask, qd_h.shape[:2])
         for name in gains:
             est, qd, tau = cal_runs[0][name], cal_runs[1], cal_runs[2]

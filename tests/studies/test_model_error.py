@@ -15,17 +15,19 @@ def test_a_payload_breaks_exact_model_thresholds_and_own_calibration_holds_alpha
     robot = mo.point_mass()
     alpha = 0.02
     res = model_error_study(
-        robot, {"FO25": mo.FirstOrderGains(K=25.0)}, {"payload": ModelError(payload=0.5)},
+        robot, {"FO25": mo.FirstOrderGains(K=25.0)},
+        {"payload": ModelError(payload=0.5), "inertia": ModelError(inertia=0.3)},
         alpha=alpha, unit="sample", runs=24, held=12, duration=1.0, seed=3,
     )  # fmt: skip
     got = {(r.error, r.thresholds): r for r in res.rows}
-    assert len(res.rows) == 2 * 3 and {r.observer for r in res.rows} == {"FO25"}
+    assert len(res.rows) == 3 * 3 and {r.observer for r in res.rows} == {"FO25"}
     # exact model: the noise floor alone, within alpha
     assert got["exact", "exact model"].ok and got["exact", "constant"].ok
     # a 0.5 kg payload on 1 kg moving at up to ~10 m/s^2: 5 N against a ~mN noise floor
     assert got["payload", "exact model"].rate > 0.3 and not got["payload", "exact model"].ok
-    for kind in ("constant", "state"):
-        assert got["payload", kind].rate <= 1.5 * alpha, kind  # 12 held-out runs: sampling
+    for err in ("payload", "inertia"):  # the same wrong robot calibrated on and held out
+        for kind in ("constant", "state"):
+            assert got[err, kind].rate <= 1.5 * alpha, (err, kind)  # 12 held-out runs
     assert "| payload | FO25 | exact model |" in res.table()
 
 
