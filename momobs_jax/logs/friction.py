@@ -26,8 +26,11 @@ of squares of that linear fit, as a function of ``u = log v_c`` alone, is search
 grid and its minimum refined by golden section; the width's standard error is Gauss-Newton's
 over all the parameters at once (the residual's curvature in ``u`` with the linear parameters
 free, the Jacobian column ``d X/du . theta``). Each joint's model, viscous / + Coulomb
-(/ + Stribeck), is the one of least BIC ``W log(RSS/W) + k log W`` (the width counted in
-``k``). After any fit, the residuals binned by velocity are tested against their noise (a
+(/ + Stribeck), is the one of least BIC ``W log(RSS/W) + k log W`` (the widths counted in
+``k``). The Stribeck family's two widths ``v_c`` and ``v_s`` are searched together (a coarse
+log grid over both, then golden sections on each in turn, the bracket halved three times),
+and both standard errors come from the same Gauss-Newton covariance (a column per width).
+After any fit, the residuals binned by velocity are tested against their noise (a
 chi-square over the bins' means, the noise from neighbouring residuals in velocity order):
 a :class:`FrictionMisfitWarning` names the joints whose friction has a shape the model lacks.
 """
@@ -64,7 +67,7 @@ class FrictionModel(NamedTuple):
     offset: np.ndarray
     stribeck: np.ndarray
     v_c: float | np.ndarray = 1e-2  # one width, or one per joint (identified)
-    v_s: float = 5e-2
+    v_s: float | np.ndarray = 5e-2  # one width, or one per joint (identified with Stribeck)
 
     @staticmethod
     def zeros(n: int, v_c: float = 1e-2, v_s: float = 5e-2) -> FrictionModel:
@@ -75,7 +78,7 @@ class FrictionModel(NamedTuple):
         return {
             **{k: np.asarray(getattr(self, k), float).tolist() for k in PARAMETERS},
             "v_c": float(self.v_c) if np.ndim(self.v_c) == 0 else np.asarray(self.v_c).tolist(),
-            "v_s": float(self.v_s),
+            "v_s": float(self.v_s) if np.ndim(self.v_s) == 0 else np.asarray(self.v_s).tolist(),
         }
 
 
@@ -186,6 +189,8 @@ class FrictionFit(NamedTuple):
         names = [k for k in PARAMETERS if np.any(getattr(self.stderr, k) != 0)]
         if np.ndim(self.stderr.v_c):  # identified widths
             names.append("v_c")
+        if np.ndim(self.stderr.v_s):
+            names.append("v_s")
         head = "| joint | " + " | ".join(names) + " | residual [N·m] | R² |"
         rows = [head, "|" + "---|" * (len(names) + 3)]
         for j, name in enumerate(joints):
@@ -302,8 +307,10 @@ def identify_friction(
       v_c: the smoothed sign's width (rad/s), fixed; or ``"identify"``: per joint, by variable
         projection (module doc), with its standard error in ``fit.stderr.v_c``, and each
         joint's model chosen by BIC among viscous, + Coulomb and, with ``stribeck``,
-        + Stribeck (``fit.family``).
-      v_s: the Stribeck bump's width (rad/s), fixed.
+        + Stribeck (``fit.family``), whose width ``v_s`` is then identified too (a 2-D
+        variable projection: a log grid over both widths, refined coordinate-wise;
+        ``fit.stderr.v_s``).
+      v_s: the Stribeck bump's width (rad/s), fixed (with ``v_c="identify"``: identified).
       stribeck: fit the Stribeck amplitude (with ``v_c="identify"``: allow it).
 
     Returns:
@@ -328,12 +335,16 @@ def identify_friction(
     se = np.zeros((n, 4))
     widths = np.full(n, 1e-2 if identify else float(v_c))
     se_widths = np.zeros(n)
+    widths_s, se_widths_s = np.full(n, float(v_s)), np.zeros(n)
     family = []
     resid = np.zeros((W, n))
     for j in range(n):  # joints are independent regressions (n <= ~10)
         qw, yj = qd[idx, j], y[:, j]
         if identify:
-            fam, cols, coef, cov, width, se_width = _select(qw, yj, dt, v_s, stribeck)
+            fam, cols, coef, cov, width, se_width, width_s, se_width_s = _select(
+                qw, yj, dt, v_s, stribeck
+            )
+            widths_s[j], se_widths_s[j] = width_s, se_width_s
         else:
             fam = "stribeck" if stribeck else "coulomb"
             cols = _PARTS[fam]
@@ -342,14 +353,16 @@ def identify_friction(
             e = yj - Xj @ coef
             cov = float(e @ e) / max(W - len(cols), 1) * np.linalg.pinv(Xj.T @ Xj)
             width, se_width = float(v_c), 0.0
-        Xj = _design(qw, width, v_s, cols, dt)
+        Xj = _design(qw, width, widths_s[j], cols, dt)
         resid[:, j] = yj - Xj @ coef
         family.append(fam)
         for c, k in enumerate(cols):
             theta[j, k], se[j, k] = coef[c], np.sqrt(max(cov[c, c], 0.0))
         if fam != "viscous":
             widths[j], se_widths[j] = width, se_width
-    k_used = np.array([len(_PARTS[f]) + (identify and f != "viscous") for f in family])
+    k_used = np.array(
+        [len(_PARTS[f]) + identify * ((f != "viscous") + (f == "stribeck")) for f in family]
+    )
     sigma2 = np.sum(resid**2, axis=0) / np.maximum(W - k_used, 1)
     resid_std = np.sqrt(sigma2) / (dt * window)
     var = np.var(y, axis=0)
@@ -357,10 +370,15 @@ def identify_friction(
     pad = np.zeros(n)
     wid: float | np.ndarray = widths if identify else float(v_c)
     se_wid: float | np.ndarray = se_widths if identify else float(v_c)
+    # the Stribeck width per joint where it was identified (one was: stribeck + identify)
+    wid_s: float | np.ndarray = widths_s if identify and stribeck else float(v_s)
+    se_wid_s: float | np.ndarray = se_widths_s if identify and stribeck else 0.0
     model = FrictionModel(
-        theta[:, 0], theta[:, 1], theta[:, 2], theta[:, 3] if stribeck else pad, wid, v_s
+        theta[:, 0], theta[:, 1], theta[:, 2], theta[:, 3] if stribeck else pad, wid, wid_s
     )
-    stderr = FrictionModel(se[:, 0], se[:, 1], se[:, 2], se[:, 3] if stribeck else pad, se_wid, v_s)
+    stderr = FrictionModel(
+        se[:, 0], se[:, 1], se[:, 2], se[:, 3] if stribeck else pad, se_wid, se_wid_s
+    )
     weak = [
         log.joints[j]
         for j in range(n)
@@ -412,12 +430,13 @@ def _design(qw, v_c: float, v_s: float, cols, dt: float) -> np.ndarray:
 
 
 def _select(qw, y, dt: float, v_s: float, stribeck: bool):
-    """One joint's model of least BIC, with the width by variable projection (module doc):
-    ``(family, columns, coef, cov, v_c, se(v_c))``."""
+    """One joint's model of least BIC, with the widths by variable projection (module doc):
+    ``(family, columns, coef, cov, v_c, se(v_c), v_s, se(v_s))`` (``v_s`` as given, its
+    error 0, unless the Stribeck family is chosen: then identified too)."""
     W = y.size
 
-    def fit(cols, v_c):
-        X = _design(qw, v_c, v_s, cols, dt)
+    def fit(cols, v_c, width_s=v_s):
+        X = _design(qw, v_c, width_s, cols, dt)
         coef, *_ = np.linalg.lstsq(X, y, rcond=None)
         e = y - X @ coef
         return float(e @ e), coef, X
@@ -425,6 +444,7 @@ def _select(qw, y, dt: float, v_s: float, stribeck: bool):
     best = None
     for fam in FAMILIES[: 3 if stribeck else 2]:
         cols = _PARTS[fam]
+        width_s, se_vs = v_s, 0.0
         if fam == "viscous":
             rss, coef, X = fit(cols, 1e-2)
             sigma2 = rss / max(W - len(cols), 1)
@@ -433,26 +453,50 @@ def _select(qw, y, dt: float, v_s: float, stribeck: bool):
         else:
             hi = max(float(np.max(np.abs(qw))), 2e-4)
             grid = np.linspace(np.log(1e-4), np.log(hi), _GRID)
-            cost = [fit(cols, np.exp(u))[0] for u in grid]
-            i = int(np.argmin(cost))
-            u = _golden(lambda u, cols=cols: fit(cols, np.exp(u))[0], grid[max(i - 1, 0)],
-                        grid[min(i + 1, _GRID - 1)])  # fmt: skip
+            if fam == "stribeck":  # both widths: a log grid, then coordinate-wise refinement
+                coarse = grid[::4]
+                cost2 = np.array([[fit(cols, np.exp(a), np.exp(b))[0] for b in coarse]
+                                  for a in coarse])  # fmt: skip
+                ia, ib = np.unravel_index(int(np.argmin(cost2)), cost2.shape)
+                u, us = float(coarse[ia]), float(coarse[ib])
+                step = float(coarse[1] - coarse[0])
+                for _ in range(3):
+                    u = _golden(lambda a, us=us, c=cols: fit(c, np.exp(a), np.exp(us))[0],
+                                u - step, u + step)  # fmt: skip
+                    us = _golden(lambda b, u=u, c=cols: fit(c, np.exp(u), np.exp(b))[0],
+                                 us - step, us + step)  # fmt: skip
+                    step /= 2
+                width_s = float(np.exp(us))
+            else:
+                cost = [fit(cols, np.exp(u))[0] for u in grid]
+                i = int(np.argmin(cost))
+                u = _golden(lambda u, cols=cols: fit(cols, np.exp(u))[0], grid[max(i - 1, 0)],
+                            grid[min(i + 1, _GRID - 1)])  # fmt: skip
             v_c = float(np.exp(u))
-            rss, coef, X = fit(cols, v_c)
-            k = len(cols) + 1
+            rss, coef, X = fit(cols, v_c, width_s)
+            k = len(cols) + 1 + (fam == "stribeck")
             # Gauss-Newton over (theta, u): the column d(X theta)/du; sech^2 x . x per sample
             x = qw / v_c
             dsign = x / np.cosh(x) ** 2  # d tanh(qd e^-u) / du = -x sech^2 x, times -1
             ju = coef[1] * dt * dsign.sum(axis=1)
+            extra = []
             if fam == "stribeck":
-                ju = ju + coef[3] * dt * (np.exp(-((qw / v_s) ** 2)) * dsign).sum(axis=1)
-            J = np.concatenate([X, ju[:, None]], axis=1)
+                xs = qw / width_s
+                bump = np.exp(-(xs**2))
+                ju = ju + coef[3] * dt * (bump * dsign).sum(axis=1)
+                # d(-exp(-(qd e^-us)^2) tanh(qd / v_c)) / dus = -2 xs^2 bump tanh
+                extra.append(coef[3] * dt * (-2 * xs**2 * bump * np.tanh(x)).sum(axis=1))
+            extra.insert(0, ju)
+            J = np.concatenate([X, np.stack(extra, axis=1)], axis=1)
             sigma2 = rss / max(W - k, 1)
             full = sigma2 * np.linalg.pinv(J.T @ J)
-            cov, se_vc = full[:-1, :-1], v_c * float(np.sqrt(max(full[-1, -1], 0.0)))
+            m = X.shape[1]
+            cov, se_vc = full[:m, :m], v_c * float(np.sqrt(max(full[m, m], 0.0)))
+            if fam == "stribeck":
+                se_vs = width_s * float(np.sqrt(max(full[m + 1, m + 1], 0.0)))
         bic = W * np.log(max(rss, 1e-300) / W) + k * np.log(W)
         if best is None or bic < best[0]:
-            best = (bic, fam, cols, coef, cov, v_c, se_vc)
+            best = (bic, fam, cols, coef, cov, v_c, se_vc, width_s, se_vs)
     assert best is not None
     return best[1:]
 
@@ -534,7 +578,7 @@ def load_friction(path, n: int | None = None) -> FrictionModel:
     for k in ("v_c", "v_s"):
         x = data.get(k, 1.0)
         ok = isinstance(x, (int, float)) and not isinstance(x, bool) and x > 0
-        if k == "v_c" and isinstance(x, list):  # one per joint (identified)
+        if isinstance(x, list):  # one per joint (identified)
             ok = (
                 bool(x)
                 and all(
@@ -544,13 +588,11 @@ def load_friction(path, n: int | None = None) -> FrictionModel:
             )
         if not ok:
             raise ValueError(
-                f"{path}: {k} must be a width in rad/s > 0"
-                + (" (or one per joint)" if k == "v_c" else "")
-                + f", got {x!r}"
+                f"{path}: {k} must be a width in rad/s > 0" + " (or one per joint)" + f", got {x!r}"
             )
-    v_c = data.get("v_c", 1e-2)
+    v_c, v_s = data.get("v_c", 1e-2), data.get("v_s", 5e-2)
     return FrictionModel(
         vals["viscous"], vals["coulomb"], vals["offset"], vals["stribeck"],
         np.asarray(v_c, np.float64) if isinstance(v_c, list) else float(v_c),
-        float(data.get("v_s", 5e-2)),
+        np.asarray(v_s, np.float64) if isinstance(v_s, list) else float(v_s),
     )  # fmt: skip

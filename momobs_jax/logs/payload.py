@@ -385,7 +385,7 @@ def identify_payload(
             y_f = y - g @ np.r_[pi, i_origin] if not inertia else y - g @ pi
             new = []
             for j in range(n):
-                f, _, _, _, wj, sej = _select(qd[idx, j], y_f[:, j], dt, 5e-2, False)
+                f, _, _, _, wj, sej, _, _ = _select(qd[idx, j], y_f[:, j], dt, 5e-2, False)
                 new.append((f, wj, sej))
             changed = any(f != fam[j] or abs(np.log(w / widths[j])) > 1e-4
                           for j, (f, w, _) in enumerate(new))  # fmt: skip

@@ -589,10 +589,14 @@ def test_the_friction_family_is_chosen_by_bic_and_a_shape_it_lacks_warns(x64):
     with pytest.warns(logs.FrictionMisfitWarning, match="has a shape the model lacks") as rec:
         logs.identify_friction(log, robot, window=10, v_c="identify")
     assert all("\n" not in str(w.message) for w in rec)
-    allowed = logs.identify_friction(log, robot, window=10, v_c="identify", stribeck=True, v_s=0.1)
+    # allowed, with the bump's width identified too (0.1 rad/s; the default v_s is 0.05)
+    allowed = logs.identify_friction(log, robot, window=10, v_c="identify", stribeck=True)
     assert allowed.family == ("stribeck",)
-    for k in ("viscous", "coulomb", "offset", "stribeck", "v_c"):
-        np.testing.assert_allclose(getattr(allowed.model, k), np.ravel(getattr(bump, k)), rtol=0.03)
+    for k in ("viscous", "coulomb", "offset", "stribeck", "v_c", "v_s"):
+        got, want = np.ravel(getattr(allowed.model, k)), np.ravel(getattr(bump, k))
+        np.testing.assert_allclose(got, want, rtol=0.03, err_msg=k)
+        se = np.ravel(getattr(allowed.stderr, k))
+        assert np.all(se > 0) and np.all(np.abs(got - want) <= 4 * se), (k, got, want, se)
     with pytest.raises(ValueError, match="v_c must be a width in rad/s or 'identify'"):
         logs.identify_friction(log, robot, v_c="fit")
 
