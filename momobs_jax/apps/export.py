@@ -52,6 +52,12 @@ def register(subparsers) -> None:
         help="JSON with 'thresholds' (and optionally 'wrench_thresholds')",
     )
     p.add_argument(
+        "--friction",
+        type=Path,
+        default=None,
+        help="a friction.json (momobs replay --identify friction's) to compensate; its offsets too",
+    )
+    p.add_argument(
         "--noise-power",
         type=float,
         default=None,
@@ -103,6 +109,7 @@ def run(args: argparse.Namespace) -> int:
         dt=args.dt,
         thresholds=args.thresholds,
         calibration=args.calibration,
+        friction=None if args.friction is None else str(args.friction),
         force=args.force,
     )
     if args.noise_power is not None:

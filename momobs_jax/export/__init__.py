@@ -18,6 +18,7 @@ from momobs_jax.export.deploy import (
     ObserverFriction,
     calibration_record,
     load_deployment,
+    observer_friction,
 )
 from momobs_jax.export.franka import franka_cpp, franka_thresholds
 from momobs_jax.export.json_export import to_dict, to_json
@@ -47,6 +48,7 @@ __all__ = [
     "c_rollout",
     "calibrate_from_noise",
     "calibration_record",
+    "observer_friction",
     "write_calibration",
     "find_compiler",
     "franka_cpp",

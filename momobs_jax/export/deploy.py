@@ -240,6 +240,36 @@ def _sample_period(dt, data, robot, source: str, force: bool, notes: list) -> fl
     return timestep
 
 
+def observer_friction(friction) -> ObserverFriction:
+    """The deployed compensation of a friction model: an :class:`ObserverFriction` (as is),
+    an identified ``momobs_jax.logs.FrictionModel``, or a ``friction.json`` path (``momobs
+    replay``'s, :func:`momobs_jax.logs.save_friction`'s).
+
+    The identified model is the torque the rigid-body model misses, ``f = -(b qd + c
+    tanh(qd / v_c)) + o``, which the observers compensate by taking ``tau + f`` as known
+    torque; the runtime subtracts ``tau_f = viscous qd + coulomb tanh(qd / v_c) + offset``:
+    the same torque with ``offset = -o``. A Stribeck term, which the runtime lacks, is
+    refused."""
+    from momobs_jax.logs.friction import FrictionModel, load_friction
+
+    if isinstance(friction, (str, os.PathLike)):
+        try:
+            friction = load_friction(friction)
+        except (ValueError, FileNotFoundError) as err:
+            raise ExportError(f"friction: {err}") from None
+    if not isinstance(friction, FrictionModel):
+        return friction
+    if np.any(np.asarray(friction.stribeck) != 0):
+        raise ExportError(
+            "friction: the model has a Stribeck term, which the C runtime and OnlineObserver "
+            "do not compensate; identify it without (stribeck=False) to deploy it"
+        )
+    return ObserverFriction(
+        viscous=friction.viscous, coulomb=friction.coulomb, v_c=friction.v_c,
+        offset=-np.asarray(friction.offset, np.float64),
+    )  # fmt: skip
+
+
 def calibration_record(cal: Calibration) -> dict:
     """A calibration file's content (for ``calibration=`` / ``momobs export --calibration``)
     from :func:`momobs_jax.detection.calibrate`'s result: strict-JSON ready."""
@@ -374,7 +404,9 @@ def load_deployment(
         :func:`momobs_jax.export.calibrate_from_noise`; with a ``"state_thresholds"``
         table (:func:`calibration_record`), state-dependent thresholds.
       wrench_thresholds: 6 Cartesian thresholds (as above), e.g. for libfranka.
-      friction: :class:`ObserverFriction` (or ``momobs_jax.Friction``) to compensate.
+      friction: :class:`ObserverFriction` (or ``momobs_jax.Friction``) to compensate, or an
+        identified ``momobs_jax.logs.FrictionModel`` or its ``friction.json``
+        (:func:`observer_friction`: the offset's sign is the runtime's).
       delta: ``(d1, d2, d3, d4)`` for Theorem 1; default the file's.
       joints: the joint count when neither the gains (all scalars) nor a robot give it.
       force: export gains that fail Theorem 1 or Euler stability, or a file of another robot
@@ -505,6 +537,7 @@ def load_deployment(
 
     fr = None
     if friction is not None:
+        friction = observer_friction(friction)
         fr = ObserverFriction(
             viscous=_finite_list(
                 "friction.viscous", friction.viscous, n, positive=True, allow_zero=True
