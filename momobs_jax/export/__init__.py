@@ -22,6 +22,7 @@ from momobs_jax.export.deploy import (
 )
 from momobs_jax.export.franka import franka_cpp, franka_thresholds
 from momobs_jax.export.json_export import to_dict, to_json
+from momobs_jax.export.offsets import OffsetTracker
 from momobs_jax.export.online import OnlineEstimate, OnlineObserver, c_rollout
 from momobs_jax.export.ros2 import to_ros2
 from momobs_jax.export.runtime import (
@@ -42,6 +43,7 @@ __all__ = [
     "Deployment",
     "ExportError",
     "ObserverFriction",
+    "OffsetTracker",
     "OnlineEstimate",
     "OnlineObserver",
     "build_library",

@@ -125,8 +125,7 @@ class OnlineObserver:
         self.n = dep.n
         self.dtype = np.dtype(dtype)
         self._robot = None
-        # a step reads qd: friction compensation, state-dependent thresholds
-        self._friction = dep.friction is not None or dep.state_thresholds is not None
+        self._friction = _reads_qd(dep)
         self._fast: tuple | None = None  # the C backend's buffers and call (see _pick)
         self._mujoco = False  # step(q, qd, tau)'s terms in C (momobs_mujoco.h)
         if robot is not None:
@@ -251,7 +250,36 @@ class OnlineObserver:
         if dt is not None:
             _check_dt(dt)
         tau, beta, p, qd = self._np_in
-        return self._numpy_step(tau, beta, p, qd if self._friction else None, dt)
+        friction = self._friction or self.deployment.friction is not None
+        return self._numpy_step(tau, beta, p, qd if friction else None, dt)
+
+    @property
+    def offsets(self) -> np.ndarray:
+        """The compensated torque offsets, ``(n,)`` in the runtime's sign (subtracted from
+        the known torque, ``ObserverFriction.offset``); zeros without friction compensation."""
+        fr = self.deployment.friction
+        return np.zeros(self.n) if fr is None else np.asarray(fr.offset, np.float64).copy()
+
+    def set_offsets(self, offset) -> None:
+        """Compensate these torque offsets from now on (``(n,)`` or one for all, the
+        runtime's sign: e.g. :class:`momobs_jax.export.OffsetTracker`'s estimate), keeping
+        the friction as it was; the observer restarts at the next sample (its estimate
+        starts from 0, free of the old bias). A non-finite value raises, naming it."""
+        from momobs_jax.export.deploy import ObserverFriction, _finite_list
+
+        o = _finite_list("offset", offset, self.n, positive=False)
+        fr = self.deployment.friction
+        fr = ObserverFriction(v_c=np.full(self.n, 1e-2), offset=o) if fr is None else \
+            fr._replace(offset=o)  # fmt: skip
+        viscous, coulomb = (np.broadcast_to(np.asarray(x, np.float64), (self.n,)).copy()
+                            for x in (fr.viscous, fr.coulomb))  # fmt: skip
+        self.deployment = self.deployment._replace(
+            friction=fr._replace(viscous=viscous, coulomb=coulomb)
+        )
+        self._friction = _reads_qd(self.deployment)
+        self._fast = None
+        self.backend = self._pick(self.backend)
+        self.reset()
 
     def reset(self) -> None:
         """Forget the state: the next sample is sample 0 again."""
@@ -383,6 +411,8 @@ class OnlineObserver:
                     b_p[...] = p
                     if qd is not None:
                         b_qd[...] = qd
+                    elif self.deployment.friction is not None:  # offsets alone: qd unused
+                        b_qd[...] = 0.0
             except (AttributeError, TypeError, ValueError):
                 ready = False  # not (n,) arrays of numbers: the general path says what is wrong
             if ready:
@@ -409,6 +439,8 @@ class OnlineObserver:
             qd = self._sample("qd", qd)
         elif self._friction:
             raise ExportError(_NEEDS_QD)
+        elif self.deployment.friction is not None:  # offsets alone: the runtime reads a qd
+            qd = np.zeros(self.n, self.dtype)
         if self.backend == "c":
             b_tau, b_beta, b_p, b_qd, out = self._views
             b_tau[...] = tau
@@ -554,6 +586,14 @@ class OnlineObserver:
         else:
             flags = np.abs(out) > dep.thresholds.astype(self.dtype)
         return OnlineEstimate(np.array(out, self.dtype), flags)
+
+
+def _reads_qd(dep: Deployment) -> bool:
+    """Whether a step needs qd: state-dependent thresholds, or friction with a viscous or
+    Coulomb part (offsets alone do not)."""
+    fr = dep.friction
+    moving = fr is not None and bool(np.any(fr.viscous) or np.any(fr.coulomb))
+    return moving or dep.state_thresholds is not None
 
 
 _NEEDS_QD = "friction compensation and state-dependent thresholds need qd (step_terms(..., qd=...))"
