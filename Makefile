@@ -16,6 +16,7 @@ WHEEL_DIR := build/wheel-check
 DOCTESTS := --doctest-modules tests momobs_jax
 
 .PHONY: demo test test-fast lint typecheck venv constraints wheel-check bench notebooks clean
+.PHONY: docs
 
 # Ranges in pyproject.toml, exact tested versions in constraints.txt (`make constraints`).
 $(BIN)/.installed: pyproject.toml constraints.txt
@@ -63,6 +64,12 @@ wheel-check: $(BIN)/.installed
 	$(WHEEL_DIR)/venv/bin/python -m pip install -q --upgrade pip
 	$(WHEEL_DIR)/venv/bin/python -m pip install -q -c constraints.txt $(WHEEL_DIR)/dist/*.whl
 	cd $(WHEEL_DIR) && venv/bin/python $(CURDIR)/.ci/wheel_smoke.py && venv/bin/momobs --help
+
+# The documentation site (mkdocs.yml: docs/, the API reference from the docstrings, the
+# notebooks as pages, not executed) into site/, strictly: a warning fails it. CI builds it too
+# (tests/test_api_site.py, which also checks every public name has its entry).
+docs: $(BIN)/.installed
+	$(BIN)/mkdocs build --strict --site-dir site
 
 # Every notebook at full size, executed and rendered (executed .ipynb + HTML) into out/notebooks/.
 notebooks: $(BIN)/.installed
