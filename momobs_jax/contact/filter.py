@@ -5,8 +5,10 @@ Particles are candidate points (indices into a :class:`~.candidates.Candidates` 
 sample ``k`` (``q_k``, ``tau_k``):
 
 1. *motion*: each particle moves to one of its ``K`` nearest candidates on the same link
-   with probability ``move``, and to a uniformly drawn candidate with probability ``jump``
-   (so that a filter that locked onto the wrong link can recover);
+   with probability ``move``, and with probability ``jump`` to a candidate drawn from this
+   sample's own fit (``exp(-r^2 / (2 sigma^2))`` over all candidates, ``r`` the per-sample
+   residual of :func:`~.localize.localize`; a data-driven re-seeding, so that a filter that
+   started on a weak signal or locked onto the wrong link recovers);
 2. *measurement*: the particle's force is the damped least squares of ``J_i^T f = tau_i``
    over the samples so far, each weighted by ``lambda^(k - i)`` (``lambda = exp(-1 /
    memory)``, ``memory`` in samples; ``memory = 0``: this sample alone, the CPF's per-sample
@@ -58,7 +60,7 @@ class FilterParams(NamedTuple):
         the proximal link that explains the torques with fewer joints, against distal links
         that fit the noise on joints a proximal contact leaves at 0; 0: none).
       move: per-sample probability of moving to a neighbouring candidate.
-      jump: per-sample probability of jumping to a uniformly drawn candidate.
+      jump: per-sample probability of a jump to a candidate drawn from the sample's fit.
       friction: the push cone's coefficient.
       damping: the least squares' damping, relative to ``trace(A) / 3``.
     """
@@ -67,7 +69,7 @@ class FilterParams(NamedTuple):
     memory: float | jax.Array = 50.0
     penalty: float | jax.Array = 0.0
     move: float | jax.Array = 0.2
-    jump: float | jax.Array = 0.01
+    jump: float | jax.Array = 0.05
     friction: float | jax.Array = 0.5
     damping: float | jax.Array = 1e-6
 
@@ -130,20 +132,23 @@ def _world(s: Setup, d, index):
     return b, x, nu
 
 
+def _logits(s: Setup, params: FilterParams, d, tau):
+    """``-r^2 / (2 sigma^2)`` of every candidate at one sample (``r`` localize's residual)."""
+    b, x, nu = _world(s, d, jnp.arange(len(s.body)))
+    J = point_jacobians(s.chain, d, b, x)
+    _, r = candidate_forces(J, tau, nu, params.friction, params.damping)
+    return -0.5 * (jnp.where(jnp.isfinite(r), r, 1e9) / params.sigma) ** 2
+
+
 def init(tables: Tables, params: FilterParams, q0, tau0, key, particles: int) -> FilterState:
     """``particles`` particles drawn over all candidates in proportion to their weight at
     the first sample (``exp(-r^2 / (2 sigma^2))``, ``r`` :func:`~.localize.localize`'s
     residual), no force history."""
     s = tables.setup
-    d = kinematics(s.model, q0)
-    all_ = jnp.arange(len(s.body))
-    b, x, nu = _world(s, d, all_)
-    J = point_jacobians(s.chain, d, b, x)
-    _, r = candidate_forces(J, tau0, nu, params.friction, params.damping)
-    logits = -0.5 * (jnp.where(jnp.isfinite(r), r, 1e9) / params.sigma) ** 2
+    logits = _logits(s, params, kinematics(s.model, q0), tau0)
     key, sub = jax.random.split(key)
     index = jax.random.categorical(sub, logits, shape=(particles,))
-    dtype = J.dtype
+    dtype = logits.dtype
     return FilterState(index, jnp.full(particles, -jnp.log(particles), dtype),
                        jnp.zeros((particles, 3, 3), dtype), jnp.zeros((particles, 3), dtype),
                        key)  # fmt: skip
@@ -164,18 +169,22 @@ def step(tables: Tables, params: FilterParams, state: FilterState, q, tau):
     s = tables.setup
     P, C = state.candidate.shape[0], len(s.body)
     key, k_move, k_nb, k_jump, k_res = jax.random.split(state.key, 5)
-    # 1. motion
+    # 1. motion; the jumps drawn from this sample's own fit over all candidates (the
+    # likelihood of localize's per-sample solve): a data-driven re-seeding, which keeps the
+    # filter from doing worse than single samples when it started on a weak signal
+    d = kinematics(s.model, q)
     u = jax.random.uniform(k_move, (P,))
     nb = jnp.asarray(tables.neighbours)[
         state.candidate, jax.random.randint(k_nb, (P,), 0, tables.neighbours.shape[1])
     ]
     jump = u > 1.0 - params.jump
     index = jnp.where(u < params.move, nb, state.candidate)
-    index = jnp.where(jump, jax.random.randint(k_jump, (P,), 0, C), index)
-    info = jnp.where(jump[:, None, None], 0.0, state.info)
-    vec = jnp.where(jump[:, None], 0.0, state.vec)
+    index = jnp.where(jump, jax.random.categorical(k_jump, _logits(s, params, d, tau), shape=(P,)),
+                      index)  # fmt: skip
+    # (a jump keeps the particle's force history: reset, it would fit this one sample
+    # exactly on a proximal link and outweigh the particles that explain the whole history)
+    info, vec = state.info, state.vec
     # 2. measurement: the discounted least squares of the force, in the cone
-    d = kinematics(s.model, q)
     b, x, _ = _world(s, d, index)
     R = d.xmat[b]  # (P, 3, 3)
     J = point_jacobians(s.chain, d, b, x)  # (P, n, 3), world force
