@@ -263,33 +263,32 @@ def calibrate(
     e, v, m, u = _check(estimates, qd, mask, tau)
     used = _features_used(features_used, u)
     R, T = m.shape
-    if R >= 2:
-        n_fit = min(max(1, int(round(fit_fraction * R))), R - 1)
-        fit, cal = (slice(0, n_fit), slice(None)), (slice(n_fit, None), slice(None))
+    fit = np.zeros((R, T), bool)  # the halves as masks over whole runs: the acceleration
+    if R >= 2:  # filter runs over each series from its start, as it does when deployed
+        fit[: min(max(1, int(round(fit_fraction * R))), R - 1)] = True
     elif unit == "run":
         raise ValueError("unit='run' needs several runs: (R, T, n) estimates with R >= 2")
     else:  # one log: its first part fits the shape, the rest calibrates
-        cut = max(1, min(T - 1, int(round(fit_fraction * T))))
-        fit, cal = (slice(None), slice(0, cut)), (slice(None), slice(cut, None))
-    part = lambda x, w: None if x is None else x[w]  # noqa: E731
-    shape = fit_shape(e[fit], v[fit], dt, tau=part(u, fit), mask=m[fit], features_used=used,
-                      qdd_cutoff=qdd_cutoff)  # fmt: skip
-    s = scores(shape, e[cal], v[cal], dt, part(u, cal))
-    k = conformal_scale(s, m[cal], alpha, unit)
+        fit[:, : max(1, min(T - 1, int(round(fit_fraction * T))))] = True
+    mf, mc = m & fit, m & ~fit
+    shape = fit_shape(e, v, dt, tau=u, mask=mf, features_used=used, qdd_cutoff=qdd_cutoff)
+    s = scores(shape, e, v, dt, u)
+    keep = mc.any(axis=1)  # the calibration runs (all runs, for one log)
+    s, mc = s[keep], mc[keep]
+    k = conformal_scale(s, mc, alpha, unit)
     if not k > 0:
         raise ValueError("the calibration scores are all zero: nothing to calibrate on")
     rule = state_thresholds(
         k * shape.base, k * shape.qd_gain, k * shape.qdd_gain, k * shape.tau_gain, qdd_cutoff
     )
-    mc = m[cal]
     rate = float(np.mean(s[mc] > k))
     if unit == "sample":
-        count, fitted = int(mc.sum()), int(m[fit].sum())
+        count, fitted = int(mc.sum()), int(mf.sum())
         text = (f"P(false alarm) <= {alpha:g} on a contact-free sample exchangeable with the "
                 f"{count} calibration samples (split conformal; at least "
                 f"{alpha - 1 / (count + 1):.3g} with continuous scores)")  # fmt: skip
     else:
-        count, fitted = int((mc.sum(axis=1) > 0).sum()), int((m[fit].sum(axis=1) > 0).sum())
+        count, fitted = int(mc.any(axis=1).sum()), int(mf.any(axis=1).sum())
         text = (
             f"E[false-alarm fraction of a run] <= {alpha:g} for a contact-free run "
             f"exchangeable with the {count} calibration runs (conformal risk control)"
