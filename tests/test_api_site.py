@@ -81,6 +81,20 @@ def test_design_pages_and_notebooks_are_pages(site):
         assert html.count('<code class="language-python">') == code_cells, notebook.name
 
 
+@pytest.mark.slow
+def test_examples_and_roles_render(site):
+    """`Example:` sections are doctests (highlighted prompts, not nested quotes) and Sphinx
+    roles are code (docs/reference/hooks.py's Griffe extension)."""
+    html = (site / "reference/observers/index.html").read_text(encoding="utf-8")
+    observe = html[html.index('id="momobs_jax.observe"') :]
+    observe = observe[: observe.index('class="doc doc-heading"', 30)]
+    assert '<span class="gp">&gt;&gt;&gt; </span>' in observe
+    assert "<blockquote>" not in observe
+    for page in (site / "reference").rglob("*.html"):
+        text = page.read_text(encoding="utf-8")
+        assert not re.search(r":(func|class|mod|meth|attr|data|exc|obj):<code>", text), page
+
+
 def _hooks():
     spec = importlib.util.spec_from_file_location("site_hooks", ROOT / "docs/reference/hooks.py")
     assert spec is not None and spec.loader is not None

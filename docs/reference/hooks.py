@@ -9,7 +9,8 @@ notebooks; `make notebooks` is what executes them.
 
 Griffe extension (mkdocstrings' `extensions:`): the docstrings head their doctests
 `Example:`, which Google style allows beside `Examples:`; Griffe reads only the plural as the
-examples section (the singular would be an admonition, its `>>>` lines nested quotes).
+examples section (the singular would be an admonition, its `>>>` lines nested quotes). Their
+Sphinx roles (`:func:` and the like) become code, as they would otherwise show literally.
 """
 
 import re
@@ -96,11 +97,14 @@ def on_files(files: Files, config) -> Files:
     return files
 
 
+# A Sphinx cross-reference role: :func:`name`, :class:`~module.Name`, ...
+ROLE = re.compile(r":(?:func|class|mod|meth|attr|data|exc|obj):`~?([^`]+)`")
+
+
 class ExampleSections(griffe.Extension):
-    """Reads a docstring's `Example:` section as Griffe's `Examples:`."""
+    """Reads a docstring's `Example:` section as Griffe's `Examples:`, its roles as code."""
 
     def on_instance(self, *, obj: griffe.Object, **kwargs: object) -> None:
         if obj.docstring is not None:
-            obj.docstring.value = re.sub(
-                r"^Example:$", "Examples:", obj.docstring.value, flags=re.MULTILINE
-            )
+            text = re.sub(r"^Example:$", "Examples:", obj.docstring.value, flags=re.MULTILINE)
+            obj.docstring.value = ROLE.sub(r"`\1`", text)
