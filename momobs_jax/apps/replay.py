@@ -65,6 +65,11 @@ def register(subparsers) -> None:
                    help="thresholds: margin x the largest quiet |estimate|")  # fmt: skip
     p.add_argument("--rate", type=float, default=None,
                    help="instead: thresholds for this false-alarm rate per sample")  # fmt: skip
+    p.add_argument("--localize", action="store_true",
+                   help="each contact's link, point and force (momobs_jax.localize over the "
+                   "contact's samples; contact.png)")  # fmt: skip
+    p.add_argument("--localize-spacing", type=float, default=0.01,
+                   help="--localize: candidates' spacing on the links' surfaces, m")  # fmt: skip
     p.add_argument("--thresholds", choices=["constant", "state"], default="constant",
                    help="'state': thresholds that grow with |qd|, |a|, |tau|, calibrated by "
                    "split conformal on the quiet stretch for --rate (docs/detection.md); "
@@ -253,6 +258,9 @@ def replay(args) -> dict:
         raise ValueError(f"--out {out} is a file; choose a folder")
     if not args.margin > 1:
         raise ValueError(f"--margin must be > 1, got {args.margin}")
+    spacing = getattr(args, "localize_spacing", 0.01)
+    if getattr(args, "localize", False) and not (0.001 <= spacing <= 0.1):
+        raise ValueError(f"--localize-spacing must be between 0.001 and 0.1 m, got {spacing}")
     state = getattr(args, "thresholds", "constant") == "state"
     if state and args.rate is None:
         raise ValueError("--thresholds state needs --rate ALPHA (the false-alarm rate per sample)")
@@ -283,6 +291,9 @@ def replay(args) -> dict:
     above = (np.abs(tau_hat) > (thr if h is None else h)) & judged[:, None]
     events = _events(above & ~quiet[:, None], t, tau_hat, robot.joint_names, args.merge)
     contacts = _contacts(events, args.merge)
+    located = None
+    if getattr(args, "localize", False) and contacts:
+        located = _localize(robot, log.q, tau_hat, t, contacts, spacing)
     comparison = None
     if log.tau_ext_ref is not None:
         ref = log.tau_ext_ref
@@ -314,6 +325,10 @@ def replay(args) -> dict:
             files.write_json("calibration.json", calibration)
             files.write("estimates.png", lambda f: fig.savefig(f, format="png", dpi=110))
             figures = ["estimates.png"]
+            if located is not None:
+                c_fig = plot_contacts(robot, contacts, located)
+                files.write("contact.png", lambda f: c_fig.savefig(f, format="png", dpi=110))
+                figures.append("contact.png")
             if fit is not None:
                 f_fig = plot_friction(raw_log, fit)
                 files.write("friction.png", lambda f: f_fig.savefig(f, format="png", dpi=110))
@@ -382,6 +397,85 @@ def replay(args) -> dict:
                 out.rmdir()
         raise
     return report
+
+
+#: at most this many samples of one contact are localised (evenly spread over it)
+LOCALIZE_SAMPLES = 200
+
+
+def _localize(robot, q, tau_hat, t, contacts: list, spacing: float) -> list:
+    """Each contact's link, point and force (adds ``"localized"`` to each contact dict):
+    ``momobs_jax.localize`` on up to :data:`LOCALIZE_SAMPLES` of its samples at once; the
+    link most samples choose (weighted by ``|tau_hat|``), and the median point and force of
+    the samples that chose it; the peak sample (largest ``|tau_hat|``) for the figure."""
+    from momobs_jax.contact.candidates import contact_candidates
+    from momobs_jax.contact.localize import localize
+
+    picks, owner = [], []
+    for i, c in enumerate(contacts):
+        idx = np.nonzero((t >= c["start_s"]) & (t <= c["end_s"]))[0]
+        idx = idx[np.linspace(0, idx.size - 1, min(idx.size, LOCALIZE_SAMPLES)).astype(int)]
+        picks.append(idx)
+        owner += [i] * idx.size
+    idx = np.concatenate(picks)
+    owner_a = np.asarray(owner)
+    loc = localize(robot, q[idx], tau_hat[idx], candidates=contact_candidates(robot, spacing))
+    weight = np.linalg.norm(tau_hat[idx], axis=1)
+    out = []
+    for i, c in enumerate(contacts):
+        mine = owner_a == i
+        links, inv = np.unique(loc.link[mine], return_inverse=True)
+        votes = np.bincount(inv, weights=weight[mine])
+        k = int(np.argmax(votes))
+        on = np.nonzero(mine)[0][inv == k]
+        peak = int(np.nonzero(mine)[0][np.argmax(weight[mine])])
+        c["localized"] = {
+            "link": str(links[k]),
+            "agreement": float(votes[k] / votes.sum()),
+            "point_m": np.median(loc.point[on], axis=0).tolist(),
+            "force_N": np.median(loc.force[on], axis=0).tolist(),
+            "residual_Nm": float(np.median(loc.residual[on])),
+            "samples": int(mine.sum()),
+            "peak_s": float(t[idx[peak]]),
+        }
+        out.append({"q": np.asarray(q[idx[peak]], np.float64), "point": loc.point[peak],
+                    "force": loc.force[peak]})  # fmt: skip
+    return out
+
+
+def plot_contacts(robot, contacts: list, located: list):
+    """Per contact (at most 4): the arm at the contact's peak sample (its bodies' origins,
+    parent to child), the estimated contact point and its force (1 cm per N); the figure."""
+    import mujoco
+    from matplotlib.figure import Figure
+
+    m = robot.mj_model
+    d = mujoco.MjData(m)
+    shown = list(zip(contacts, located, strict=True))[:4]
+    fig = Figure(figsize=(4.2 * len(shown), 4.2), layout="constrained")
+    for i, (c, at) in enumerate(shown):
+        ax = fig.add_subplot(1, len(shown), i + 1, projection="3d")
+        d.qpos[: robot.nv] = at["q"]
+        mujoco.mj_kinematics(m, d)
+        for b in range(1, m.nbody):
+            a, z = d.xpos[m.body_parentid[b]], d.xpos[b]
+            ax.plot([a[0], z[0]], [a[1], z[1]], [a[2], z[2]], color="0.3", lw=2)
+        ax.scatter(*d.xpos[1:].T, color="0.3", s=8)
+        p, f = np.asarray(at["point"]), np.asarray(at["force"]) * 0.01
+        ax.scatter(*p, color="tab:red", s=30, label="estimated point")
+        ax.quiver(*(p - f), *f, color="tab:red", arrow_length_ratio=0.2, label="force (1 cm/N)")
+        loc = c["localized"]
+        ax.set_title(f"{c['start_s']:.2f}-{c['end_s']:.2f} s: {loc['link']} "
+                     f"({loc['agreement']:.0%}), |F| {np.linalg.norm(loc['force_N']):.1f} N",
+                     fontsize=8)  # fmt: skip
+        span = np.ptp(d.xpos[1:], axis=0).max() / 2 + 0.05
+        mid = d.xpos[1:].mean(axis=0)
+        ax.set(xlim=(mid[0] - span, mid[0] + span), ylim=(mid[1] - span, mid[1] + span),
+               zlim=(mid[2] - span, mid[2] + span), xlabel="x [m]", ylabel="y [m]",
+               zlabel="z [m]")  # fmt: skip
+        if i == 0:
+            ax.legend(loc="upper left", fontsize=7)
+    return fig
 
 
 def _state_thresholds(r, calib, alpha: float):
@@ -511,6 +605,19 @@ def _markdown(r: dict, joints, fit, prepared=None) -> str:
             lines.append(
                 f"| {c['start_s']:.3f} | {c['end_s']:.3f} | {c['first_joint']} | {cells} |"
             )
+        located = [c for c in r["contacts"][:50] if "localized" in c]
+        if located:
+            lines += ["", "Where (`--localize`: the link most of each contact's samples choose, "
+                      "the median point and force of those samples, world frame):", "",
+                      "| start [s] | link (agreement) | point [m] | force [N] | residual [N·m] |",
+                      "|---|---|---|---|---|"]  # fmt: skip
+            for c in located:
+                lc = c["localized"]
+                point = ", ".join(f"{x:.3f}" for x in lc["point_m"])
+                force = ", ".join(f"{x:.1f}" for x in lc["force_N"])
+                lines.append(f"| {c['start_s']:.3f} | {lc['link']} ({lc['agreement']:.0%}) | "
+                             f"({point}) | ({force}) | {lc['residual_Nm']:.3g} |")  # fmt: skip
+            lines += ["", "![contact](contact.png)"]
     if fit is not None:
         lines += ["", "## Friction and offsets (identified)", "", fit.table(joints), "",
                   "![friction](friction.png)"]  # fmt: skip
