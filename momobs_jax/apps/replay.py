@@ -437,6 +437,8 @@ def _localize(robot, q, tau_hat, t, contacts: list, spacing: float) -> list:
             "residual_Nm": float(np.median(loc.residual[on])),
             "samples": int(mine.sum()),
             "peak_s": float(t[idx[peak]]),
+            "peak_force_N": np.asarray(loc.force[peak]).tolist(),
+            "peak_link": str(loc.link[peak]),
         }
         out.append({"q": np.asarray(q[idx[peak]], np.float64), "point": loc.point[peak],
                     "force": loc.force[peak]})  # fmt: skip
@@ -445,7 +447,7 @@ def _localize(robot, q, tau_hat, t, contacts: list, spacing: float) -> list:
 
 def plot_contacts(robot, contacts: list, located: list):
     """Per contact (at most 4): the arm at the contact's peak sample (its bodies' origins,
-    parent to child), the estimated contact point and its force (1 cm per N); the figure."""
+    parent to child), the estimated contact point and force there (1 cm per N); the figure."""
     import mujoco
     from matplotlib.figure import Figure
 
@@ -466,8 +468,8 @@ def plot_contacts(robot, contacts: list, located: list):
         ax.quiver(*(p - f), *f, color="tab:red", arrow_length_ratio=0.2, label="force (1 cm/N)")
         loc = c["localized"]
         ax.set_title(f"{c['start_s']:.2f}-{c['end_s']:.2f} s: {loc['link']} "
-                     f"({loc['agreement']:.0%}), |F| {np.linalg.norm(loc['force_N']):.1f} N",
-                     fontsize=8)  # fmt: skip
+                     f"({loc['agreement']:.0%}); at the peak ({loc['peak_s']:.2f} s) "
+                     f"|F| {np.linalg.norm(loc['peak_force_N']):.1f} N", fontsize=8)  # fmt: skip
         span = np.ptp(d.xpos[1:], axis=0).max() / 2 + 0.05
         mid = d.xpos[1:].mean(axis=0)
         ax.set(xlim=(mid[0] - span, mid[0] + span), ylim=(mid[1] - span, mid[1] + span),

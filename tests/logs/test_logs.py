@@ -466,7 +466,8 @@ def test_replay_command_reports_the_contact(sim, tmp_path, x64):
     assert main(base + ["--quiet", "0:2.1"]) == 2  # no layout given: refused before compute
     assert main(base + ["--preset", "franka", "--quiet", "0:2.1"]) == 2  # the gap: refused
     rc = main(base + ["--preset", "franka", "--quiet", "0:2.1", "--gaps", "interpolate",
-                      "--friction", "identify"])  # fmt: skip
+                      "--friction", "identify", "--localize",
+                      "--localize-spacing", "0.015"])  # fmt: skip
     assert rc == 0
     rep = json.loads((out / "report.json").read_text())
     assert {"estimates.png", "friction.png"} <= {p.name for p in out.iterdir()}
@@ -486,6 +487,24 @@ def test_replay_command_reports_the_contact(sim, tmp_path, x64):
     md = (out / "report.md").read_text()
     assert "![estimates](estimates.png)" in md and "1 gap(s)" in md
     assert "1 contact(s) detected" in md
+    # --localize: the push (along -x at link7's centre of mass) on link7, its force at the
+    # peak sample, and the point on the force's line of action through the centre of mass
+    # (any point of it gives the same torques), from MuJoCo C's kinematics at that sample
+    import mujoco
+
+    where = contact["localized"]
+    assert where["link"] == where["peak_link"] == "link7" and where["agreement"] > 0.8
+    push = -float(mo.profiles.smooth_bump(np.array([where["peak_s"]]), CONTACT[0], 0.4, 25.0)[0])
+    assert push < -20.0  # the peak sample is near the push's peak
+    np.testing.assert_allclose(where["peak_force_N"], [push, 0.0, 0.0], atol=3.0)
+    m = sim.arm.mj_model
+    d = mujoco.MjData(m)
+    k = int(np.argmin(np.abs(sim.t - where["peak_s"])))
+    d.qpos[:] = sim.run.q[k]
+    mujoco.mj_kinematics(m, d)
+    off = np.asarray(where["point_m"]) - d.xipos[m.body("link7").id]
+    assert np.hypot(off[1], off[2]) < 0.02  # within 2 cm of the line x through the com
+    assert (out / "contact.png").is_file() and "![contact](contact.png)" in md
 
 
 # --- identification algebra on an exact plant -----------------------------------------------
