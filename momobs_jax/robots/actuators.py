@@ -1,7 +1,8 @@
 """The model's own actuators, as the simulator drives them (docs/dynamics.md, actuation).
 
-Supported: actuators on a hinge or slide joint (``joint`` transmission, any gear) whose force
-is affine in the control, ``f = gain ctrl + b0 + b1 L + b2 L'`` with ``L = gear q`` (MuJoCo's
+Supported: actuators on a hinge or slide joint (``joint`` transmission, any gear; on a
+floating-base robot too, whose free and ball joints carry none) whose force is affine in
+the control, ``f = gain ctrl + b0 + b1 L + b2 L'`` with ``L = gear q`` (MuJoCo's
 ``<motor>``, ``<position>``, ``<velocity>``, ``<general>`` with ``gaintype="fixed"`` and
 ``biastype="none"|"affine"``), with no activation dynamics or an integrator
 (``<intvelocity>``). One actuator per joint. Anything else (tendon, site or slider-crank
@@ -33,6 +34,7 @@ class Servos(NamedTuple):
     kp: np.ndarray  # (nv,) joint-space stiffness of the servo on each joint (0 if none)
     kv: np.ndarray  # (nv,) joint-space damping of the servo on each joint
     driven: np.ndarray  # (nv,) bool: the joint has an actuator
+    qadr: np.ndarray  # int, the joint's position (qpos) address: dof != qadr after a quaternion
 
 
 def _name(m: mujoco.MjModel, i: int) -> str:
@@ -61,6 +63,13 @@ def servos(m: mujoco.MjModel, robot_name: str = "robot") -> Servos:
             what = "a zero gain (its ctrl moves nothing)"
         elif np.any(m.actuator_gear[i, 1:] != 0):
             what = "a gear with more than one component"
+        elif int(m.jnt_type[m.actuator_trnid[i, 0]]) not in (
+            int(mujoco.mjtJoint.mjJNT_HINGE),
+            int(mujoco.mjtJoint.mjJNT_SLIDE),
+        ):
+            joint = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_JOINT, m.actuator_trnid[i, 0])
+            kind = mujoco.mjtJoint(m.jnt_type[m.actuator_trnid[i, 0]]).name[6:].lower()
+            what = f"a {kind} joint ('{joint}'), not a hinge or slide"
         if what is not None:
             raise ValueError(
                 f"{robot_name}: actuator '{_name(m, i)}' has {what}, which the simulator does not "
@@ -91,6 +100,7 @@ def servos(m: mujoco.MjModel, robot_name: str = "robot") -> Servos:
         kp=kp,
         kv=kv,
         driven=driven,
+        qadr=m.jnt_qposadr[m.actuator_trnid[:, 0]].copy() if nu else np.zeros(0, int),
     )
 
 
@@ -98,9 +108,10 @@ def set_points(s: Servos, tau_des, q_ref, qd_ref):
     """The controls that make each actuator apply ``tau_des`` (joint torque) at the reference
     state: ``ctrl = (tau_des / gear - b0 - b1 gear q_ref - b2 gear qd_ref) / gain`` (for an
     integrator actuator, the activation to reach). Its own stiffness and damping then act
-    on the error from the reference. Works on numpy or JAX arrays, ``(nv,)`` inputs."""
+    on the error from the reference. Works on numpy or JAX arrays: ``q_ref`` ``(nq,)``
+    (``qpos``), ``tau_des`` and ``qd_ref`` ``(nv,)``."""
     g = s.gear
-    q, qd = q_ref[s.dof], qd_ref[s.dof]
+    q, qd = q_ref[s.qadr], qd_ref[s.dof]
     return (
         tau_des[s.dof] / g - s.bias[:, 0] - s.bias[:, 1] * g * q - s.bias[:, 2] * g * qd
     ) / s.gain

@@ -1,15 +1,20 @@
-"""Rigid-body dynamics of a fixed-base robot through MuJoCo MJX (docs/dynamics.md).
+"""Rigid-body dynamics of a robot through MuJoCo MJX (docs/dynamics.md), fixed or floating base.
 
-    M(q) qdd + C(q, qd) qd + g(q) = tau + tau_e        (1)
-    p = M(q) qd                                        (3)
-    p' = tau + tau_e + C^T(q, qd) qd - g(q)            (4)
+    M(q) v' + C(q, v) v + g(q) = tau + tau_e           (1)
+    p = M(q) v                                         (3)
+    p' = tau + tau_e + C^T(q, v) v - g(q)              (4)
 
-``M`` is MuJoCo's joint-space inertia with armature, ``C qd + g`` is ``qfrc_bias``, ``g`` is
-``qfrc_bias`` at ``qd = 0``, and ``C^T qd = d/dq [1/2 qd^T M(q) qd] = M' qd - C qd`` by
-autodiff through MJX (unique for every C with ``M' = C + C^T``; no Coriolis matrix is
-formed). Known passive forces (``qfrc_passive``: joint damping, springs, gravity
-compensation) belong to the known torque; friction loss is a constraint force and is *not*
-modelled.
+``q`` is MuJoCo's ``qpos`` (``nq`` numbers: a free joint's position and unit quaternion
+``w, x, y, z``, a ball joint's quaternion), ``v`` its ``qvel`` (``nv`` numbers: a free joint's
+linear velocity of the body's origin in the world frame, then its angular velocity in the
+body's frame; a ball joint's angular velocity in the child body's frame). On hinges and slides
+``v = q'``. ``M`` (``nv x nv``) is MuJoCo's joint-space inertia with armature, ``C v + g`` is
+``qfrc_bias``, ``g`` is ``qfrc_bias`` at ``v = 0``, and ``C^T v = M' v - C v`` with ``M' v``
+one forward-mode JVP of ``M`` along the position rate ``q'(q, v)`` (:meth:`Robot.qpos_rate`,
+the time derivative of ``mj_integratePos``), unique for every C with ``M' = C + C^T``; no
+Coriolis matrix is formed. Known passive forces (``qfrc_passive``: joint damping, springs,
+gravity compensation) belong to the known torque; friction loss is a constraint force and
+is *not* modelled.
 
 All functions here are single-sample and vmap-able; :meth:`Robot.observer_input` maps one
 over a trajectory.
@@ -17,12 +22,15 @@ over a trajectory.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
+import warnings
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import mujoco
+import numpy as np
 
 from momobs_jax._checks import is_concrete
 from momobs_jax._mjx import mjx
@@ -31,15 +39,19 @@ from momobs_jax.observers.inputs import ObserverInput
 #: the shortest trajectory :meth:`Robot.trajectory_terms` compiles for (shorter ones are padded)
 TERMS_BUCKET = 1024
 
+_FREE, _BALL = int(mujoco.mjtJoint.mjJNT_FREE), int(mujoco.mjtJoint.mjJNT_BALL)
 _SUPPORTED_JOINTS = {
-    int(mujoco.mjtJoint.mjJNT_HINGE): "hinge",
+    _FREE: "free",
+    _BALL: "ball",
     int(mujoco.mjtJoint.mjJNT_SLIDE): "slide",
+    int(mujoco.mjtJoint.mjJNT_HINGE): "hinge",
 }
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class Robot:
-    """A fixed-base robot with hinge and slide joints, its dynamics evaluated by MJX.
+    """A robot with hinge, slide, ball and free joints (a fixed or a floating base), its
+    dynamics evaluated by MJX.
 
     A pytree: ``model`` (the ``mjx.Model``) is its one leaf-holding field, so a robot can be
     passed through ``jit`` and its parameters perturbed and vmapped.
@@ -69,28 +81,24 @@ class Robot:
         spec: mujoco.MjSpec | None = None,
     ) -> Robot:
         """Wrap an ``MjModel`` (and the ``MjSpec`` it was compiled from, if known);
-        ``ValueError`` naming any free or ball joint."""
+        ``ValueError`` naming any joint of a type MuJoCo added after free, ball, slide and
+        hinge."""
         bad = [
             (mujoco.mj_id2name(mj_model, mujoco.mjtObj.mjOBJ_JOINT, j) or f"joint #{j}", t)
             for j, t in enumerate(mj_model.jnt_type.tolist())
             if t not in _SUPPORTED_JOINTS
         ]
         if bad:
-            kinds = {
-                int(mujoco.mjtJoint.mjJNT_FREE): "free",
-                int(mujoco.mjtJoint.mjJNT_BALL): "ball",
-            }
-            names = ", ".join(f"'{n}' ({kinds.get(t, t)})" for n, t in bad)
+            names = ", ".join(f"'{n}' (type {t})" for n, t in bad)
             raise ValueError(
-                f"{name}: unsupported joint(s) {names}; momobs-jax supports fixed-base robots "
-                "with hinge and slide joints only (floating bases are not supported yet): "
-                "remove the joint or weld the base to the world"
+                f"{name}: unsupported joint(s) {names}; momobs-jax supports free, ball, slide "
+                "and hinge joints"
             )
         if mj_model.nv == 0:
             raise ValueError(f"{name}: the model has no degrees of freedom")
         # on this process's device: MJX's default is jax.devices()[0], another process's
         # device under jax.distributed
-        model = mjx.put_model(mj_model, device=jax.local_devices()[0])
+        model = _put_model(mj_model, name)
         return Robot(name=name, mj_model=mj_model, model=model, source=source, spec=spec)
 
     @staticmethod
@@ -107,8 +115,27 @@ class Robot:
     # --- sizes and names -------------------------------------------------------------
     @property
     def nv(self) -> int:
-        """Number of joints (degrees of freedom); ``nq == nv`` for supported models."""
+        """Number of degrees of freedom: the size of ``v`` (``qvel``), of ``p``, ``beta``,
+        ``tau`` and of ``M``'s rows; a free joint has 6, a ball joint 3."""
         return int(self.mj_model.nv)
+
+    @property
+    def nq(self) -> int:
+        """Size of ``q`` (``qpos``): ``nv`` plus one per free or ball joint (quaternions)."""
+        return int(self.mj_model.nq)
+
+    @property
+    def floating_base(self) -> bool:
+        """Whether the model has a free joint (a floating base: its six dofs, in MuJoCo's
+        convention, are the base's world-frame linear and body-frame angular velocity;
+        docs/dynamics.md)."""
+        return bool(np.isin(self.mj_model.jnt_type, (_FREE,)).any())
+
+    @property
+    def _quaternions(self) -> bool:
+        """Whether a free or ball joint holds a quaternion (``nq != nv``: ``q`` is not the
+        integral of ``v``; see :meth:`qpos_rate` and :meth:`integrate`)."""
+        return self.nq != self.nv
 
     @property
     def joint_names(self) -> tuple[str, ...]:
@@ -183,38 +210,87 @@ class Robot:
         return mjx.com_pos(self.model, d)
 
     def mass_matrix(self, q):
-        """``(n, n)`` joint-space inertia ``M(q)``, armature included."""
+        """``(nv, nv)`` joint-space inertia ``M(q)``, armature included; ``q`` is ``(nq,)``."""
         d = mjx.crb(self.model, self._data(q))
         return mjx.full_m(self.model, d).astype(jnp.result_type(q))
 
     def bias(self, q, qd):
-        """``(n,)`` ``C(q, qd) qd + g(q)``: MuJoCo's ``qfrc_bias``."""
+        """``(nv,)`` ``C(q, v) v + g(q)``: MuJoCo's ``qfrc_bias``."""
         d = mjx.com_vel(self.model, self._data(q, qd))
         return mjx.rne(self.model, d).qfrc_bias.astype(jnp.result_type(q))
 
     def gravity(self, q):
-        """``(n,)`` gravity torque ``g(q)`` (``qfrc_bias`` at ``qd = 0``)."""
-        return self.bias(q, jnp.zeros_like(jnp.asarray(q)))
+        """``(nv,)`` gravity torque ``g(q)`` (``qfrc_bias`` at ``v = 0``)."""
+        q = jnp.asarray(q)
+        return self.bias(q, jnp.zeros(self.nv, jnp.result_type(q)))
 
     def coriolis_transpose(self, q, qd):
-        """``(n,)`` ``C(q, qd)^T qd = d/dq [1/2 qd^T M(q) qd]``, by autodiff through MJX."""
-        qd = jnp.asarray(qd)
-        return jax.grad(lambda q_: 0.5 * qd @ self.mass_matrix(q_) @ qd)(jnp.asarray(q))
+        """``(nv,)`` ``C(q, v)^T v = M' v - C v`` (see :meth:`terms`)."""
+        return self.terms(q, qd).coriolis_transpose
 
     def passive(self, q, qd):
-        """``(n,)`` MuJoCo's ``qfrc_passive``: joint springs, damping, gravity compensation."""
+        """``(nv,)`` MuJoCo's ``qfrc_passive``: joint springs, damping, gravity compensation."""
         d = mjx.com_vel(self.model, self._data(q, qd))
         if self.model.ntendon:
             d = mjx.tendon(self.model, d)
         return mjx.passive(self.model, d).qfrc_passive.astype(jnp.result_type(q))
 
     def mass_matrix_dot_qd(self, q, qd):
-        """``(n,)`` ``M'(q, qd) qd`` with ``M' = dM/dq . qd`` (a JVP of ``M`` along ``qd``)."""
+        """``(nv,)`` ``M'(q, v) v`` with ``M' = d/dt M(q(t))`` along ``q' = qpos_rate(q, v)``
+        (a JVP of ``M``; ``dM/dq . v`` on hinges and slides)."""
+        return self.terms(q, qd).mass_matrix_dot_qd
+
+    def qpos_rate(self, q, qd):
+        """``(nq,)`` the time derivative ``q'`` of the positions ``q`` (``(nq,)``) moving at the
+        velocity ``v = qd`` (``(nv,)``): the derivative of :meth:`integrate` at ``dt = 0``.
+
+        Hinges and slides: ``q' = v``. A free joint: position rate = its linear velocity
+        (world frame, of the body's origin), quaternion rate ``q' = 1/2 quat * (0, w)`` with
+        ``w`` its angular velocity in the body's frame (MuJoCo's ``qvel``); a ball joint: the
+        same quaternion rate."""
         q, qd = jnp.asarray(q), jnp.asarray(qd)
-        return jax.jvp(self.mass_matrix, (q,), (qd,))[1] @ qd
+        dtype = jnp.result_type(q, qd)
+        if not self._quaternions:
+            return qd.astype(dtype)
+        parts = []
+        for t, a, v in self._joint_addresses():
+            if t == _FREE:
+                parts += [qd[v : v + 3], _quat_rate(q[a + 3 : a + 7], qd[v + 3 : v + 6])]
+            elif t == _BALL:
+                parts.append(_quat_rate(q[a : a + 4], qd[v : v + 3]))
+            else:
+                parts.append(qd[v : v + 1])
+        return jnp.concatenate([x.astype(dtype) for x in parts])
+
+    def _joint_addresses(self):
+        """``(type, qpos address, qvel address)`` of each joint, in the order of ``qpos``."""
+        m = self.mj_model
+        return zip(m.jnt_type.tolist(), m.jnt_qposadr.tolist(), m.jnt_dofadr.tolist(), strict=True)
+
+    def integrate(self, q, qd, dt):
+        """``(nq,)`` the positions after moving at ``v = qd`` for ``dt`` seconds: MuJoCo's
+        ``mj_integratePos`` (``q + dt v`` on hinges and slides; a free joint's position
+        ``+ dt`` times its world-frame linear velocity; quaternions ``quat * exp(dt w / 2)``,
+        normalised, with ``w`` in the body's frame)."""
+        q, qd = jnp.asarray(q), jnp.asarray(qd)
+        dtype = jnp.result_type(q, qd, dt)
+        if not self._quaternions:
+            return (q + dt * qd).astype(dtype)
+        parts = []
+        for t, a, v in self._joint_addresses():
+            if t == _FREE:
+                parts += [
+                    q[a : a + 3] + dt * qd[v : v + 3],
+                    _quat_integrate(q[a + 3 : a + 7], qd[v + 3 : v + 6], dt),
+                ]
+            elif t == _BALL:
+                parts.append(_quat_integrate(q[a : a + 4], qd[v : v + 3], dt))
+            else:
+                parts.append(q[a : a + 1] + dt * qd[v : v + 1])
+        return jnp.concatenate([x.astype(dtype) for x in parts])
 
     def jacobian(self, q, body: int, point=None):
-        """``(6, n)`` Jacobian ``[J_p; J_r]`` of a point on ``body`` (world frame).
+        """``(6, nv)`` Jacobian ``[J_p; J_r]`` of a point on ``body`` (world frame).
 
         ``point`` is the world-frame point (default: the body's centre of mass)."""
         d = self._data(q)
@@ -223,41 +299,55 @@ class Robot:
         return jnp.concatenate([jacp.T, jacr.T]).astype(jnp.result_type(q))
 
     def site_jacobian(self, q, site: int):
-        """``(6, n)`` Jacobian of a site's origin, and the site's world position ``(3,)``."""
+        """``(6, nv)`` Jacobian of a site's origin, and the site's world position ``(3,)``."""
         d = self._data(q)
         pos = d.site_xpos[site]
         jacp, jacr = mjx.jac(self.model, d, pos, self.model.site_bodyid[site])
         return jnp.concatenate([jacp.T, jacr.T]).astype(jnp.result_type(q)), pos
 
     def momentum(self, q, qd):
-        """``(n,)`` generalised momentum ``p = M(q) qd`` (eq. 3)."""
+        """``(nv,)`` generalised momentum ``p = M(q) v`` (eq. 3)."""
         return self.mass_matrix(q) @ jnp.asarray(qd)
 
     def beta(self, q, qd):
-        """``(n,)`` ``beta = C^T qd - g`` (docs/dynamics.md)."""
-        return self.coriolis_transpose(q, qd) - self.gravity(q)
+        """``(nv,)`` ``beta = C^T v - g`` (docs/dynamics.md)."""
+        t = self.terms(q, qd)
+        return t.coriolis_transpose - t.gravity
 
     def terms(self, q, qd) -> RobotTerms:
-        """Every term the observers and eq. (9) need at one sample.
+        """Every term the observers and eq. (9) need at one sample (``q``: ``(nq,)``,
+        ``qd``: ``(nv,)``).
 
-        ``M`` and ``M' qd`` come from one forward-mode JVP of ``M`` along ``qd``, ``C qd + g``
-        and ``g`` from MuJoCo's ``rne``, and ``C^T qd = M' qd - C qd`` (the identity
-        ``M' = C + C^T``; it equals ``d/dq [1/2 qd^T M qd]``, which :meth:`coriolis_transpose`
-        takes by reverse mode): a smaller program to compile than reverse mode through MJX."""
+        ``M`` and ``M' v`` come from one forward-mode JVP of ``M`` along the position rate
+        ``q' = qpos_rate(q, v)`` (``= v`` on a fixed base), ``C v + g`` and ``g`` from
+        MuJoCo's ``rne``, and ``C^T v = M' v - C v`` (the identity ``M' = C + C^T``). On a
+        fixed base it equals ``d/dq [1/2 v^T M v]``; with quaternions it does not (``v`` is
+        not ``q'``), and ``M' v - C v`` is the one that makes ``p' = tau + tau_e + C^T v - g``
+        hold (docs/dynamics.md, "Floating bases")."""
         q, qd = jnp.asarray(q), jnp.asarray(qd)
-        M, M_dot = jax.jvp(self.mass_matrix, (q,), (qd,))
+
+        def inertia(q_):  # M and the kinematics it came from (their tangents are unused)
+            d = self._data(q_, qd)
+            return mjx.full_m(self.model, mjx.crb(self.model, d)).astype(q.dtype), d
+
+        rate = self.qpos_rate(q, qd).astype(q.dtype)
+        (M, d), (M_dot, _) = jax.jvp(inertia, (q,), (rate,))
         m_dot_qd = M_dot @ qd
-        d = mjx.com_vel(self.model, self._data(q, qd))
-        bias = mjx.rne(self.model, d).qfrc_bias.astype(q.dtype)
-        if self.model.ntendon:
-            d = mjx.tendon(self.model, d)
-        passive = mjx.passive(self.model, d).qfrc_passive.astype(q.dtype)
-        d0 = mjx.com_vel(self.model, d.replace(qvel=jnp.zeros_like(d.qvel)))
-        g = mjx.rne(self.model, d0).qfrc_bias.astype(q.dtype)
+
+        def forces(vel):  # rne (and passive) at v and at 0 in one traced program: less to compile
+            dv = mjx.com_vel(self.model, d.replace(qvel=vel.astype(d.qvel.dtype)))
+            bias = mjx.rne(self.model, dv).qfrc_bias
+            if self.model.ntendon:
+                dv = mjx.tendon(self.model, dv)
+            return bias, mjx.passive(self.model, dv).qfrc_passive
+
+        (bias, g), (passive, _) = jax.vmap(forces)(jnp.stack([qd, jnp.zeros_like(qd)]))
+        bias, g, passive = (x.astype(q.dtype) for x in (bias, g, passive))
         return RobotTerms(M, g, m_dot_qd - (bias - g), passive, m_dot_qd)
 
     def trajectory_terms(self, q, qd) -> RobotTerms:
-        """:meth:`terms` at every sample of ``(T, n)`` ``q``, ``qd`` (fields ``(T, ...)``):
+        """:meth:`terms` at every sample of ``(T, nq)`` ``q`` and ``(T, nv)`` ``qd`` (fields
+        ``(T, ...)``):
         one compiled program per robot, dtype and length bucket, shared by
         :meth:`observer_input` and :func:`momobs_jax.estimate`. Outside ``jit``, ``T`` is
         padded (repeating the last sample) to :data:`TERMS_BUCKET` samples or the next power
@@ -273,16 +363,21 @@ class Robot:
 
     # --- trajectories ---------------------------------------------------------------
     def check_measurements(self, q, qd, tau) -> None:
-        """``ValueError`` unless ``q``, ``qd``, ``tau`` are each ``(T, n)`` for this robot."""
-        for name, x in (("q", q), ("qd", qd), ("tau", tau)):
-            if jnp.ndim(x) != 2 or jnp.shape(x)[1] != self.nv:
+        """``ValueError`` unless ``q`` is ``(T, nq)`` and ``qd``, ``tau`` are ``(T, nv)`` for this
+        robot, with one ``T``."""
+        for name, x, n, what in (
+            ("q", q, self.nq, "positions: qpos" if self._quaternions else "joints"),
+            ("qd", qd, self.nv, "velocities: qvel" if self._quaternions else "joints"),
+            ("tau", tau, self.nv, "generalised forces" if self._quaternions else "joints"),
+        ):
+            if jnp.ndim(x) != 2 or jnp.shape(x)[1] != n:
                 raise ValueError(
-                    f"{name} must be (T, {self.nv}) for {self.name} (samples, joints), got shape "
+                    f"{name} must be (T, {n}) for {self.name} (samples, {what}), got shape "
                     f"{jnp.shape(x)}"
                 )
-        if not jnp.shape(q) == jnp.shape(qd) == jnp.shape(tau):
+        if not jnp.shape(q)[0] == jnp.shape(qd)[0] == jnp.shape(tau)[0]:
             raise ValueError(
-                f"q, qd and tau must have the same (T, n) shape, got {jnp.shape(q)}, "
+                f"q, qd and tau must have the same number of samples, got {jnp.shape(q)}, "
                 f"{jnp.shape(qd)}, {jnp.shape(tau)}"
             )
 
@@ -290,11 +385,14 @@ class Robot:
         """The observer's inputs along a measured trajectory (vmapped over samples).
 
         Args:
-          q, qd: ``(T, n)`` measured joint positions and velocities.
-          tau: ``(T, n)`` motor torques; ``qfrc_passive`` is added to form the known torque.
+          q: ``(T, nq)`` measured positions (``qpos``; ``nq = nv`` on a fixed base).
+          qd: ``(T, nv)`` measured velocities (``qvel``, MuJoCo's convention).
+          tau: ``(T, nv)`` motor torques (generalised forces; zero on a free joint's six
+            unactuated dofs unless known wrenches act there); ``qfrc_passive`` is added to
+            form the known torque.
 
         Returns:
-          ``ObserverInput(tau + qfrc_passive, C^T qd - g, M qd)``, each ``(T, n)``.
+          ``ObserverInput(tau + qfrc_passive, C^T v - g, M v)``, each ``(T, nv)``.
         """
         self.check_measurements(q, qd, tau)
         return inputs_from_terms(self.trajectory_terms(q, qd), qd, tau)
@@ -304,11 +402,11 @@ class RobotTerms(NamedTuple):
     """Dynamics terms at one sample (docs/dynamics.md); from
     :meth:`Robot.trajectory_terms` each field has a leading ``(T,)``."""
 
-    M: jax.Array  # (n, n) inertia, armature included
-    gravity: jax.Array  # (n,) g(q)
-    coriolis_transpose: jax.Array  # (n,) C^T qd
-    passive: jax.Array  # (n,) qfrc_passive
-    mass_matrix_dot_qd: jax.Array  # (n,) M' qd (eq. 9)
+    M: jax.Array  # (nv, nv) inertia, armature included
+    gravity: jax.Array  # (nv,) g(q)
+    coriolis_transpose: jax.Array  # (nv,) C^T v = M' v - C v
+    passive: jax.Array  # (nv,) qfrc_passive
+    mass_matrix_dot_qd: jax.Array  # (nv,) M' v along q' = qpos_rate(q, v) (eq. 9)
 
 
 jax.tree_util.register_dataclass(
@@ -323,9 +421,122 @@ def _trajectory_terms(robot: Robot, q, qd) -> RobotTerms:
 
 @jax.jit
 def inputs_from_terms(terms: RobotTerms, qd, tau) -> ObserverInput:
-    """``ObserverInput(tau + qfrc_passive, C^T qd - g, M qd)`` of ``(T, ...)`` terms."""
+    """``ObserverInput(tau + qfrc_passive, C^T v - g, M v)`` of ``(T, ...)`` terms."""
     return ObserverInput(
         tau=jnp.asarray(tau) + terms.passive,
         beta=terms.coriolis_transpose - terms.gravity,
         p=jnp.einsum("tij,tj->ti", terms.M, jnp.asarray(qd)),
     )
+
+
+def _put_model(mj_model: mujoco.MjModel, name: str) -> mjx.Model:
+    """``mjx.put_model`` on this process's device (MJX's default is ``jax.devices()[0]``,
+    another process's device under jax.distributed).
+
+    MJX cannot collide some geom pairs that MuJoCo C can: type pairs it has no function for
+    (cylinder-box: the Menagerie's Go2 and H1 as shipped) and contacts of ``condim = 1`` under
+    an elliptic cone (Go2); it refuses such a model. Dynamics do not depend on contacts, so
+    the MJX model is then built from a copy in which a few geoms (a greedy cover of those
+    pairs) no longer collide with the robot's other links: they keep their contacts with the
+    geoms fixed to the world (floor, obstacles) where MJX supports those and they were
+    possible before, else they lose every contact in MJX. One warning names them;
+    ``mj_model`` (MuJoCo C) keeps every pair."""
+    device = jax.local_devices()[0]
+    bad = _mjx_unsupported_pairs(mj_model)
+    if not bad:
+        return mjx.put_model(mj_model, device=device)
+    m = mj_model
+    cover: list[int] = []
+    left = [pair for pair, _ in bad]
+    while left:  # greedy vertex cover: the geom in most remaining pairs first
+        counts: dict[int, int] = {}
+        for pair in left:
+            for g in pair:
+                counts[g] = counts.get(g, 0) + 1
+        g = max(sorted(counts), key=counts.__getitem__)
+        cover.append(g)
+        left = [pair for pair in left if g not in pair]
+    ct, ca = m.geom_contype, m.geom_conaffinity
+    fixed = m.body_weldid[m.geom_bodyid] == 0
+    world = np.flatnonzero(fixed & ((ct | ca) != 0))
+    used = int(np.bitwise_or.reduce(np.concatenate([ct, ca])))
+    spare = [b for b in range(31) if not used >> b & 1]
+    # a spare bit on the covered geoms and on the world's: exactly the contacts with the
+    # world that were possible before, if each covered geom could touch each world geom
+    keep_world = bool(spare) and all(
+        not fixed[g] and all((ct[g] & ca[w]) | (ct[w] & ca[g]) for w in world) for g in cover
+    )
+    c = copy.copy(m)  # MjModel's copy copies its arrays
+    for bit in ([1 << spare[0]] if keep_world else []) + [0]:  # 0: no contacts at all
+        c.geom_contype[cover] = c.geom_conaffinity[cover] = bit
+        c.geom_contype[world] = ct[world] | bit
+        c.geom_conaffinity[world] = ca[world] | bit
+        if not _mjx_unsupported_pairs(c):
+            break
+    else:
+        raise AssertionError("unreachable: a geom without contype/conaffinity collides")
+    reasons = sorted({why for _, why in bad})
+    names = [
+        f"{mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) or f'#{g}'} on "
+        f"{mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, m.geom_bodyid[g])}"
+        for g in cover
+    ]
+    warnings.warn(
+        f"{name}: MJX cannot collide {len(bad)} geom pair(s) ({'; '.join(reasons)}): in the "
+        f"MJX model, {len(cover)} geom(s) {names} no longer collide with the robot's other "
+        "links"
+        + (" (they keep their contacts with the world)" if bit else " (nor with the world)")
+        + "; MuJoCo C (mj_model) keeps every pair, and the dynamics are unaffected",
+        UserWarning,
+        stacklevel=4,
+    )
+    return mjx.put_model(c, device=device)
+
+
+def _mjx_unsupported_pairs(m: mujoco.MjModel) -> list[tuple[tuple[int, int], str]]:
+    """The geom pairs MuJoCo would test for contact that MJX cannot, each with the reason."""
+    from mujoco.mjx._src import collision_driver as cd  # type: ignore[import-untyped]
+
+    # with contacts off MJX allocates none (no condim check) but still checks the type pairs
+    contacts = not m.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_CONTACT
+    elliptic = contacts and m.opt.cone == mujoco.mjtCone.mjCONE_ELLIPTIC
+    out = []
+    for g1, g2, ip in cd.geom_pairs(m):
+        t1, t2 = (mujoco.mjtGeom(int(t)) for t in m.geom_type[[g1, g2]])
+        if not cd.has_collision_fn(t1, t2):
+            out.append(((int(g1), int(g2)), f"{t1.name[7:].lower()}-{t2.name[7:].lower()}"))
+            continue
+        if ip >= 0:
+            dim = m.pair_dim[ip]
+        elif m.geom_priority[g1] != m.geom_priority[g2]:
+            dim = m.geom_condim[g1 if m.geom_priority[g1] > m.geom_priority[g2] else g2]
+        else:
+            dim = max(m.geom_condim[g1], m.geom_condim[g2])
+        if elliptic and dim == 1:
+            out.append(((int(g1), int(g2)), "condim 1 with an elliptic cone"))
+    return out
+
+
+def _quat_mul(a, b):
+    """Hamilton product of ``w, x, y, z`` quaternions (MuJoCo's ``mju_mulQuat``)."""
+    aw, av, bw, bv = a[0], a[1:], b[0], b[1:]
+    return jnp.concatenate([(aw * bw - av @ bv)[None], aw * bv + bw * av + jnp.cross(av, bv)])
+
+
+def _quat_rate(quat, w):
+    """``1/2 quat * (0, w)``: the rate of a unit quaternion turning at ``w`` (local frame).
+    Tangent to the unit sphere, so MuJoCo's normalisation of ``quat`` does not change it."""
+    return 0.5 * _quat_mul(quat, jnp.concatenate([jnp.zeros_like(w[:1]), w]))
+
+
+def _quat_integrate(quat, w, dt):
+    """``quat * exp(dt w / 2)``, normalised (``mju_quatIntegrate``); safe at ``w = 0``: the
+    norm is taken where it is positive only, so gradients stay finite there."""
+    half = 0.5 * dt * w
+    n2 = half @ half
+    pos = n2 > 0
+    n = jnp.sqrt(jnp.where(pos, n2, 1.0))
+    sinc = jnp.where(pos, jnp.sin(n) / n, 1.0)
+    cos = jnp.where(pos, jnp.cos(n), 1.0)
+    out = _quat_mul(quat, jnp.concatenate([cos[None], sinc * half]))
+    return out / jnp.sqrt(out @ out)

@@ -158,17 +158,6 @@ def test_arm7_is_the_identified_7dof_arm():
     assert "Gaz" in text and "Dynamic Identification" in text
 
 
-def test_free_and_ball_joints_are_named(tmp_path):
-    xml = """<mujoco><worldbody>
-      <body name="floating"><freejoint name="root"/><geom size="0.1"/>
-        <body name="b"><joint name="shoulder" type="ball"/><geom size="0.1"/></body>
-      </body></worldbody></mujoco>"""
-    path = tmp_path / "bad.xml"
-    path.write_text(xml)
-    with pytest.raises(ValueError, match=r"'root' \(free\), 'shoulder' \(ball\)"):
-        mo.load_robot(path)
-
-
 def test_missing_file_and_bad_xml(tmp_path):
     with pytest.raises(FileNotFoundError, match="arm7"):
         mo.load_robot(tmp_path / "nope.urdf")
