@@ -9,6 +9,7 @@ searches). The sampling itself is JAX (``key`` in, arrays out), so ``vmap`` over
 
 from __future__ import annotations
 
+from functools import partial
 from typing import NamedTuple
 
 import jax
@@ -82,20 +83,28 @@ def random_contacts(robot: Robot, key, n: int, *, bodies=None, magnitude=(10.0, 
     if not (np.isfinite(friction) and friction >= 0):
         raise ValueError(f"friction must be a number >= 0, got {friction!r}")
     pool = contact_candidates(robot, spacing, bodies)
+    ranges = jnp.array([mag, dur, on], dtype=jnp.result_type(float))
+    return _draw(key, jnp.asarray(pool.body), jnp.asarray(pool.point), jnp.asarray(pool.normal),
+                 ranges, float(np.arctan(friction)), n)  # fmt: skip
+
+
+@partial(jax.jit, static_argnums=6)
+def _draw(key, body, point, normal, ranges, max_angle, n):
     k = jax.random.split(key, 6)
-    i = jax.random.randint(k[0], (n,), 0, len(pool.body))
-    nu = jnp.asarray(pool.normal)[i]
+    i = jax.random.randint(k[0], (n,), 0, body.shape[0])
+    nu = normal[i]
     # a tangent: any vector not along nu, made orthogonal to it, turned by a uniform angle
     helper = jnp.where(jnp.abs(nu[:, :1]) < 0.9, jnp.array([1.0, 0, 0]), jnp.array([0, 1.0, 0]))
     t1 = jnp.cross(nu, helper)
     t1 /= jnp.linalg.norm(t1, axis=1, keepdims=True)
     t2 = jnp.cross(nu, t1)
     phi = jax.random.uniform(k[1], (n, 1), maxval=2 * jnp.pi)
-    theta = jax.random.uniform(k[2], (n, 1), maxval=float(np.arctan(friction)))
+    theta = jax.random.uniform(k[2], (n, 1), maxval=max_angle)
     d = -jnp.cos(theta) * nu + jnp.sin(theta) * (jnp.cos(phi) * t1 + jnp.sin(phi) * t2)
-    m = jax.random.uniform(k[3], (n, 1), minval=mag[0], maxval=mag[1])
+    (m0, m1), (d0, d1), (o0, o1) = ranges
+    m = jax.random.uniform(k[3], (n, 1), minval=m0, maxval=m1)
     return Contacts(
-        jnp.asarray(pool.body)[i], jnp.asarray(pool.point)[i], nu, m * d,
-        jax.random.uniform(k[4], (n,), minval=on[0], maxval=on[1]),
-        jax.random.uniform(k[5], (n,), minval=dur[0], maxval=dur[1]),
+        body[i], point[i], nu, m * d,
+        jax.random.uniform(k[4], (n,), minval=o0, maxval=o1),
+        jax.random.uniform(k[5], (n,), minval=d0, maxval=d1),
     )  # fmt: skip

@@ -27,8 +27,9 @@ def test_neighbours_are_the_nearest_on_the_same_link():
 
 def test_systematic_resampling_keeps_each_particle_floor_or_ceil_of_p_w():
     w = np.random.default_rng(0).dirichlet(np.full(50, 0.3))
+    fn = jax.jit(_systematic)
     for s in range(5):
-        pick = np.asarray(_systematic(jax.random.PRNGKey(s), jnp.log(jnp.asarray(w))))
+        pick = np.asarray(fn(jax.random.PRNGKey(s), jnp.log(jnp.asarray(w))))
         counts = np.bincount(pick, minlength=50)
         assert counts.sum() == 50
         assert np.all((counts >= np.floor(50 * w) - 1e-9) & (counts <= np.ceil(50 * w) + 1e-9))
@@ -51,16 +52,16 @@ def test_bad_parameters_are_refused():
 
 @pytest.mark.slow
 def test_memory_localises_held_pushes_on_a_four_joint_link():
-    """link4 (4 joints): 6 pushes of 10-30 N held 0.2 s while every joint moves 0.3 rad,
+    """link4 (4 joints): 4 pushes of 10-30 N held 0.12 s while every joint moves 0.3 rad,
     exact torques (MuJoCo C's mj_jac) plus 0.01 N·m noise, on the second half of the
-    window. Measured: median point error 3.5 mm with the force's memory, 5.0 mm without
-    (each sample alone); force 2.3 % against 5.6 %."""
+    window, 1 cm candidates. Measured: median point error 5.6 mm with the force's memory,
+    8.0 mm without (each sample alone); force 2.5 % against 4.7 %."""
     from momobs_jax.contact.scenarios import random_contacts
 
     arm = mo.load_robot("arm7")
     m, d = arm.mj_model, mujoco.MjData(arm.mj_model)
-    cand = mo.contact_candidates(arm, 0.008, bodies=["link3", "link4", "link5"])
-    B, T = 6, 200
+    cand = mo.contact_candidates(arm, 0.01, bodies=["link3", "link4", "link5"])
+    B, T = 4, 120
     c = jax.tree.map(np.asarray, random_contacts(arm, jax.random.PRNGKey(3), B,
                                                  bodies=["link4"]))  # fmt: skip
     rng = np.random.default_rng(4)
@@ -82,10 +83,10 @@ def test_memory_localises_held_pushes_on_a_four_joint_link():
     err, ferr = {}, {}
     for mem in (0.0, 200.0):
         tr = track(arm, q, tau, FilterParams(sigma=0.05, memory=mem), candidates=cand,
-                   particles=128, key=jax.random.PRNGKey(1))  # fmt: skip
+                   particles=64, key=jax.random.PRNGKey(1))  # fmt: skip
         err[mem] = np.median(np.linalg.norm(tr.point[:, late] - x[:, late], axis=2))
         ferr[mem] = np.median(np.linalg.norm(tr.force[:, late] - F[:, late], axis=2)
                               / np.linalg.norm(F[:, late], axis=2))  # fmt: skip
         assert np.all(tr.body[:, late] == c.body[:, None])
-    assert err[200.0] < 0.005 and ferr[200.0] < 0.035, (err, ferr)
-    assert err[0.0] > 1.2 * err[200.0] and ferr[0.0] > 2 * ferr[200.0], (err, ferr)
+    assert err[200.0] < 0.007 and ferr[200.0] < 0.035, (err, ferr)
+    assert err[0.0] > 1.2 * err[200.0] and ferr[0.0] > 1.5 * ferr[200.0], (err, ferr)

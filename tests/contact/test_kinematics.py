@@ -13,7 +13,7 @@ from momobs_jax.contact._kinematics import chain, kinematics, point_jacobians, s
 from tests.contact.test_localize import THREE
 
 
-@pytest.mark.parametrize("which", ["arm7", "three"])
+@pytest.mark.parametrize("which", [pytest.param("arm7", marks=pytest.mark.slow), "three"])
 def test_point_jacobians_equal_mj_jac(which, tmp_path):
     if which == "arm7":
         robot = mo.load_robot("arm7")
@@ -25,8 +25,9 @@ def test_point_jacobians_equal_mj_jac(which, tmp_path):
     q = rng.uniform(-1, 1, robot.nv)
     body = rng.integers(1, m.nbody, 40)
     x = rng.normal(0, 0.5, (40, 3))
-    dj = kinematics(robot.model, jnp.asarray(q))
-    got = np.asarray(point_jacobians(chain(robot), dj, jnp.asarray(body), jnp.asarray(x)))
+    ch = chain(robot)
+    fn = jax.jit(lambda q_, b_, x_: point_jacobians(ch, kinematics(robot.model, q_), b_, x_))
+    got = np.asarray(fn(jnp.asarray(q), jnp.asarray(body), jnp.asarray(x)))
     d.qpos[:] = q
     mujoco.mj_kinematics(m, d)
     mujoco.mj_comPos(m, d)

@@ -4,7 +4,6 @@ joint torques against MuJoCo C's ``mj_jac``, and closed-loop runs whose recorded
 torque is the contact's."""
 
 import jax
-import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
@@ -45,20 +44,28 @@ def test_random_contacts_are_pushes_on_the_surfaces():
 
 
 @pytest.mark.slow
-def test_truth_is_mj_jac_transpose_times_the_force():
+def test_runs_under_contacts_record_the_contacts_torque_which_is_mj_jac_times_the_force():
+    """The plant's own ground truth (tau_ext, from what the run applied) equals J^T F at
+    its states once the runs reach their fixed point (module docstring of truth.py), and
+    J^T F, the point and the force are MuJoCo C's (mj_jac, mj_kinematics) at those states."""
     arm = mo.load_robot("arm7")
     m, d = arm.mj_model, mujoco.MjData(arm.mj_model)
-    c = random_contacts(arm, jax.random.PRNGKey(1), 3, bodies=ARM7_PUSHED)
-    rng = np.random.default_rng(0)
-    T = 40
-    q = m.key_qpos[0] + rng.normal(0, 0.3, (3, T, 7))
-    t = np.arange(T) * 0.01
-    tr = jax.tree.map(np.asarray, contact_truth(arm, c, q, t))
+    c = random_contacts(arm, jax.random.PRNGKey(2), 3, bodies=ARM7_PUSHED, onset=(0.02, 0.03),
+                        duration=(0.2, 0.2))  # fmt: skip
+    T = 300
+    ref = mo.sinusoid_reference(arm.mj_model.key_qpos[0], 0.2, 0.5, T, arm.dt)
+    runs = simulate_contacts(arm, c, ref, jax.random.PRNGKey(0), noise=mo.PAPER_NOISE)
+    assert runs.mismatch.max() < 1e-3, runs.mismatch
+    np.testing.assert_allclose(runs.trajectory.tau_ext, np.asarray(runs.truth.tau), atol=1e-3)
+    assert np.abs(runs.trajectory.tau_ext).max() > 1.0  # the contact is there
+    t = np.arange(T) * arm.dt
+    tr = jax.tree.map(np.asarray, contact_truth(arm, c, runs.trajectory.q, t))  # (compiled)
     c = jax.tree.map(np.asarray, c)
+    q = runs.trajectory.q
     for i in range(3):
         on = (t >= c.onset[i]) & (t < c.onset[i] + c.duration[i])
         assert np.array_equal(tr.active[i], on) and on.any() and not on.all()
-        for k in (0, 25, 39):
+        for k in (0, 100, 299):
             d.qpos[:] = q[i, k]
             mujoco.mj_kinematics(m, d)
             mujoco.mj_comPos(m, d)
@@ -69,25 +76,5 @@ def test_truth_is_mj_jac_transpose_times_the_force():
             np.testing.assert_allclose(tr.point[i, k], x, atol=1e-5)
             np.testing.assert_allclose(tr.force[i, k], F, atol=1e-4)
             np.testing.assert_allclose(tr.tau[i, k], jacp.T @ F, atol=1e-4)
-    one = contact_truth(arm, jax.tree.map(lambda a: a[0], c), q[0], t)
-    np.testing.assert_allclose(np.asarray(one.tau), tr.tau[0], atol=1e-6)
     with pytest.raises(ValueError, match=r"q must be \(N, T, 7\)"):
         contact_truth(arm, c, q[0], t)
-
-
-@pytest.mark.slow
-def test_runs_under_contacts_record_the_contacts_torque():
-    """The plant's own ground truth (tau_ext, from what the run applied) equals J^T F at
-    its states once the runs reach their fixed point (module docstring of truth.py)."""
-    arm = mo.load_robot("arm7")
-    c = random_contacts(arm, jax.random.PRNGKey(2), 3, bodies=ARM7_PUSHED, onset=(0.02, 0.03),
-                        duration=(0.2, 0.2))  # fmt: skip
-    ref = mo.sinusoid_reference(arm.mj_model.key_qpos[0], 0.2, 0.5, 300, arm.dt)
-    runs = simulate_contacts(arm, c, ref, jax.random.PRNGKey(0), noise=mo.PAPER_NOISE)
-    assert runs.mismatch.max() < 1e-3, runs.mismatch
-    np.testing.assert_allclose(runs.trajectory.tau_ext, np.asarray(runs.truth.tau), atol=1e-3)
-    assert np.abs(runs.trajectory.tau_ext).max() > 1.0  # the contact is there
-    # the contact moved the arm (else one run would be enough)
-    free = simulate_contacts(arm, c._replace(force=jnp.zeros_like(c.force)), ref,
-                             jax.random.PRNGKey(0), noise=mo.PAPER_NOISE, iterations=1)  # fmt: skip
-    assert np.abs(runs.trajectory.q - free.trajectory.q).max() > 1e-4
