@@ -289,6 +289,29 @@ class Robot:
                 parts.append(q[a : a + 1] + dt * qd[v : v + 1])
         return jnp.concatenate([x.astype(dtype) for x in parts])
 
+    def difference(self, q1, q2, dt=1.0):
+        """``(nv,)`` the velocity that moves ``q1`` to ``q2`` (``(nq,)`` each) in ``dt``
+        seconds: MuJoCo's ``mj_differentiatePos``, the inverse of :meth:`integrate`
+        (``(q2 - q1)/dt`` on hinges and slides; quaternions by the rotation vector of
+        ``conj(quat1) * quat2``, in the body's frame, the shorter way round). A position
+        error on a floating base, or a velocity from measured positions."""
+        q1, q2 = jnp.asarray(q1), jnp.asarray(q2)
+        dtype = jnp.result_type(q1, q2, dt)
+        if not self._quaternions:
+            return ((q2 - q1) / dt).astype(dtype)
+        parts = []
+        for t, a, _ in self._joint_addresses():
+            if t == _FREE:
+                parts += [
+                    (q2[a : a + 3] - q1[a : a + 3]) / dt,
+                    _quat_difference(q1[a + 3 : a + 7], q2[a + 3 : a + 7]) / dt,
+                ]
+            elif t == _BALL:
+                parts.append(_quat_difference(q1[a : a + 4], q2[a : a + 4]) / dt)
+            else:
+                parts.append((q2[a : a + 1] - q1[a : a + 1]) / dt)
+        return jnp.concatenate([x.astype(dtype) for x in parts])
+
     def jacobian(self, q, body: int, point=None):
         """``(6, nv)`` Jacobian ``[J_p; J_r]`` of a point on ``body`` (world frame).
 
@@ -527,6 +550,23 @@ def _quat_rate(quat, w):
     """``1/2 quat * (0, w)``: the rate of a unit quaternion turning at ``w`` (local frame).
     Tangent to the unit sphere, so MuJoCo's normalisation of ``quat`` does not change it."""
     return 0.5 * _quat_mul(quat, jnp.concatenate([jnp.zeros_like(w[:1]), w]))
+
+
+def _quat_difference(quat1, quat2):
+    """The rotation vector ``r`` (local frame) with ``quat1 * exp(r / 2) = quat2`` up to sign,
+    the angle in ``[-pi, pi]`` (``mju_subQuat``); both normalised first. Safe where the two
+    are equal (the limit ``2 / w`` of ``angle / sin(angle / 2)`` there)."""
+    quat1 = quat1 / jnp.sqrt(quat1 @ quat1)
+    quat2 = quat2 / jnp.sqrt(quat2 @ quat2)
+    conj = quat1 * jnp.array([1.0, -1.0, -1.0, -1.0], quat1.dtype)
+    dq = _quat_mul(conj, quat2)
+    w, v = dq[0], dq[1:]
+    s2 = v @ v
+    pos = s2 > 0
+    s = jnp.sqrt(jnp.where(pos, s2, 1.0))
+    angle = 2.0 * jnp.arctan2(s, w)
+    angle = jnp.where(angle > jnp.pi, angle - 2.0 * jnp.pi, angle)
+    return jnp.where(pos, angle / s, 2.0 / w) * v
 
 
 def _quat_integrate(quat, w, dt):

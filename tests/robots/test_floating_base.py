@@ -243,24 +243,31 @@ def test_chain_mass_matrix_and_momentum(chain_path):
         assert rel(M, c_reference(m, q, v)[0]) < RTOL
 
 
-def test_integrate_is_mj_integrate_pos_and_qpos_rate_its_derivative(chain_path):
+def test_integrate_difference_and_qpos_rate_are_mujocos(chain_path):
     """Robot.integrate equals MuJoCo C's mj_integratePos (quaternions normalised, angular
     velocity in the body frame, world-frame linear velocity), at w = 0 too; qpos_rate is
-    its derivative at dt = 0 (a JVP) and MuJoCo's central difference."""
+    its derivative at dt = 0 (a JVP) and MuJoCo's central difference; Robot.difference is
+    mj_differentiatePos and undoes integrate, zero (with finite gradients) between equal
+    positions and between a quaternion and its negative."""
     robot = load(chain_path)
     m = robot.mj_model
     qs, vs = random_states(m, 3, seed=1)
     vs[2, 3:9] = 0.0  # the base and the ball joint not turning
 
     @jax.jit
-    def program(q, v):
+    def program(q, v, other, flipped):
         step = [robot.integrate(q, v, dt) for dt in (1e-3, 0.3)]
         _, tangent = jax.jvp(lambda t: robot.integrate(q, v, t), (0.0,), (1.0,))
         finite = jax.grad(lambda w: robot.integrate(q, w, 0.1).sum())(v)
-        return step, robot.qpos_rate(q, v), tangent, finite
+        back = robot.difference(q, step[1], 0.3)
+        finite_diff = jax.grad(lambda x: robot.difference(q, x).sum())(q)
+        diffs = robot.difference(q, other, 0.1), robot.difference(q, flipped, 1.0)
+        return step, robot.qpos_rate(q, v), tangent, finite, back, finite_diff, diffs
 
-    for q, v in zip(qs, vs, strict=True):
-        step, rate, tangent, finite = program(q, v)
+    for k, (q, v) in enumerate(zip(qs, vs, strict=True)):
+        other, flipped = qs[(k + 1) % len(qs)], q.copy()
+        flipped[3:7] *= -1  # the same orientation
+        step, rate, tangent, finite, back, finite_diff, diffs = program(q, v, other, flipped)
         for dt, ours in zip((1e-3, 0.3), step, strict=True):
             expected = q.copy()
             mujoco.mj_integratePos(m, expected, v, dt)
@@ -270,7 +277,12 @@ def test_integrate_is_mj_integrate_pos_and_qpos_rate_its_derivative(chain_path):
         mujoco.mj_integratePos(m, qp, v, 1e-6)
         mujoco.mj_integratePos(m, qm, v, -1e-6)
         np.testing.assert_allclose(rate, (qp - qm) / 2e-6, rtol=0, atol=1e-8)
-        assert np.all(np.isfinite(finite))
+        assert np.all(np.isfinite(finite)) and np.all(np.isfinite(finite_diff))
+        np.testing.assert_allclose(back, v, rtol=0, atol=1e-12)
+        expected = np.zeros(m.nv)
+        mujoco.mj_differentiatePos(m, expected, 0.1, q, other)
+        np.testing.assert_allclose(diffs[0], expected, rtol=0, atol=1e-13)
+        np.testing.assert_allclose(diffs[1], 0.0, rtol=0, atol=1e-15)
 
 
 def test_shapes_and_actuators_on_quaternion_joints(chain_path):
