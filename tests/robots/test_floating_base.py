@@ -341,6 +341,40 @@ def test_chain_against_pinocchio_and_mujoco_c(chain_path):
 
 
 @pytest.mark.slow
+def test_chain_momentum_balance_along_mujoco_motion(chain_path):
+    """p' = tau + beta (eq. 4 with tau_e = 0) along a motion MuJoCo C integrates itself
+    (RK4, 10 us, tau applied through qfrc_applied on every dof, the base included, and the
+    ball joint's damping in qfrc_passive): the central difference of p = M v (mj_fullM)
+    equals tau + qfrc_passive + beta from Robot.terms to 1e-8 relative (the difference's
+    O(h^2) error: it falls 100x per 10x shorter step). Independent of Pinocchio: MuJoCo's
+    own time integration on the manifold."""
+    robot = load(chain_path)
+    spec = mujoco.MjSpec.from_string(CHAIN)
+    spec.option.integrator = mujoco.mjtIntegrator.mjINT_RK4
+    spec.option.timestep = 1e-5
+    m = spec.compile()
+    d = mujoco.MjData(m)
+    (q0,), (v0,) = random_states(m, 1, seed=4)
+    d.qpos[:], d.qvel[:] = q0, v0
+    tau = np.random.default_rng(5).normal(size=m.nv)
+    d.qfrc_applied[:] = tau
+    qs, ps = [], []
+    for _ in range(3):
+        mujoco.mj_forward(m, d)
+        M = np.zeros((m.nv, m.nv))
+        mujoco.mj_fullM(m, d, M)
+        qs.append((d.qpos.copy(), d.qvel.copy(), d.qfrc_passive.copy()))
+        ps.append(M @ d.qvel)
+        mujoco.mj_step(m, d)
+    q, v, passive = qs[1]
+    t = evaluate(robot, [q], [v])[0]
+    rate = (ps[2] - ps[0]) / (2 * m.opt.timestep)
+    expected = tau + passive + t.coriolis_transpose - t.gravity
+    assert rel(rate, expected) < 1e-8  # 1.1e-9 here; 1.1e-7 at 0.1 ms, 9.7e-9 at 30 us
+    np.testing.assert_allclose(t.passive, passive, rtol=1e-12, atol=1e-14)
+
+
+@pytest.mark.slow
 @pytest.mark.parametrize("path", [GO2, H1], ids=["go2", "h1"])
 def test_menagerie_against_pinocchio_and_mujoco_c(path):
     """The issue's target: M, g, p, beta (and C^T v) to 1e-12 relative of Pinocchio's
