@@ -7,6 +7,14 @@ site_description: Momentum observers for robots, in JAX
 docs_dir: docs
 site_dir: site
 strict: true
+# Warnings, so that strict mode fails on them: a page of docs/ left out of the navigation, a
+# link to a missing heading, a link MkDocs cannot read.
+validation:
+  nav:
+    omitted_files: warn
+  links:
+    anchors: warn
+    unrecognized_links: warn
 theme:
   name: mkdocs
   navigation_depth: 3
@@ -16,6 +24,7 @@ hooks:
   - docs/reference/hooks.py
 nav:
   - Home: README.md
+  # a design page of docs/ not listed here is added at the end of this section (hooks.py)
   - Design:
       - API contract: api.md
       - Dynamics: dynamics.md

@@ -79,7 +79,14 @@ def notebook_paths() -> list[Path]:
 
 
 def on_config(config):
-    """Adds a "Notebooks" section to the navigation, one page per notebook."""
+    """Completes the navigation: a design page of docs/ that mkdocs.yml does not list is added
+    to its "Design" section (titled by its heading), and a "Notebooks" section lists one page
+    per notebook."""
+    design = next(item["Design"] for item in config["nav"] if "Design" in item)
+    listed = {next(iter(entry.values())) if isinstance(entry, dict) else entry for entry in design}
+    for doc in sorted(Path(config["docs_dir"]).glob("*.md")):
+        if doc.name != "README.md" and doc.name not in listed:
+            design.append(doc.name)
     pages = [f"notebooks/{path.stem}.md" for path in notebook_paths()]
     config["nav"].append({"Notebooks": pages})
     return config
