@@ -37,9 +37,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from momobs_jax.contact._kinematics import kinematics, point_jacobians, solve_sym3
-from momobs_jax.contact.candidates import Candidates, contact_candidates
-from momobs_jax.contact.localize import (
+from momobs_jax.contact._common import (
     Setup,
     _cone,
     body_names,
@@ -47,6 +45,8 @@ from momobs_jax.contact.localize import (
     candidate_forces,
     check_samples,
 )
+from momobs_jax.contact._kinematics import kinematics, point_jacobians, solve_sym3
+from momobs_jax.contact.candidates import Candidates, contact_candidates
 from momobs_jax.robots.robot import Robot
 
 

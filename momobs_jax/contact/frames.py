@@ -12,8 +12,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from momobs_jax.contact._common import cached
 from momobs_jax.contact._kinematics import kinematics
-from momobs_jax.contact.localize import cached
 from momobs_jax.robots.robot import Robot
 from momobs_jax.sim.estimation import damped_wrench
 

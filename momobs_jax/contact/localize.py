@@ -22,18 +22,24 @@ axes produces no torque at all.
 
 from __future__ import annotations
 
-import hashlib
 from functools import partial
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
 
 from momobs_jax._mjx import mjx
-from momobs_jax.contact._kinematics import Chain, chain, kinematics, point_jacobians, solve_sym3
+from momobs_jax.contact._common import (
+    Setup,
+    body_names,
+    cached,
+    candidate_forces,
+    check_samples,
+)
+from momobs_jax.contact._kinematics import kinematics, point_jacobians
 from momobs_jax.contact.candidates import Candidates, contact_candidates
+from momobs_jax.contact.filter import FilterParams, track
 from momobs_jax.robots.robot import Robot
 
 
@@ -50,35 +56,6 @@ class Localization(NamedTuple):
     residual: np.ndarray
     link_residual: np.ndarray
     links: tuple
-
-
-def _cone(f, nu, mu):
-    """``f`` projected onto the cone of pushes along ``-nu`` with friction ``mu``."""
-    fn = -jnp.dot(f, nu)  # the push (>= 0 inside)
-    ft = f + fn * nu  # the tangential part
-    s = jnp.linalg.norm(ft)
-    inside = s <= mu * fn
-    polar = mu * s <= -fn  # (a pull: the nearest push is none)
-    a = (mu * s + fn) / (mu**2 + 1.0)
-    scale = jnp.where(s > 0, mu * a / jnp.where(s > 0, s, 1.0), 0.0)
-    proj = -a * nu + scale * ft
-    return jnp.where(inside, f, jnp.where(polar, jnp.zeros_like(f), proj))
-
-
-def candidate_forces(jacp, tau, nu, mu, damping):
-    """Every candidate's force and residual at one sample: the damped least squares of
-    ``J^T f = tau``, projected onto the push cone. ``jacp`` ``(C, n, 3)`` (row ``j`` dof
-    ``j``), ``tau`` ``(n,)``, ``nu`` ``(C, 3)`` world outward normals; returns ``f``
-    ``(C, 3)`` and ``|J^T f - tau|`` ``(C,)`` (inf where not finite)."""
-    tau = tau.astype(jacp.dtype)
-    JJ = jnp.einsum("cni,cnj->cij", jacp, jacp)
-    # damping relative to J J^T's size (float32: an absolute 1e-8 is below its rounding)
-    scale = jnp.trace(JJ, axis1=1, axis2=2)[:, None, None] / 3.0 + 1e-12
-    A = JJ + damping * scale * jnp.eye(3, dtype=jacp.dtype)
-    f = solve_sym3(A, jnp.einsum("cni,n->ci", jacp, tau))
-    f = jax.vmap(_cone, in_axes=(0, 0, None))(f, nu, mu)
-    res = jnp.linalg.norm(jnp.einsum("cni,ci->cn", jacp, f) - tau, axis=1)
-    return f, jnp.where(jnp.isfinite(res), res, jnp.inf)  # (a degenerate one never wins)
 
 
 def _solve(model, ch, body, point, normal, link_index, q, tau, mu, damping, n_links,
@@ -101,43 +78,6 @@ def _solve(model, ch, body, point, normal, link_index, q, tau, mu, damping, n_li
     return best, x[best], f[best], res[best], per_link
 
 
-class Setup(NamedTuple):
-    """What the compiled programs close over for one robot and candidate set: the MJX model,
-    the :class:`Chain` and the candidates (body ids, local points and normals, link index per
-    candidate, ``links`` the candidate links' body ids)."""
-
-    model: object
-    chain: Chain
-    body: np.ndarray
-    point: np.ndarray
-    normal: np.ndarray
-    link_index: np.ndarray
-    links: np.ndarray
-
-
-_CACHE: dict = {}
-
-
-def cached(robot: Robot, cand: Candidates | None, what: str, build):
-    """``build(setup)`` once per robot, candidate set (None: none) and ``what`` (a few
-    kept): the model is closed over rather than passed, since flattening its 124 leaves on
-    every call costs 0.4 ms, more than the localisation itself (benchmarks/localize.py)."""
-    if cand is None:
-        cand = Candidates(np.zeros(0, int), np.zeros((0, 3)), np.zeros((0, 3)))
-    digest = hashlib.blake2b(digest_size=16)
-    for a in cand:
-        digest.update(np.ascontiguousarray(a).tobytes())
-    key = (id(robot), digest.hexdigest(), what)  # candidates by content: rebuilt ones hit
-    if key not in _CACHE:
-        if len(_CACHE) >= 16:
-            _CACHE.pop(next(iter(_CACHE)))
-        links, index = np.unique(cand.body, return_inverse=True)
-        setup = Setup(robot.model, chain(robot), np.asarray(cand.body), np.asarray(cand.point),
-                      np.asarray(cand.normal), index, links)  # fmt: skip
-        _CACHE[key] = (robot, build(setup))  # (the robot kept: its id stays its own)
-    return _CACHE[key][1]
-
-
 def samples_program(robot: Robot, cand: Candidates, jacobian: str = "mask"):
     """The jitted :func:`_solve` over samples: ``fn(q (T, n), tau (T, n), mu, damping) ->
     (best, point, force, residual, per_link)``, one compile per sample count."""
@@ -150,36 +90,10 @@ def samples_program(robot: Robot, cand: Candidates, jacobian: str = "mask"):
     return cached(robot, cand, "samples-" + jacobian, build)
 
 
-def check_samples(robot: Robot, q, tau_ext, friction, damping):
-    """``q``, ``tau_ext`` as float arrays, checked (:func:`localize`'s errors)."""
-    q, tau = np.asarray(q, float), np.asarray(tau_ext, float)
-    n = robot.nv
-    if q.shape != tau.shape or q.ndim not in (1, 2) or q.shape[-1] != n:
-        raise ValueError(
-            f"q and tau_ext must both be ({n},) or (T, {n}) for {robot.name}; got {q.shape} "
-            f"and {tau.shape}"
-        )
-    for name, a in (("q", q), ("tau_ext", tau)):
-        if not np.all(np.isfinite(a)):
-            raise ValueError(f"{name} holds NaN or inf; clean the signal first")
-    if not (np.isfinite(friction) and friction >= 0):
-        raise ValueError(f"friction must be a number >= 0, got {friction!r}")
-    if not (np.isfinite(damping) and damping > 0):
-        raise ValueError(f"damping must be a number > 0, got {damping!r}")
-    return q, tau
-
-
-def body_names(robot: Robot, ids) -> np.ndarray:
-    """The bodies' names, as a string array shaped like ``ids``."""
-    ids = np.asarray(ids)
-    names = [mujoco.mj_id2name(robot.mj_model, mujoco.mjtObj.mjOBJ_BODY, int(b))
-             for b in ids.ravel()]  # fmt: skip
-    return np.array(names, dtype=str).reshape(ids.shape)
-
-
 def localize(robot: Robot, q, tau_ext, *, candidates: Candidates | None = None,
-             spacing: float = 0.01, friction: float = 0.5,
-             damping: float = 1e-6) -> Localization:  # fmt: skip
+             spacing: float = 0.01, friction: float = 0.5, damping: float = 1e-6,
+             filter: FilterParams | None = None, key=None,
+             particles: int = 256) -> Localization:  # fmt: skip
     """The contact link, point and force that best explain ``tau_ext`` at each sample.
 
     Args:
@@ -189,6 +103,10 @@ def localize(robot: Robot, q, tau_ext, *, candidates: Candidates | None = None,
       candidates: the candidate points (default :func:`contact_candidates` at ``spacing``).
       friction: the friction coefficient of the cone the force is kept in (>= 0).
       damping: the least squares' damping, relative to ``trace(J J^T) / 3``, > 0.
+      filter: None (default): each sample alone. :class:`~.filter.FilterParams`: ``q``,
+        ``tau_ext`` ``(T, n)`` are one trajectory over a contact, filtered over time
+        (:func:`~.filter.track`, its ``friction`` and ``damping`` used; ``key``,
+        ``particles`` passed on); ``link_residual`` is then NaN (the filter keeps none).
 
     Raises:
       ValueError: shapes that are not ``(n,)``/``(T, n)`` alike, NaN/inf, or a negative
@@ -196,6 +114,15 @@ def localize(robot: Robot, q, tau_ext, *, candidates: Candidates | None = None,
     """
     q, tau = check_samples(robot, q, tau_ext, friction, damping)
     cand = candidates if candidates is not None else contact_candidates(robot, spacing)
+    if filter is not None:
+        if q.ndim != 2:
+            raise ValueError(f"filter= takes one trajectory q, tau_ext (T, {robot.nv}); got "
+                             f"{q.shape}")  # fmt: skip
+        tr = track(robot, q, tau, filter, key=key, particles=particles, candidates=cand)
+        links = np.unique(cand.body)
+        return Localization(tr.link, tr.body, tr.point, tr.force, tr.residual,
+                            np.full((q.shape[0], len(links)), np.nan),
+                            tuple(body_names(robot, links)))  # fmt: skip
     links = np.unique(cand.body)
     one = q.ndim == 1
     fn = samples_program(robot, cand)

@@ -24,8 +24,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from momobs_jax.contact._common import Setup, cached
 from momobs_jax.contact._kinematics import kinematics, point_jacobians
-from momobs_jax.contact.localize import Setup, cached
 from momobs_jax.contact.scenarios import Contacts
 from momobs_jax.robots.robot import Robot
 from momobs_jax.sim import native

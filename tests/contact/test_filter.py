@@ -48,6 +48,8 @@ def test_bad_parameters_are_refused():
         track(arm, q, q, particles=0)
     with pytest.raises(ValueError, match=r"q and tau_ext must both be \(T, 7\)"):
         track(arm, q[0], q[0])
+    with pytest.raises(ValueError, match=r"filter= takes one trajectory"):
+        mo.localize(arm, q[0], q[0], filter=FilterParams())
 
 
 @pytest.mark.slow
