@@ -63,7 +63,11 @@ def test_every_public_name_has_an_entry(site):
     assert len(names) > 150 and "momobs_jax.observe" in names  # the namespaces were found
     ids = anchors(site)
     missing = [name for name in names if RENDERED_AS.get(name, name) not in ids]
-    assert not missing, f"public names without an entry in docs/reference/: {missing}"
+    assert not missing, (
+        f"public names without an entry in the site: {missing}; add a line `::: NAME` to a "
+        "page of docs/reference/ (a subpackage's new __all__: a page `::: momobs_jax.SUB`, "
+        "listed in mkdocs.yml)"
+    )
 
 
 @pytest.mark.slow
