@@ -484,15 +484,16 @@ def _put_model(mj_model: mujoco.MjModel, name: str) -> mjx.Model:
     world = np.flatnonzero(fixed & ((ct | ca) != 0))
     used = int(np.bitwise_or.reduce(np.concatenate([ct, ca])))
     spare = [b for b in range(31) if not used >> b & 1]
-    # a spare bit on the covered geoms and on the world's: exactly the contacts with the
-    # world that were possible before, if each covered geom could touch each world geom
+    # a spare bit as the covered geoms' contype and in the world geoms' conaffinity: they
+    # touch the world's geoms and nothing else (not each other), exactly the contacts with
+    # the world that were possible before if each covered geom could touch each world geom
     keep_world = bool(spare) and all(
         not fixed[g] and all((ct[g] & ca[w]) | (ct[w] & ca[g]) for w in world) for g in cover
     )
     c = copy.copy(m)  # MjModel's copy copies its arrays
     for bit in ([1 << spare[0]] if keep_world else []) + [0]:  # 0: no contacts at all
-        c.geom_contype[cover] = c.geom_conaffinity[cover] = bit
-        c.geom_contype[world] = ct[world] | bit
+        c.geom_contype[cover] = bit
+        c.geom_conaffinity[cover] = 0
         c.geom_conaffinity[world] = ca[world] | bit
         if not _mjx_unsupported_pairs(c):
             break

@@ -35,6 +35,7 @@ from mujoco.mjx._src import collision_driver as cd  # MJX's own contact pair enu
 
 import momobs_jax as mo
 from momobs_jax._mjx import mjx  # noqa: F401 (imports MJX quietly, before its private module)
+from momobs_jax.robots import edit
 from momobs_jax.robots.actuators import servos
 
 pin = pytest.importorskip("pinocchio")  # a test dependency (PyPI `pin`), installed by make test
@@ -306,8 +307,9 @@ def test_shapes_and_actuators_on_quaternion_joints(chain_path):
 def test_menagerie_floating_bases_load_as_shipped():
     """Go2 and H1 load as shipped: their visual meshes are absent (dropped), and MJX, which
     cannot collide cylinders with boxes (nor condim-1 contacts under Go2's elliptic cone),
-    gets a copy in which the fewest geoms stop colliding with the other links (warned; the
-    C model keeps them). The motors' position addresses skip the base's quaternion."""
+    gets a copy in which a few geoms stop colliding with the other links but keep every
+    contact with a floor (warned; the C model keeps them all). The motors' position
+    addresses skip the base's quaternion."""
     for path, nq, nv, trunk, dropped in (
         (GO2, 19, 18, "base", 15),
         (H1, 26, 25, "pelvis", 1),
@@ -321,14 +323,20 @@ def test_menagerie_floating_bases_load_as_shipped():
         sv = servos(robot.mj_model)
         np.testing.assert_array_equal(sv.qadr, sv.dof + 1)
         assert robot.mj_model.nu == nv - 6 and not sv.driven[:6].any()
-        # the C model keeps every contact pair; MJX's model has fewer, all of them supported
-        pairs_c = list(cd.geom_pairs(robot.mj_model))
-        pairs_mjx = list(cd.geom_pairs(robot.model))
-        assert len(pairs_mjx) < len(pairs_c)
-        assert all(cd.has_collision_fn(*robot.model.geom_type[[a, b]]) for a, b, _ in pairs_mjx)
-        assert not all(
-            cd.has_collision_fn(*robot.mj_model.geom_type[[a, b]]) for a, b, _ in pairs_c
-        )
+        # the C model keeps every contact pair; MJX's has fewer, all supported, and with a
+        # floor added every contact with the floor is still there
+        spec = edit.spec_of(robot)
+        spec.worldbody.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[5, 5, 0.1])
+        with pytest.warns(UserWarning, match="they keep their contacts with the world"):
+            on_floor = mo.Robot.from_spec(spec, name=f"{path.stem} on a floor")
+        m, x = on_floor.mj_model, on_floor.model
+        floor = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "floor")
+        pairs_c = {(a, b) for a, b, _ in cd.geom_pairs(m)}
+        pairs_mjx = {(a, b) for a, b, _ in cd.geom_pairs(x)}
+        assert pairs_mjx < pairs_c
+        assert {p for p in pairs_mjx if floor in p} == {p for p in pairs_c if floor in p}
+        assert all(cd.has_collision_fn(*x.geom_type[[a, b]]) for a, b in pairs_mjx)
+        assert not all(cd.has_collision_fn(*m.geom_type[[a, b]]) for a, b in pairs_c)
 
 
 # --- the slow lane: terms (M' v by a JVP) compile for 6-15 s per model --------------------
