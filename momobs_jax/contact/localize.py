@@ -78,14 +78,34 @@ def _solve(model, ch, body, point, normal, link_index, q, tau, mu, damping, n_li
     return best, x[best], f[best], res[best], per_link
 
 
+#: candidates x samples solved at once: more samples are taken in chunks (``lax.map``), so
+#: that the ``(samples, C, n, 3)`` Jacobians stay near 90 MB (float32) whatever ``T``
+CHUNK_ELEMENTS = 2**20
+
+
 def samples_program(robot: Robot, cand: Candidates, jacobian: str = "mask"):
     """The jitted :func:`_solve` over samples: ``fn(q (T, n), tau (T, n), mu, damping) ->
-    (best, point, force, residual, per_link)``, one compile per sample count."""
+    (best, point, force, residual, per_link)``, one compile per sample count; in chunks of
+    ``CHUNK_ELEMENTS // C`` samples."""
 
     def build(s: Setup):
         one = partial(_solve, s.model, s.chain, s.body, s.point, s.normal, s.link_index,
                       n_links=len(s.links), jacobian=jacobian)  # fmt: skip
-        return jax.jit(jax.vmap(one, in_axes=(0, 0, None, None)))
+        many = jax.vmap(one, in_axes=(0, 0, None, None))
+        chunk = max(1, CHUNK_ELEMENTS // len(s.body))
+
+        def fn(q, tau, mu, damping):
+            T = q.shape[0]
+            if T <= chunk:
+                return many(q, tau, mu, damping)
+            k = -(-T // chunk)
+            pad = ((0, k * chunk - T), (0, 0))
+            qc = jnp.pad(q, pad, mode="edge").reshape(k, chunk, -1)
+            tc = jnp.pad(tau, pad, mode="edge").reshape(k, chunk, -1)
+            out = jax.lax.map(lambda x: many(x[0], x[1], mu, damping), (qc, tc))
+            return jax.tree.map(lambda a: a.reshape((k * chunk,) + a.shape[2:])[:T], out)
+
+        return jax.jit(fn)
 
     return cached(robot, cand, "samples-" + jacobian, build)
 
