@@ -1,11 +1,13 @@
-"""The site's two adapters (mkdocs.yml): the notebooks as pages, and `Example:` sections.
+"""The site's adapters, named in mkdocs.yml.
 
-MkDocs hook (`hooks:`): the notebooks as pages, without executing them.
+MkDocs hook (`hooks:`):
 
-Each `notebooks/NN_name.py` (jupytext percent format) becomes `notebooks/NN_name.md` in the
-site: its `# %% [markdown]` cells as Markdown (the leading `# ` taken off), its code cells as
-fenced Python blocks. The pages are generated at build time, so they cannot drift from the
-notebooks; `make notebooks` is what executes them.
+- the notebooks as pages, without executing them: each `notebooks/NN_name.py` (jupytext percent
+  format) becomes `notebooks/NN_name.md`, its `# %% [markdown]` cells as Markdown (the leading
+  `# ` taken off), its code cells as fenced Python blocks; generated at build time, so they
+  cannot drift from the notebooks (`make notebooks` is what executes them);
+- the navigation completed: those pages, and any design page of docs/ that mkdocs.yml omits;
+- links from docs/ to repository files outside it, which the site cannot serve, as their path.
 
 Griffe extension (mkdocstrings' `extensions:`): the docstrings head their doctests
 `Example:`, which Google style allows beside `Examples:`; Griffe reads only the plural as the
