@@ -31,8 +31,8 @@ demo: $(BIN)/.installed
 	$(BIN)/momobs demo --out out
 
 lint: $(BIN)/.installed
-	$(BIN)/ruff check momobs_jax tests benchmarks .ci
-	$(BIN)/ruff format --check momobs_jax tests benchmarks .ci
+	$(BIN)/ruff check momobs_jax tests benchmarks .ci docs/reference
+	$(BIN)/ruff format --check momobs_jax tests benchmarks .ci docs/reference
 
 # mypy in its default mode over momobs_jax ([tool.mypy] in pyproject.toml).
 typecheck: $(BIN)/.installed
@@ -100,4 +100,4 @@ bench: $(BIN)/.installed
 	$(BIN)/python benchmarks/tuning_step.py --seeds 8 --starts 4 --out out/bench/tuning_step.md
 
 clean:
-	rm -rf $(VENV) out .pytest_cache .mypy_cache $(WHEEL_DIR)
+	rm -rf $(VENV) out site .pytest_cache .mypy_cache $(WHEEL_DIR)
