@@ -140,6 +140,14 @@ def _logits(s: Setup, params: FilterParams, d, tau):
     return -0.5 * (jnp.where(jnp.isfinite(r), r, 1e9) / params.sigma) ** 2
 
 
+def _draw(key, logits, k: int):
+    """``k`` indices drawn in proportion to ``exp(logits)`` by the inverse CDF (``O(C + k
+    log C)``; ``random.categorical``'s Gumbel trick draws ``k x C`` numbers)."""
+    cdf = jnp.cumsum(jnp.exp(logits - jnp.max(logits)))
+    u = jax.random.uniform(key, (k,), dtype=cdf.dtype) * cdf[-1]
+    return jnp.clip(jnp.searchsorted(cdf, u), 0, logits.shape[0] - 1)
+
+
 def init(tables: Tables, params: FilterParams, q0, tau0, key, particles: int) -> FilterState:
     """``particles`` particles drawn over all candidates in proportion to their weight at
     the first sample (``exp(-r^2 / (2 sigma^2))``, ``r`` :func:`~.localize.localize`'s
@@ -147,7 +155,7 @@ def init(tables: Tables, params: FilterParams, q0, tau0, key, particles: int) ->
     s = tables.setup
     logits = _logits(s, params, kinematics(s.model, q0), tau0)
     key, sub = jax.random.split(key)
-    index = jax.random.categorical(sub, logits, shape=(particles,))
+    index = _draw(sub, logits, particles)
     dtype = logits.dtype
     return FilterState(index, jnp.full(particles, -jnp.log(particles), dtype),
                        jnp.zeros((particles, 3, 3), dtype), jnp.zeros((particles, 3), dtype),
@@ -179,11 +187,13 @@ def step(tables: Tables, params: FilterParams, state: FilterState, q, tau):
     ]
     jump = u > 1.0 - params.jump
     index = jnp.where(u < params.move, nb, state.candidate)
-    index = jnp.where(jump, jax.random.categorical(k_jump, _logits(s, params, d, tau), shape=(P,)),
-                      index)  # fmt: skip
-    # (a jump keeps the particle's force history: reset, it would fit this one sample
-    # exactly on a proximal link and outweigh the particles that explain the whole history)
-    info, vec = state.info, state.vec
+    index = jnp.where(jump, _draw(k_jump, _logits(s, params, d, tau), P), index)
+    # a jump starts without force history and at the least weight: it must earn its weight
+    # over the next samples (at its own weight, on a proximal link it would fit this one
+    # sample exactly and outweigh the particles that explain the whole history)
+    info = jnp.where(jump[:, None, None], 0.0, state.info)
+    vec = jnp.where(jump[:, None], 0.0, state.vec)
+    prior_w = jnp.where(jump, jnp.min(state.log_w), state.log_w)
     # 2. measurement: the discounted least squares of the force, in the cone
     b, x, _ = _world(s, d, index)
     R = d.xmat[b]  # (P, 3, 3)
@@ -200,7 +210,7 @@ def step(tables: Tables, params: FilterParams, state: FilterState, q, tau):
     f = jnp.einsum("pij,pj->pi", R, f)  # (world)
     r = jnp.where(jnp.isfinite(r), r, 1e9)
     joints = jnp.asarray(s.chain.mask.sum(axis=1))[jnp.asarray(s.body)[index]]
-    log_w = state.log_w - 0.5 * (r / params.sigma) ** 2 - params.penalty * joints
+    log_w = prior_w - 0.5 * (r / params.sigma) ** 2 - params.penalty * joints
     log_w = log_w - jax.nn.logsumexp(log_w)
     w = jnp.exp(log_w)
     # the estimate: the candidate carrying the most weight, its heaviest particle

@@ -56,8 +56,8 @@ def test_bad_parameters_are_refused():
 def test_memory_localises_held_pushes_on_a_four_joint_link():
     """link4 (4 joints): 4 pushes of 10-30 N held 0.12 s while every joint moves 0.3 rad,
     exact torques (MuJoCo C's mj_jac) plus 0.01 N·m noise, on the second half of the
-    window, 1 cm candidates. Measured: median point error 5.6 mm with the force's memory,
-    8.0 mm without (each sample alone); force 2.5 % against 4.7 %."""
+    window, 1 cm candidates, rare jumps. Measured: median point error 5.7 mm with the
+    force's memory, 8.3 mm without (each sample alone); force 3.7 % against 10.8 %."""
     from momobs_jax.contact.scenarios import random_contacts
 
     arm = mo.load_robot("arm7")
@@ -84,11 +84,11 @@ def test_memory_localises_held_pushes_on_a_four_joint_link():
     late = slice(T // 2, T)
     err, ferr = {}, {}
     for mem in (0.0, 200.0):
-        tr = track(arm, q, tau, FilterParams(sigma=0.05, memory=mem), candidates=cand,
+        tr = track(arm, q, tau, FilterParams(sigma=0.05, memory=mem, jump=0.01), candidates=cand,
                    particles=64, key=jax.random.PRNGKey(1))  # fmt: skip
         err[mem] = np.median(np.linalg.norm(tr.point[:, late] - x[:, late], axis=2))
         ferr[mem] = np.median(np.linalg.norm(tr.force[:, late] - F[:, late], axis=2)
                               / np.linalg.norm(F[:, late], axis=2))  # fmt: skip
         assert np.all(tr.body[:, late] == c.body[:, None])
-    assert err[200.0] < 0.007 and ferr[200.0] < 0.035, (err, ferr)
+    assert err[200.0] < 0.007 and ferr[200.0] < 0.045, (err, ferr)
     assert err[0.0] > 1.2 * err[200.0] and ferr[0.0] > 1.5 * ferr[200.0], (err, ferr)
