@@ -16,8 +16,9 @@ samples and ``jit``ted.
 Where it cannot work: a link whose chain has fewer than 5 joints gives fewer equations than
 the 5 unknowns of a surface point and a force (many candidates explain ``tau_e`` exactly; the
 least residual then picks one of them, and the motion over time must supply the missing
-equations: a filter over samples, not here yet); a force along the line through the joint
-axes produces no torque at all.
+equations: :mod:`.filter`, or ``localize(..., filter=FilterParams(...))``); a force along
+the line through the joint axes produces no torque at all. docs/contact.md says where it
+works, measured.
 """
 
 from __future__ import annotations
