@@ -54,7 +54,7 @@ def test_runs_under_contacts_record_the_contacts_torque_which_is_mj_jac_times_th
                         duration=(0.2, 0.2))  # fmt: skip
     T = 300
     ref = mo.sinusoid_reference(arm.mj_model.key_qpos[0], 0.2, 0.5, T, arm.dt)
-    runs = simulate_contacts(arm, c, ref, jax.random.PRNGKey(0), noise=mo.PAPER_NOISE)
+    runs = simulate_contacts(arm, c, ref, jax.random.PRNGKey(0), noise=mo.PAPER_NOISE, iterations=2)
     assert runs.mismatch.max() < 1e-3, runs.mismatch
     np.testing.assert_allclose(runs.trajectory.tau_ext, np.asarray(runs.truth.tau), atol=1e-3)
     assert np.abs(runs.trajectory.tau_ext).max() > 1.0  # the contact is there
