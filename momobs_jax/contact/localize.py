@@ -143,7 +143,7 @@ def localize(robot: Robot, q, tau_ext, *, candidates: Candidates | None = None,
         links = np.unique(cand.body)
         return Localization(tr.link, tr.body, tr.point, tr.force, tr.residual,
                             np.full((q.shape[0], len(links)), np.nan),
-                            tuple(body_names(robot, links)))  # fmt: skip
+                            tuple(map(str, body_names(robot, links))))  # fmt: skip
     links = np.unique(cand.body)
     one = q.ndim == 1
     fn = samples_program(robot, cand)
@@ -152,7 +152,7 @@ def localize(robot: Robot, q, tau_ext, *, candidates: Candidates | None = None,
     )
     body = cand.body[best]
     out = Localization(body_names(robot, body), body, point, force, res, per_link,
-                       tuple(body_names(robot, links)))  # fmt: skip
+                       tuple(map(str, body_names(robot, links))))  # fmt: skip
     if one:
         out = out._replace(**{f: getattr(out, f)[0] for f in out._fields if f != "links"})
     return out
