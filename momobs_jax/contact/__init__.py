@@ -31,5 +31,7 @@ from momobs_jax.contact.scenarios import Contacts as Contacts
 from momobs_jax.contact.scenarios import random_contacts as random_contacts
 from momobs_jax.contact.truth import ContactRuns as ContactRuns
 from momobs_jax.contact.truth import ContactTruth as ContactTruth
+from momobs_jax.contact.truth import MujocoContacts as MujocoContacts
 from momobs_jax.contact.truth import contact_truth as contact_truth
+from momobs_jax.contact.truth import mujoco_contacts as mujoco_contacts
 from momobs_jax.contact.truth import simulate_contacts as simulate_contacts

@@ -22,10 +22,11 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 
 from momobs_jax.contact._common import Setup, cached
-from momobs_jax.contact._kinematics import kinematics, point_jacobians
+from momobs_jax.contact._kinematics import chain, kinematics, point_jacobians
 from momobs_jax.contact.scenarios import Contacts
 from momobs_jax.robots.robot import Robot
 from momobs_jax.sim import native
@@ -138,3 +139,68 @@ def simulate_contacts(robot: Robot, contacts: Contacts, reference: Reference, ke
         tau = np.asarray(truth.tau, np.float64)
     mismatch = np.abs(injected - tau).max(axis=(1, 2))
     return ContactRuns(traj, inputs, truth, mismatch)
+
+
+class MujocoContacts(NamedTuple):
+    """MuJoCo's own contacts along a run, up to ``K`` per sample on the robot's bodies:
+    ``body`` ``(T, K)`` the robot body touched (-1: none), ``point`` ``(T, K, 3)`` the
+    contact's world position (m), ``force`` ``(T, K, 3)`` the force on that body, world (N),
+    ``n_contacts`` ``(T,)`` how many there were (more than ``K``: the rest dropped)."""
+
+    body: np.ndarray
+    point: np.ndarray
+    force: np.ndarray
+    n_contacts: np.ndarray
+
+
+def mujoco_contacts(plant: Robot, traj: Trajectory, max_contacts: int = 4) -> MujocoContacts:
+    """The contacts MuJoCo resolved along a run of ``simulate`` (one seed, ``(T, n)``
+    fields), by re-running ``mj_forward`` at each recorded state with the forces the step
+    applied (actuators from ``traj.ctrl``; the rest of ``traj.tau``, the injected torque and
+    the unmodelled friction through ``qfrc_applied``) and reading ``mj_contactForce``.
+
+    Post-processing in MuJoCo C, a loop over the stored samples (the hook ``simulate`` would
+    need to record it in the loop: these three arrays per sample). Explicit integrators
+    only (an implicit one's ``tau_implicit`` is not an applied force); the wrench of a
+    ``Disturbance`` is not re-applied (``xfrc_applied``), so a run with one is refused.
+
+    Raises:
+      ValueError: an implicit integrator, a run with a wrench, ``max_contacts`` < 1.
+    """
+    m = plant.mj_model
+    if int(m.opt.integrator) != int(mujoco.mjtIntegrator.mjINT_EULER):
+        raise ValueError(f"{plant.name}: mujoco_contacts re-runs explicit Euler runs only")
+    if not isinstance(max_contacts, int) or max_contacts < 1:
+        raise ValueError(f"max_contacts must be a whole number >= 1, got {max_contacts!r}")
+    if np.abs(np.asarray(traj.tau_wrench)).max() > 0:
+        raise ValueError("the run had a wrench (xfrc_applied), which this does not re-apply")
+    d = mujoco.MjData(m)
+    q, qd, tau = (np.asarray(a, np.float64) for a in (traj.q, traj.qd, traj.tau))
+    extra = np.asarray(traj.tau_joint, np.float64) + np.asarray(traj.tau_friction, np.float64)
+    ctrl = np.asarray(traj.ctrl, np.float64)
+    T, K = q.shape[0], max_contacts
+    body, point = np.full((T, K), -1), np.zeros((T, K, 3))
+    force, count = np.zeros((T, K, 3)), np.zeros(T, int)
+    robot_bodies = set(int(b) for b in np.nonzero(chain(plant).mask.any(axis=1))[0])
+    f6 = np.zeros(6)
+    for k in range(T):  # (a stored run, after the fact: no loop of the simulation itself)
+        d.qpos[:], d.qvel[:], d.qfrc_applied[:] = q[k], qd[k], 0.0
+        if m.nu:
+            d.ctrl[:] = ctrl[k]
+        mujoco.mj_forward(m, d)
+        d.qfrc_applied[:] = tau[k] - d.qfrc_actuator + extra[k]
+        mujoco.mj_forward(m, d)
+        j = 0
+        for i in range(d.ncon):
+            con = d.contact[i]
+            mujoco.mj_contactForce(m, d, i, f6)
+            frame = con.frame.reshape(3, 3)  # rows: the normal (geom1 to geom2), tangents
+            on2 = frame.T @ f6[:3]  # the force on geom2's body, world
+            for geom, sign in ((con.geom1, -1.0), (con.geom2, 1.0)):
+                b = int(m.geom_bodyid[geom])
+                if b in robot_bodies:
+                    count[k] += 1
+                    if j < K:
+                        body[k, j], point[k, j], force[k, j] = b, con.pos, sign * on2
+                        j += 1
+    return MujocoContacts(body, point, force, count)

@@ -11,6 +11,7 @@ import pytest
 import momobs_jax as mo
 from momobs_jax.contact.scenarios import ARM7_PUSHED, random_contacts
 from momobs_jax.contact.truth import contact_truth, simulate_contacts
+from momobs_jax.sim.native import simulate_batch
 
 
 def test_random_contacts_are_pushes_on_the_surfaces():
@@ -78,3 +79,40 @@ def test_runs_under_contacts_record_the_contacts_torque_which_is_mj_jac_times_th
             np.testing.assert_allclose(tr.tau[i, k], jacp.T @ F, atol=1e-4)
     with pytest.raises(ValueError, match=r"q must be \(N, T, 7\)"):
         contact_truth(arm, c, q[0], t)
+
+
+@pytest.mark.slow
+def test_mujoco_contacts_explain_the_runs_contact_torque():
+    """arm7 presses link 7 onto a sphere (a real MuJoCo contact, as in
+    tests/sim/test_simulation.py): the contacts re-read from the run (body, world point,
+    force) give back its recorded contact torque, sum of J_b(x)^T F by MuJoCo C's mj_jac."""
+    from momobs_jax.contact.truth import mujoco_contacts
+
+    arm = mo.load_robot("arm7")
+    m0 = arm.mj_model
+    d = mujoco.MjData(m0)
+    n, q0 = 600, m0.key_qpos[0]
+    d.qpos[:] = q0
+    mujoco.mj_forward(m0, d)
+    ee = d.site_xpos[arm.site_id("ee")].copy()
+    plant = mo.with_obstacle(arm, ee + np.array([0.03, 0, -0.09]), 0.04)
+    ref = mo.smooth_move_reference(q0, q0 + np.array([0, 0.12, 0, 0, 0, 0, 0]), 0.5, n, arm.dt)
+    batch, _ = simulate_batch(plant, ref, mo.no_disturbance(n, 7), jax.random.PRNGKey(0)[None])
+    traj = jax.tree.map(lambda a: a[0], batch)  # float64, as the run was
+    mc = mujoco_contacts(plant, traj)
+    m, d = plant.mj_model, mujoco.MjData(plant.mj_model)
+    truth = np.asarray(traj.truth.contact)
+    touching = np.nonzero(mc.n_contacts > 0)[0]
+    assert touching.size > 100 and np.abs(truth[touching]).max() > 5.0
+    assert np.all(mc.n_contacts <= 4) and np.all(np.abs(truth[mc.n_contacts == 0]) < 1e-9)
+    jacp = np.zeros((3, 7))
+    for k in touching[:: max(1, touching.size // 25)]:
+        d.qpos[:] = np.asarray(traj.q)[k]
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_comPos(m, d)
+        total = np.zeros(7)
+        for j in range(mc.n_contacts[k]):
+            mujoco.mj_jac(m, d, jacp, None, mc.point[k, j], int(mc.body[k, j]))
+            total += jacp.T @ mc.force[k, j]
+        np.testing.assert_allclose(total, truth[k], atol=1e-8 * max(1.0, np.abs(truth[k]).max()))
+    assert set(mc.body[touching, 0]) <= {arm.body_id("link7"), arm.body_id("link6")}
