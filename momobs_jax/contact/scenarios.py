@@ -73,8 +73,12 @@ def random_contacts(robot: Robot, key, n: int, *, bodies=None, magnitude=(10.0, 
       ValueError: ``n`` not a whole number >= 1, an empty or inverted range, an unknown body.
 
     Example:
+      >>> import jax
+      >>> import momobs_jax as mo
       >>> arm = mo.load_robot("arm7")
       >>> c = random_contacts(arm, jax.random.PRNGKey(0), 64, bodies=ARM7_PUSHED)
+      >>> c.force.shape, bool(np.all(np.linalg.norm(c.force, axis=1) >= 10.0))
+      ((64, 3), True)
     """
     if not isinstance(n, int) or isinstance(n, bool) or n < 1:
         raise ValueError(f"n must be a whole number >= 1, got {n!r}")
