@@ -75,7 +75,7 @@ def test_design_pages_and_notebooks_are_pages(site):
     for doc in (ROOT / "docs").glob("*.md"):
         page = "index.html" if doc.stem == "README" else f"{doc.stem}/index.html"
         assert (site / page).is_file(), doc.name
-    assert len(NOTEBOOKS) == 9
+    assert len(NOTEBOOKS) == 10
     for notebook in NOTEBOOKS:
         text = notebook.read_text(encoding="utf-8")
         html = (site / "notebooks" / notebook.stem / "index.html").read_text(encoding="utf-8")

@@ -12,8 +12,8 @@ ROOT = Path(__file__).resolve().parents[1]
 NOTEBOOKS = sorted((ROOT / "notebooks").glob("[0-9][0-9]_*.py"))
 
 
-def test_all_nine_notebooks_exist():
-    assert len(NOTEBOOKS) == 9, [p.name for p in NOTEBOOKS]
+def test_all_ten_notebooks_exist():
+    assert len(NOTEBOOKS) == 10, [p.name for p in NOTEBOOKS]
 
 
 @pytest.mark.slow
