@@ -662,7 +662,11 @@ def test_momobs_ros2_command_with_ros_args(arm_log, tmp_path):
         log = arm_log["log"]
         for k in range(30):
             client.send(k * NS, *_stream(log, k))
-            assert client.spin_until(lambda k=k: k * NS in client.tau, 5)
+            if not client.spin_until(lambda k=k: k * NS in client.tau, 5):
+                # best-effort QoS may drop a sample on a loaded machine (seen once in CI, the
+                # other worker running a notebook): send it again; a repeat is refused by stamp
+                client.send(k * NS, *_stream(log, k))
+                assert client.spin_until(lambda k=k: k * NS in client.tau, 20), k
         assert client.spin_until(lambda: len(client.diag) >= 2, 3)
         np.testing.assert_allclose(np.stack([client.tau[k * NS] for k in range(30)]),
                                    arm_log["replay"].tau_ext[:30], atol=1e-9)  # fmt: skip
