@@ -46,7 +46,7 @@ test: lint typecheck
 
 # The edit loop: every test not marked slow (the notebooks, the demo and CLI runs, the long
 # MJX rollouts and studies, the compile-count tests, and all but one form or dtype of each
-# parametrised equality), on the same workers as `make test` (1 min 47 s to 2 min 4 s here with
+# parametrised equality), on the same workers as `make test` (1 min 53 s here, 616 tests, with
 # a warm compilation cache, 2026-12-22; a third of it tracing and lowering to XLA).
 test-fast: $(BIN)/.installed
 	$(BIN)/python -m pytest -q -m "not slow" -n $(PYTEST_WORKERS) --dist loadgroup $(DOCTESTS)

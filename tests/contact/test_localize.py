@@ -107,6 +107,7 @@ def test_a_contact_at_a_candidate_is_found_exactly():
     assert one.point.shape == (3,) and one.body == tb[0]
 
 
+@pytest.mark.slow
 def test_off_grid_noisy_contacts_on_distal_links():
     """Pushes of 10-30 N off the 1 cm grid, torque noise 0.02 N·m: on links 5-7 (6 and 7
     joints in their chains) the link is found in >= 85 % of the samples, the point within

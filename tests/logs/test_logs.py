@@ -881,6 +881,7 @@ def set1_gains(tmp_path_factory):
     return gains
 
 
+@pytest.mark.slow
 def test_replay_of_a_named_csv_reports_the_contact_on_the_right_joint(sim, set1_gains, tmp_path):
     """A CSV whose columns are in another order than the robot's, named in its mapping:
     replay's report is the one of the same log with the columns in the robot's order."""

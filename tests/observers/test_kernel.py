@@ -265,8 +265,8 @@ def _small(dtype):
 
 @pytest.mark.parametrize(
     ("which", "dtype"),
-    # the SOSML in float32 in `make test-fast`; the other forms and float64 in `make test`
-    [("sosml", "float32")]
+    # every form in `make test` (slow: 5-6 s each, the edit loop has the scan tests)
+    [pytest.param("sosml", "float32", marks=pytest.mark.slow)]
     + [pytest.param(c, "float32", marks=pytest.mark.slow) for c in CASES[1:]]
     + [pytest.param(c, "float64", marks=pytest.mark.slow) for c in ("sosml", "sosml_implicit")],
 )

@@ -257,6 +257,7 @@ MESH_BOX = """
 """
 
 
+@pytest.mark.slow
 def test_simulate_takes_the_c_path_for_mesh_contacts_on_a_cpu(tmp_path, monkeypatch):
     """A body with a colliding mesh geom, pressed onto the floor: on a CPU ``simulate``
     (simulator="auto") runs it on MuJoCo C, equal to simulator="mujoco" and, to the float32

@@ -239,6 +239,7 @@ def test_certifies_theorem1_sets_at_any_gain_ratio(x64):
     assert np.all(cert.ok[thm]), np.nonzero(thm & ~cert.ok)[0]
 
 
+@pytest.mark.slow
 def test_barrier_and_cvxpy_agree_and_certificates_recheck(sample):
     """The batched barrier search and cvxpy certify the same sets with the same rates (to
     0.5 %); every certificate re-checks with ``verify_certificate``, fails for a doubled d2

@@ -124,6 +124,7 @@ def test_pole_region_nonsense_is_refused_naming_the_key(observer, message):
         validate({"observer": observer})
 
 
+@pytest.mark.slow
 def test_tuned_poles_stay_in_the_region_which_binds(tmp_path, capsys):
     """MO2 on the point mass: unconstrained, the tune leaves a 45 rad/s bandwidth; with
     ``pole_bandwidth = 45`` and ``pole_damping = 0.8`` every accepted iterate (checked on

@@ -208,6 +208,7 @@ def test_tune_folder_follows_its_robot_file_by_content(tmp_path, monkeypatch):
     tune_storage.prepare_out(old, moved)  # resumes
 
 
+@pytest.mark.slow
 def test_tune_steps_are_optax_adam_and_share_one_compiled_step(tune_problem, monkeypatch):
     """tune's step is optax's Adam at exponential_decay(rate, steps, 0.1) (the reference
     here: make_step with that optimiser, looped by hand), compiled once for every call of a
