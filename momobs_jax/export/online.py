@@ -125,7 +125,7 @@ class OnlineObserver:
         self.n = dep.n
         self.dtype = np.dtype(dtype)
         self._robot = None
-        self._friction = _reads_qd(dep)
+        self._reads_qd = _step_reads_qd(dep)
         self._fast: tuple | None = None  # the C backend's buffers and call (see _pick)
         self._mujoco = False  # step(q, qd, tau)'s terms in C (momobs_mujoco.h)
         if robot is not None:
@@ -250,8 +250,8 @@ class OnlineObserver:
         if dt is not None:
             _check_dt(dt)
         tau, beta, p, qd = self._np_in
-        friction = self._friction or self.deployment.friction is not None
-        return self._numpy_step(tau, beta, p, qd if friction else None, dt)
+        reads = self._reads_qd or self.deployment.friction is not None
+        return self._numpy_step(tau, beta, p, qd if reads else None, dt)
 
     @property
     def offsets(self) -> np.ndarray:
@@ -268,15 +268,12 @@ class OnlineObserver:
         from momobs_jax.export.deploy import ObserverFriction, _finite_list
 
         o = _finite_list("offset", offset, self.n, positive=False)
-        fr = self.deployment.friction
-        fr = ObserverFriction(v_c=np.full(self.n, 1e-2), offset=o) if fr is None else \
-            fr._replace(offset=o)  # fmt: skip
-        viscous, coulomb = (np.broadcast_to(np.asarray(x, np.float64), (self.n,)).copy()
-                            for x in (fr.viscous, fr.coulomb))  # fmt: skip
-        self.deployment = self.deployment._replace(
-            friction=fr._replace(viscous=viscous, coulomb=coulomb)
-        )
-        self._friction = _reads_qd(self.deployment)
+        fr = self.deployment.friction  # (load_deployment's: every field (n,) already)
+        if fr is None:
+            zero = np.zeros(self.n)
+            fr = ObserverFriction(viscous=zero, coulomb=zero, v_c=np.full(self.n, 1e-2), offset=o)
+        self.deployment = self.deployment._replace(friction=fr._replace(offset=o))
+        self._reads_qd = _step_reads_qd(self.deployment)
         self._fast = None
         self.backend = self._pick(self.backend)
         self.reset()
@@ -376,7 +373,7 @@ class OnlineObserver:
             self._runtime.lib.momobs_dynamics_last(
                 ctypes.addressof(self._dyn), tau.ctypes.data, beta.ctypes.data, p.ctypes.data
             )
-            raise _overflow(joint, tau, beta, p, self._mj_in["qd"] if self._friction else None)
+            raise _overflow(joint, tau, beta, p, self._mj_in["qd"] if self._reads_qd else None)
         raise ExportError(f"C runtime step: {_rt.status_string(self._runtime, status)}")
 
     def step_terms(self, tau, beta, p, qd=None, dt=None) -> OnlineEstimate:
@@ -404,7 +401,7 @@ class OnlineObserver:
                 # assignment into an (n,) buffer below, and a (1,) or () one fails len()
                 ready = len(tau) == n and len(beta) == n and len(p) == n
                 if ready:
-                    ready = len(qd) == n if qd is not None else not self._friction
+                    ready = len(qd) == n if qd is not None else not self._reads_qd
                 if ready:
                     b_tau[...] = tau
                     b_beta[...] = beta
@@ -437,7 +434,7 @@ class OnlineObserver:
         tau, beta, p = self._sample("tau", tau), self._sample("beta", beta), self._sample("p", p)
         if qd is not None:
             qd = self._sample("qd", qd)
-        elif self._friction:
+        elif self._reads_qd:
             raise ExportError(_NEEDS_QD)
         elif self.deployment.friction is not None:  # offsets alone: the runtime reads a qd
             qd = np.zeros(self.n, self.dtype)
@@ -470,13 +467,13 @@ class OnlineObserver:
         if status == _rt.STATUS_DT and dt is not None:
             _check_dt(dt)  # names the value
         if status == _rt.STATUS_INPUT:  # the C step refused a non-finite sample: which one
-            names = ("tau", "beta", "p", "qd") if self._friction else ("tau", "beta", "p")
+            names = ("tau", "beta", "p", "qd") if self._reads_qd else ("tau", "beta", "p")
             for name, buf in zip(names, self._views, strict=False):
                 _check_finite(name, buf)
         if status == _rt.STATUS_OVERFLOW:  # the joint the C step refused the sample at
             joint = self._c_error_joint(self._ptr["obs"])
             tau, beta, p, qd = self._views[:4]
-            raise _overflow(joint, tau, beta, p, qd if self._friction else None)
+            raise _overflow(joint, tau, beta, p, qd if self._reads_qd else None)
         raise ExportError(f"C runtime step: {_rt.status_string(self._runtime, status)}")
 
     def _numpy_step(self, tau, beta, p, qd, dt) -> OnlineEstimate:
@@ -489,7 +486,7 @@ class OnlineObserver:
         _check_finite("beta", beta)
         _check_finite("p", p)
         t = tau
-        if self._friction:
+        if self._reads_qd:
             if qd is None:
                 raise ExportError(_NEEDS_QD)
             _check_finite("qd", qd)
@@ -588,7 +585,7 @@ class OnlineObserver:
         return OnlineEstimate(np.array(out, self.dtype), flags)
 
 
-def _reads_qd(dep: Deployment) -> bool:
+def _step_reads_qd(dep: Deployment) -> bool:
     """Whether a step needs qd: state-dependent thresholds, or friction with a viscous or
     Coulomb part (offsets alone do not)."""
     fr = dep.friction
