@@ -477,7 +477,8 @@ def _select(qw, y, dt: float, v_s: float, stribeck: bool):
             k = len(cols) + 1 + (fam == "stribeck")
             # Gauss-Newton over (theta, u): the column d(X theta)/du; sech^2 x . x per sample
             x = qw / v_c
-            dsign = x / np.cosh(x) ** 2  # d tanh(qd e^-u) / du = -x sech^2 x, times -1
+            with np.errstate(over="ignore"):  # cosh overflows far out, where sech^2 is 0
+                dsign = x / np.cosh(x) ** 2  # d tanh(qd e^-u) / du = -x sech^2 x, times -1
             ju = coef[1] * dt * dsign.sum(axis=1)
             extra = []
             if fam == "stribeck":

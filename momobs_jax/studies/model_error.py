@@ -178,7 +178,10 @@ def model_error_study(
             est, qd, tau = cal_runs[0][name], cal_runs[1], cal_runs[2]
             rules = {
                 "exact model": cal_exact[name],
-                "constant": calibrate(
+                # the exact model's own constant rule is the one calibrated above
+                "constant": cal_exact[name]
+                if err_name == "exact"
+                else calibrate(
                     est, qd, dt, tau=tau, mask=mask, alpha=alpha, unit=unit, features_used=()
                 ),  # fmt: skip
                 "state": calibrate(est, qd, dt, tau=tau, mask=mask, alpha=alpha, unit=unit),
